@@ -102,7 +102,9 @@ class TrainConfig:
     nbcann: NetConfig = NBCANN_DEFAULT
     sigma: NetConfig = SIGMA_DEFAULT
     target: Target = "bias"
-    combine: Combine = "routed"
+    # The mixture, not eq. (8)'s hard routing: a LoS range that LaNANN routes to NBCANN gets the whole NLoS
+    # correction (on IIoT19's held-out links 18 % of LoS rows, at -0.3 m each), the mixture only its p-weighted share.
+    combine: Combine = "mixture"
     features: tuple[str, ...] | None = None  # None: every default feature the data holds
 
     def net(self, name: str) -> NetConfig:

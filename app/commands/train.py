@@ -38,8 +38,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "rss_dbm, fppl_dbm, pm_db the data holds)")
     p.add_argument("--target", choices=("bias", "range"), default="bias",
                    help="what the regressors predict: the range bias (default) or the range itself (the paper)")
-    p.add_argument("--combine", choices=("routed", "mixture"), default="routed",
-                   help="corrected range: eq. (8) routing at p = 0.5 (default) or the p-weighted mixture")
+    p.add_argument("--combine", choices=("routed", "mixture"), default="mixture",
+                   help="corrected range: the p-weighted mixture (default) or the paper's eq. (8) routing at p = 0.5")
     p.add_argument("--workers", type=int, default=2, help="training processes (default 2)")
     p.add_argument("--val-frac", type=float, default=0.15, help="validation share (default 0.15)")
     p.add_argument("--test-frac", type=float, default=0.15, help="held-out test share without --cv (default 0.15)")
