@@ -1,6 +1,7 @@
 """Range-level baselines that need no learned model (BRIEF sec. 4): a constant offset per anchor, PM exclusion.
 
-Both act on arrays before an estimator; the learned baselines (the cascade, stationary-ANN) live in ``models``
+Both act on arrays before an estimator and rest on :mod:`calib.baselines` (the PM rule, the trimmed mean bias),
+which models' baselines share; the learned baselines (the cascade, stationary-ANN) live in ``models``
 and ANN fusion (a position-level correction) in :mod:`fusion.ann_fusion`.
 """
 
@@ -13,11 +14,13 @@ from typing import Mapping
 import numpy as np
 from numpy.typing import NDArray
 
+# the PM rule is shared with models' PM baseline; PM_RULE_DB is re-exported for fusion's callers
+from calib.baselines import PM_RULE_DB, PmThreshold, mean_bias
 from calib.errors import InputError
 
-log = logging.getLogger(__name__)
+__all__ = ["PM_RULE_DB", "ConstantOffset", "fit_constant_offset", "pm_exclusion_mask", "tune_pm_threshold"]
 
-PM_RULE_DB = 6.0  # DecaWave APS006: above about 6 dB the first path is weak, a hint of NLoS
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -51,42 +54,23 @@ def fit_constant_offset(
     ok = np.isfinite(r) & np.isfinite(tr)
     if not np.any(ok):
         raise InputError("no labelled ranges (range_m and true_range_m) to fit an offset on")
-    if trim_m is not None:
-        med = float(np.median(r[ok] - tr[ok]))
-        gross = ok & (np.abs(r - tr - med) > trim_m)
-        if gross.any():
-            log.info("constant offset: %d of %d labelled ranges are gross faults, left out", int(gross.sum()),
-                     int(ok.sum()))
-        ok &= ~gross
-    bias = r[ok] - tr[ok]
-    per: dict[str, float] = {}
-    if per_anchor:
-        for aid in np.unique(a[ok]):
-            sel = a[ok] == aid
-            if int(sel.sum()) >= min_rows:
-                per[str(aid)] = float(np.mean(bias[sel]))
-    off = ConstantOffset(float(np.mean(bias)), per, int(ok.sum()))
+    fit = mean_bias(a[ok] if per_anchor else None, r[ok] - tr[ok], min_rows=min_rows, trim_m=trim_m)
+    if fit.n_gross:
+        log.info("constant offset: %d of %d labelled ranges are gross faults, left out", fit.n_gross, int(ok.sum()))
+    off = ConstantOffset(fit.pooled_m, dict(fit.by_key_m), fit.n_rows)
     log.info("constant offset: pooled %.4f m over %d ranges, %d anchors of their own", off.global_m, off.n_train,
-             len(per))
+             len(off.per_anchor_m))
     return off
 
 
 def pm_exclusion_mask(pm_db: NDArray[np.float64], *, threshold_db: float = PM_RULE_DB) -> NDArray[np.bool_]:
     """(N,) True where a range is kept: PM at or below the threshold. A range without PM (no FPPL) is kept."""
-    pm = np.asarray(pm_db, dtype=np.float64)
-    return ~(pm > threshold_db)
+    return ~PmThreshold(threshold_db).predict_nlos(pm_db)
 
 
 def tune_pm_threshold(
     pm_db: NDArray[np.float64], nlos: NDArray, *, candidates_db: NDArray[np.float64] | None = None
 ) -> float:
-    """The PM threshold that best separates labelled LoS (0) from NLoS (1) on training data (max accuracy)."""
-    pm = np.asarray(pm_db, dtype=np.float64)
-    lab = np.asarray(nlos)
-    ok = np.isfinite(pm) & (lab >= 0)
-    if not np.any(ok):
-        raise InputError("no labelled ranges with PM to tune a threshold on")
-    pm, lab = pm[ok], lab[ok]
-    cands = np.unique(np.round(pm, 2)) if candidates_db is None else np.asarray(candidates_db, dtype=np.float64)
-    acc = np.array([np.mean((pm > c) == (lab == 1)) for c in cands])
-    return float(cands[int(np.argmax(acc))])
+    """The PM threshold that best separates labelled LoS (0) from NLoS (1) on training data (max accuracy): see
+    :meth:`calib.baselines.PmThreshold.tune`."""
+    return PmThreshold.tune(pm_db, nlos, candidates_db=candidates_db).threshold_db

@@ -15,14 +15,11 @@ from typing import Mapping
 import numpy as np
 from numpy.typing import NDArray
 
-FIXED_PM_THRESHOLD_DB = 6.0
+# the PM rule is shared with fusion's PM exclusion; re-exported here under the names models' callers use
+from calib.baselines import PM_RULE_DB as FIXED_PM_THRESHOLD_DB
+from calib.baselines import PmThreshold, mean_bias
 
-
-def _mean_by(keys: NDArray, values: NDArray) -> dict[str, float]:
-    out: dict[str, float] = {}
-    for k in np.unique(keys):
-        out[str(k)] = float(np.mean(values[keys == k]))
-    return out
+__all__ = ["FIXED_PM_THRESHOLD_DB", "ConstantOffset", "PmThreshold"]
 
 
 @dataclass(frozen=True)
@@ -36,20 +33,27 @@ class ConstantOffset:
 
     @classmethod
     def fit(cls, bias_m: NDArray, nlos: NDArray, anchor: NDArray) -> "ConstantOffset":
-        """bias_m, nlos (0/1), anchor: (N,) training rows (all labelled, with truth)."""
+        """bias_m, nlos (0/1), anchor: (N,) training rows (all labelled, with truth; a non-finite bias is left out).
+
+        No gross-fault trimming here: around the pooled median it would cut the NLoS rows' real bias of metres.
+        """
         if len(bias_m) == 0:
             raise ValueError("cannot fit a constant offset on no rows")
         anchor = np.asarray([str(a) for a in anchor], dtype=object)
+        bias_m = np.asarray(bias_m, dtype=np.float64)
+        nlos = np.asarray(nlos)
+        pooled = mean_bias(anchor, bias_m)
         class_m: dict[str, float | None] = {}
         class_anchor: dict[str, dict[str, float]] = {}
         for name, c in (("los", 0), ("nlos", 1)):
             m = nlos == c
-            class_m[name] = float(np.mean(bias_m[m])) if m.any() else None
-            class_anchor[name] = _mean_by(anchor[m], bias_m[m]) if m.any() else {}
+            cls_bias = mean_bias(anchor[m], bias_m[m]) if m.any() else None
+            class_m[name] = None if cls_bias is None else cls_bias.pooled_m
+            class_anchor[name] = {} if cls_bias is None else dict(cls_bias.by_key_m)
         return cls(
-            global_m=float(np.mean(bias_m)),
+            global_m=pooled.pooled_m,
             class_m=class_m,
-            anchor_m=_mean_by(anchor, bias_m),
+            anchor_m=dict(pooled.by_key_m),
             class_anchor_m=class_anchor,
         )
 
@@ -90,45 +94,3 @@ class ConstantOffset:
             anchor_m={str(k): float(v) for k, v in d["anchor_m"].items()},
             class_anchor_m={k: {str(a): float(v) for a, v in t.items()} for k, t in d["class_anchor_m"].items()},
         )
-
-
-@dataclass(frozen=True)
-class PmThreshold:
-    """NLoS where pm_db > threshold_db."""
-
-    threshold_db: float
-
-    @classmethod
-    def fixed(cls) -> "PmThreshold":
-        return cls(FIXED_PM_THRESHOLD_DB)
-
-    @classmethod
-    def tune(cls, pm_db: NDArray, nlos: NDArray) -> "PmThreshold":
-        """The threshold with the best training accuracy (midpoint between neighbouring PM values)."""
-        ok = np.isfinite(pm_db) & (nlos >= 0)
-        pm = pm_db[ok]
-        y = nlos[ok].astype(np.int64)
-        if len(pm) == 0:
-            raise ValueError("cannot tune a PM threshold without labelled PM values")
-        order = np.argsort(pm, kind="stable")
-        pm_s, y_s = pm[order], y[order]
-        # threshold between pm_s[i-1] and pm_s[i]: rows < i are called LoS, rows >= i NLoS
-        n_nlos_below = np.concatenate([[0], np.cumsum(y_s)])
-        n = len(pm_s)
-        idx = np.arange(n + 1)
-        correct = (idx - n_nlos_below) + (y_s.sum() - n_nlos_below)
-        # only split between distinct values
-        valid = np.ones(n + 1, dtype=bool)
-        valid[1:n] = pm_s[1:] > pm_s[:-1]
-        correct = np.where(valid, correct, -1)
-        i = int(np.argmax(correct))
-        if i == 0:
-            thr = float(pm_s[0]) - 1.0
-        elif i == n:
-            thr = float(pm_s[-1])
-        else:
-            thr = 0.5 * float(pm_s[i - 1] + pm_s[i])
-        return cls(thr)
-
-    def predict_nlos(self, pm_db: NDArray) -> NDArray[np.bool_]:
-        return np.asarray(pm_db) > self.threshold_db

@@ -183,7 +183,8 @@ def test_range_baselines():
                                [1.0, 1.2 - off.global_m])
     pm = np.array([2.0, 5.0, 7.0, 12.0, np.nan])
     np.testing.assert_array_equal(pm_exclusion_mask(pm), [True, True, False, False, True])
-    assert tune_pm_threshold(np.array([1.0, 2.0, 3.0, 9.0, 10.0]), np.array([0, 0, 0, 1, 1])) == 3.0
+    # midway between the last LoS and the first NLoS value (calib.baselines.PmThreshold.tune)
+    assert tune_pm_threshold(np.array([1.0, 2.0, 3.0, 9.0, 10.0]), np.array([0, 0, 0, 1, 1])) == 6.0
 
 
 @pytest.mark.data
