@@ -2,7 +2,7 @@
 
 - ``grouped`` (static data, the default): whole groups (links: ``group``, else tag|anchor) go to one part, so a link
   never appears on both sides; groups are stratified by their majority label so every part holds both classes.
-- ``blocked`` (walks): contiguous time blocks, in time order within each group.
+- ``blocked`` (walks): contiguous time blocks: each group (link) cut at the same shares of its rows in time order.
 - ``random``: rows shuffled, the paper's split (its rows of one static link are near-duplicates, so it flatters).
 """
 
@@ -86,12 +86,15 @@ def _blocked(table: UwbTable, fr: NDArray) -> NDArray[np.intp]:
     if not np.all(np.isfinite(t)):
         raise InputError("a blocked split needs a time 't' on every row", path=table.source, column="t")
     groups = table.link_ids().astype(str)
-    # rows in time order within each group (session), sessions in order of first appearance
-    first = {g: i for i, g in reversed(list(enumerate(groups)))}
-    order = sorted(range(len(t)), key=lambda i: (first[groups[i]], t[i], i))
-    n = len(order)
-    cuts = np.round(np.cumsum(fr)[:-1] * n).astype(int)
-    parts = np.empty(n, dtype=np.intp)
-    for i, chunk in enumerate(np.split(np.asarray(order, dtype=np.intp), cuts)):
-        parts[chunk] = i
+    edges = np.cumsum(fr)[:-1]
+    parts = np.empty(len(t), dtype=np.intp)
+    # Each link (a session's anchor) is cut at the same shares of its own rows in time order: the anchors of one
+    # session are ranged in turn, so their cuts fall at about the same instant and every part is one stretch of the
+    # walk. Cutting the links laid end to end instead would hand whole anchors of the last session to validation.
+    for g in np.unique(groups):
+        rows = np.flatnonzero(groups == g)
+        rows = rows[np.argsort(t[rows], kind="stable")]
+        cuts = np.round(edges * len(rows)).astype(int)
+        for i, chunk in enumerate(np.split(rows, cuts)):
+            parts[chunk] = i
     return parts

@@ -126,6 +126,11 @@ DEFAULT_GRID: Mapping[str, Sequence[Any]] = {
 # --- data ---------------------------------------------------------------------------------------------------------
 
 
+MIN_CLASS_ROWS = 10
+# LaNANN's NLoS logit when the data has one class: p(LoS) = sigmoid(-logit) is 1 (or 0) to double precision.
+ONE_CLASS_LOGIT = 40.0
+
+
 @dataclass(frozen=True)
 class Labelled:
     """Rows usable for training: every feature, the label and the truth present. Arrays (N,) or (N, F)."""
@@ -152,13 +157,20 @@ class Labelled:
                         table.source or "data", n_drop, len(table))
         t = table.select(ok)
         lab = cls(t, feats, x[ok], t.nlos, t.bias_m, t.range_m, t.true_range_m, n_drop)
-        for c, name in ((0, "LoS"), (1, "NLoS")):
-            if int(np.sum(lab.nlos == c)) < 10:
-                raise InputError(
-                    f"training the cascade needs labelled rows of both classes; the data has "
-                    f"{int(np.sum(lab.nlos == c))} {name} row(s)", path=table.source,
-                )
+        counts = {name: int(np.sum(lab.nlos == c)) for c, name in ((0, "LoS"), (1, "NLoS"))}
+        if all(n < MIN_CLASS_ROWS for n in counts.values()):
+            raise InputError(f"training the cascade needs at least {MIN_CLASS_ROWS} labelled rows of a class; the "
+                             f"data has {counts['LoS']} LoS and {counts['NLoS']} NLoS", path=table.source)
+        if len(lab.classes) == 1:
+            absent = "NLoS" if lab.classes == (0,) else "LoS"
+            log.warning("%s: only %d %s row(s): no LaNANN is trained, the model calls every range %s",
+                        table.source or "data", counts[absent], absent, "LoS" if absent == "NLoS" else "NLoS")
         return lab
+
+    @property
+    def classes(self) -> tuple[int, ...]:
+        """The classes (0 LoS, 1 NLoS) with enough rows to train a regressor on."""
+        return tuple(c for c in (0, 1) if int(np.sum(self.nlos == c)) >= MIN_CLASS_ROWS)
 
     def select(self, mask: NDArray) -> "Labelled":
         return Labelled(self.table.select(mask), self.features, self.x[mask], self.nlos[mask], self.bias_m[mask],
@@ -388,15 +400,24 @@ class Prepared:
     val: Labelled
     target_stats: Mapping[str, tuple[float, float]]   # class -> (mean, std) of the target on training rows
 
+    @property
+    def classes(self) -> tuple[int, ...]:
+        return tuple(c for c, name in ((0, "los"), (1, "nlos")) if name in self.target_stats)
+
 
 def prepare(data: Labelled, train_mask: NDArray, val_mask: NDArray, target: Target) -> Prepared:
+    """Standardise on the training part. ``classes``: the classes the data holds (both, or one for one-class
+    data: then only that class's regressor is trained)."""
     tr, va = data.select(train_mask), data.select(val_mask)
+    classes = data.classes
     for part, name in ((tr, "training"), (va, "validation")):
         for c, cname in ((0, "LoS"), (1, "NLoS")):
-            if not np.any(part.nlos == c):
+            if c in classes and not np.any(part.nlos == c):
                 raise InputError(f"the {name} part has no {cname} rows: too few links of that class to split")
     stats = {}
     for c, name in ((0, "los"), (1, "nlos")):
+        if c not in classes:
+            continue
         t = _target(tr, target)[tr.nlos == c]
         stats[name] = (float(t.mean()), float(max(t.std(), 1e-6)))
     return Prepared(Standardizer.fit(tr.x), tr, va, stats)
@@ -413,10 +434,12 @@ def make_jobs(p: Prepared, config: TrainConfig, *, seed: int, key: Any = None,
     z, zv = p.std.transform(p.train.x).astype(f32), p.std.transform(p.val.x).astype(f32)
     jobs: list[Job] = []
     nets = nets or {n: [config.net(n)] for n in ("lanann", "lbcann", "nbcann")}
-    for cfg in nets["lanann"]:
+    for cfg in nets["lanann"] if len(p.classes) == 2 else ():
         jobs.append(Job("lanann", key, cfg, None, z, p.train.nlos.astype(f32), zv, p.val.nlos.astype(f32), seed,
                         _columns(cfg, p.train.features)))
     for name, c, cls in (("lbcann", 0, "los"), ("nbcann", 1, "nlos")):
+        if c not in p.classes:
+            continue
         m, mv = p.train.nlos == c, p.val.nlos == c
         mean, sd = p.target_stats[cls]
         y = ((_target(p.train, config.target)[m] - mean) / sd).astype(f32)
@@ -441,9 +464,14 @@ def _columns(cfg: NetConfig, features: Sequence[str]) -> tuple[int, ...] | None:
 
 def assemble(p: Prepared, results: Mapping[str, JobResult], config: TrainConfig, *,
              baseline_rows: Labelled, info: Mapping[str, Any]) -> CascadeModel:
-    """A numpy cascade from trained jobs; the class sigmas are the regressors' validation RMSE."""
+    """A numpy cascade from trained jobs; the class sigmas are the regressors' validation RMSE.
+
+    One-class data: LaNANN is a constant network that calls every range that class, and the absent class's slot
+    holds the trained regressor too (the cascade has both; with p fixed the absent one never contributes)."""
     regs = {}
     for name, cls, c in (("lbcann", "los", 0), ("nbcann", "nlos", 1)):
+        if name not in results:
+            continue
         res = results[name]
         mean, sd = p.target_stats[cls]
         val_rmse_std = math.sqrt(max(res.val_loss, 1e-12))
@@ -457,10 +485,20 @@ def assemble(p: Prepared, results: Mapping[str, JobResult], config: TrainConfig,
     pm_rows = np.isfinite(baseline_rows.table.pm_db)
     pm_tuned = (PmThreshold.tune(baseline_rows.table.pm_db[pm_rows], baseline_rows.nlos[pm_rows])
                 if pm_rows.any() else PmThreshold.fixed())
+    nf = len(p.train.features)
+    if "lanann" in results:
+        lanann = results["lanann"].nets
+    else:
+        (only,) = regs
+        regs = {"los": regs[only], "nlos": regs[only]}
+        logit = -ONE_CLASS_LOGIT if only == "los" else ONE_CLASS_LOGIT
+        lanann = (Mlp((np.zeros((nf, 1)), np.zeros((1, 1))), (np.zeros(1), np.array([logit])), ("sigmoid",)),)
+        info = {**info, "one_class": f"trained on {'LoS' if only == 'los' else 'NLoS'} rows only: every range is "
+                                     f"called {'LoS' if only == 'los' else 'NLoS'}"}
     return CascadeModel(
         features=p.train.features,
         standardizer=p.std,
-        lanann=results["lanann"].nets,
+        lanann=lanann,
         regressors=regs,
         combine=config.combine,
         domain=Domain.of(baseline_rows.table, baseline_rows.x, baseline_rows.features),
@@ -583,7 +621,7 @@ def train_cascade(
         "validation": metrics(predict_rows(model, p.val)),
         "test": metrics(predict_rows(model, data.select(parts == 2))) if test_frac > 0 else None,
     }
-    model = replace(model, info={**info, "metrics": figures})
+    model = replace(model, info={**model.info, "metrics": figures})
     return TrainResult(model=model, figures=figures)
 
 

@@ -48,6 +48,22 @@ def test_blocked_split_is_contiguous_in_time() -> None:
     assert np.all(np.diff(folds) >= 0)
 
 
+def test_blocked_split_cuts_every_link_of_a_session_at_the_same_time() -> None:
+    """Two sessions of three anchors each, ranged in turn: validation is the last stretch of every link, not
+    whole links of the last session."""
+    rows = [(f"s{s}", a, 100.0 * s + 0.1 * k + 0.03 * j) for s in (0, 1) for k in range(100)
+            for j, a in enumerate(("A1", "A2", "A3"))]
+    t = UwbTable.from_arrays(anchor=[a for _, a, _ in rows], range_m=np.ones(len(rows)),
+                             t=[x for *_, x in rows], nlos=np.zeros(len(rows), dtype=np.int8),
+                             group=[f"{s}/{a}" for s, a, _ in rows])
+    parts = assign_parts(t, [0.8, 0.2], kind="blocked")
+    links = t.link_ids()
+    for g in np.unique(links):
+        sel = links == g
+        assert np.mean(parts[sel] == 1) == pytest.approx(0.2)
+        assert t.t_s[sel][parts[sel] == 1].min() > t.t_s[sel][parts[sel] == 0].max()
+
+
 def test_split_errors() -> None:
     t = synthetic_links(n_links=3, rows_per_link=2, seed=0)
     with pytest.raises(InputError, match="k >= 2"):

@@ -1,4 +1,4 @@
-"""Training: it learns a synthetic cascade, is seeded, stops early, searches a grid, refuses one-class data."""
+"""Training: it learns a synthetic cascade, is seeded, stops early, searches a grid, trains one-class data."""
 
 from __future__ import annotations
 
@@ -112,10 +112,26 @@ def test_direct_range_target_and_a_reduced_feature_set(table) -> None:
     assert res.figures["test"]["rmse_all_m"] is not None
 
 
-def test_one_class_is_refused() -> None:
-    los_only = synthetic_links(n_links=10, rows_per_link=5, nlos_share=0.0, seed=0)
-    with pytest.raises(InputError, match="both classes"):
-        train_cascade(los_only, config=fast())
+def test_one_class_data_trains_that_class_only() -> None:
+    """All-LoS data (RCV, IIoT20): no LaNANN to train; the model calls every range LoS and corrects it with the
+    LoS regressor, which beats the raw range on held-out links; cross-validation works the same way."""
+    los_only = synthetic_links(n_links=40, rows_per_link=20, nlos_share=0.0, seed=0)
+    res = train_cascade(los_only, config=fast(members=1), seed=0)
+    m = res.model
+    assert "lanann" not in m.info["networks"] and "one_class" in m.info
+    out = m.predict(m.table_features(los_only))
+    assert np.all(out.p_los > 1 - 1e-12)
+    np.testing.assert_allclose(out.range_m, out.range_los_m)
+    test = res.figures["test"]
+    assert test["rmse_nlos_m"] is None and test["rmse_los_m"] < test["raw_rmse_los_m"]
+    cv = cross_validate(los_only, k=3, config=fast(members=1), seed=0)
+    assert cv["accuracy"] == 1.0 and cv["rmse_los_m"] < cv["raw_rmse_los_m"]
+
+
+def test_too_few_labelled_rows_are_refused() -> None:
+    tiny = synthetic_links(n_links=2, rows_per_link=4, nlos_share=0.5, seed=0)
+    with pytest.raises(InputError, match="at least 10 labelled rows"):
+        train_cascade(tiny, config=fast())
 
 
 def test_grid_points_and_search(table) -> None:
