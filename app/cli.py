@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import io
 import logging
 import sys
-from typing import Sequence
+from typing import Any, Sequence
 
 from calib.errors import OlucError
 
@@ -68,6 +70,62 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BrokenPipeError:
         return 0
     return int(rc or 0)
+
+
+# The lines of a failed command's stderr its error message ends with (its own error line is the last).
+_STDERR_TAIL_LINES = 20
+
+
+class CommandError(OlucError):
+    """An ``oluc`` sub-command run in-process by :func:`run_captured` that exited non-zero."""
+
+    def __init__(self, argv: Sequence[str], returncode: int, stderr: str) -> None:
+        self.argv = tuple(argv)
+        self.returncode = returncode
+        self.stderr = stderr
+        tail = "\n".join(stderr.strip().splitlines()[-_STDERR_TAIL_LINES:])
+        super().__init__(f"`oluc {' '.join(self.argv)}` exited with {returncode}" + (f":\n{tail}" if tail else ""))
+
+
+class _Tee:
+    """Writes go to ``stream`` and, until :meth:`detach`, also to ``buf``. A log handler set up during the call
+    (``logging.basicConfig`` in :func:`main`) keeps this object as its stream: after the call it must still reach
+    the real stderr, not a buffer nobody reads."""
+
+    def __init__(self, stream: Any) -> None:
+        self.stream = stream
+        self.buf: io.StringIO | None = io.StringIO()
+
+    def write(self, text: str) -> int:
+        if self.buf is not None:
+            self.buf.write(text)
+        return self.stream.write(text)
+
+    def detach(self) -> str:
+        out = self.buf.getvalue() if self.buf is not None else ""
+        self.buf = None
+        return out
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.stream, name)
+
+
+def run_captured(argv: Sequence[str]) -> str:
+    """Run ``oluc ARGV`` in this process and return its stdout. Its stderr still reaches the terminal; a non-zero
+    exit (a usage error included) raises :class:`CommandError` naming the command and ending with its stderr."""
+    args = [str(a) for a in argv]
+    out, err = io.StringIO(), _Tee(sys.stderr)
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                rc = main(args)
+            except SystemExit as exc:  # argparse: bad arguments (2) or --help (0)
+                rc = exc.code if isinstance(exc.code, int) else 1
+    finally:
+        stderr = err.detach()
+    if rc != 0:
+        raise CommandError(args, rc, stderr)
+    return out.getvalue()
 
 
 if __name__ == "__main__":  # pragma: no cover

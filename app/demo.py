@@ -8,7 +8,6 @@ and write one report. Each step is the same ``oluc`` sub-command a user would ty
 from __future__ import annotations
 
 import contextlib
-import io
 import logging
 import time
 from dataclasses import dataclass, field
@@ -17,7 +16,7 @@ from typing import Iterator, Sequence
 
 import numpy as np
 
-from calib.errors import OlucError
+from app.cli import run_captured
 from calib.trajectory import Trajectory, read_trajectory, write_trajectory
 
 log = logging.getLogger(__name__)
@@ -48,18 +47,6 @@ class DemoResult:
     report: Path
     runs: list[Path] = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=dict)
-
-
-def _oluc(argv: Sequence[str]) -> str:
-    """Run one sub-command in-process; its stdout is returned, an error raised as OlucError."""
-    from app.cli import main
-
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        rc = main([str(a) for a in argv])
-    if rc != 0:
-        raise OlucError(f"'oluc {' '.join(map(str, argv))}' failed (exit {rc})")
-    return buf.getvalue()
 
 
 @contextlib.contextmanager
@@ -131,9 +118,9 @@ def run_demo(
 
     step("simulate lab sessions")
     for k, sc in enumerate(LAB_SCENARIOS):
-        _oluc(["simulate", sc, "--out", sim / sc, "--seed", seed + k, *dur])
+        run_captured(["simulate", sc, "--out", sim / sc, "--seed", seed + k, *dur])
     # The stationary set keeps its own length: each tape-measured placement needs its dwell time.
-    _oluc(["simulate", "lab-stationary", "--out", sim / "lab-stationary", "--seed", seed + len(LAB_SCENARIOS)])
+    run_captured(["simulate", "lab-stationary", "--out", sim / "lab-stationary", "--seed", seed + len(LAB_SCENARIOS)])
     done("simulate lab sessions")
 
     step("label lab sessions from mocap")
@@ -141,21 +128,21 @@ def run_demo(
     for sc, nlos in LAB_SCENARIOS.items():
         run = sim / sc
         f = run / "labels.mocap.uwb.csv"
-        _oluc(["calib", "labels", "--mocap", run / "mocap.csv", "--uwb", run / "uwb.log", "--site", run / "site.toml",
-               "--out", f, "--nlos", nlos])
+        run_captured(["calib", "labels", "--mocap", run / "mocap.csv", "--uwb", run / "uwb.log",
+                      "--site", run / "site.toml", "--out", f, "--nlos", nlos])
         lab_labels.append(f)
     done("label lab sessions from mocap")
 
     step("train cascade and stationary-ANN")
-    _oluc(["train", *lab_labels, "--out", models_dir / "oluc.json", "--split", "blocked", "--seed", seed])
-    _oluc(["train", sim / "lab-stationary" / "labels.uwb.csv", "--out", models_dir / "stationary.json",
-           "--seed", seed])
+    run_captured(["train", *lab_labels, "--out", models_dir / "oluc.json", "--split", "blocked", "--seed", seed])
+    run_captured(["train", sim / "lab-stationary" / "labels.uwb.csv", "--out", models_dir / "stationary.json",
+                  "--seed", seed])
     done("train cascade and stationary-ANN")
 
     step("simulate evaluation walks")
     runs = []
     for k, sc in enumerate((*venues, LOOP)):
-        _oluc(["simulate", sc, "--out", sim / sc, "--seed", seed + 100 + k, *dur])
+        run_captured(["simulate", sc, "--out", sim / sc, "--seed", seed + 100 + k, *dur])
         runs.append(sim / sc)
     done("simulate evaluation walks")
 
@@ -163,15 +150,16 @@ def run_demo(
     with _quiet("models"):
         for run in runs:
             for m in methods(models_dir, lab_labels):
-                _oluc(["localize", run / "uwb.log", "--site", run / "site.toml", "--method", m.estimator,
-                       "--out", run / "estimates" / f"{m.name}.csv", *m.args])
-            _oluc(["correct", "--model", models_dir / "oluc.json", run / "uwb.log", "--out", run / "corrected.uwb.csv"])
+                run_captured(["localize", run / "uwb.log", "--site", run / "site.toml", "--method", m.estimator,
+                              "--out", run / "estimates" / f"{m.name}.csv", *m.args])
+            run_captured(["correct", "--model", models_dir / "oluc.json", run / "uwb.log",
+                          "--out", run / "corrected.uwb.csv"])
     _ann_fusion(runs[:-1], runs[-1], models_dir)
     done("localize with every method")
 
     step("report")
-    _oluc(["report", *runs, sim / "lab-los" / "labels.mocap.uwb.csv", "--out", res.report,
-           "--title", "OLUC demo: simulated venue walks and office loop"])
+    run_captured(["report", *runs, sim / "lab-los" / "labels.mocap.uwb.csv", "--out", res.report,
+                  "--title", "OLUC demo: simulated venue walks and office loop"])
     done("report")
     res.runs = runs
     return res

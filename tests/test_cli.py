@@ -54,3 +54,21 @@ def test_score_json_and_missing_truth_error(tmp_path, capsys):
     assert obj["n"] == 3 and obj["loop_closure_m"] == pytest.approx(0.5)
     assert main(["score", str(traj)]) == 2
     assert "--truth" in capsys.readouterr().err
+
+
+def test_run_captured_returns_stdout_and_raises_with_the_command_and_its_stderr(tmp_path, capsys):
+    from app.cli import CommandError, run_captured
+    from calib.errors import OlucError
+
+    p = tmp_path / "x.uwb.csv"
+    p.write_text(GOOD)
+    assert json.loads(run_captured(["info", p, "--json"]))["rows"] == 2
+    bad = tmp_path / "bad.uwb.csv"
+    bad.write_text("t,anchor,range_m\n0,A,1\n0.1,A,oops\n")
+    with pytest.raises(CommandError) as err:
+        run_captured(["info", bad])
+    assert isinstance(err.value, OlucError) and err.value.returncode == 2
+    assert f"`oluc info {bad}` exited with 2" in str(err.value) and f"{bad}:3 column 'range_m'" in str(err.value)
+    assert f"{bad}:3 column 'range_m'" in capsys.readouterr().err  # stderr still reaches the terminal
+    with pytest.raises(CommandError, match="exited with 2"):
+        run_captured(["info", "--no-such-option"])  # argparse's exit is an error too, not SystemExit

@@ -17,7 +17,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.demo import _oluc, run_demo
+    from app.cli import run_captured
+    from app.demo import run_demo
 
     res = run_demo(Path(args.out), seed=args.seed, minutes=args.minutes)
     total = sum(v for v in res.seconds.values())
@@ -26,6 +27,6 @@ def run(args: argparse.Namespace) -> int:
     if args.view:
         walk = res.runs[0]
         print(f"[demo] replaying {walk.name} at http://127.0.0.1:{args.viewer_port} (Ctrl-C to stop)")
-        _oluc(["replay", walk / "uwb.log", "--site", walk / "site.toml", "--model", Path(args.out) / "models" / "oluc.json",
-               "--viewer-port", args.viewer_port])
+        run_captured(["replay", walk / "uwb.log", "--site", walk / "site.toml",
+                      "--model", Path(args.out) / "models" / "oluc.json", "--viewer-port", args.viewer_port])
     return 0
