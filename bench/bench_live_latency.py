@@ -2,21 +2,35 @@
 
 A simulated tag writes ``R`` lines into a pty: each 100 ms it ranges the 8 anchors in turn, 12.5 ms apart, as a
 DW1000 tag polling its anchors does. The path under test is ``oluc track``'s: the real serial reader (pyserial on the
-pty's slave side) recording every line, the parser, the corrector (``--model``, default ``raw``), the app's
-estimators (the RLS on corrected and on raw ranges, then the fixed-lag smoother unless ``--no-smoother``) and the
-trajectory file.
+pty's slave side) recording every line (its fsync on a thread of its own), the parser, the corrector (``--model``,
+default ``raw``), the app's estimators (the RLS on corrected and on raw ranges, then the fixed-lag smoother unless
+``--no-smoother``) and the trajectory file.
 
-Latency of a line = the moment its estimate reaches the outputs - the moment the tag started writing it (so it
-includes the smoother's update where the line closes an epoch). Also reported: receipt -> RLS estimates, as the
-pipeline itself measures it. The host's load average is reported beside: on a shared machine the p99 measures the
-neighbours as much as the code (a thread descheduled while it holds the GIL stalls the others).
-Lines of the first ``--warmup-s`` seconds are left out of the latency figures: the estimators collect the first
-second of ranges, then start by multilaterating and running the smoother over it, which delays the lines behind.
-CPU = CPU seconds / wall seconds, for the whole process (the simulated tag included) and for the reader and
-pipeline threads alone. Each repeat is one run; the figures are medians over the repeats.
+What is timed, per line, from the moment the tag was due to write it (its place in the tag's schedule: a real tag does
+not wait for this process, so a writer thread held up by it must not shorten the figure). This counts the simulated
+tag's own lateness too (its thread woken late on a loaded host), which a real tag does not have: it is reported
+beside, and so is the estimate latency from the moment the line was actually written (the figure issue 7 quoted).
+That one hides a stall that holds the GIL: the simulated tag cannot write during it either, so the lines it delays
+are stamped late and look fast.
+
+- **estimate** (the headline): the line's RLS estimate on corrected ranges, as the outputs receive it: the timing
+  sink runs after the trajectory file (and the viewer, with ``--viewer``) got the update. Every line after the start
+  has one; the lines of the start (the first round of anchors, until the RLS has a multilateration fix to start
+  from) have none, and are counted as such, not timed.
+- **smoothed**: for a line that closes a smoother epoch, the smoother's estimate of that epoch as the outputs receive
+  it (the trajectory file holds these when the smoother runs). The pipeline hands out the line's RLS estimate first
+  and runs the smoother after, so the smoother never delays an RLS estimate; a smoother update that outlasts the gap
+  to the next line delays that line, and shows in the estimate figures.
+
+Both are given over all lines (start-up included: the target applies to this one) and after ``--warmup-s`` seconds.
+Also reported: receipt -> RLS estimate, as the pipeline itself measures it. The host's load average is reported
+beside: on a shared machine the p99 measures the neighbours as much as the code (a thread descheduled while it holds
+the GIL stalls the others). CPU = CPU seconds / wall seconds, for the whole process (the simulated tag included) and
+for the reader, recording-sync and pipeline threads alone. Each repeat is one run; the figures are medians over the
+repeats.
 
     python bench/bench_live_latency.py [--seconds 15] [--repeats 3] [--anchors 8] [--rate-hz 10] [--no-smoother]
-                                       [--viewer] [--json]
+                                       [--viewer] [--warmup-s 2] [--json]
 """
 
 from __future__ import annotations
@@ -34,6 +48,7 @@ import tty
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import NDArray
 
 from app.live.pipeline import TagUpdate
 from app.live.serial_reader import SerialReader
@@ -87,24 +102,38 @@ def _thread_cpu_s(names: set[str]) -> float:
     return total
 
 
+def _pct(ms: NDArray[np.float64], q: float) -> float:
+    return float(np.percentile(ms, q)) if len(ms) else math.nan
+
+
+def _figures(prefix: str, ms: NDArray[np.float64]) -> dict[str, float]:
+    return {f"{prefix}_p50_ms": _pct(ms, 50), f"{prefix}_p99_ms": _pct(ms, 99),
+            f"{prefix}_max_ms": float(ms.max()) if len(ms) else math.nan}
+
+
 def run_once(*, seconds: float, n_anchors: int, rate_hz: float, model: str, smoother: bool, viewer: bool,
              seed: int, warmup_s: float = 2.0) -> dict:
     site = bench_site(n_anchors)
     lines = tag_lines(site, seconds, rate_hz, seed)
+    due_of = {seq: due_s for due_s, seq, _ in lines}
     corrector = load_corrector(model)
     factory = estimator_factory(site)
     master, slave = os.openpty()
     tty.setraw(slave)
     port = os.ttyname(slave)
     t_write: dict[int, float] = {}
-    steady = {seq for due_s, seq, _ in lines if due_s >= warmup_s}
-    latency_s: list[float] = []
-    pipeline_s: list[float] = []
+    t_due: dict[int, float] = {}
+    # (seq, due -> estimate at the outputs, written -> estimate at the outputs, receipt -> estimate made)
+    est_s: list[tuple[int, float, float, float]] = []
+    smooth_s: list[tuple[int, float]] = []  # (seq, due -> smoothed estimate at the outputs)
 
     def measure(u: TagUpdate) -> None:
-        if u.estimate is not None and int(u.reading.t_dev_ms) in steady:
-            latency_s.append(time.perf_counter() - t_write[int(u.reading.t_dev_ms)])
-            pipeline_s.append(u.latency_s)
+        now = time.perf_counter()
+        seq = int(u.reading.t_dev_ms)
+        if u.estimate is not None:
+            est_s.append((seq, now - t_due[seq], now - t_write[seq], u.latency_s))
+        if u.smoothed is not None:
+            smooth_s.append((seq, now - t_due[seq]))
 
     with tempfile.TemporaryDirectory() as tmp:
         rec = RecordingWriter(Path(tmp) / "bench.uwb.log")
@@ -128,13 +157,14 @@ def run_once(*, seconds: float, n_anchors: int, rate_hz: float, model: str, smoo
         (reader,) = readers
         if not reader.wait_connected(timeout_s=10.0):
             raise RuntimeError(f"reader did not open {port}")
-        names = {f"serial-{TAG}", f"pipeline-{TAG}"}
+        names = {f"serial-{TAG}", f"record-sync-{TAG}", f"pipeline-{TAG}"}
         stop = threading.Event()
 
         def tag_writer() -> None:
             t0 = time.perf_counter()
             for due_s, seq, line in lines:
-                delay = t0 + due_s - time.perf_counter()
+                t_due[seq] = t0 + due_s
+                delay = t_due[seq] - time.perf_counter()
                 if delay > 0:
                     stop.wait(delay)
                 t_write[seq] = time.perf_counter()
@@ -156,18 +186,38 @@ def run_once(*, seconds: float, n_anchors: int, rate_hz: float, model: str, smoo
         stats = session.close()[0]
     os.close(master)
     os.close(slave)
-    lat_ms = np.asarray(latency_s) * 1e3
-    pipe_ms = np.asarray(pipeline_s) * 1e3
+    seqs = np.array([e[0] for e in est_s], dtype=np.int64)
+    steady = np.array([due_of[q] >= warmup_s for q in seqs], dtype=bool)
+    lat_ms = np.array([e[1] for e in est_s]) * 1e3
+    written_ms = np.array([e[2] for e in est_s]) * 1e3
+    pipe_ms = np.array([e[3] for e in est_s]) * 1e3
+    sm_seqs = np.array([e[0] for e in smooth_s], dtype=np.int64)
+    sm_ms = np.array([e[1] for e in smooth_s]) * 1e3
+    sm_steady = np.array([due_of[q] >= warmup_s for q in sm_seqs], dtype=bool)
+    late_ms = np.array([t_write[q] - t_due[q] for q in t_write]) * 1e3
+    first = int(seqs.min()) if len(seqs) else -1
     wall = wall1 - wall0
     return {
-        "lines": len(lines), "estimates": stats.estimates, "timed": len(lat_ms), "smoothed": stats.smoothed,
-        "drops": stats.drops,
-        "bad": stats.n_bad, "errors": stats.errors,
-        "pipeline_p50_ms": float(np.percentile(pipe_ms, 50)), "pipeline_p99_ms": float(np.percentile(pipe_ms, 99)),
-        "p50_ms": float(np.percentile(lat_ms, 50)), "p99_ms": float(np.percentile(lat_ms, 99)),
-        "max_ms": float(lat_ms.max()),
+        "lines": len(lines), "estimates": stats.estimates, "timed": len(lat_ms), "timed_after_warmup": int(steady.sum()),
+        "lines_without_estimate": len(lines) - len(lat_ms),
+        "first_estimate_line": first, "first_estimate_due_s": due_of[first] if first >= 0 else math.nan,
+        "smoothed": stats.smoothed, "drops": stats.drops, "bad": stats.n_bad, "errors": stats.errors,
+        **_figures("all", lat_ms), **_figures("warm", lat_ms[steady]),
+        **_figures("written_all", written_ms), **_figures("written_warm", written_ms[steady]),
+        **_figures("smoothed_all", sm_ms), **_figures("smoothed_warm", sm_ms[sm_steady]),
+        "pipeline_p50_ms": _pct(pipe_ms, 50), "pipeline_p99_ms": _pct(pipe_ms, 99),
+        "writer_late_p99_ms": _pct(late_ms, 99), "writer_late_max_ms": float(late_ms.max()),
         "cpu_process_pct": 100.0 * (cpu1 - cpu0) / wall, "cpu_live_threads_pct": 100.0 * (th1 - th0) / wall,
     }
+
+
+def _nan_to_null(v: object) -> object:
+    """A figure that cannot be computed (no smoother, no line after the warm-up) is null in JSON, not NaN."""
+    if isinstance(v, dict):
+        return {k: _nan_to_null(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_nan_to_null(x) for x in v]
+    return None if isinstance(v, float) and math.isnan(v) else v
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -179,7 +229,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", default="raw", help="model file, or 'raw' (default)")
     ap.add_argument("--no-smoother", action="store_true", help="RLS only, as oluc track --no-smoother")
     ap.add_argument("--viewer", action="store_true", help="also run the viewer (redrawn at 10 Hz)")
-    ap.add_argument("--warmup-s", type=float, default=2.0, help="lines left out of the latency figures (default 2)")
+    ap.add_argument("--warmup-s", type=float, default=2.0,
+                    help="the 'after warm-up' figures leave out the lines of the first S seconds (default 2); the "
+                         "headline figures count every line")
     ap.add_argument("--target-p99-ms", type=float, default=10.0)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
@@ -190,32 +242,45 @@ def main(argv: list[str] | None = None) -> int:
                      smoother=not args.no_smoother, viewer=args.viewer, seed=i, warmup_s=args.warmup_s)
         runs.append(r)
         if not args.json:
-            print(f"run {i + 1}: {r['estimates']}/{r['lines']} estimates ({r['smoothed']} smoothed, "
-                  f"{r['timed']} timed after the warm-up), "
-                  f"p50 {r['p50_ms']:.3f} ms, "
-                  f"p99 {r['p99_ms']:.3f} ms, max {r['max_ms']:.2f} ms, CPU process {r['cpu_process_pct']:.1f} %, "
-                  f"live threads {r['cpu_live_threads_pct']:.1f} %, drops {r['drops']}", file=sys.stderr)
-    med = {k: float(np.median([r[k] for r in runs]))
-           for k in ("p50_ms", "p99_ms", "pipeline_p50_ms", "pipeline_p99_ms", "cpu_process_pct",
-                     "cpu_live_threads_pct")}
+            print(f"run {i + 1}: {r['estimates']}/{r['lines']} lines gave an estimate (the first at line "
+                  f"{r['first_estimate_line'] + 1}, due at {1e3 * r['first_estimate_due_s']:.1f} ms), "
+                  f"{r['smoothed']} smoothed; estimate p50 {r['all_p50_ms']:.3f} p99 {r['all_p99_ms']:.3f} max "
+                  f"{r['all_max_ms']:.2f} ms (after {args.warmup_s:g} s: p99 {r['warm_p99_ms']:.3f} max "
+                  f"{r['warm_max_ms']:.2f} ms; from the write: p99 {r['written_all_p99_ms']:.3f} ms); smoothed p50 "
+                  f"{r['smoothed_all_p50_ms']:.3f} p99 "
+                  f"{r['smoothed_all_p99_ms']:.3f} max {r['smoothed_all_max_ms']:.2f} ms; writer late p99 "
+                  f"{r['writer_late_p99_ms']:.3f} ms; CPU process {r['cpu_process_pct']:.1f} %, live threads "
+                  f"{r['cpu_live_threads_pct']:.1f} %; drops {r['drops']}", file=sys.stderr)
+    keys = [k for k, v in runs[0].items() if k.endswith(("_ms", "_pct"))]
+    med = {k: float(np.median([r[k] for r in runs])) for k in keys}
+    load_after = os.getloadavg()[0]
     result = {
         "rate_hz": args.rate_hz, "anchors": args.anchors, "lines_per_s": args.rate_hz * args.anchors,
-        "model": args.model, "smoother": not args.no_smoother, "viewer": args.viewer, "repeats": args.repeats, "seconds": args.seconds,
+        "model": args.model, "smoother": not args.no_smoother, "viewer": args.viewer, "repeats": args.repeats,
+        "seconds": args.seconds, "warmup_s": args.warmup_s,
         "median": med, "runs": runs, "target_p99_ms": args.target_p99_ms,
-        "load_avg_1min": [load_before, os.getloadavg()[0]], "cpu_count": os.cpu_count(),
-        "meets_target": med["p99_ms"] <= args.target_p99_ms,
+        "load_avg_1min": [load_before, load_after], "cpu_count": os.cpu_count(),
+        "meets_target": med["all_p99_ms"] <= args.target_p99_ms,
     }
     if args.json:
-        print(json.dumps(result))
+        print(json.dumps(_nan_to_null(result)))
     else:
+        sm = "" if args.no_smoother else (
+            f"; smoothed estimate p50 {med['smoothed_all_p50_ms']:.3f} ms, p99 {med['smoothed_all_p99_ms']:.3f} ms "
+            f"(after warm-up p99 {med['smoothed_warm_p99_ms']:.3f} ms)")
         print(f"serial line -> estimate at {args.rate_hz:g} Hz x {args.anchors} anchors (model {args.model}, "
               f"smoother {'off' if args.no_smoother else 'on'}, viewer {'on' if args.viewer else 'off'}), median of "
-              f"{args.repeats} x {args.seconds:g} s: p50 {med['p50_ms']:.3f} ms, p99 {med['p99_ms']:.3f} ms "
-              f"(target <= {args.target_p99_ms:g} ms: {'met' if result['meets_target'] else 'NOT met'}); "
-              f"receipt -> RLS estimate p50 {med['pipeline_p50_ms']:.3f} ms, p99 {med['pipeline_p99_ms']:.3f} ms; "
-              f"CPU {med['cpu_process_pct']:.1f} % of a core (reader + pipeline threads "
-              f"{med['cpu_live_threads_pct']:.1f} %); host load {load_before:.1f} -> {os.getloadavg()[0]:.1f} "
-              f"on {os.cpu_count()} CPUs")
+              f"{args.repeats} x {args.seconds:g} s: all lines p50 {med['all_p50_ms']:.3f} ms, p99 "
+              f"{med['all_p99_ms']:.3f} ms, max {med['all_max_ms']:.2f} ms (target p99 <= {args.target_p99_ms:g} "
+              f"ms: {'met' if result['meets_target'] else 'NOT met'}); after {args.warmup_s:g} s warm-up p50 "
+              f"{med['warm_p50_ms']:.3f} ms, p99 {med['warm_p99_ms']:.3f} ms; timed from the write instead of the "
+              f"tag's schedule: all lines p50 {med['written_all_p50_ms']:.3f} ms, p99 {med['written_all_p99_ms']:.3f} "
+              f"ms, after warm-up p99 {med['written_warm_p99_ms']:.3f} ms (writer late p99 "
+              f"{med['writer_late_p99_ms']:.3f} ms){sm}; receipt -> RLS estimate p50 "
+              f"{med['pipeline_p50_ms']:.3f} ms, p99 {med['pipeline_p99_ms']:.3f} ms; CPU "
+              f"{med['cpu_process_pct']:.1f} % of a core (reader + sync + pipeline threads "
+              f"{med['cpu_live_threads_pct']:.1f} %); host load {load_before:.1f} -> {load_after:.1f} on "
+              f"{os.cpu_count()} CPUs")
     return 0
 
 

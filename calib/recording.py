@@ -116,21 +116,29 @@ class RecordingWriter:
         self._unsynced = False
         self.lines_written = 0
 
-    def write(self, t_host_s: float, raw: bytes) -> None:
+    def write(self, t_host_s: float, raw: bytes, *, sync: bool = True) -> None:
+        """Append one entry. ``sync=False``: never fsync here; the caller then calls :meth:`sync_if_due` (from any
+        thread) at least once an interval, e.g. to keep the fsync off a latency-critical path."""
         # One write call per entry: a reader never sees half a prefix, and a kill -9 loses at most that entry.
         self._fh.write(f"{t_host_s:.6f} ".encode("ascii") + raw + b"\n")
         self.lines_written += 1
         self._unsynced = True
-        self.sync_if_due()
+        if sync:
+            self.sync_if_due()
 
     def sync_if_due(self) -> None:
         """fsync what was written since the last sync once the interval has passed. A reader calls it while the
         port is quiet too, so the last lines before a pause reach the disk within the interval."""
         now = time.monotonic()
         if self._unsynced and now - self._last_sync >= self._fsync_interval_s:
-            os.fsync(self._fh.fileno())
-            self._last_sync = now
+            # Cleared before the fsync: an entry written meanwhile by another thread marks the file again.
             self._unsynced = False
+            try:
+                os.fsync(self._fh.fileno())
+            except OSError:
+                self._unsynced = True
+                raise
+            self._last_sync = now
 
     def close(self) -> None:
         if not self._fh.closed:

@@ -85,6 +85,41 @@ def test_a_good_line_reaches_both_estimators_and_every_sink():
     assert s.latency_p50_ms == pytest.approx(4.0)
 
 
+class EveryOtherSmoother:
+    """Smoother double: notes what the sinks had received when it ran; an estimate on every second range."""
+
+    def __init__(self, sunk: list[TagUpdate]) -> None:
+        self.sunk = sunk
+        self.calls: list[tuple[RangeMeasurement, PositionEstimate | None, int]] = []
+
+    def update(self, m: RangeMeasurement, prior: PositionEstimate | None) -> PositionEstimate | None:
+        self.calls.append((m, prior, len(self.sunk)))
+        if len(self.calls) % 2:
+            return None
+        return PositionEstimate(m.t_host_s, np.array([1.0, 2.0, 1.1]), None)
+
+
+def test_the_sinks_get_the_estimates_before_the_smoother_runs_and_its_estimate_after():
+    sunk: list[TagUpdate] = []
+    now = [100.0]
+    sm = EveryOtherSmoother(sunk)
+    p, est, _ = make(sinks=[sunk.append], smoother=sm, clock=lambda: now[0])
+    now[0] = 100.002
+    first = p.process(line(R("A1", 3.0, t_ms=1), t_rx=100.0))
+    now[0] = 100.010
+    second = p.process(line(R("A3", 3.0, t_ms=2), t_rx=100.005))
+    # The smoother ran after the line's update had reached the sinks, with the corrected estimate as its prior.
+    assert [n for _, _, n in sm.calls] == [1, 2]
+    assert sm.calls[0][1] is first.estimate and sm.calls[0][0].range_m == pytest.approx(2.8)
+    # The second line closed a "smoother epoch": its estimate follows as a second update, on its own.
+    assert sunk[:2] == [first, second] and len(sunk) == 3
+    follow = sunk[2]
+    assert follow.line is second.line and follow.smoothed is not None and follow.smoothed.t_host_s == 10.0
+    assert follow.estimate is None and follow.raw_estimate is None and second.smoothed is None
+    assert second.latency_s == pytest.approx(0.005) and follow.latency_s == pytest.approx(0.005)
+    assert (p.stats().estimates, p.stats().smoothed) == (2, 1)
+
+
 def test_bad_lines_are_counted_by_reason_and_never_fatal(caplog):
     p, est, _ = make()
     bad = [

@@ -217,3 +217,19 @@ def test_replay_with_the_viewer_stays_up_until_ctrl_c_and_keeps_stdout_clean(tmp
     assert proc.returncode == 0, (err + rest).decode(errors="replace")
     doc = json.loads(out)  # the viewer's banner went to stderr: stdout is the one JSON object
     assert doc["interrupted"] is False and doc["tags"][0]["good"] == 180
+
+
+def test_a_session_freezes_the_start_up_objects_out_of_the_collector_while_it_runs():
+    import gc
+
+    from app.live.session import LiveSession
+
+    session = LiveSession(pipelines=[], sources=[])
+    assert gc.get_freeze_count() == 0
+    session.start()
+    try:
+        # A full collection then scans only what the run made, not the ~100k objects of the start-up.
+        assert gc.get_freeze_count() > 1000
+    finally:
+        session.close()
+    assert gc.get_freeze_count() == 0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import queue
+import threading
 import time
 
 import pytest
@@ -162,22 +163,30 @@ def test_stop_passes_on_a_fragment_and_bounds_a_line_without_end(tmp_path, reade
     os.close(slave)
 
 
-def test_recording_is_fsynced_while_the_port_is_quiet(tmp_path, readers, monkeypatch):
-    synced: list[float] = []
+def test_recording_is_fsynced_off_the_reader_thread_while_lines_come_and_while_the_port_is_quiet(
+        tmp_path, readers, monkeypatch):
+    synced: list[tuple[float, str]] = []
     real_fsync = os.fsync
-    monkeypatch.setattr(os, "fsync", lambda fd: (synced.append(time.monotonic()), real_fsync(fd))[1])
+    monkeypatch.setattr(os, "fsync", lambda fd: (synced.append((time.monotonic(), threading.current_thread().name)),
+                                                 real_fsync(fd))[1])
     master, slave, path = open_raw_pty()
     rec = RecordingWriter(tmp_path / "r.uwb.log", fsync_interval_s=0.2)
-    r = _reader(readers, path, queue.Queue(maxsize=10), recorder=rec, read_timeout_s=0.02)
+    r = _reader(readers, path, queue.Queue(maxsize=100), recorder=rec, read_timeout_s=0.02, sync_poll_s=0.02)
     assert r.wait_connected(timeout_s=5)
-    time.sleep(0.25)
-    write_all(master, b"a\n")  # this write syncs at once (the interval has passed) ...
-    _wait(lambda: len(synced) >= 1)
-    write_all(master, b"b\n")  # ... this one only when the port has been quiet for the interval
-    _wait(lambda: r.counters().lines == 2)
+    for k in range(30):  # 0.6 s of lines: synced about every 0.2 s while they come
+        write_all(master, b"a%d\n" % k)
+        time.sleep(0.02)
+    _wait(lambda: r.counters().lines == 30)
+    assert len(synced) >= 2
+    time.sleep(0.4)  # every line so far is synced by now
+    n = len(synced)
     t_written = time.monotonic()
-    _wait(lambda: len(synced) >= 2, timeout_s=2.0)
-    assert synced[1] - t_written <= 0.5
+    write_all(master, b"b\n")  # one more, then the port stays quiet: it is synced within the interval
+    _wait(lambda: len(synced) > n, timeout_s=2.0)
+    _wait(lambda: r.counters().lines == 31)
+    assert synced[n][0] - t_written <= 0.5
+    # The fsync (milliseconds on a busy disk) never holds up the reader between a line's arrival and its hand-over.
+    assert {name for _, name in synced} == {"record-sync-T1"}
     r.stop()
     rec.close()
     os.close(master)

@@ -22,10 +22,9 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from calib.protocol import BadLine, parse_line, with_checksum
+from calib.protocol import with_checksum
 from calib.recording import iter_recording
 from calib.trajectory import read_trajectory
-from fusion.rls import RlsConfig
 from live_support import make_site, open_raw_pty, point_link, synthetic_walk, wait_drained, write_all
 
 # The estimator is the app's own (fusion's RLS, wired in app.live.wiring).
@@ -58,14 +57,6 @@ class StderrWatch:
             except queue.Empty:
                 continue
         raise TimeoutError(f"no connection {n}; stderr:\n" + "\n".join(self.lines[-30:]))
-
-
-def _parses(raw: bytes) -> bool:
-    try:
-        parse_line(raw)
-    except BadLine:
-        return False
-    return True
 
 
 def _entries(path: Path) -> int:
@@ -173,10 +164,9 @@ def test_track_through_a_pty_processes_every_good_line_and_records_every_line(tm
     assert stats["bad"] == {"format": 3, "checksum": 1, "number": 1, "empty": 1}
     assert (stats["drops"], stats["reconnects"], stats["errors"], stats["unknown_anchor"]) == (0, 1, 0, 0)
 
-    # Every good line was turned into an estimate and appended to --out, but for the RLS's start: it collects
-    # init_window_s of ranges (host time: the fast replay crams more lines into it) to multilaterate from.
-    t_good = np.array([e.t_host_s for e in entries if _parses(e.raw)])
-    n_start = int(np.sum(t_good - t_good[0] < RlsConfig().init_window_s))
+    # Every good line was turned into an estimate and appended to --out, but for the RLS's start: it multilaterates
+    # over the first round of the 3 anchors and starts from that fix at the range that completes the next round.
+    n_start = 2 * 3 - 1
     traj = read_trajectory(out)
     assert len(traj) == stats["estimates"] == 9000 - n_start
     # The estimates follow the walked ellipse. A sanity bound only: host times are compressed 30x and, on a loaded

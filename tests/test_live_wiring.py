@@ -1,23 +1,28 @@
-"""The live path on fusion's RLS: one range at a time must give what the offline run gives."""
+"""The live path on fusion's RLS and smoother: one range at a time must give what the offline run gives from the
+same start."""
 
 from __future__ import annotations
 
 import json
 import math
+import time
 
 import numpy as np
 import pytest
 
 from app.cli import main
+from app.live import wiring
 from app.live.pipeline import PassThroughCorrector, RangeMeasurement
 from app.live.wiring import CascadeCorrector, LiveRls, estimator_factory, load_corrector, smoother_factory
-from fusion.localize import site_anchors
 from calib.errors import InputError, ModelError
 from calib.recording import RecordingWriter
+from calib.site import TagSpec
 from calib.trajectory import Trajectory, read_trajectory
+from fusion.localize import site_anchors
 from fusion.metrics import score
+from fusion.multilateration import Fix, initial_fix
 from fusion.rls import Rls, RlsConfig
-from fusion.smoother import SmootherConfig, smooth_fixed_lag
+from fusion.smoother import FixedLagSmoother, SmootherConfig, smooth_fixed_lag
 from fusion.types import RangeMeasurements
 from live_support import TAG_HEIGHT_M, make_site, synthetic_walk
 from models.artifact import save_model
@@ -33,46 +38,126 @@ def _measurements(site, walk):
     return out, ids
 
 
-def test_live_rls_matches_the_offline_run_range_for_range(tmp_path):
+def _table(meas, ids) -> RangeMeasurements:
+    return RangeMeasurements.create(t_s=[m.t_host_s for m in meas], anchor_idx=[ids.index(m.anchor) for m in meas],
+                                    range_m=[m.range_m for m in meas], sigma_m=[m.sigma_m for m in meas])
+
+
+def _first_round_fix(site, meas, ids, n_round: int):
+    t = [m.t_host_s for m in meas[:n_round]]
+    return initial_fix(_table(meas[:n_round], ids), site_anchors(site), height_m=TAG_HEIGHT_M,
+                       window_s=t[-1] - t[0])
+
+
+def test_live_rls_starts_from_the_first_round_and_matches_the_offline_run_range_for_range(tmp_path):
     site = make_site(tmp_path / "site.toml")
     walk = synthetic_walk(minutes=0.5, seed=4)
     meas, ids = _measurements(site, walk)
     live = estimator_factory(site)("T1")
     got = [live.update(m) for m in meas]
+    # The fix is taken over the first round (3 anchors, 3 ranges) and handed over at the range that completes the
+    # next one: 5 ranges without an estimate, then one per range.
     n_start = sum(e is None for e in got)
-    t = np.array([m.t_host_s for m in meas])
-    assert all(e is None for e in got[:n_start]) and n_start == int(np.sum(t - t[0] < 1.0))
+    assert n_start == 5 and all(e is None for e in got[:n_start])
 
     rls = Rls(site_anchors(site), config=RlsConfig(height_m=TAG_HEIGHT_M, output_epoch_s=0.0))
-    offline = rls.run(RangeMeasurements.create(
-        t_s=t, anchor_idx=[ids.index(m.anchor) for m in meas], range_m=[m.range_m for m in meas], sigma_m=0.1))
+    offline = rls.run(_table(meas, ids), fix=_first_round_fix(site, meas, ids, 3))
     live_p = np.array([e.p_tag_site for e in got[n_start:]])
     np.testing.assert_allclose(live_p, offline.estimate.p_site[n_start:], atol=1e-9)
-    np.testing.assert_allclose([e.t_host_s for e in got[n_start:]], t[n_start:])
+    np.testing.assert_allclose([e.t_host_s for e in got[n_start:]], [m.t_host_s for m in meas[n_start:]])
     cov = np.array([e.cov_site for e in got[n_start:]])
     assert np.all(cov[:, :2] > 0) and np.all(cov[:, 2] == 0)  # 2-D at the site's tag height
 
 
-def test_live_smoother_matches_the_offline_fixed_lag_run_epoch_for_epoch(tmp_path):
+def test_live_rls_hands_the_fix_over_at_the_same_range_however_slow_the_fix_is(tmp_path, monkeypatch):
+    site = make_site(tmp_path / "site.toml")
+    meas, _ = _measurements(site, synthetic_walk(minutes=0.05, seed=2))
+    fast = [estimator_factory(site)("T1").update(m) for m in meas]
+
+    def slow_fix(*args, **kwargs):
+        time.sleep(0.3)  # far longer than the whole walk takes to feed
+        return initial_fix(*args, **kwargs)
+
+    monkeypatch.setattr(wiring, "initial_fix", slow_fix)
+    slow = [estimator_factory(site)("T1").update(m) for m in meas]
+    assert [e is None for e in slow] == [e is None for e in fast]
+    np.testing.assert_array_equal([e.p_tag_site for e in slow if e], [e.p_tag_site for e in fast if e])
+
+
+def test_live_rls_starts_on_a_round_with_an_anchor_missing():
+    from calib.site import Site
+
+    anchors = {"A1": (0.0, 0.0, 2.0), "A2": (8.0, 0.0, 2.2), "A3": (4.0, 7.0, 2.1), "A4": (0.0, 7.0, 2.0)}
+    site = Site({a: np.array(p) for a, p in anchors.items()}, tags={"T1": TagSpec(TAG_HEIGHT_M)})
+    walk = synthetic_walk(minutes=0.05, anchors={a: anchors[a] for a in ("A1", "A2", "A3")}, seed=3)
+    meas, _ = _measurements(site, walk)
+    live = estimator_factory(site)("T1")
+    got = [live.update(m) for m in meas]
+    # A4 never answers: the round is complete when A1 answers again (the 4th range), and the fix, over those 4
+    # ranges from 3 anchors, is handed over a round of 3 ranges later.
+    assert sum(e is None for e in got) == 6 and got[6] is not None
+
+
+def test_live_smoother_starts_from_the_rls_and_matches_the_offline_fixed_lag_run_epoch_for_epoch(tmp_path):
     site = make_site(tmp_path / "site.toml")
     walk = synthetic_walk(minutes=0.2, seed=6)
     meas, ids = _measurements(site, walk)
+    rls, live = estimator_factory(site)("T1"), smoother_factory(site)("T1")
+    got, priors = [], []
+    for m in meas:
+        prior = rls.update(m)
+        priors.append(prior)
+        if (e := live.update(m, prior)) is not None:
+            got.append(e)
+    first = next(p for p in priors if p is not None)
+    fix = Fix(first.p_tag_site, np.diag(first.cov_site), math.nan, 0, True, 3, first.t_host_s, meas[0].t_host_s)
+    offline = smooth_fixed_lag(_table(meas, ids), site_anchors(site), config=SmootherConfig(height_m=TAG_HEIGHT_M),
+                               fix=fix)
+    # One estimate per round of 3 ranges, every round included: the ranges before the RLS started are caught up,
+    # and the last round closes as soon as its third anchor answers.
+    assert len(offline.estimate) == len(walk.t_s) and len(got) == len(walk.t_s)
+    np.testing.assert_allclose([e.t_host_s for e in got], offline.estimate.t_s, atol=1e-12)
+    np.testing.assert_allclose([e.p_tag_site for e in got], offline.estimate.p_site, atol=1e-9)
+
+
+class _CountingSmoother(FixedLagSmoother):
+    updates = 0
+    fail_at: int | None = None
+
+    def update(self, *args, **kwargs):
+        type(self).updates += 1
+        if type(self).updates == type(self).fail_at:
+            raise RuntimeError("Indeterminant linear system detected\nmore")
+        return super().update(*args, **kwargs)
+
+
+def test_live_smoother_catches_up_a_backlog_one_epoch_per_range_and_restarts_after_a_failure(tmp_path, monkeypatch):
+    site = make_site(tmp_path / "site.toml")
+    walk = synthetic_walk(minutes=0.1, seed=7)
+    meas, _ = _measurements(site, walk)
+    rls = estimator_factory(site)("T1")
+    priors = [rls.update(m) for m in meas]
+    monkeypatch.setattr(wiring, "FixedLagSmoother", _CountingSmoother)
+    _CountingSmoother.updates, _CountingSmoother.fail_at = 0, None
     live = smoother_factory(site)("T1")
-    got = [e for m in meas if (e := live.update(m)) is not None]
-    t = np.array([m.t_host_s for m in meas])
-    offline = smooth_fixed_lag(
-        RangeMeasurements.create(t_s=t, anchor_idx=[ids.index(m.anchor) for m in meas],
-                                 range_m=[m.range_m for m in meas], sigma_m=0.1),
-        site_anchors(site), config=SmootherConfig(height_m=TAG_HEIGHT_M))
-    t_off = offline.estimate.t_s
-    # One estimate per round of 3 ranges, but: of the 10 rounds the start closes only the newest is returned, and the
-    # last round stays open.
-    assert len(t_off) == len(walk.t_s) and len(got) == len(t_off) - 10
-    t_live = np.array([e.t_host_s for e in got])
-    k = np.abs(t_off[None, :] - t_live[:, None]).argmin(axis=1)
-    np.testing.assert_allclose(t_off[k], t_live, atol=1e-12)
-    assert (np.diff(k) == 1).all()
-    np.testing.assert_allclose(offline.estimate.p_site[k], [e.p_tag_site for e in got], atol=1e-9)
+    # No prior for the first 0.6 s (18 ranges, 6 rounds), as when the RLS starts late: they wait in the backlog.
+    n_wait = 18
+    out = []
+    for k, (m, prior) in enumerate(zip(meas, priors)):
+        before = _CountingSmoother.updates
+        e = live.update(m, prior if k >= n_wait else None)
+        assert _CountingSmoother.updates - before <= 1  # never more than one smoother update per range
+        out.append(e)
+    got = [e for e in out if e is not None]
+    assert all(e is None for e in out[:n_wait]) and len(got) == len(walk.t_s)  # every round, the waiting ones too
+    np.testing.assert_allclose([e.t_host_s for e in got], walk.t_s + 0.003, atol=1e-9)
+
+    # A failed update: that epoch is lost, the smoother starts afresh from the next prior and goes on.
+    _CountingSmoother.updates, _CountingSmoother.fail_at = 0, 10
+    live = smoother_factory(site)("T1")
+    got = [e for m, prior in zip(meas, priors) if (e := live.update(m, prior)) is not None]
+    assert len(got) == len(walk.t_s) - 1
+    assert np.linalg.norm(got[-1].p_tag_site - walk.p_site[-1]) < 0.2
 
 
 def test_live_rls_start_waits_for_enough_anchors():
@@ -113,7 +198,7 @@ def test_replay_with_a_model_file_corrects_every_range(tmp_path, capsys, caplog)
     captured = capsys.readouterr()
     s = json.loads(captured.out)["tags"][0]
     assert s["good"] == len(walk.lines) + 1 and s["uncorrectable"] == 1
-    assert s["estimates"] == len(walk.lines) - 30 and 0.0 <= s["nlos_share_total"] <= 1.0
+    assert s["estimates"] == len(walk.lines) - 5 and 0.0 <= s["nlos_share_total"] <= 1.0
     assert any("cannot correct" in r.getMessage() for r in caplog.records)  # said once, not per line
 
 
@@ -126,12 +211,14 @@ def test_replay_on_the_app_estimator_tracks_a_real_time_walk(tmp_path, capsys):
     assert main(["replay", str(tmp_path / "walk.uwb.log"), "--site", str(tmp_path / "site.toml"), "--model", "raw",
                  "--speed", "inf", "--no-viewer", "--out", str(tmp_path / "walk.csv"), "--json"]) == 0
     stats = json.loads(capsys.readouterr().out)["tags"][0]
-    # Every range after the start gives an RLS estimate; --out holds the smoother's, one per round of ranges.
-    assert stats["good"] == 1800 and stats["estimates"] == 1800 - 30 and stats["smoothed"] == 600 - 10
+    # Every range after the start (two rounds less one range) gives an RLS estimate; --out holds the smoother's, one
+    # per round of ranges, every round.
+    assert stats["good"] == 1800 and stats["estimates"] == 1800 - 5 and stats["smoothed"] == 600
     est = read_trajectory(tmp_path / "walk.csv")
     assert len(est) == stats["smoothed"]
     s = score(est, Trajectory(walk.t_s + 500.0, walk.p_site))
-    assert s.n == len(est) and s.rmse_2d_m < 0.1
+    # The last round's time (its ranges' mean) lies 3 ms past the last truth sample: outside the scored span.
+    assert s.n == len(est) - 1 and s.rmse_2d_m < 0.1
 
 
 def test_cascade_corrector_one_reading_equals_the_batch_path():
@@ -165,7 +252,7 @@ def test_pipeline_runs_the_cascade_then_the_rls(tmp_path):
     ups = [p.process(ReceivedLine("T1", float(t), 0.0, raw)) for raw, t in zip(walk.lines, walk.line_t_s)]
     assert all(u is not None for u in ups)
     s = p.stats()
-    assert s.good == len(walk.lines) and s.uncorrectable == 0 and s.estimates == len(walk.lines) - 30
+    assert s.good == len(walk.lines) and s.uncorrectable == 0 and s.estimates == len(walk.lines) - 5
     assert s.smoothed > 0 and 0.0 <= s.nlos_share_total <= 1.0
     # The corrected ranges are the cascade's, not the raw ones.
     assert any(abs(u.range_m - u.reading.range_m) > 1e-6 for u in ups)

@@ -6,13 +6,15 @@ The pipeline depends on two small protocols so that it runs with any model and a
 - an :class:`Estimator` takes one corrected range at a time and may return a position estimate.
 
 Each tag runs two estimators side by side: one on corrected ranges (the OLUC estimate) and one on the raw ranges
-(what the same estimator makes of the radio's own numbers); optionally a third, slower one on the corrected ranges
-(the smoother), run after the other two so that it never delays their estimates. Bad lines are counted by reason
-and logged at most once a second; they never stop the worker.
+(what the same estimator makes of the radio's own numbers); optionally a :class:`Smoother`, slower, on the corrected
+ranges. The sinks get a line's two estimates first; only then does the smoother run, and where the line closed one
+of its epochs its estimate follows in a second update: the smoother never delays the per-range estimates. Bad lines
+are counted by reason and logged at most once a second; they never stop the worker.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import queue
@@ -120,14 +122,28 @@ class Estimator(Protocol):
 EstimatorFactory = Callable[[str], Estimator]  # tag id -> a fresh estimator for that tag
 
 
+class Smoother(Protocol):
+    """Stateful per tag, run after the estimators: one corrected range and the corrected estimator's estimate after
+    it (``prior``, None while it has none: a smoother starts from it) in; its own estimate out where the range closed
+    one of its epochs, else None."""
+
+    def update(self, m: RangeMeasurement, prior: PositionEstimate | None) -> PositionEstimate | None: ...
+
+
+SmootherFactory = Callable[[str], Smoother]  # tag id -> a fresh smoother for that tag
+
+
 # -- outputs ------------------------------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True, slots=True)
 class TagUpdate:
-    """What one good line produced. range_m/sigma_m/p_los: the correction; estimate: on corrected ranges;
-    raw_estimate: the same estimator on raw ranges; smoothed: the smoother's, where it had one to give;
-    latency_s: line receipt -> ``estimate`` and ``raw_estimate`` made (the smoother runs after)."""
+    """What one good line produced, in up to two updates. range_m/sigma_m/p_los: the correction.
+
+    The line's update: estimate, on corrected ranges; raw_estimate, the same estimator on raw ranges; smoothed None.
+    Where the line closed a smoother epoch a second update follows, once the smoother has run: the same line and
+    correction, smoothed set, estimate and raw_estimate None (so a sink takes each estimate exactly once).
+    latency_s: line receipt -> this update's estimates made."""
 
     tag: str
     line: ReceivedLine
@@ -213,7 +229,7 @@ class TagPipeline:
         corrector: Corrector,
         estimator: Estimator,
         raw_estimator: Estimator | None = None,
-        smoother: Estimator | None = None,
+        smoother: Smoother | None = None,
         sinks: Sequence[Sink] = (),
         source: Callable[[], SourceCounters] | None = None,
         raw_sigma_m: float = 0.10,
@@ -249,7 +265,9 @@ class TagPipeline:
     # -- synchronous path ------------------------------------------------------------------------------------------
 
     def process(self, line: ReceivedLine) -> TagUpdate | None:
-        """One line through parser, corrector and estimators; the update goes to every sink. None for a bad line."""
+        """One line through parser, corrector and estimators; the update goes to every sink, then the smoother runs
+        and its estimate, if any, follows to every sink. Returns the line's update (the first); None for a bad
+        line."""
         try:
             reading = parse_line(line.raw)
         except BadLine as exc:
@@ -294,9 +312,6 @@ class TagPipeline:
             )
         t_done_s = self._clock()
         latency_s = t_done_s - line.t_rx_perf_s
-        smoothed = None
-        if usable and self._smoother is not None:
-            smoothed = self._smoother.update(corrected)
         nlos = (p_los < 0.5) if math.isfinite(p_los) else None
         with self._lock:
             cnt = self._counts
@@ -305,8 +320,6 @@ class TagPipeline:
             if estimate is not None:
                 cnt.estimates += 1
                 self._latency_s.append(latency_s)
-            if smoothed is not None:
-                cnt.smoothed += 1
             if nlos is not None:
                 cnt.n_classified += 1
                 cnt.n_nlos += int(nlos)
@@ -314,8 +327,18 @@ class TagPipeline:
                 self._t_first_s = t_done_s
             self._recent.append((t_done_s, nlos))
             self._trim(t_done_s)
-        update = TagUpdate(self.tag, line, reading, p_los, range_m, sigma_m, estimate, raw_estimate, latency_s,
-                           smoothed)
+        update = TagUpdate(self.tag, line, reading, p_los, range_m, sigma_m, estimate, raw_estimate, latency_s)
+        self._emit(update)
+        if usable and self._smoother is not None:
+            smoothed = self._smoother.update(corrected, estimate)
+            if smoothed is not None:
+                with self._lock:
+                    self._counts.smoothed += 1
+                self._emit(dataclasses.replace(update, estimate=None, raw_estimate=None, smoothed=smoothed,
+                                               latency_s=self._clock() - line.t_rx_perf_s))
+        return update
+
+    def _emit(self, update: TagUpdate) -> None:
         for sink in self._sinks:
             try:
                 sink(update)
@@ -324,7 +347,6 @@ class TagPipeline:
                     self._counts.errors += 1
                 if self._error_log.tick() is not None:
                     log.exception("%s: an output failed", self.tag)
-        return update
 
     def _trim(self, now_s: float) -> None:
         while self._recent and self._recent[0][0] < now_s - self._window_s:

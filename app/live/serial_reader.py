@@ -3,6 +3,8 @@ queue without ever blocking.
 
 The reader owns the port. When the port vanishes (USB unplug: pyserial raises SerialException or OSError) it records
 the fragment of a line it was holding, closes the port and reopens it with exponential backoff until it is back.
+The recording's periodic fsync (milliseconds on a busy disk) runs on a thread of its own, never between a line's
+arrival and its hand-over.
 """
 
 from __future__ import annotations
@@ -75,7 +77,8 @@ class SerialReader:
     """Reads ``port`` on its own thread until ``stop()``.
 
     Every line goes first to ``recorder`` (when given), then into ``out`` with ``put_nowait``: when the queue is full
-    the line is dropped and counted, the port is never left unread. ``clock`` stamps host receive times.
+    the line is dropped and counted, the port is never left unread. ``clock`` stamps host receive times. With a
+    recorder, a second thread checks every ``sync_poll_s`` whether the recording's fsync is due and does it there.
     """
 
     def __init__(
@@ -88,6 +91,7 @@ class SerialReader:
         recorder: RecordingWriter | None = None,
         clock: Callable[[], float] = time.time,
         read_timeout_s: float = 0.1,
+        sync_poll_s: float = 0.1,
         backoff_initial_s: float = 0.1,
         backoff_max_s: float = 2.0,
         max_line_bytes: int = 4096,
@@ -97,6 +101,8 @@ class SerialReader:
             raise ValueError("need 0 < backoff_initial_s <= backoff_max_s")
         if max_line_bytes < 1:
             raise ValueError("max_line_bytes must be >= 1")
+        if not sync_poll_s > 0.0:
+            raise ValueError("sync_poll_s must be > 0")
         self.port = port
         self.tag = tag
         self.baud = baud
@@ -104,6 +110,7 @@ class SerialReader:
         self._recorder = recorder
         self._clock = clock
         self._read_timeout_s = read_timeout_s
+        self._sync_poll_s = sync_poll_s
         self._backoff_initial_s = backoff_initial_s
         self._backoff_max_s = backoff_max_s
         self._max_line_bytes = max_line_bytes
@@ -118,11 +125,15 @@ class SerialReader:
         self._lines = self._bytes = self._drops = 0
         self._connects = self._disconnects = self._oversize = self._record_errors = 0
         self._thread = threading.Thread(target=self._run, name=f"serial-{tag}", daemon=True)
+        self._sync_thread = (None if recorder is None else
+                             threading.Thread(target=self._sync_loop, name=f"record-sync-{tag}", daemon=True))
 
     # -- control ---------------------------------------------------------------------------------------------------
 
     def start(self) -> None:
         self._thread.start()
+        if self._sync_thread is not None:
+            self._sync_thread.start()
 
     def stop(self, *, timeout_s: float = 5.0) -> None:
         """Stop reading and wait for the thread. A fragment without its line end is recorded and passed on."""
@@ -135,6 +146,8 @@ class SerialReader:
                     pass  # the port is going away anyway; the read times out within read_timeout_s
         if self._thread.is_alive():
             self._thread.join(timeout_s)
+        if self._sync_thread is not None and self._sync_thread.is_alive():
+            self._sync_thread.join(timeout_s)
 
     @property
     def alive(self) -> bool:
@@ -192,7 +205,6 @@ class SerialReader:
                     pass  # closing a port that has vanished may fail; there is nothing left to release
             if lost is not None and not self._stop.is_set():
                 log.warning("%s: lost %s (%s); reconnecting", self.tag, self.port, lost)
-        self._sync_recorder()
 
     def _read_until_lost(self, ser: SerialPort) -> None:
         while not self._stop.is_set():
@@ -201,8 +213,6 @@ class SerialReader:
             chunk = ser.read(ser.in_waiting or 1)
             if chunk:
                 self._feed(chunk)
-            else:
-                self._sync_recorder()
 
     def _feed(self, chunk: bytes) -> None:
         t_host_s = self._host_time()
@@ -236,9 +246,10 @@ class SerialReader:
     def _emit(self, raw: bytes, t_host_s: float, t_perf_s: float) -> None:
         if self._recorder is not None:
             try:
-                self._recorder.write(t_host_s, raw)
+                self._recorder.write(t_host_s, raw, sync=False)
             except OSError as exc:
-                self._record_errors += 1
+                with self._cond:  # the sync thread counts fsync failures into the same counter
+                    self._record_errors += 1
                 if (n := self._record_log.tick()) is not None:
                     log.error("%s: cannot write the recording %s (%s; %d more failures)",
                               self.tag, self._recorder.path, exc, n)
@@ -250,12 +261,22 @@ class SerialReader:
             if self._drop_log.tick() is not None:
                 log.warning("%s: processing is behind, dropped a line (%d drops in all)", self.tag, self._drops)
 
+    def _sync_loop(self) -> None:
+        """fsync the recording once its interval has passed, while lines come and while the port is quiet, until the
+        reader has ended; then once more, after the last line it recorded. os.fsync releases the GIL, so the reader
+        and the pipeline run on while the disk works."""
+        while not self._stop.wait(self._sync_poll_s):
+            self._sync_recorder()
+        self._thread.join(5.0)  # the reader records the fragment it held as it stops
+        self._sync_recorder()
+
     def _sync_recorder(self) -> None:
         if self._recorder is None:
             return
         try:
             self._recorder.sync_if_due()
         except OSError as exc:
-            self._record_errors += 1
+            with self._cond:
+                self._record_errors += 1
             if self._record_log.tick() is not None:
                 log.error("%s: cannot sync the recording %s (%s)", self.tag, self._recorder.path, exc)

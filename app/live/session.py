@@ -3,10 +3,16 @@ the viewer, started and shut down in the order that loses nothing.
 
 Shutdown order: stop the sources (a reader records and passes on the fragment it holds), let every pipeline drain
 its queue, then close the viewer and the files.
+
+Before the sources start, the objects of the start-up (modules, model, viewer: ~100k) are frozen out of Python's
+cyclic garbage collector: a full collection scans every tracked object with the GIL held, 50-90 ms here, stalling
+every thread. The run itself allocates little (no full collection came within 30 s of lines, viewer on), but one in
+a long run would stall the lines that long; frozen, a collection scans only what the run made (0.02 ms).
 """
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import queue
@@ -15,7 +21,7 @@ import threading
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Protocol, Sequence
 
-from app.live.pipeline import Corrector, EstimatorFactory, Sink, TagPipeline, TagStats, TagUpdate
+from app.live.pipeline import Corrector, EstimatorFactory, Sink, SmootherFactory, TagPipeline, TagStats, TagUpdate
 from app.live.serial_reader import ReceivedLine, SourceCounters
 from calib.site import Site
 from calib.trajectory import TrajectoryWriter
@@ -46,7 +52,8 @@ def tag_names(site: Site, n: int) -> list[str]:
 
 class TrajectorySink:
     """Appends each OLUC estimate to one trajectory CSV (``tag`` column); a lock serialises the tags' threads.
-    ``smoothed``: write the smoother's estimates (one per epoch) rather than the per-range ones."""
+    ``smoothed``: write the smoother's estimates (one per epoch, from the updates that carry them) rather than the
+    per-range ones."""
 
     def __init__(self, writer: TrajectoryWriter, *, smoothed: bool) -> None:
         self._writer = writer
@@ -77,8 +84,12 @@ class LiveSession:
         self.viewer = viewer
         self._closers = tuple(closers)
         self._closed = False
+        self._frozen = False
 
     def start(self) -> None:
+        gc.collect()  # before the first line: what is garbage now must not be frozen with the rest
+        gc.freeze()
+        self._frozen = True
         # Workers first, so that nothing a source delivers waits for one.
         for p in self.pipelines:
             p.start()
@@ -110,8 +121,13 @@ class LiveSession:
                 self.viewer.render(final)
             finally:
                 self.viewer.close()
-        for close in self._closers:
-            close()
+        try:
+            for close in self._closers:
+                close()
+        finally:
+            if self._frozen:
+                self._frozen = False
+                gc.unfreeze()  # the process may go on (tests, a second run): give the collector its objects back
         return final
 
 
@@ -121,7 +137,7 @@ def build_session(
     site: Site,
     corrector: Corrector,
     estimator_factory: EstimatorFactory,
-    smoother_factory: EstimatorFactory | None = None,
+    smoother_factory: SmootherFactory | None = None,
     make_source: SourceFactory,
     out: str | Path | None = None,
     viewer: LiveViewer | None = None,
@@ -132,8 +148,9 @@ def build_session(
 ) -> LiveSession:
     """One bounded queue, source and pipeline per tag. Per tag: ``estimator_factory`` makes the OLUC and the raw
     estimators, ``smoother_factory`` (optional) the smoother. ``out`` gets the smoother's estimates where there is
-    one, else the OLUC ones; ``viewer`` shows them all."""
-    all_sinks: list[Sink] = list(sinks)
+    one, else the OLUC ones; ``viewer`` shows them all. ``sinks`` run after those outputs, so a sink that times an
+    update sees it when the file and the viewer have it."""
+    all_sinks: list[Sink] = []
     all_closers: list[Callable[[], None]] = []
     if out is not None:
         writer = TrajectoryWriter(out, with_cov=True, with_tag=True)
@@ -141,6 +158,7 @@ def build_session(
         all_closers.append(writer.close)
     if viewer is not None:
         all_sinks.append(viewer.sink)
+    all_sinks.extend(sinks)
     all_closers.extend(closers)
     pipelines, sources = [], []
     for tag in tags:
