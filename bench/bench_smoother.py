@@ -3,10 +3,15 @@
 The walk: a seeded synthetic rectangle walk at 1 m/s, 3 anchors each ranged at 10 Hz (one round of 3 ranges per
 100 ms), 0.1 m range noise, 2-D at the tag's known height (the paper's setting), constant-velocity motion prior,
 Huber kernel. The smoother starts from an RLS run over the same ranges; that run is outside the timed part and
-reported apart ("batch" is graph construction + Levenberg-Marquardt; marginal covariances are timed apart too).
+reported apart ("batch" is graph construction + the nonlinear solve; marginal covariances are timed apart too).
 
 Targets: batch smoothing of a 5-minute walk within 1 s; fixed-lag update p99 <= 5 ms; cost near-linear in the
-walk length (1, 5, 20, 60 minutes). Figures are medians over the repeats.
+walk length (1, 5, 20, 60 minutes). Figures are medians over the repeats; each repeat's own figure is listed too.
+
+Baselines measured in the same run, on the same walk, so that a loaded machine shows in both: the RLS pass over
+the walk (the smoother's start; its time per epoch for the fixed-lag update). The fixed-lag update is timed in
+wall-clock and in CPU time of its thread: on a shared machine the wall-clock tail is mostly the scheduler running
+other processes in the middle of an update (the load average is printed), the CPU-time tail is the update's own.
 
     python bench/bench_smoother.py [--walk-min 5] [--lengths 1 5 20 60] [--repeats 3] [--lag-s 3] [--json]
 """
@@ -16,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from typing import Sequence
@@ -40,42 +46,62 @@ def _rmse(est, walk) -> float:
     return float(np.sqrt(np.mean(np.sum((est.p_site - truth) ** 2, axis=1))))
 
 
-def _initial(walk, cfg: SmootherConfig) -> tuple[np.ndarray, float]:
+def _rls(walk, cfg: SmootherConfig):
+    """The RLS pass over the walk, its seconds, and its estimate at the smoother's epochs."""
     t0 = time.perf_counter()
     est = Rls(walk.anchors, config=RlsConfig(height_m=HEIGHT_M, output_epoch_s=0.0)).run(walk.meas).estimate
+    rls_s = time.perf_counter() - t0
     ep = group_epochs(walk.meas.t_s, walk.meas.anchor_idx, epoch_s=cfg.epoch_s)
     init = np.column_stack([np.interp(ep.t_s, est.t_s, est.p_site[:, k]) for k in range(3)])
-    return init, time.perf_counter() - t0
+    return init, rls_s, est
 
 
-def bench_batch(minutes: float, repeats: int, cfg: SmootherConfig) -> dict:
+def _median(values) -> float:
+    return float(np.median(np.asarray(values, dtype=np.float64)))
+
+
+def bench_batch(minutes: float, repeats: int, cfg: SmootherConfig, *, rls_repeats: int = 1) -> dict:
     walk = _walk(minutes, seed=0)
-    init, rls_s = _initial(walk, cfg)
+    init, rls_s, rls_est = _rls(walk, cfg)
+    rls_runs = [rls_s] + [_rls(walk, cfg)[1] for _ in range(rls_repeats - 1)]
     runs = []
     for _ in range(repeats):
         r = smooth_batch(walk.meas, walk.anchors, config=cfg, initial_p_site=init)
         runs.append((r.build_s, r.solve_s, r.covariance_s, r.iterations))
     build, solve, cov, iters = (np.array(x) for x in zip(*runs))
+    batch = build + solve
+    rls_med = _median(rls_runs)
     return {
         "minutes": minutes, "epochs": len(init), "ranges": len(walk.meas),
-        "batch_s": float(np.median(build + solve)), "build_s": float(np.median(build)),
-        "solve_s": float(np.median(solve)), "covariance_s": float(np.median(cov)) if cfg.covariance else None,
-        "iterations": int(np.median(iters)), "rls_init_s": rls_s, "rmse_m": _rmse(r.estimate, walk),
+        "batch_s": _median(batch), "batch_runs_s": batch.tolist(), "build_s": _median(build),
+        "solve_s": _median(solve), "covariance_s": _median(cov) if cfg.covariance else None,
+        "iterations": int(np.median(iters)), "rls_init_s": rls_med, "rls_runs_s": rls_runs,
+        "batch_over_rls": _median(batch) / rls_med, "rmse_m": _rmse(r.estimate, walk),
+        "rls_rmse_m": _rmse(rls_est, walk),
     }
 
 
 def bench_fixed_lag(minutes: float, repeats: int, cfg: SmootherConfig) -> dict:
     walk = _walk(minutes, seed=1)
-    p50, p99, mx, rmse = [], [], [], []
+    _, rls_s, rls_est = _rls(walk, cfg)
+    p50, p99, mx, c50, c99, mean, rmse = [], [], [], [], [], [], []
     for _ in range(repeats):
         r = smooth_fixed_lag(walk.meas, walk.anchors, config=cfg)
         ms = r.update_s * 1e3
+        cpu_ms = r.update_cpu_s * 1e3
         p50.append(np.median(ms))
         p99.append(np.percentile(ms, 99))
         mx.append(ms.max())
+        c50.append(np.median(cpu_ms))
+        c99.append(np.percentile(cpu_ms, 99))
+        mean.append(ms.mean())
         rmse.append(_rmse(r.estimate, walk))
-    return {"minutes": minutes, "lag_s": cfg.lag_s, "updates": len(r.update_s), "p50_ms": float(np.median(p50)),
-            "p99_ms": float(np.median(p99)), "max_ms": float(np.median(mx)), "rmse_m": float(np.median(rmse))}
+    rls_per_epoch_ms = rls_s * 1e3 / len(r.update_s)
+    return {"minutes": minutes, "lag_s": cfg.lag_s, "updates": len(r.update_s), "p50_ms": _median(p50),
+            "p99_ms": _median(p99), "p99_runs_ms": [float(x) for x in p99], "max_ms": _median(mx),
+            "mean_ms": _median(mean), "cpu_p50_ms": _median(c50), "cpu_p99_ms": _median(c99),
+            "rls_per_epoch_ms": rls_per_epoch_ms, "mean_over_rls": _median(mean) / rls_per_epoch_ms,
+            "rmse_m": _median(rmse), "rls_rmse_m": _rmse(rls_est, walk)}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -87,10 +113,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--motion", choices=("random_walk", "constant_velocity"), default="constant_velocity")
     ap.add_argument("--json", action="store_true", help="one JSON object on stdout")
     args = ap.parse_args(argv)
+    if args.repeats < 1:
+        ap.error("--repeats must be at least 1")
     base = SmootherConfig(height_m=HEIGHT_M, motion=args.motion, lag_s=args.lag_s, covariance=False)
     with_cov = SmootherConfig(height_m=HEIGHT_M, motion=args.motion, lag_s=args.lag_s, covariance=True)
-    out: dict = {"setting": f"3 anchors x 10 Hz, 2-D, {args.motion}, Huber, repeats {args.repeats}"}
-    out["batch"] = bench_batch(args.walk_min, args.repeats, with_cov)
+    out: dict = {"setting": f"3 anchors x 10 Hz, 2-D, {args.motion}, Huber, repeats {args.repeats}",
+                 "load_avg_1min": {"start": os.getloadavg()[0]}}
+    out["batch"] = bench_batch(args.walk_min, args.repeats, with_cov, rls_repeats=args.repeats)
     out["fixed_lag"] = bench_fixed_lag(args.walk_min, args.repeats, with_cov)
     scaling = [out["batch"] if (m == args.walk_min) else bench_batch(m, args.repeats, base) for m in args.lengths]
     out["scaling"] = scaling
@@ -98,26 +127,36 @@ def main(argv: Sequence[str] | None = None) -> int:
         x = np.log([s["minutes"] for s in scaling])
         y = np.log([s["batch_s"] for s in scaling])
         out["scaling_exponent"] = float(np.polyfit(x, y, 1)[0])
+    out["load_avg_1min"]["end"] = os.getloadavg()[0]
     out["targets"] = {
         "batch_within_1s": out["batch"]["batch_s"] <= 1.0,
         "fixed_lag_p99_le_5ms": out["fixed_lag"]["p99_ms"] <= 5.0,
+        "fixed_lag_cpu_p99_le_5ms": out["fixed_lag"]["cpu_p99_ms"] <= 5.0,
     }
     if args.json:
         sys.stdout.write(json.dumps(out) + "\n")
         return 0
     b, f = out["batch"], out["fixed_lag"]
-    print(out["setting"])
+    load = out["load_avg_1min"]
+    print(f"{out['setting']}; load average {load['start']:.2f} -> {load['end']:.2f} on {os.cpu_count()} CPUs")
+    runs = ", ".join(f"{x:.3f}" for x in b["batch_runs_s"])
     print(f"batch {b['minutes']:g} min ({b['epochs']} epochs, {b['ranges']} ranges): {b['batch_s']:.3f} s "
-          f"(build {b['build_s']:.3f} + LM {b['solve_s']:.3f}, {b['iterations']} iterations) "
-          f"[target <= 1 s]; marginals {b['covariance_s']:.3f} s; RLS start {b['rls_init_s']:.3f} s; "
-          f"RMSE {b['rmse_m']:.3f} m")
-    print(f"fixed-lag {f['minutes']:g} min, lag {f['lag_s']:g} s, {f['updates']} updates: p50 {f['p50_ms']:.2f} ms, "
-          f"p99 {f['p99_ms']:.2f} ms [target <= 5 ms], max {f['max_ms']:.2f} ms; RMSE {f['rmse_m']:.3f} m")
-    print("walk min   epochs   batch s   s per min   per-min vs first")
+          f"(build {b['build_s']:.3f} + solve {b['solve_s']:.3f}, {b['iterations']} iterations; runs {runs}) "
+          f"[target <= 1 s]; marginals {b['covariance_s']:.3f} s; RMSE {b['rmse_m']:.4f} m")
+    print(f"  baseline RLS pass on the same walk {b['rls_init_s']:.3f} s (RMSE {b['rls_rmse_m']:.4f} m): "
+          f"batch / RLS = {b['batch_over_rls']:.2f}")
+    runs = ", ".join(f"{x:.2f}" for x in f["p99_runs_ms"])
+    print(f"fixed-lag {f['minutes']:g} min, lag {f['lag_s']:g} s, {f['updates']} updates: wall p50 {f['p50_ms']:.2f} "
+          f"ms, p99 {f['p99_ms']:.2f} ms (runs {runs}) [target <= 5 ms], max {f['max_ms']:.2f} ms; "
+          f"CPU p50 {f['cpu_p50_ms']:.2f} ms, p99 {f['cpu_p99_ms']:.2f} ms; RMSE {f['rmse_m']:.4f} m")
+    print(f"  baseline RLS on the same walk {f['rls_per_epoch_ms']:.3f} ms per epoch (RMSE {f['rls_rmse_m']:.4f} m): "
+          f"fixed-lag mean update / RLS = {f['mean_over_rls']:.2f}")
+    print("walk min   epochs   batch s   s per min   per-min vs first   RLS s   batch / RLS")
     first = scaling[0]["batch_s"] / scaling[0]["minutes"]
     for s in scaling:
         per = s["batch_s"] / s["minutes"]
-        print(f"{s['minutes']:8g} {s['epochs']:8d} {s['batch_s']:9.3f} {per:11.4f} {per / first:18.2f}")
+        print(f"{s['minutes']:8g} {s['epochs']:8d} {s['batch_s']:9.3f} {per:11.4f} {per / first:18.2f} "
+              f"{s['rls_init_s']:7.3f} {s['batch_over_rls']:13.2f}")
     if "scaling_exponent" in out:
         e = out["scaling_exponent"]
         print(f"log-log slope {e:.3f} (1 = linear){'' if math.isfinite(e) else ' (n/a)'}")

@@ -1,4 +1,5 @@
-"""GTSAM factor-graph smoother: batch Levenberg-Marquardt for recorded walks, fixed-lag (ISAM2) for live use.
+"""GTSAM factor-graph smoother: batch (Levenberg-Marquardt, or Gauss-Newton with Levenberg-Marquardt as fallback) for
+recorded walks, fixed-lag (ISAM2) for live use.
 
 Graph (the same factors in both):
 - a tag position X(k) (Point3) per epoch; in 2-D mode a prior holds its z at the known height (zero information
@@ -11,9 +12,16 @@ Graph (the same factors in both):
   :mod:`fusion.noise`), optionally wrapped in a Huber or Cauchy robust kernel;
 - a weak prior on the first position from the range-only multilateration, so no truth enters.
 
-Why built-in factors and not a python CustomFactor: gtsam linearises factors in parallel threads, and a python
-error function serialises them on the GIL. A 5-minute walk (3 anchors, 10 Hz) took 78 s with CustomFactor range
-factors and 0.3 s with RangeFactor3 on this machine. Pinning the anchors as variables keeps every factor in C++.
+Why built-in factors and not a python CustomFactor: a python error function is called back through the interpreter
+(and the GIL) for every factor at every linearisation. A 5-minute walk (3 anchors, 10 Hz) took 78 s with CustomFactor
+range factors and 0.3 s with RangeFactor3 on this machine. Pinning the anchors as variables keeps every factor in C++.
+
+Cost (bench/bench_smoother.py): the batch is about 5 iterations from the RLS start on the bench walk (the Huber
+weights settle linearly: a smoothed start did not shorten it), each dominated by gtsam's per-clique elimination
+overhead. So the graph is built with as few python calls per factor as possible, eliminated in a nested-dissection
+order made here. ``batch_solver="gauss-newton"`` skips Levenberg-Marquardt's damped copy of each linear system
+(see :func:`_optimize`). The fixed-lag update is an ISAM2 step plus the newest marginal; it relinearises only the
+positions (see :class:`FixedLagSmoother`).
 """
 
 from __future__ import annotations
@@ -40,6 +48,7 @@ MotionModel = Literal["random_walk", "constant_velocity"]
 RobustKernel = Literal["none", "huber", "cauchy"]
 
 _MIN_STEP_S = 1e-3
+BatchSolver = Literal["levenberg-marquardt", "gauss-newton"]
 
 # The usual 95 %-efficiency tuning constants, in whitened units (residual / sigma).
 DEFAULT_ROBUST_K = {"huber": 1.345, "cauchy": 2.3849}
@@ -74,8 +83,11 @@ class SmootherConfig:
     max_iterations: int = 100
     relative_error_tol: float = 1e-5
     covariance: bool = True
+    batch_solver: BatchSolver = "levenberg-marquardt"
 
     def __post_init__(self) -> None:
+        if self.batch_solver not in ("levenberg-marquardt", "gauss-newton"):
+            raise InputError(f"unknown batch solver '{self.batch_solver}' (levenberg-marquardt or gauss-newton)")
         if self.motion not in ("random_walk", "constant_velocity"):
             raise InputError(f"unknown motion model '{self.motion}' (random_walk or constant_velocity)")
         if self.robust not in ("none", "huber", "cauchy"):
@@ -172,12 +184,93 @@ class FactorBuilder:
             sigma = max(self.config.walk_speed_mps * dt, self.config.min_step_sigma_m)
             graph.add(gtsam.BetweenFactorPoint3(X(k0), X(k1), self._zero3, gtsam.noiseModel.Isotropic.Sigma(3, sigma)))
 
+    def add_walk(
+        self, graph: gtsam.NonlinearFactorGraph, epochs: Epochs, meas: RangeMeasurements,
+    ) -> None:
+        """The factors :meth:`add_epoch` and :meth:`add_motion` make for every epoch of a recorded walk, built in
+        bulk: per factor one constructor and one ``add``, keys and noise models computed up front (graph building
+        was a quarter of the batch's time)."""
+        n = len(epochs)
+        if n == 0:
+            return
+        add = graph.add
+        x_keys = _keys("x", n)
+        a_keys = _keys("a", len(self.anchors))
+        x_of_range = [x_keys[e] for e in epochs.of_meas.tolist()]
+        sigmas, which = np.unique(meas.sigma_m, return_inverse=True)
+        noises = [self.range_noise(float(sg)) for sg in sigmas]
+        range_factor = gtsam.RangeFactor3
+        for xk, j, r, m in zip(x_of_range, meas.anchor_idx.tolist(), meas.range_m.tolist(), which.tolist()):
+            add(range_factor(xk, a_keys[j], r, noises[m]))
+        t_e = epochs.t_s
+        if self.planar:
+            prior, noise = gtsam.PriorFactorPoint3, self._height_noise
+            if self.config.height_profile is not None:
+                for xk, h in zip(x_keys, self.config.height_profile.at_many(t_e).tolist()):
+                    add(prior(xk, np.array([0.0, 0.0, h]), noise))
+            else:
+                z = np.array([0.0, 0.0, float(self.config.height_m)])
+                for xk in x_keys:
+                    add(prior(xk, z, noise))
+        if n < 2:
+            return
+        dt = np.maximum(np.diff(t_e), _MIN_STEP_S)
+        if self.constant_velocity:
+            # The factor keeps only the step between its two states: times from the first epoch on, so that the
+            # step is not rounded at host-clock magnitudes.
+            t_rel = np.concatenate([[0.0], np.cumsum(dt)]).tolist()
+            state = gtsam.StateData
+            states = [state(xk, vk, t) for xk, vk, t in zip(x_keys, _keys("v", n), t_rel)]
+            motion, q = gtsam.WnoaMotionFactorPoint3, self._q_psd
+            for s0, s1 in zip(states[:-1], states[1:]):
+                add(motion(s0, s1, q))
+        else:
+            c = self.config
+            between, zero, iso = gtsam.BetweenFactorPoint3, self._zero3, gtsam.noiseModel.Isotropic.Sigma
+            sig = np.maximum(c.walk_speed_mps * dt, c.min_step_sigma_m).tolist()
+            for x0, x1, sg in zip(x_keys[:-1], x_keys[1:], sig):
+                add(between(x0, x1, zero, iso(3, sg)))
+
+
+def _keys(char: str, n: int) -> list[int]:
+    """The gtsam Symbol keys char(0) .. char(n - 1) (the character in the top byte, the index below it)."""
+    return (gtsam.symbol(char, 0) + np.arange(n, dtype=np.int64)).tolist()
+
+
+def _chain_ordering(n_epochs: int, *, velocity: bool, n_anchors: int) -> gtsam.Ordering:
+    """Nested dissection of the epoch chain (each half before the epoch that separates them), anchors last.
+
+    Every range factor touches an anchor, so the anchors share a factor with every epoch. Eliminated in time order
+    with the anchors last, the cost per epoch grew with the walk (measured: 35 us per epoch at 5 minutes, 340 us at
+    60); METIS nested dissection kept it near-linear but its ordering cost grows faster than the walk (0.03 s at 5
+    minutes, 0.16 s at 20). This one is the same dissection made from the chain structure we know: linear to make,
+    and its elimination was as fast as METIS's (45 against 52 ms per iteration at 5 minutes).
+    """
+    order: list[int] = []
+    stack: list[tuple[int, int, bool]] = [(0, n_epochs, False)]
+    while stack:  # post-order without recursion: (lo, hi, halves done)
+        lo, hi, done = stack.pop()
+        if hi - lo <= 2:
+            order.extend(range(lo, hi))
+        elif done:
+            order.append((lo + hi) // 2)
+        else:
+            mid = (lo + hi) // 2
+            stack.append((lo, hi, True))
+            stack.append((mid + 1, hi, False))
+            stack.append((lo, mid, False))
+    idx = np.asarray(order, dtype=np.int64)
+    x = gtsam.symbol("x", 0) + idx
+    keys = np.column_stack([x, gtsam.symbol("v", 0) + idx]).reshape(-1) if velocity else x
+    return gtsam.Ordering(keys.tolist() + _keys("a", n_anchors))
+
 
 @dataclass(frozen=True, eq=False)
 class SmootherResult:
     """estimate: one position per epoch. velocity_site: (E, 3) m/s (constant velocity) or None. error_*: graph
     error (0.5 x sum of squared whitened residuals, robust-weighted) before and after. build_s: graph
-    construction; solve_s: Levenberg-Marquardt; covariance_s: marginals (0 when off). Seconds."""
+    construction; solve_s: the nonlinear solve (:func:`_optimize`); covariance_s: marginals (0 when off). Seconds.
+    iterations: the solver's (with ``gauss-newton``, plus Levenberg-Marquardt's where it had to take over)."""
 
     estimate: TrackEstimate
     velocity_site: NDArray[np.float64] | None
@@ -201,10 +294,18 @@ def _from_fix(meas: RangeMeasurements, fix: Fix) -> RangeMeasurements:
     return meas.select(keep)
 
 
+def _heights(config: SmootherConfig, t_s: NDArray[np.float64]) -> NDArray[np.float64] | None:
+    """The known tag height at each time (2-D mode), None in 3-D."""
+    if config.height_profile is not None:
+        return config.height_profile.at_many(t_s)
+    return None if config.height_m is None else np.full(len(t_s), float(config.height_m))
+
+
 def _initial_positions(
     meas: RangeMeasurements, anchors: Anchors, epochs: Epochs, config: SmootherConfig, fix: Fix
 ) -> NDArray[np.float64]:
-    """RLS on the same ranges (no truth), interpolated at the epoch times: LM needs a start near the answer."""
+    """RLS on the same ranges (no truth), interpolated at the epoch times: the solver needs a start near the
+    answer."""
     rls = Rls(anchors, config=RlsConfig(height_m=config.height_m, height_profile=config.height_profile,
                                         output_epoch_s=0.0))
     est = rls.run(meas, fix=fix).estimate
@@ -219,7 +320,7 @@ def smooth_batch(
     initial_p_site: NDArray[np.float64] | None = None,
     fix: Fix | None = None,
 ) -> SmootherResult:
-    """Smooth a recorded walk with Levenberg-Marquardt over the whole graph.
+    """Smooth a recorded walk: the whole graph solved at once (``config.batch_solver``).
 
     initial_p_site: (E, 3) start per epoch (default: an RLS run over the same ranges). fix: the range-only
     multilateration for the first-epoch prior (default: from the first second of ranges in which enough anchors
@@ -238,59 +339,109 @@ def smooth_batch(
     init = np.asarray(initial_p_site, dtype=np.float64)
     if init.shape != (len(epochs), 3):
         raise InputError(f"initial_p_site must be ({len(epochs)}, 3), got {init.shape}")
-    heights = np.array([fb.height_at(float(t)) for t in epochs.t_s]) if fb.planar else None
+    heights = _heights(fb.config, epochs.t_s)
     if heights is not None:
         init = init.copy()
         init[:, 2] = heights
     t_build = time.perf_counter()
+    n = len(epochs)
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     fb.add_anchors(graph, values)
     fb.add_first(graph, 0, fix.p_site)
+    fb.add_walk(graph, epochs, meas)
     t_e = epochs.t_s
-    vel0 = np.zeros((len(epochs), 3))
-    if len(epochs) > 1:
-        v = np.diff(init, axis=0) / np.maximum(np.diff(t_e), _MIN_STEP_S)[:, None]
-        vel0[1:] = v
-        vel0[0] = v[0]
-    starts = epochs.start.tolist()
-    for k in range(len(epochs)):
-        lo, hi = starts[k], starts[k + 1]
-        fb.add_epoch(graph, k, meas.anchor_idx[lo:hi], meas.range_m[lo:hi], meas.sigma_m[lo:hi],
-                     t_s=float(t_e[k]))
-        values.insert(X(k), gtsam.Point3(*init[k]))
-        if fb.constant_velocity:
-            values.insert(V(k), vel0[k])
-        if k:
-            fb.add_motion(graph, k - 1, float(t_e[k - 1]), k, float(t_e[k]))
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(config.max_iterations)
-    params.setRelativeErrorTol(config.relative_error_tol)
-    # Every range factor touches an anchor, so the anchors share a factor with every epoch. Eliminated in time order
-    # with the anchors last, the cost per epoch grew with the walk (measured: 35 us per epoch at 5 minutes, 340 us at
-    # 60); a METIS nested-dissection ordering, computed once, keeps it near-linear (0.09 s, 0.39 s, 1.27 s per solve
-    # at 5, 20, 60 minutes) and beat COLAMD at every length.
-    params.setOrdering(gtsam.Ordering.MetisNonlinearFactorGraph(graph))
+    insert = values.insert
+    for key, p in zip(_keys("x", n), init):
+        insert(key, p)
+    if fb.constant_velocity:
+        vel0 = np.zeros((n, 3))
+        if n > 1:
+            v = np.diff(init, axis=0) / np.maximum(np.diff(t_e), _MIN_STEP_S)[:, None]
+            vel0[1:] = v
+            vel0[0] = v[0]
+        for key, v0 in zip(_keys("v", n), vel0):
+            insert(key, v0)
+    ordering = _chain_ordering(n, velocity=fb.constant_velocity, n_anchors=len(anchors))
     t0 = time.perf_counter()
     build_s = t0 - t_build
-    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-    result = optimizer.optimize()
+    result, iterations, err0, err1 = _optimize(graph, values, ordering, config)
     solve_s = time.perf_counter() - t0
-    err0, err1 = graph.error(values), graph.error(result)
-    p = np.array([result.atPoint3(X(k)) for k in range(len(epochs))])
+    p = _extract(result, "x", n)
     if heights is not None:
         p[:, 2] = heights  # known, held to it within height_sigma_m: report it exactly
-    v = np.array([result.atVector(V(k)) for k in range(len(epochs))]) if fb.constant_velocity else None
+    v = _extract(result, "v", n) if fb.constant_velocity else None
     cov = None
     t1 = time.perf_counter()
     if config.covariance:
         cov = _marginal_covariances(graph, result, len(epochs), fb.planar)
     covariance_s = time.perf_counter() - t1
     log.info("batch smoother: %d epochs, %d factors, %d iterations, error %.1f -> %.1f, build %.3f s, "
-             "solve %.3f s, covariance %.3f s", len(epochs), graph.size(), optimizer.iterations(), err0, err1,
+             "solve %.3f s, covariance %.3f s", len(epochs), graph.size(), iterations, err0, err1,
              build_s, solve_s, covariance_s)
-    return SmootherResult(TrackEstimate(t_e.copy(), p, cov), v, epochs, optimizer.iterations(), err0, err1,
+    return SmootherResult(TrackEstimate(t_e.copy(), p, cov), v, epochs, iterations, err0, err1,
                           build_s, solve_s, covariance_s, fix)
+
+
+def _optimize(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, ordering: gtsam.Ordering, config: SmootherConfig,
+) -> tuple[gtsam.Values, int, float, float]:
+    """Minimise the graph's error from ``values``: the result, iterations, error before and after.
+
+    Levenberg-Marquardt; or (``gauss-newton``) Gauss-Newton while every step lowers the error, else
+    Levenberg-Marquardt from the start. From the RLS start,
+    on the walks tried (clean, NLoS with Huber and Cauchy, 3-D, random walk), Gauss-Newton took as many iterations
+    as Levenberg-Marquardt to the same estimate (within 3e-6 m) without the damped copy of every iteration's
+    linear system that Levenberg-Marquardt solves (16 % of its time on the bench walk). A Gauss-Newton step that
+    raises the error (a start far from the answer, a non-convex kernel), a singular system or no convergence
+    within ``max_iterations`` hands over to Levenberg-Marquardt, which copes with all three; its iterations are
+    added to the count.
+    """
+    if config.batch_solver == "levenberg-marquardt":
+        return _levenberg_marquardt(graph, values, ordering, config, 0)
+    gn_params = gtsam.GaussNewtonParams()
+    gn_params.setMaxIterations(config.max_iterations)
+    gn_params.setRelativeErrorTol(config.relative_error_tol)
+    gn_params.setOrdering(ordering)
+    raised: list[bool] = []
+    # Round-off can raise the error by a hair once converged: not a failed step.
+    gn_params.iterationHook = lambda _it, before, after: raised.append(not after <= before * (1.0 + 1e-9))
+    gn = gtsam.GaussNewtonOptimizer(graph, values, gn_params)
+    err0 = gn.error()
+    try:
+        result = gn.optimize()
+        ok = not any(raised) and math.isfinite(gn.error()) and gn.iterations() < config.max_iterations
+    except RuntimeError as exc:  # gtsam's IndeterminantLinearSystemException
+        log.info("batch smoother: Gauss-Newton failed (%s)", str(exc).strip().splitlines()[0])
+        ok = False
+    if ok:
+        return result, gn.iterations(), err0, gn.error()
+    log.info("batch smoother: Gauss-Newton did not converge cleanly after %d iterations; Levenberg-Marquardt "
+             "from the start", gn.iterations())
+    return _levenberg_marquardt(graph, values, ordering, config, gn.iterations())
+
+
+def _levenberg_marquardt(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, ordering: gtsam.Ordering, config: SmootherConfig,
+    iterations_before: int,
+) -> tuple[gtsam.Values, int, float, float]:
+    lm_params = gtsam.LevenbergMarquardtParams()
+    lm_params.setMaxIterations(config.max_iterations)
+    lm_params.setRelativeErrorTol(config.relative_error_tol)
+    lm_params.setOrdering(ordering)
+    lm = gtsam.LevenbergMarquardtOptimizer(graph, values, lm_params)
+    err0 = lm.error()
+    result = lm.optimize()
+    return result, iterations_before + lm.iterations(), err0, lm.error()
+
+
+def _extract(values: gtsam.Values, char: str, n: int) -> NDArray[np.float64]:
+    """(n, 3) the values char(0) .. char(n - 1), in one call rather than n."""
+    out = np.asarray(gtsam.utilities.extractVectors(values, char), dtype=np.float64)
+    if out.shape != (n, 3):  # other keys of that character, or none: read them one by one
+        read = values.atPoint3 if char == "x" else values.atVector
+        out = np.array([read(key) for key in _keys(char, n)], dtype=np.float64).reshape(n, 3)
+    return out
 
 
 def _marginal_covariances(
@@ -307,13 +458,16 @@ def _marginal_covariances(
 
 @dataclass(frozen=True, eq=False)
 class EpochEstimate:
-    """The live estimate after one epoch. p_site (3,) m; cov_site (3, 3) m^2 or None; velocity_site (3,) or None."""
+    """The live estimate after one epoch. p_site (3,) m; cov_site (3, 3) m^2 or None; velocity_site (3,) or None.
+    update_s: wall-clock seconds the update took; update_cpu_s: CPU seconds of this thread in it (on a shared
+    machine the difference is time the scheduler gave to other processes)."""
 
     t_s: float
     p_site: NDArray[np.float64]
     cov_site: NDArray[np.float64] | None
     velocity_site: NDArray[np.float64] | None
     update_s: float
+    update_cpu_s: float = math.nan
 
 
 class FixedLagSmoother:
@@ -323,16 +477,32 @@ class FixedLagSmoother:
     update would cost what the incremental solver saves. So this object owns it; :meth:`update` returns a value.
     Variables older than ``lag_s`` are marginalised out; the anchors are re-stamped at every update so they never
     are.
+
+    Relinearisation: positions and anchors when their step since the last linearisation reaches
+    ``RELINEARIZE_POSITION_M``, checked at every update; velocities never. A velocity appears only in the motion
+    prior and the first-velocity prior, both linear in it, so relinearising it changes no factor, yet with one
+    threshold for all it was most of the relinearised variables and of each update's cost (measured on a 5-minute
+    walk at a 3 s lag: 24 variables relinearised per update on average, 15 without the velocities).
     """
+
+    RELINEARIZE_POSITION_M = 0.01
 
     def __init__(self, anchors: Anchors, *, config: SmootherConfig = SmootherConfig(), fix: Fix) -> None:
         self.anchors = anchors
         self.config = config
         self._fb = FactorBuilder(anchors, config)
         params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(0.01)
+        thresholds = gtsam.ISAM2ThresholdMap()
+        # ISAM2 looks each key's character up without a default: every character in the graph needs an entry.
+        thresholds.insert(("x", np.full(3, self.RELINEARIZE_POSITION_M)))
+        thresholds.insert(("a", np.full(3, self.RELINEARIZE_POSITION_M)))
+        thresholds.insert(("v", np.full(3, np.inf)))
+        params.setRelinearizeThreshold(thresholds)
         params.relinearizeSkip = 1
+        # Marginalisation removes factors every update: reuse their slots so a long live run stays bounded.
+        params.findUnusedFactorSlots = True
         self._smoother = gtsam.IncrementalFixedLagSmoother(config.lag_s, params)
+        self._anchor_keys = _keys("a", len(anchors))
         self._fix = fix
         self._k = -1
         self._t_prev = math.nan
@@ -348,63 +518,67 @@ class FixedLagSmoother:
     ) -> EpochEstimate:
         """Add one epoch (the ranges it received, possibly none) and return the newest position."""
         t0 = time.perf_counter()
+        c0 = time.thread_time()
+        t_s = float(t_s)
         if self._k >= 0 and not t_s >= self._t_prev:
             raise InputError(f"epoch time {t_s} is before the previous one {self._t_prev}")
         anchor_idx = np.asarray(anchor_idx, dtype=np.int64).reshape(-1)
-        if len(anchor_idx) and (anchor_idx.min() < 0 or anchor_idx.max() >= len(self.anchors)):
+        idx = anchor_idx.tolist()  # on three values numpy's min and max take 6 us, a list's 1 us
+        if idx and (min(idx) < 0 or max(idx) >= len(self.anchors)):
             raise InputError(f"anchor index out of range 0..{len(self.anchors) - 1}")
         k = self._k + 1
         fb = self._fb
+        cv = fb.constant_velocity
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
-        stamps: dict[int, float] = {}
         if k == 0:
             fb.add_anchors(graph, values)
             fb.add_first(graph, 0, self._fix.p_site)
             p_guess = self._fix.p_site.copy()
         else:
-            dt = t_s - self._t_prev
-            p_guess = self._p_prev + (self._v_prev * dt if fb.constant_velocity else 0.0)
-            fb.add_motion(graph, k - 1, self._t_prev, k, float(t_s))
-        h = fb.height_at(float(t_s))
+            p_guess = self._p_prev + self._v_prev * (t_s - self._t_prev) if cv else self._p_prev.copy()
+            fb.add_motion(graph, k - 1, self._t_prev, k, t_s)
+        h = fb.height_at(t_s)
         if h is not None:
             p_guess[2] = h
         fb.add_epoch(graph, k, anchor_idx, np.asarray(range_m, np.float64).reshape(-1),
-                     np.asarray(sigma_m, np.float64).reshape(-1), t_s=float(t_s))
-        values.insert(X(k), gtsam.Point3(*p_guess))
-        stamps[X(k)] = float(t_s)
-        if fb.constant_velocity:
-            values.insert(V(k), self._v_prev.copy())
-            stamps[V(k)] = float(t_s)
-        for j in range(len(self.anchors)):
-            stamps[A(j)] = float(t_s)
-        self._smoother.update(graph, values, stamps)
-        p = np.asarray(self._smoother.calculateEstimatePoint3(X(k)), dtype=np.float64)
+                     np.asarray(sigma_m, np.float64).reshape(-1), t_s=t_s)
+        xk = X(k)
+        values.insert(xk, p_guess)
+        stamps = dict.fromkeys(self._anchor_keys, t_s)
+        stamps[xk] = t_s
+        if cv:
+            vk = V(k)
+            values.insert(vk, self._v_prev)
+            stamps[vk] = t_s
+        sm = self._smoother
+        sm.update(graph, values, stamps)
+        p = np.array(sm.calculateEstimatePoint3(xk), dtype=np.float64)  # a copy: it is written below
         if h is not None:
-            p = p.copy()
             p[2] = h
-        v = np.asarray(self._smoother.calculateEstimateVector(V(k)), dtype=np.float64) if fb.constant_velocity else None
+        v = np.asarray(sm.calculateEstimateVector(vk), dtype=np.float64) if cv else None
         cov = None
         if self.config.covariance:
-            cov = np.asarray(self._smoother.marginalCovariance(X(k)), dtype=np.float64)
+            cov = np.array(sm.marginalCovariance(xk), dtype=np.float64)
             if h is not None:
-                cov = cov.copy()
                 cov[2, :] = 0.0
                 cov[:, 2] = 0.0
-        self._k, self._t_prev, self._p_prev = k, float(t_s), p
+        self._k, self._t_prev, self._p_prev = k, t_s, p
         if v is not None:
             self._v_prev = v
-        return EpochEstimate(float(t_s), p, cov, v, time.perf_counter() - t0)
+        return EpochEstimate(t_s, p, cov, v, time.perf_counter() - t0, time.thread_time() - c0)
 
 
 @dataclass(frozen=True, eq=False)
 class FixedLagResult:
-    """estimate: the live (newest) position after each epoch. update_s: (E,) seconds per update."""
+    """estimate: the live (newest) position after each epoch. update_s: (E,) wall-clock seconds per update;
+    update_cpu_s: (E,) CPU seconds per update (see :class:`EpochEstimate`)."""
 
     estimate: TrackEstimate
     update_s: NDArray[np.float64]
     epochs: Epochs
     fix: Fix
+    update_cpu_s: NDArray[np.float64] | None = None
 
 
 def smooth_fixed_lag(
@@ -423,11 +597,14 @@ def smooth_fixed_lag(
     p = np.empty((n, 3))
     cov = np.empty((n, 3, 3)) if config.covariance else None
     dt = np.empty(n)
+    cpu = np.empty(n)
+    starts, t_e = epochs.start.tolist(), epochs.t_s.tolist()
     for k in range(n):
-        lo, hi = int(epochs.start[k]), int(epochs.start[k + 1])
-        est = fls.update(float(epochs.t_s[k]), meas.anchor_idx[lo:hi], meas.range_m[lo:hi], meas.sigma_m[lo:hi])
+        lo, hi = starts[k], starts[k + 1]
+        est = fls.update(t_e[k], meas.anchor_idx[lo:hi], meas.range_m[lo:hi], meas.sigma_m[lo:hi])
         p[k] = est.p_site
         if cov is not None and est.cov_site is not None:
             cov[k] = est.cov_site
         dt[k] = est.update_s
-    return FixedLagResult(TrackEstimate(epochs.t_s.copy(), p, cov), dt, epochs, fix)
+        cpu[k] = est.update_cpu_s
+    return FixedLagResult(TrackEstimate(epochs.t_s.copy(), p, cov), dt, epochs, fix, cpu)

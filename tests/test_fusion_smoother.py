@@ -6,16 +6,17 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 import pytest
-from gtsam.symbol_shorthand import X
+from gtsam.symbol_shorthand import A, V, X
 from scipy.optimize import least_squares
 
 from calib.errors import InputError
 from fusion.multilateration import multilaterate
 from fusion.range_model import AnchorRange
 from fusion.rls import Rls, RlsConfig
-from fusion.smoother import FactorBuilder, SmootherConfig, smooth_batch, smooth_fixed_lag
+from fusion.smoother import (FactorBuilder, FixedLagSmoother, SmootherConfig, _chain_ordering, _optimize,
+                             smooth_batch, smooth_fixed_lag)
 from fusion.synthetic import synthetic_walk
-from fusion.types import Anchors, HeightProfile, RangeMeasurements
+from fusion.types import Anchors, HeightProfile, RangeMeasurements, group_epochs
 
 ANCHORS = Anchors(("A1", "A2", "A3", "A4"),
                   np.array([[0.0, 0.0, 2.5], [12.0, 0.0, 2.2], [6.0, 10.0, 2.8], [0.5, 9.0, 0.4]]))
@@ -230,3 +231,128 @@ def test_epochs_with_one_time_stamp_stay_well_posed(motion):
     live = smooth_fixed_lag(meas, ANCHORS, config=cfg)
     for est in (batch.estimate, live.estimate):
         assert np.all(np.isfinite(est.p_site)) and _rmse(est, walk) < 0.1
+
+
+@pytest.mark.parametrize("motion", ["random_walk", "constant_velocity"])
+@pytest.mark.parametrize("height", ["fixed", "profile", "none"])
+def test_bulk_walk_graph_equals_the_per_epoch_factors(motion, height):
+    """add_walk (the batch's bulk build) makes the factors add_epoch and add_motion make epoch by epoch: the same
+    count and the same error at any values, shared time stamps (a clamped step) included."""
+    walk = synthetic_walk(shape="lemniscate", duration_s=6.0, anchors=ANCHORS, noise_sigma_m=0.1, seed=3)
+    m = walk.meas
+    rng = np.random.default_rng(5)
+    sigma = rng.uniform(0.05, 0.3, len(m))
+    t = m.t_s.copy()
+    t[20:28] = t[20]
+    meas = RangeMeasurements(t, m.anchor_idx, m.range_m, sigma, m.p_los)
+    prof = HeightProfile(np.array([0.0, 6.0]), np.array([1.0, 1.6]))
+    cfg = SmootherConfig(motion=motion, height_m=1.2 if height == "fixed" else None,
+                         height_profile=prof if height == "profile" else None)
+    fb = FactorBuilder(ANCHORS, cfg)
+    ep = group_epochs(meas.t_s, meas.anchor_idx, epoch_s=cfg.epoch_s)
+    bulk = gtsam.NonlinearFactorGraph()
+    fb.add_walk(bulk, ep, meas)
+    each = gtsam.NonlinearFactorGraph()
+    for k in range(len(ep)):
+        lo, hi = ep.start[k], ep.start[k + 1]
+        fb.add_epoch(each, k, meas.anchor_idx[lo:hi], meas.range_m[lo:hi], meas.sigma_m[lo:hi], t_s=float(ep.t_s[k]))
+        if k:
+            fb.add_motion(each, k - 1, float(ep.t_s[k - 1]), k, float(ep.t_s[k]))
+    assert bulk.size() == each.size()
+    for _ in range(3):
+        values = gtsam.Values()
+        for j in range(len(ANCHORS)):
+            values.insert(A(j), ANCHORS.p_site[j] + rng.normal(0, 0.01, 3))
+        for k in range(len(ep)):
+            values.insert(X(k), rng.normal(5.0, 3.0, 3))
+            if cfg.motion == "constant_velocity":
+                values.insert(V(k), rng.normal(0.0, 1.0, 3))
+        np.testing.assert_allclose(bulk.error(values), each.error(values), rtol=1e-9)
+
+
+@pytest.mark.parametrize("velocity", [False, True])
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 7, 64, 1001])
+def test_chain_ordering_holds_every_variable_once(n, velocity):
+    order = _chain_ordering(n, velocity=velocity, n_anchors=3)
+    keys = [order.at(i) for i in range(order.size())]
+    expected = {X(k) for k in range(n)} | ({V(k) for k in range(n)} if velocity else set()) | {A(j) for j in range(3)}
+    assert len(keys) == len(expected) and set(keys) == expected
+    assert keys[-3:] == [A(0), A(1), A(2)]
+
+
+def _two_anchor_problem(start):
+    """A tag ranged from two anchors 10 m apart, z held at 0: from near the anchors' baseline a Gauss-Newton step
+    overshoots by metres and raises the error."""
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    for j, p in enumerate(([0.0, 0.0, 0.0], [10.0, 0.0, 0.0])):
+        graph.add(gtsam.PriorFactorPoint3(A(j), np.array(p), gtsam.noiseModel.Isotropic.Sigma(3, 1e-4)))
+        values.insert(A(j), np.array(p))
+        graph.add(gtsam.RangeFactor3(X(0), A(j), float(np.hypot(5.0, 5.0)), gtsam.noiseModel.Isotropic.Sigma(1, 0.1)))
+    graph.add(gtsam.PriorFactorPoint3(X(0), np.zeros(3), gtsam.noiseModel.Diagonal.Precisions(np.array([0, 0, 1e6]))))
+    values.insert(X(0), np.asarray(start, dtype=np.float64))
+    return graph, values
+
+
+def test_solver_hands_over_to_levenberg_marquardt_when_a_step_fails():
+    ordering = gtsam.Ordering([X(0), A(0), A(1)])
+    cfg = SmootherConfig(batch_solver="gauss-newton")
+    graph, values = _two_anchor_problem([5.0, 0.1, 0.0])
+    gn = gtsam.GaussNewtonOptimizer(graph, values, gtsam.GaussNewtonParams())
+    gn.optimize()
+    assert gn.error() > graph.error(values)  # the case this test is about: Gauss-Newton alone makes it worse
+    result, iterations, err0, err1 = _optimize(graph, values, ordering, cfg)
+    np.testing.assert_allclose(result.atPoint3(X(0)), [5.0, 5.0, 0.0], atol=1e-6)
+    assert err0 == pytest.approx(graph.error(values)) and err1 < 1e-9 and iterations >= 2
+    # A singular system (one range, nothing else on x, y): Gauss-Newton raises, Levenberg-Marquardt's damping copes.
+    single = gtsam.NonlinearFactorGraph()
+    single.add(graph.at(0))
+    single.add(graph.at(1))
+    one = gtsam.Values()
+    one.insert(A(0), np.zeros(3))
+    one.insert(X(0), np.array([1.0, 2.0, 0.5]))
+    result, _, _, err1 = _optimize(single, one, gtsam.Ordering([X(0), A(0)]), cfg)
+    assert np.linalg.norm(result.atPoint3(X(0))) == pytest.approx(np.hypot(5.0, 5.0), abs=1e-6) and err1 < 1e-9
+
+
+def test_solver_keeps_gauss_newton_when_it_converges():
+    graph, values = _two_anchor_problem([4.0, 3.0, 0.0])
+    cfg = SmootherConfig(batch_solver="gauss-newton")
+    result, iterations, err0, err1 = _optimize(graph, values, gtsam.Ordering([X(0), A(0), A(1)]), cfg)
+    params = gtsam.GaussNewtonParams()
+    params.setRelativeErrorTol(SmootherConfig().relative_error_tol)
+    gn = gtsam.GaussNewtonOptimizer(graph, values, params)
+    np.testing.assert_allclose(result.atPoint3(X(0)), gn.optimize().atPoint3(X(0)), atol=1e-12)
+    assert iterations == gn.iterations() and err1 < err0
+    # the default is the issue's Levenberg-Marquardt: the same answer here
+    assert SmootherConfig().batch_solver == "levenberg-marquardt"
+    lm, _, _, _ = _optimize(graph, values, gtsam.Ordering([X(0), A(0), A(1)]), SmootherConfig())
+    np.testing.assert_allclose(lm.atPoint3(X(0)), result.atPoint3(X(0)), atol=1e-6)
+    with pytest.raises(InputError, match="batch solver"):
+        SmootherConfig(batch_solver="newton")  # type: ignore[arg-type]
+
+
+def test_fixed_lag_velocities_need_no_relinearisation():
+    """Relinearising only positions and anchors (velocities enter linear factors only) gives the estimates that
+    relinearising every variable at the same threshold gives."""
+    walk = synthetic_walk(shape="lemniscate", duration_s=20.0, anchors=THREE, noise_sigma_m=0.1, seed=6)
+    cfg = SmootherConfig(height_m=1.2, lag_s=2.0)
+    fix = smooth_batch(walk.meas, THREE, config=SmootherConfig(height_m=1.2, covariance=False)).fix
+    new = FixedLagSmoother(THREE, config=cfg, fix=fix)
+    every = FixedLagSmoother(THREE, config=cfg, fix=fix)
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(FixedLagSmoother.RELINEARIZE_POSITION_M)
+    params.relinearizeSkip = 1
+    every._smoother = gtsam.IncrementalFixedLagSmoother(cfg.lag_s, params)
+    m = walk.meas.select(walk.meas.t_s >= fix.t_start_s)
+    ep = group_epochs(m.t_s, m.anchor_idx, epoch_s=cfg.epoch_s)
+    sizes = []
+    for k in range(len(ep)):
+        lo, hi = ep.start[k], ep.start[k + 1]
+        args = (float(ep.t_s[k]), m.anchor_idx[lo:hi], m.range_m[lo:hi], m.sigma_m[lo:hi])
+        a, b = new.update(*args), every.update(*args)
+        np.testing.assert_allclose(a.p_site, b.p_site, atol=1e-9)
+        np.testing.assert_allclose(a.cov_site, b.cov_site, atol=1e-12)
+        assert a.update_cpu_s > 0
+        sizes.append(new._smoother.getFactors().size())
+    # Marginalised factors' slots are reused: the graph stays the window's size, not the walk's.
+    assert len(ep) > 150 and max(sizes[150:]) <= sizes[100] + 10
