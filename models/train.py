@@ -15,6 +15,11 @@ Design choices (measured on Fontaine IIoT19 with whole links held out; see the r
 - A regressor's learned correction is then scaled by the factor in [0, 1] that fits the validation links best
   (least squares): where the networks learned something that does not carry to unseen links, the output moves back
   towards the constant offset instead of past it.
+- A regressor's inputs are clamped to the central 98 % (per feature) of its own class's training rows, in training
+  and, folded into the network as a first ReLU layer, after: trained on one class only, a ReLU network extrapolates
+  linearly on the other class's inputs, and the mixture (or a misrouted range) would take metres of its error.
+- Isolated faults (a bias more than 0.75 m off the running median of its link's neighbours: one exchange locked
+  onto a late path) are left out of the regressors' rows; LaNANN keeps them (their class label is sound).
 - Each regressor has a small sigma head trained with the Gaussian NLL on the regressor's training residuals, then
   scaled so that its validation residuals have unit variance in sigma units (calibration on validation residuals).
 """
@@ -126,7 +131,40 @@ DEFAULT_GRID: Mapping[str, Sequence[Any]] = {
 # --- data ---------------------------------------------------------------------------------------------------------
 
 
+FAULT_WINDOW = 9       # rows of one link the running median of the bias is taken over
+FAULT_THRESHOLD_M = 0.75
+
+
+def isolated_faults(
+    bias_m: NDArray[np.float64], group: NDArray, t_s: NDArray[np.float64] | None, *,
+    window: int = FAULT_WINDOW, threshold_m: float = FAULT_THRESHOLD_M,
+) -> NDArray[np.bool_]:
+    """(N,) True where a range's bias is more than ``threshold_m`` off the running median of its link's
+    ``window`` neighbours (in time order where ``t_s`` is given, else in row order).
+
+    A DW1000 that locks onto a late path for one exchange (the gross outliers of walks, up to metres) gives a bias
+    that no feature predicts; a squared loss fits it anyway, in whatever corner of the feature space it fell, and
+    a few dozen of them made NBCANN predict metres of bias on LoS-looking inputs. A sustained NLoS stretch moves
+    the running median with it and is kept.
+    """
+    b = np.asarray(bias_m, dtype=np.float64)
+    g = np.asarray(group).astype(str)
+    out = np.zeros(len(b), dtype=bool)
+    h = window // 2
+    for key in np.unique(g):
+        idx = np.flatnonzero(g == key)
+        if t_s is not None:
+            idx = idx[np.argsort(np.asarray(t_s)[idx], kind="stable")]
+        if len(idx) < 3:
+            continue
+        padded = np.pad(b[idx], h, mode="edge")
+        med = np.median(np.lib.stride_tricks.sliding_window_view(padded, 2 * h + 1), axis=1)
+        out[idx] = np.abs(b[idx] - med) > threshold_m
+    return out
+
+
 MIN_CLASS_ROWS = 10
+CLAMP_QUANTILE = 0.01  # a regressor's inputs are clamped to its class's [1 %, 99 %] training quantiles
 # LaNANN's NLoS logit when the data has one class: p(LoS) = sigmoid(-logit) is 1 (or 0) to double precision.
 ONE_CLASS_LOGIT = 40.0
 
@@ -143,6 +181,11 @@ class Labelled:
     range_m: NDArray[np.float64]
     true_range_m: NDArray[np.float64]
     n_dropped: int
+
+    @property
+    def fault(self) -> NDArray[np.bool_]:
+        """(N,) True on an isolated fault (see :func:`isolated_faults`): left out of the regressors' rows."""
+        return isolated_faults(self.bias_m, self.table.link_ids(), self.table.t_s if self.table.has("t") else None)
 
     @classmethod
     def of(cls, table: UwbTable, features: Sequence[str] | None = None) -> "Labelled":
@@ -279,6 +322,9 @@ class Job:
     yv: NDArray[np.float32]
     seed: int
     cols: tuple[int, ...] | None = None   # input columns the network reads (None: all)
+    # regressors: the box (standardised units, (F,) each) the inputs were clamped to in training; the trained nets
+    # get the same clamp as a first layer (None: no clamp)
+    clamp: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
 
 
 @dataclass(frozen=True)
@@ -311,6 +357,21 @@ def _widen(net: Mlp, cols: Sequence[int], n_in: int) -> Mlp:
     w0 = np.zeros((n_in, net.weights[0].shape[1]))
     w0[list(cols)] = net.weights[0]
     return Mlp((w0,) + net.weights[1:], net.biases, net.activations)
+
+
+def _clamped(net: Mlp, lo: NDArray[np.float64], hi: NDArray[np.float64]) -> Mlp:
+    """``net`` on its inputs clamped to [lo, hi], as an Mlp: clip(z, lo, hi) = lo + relu(z - lo) - relu(z - hi) is
+    a ReLU layer of two units per input whose linear read-out folds into the net's first layer. Every inference path (numpy,
+    fused, C) then runs it unchanged."""
+    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    # only the inputs the net reads get clamp units: one it does not read keeps zero weights all the way
+    used = np.flatnonzero(np.any(net.weights[0] != 0.0, axis=1))
+    pick = np.eye(net.n_in)[:, used]
+    w0 = np.hstack([pick, pick])
+    b0 = np.concatenate([-lo[used], -hi[used]])
+    w1 = np.vstack([net.weights[0][used], -net.weights[0][used]])
+    b1 = net.biases[0] + lo @ net.weights[0]
+    return Mlp((w0, w1) + net.weights[1:], (b0, b1) + net.biases[1:], ("relu",) + net.activations)
 
 
 def _scale_output(net: Mlp, factor: float) -> Mlp:
@@ -366,8 +427,12 @@ def run_job(job: Job, progress: bool = False) -> JobResult:
         with torch.no_grad():
             sv = torch.exp(snet(xv)[:, 0])
             scale = math.sqrt(float(torch.mean((rv / sv) ** 2)))
-        return JobResult(job.name, job.key, cfg, nets, _widen(mlp_from_torch(snet), cols, n_in), math.log(scale),
-                         val_loss, tuple(reports), srep, shrink)
+        sigma_net = _widen(mlp_from_torch(snet), cols, n_in)
+        if job.clamp is not None:
+            nets = tuple(_clamped(n, *job.clamp) for n in nets)
+            sigma_net = _clamped(sigma_net, *job.clamp)
+        return JobResult(job.name, job.key, cfg, nets, sigma_net, math.log(scale), val_loss, tuple(reports), srep,
+                         shrink)
     finally:
         torch.set_num_threads(threads)
 
@@ -418,7 +483,7 @@ def prepare(data: Labelled, train_mask: NDArray, val_mask: NDArray, target: Targ
     for c, name in ((0, "los"), (1, "nlos")):
         if c not in classes:
             continue
-        t = _target(tr, target)[tr.nlos == c]
+        t = _target(tr, target)[(tr.nlos == c) & ~tr.fault]
         stats[name] = (float(t.mean()), float(max(t.std(), 1e-6)))
     return Prepared(Standardizer.fit(tr.x), tr, va, stats)
 
@@ -437,16 +502,22 @@ def make_jobs(p: Prepared, config: TrainConfig, *, seed: int, key: Any = None,
     for cfg in nets["lanann"] if len(p.classes) == 2 else ():
         jobs.append(Job("lanann", key, cfg, None, z, p.train.nlos.astype(f32), zv, p.val.nlos.astype(f32), seed,
                         _columns(cfg, p.train.features)))
+    fault, fault_v = p.train.fault, p.val.fault
     for name, c, cls in (("lbcann", 0, "los"), ("nbcann", 1, "nlos")):
         if c not in p.classes:
             continue
-        m, mv = p.train.nlos == c, p.val.nlos == c
+        m, mv = (p.train.nlos == c) & ~fault, (p.val.nlos == c) & ~fault_v
+        # A regressor sees only its class; on the other class's inputs (a misrouted range, or the mixture's share)
+        # a ReLU net extrapolates linearly, metres off (NBCANN on the venue walks' LoS rows). Its inputs are
+        # clamped to the central 98 % of its training rows, in training and after.
+        lo, hi = np.quantile(z[m], CLAMP_QUANTILE, axis=0), np.quantile(z[m], 1.0 - CLAMP_QUANTILE, axis=0)
+        zc, zvc = np.clip(z[m], lo, hi).astype(f32), np.clip(zv[mv], lo, hi).astype(f32)
         mean, sd = p.target_stats[cls]
         y = ((_target(p.train, config.target)[m] - mean) / sd).astype(f32)
         yv = ((_target(p.val, config.target)[mv] - mean) / sd).astype(f32)
         for cfg in nets[name]:
-            jobs.append(Job(name, key, cfg, config.sigma, z[m], y, zv[mv], yv, seed + (1 if c == 0 else 2),
-                            _columns(cfg, p.train.features)))
+            jobs.append(Job(name, key, cfg, config.sigma, zc, y, zvc, yv, seed + (1 if c == 0 else 2),
+                            _columns(cfg, p.train.features), (lo.astype(np.float64), hi.astype(np.float64))))
     return jobs
 
 
@@ -607,7 +678,8 @@ def train_cascade(
         "data_sha256": data.sha256(),
         "sources": [str(s) for s in sources] or ([table.source] if table.source else []),
         "rows": {"used": len(data.x), "dropped": data.n_dropped, "los": int(np.sum(data.nlos == 0)),
-                 "nlos": int(np.sum(data.nlos == 1)), "groups": int(len(np.unique(data.table.link_ids())))},
+                 "nlos": int(np.sum(data.nlos == 1)), "groups": int(len(np.unique(data.table.link_ids()))),
+                 "isolated_faults": int(data.fault.sum())},
         "split": {"kind": split, "seed": seed, "fractions": fr},
         "config": config.as_dict(),
         "grid": None if grid is None else {k: list(v) for k, v in grid.items()},

@@ -128,6 +128,46 @@ def test_one_class_data_trains_that_class_only() -> None:
     assert cv["accuracy"] == 1.0 and cv["rmse_los_m"] < cv["raw_rmse_los_m"]
 
 
+def test_clamped_net_is_the_net_on_clipped_inputs() -> None:
+    from models.infer import Mlp
+    from models.train import _clamped
+
+    rng = np.random.default_rng(3)
+    net = Mlp((rng.normal(size=(4, 6)), rng.normal(size=(6, 1))), (rng.normal(size=6), rng.normal(size=1)),
+              ("relu",))
+    lo, hi = np.array([-1.0, -0.5, -2.0, 0.0]), np.array([1.0, 0.5, 2.0, 0.1])
+    z = rng.normal(scale=3.0, size=(200, 4))
+    np.testing.assert_allclose(_clamped(net, lo, hi).forward(z), net.forward(np.clip(z, lo, hi)), atol=1e-12)
+
+
+def test_regressors_do_not_extrapolate_beyond_their_class(trained, table) -> None:
+    """Far outside the training rows, each regressor's output is what it gives at the edge of its box."""
+    m = trained.model
+    x = m.table_features(table)[:1].copy()
+    far = np.repeat(x, 2, axis=0)
+    far[0, 1:] += 50.0 * m.standardizer.std[1:]
+    far[1, 1:] += 500.0 * m.standardizer.std[1:]
+    out = m.predict(far, exact=True)
+    np.testing.assert_allclose(out.range_los_m[0], out.range_los_m[1], atol=1e-9)
+    np.testing.assert_allclose(out.range_nlos_m[0], out.range_nlos_m[1], atol=1e-9)
+
+
+def test_isolated_faults_are_single_exchanges_not_nlos_stretches() -> None:
+    from models.train import isolated_faults
+
+    t = np.arange(60) * 0.1
+    bias = np.full(60, 0.05)
+    bias[20:35] = 1.2          # a sustained NLoS stretch: kept
+    bias[10] = 3.0             # one late lock: a fault
+    bias[50] = -2.0            # and one early: a fault
+    group = np.array(["s/A1"] * 60)
+    order = np.random.default_rng(0).permutation(60)  # time order is restored per link
+    flagged = isolated_faults(bias[order], group, t[order])
+    assert sorted(order[flagged].tolist()) == [10, 50]
+    two = isolated_faults(np.concatenate([bias, bias]), np.array(["a"] * 60 + ["b"] * 60), None)
+    assert np.flatnonzero(two).tolist() == [10, 50, 70, 110]
+
+
 def test_too_few_labelled_rows_are_refused() -> None:
     tiny = synthetic_links(n_links=2, rows_per_link=4, nlos_share=0.5, seed=0)
     with pytest.raises(InputError, match="at least 10 labelled rows"):
