@@ -11,8 +11,10 @@ The range is linearised at the prior: filterpy's linear update is handed z' = z 
 z' - H x is the nonlinear innovation z - h(x).
 
 Before the filter a range passes :mod:`fusion.conditioning` (extreme-value rejection, moving average); inside it an
-innovation gate drops ranges more than ``gate_sigma`` innovation sigmas off, unless ``max_gate_rejects`` in a row
-were dropped: then the filter has lost the track, its covariance is widened by the miss and the range is taken.
+innovation gate drops ranges more than ``gate_sigma`` innovation sigmas off, unless the same anchor's last
+``max_gate_rejects`` were dropped: then the filter has lost the track, its covariance is widened by the miss and the
+range is taken. The count is per anchor: with one anchor's NLoS ranges dragging the filter, the other anchors' ranges
+still pass and would reset a shared count, and the one anchor that was right would be gated out for good.
 Each is configurable, off included.
 """
 
@@ -75,7 +77,7 @@ class RlsState:
     x: NDArray[np.float64]
     cov: NDArray[np.float64]
     conditioning: ConditioningState
-    n_gate_rejects: int = 0
+    gate_rejects: tuple[int, ...] = ()  # per anchor: its ranges gated out in a row (empty: none)
 
 
 @dataclass(frozen=True)
@@ -142,7 +144,7 @@ class Rls:
         dt = max(float(t_s) - state.t_s, 0.0)
         q = self.config.process_psd_m2_s * dt
         x, cov = kf_predict(state.x, state.cov, F=np.eye(self.dim), Q=np.eye(self.dim) * q)
-        return RlsState(max(float(t_s), state.t_s), x, cov, state.conditioning, state.n_gate_rejects)
+        return RlsState(max(float(t_s), state.t_s), x, cov, state.conditioning, state.gate_rejects)
 
     def update(
         self, state: RlsState, t_s: float, anchor_idx: int, range_m: float, sigma_m: float
@@ -151,7 +153,7 @@ class Rls:
         prior = self.predict(state, t_s)
         cstate, cond = self._conditioner.step(prior.conditioning, float(t_s), int(anchor_idx), float(range_m))
         if cond.range_m is None:
-            return RlsState(prior.t_s, prior.x, prior.cov, cstate, prior.n_gate_rejects), RlsStep(False, cond.rejected)
+            return RlsState(prior.t_s, prior.x, prior.cov, cstate, prior.gate_rejects), RlsStep(False, cond.rejected)
         model = self.model(anchor_idx, prior.t_s)
         h = model.jacobian(prior.x)
         r_cov = model.covariance(sigma_m)
@@ -160,9 +162,11 @@ class Rls:
         innov_sigma = math.sqrt(s)
         gate = self.config.gate_sigma
         cov_prior = prior.cov
+        counts = list(prior.gate_rejects) or [0] * len(self.anchors)
         if gate is not None and abs(innov) > gate * innov_sigma:
-            if prior.n_gate_rejects + 1 < self.config.max_gate_rejects:
-                new = RlsState(prior.t_s, prior.x, prior.cov, cstate, prior.n_gate_rejects + 1)
+            if counts[anchor_idx] + 1 < self.config.max_gate_rejects:
+                counts[anchor_idx] += 1
+                new = RlsState(prior.t_s, prior.x, prior.cov, cstate, tuple(counts))
                 return new, RlsStep(False, REJECT_GATE, innov, innov_sigma)
             # Lost track: the filter was too sure of itself. Widen it by the size of the miss so that the ranges
             # that follow pass the gate and pull it back, instead of one in max_gate_rejects.
@@ -170,7 +174,9 @@ class Rls:
         z_lin = np.array([innov + float((h @ prior.x)[0])])
         x, cov = kf_update(prior.x, cov_prior, z_lin, r_cov, h)
         cov = 0.5 * (cov + cov.T)
-        return RlsState(prior.t_s, np.asarray(x).reshape(-1), cov, cstate, 0), RlsStep(True, None, innov, innov_sigma)
+        counts[anchor_idx] = 0
+        new = RlsState(prior.t_s, np.asarray(x).reshape(-1), cov, cstate, tuple(counts))
+        return new, RlsStep(True, None, innov, innov_sigma)
 
     def run(self, meas: RangeMeasurements, *, fix: Fix | None = None) -> RlsResult:
         """Track a recorded walk. Starts from ``fix``, else from a multilateration over the first

@@ -108,6 +108,21 @@ def test_innovation_gate_rejects_an_outlier_and_recovers():
     assert res2.accepted[-12:].all()
 
 
+def test_gate_counts_rejections_per_anchor():
+    """Two anchors' ranges hold the filter at the old spot while the third anchor's say where the tag went: the
+    third is taken after max_gate_rejects of its own ranges in a row, though the others pass in between."""
+    p = np.array([4.0, 6.0, 1.2])
+    meas = _static(p, n_rounds=40)
+    moved = _static(np.array([6.5, 6.0, 1.2]), n_rounds=40)
+    a0 = meas.anchor_idx == 0
+    late = np.arange(len(meas)) >= 30
+    r = np.where(a0 & late, moved.range_m, meas.range_m)
+    res = Rls(ANCHORS, config=RlsConfig(height_m=1.2, max_gate_rejects=4, process_psd_m2_s=0.01)).run(
+        RangeMeasurements(meas.t_s, meas.anchor_idx, r, meas.sigma_m, meas.p_los))
+    taken = res.accepted[a0 & late]
+    assert not taken[:3].any() and taken.sum() >= len(taken) // 4
+
+
 def test_conditioner_moving_average_and_gap():
     cond = RangeConditioner(1, config=ConditioningConfig(smoothing_window=3, smoothing_max_gap_s=1.0))
     s = cond.initial_state()
