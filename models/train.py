@@ -9,12 +9,16 @@ Design choices (measured on Fontaine IIoT19 with whole links held out; see the r
   offset. Early stopping on validation keeps that start unless training improves on held-out links.
 - LaNANN is trained with Gaussian noise on its standardised inputs: rows of one static link are near-duplicates,
   so the effective sample is the number of links, and the noise keeps the boundary smooth across them.
-- NBCANN is the mean of three networks trained from different seeds: with about 170 NLoS links the held-out error
+- NBCANN is the mean of two networks trained from different seeds: with about 170 NLoS links the held-out error
   of one network varies with its seed by about as much as it gains over the constant offset. LBCANN's gain is
-  larger than its seed-to-seed spread, so it stays one network (inference cost grows with every member).
+  larger than its seed-to-seed spread, so it stays one network. Inference cost grows with every member: a third
+  one (and the input clamp below) put the single-measurement cascade over its 20 us budget.
 - A regressor's learned correction is then scaled by the factor in [0, 1] that fits the validation links best
   (least squares): where the networks learned something that does not carry to unseen links, the output moves back
   towards the constant offset instead of past it.
+- A regressor's inputs are clamped to the central 98 % (per feature) of its own class's training rows, in training
+  and, folded into the network as a first ReLU layer, after: trained on one class only, a ReLU network extrapolates
+  linearly on the other class's inputs, and the mixture (or a misrouted range) would take metres of its error.
 - Isolated faults (a bias more than 0.75 m off the running median of its link's neighbours: one exchange locked
   onto a late path) are left out of the regressors' rows; LaNANN keeps them (their class label is sound).
 - Each regressor has a small sigma head trained with the Gaussian NLL on the regressor's training residuals, then
@@ -93,7 +97,7 @@ LANANN_DEFAULT = NetConfig(layers=2, units=10, activation="sigmoid", lr=0.05, ba
 LBCANN_DEFAULT = NetConfig(layers=3, units=11, activation="relu", lr=0.025, batch_size=512, weight_decay=1e-3,
                            input_noise=0.2)
 NBCANN_DEFAULT = NetConfig(layers=3, units=18, activation="relu", lr=0.025, batch_size=512, weight_decay=1e-3,
-                           input_noise=0.2, members=3)
+                           input_noise=0.2, members=2)
 SIGMA_DEFAULT = NetConfig(layers=1, units=8, activation="tanh", lr=0.01, batch_size=1024, patience=20)
 
 
@@ -161,6 +165,7 @@ def isolated_faults(
 
 
 MIN_CLASS_ROWS = 10
+CLAMP_QUANTILE = 0.01  # a regressor's inputs are clamped to its class's [1 %, 99 %] training quantiles
 # LaNANN's NLoS logit when the data has one class: p(LoS) = sigmoid(-logit) is 1 (or 0) to double precision.
 ONE_CLASS_LOGIT = 40.0
 
@@ -318,6 +323,9 @@ class Job:
     yv: NDArray[np.float32]
     seed: int
     cols: tuple[int, ...] | None = None   # input columns the network reads (None: all)
+    # regressors: the box (standardised units, (F,) each) the inputs were clamped to in training; the trained nets
+    # get the same clamp as a first layer (None: no clamp)
+    clamp: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
 
 
 @dataclass(frozen=True)
@@ -350,6 +358,21 @@ def _widen(net: Mlp, cols: Sequence[int], n_in: int) -> Mlp:
     w0 = np.zeros((n_in, net.weights[0].shape[1]))
     w0[list(cols)] = net.weights[0]
     return Mlp((w0,) + net.weights[1:], net.biases, net.activations)
+
+
+def _clamped(net: Mlp, lo: NDArray[np.float64], hi: NDArray[np.float64]) -> Mlp:
+    """``net`` on its inputs clamped to [lo, hi], as an Mlp: clip(z, lo, hi) = lo + relu(z - lo) - relu(z - hi) is
+    a ReLU layer of two units per input whose linear read-out folds into the net's first layer. Every inference path (numpy,
+    fused, C) then runs it unchanged."""
+    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    # only the inputs the net reads get clamp units: one it does not read keeps zero weights all the way
+    used = np.flatnonzero(np.any(net.weights[0] != 0.0, axis=1))
+    pick = np.eye(net.n_in)[:, used]
+    w0 = np.hstack([pick, pick])
+    b0 = np.concatenate([-lo[used], -hi[used]])
+    w1 = np.vstack([net.weights[0][used], -net.weights[0][used]])
+    b1 = net.biases[0] + lo @ net.weights[0]
+    return Mlp((w0, w1) + net.weights[1:], (b0, b1) + net.biases[1:], ("relu",) + net.activations)
 
 
 def _scale_output(net: Mlp, factor: float) -> Mlp:
@@ -406,6 +429,9 @@ def run_job(job: Job, progress: bool = False) -> JobResult:
             sv = torch.exp(snet(xv)[:, 0])
             scale = math.sqrt(float(torch.mean((rv / sv) ** 2)))
         sigma_net = _widen(mlp_from_torch(snet), cols, n_in)
+        if job.clamp is not None:
+            nets = tuple(_clamped(n, *job.clamp) for n in nets)
+            sigma_net = _clamped(sigma_net, *job.clamp)
         return JobResult(job.name, job.key, cfg, nets, sigma_net, math.log(scale), val_loss, tuple(reports), srep,
                          shrink)
     finally:
@@ -482,12 +508,17 @@ def make_jobs(p: Prepared, config: TrainConfig, *, seed: int, key: Any = None,
         if c not in p.classes:
             continue
         m, mv = (p.train.nlos == c) & ~fault, (p.val.nlos == c) & ~fault_v
+        # A regressor sees only its class; on the other class's inputs (a misrouted range, or the mixture's share)
+        # a ReLU net extrapolates linearly, metres off (NBCANN on the venue walks' LoS rows). Its inputs are
+        # clamped to the central 98 % of its training rows, in training and after.
+        lo, hi = np.quantile(z[m], CLAMP_QUANTILE, axis=0), np.quantile(z[m], 1.0 - CLAMP_QUANTILE, axis=0)
+        zc, zvc = np.clip(z[m], lo, hi).astype(f32), np.clip(zv[mv], lo, hi).astype(f32)
         mean, sd = p.target_stats[cls]
         y = ((_target(p.train, config.target)[m] - mean) / sd).astype(f32)
         yv = ((_target(p.val, config.target)[mv] - mean) / sd).astype(f32)
         for cfg in nets[name]:
-            jobs.append(Job(name, key, cfg, config.sigma, z[m], y, zv[mv], yv, seed + (1 if c == 0 else 2),
-                            _columns(cfg, p.train.features)))
+            jobs.append(Job(name, key, cfg, config.sigma, zc, y, zvc, yv, seed + (1 if c == 0 else 2),
+                            _columns(cfg, p.train.features), (lo.astype(np.float64), hi.astype(np.float64))))
     return jobs
 
 

@@ -128,6 +128,30 @@ def test_one_class_data_trains_that_class_only() -> None:
     assert cv["accuracy"] == 1.0 and cv["rmse_los_m"] < cv["raw_rmse_los_m"]
 
 
+def test_clamped_net_is_the_net_on_clipped_inputs() -> None:
+    from models.infer import Mlp
+    from models.train import _clamped
+
+    rng = np.random.default_rng(3)
+    net = Mlp((rng.normal(size=(4, 6)), rng.normal(size=(6, 1))), (rng.normal(size=6), rng.normal(size=1)),
+              ("relu",))
+    lo, hi = np.array([-1.0, -0.5, -2.0, 0.0]), np.array([1.0, 0.5, 2.0, 0.1])
+    z = rng.normal(scale=3.0, size=(200, 4))
+    np.testing.assert_allclose(_clamped(net, lo, hi).forward(z), net.forward(np.clip(z, lo, hi)), atol=1e-12)
+
+
+def test_regressors_do_not_extrapolate_beyond_their_class(trained, table) -> None:
+    """Far outside the training rows, each regressor's output is what it gives at the edge of its box."""
+    m = trained.model
+    x = m.table_features(table)[:1].copy()
+    far = np.repeat(x, 2, axis=0)
+    far[0, 1:] += 50.0 * m.standardizer.std[1:]
+    far[1, 1:] += 500.0 * m.standardizer.std[1:]
+    out = m.predict(far, exact=True)
+    np.testing.assert_allclose(out.range_los_m[0], out.range_los_m[1], atol=1e-9)
+    np.testing.assert_allclose(out.range_nlos_m[0], out.range_nlos_m[1], atol=1e-9)
+
+
 def test_isolated_faults_are_single_exchanges_not_nlos_stretches() -> None:
     from models.train import isolated_faults
 
