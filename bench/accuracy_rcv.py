@@ -35,7 +35,7 @@ threshold; the same rows for every method); over all rows it is in the JSON (a f
 
 Measured (``--work /tmp/a/rcv``, defaults, 3 min on two cores): range RMSE, m, sequences 1-5, seed 0 [worst of
 seeds 0-2]: raw 0.319/0.224/0.258/0.291/0.233; offset 0.157/0.094/0.121/0.101/0.069; OLUC small
-0.156/0.088/0.119/0.097/0.065 [0.159/0.088/0.121/0.097/0.099]; OLUC table1 0.164/0.086/0.123/0.094/0.099.
+0.158/0.087/0.119/0.097/0.067 [0.162/0.089/0.121/0.097/0.090]; OLUC table1 0.161/0.087/0.126/0.096/0.109.
 The offset removes most of the raw error (the DW1000's ~0.25 m bias); OLUC small is within 0.01 m of it, ahead on
 sequences 2 and 4 by more than its seed spread. Table I's larger LBCANN extrapolates badly on sequence 5, whose
 ranges are 18 % outside the training range.
