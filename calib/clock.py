@@ -17,12 +17,26 @@ Automatic alignment maximises the agreement between the raw ranges and the mocap
    Unix time against a take that starts at 0), ranked by its significance (correlation times the square root of
    the overlap);
 2. fine: a truncated-quadratic agreement score on a 20 ms, then a 2 ms grid around the coarse peak;
-3. estimate: robust Gauss-Newton on offset, drift, a constant range bias per link (antenna delay and mean LoS
-   bias, which are no clock error) and optional shared regressors of the bias (the DW1000's range bias follows
-   the received power). A level gate (Tukey weights of the residuals) takes NLoS stretches and gross outliers
-   out; the rest are prewhitened per link with their lag-1 autocorrelation (Prais-Winsten: the bias wanders
-   slowly as the tag moves, so neighbouring residuals are not independent) and weighted with Tukey biweights.
-   The uncertainty comes from the whitened, weighted normal equations.
+3. estimate: robust Gauss-Newton on offset and drift jointly with a model of each link's range bias, which is no
+   clock error. A clock error leaves the residual ``range rate x time error``, which flips sign with the direction
+   of motion and grows away from the reference instant; the bias does neither: it is a function of where the tag
+   is and how it is turned (multipath and shadowing fields of the position, the antenna pattern, the received
+   level). Per link the bias model has a constant (antenna delay, mean LoS bias), optional regressors (the DW1000's
+   bias follows the received power: RSS and FPPL, and their squares) and, given the tag's pose from mocap, cubic
+   B-splines in the tag's horizontal position, its height, and the anchor's direction in the tag's frame (the
+   spherical harmonics up to degree 2). The pose coefficients have a Gaussian prior whose variance is estimated
+   per link from the data (MacKay's evidence update), so a link whose bias does not follow the pose pays nothing
+   for the model; the links' blocks of the normal equations are eliminated one by one (Schur complement).
+   Given the first-path level too, ranges whose level lies far below their link's model of it at that pose are
+   left out: a blocked first path (above all the carrier's own body, which shadows the anchors the tag moves away
+   from) adds a late-detection excess that follows the direction of motion, as a clock offset does. A level gate
+   (Tukey weights of the residuals) takes the other NLoS stretches and gross outliers out; the rest are
+   prewhitened per link with their lag-1 autocorrelation (Prais-Winsten: what the model leaves wanders as the tag
+   moves) and weighted with Tukey biweights. The uncertainty comes from the whitened, weighted normal equations.
+
+What limits the drift on a 5-minute walk is noise the bias model cannot remove: the white range noise, and the
+noise of the reported levels, which the power regressors carry into the residuals (about 2.5 cm per dB of
+first-path-to-total ratio). On the simulator's frozen profile (``lab-los``) that is a drift sigma of about 5 ppm.
 
 The two streams must overlap and agree: otherwise :class:`~calib.errors.AlignmentError` says which.
 """
@@ -44,8 +58,19 @@ log = logging.getLogger(__name__)
 # distance_fn(t_mocap_s (M,), link (M,) int) -> (M,) true antenna distance in metres, NaN where not computable
 # (outside the mocap span, inside a long gap). Links index the ``link_names`` given to :func:`align_clocks`.
 DistanceFn = Callable[[NDArray[np.float64], NDArray[np.intp]], NDArray[np.float64]]
+# tag_pose_fn(t_mocap_s (M,), link (M,) int) -> (p_tag_site (M, 3), u_anchor_tag (M, 3)): the tag antenna's position
+# in the site frame (m) and the unit vector from it towards the link's anchor in the tag's body frame; NaN rows where
+# the pose is not known.
+TagPoseFn = Callable[[NDArray[np.float64], NDArray[np.intp]], tuple[NDArray[np.float64], NDArray[np.float64]]]
 
 _TUKEY_C = 4.685  # 95 % efficiency at the Gaussian
+_MAX_ITER = 40  # iteratively reweighted steps at most (a 5-minute session converges in about 8)
+_CONVERGED_SIGMA = 0.05  # stop when the clock moved less than this fraction of its sigma
+_SAMPLES_PER_COLUMN = 15  # at least this many samples per position column of a link's bias model
+_MIN_POSE_SAMPLES = 100  # fewer samples on a link cannot carry its pose basis: the link keeps a constant bias
+_BLOCKED_K_SIGMA = 3.0  # a first-path level this many noise sigmas below its link's model: blocked
+_LEVEL_PRIOR_DB = 5.0  # prior sd of the level model's pose coefficients
+_TAU_MIN_M, _TAU_MAX_M = 1e-4, 0.3  # bounds of the estimated prior sd of the bias model's pose coefficients
 
 
 @dataclass(frozen=True)
@@ -95,9 +120,9 @@ class AlignmentResult:
     """What automatic alignment found.
 
     clock: the estimated model, with sigmas. n_used: samples with a mocap distance at the final offset.
-    inlier_fraction: share of those within ``tolerance_m`` of the mocap distance plus their link's bias.
-    residual_rms_m: RMS of the inliers' residuals. link_bias_m: constant range bias per link (range - distance, at
-    the mean of the covariates where some were given).
+    inlier_fraction: share of those within ``tolerance_m`` of the mocap distance plus their link's bias model.
+    residual_rms_m: RMS of the inliers' residuals. link_bias_m: the constant of each link's bias model, its mean
+    range - distance (the other regressors are centred over the link's samples).
     coarse_offset_s / coarse_score: the cross-correlation peak (score: normalised correlation, -1..1).
     """
 
@@ -265,15 +290,147 @@ def _predecessors(t_host_s: NDArray, link: NDArray, n_links: int) -> NDArray[np.
     return prev
 
 
-def _level_rows(
-    clock: ClockModel, bias: NDArray, beta: NDArray, covariates: NDArray, t_host_s: NDArray, link: NDArray,
-    range_m: NDArray, distance_fn: DistanceFn, *, t0: float, estimate_drift: bool,
+def _uniform_bspline(x: NDArray[np.float64], lo: float, hi: float, spacing: float) -> NDArray[np.float64]:
+    """(M, K) cubic B-splines on uniform knots ``spacing`` apart covering [lo, hi]; rows sum to 1 (x clipped)."""
+    n_int = max(int(math.ceil((hi - lo) / spacing)), 1)
+    h = (hi - lo) / n_int if hi > lo else 1.0
+    u = np.clip((x - lo) / h, 0.0, n_int - 1e-9)
+    i = np.floor(u).astype(np.intp)
+    f = u - i
+    out = np.zeros((len(x), n_int + 3))
+    rows = np.arange(len(x))
+    out[rows, i] = (1.0 - f) ** 3 / 6.0
+    out[rows, i + 1] = (3.0 * f**3 - 6.0 * f**2 + 4.0) / 6.0
+    out[rows, i + 2] = (-3.0 * f**3 + 3.0 * f**2 + 3.0 * f + 1.0) / 6.0
+    out[rows, i + 3] = f**3 / 6.0
+    return out
+
+
+def _pose_columns(p_site: NDArray[np.float64], u_body: NDArray[np.float64], *, knot_spacing_m: float) -> NDArray:
+    """Smooth functions of one link's tag pose, (M, K), for rows with a finite pose.
+
+    Position: tensor cubic B-splines in x and y (knots at least ``knot_spacing_m`` apart, wider where the link has
+    too few samples; columns that almost no sample touches are dropped), and the height and its square
+    (standardised). Orientation: the direction to the anchor in the
+    tag's body frame and its products, every spherical harmonic up to degree 2 (the antenna pattern's smooth part).
+    """
+    lo, hi = p_site[:, :2].min(axis=0), p_site[:, :2].max(axis=0)
+    # Never more columns than the link's samples support: a short session or a wide walk gets coarser knots.
+    spacing, extent = knot_spacing_m, float(np.max(hi - lo))
+    while (spacing < extent and (math.ceil((hi[0] - lo[0]) / spacing) + 3) * (math.ceil((hi[1] - lo[1]) / spacing) + 3)
+           > len(p_site) / _SAMPLES_PER_COLUMN):
+        spacing *= 1.1
+    bx = _uniform_bspline(p_site[:, 0], float(lo[0]), float(hi[0]), spacing)
+    by = _uniform_bspline(p_site[:, 1], float(lo[1]), float(hi[1]), spacing)
+    bxy = (bx[:, :, None] * by[:, None, :]).reshape(len(p_site), -1)
+    bxy = bxy[:, bxy.sum(axis=0) >= 3.0]
+    cols = [bxy]
+    z = p_site[:, 2]
+    if np.std(z) > 0.01:
+        zs = (z - z.mean()) / np.std(z)
+        cols.append(np.column_stack([zs, zs * zs]))
+    ux, uy, uz = u_body[:, 0], u_body[:, 1], u_body[:, 2]
+    cols.append(np.column_stack([ux, uy, uz, ux * ux, uy * uy, ux * uy, ux * uz, uy * uz]))
+    return np.column_stack(cols)
+
+
+@dataclass(frozen=True, eq=False)
+class _LinkDesign:
+    """The nuisance range bias of one link: ``x @ c`` at its samples ``rows`` (global indices, time order).
+
+    Column 0 is the link's constant bias; the others are centred over the link's samples, so the constant is the
+    link's mean bias. ``prior``: 1 / (prior sd)^2 of each coefficient (0: free); ``pose``: the pose columns, whose
+    prior sd is estimated from the data instead.
+    """
+
+    rows: NDArray[np.intp]
+    x: NDArray[np.float64]
+    prior: NDArray[np.float64]
+    pose: NDArray[np.bool_]
+
+
+def _link_designs(
+    link: NDArray[np.intp], n_links: int, cov_x: NDArray[np.float64], pose: tuple[NDArray, NDArray] | None,
+    *, knot_spacing_m: float,
+) -> list[_LinkDesign]:
+    """Each link's bias model: constant, the regressors ``cov_x`` (N, C) and, with a pose, its pose columns."""
+    out = []
+    for li in range(n_links):
+        rows = np.flatnonzero(link == li)
+        cols = [np.ones((len(rows), 1))]
+        prior = [np.zeros(1)]
+        if cov_x.shape[1]:
+            c = cov_x[rows]
+            cols.append(c - c.mean(axis=0) if len(rows) else c)
+            prior.append(np.full(c.shape[1], 1e-6))  # all but free: only keeps collinear levels solvable
+        if pose is not None and len(rows):
+            p, u = pose[0][rows], pose[1][rows]
+            fin = np.all(np.isfinite(p), axis=1) & np.all(np.isfinite(u), axis=1)
+            if fin.sum() >= _MIN_POSE_SAMPLES:
+                k = _pose_columns(p[fin], u[fin], knot_spacing_m=knot_spacing_m)
+                full = np.zeros((len(rows), k.shape[1]))
+                full[fin] = k - k.mean(axis=0)
+                cols.append(full)
+                prior.append(np.full(k.shape[1], np.nan))
+        prior_all = np.concatenate(prior)
+        out.append(_LinkDesign(rows, np.column_stack(cols), np.nan_to_num(prior_all), np.isnan(prior_all)))
+    return out
+
+
+def _blocked_first_path(
+    level_dbm: NDArray[np.float64], distance_m: NDArray[np.float64], link: NDArray[np.intp], n_links: int,
+    pose: tuple[NDArray, NDArray], *, knot_spacing_m: float,
+) -> NDArray[np.bool_]:
+    """(N,) True where a sample's first-path level lies far below what its link receives at that pose.
+
+    Per link the level is modelled like the range bias (constant, log distance, the pose columns) and refitted on
+    the samples kept. A blocked first path (the carrier's body, an obstacle) only ever lowers the level, so the
+    noise scale comes from the samples above the model (half-normal: mean x sqrt(pi / 2)), and a sample more than
+    ``_BLOCKED_K_SIGMA`` of it below is called blocked. Its range carries a late-detection excess that depends on
+    where the blocker stands, not on the tag's pose, so no bias model can take it: it is left out of the clock's
+    rows. (The carrier's body blocks the anchors behind the walker, which are those the tag moves away from: such
+    an excess follows the direction of motion, as a clock offset does.)"""
+    blocked = np.zeros(len(level_dbm), dtype=bool)
+    for li in range(n_links):
+        rows = np.flatnonzero(link == li)
+        p, u = pose[0][rows], pose[1][rows]
+        fin = (np.all(np.isfinite(p), axis=1) & np.all(np.isfinite(u), axis=1) & np.isfinite(level_dbm[rows])
+               & np.isfinite(distance_m[rows]) & (distance_m[rows] > 0))
+        if fin.sum() < _MIN_POSE_SAMPLES:
+            continue
+        idx = rows[fin]
+        a = np.column_stack([np.ones(len(idx)), np.log10(distance_m[idx]),
+                             _pose_columns(p[fin], u[fin], knot_spacing_m=knot_spacing_m)])
+        y = level_dbm[idx]
+        ridge = np.full(a.shape[1], 1.0 / _LEVEL_PRIOR_DB**2)
+        ridge[:2] = 0.0
+        keep = np.ones(len(idx), dtype=bool)
+        gram, rhs = a.T @ a + np.diag(ridge), a.T @ y
+        # The cut starts tight and widens to _BLOCKED_K_SIGMA: a first fit over many blocked samples sits low, and
+        # would hide them under its own inflated scale.
+        for k_sigma in np.minimum(_BLOCKED_K_SIGMA, [1.0, 1.5, 2.0, 2.5, 3.0, 3.0]):
+            drop = a[~keep]  # few rows: cheaper to take them out than to rebuild the Gram matrix
+            try:
+                c = np.linalg.solve(gram - drop.T @ drop, rhs - drop.T @ y[~keep])
+            except np.linalg.LinAlgError:
+                break
+            r = y - a @ c
+            above = r[keep & (r > 0)]
+            if len(above) < 10:
+                break
+            scale = max(float(np.mean(above)) * math.sqrt(math.pi / 2.0), 0.1)
+            keep = r > -k_sigma * scale
+        blocked[idx] = ~keep
+    return blocked
+
+
+def _clock_rows(
+    clock: ClockModel, t_host_s: NDArray, link: NDArray, range_m: NDArray, distance_fn: DistanceFn,
+    *, t0: float, estimate_drift: bool,
 ) -> tuple[NDArray, NDArray, NDArray]:
-    """Residuals range - distance - link bias - covariates @ beta (N,), their Jacobian (N, P) in (offset, [drift],
-    link biases..., betas...), and the mask of samples with a distance."""
-    n_links = len(bias)
+    """Residuals range - distance (N,), their Jacobian in (offset, [drift]) (N, 1 or 2), and the mask of samples
+    with a distance."""
     res, t_m = _residuals(clock, t_host_s, link, range_m, distance_fn)
-    res = res - bias[link] - covariates @ beta
     ok = np.isfinite(res)
     h = 1.0 / 240.0  # half a 120 Hz frame: the derivative of a linear interpolant needs no finer step
     ddt = np.zeros(len(res))
@@ -284,9 +441,7 @@ def _level_rows(
     cols = [ddt / k]
     if estimate_drift:
         cols.append(ddt * (t_m - t0) * 1e-6 / k)
-    onehot = np.zeros((len(res), n_links))
-    onehot[np.arange(len(res)), link] = -1.0  # d residual / d bias
-    jac = np.column_stack(cols + [onehot, -covariates])
+    jac = np.column_stack(cols)
     return np.where(ok, res, 0.0), np.where(ok[:, None], jac, 0.0), ok
 
 
@@ -335,6 +490,17 @@ def _whiten(
     return np.where(gate, rw, 0.0), np.where(gate[:, None], jw, 0.0)
 
 
+def _whiten_block(
+    x: NDArray, rows: NDArray[np.intp], has_prev: NDArray, prev: NDArray, pos: NDArray[np.intp], rho: float,
+    gate: NDArray,
+) -> NDArray:
+    """The Prais-Winsten rows of :func:`_whiten` for one link's nuisance columns ``x`` (its samples ``rows``)."""
+    hp = has_prev[rows]
+    p = pos[np.where(hp, prev[rows], rows)]  # the previous sample's place within the link, where there is one
+    xw = np.where(hp[:, None], x - rho * x[p], math.sqrt(1.0 - rho * rho) * x)
+    return np.where(gate[rows][:, None], xw, 0.0)
+
+
 def align_clocks(
     t_host_s: NDArray[np.float64],
     link: NDArray[np.intp],
@@ -352,6 +518,10 @@ def align_clocks(
     grid_s: float = 0.1,
     covariates: NDArray[np.float64] | None = None,
     exclude: NDArray[np.bool_] | None = None,
+    tag_pose_fn: TagPoseFn | None = None,
+    first_path_dbm: NDArray[np.float64] | None = None,
+    knot_spacing_m: float = 0.5,
+    bias_prior_m: float = 0.1,
 ) -> AlignmentResult:
     """Estimate the clock model from raw ranges and mocap distances.
 
@@ -359,13 +529,21 @@ def align_clocks(
     distance_fn: the true distance of a link at mocap times (see :data:`DistanceFn`).
     mocap_span_s: first and last mocap time at which ``distance_fn`` can answer.
     offset_bounds_s: limits on the host-minus-mocap offset to search, when known (default: any overlap).
-    tolerance_m: a sample agrees when within this of the mocap distance plus its link's constant bias.
-    covariates: (N, C) per-sample nuisance regressors of the range bias shared by all links (the DW1000's bias
+    tolerance_m: a sample agrees when within this of the mocap distance plus its link's bias model.
+    covariates: (N, C) per-sample nuisance regressors of the range bias, fitted per link (the DW1000's bias
     follows the received power: RSS and FPPL, and their squares); NaN where not measured.
     exclude: (N,) samples to leave out, e.g. those known to be NLoS (their excess delay is no clock signal).
+    tag_pose_fn: the tag's pose at mocap times (see :data:`TagPoseFn`); with it, each link's bias is also modelled
+    as a smooth function of the tag's position (cubic B-splines at least ``knot_spacing_m`` apart) and of the
+    anchor's direction in the tag's frame, under a Gaussian prior whose sd starts at ``bias_prior_m`` and is then
+    estimated from the data.
+    first_path_dbm: (N,) the first-path level of each range (FPPL), NaN where not measured; with a pose, ranges
+    whose first path was blocked (level far below its link's model at that pose) are left out of the estimate.
     Raises AlignmentError when the streams do not overlap, the distance does not vary, or they do not agree
     (inlier fraction under ``min_inlier_fraction``).
     """
+    if not (knot_spacing_m > 0 and bias_prior_m > 0):
+        raise ValueError("knot_spacing_m and bias_prior_m must be positive")
     t_host_s = np.asarray(t_host_s, dtype=np.float64)
     link = np.asarray(link, dtype=np.intp)
     range_m = np.asarray(range_m, dtype=np.float64)
@@ -376,6 +554,7 @@ def align_clocks(
     order = np.argsort(t_host_s[ok], kind="stable")
     t_host_s, link, range_m = t_host_s[ok][order], link[ok][order], range_m[ok][order]
     cov_x = _standardise(None if covariates is None else np.asarray(covariates)[ok][order], len(t_host_s))
+    fp_dbm = None if first_path_dbm is None else np.asarray(first_path_dbm, dtype=np.float64)[ok][order]
     n_links = len(link_names)
     if len(t_host_s) < 20:
         raise AlignmentError(f"only {len(t_host_s)} UWB sample(s) with a host time: too few to align clocks")
@@ -403,57 +582,110 @@ def align_clocks(
     if inside.sum() < 20:
         raise AlignmentError("the UWB and mocap streams do not overlap at the best clock offset")
     t0 = float(0.5 * (t_m[inside].min() + t_m[inside].max()))
-    span = float(t_m[inside].max() - t_m[inside].min())
 
     n_p = 2 if estimate_drift else 1
     prev = _predecessors(t_host_s, link, n_links)
     clock = ClockModel(fine, 0.0, t0)  # without drift the offset is the same at every t0
+    pose = None
+    if tag_pose_fn is not None:
+        # The pose at the fine offset: a millisecond later it differs by a millimetre, nothing to a smooth bias.
+        p_tag, u_tag = tag_pose_fn(t_m, link)
+        pose = (np.asarray(p_tag, dtype=np.float64).reshape(-1, 3), np.asarray(u_tag, dtype=np.float64).reshape(-1, 3))
+    designs = _link_designs(link, n_links, cov_x, pose, knot_spacing_m=knot_spacing_m)
+    # Prior variance of each link's pose coefficients, re-estimated as the iterations go (MacKay's evidence update):
+    # a link whose bias does not follow the pose ends with a tiny prior, and its pose columns cost no precision.
+    tau2 = np.full(n_links, bias_prior_m**2)
+    screened = np.zeros(len(t_host_s), dtype=bool)
+    if pose is not None and fp_dbm is not None:
+        screened = _blocked_first_path(fp_dbm, distance_fn(t_m, link), link, n_links, pose,
+                                       knot_spacing_m=knot_spacing_m)
+        log.debug("first-path screen: %d of %d samples blocked", int(screened.sum()), len(screened))
+    pos = np.zeros(len(t_host_s), dtype=np.intp)  # each sample's place within its link
+    for d in designs:
+        pos[d.rows] = np.arange(len(d.rows))
     res0, _ = _residuals(clock, t_host_s, link, range_m, distance_fn)
-    bias = _link_median(res0, link, n_links)
-    beta = np.zeros(cov_x.shape[1])
+    coef = [np.zeros(d.x.shape[1]) for d in designs]
+    for c, b in zip(coef, _link_median(res0, link, n_links)):
+        c[0] = b
     rho = np.zeros(n_links)
-    hess = np.zeros((0, 0))
+    schur = np.zeros((n_p, n_p))
     rw = w = np.zeros(0)
-    for it in range(40):
-        res, jac, ok = _level_rows(clock, bias, beta, cov_x, t_host_s, link, range_m, distance_fn, t0=t0,
-                                   estimate_drift=estimate_drift)
+    n_params = n_p
+    for it in range(_MAX_ITER):
+        res, jac, ok = _clock_rows(clock, t_host_s, link, range_m, distance_fn, t0=t0, estimate_drift=estimate_drift)
         if ok.sum() < 20:
             raise AlignmentError("too few UWB samples fall inside the mocap span at the estimated clock offset")
+        model = np.zeros(len(res))
+        for d, c in zip(designs, coef):
+            model[d.rows] = d.x @ c
+        res = np.where(ok, res - model, 0.0)
         # Level gate: NLoS stretches and gross outliers sit far from the mocap distance; they get no row at all.
-        gate = ok & (_tukey(res, ok) > 0)
+        gate = ok & ~screened
+        gate &= _tukey(res, gate) > 0
         rho = _link_rho(res, gate, prev, link, n_links)
         rw, jw = _whiten(res, jac, gate, prev, link, rho)
         w = _tukey(rw, gate)
         use = w > 0
         if use.sum() < 20:
             raise AlignmentError("the ranges do not agree with the mocap distances at any clock offset tried")
-        jac_u, w_u = jw[use], w[use]
-        # Links without a row leave their bias column empty: drop it, or the system is singular.
-        cols = np.r_[np.ones(n_p, dtype=bool), np.any(jac_u[:, n_p:n_p + n_links] != 0, axis=0),
-                     np.ones(len(beta), dtype=bool)]
-        jac_u = jac_u[:, cols]
-        hess = (jac_u * w_u[:, None]).T @ jac_u
+        # Priors enter the normal equations times the residual variance, as a Gaussian prior does.
+        scale2 = max(1.4826 * float(np.median(np.abs(rw[gate]))), 0.01) ** 2
+        has_prev = gate & (prev >= 0)
+        has_prev[has_prev] &= gate[prev[has_prev]]
+        # Normal equations of (clock, every link's nuisance): the links' blocks are independent of each other, so
+        # they are eliminated link by link (Schur complement) instead of solving one large system.
+        schur = (jw * w[:, None]).T @ jw
+        grad = (jw * w[:, None]).T @ rw
+        solved: list[tuple[NDArray, NDArray, NDArray, NDArray] | None] = []
+        n_params = n_p
         try:
-            step = -np.linalg.solve(hess, (jac_u * w_u[:, None]).T @ rw[use])
+            for li, d in enumerate(designs):
+                if not np.any(use[d.rows]):
+                    solved.append(None)  # a link without a row keeps its bias
+                    continue
+                xw = _whiten_block(d.x, d.rows, has_prev, prev, pos, float(rho[li]), gate)
+                wl = w[d.rows]
+                xtw = (xw * wl[:, None]).T
+                prior = np.where(d.pose, 1.0 / tau2[li], d.prior)
+                hess_l = xtw @ xw + scale2 * np.diag(prior)
+                cross = -(jw[d.rows] * wl[:, None]).T @ xw  # clock rows x nuisance columns (d res / d c = -x)
+                grad_l = -xtw @ rw[d.rows] + scale2 * prior * coef[li]
+                inv_l = np.linalg.inv(hess_l)
+                sol = inv_l @ np.column_stack([cross.T, grad_l])
+                schur -= cross @ sol[:, :n_p]
+                grad -= cross @ sol[:, n_p]
+                solved.append((sol[:, :n_p], sol[:, n_p], inv_l, prior))
+                # Effective number of parameters: a coefficient the prior holds counts for less than one.
+                n_params += d.x.shape[1] - scale2 * float(np.sum(prior * np.diag(inv_l)))
+            step = -np.linalg.solve(schur, grad)
         except np.linalg.LinAlgError:
             raise AlignmentError("clock offset is not observable from these data (singular normal equations)") from None
-        full = np.zeros(n_p + n_links + len(beta))
-        full[cols] = step
-        bias = bias + full[n_p:n_p + n_links]
-        beta = beta + full[n_p + n_links:]
+        for li, s in enumerate(solved):
+            if s is None:
+                continue
+            coef[li] = coef[li] - s[1] - s[0] @ step
+            pose_l = designs[li].pose
+            if np.any(pose_l):
+                # gamma: how many pose coefficients the data determine; tau^2 = |c|^2 / gamma.
+                gamma = float(np.sum(1.0 - scale2 * s[3][pose_l] * np.diag(s[2])[pose_l]))
+                tau2[li] = float(np.clip(np.sum(coef[li][pose_l] ** 2) / max(gamma, 1e-3),
+                                         _TAU_MIN_M**2, _TAU_MAX_M**2))
         clock = ClockModel(
-            clock.offset_s + float(full[0]), clock.drift_ppm + (float(full[1]) if estimate_drift else 0.0), t0,
+            clock.offset_s + float(step[0]), clock.drift_ppm + (float(step[1]) if estimate_drift else 0.0), t0,
         )
-        log.debug("it %d: offset %.6f s, drift %.3f ppm, rho %s, %d rows", it, clock.offset_s, clock.drift_ppm,
-                  np.round(rho, 2), int(use.sum()))
-        moved = abs(full[0]) + (abs(full[1]) * 1e-6 * span if estimate_drift else 0.0)
-        if moved < 1e-7:
+        log.debug("it %d: offset %.6f s, drift %.3f ppm, rho %s, pose prior sd %s m, %d rows", it, clock.offset_s,
+                  clock.drift_ppm, np.round(rho, 2), np.round(np.sqrt(tau2), 4), int(use.sum()))
+        # Converged when the step is a small fraction of the estimate's own uncertainty: the redescending weights
+        # make the last digits wander by a few hundredths of a sigma, however long one iterates.
+        sigma = np.sqrt(np.maximum(np.diag(np.linalg.inv(schur)) * scale2, 0.0))
+        if np.all(np.abs(step) <= _CONVERGED_SIGMA * sigma) or abs(step[0]) < 1e-7:
             break
     rw, w = rw[w > 0], w[w > 0]
 
     # Final residuals, agreement and covariance at the converged estimate.
     res, _ = _residuals(clock, t_host_s, link, range_m, distance_fn)
-    res = res - bias[link] - cov_x @ beta
+    for d, c in zip(designs, coef):
+        res[d.rows] -= d.x @ c
     fin = np.isfinite(res)
     n_used = int(fin.sum())
     inl = fin & (np.abs(np.where(fin, res, 0.0)) <= tolerance_m)
@@ -465,13 +697,13 @@ def align_clocks(
             f"only {100 * frac:.0f} % of {n_used} samples lie within {tolerance_m:g} m "
             f"(need {100 * min_inlier_fraction:.0f} %)"
         )
-    n_eff_params = hess.shape[0]
-    # The whitened rows are (nearly) independent, so the weighted normal equations give the covariance directly.
-    sigma2 = float(np.sum(w * rw * rw) / max(np.sum(w) - n_eff_params, 1.0))
+    # The whitened rows are (nearly) independent, so the weighted normal equations give the covariance directly;
+    # the Schur complement is the clock's block of their inverse.
+    sigma2 = float(np.sum(w * rw * rw) / max(np.sum(w) - n_params, 1.0))
     try:
-        cov = np.linalg.inv(hess) * sigma2
+        cov = np.linalg.inv(schur) * sigma2
     except np.linalg.LinAlgError:
-        cov = np.full((n_eff_params, n_eff_params), np.nan)
+        cov = np.full((n_p, n_p), np.nan)
     so = math.sqrt(max(cov[0, 0], 0.0))
     sd = math.sqrt(max(cov[1, 1], 0.0)) if estimate_drift else 0.0
     corr = float(cov[0, 1] / (so * sd)) if estimate_drift and so > 0 and sd > 0 else 0.0
@@ -482,5 +714,5 @@ def align_clocks(
         clock.offset_s, so, t0, clock.drift_ppm, sd, n_inl, n_used, rms,
     )
     return AlignmentResult(
-        clock, n_used, n_inl, frac, rms, {name: float(b) for name, b in zip(link_names, bias)}, coarse, cscore,
+        clock, n_used, n_inl, frac, rms, {name: float(c[0]) for name, c in zip(link_names, coef)}, coarse, cscore,
     )

@@ -36,7 +36,7 @@ from calib.clock import AlignmentResult, ClockModel, align_clocks
 from calib.errors import AlignmentError, InputError
 from calib.measurement import UwbTable
 from calib.mocap import MocapTake
-from calib.pose import PoseTrack
+from calib.pose import PoseTrack, rotate
 from calib.site import Site
 
 log = logging.getLogger(__name__)
@@ -469,14 +469,36 @@ def label_measurements(
                     out[m] = np.linalg.norm(p - p_anchor_link[li[m]], axis=1)
             return out
 
+        # The tag's pose, for the alignment's model of the range bias (calib.clock.TagPoseFn).
+        def tag_pose_fn(t_mocap_s: NDArray, li: NDArray) -> tuple[NDArray, NDArray]:
+            p_out = np.full((len(t_mocap_s), 3), np.nan)
+            u_out = np.full((len(t_mocap_s), 3), np.nan)
+            for tag, ant in rig.tags.items():
+                m = np.flatnonzero(np.isin(li, links_of_tag[tag]))
+                if len(m) == 0:
+                    continue
+                p, ok = ant.positions_at(t_mocap_s[m], max_gap_s=max_gap_s)
+                m, p = m[ok], p[ok]
+                if len(m) == 0:
+                    continue
+                to_anchor = p_anchor_link[li[m]] - p
+                to_anchor /= np.maximum(np.linalg.norm(to_anchor, axis=1, keepdims=True), 1e-9)
+                p_out[m] = p
+                q = ant.track.interpolate(t_mocap_s[m]).q_xyzw
+                # the conjugate quaternion rotates site vectors into the tag's body frame
+                u_out[m] = rotate(q * np.array([-1.0, -1.0, -1.0, 1.0]), to_anchor)
+            return p_out, u_out
+
         spans = [(a.track.t_s[0], a.track.t_s[-1]) for a in rig.tags.values() if len(a.track)]
         if not spans:
             raise AlignmentError("the tag's rigid body is never tracked in the mocap take")
         span = (float(min(s[0] for s in spans)), float(max(s[1] for s in spans)))
         names = [f"{t}|{a}" if t else a for t, a in link_names]
         covariates = _power_covariates(uwb)
+        first_path = uwb.get("fppl_dbm") if uwb.has("fppl_dbm") else None
         alignment = align_clocks(
             t_measured, link, uwb.range_m, distance_fn, link_names=names, mocap_span_s=span, covariates=covariates,
+            tag_pose_fn=tag_pose_fn, first_path_dbm=first_path,
         )
         if boxes:
             # Ranges through a known obstacle carry its excess delay, no clock signal: align again without them.
@@ -484,7 +506,8 @@ def label_measurements(
             if np.sum(~blocked) >= 0.2 * len(uwb):
                 alignment = align_clocks(
                     t_measured, link, uwb.range_m, distance_fn, link_names=names, mocap_span_s=span,
-                    covariates=covariates, exclude=blocked,
+                    covariates=covariates, exclude=blocked, tag_pose_fn=tag_pose_fn,
+                    first_path_dbm=first_path,
                 )
         clock = alignment.clock
     elif clock is None:

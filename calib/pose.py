@@ -77,7 +77,7 @@ class PoseTrack:
     def points_site(self, p_body: NDArray[np.float64]) -> NDArray[np.float64]:
         """(N, 3) site-frame positions of a point fixed in the body (e.g. an antenna lever arm), metres."""
         lever = np.asarray(p_body, dtype=np.float64).reshape(3)
-        return self.p_site + _rotate(self.q_xyzw, lever)
+        return self.p_site + rotate(self.q_xyzw, lever)
 
 
 def _slerp(q0: NDArray, q1: NDArray, u: NDArray) -> NDArray:
@@ -95,8 +95,9 @@ def _slerp(q0: NDArray, q1: NDArray, u: NDArray) -> NDArray:
     return q / np.linalg.norm(q, axis=1, keepdims=True)
 
 
-def _rotate(q_xyzw: NDArray, v: NDArray) -> NDArray:
-    """Rotate the vector v (3,) by each quaternion (N, 4): v' = v + 2 w (u x v) + 2 u x (u x v)."""
+def rotate(q_xyzw: NDArray, v: NDArray) -> NDArray:
+    """Rotate v ((3,), or (N, 3): one per quaternion) by each quaternion (N, 4):
+    v' = v + 2 w (u x v) + 2 u x (u x v)."""
     u = q_xyzw[:, :3]
     w = q_xyzw[:, 3:4]
     uv = np.cross(u, v)

@@ -46,6 +46,28 @@ def distance_fn_for(track: PoseTrack):
     return fn
 
 
+def to_body(q_xyzw: np.ndarray, v_site: np.ndarray) -> np.ndarray:
+    """Site-frame vectors (M, 3) in the body frames of the poses (M, 4): the inverse rotation."""
+    u, w = -q_xyzw[:, :3], q_xyzw[:, 3:4]
+    t = 2.0 * np.cross(u, v_site)
+    return v_site + w * t + np.cross(u, t)
+
+
+def pose_fn_for(track: PoseTrack):
+    """The tag's position and the direction to each link's anchor in the tag frame (calib.clock.TagPoseFn)."""
+    def fn(t_mocap_s: np.ndarray, link: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        p = np.full((len(t_mocap_s), 3), np.nan)
+        u = np.full((len(t_mocap_s), 3), np.nan)
+        ok = (t_mocap_s >= track.t_s[0]) & (t_mocap_s <= track.t_s[-1])
+        at = track.interpolate(t_mocap_s[ok])
+        v = ANCHORS[link[ok]] - at.p_site
+        p[ok] = at.p_site
+        u[ok] = to_body(at.q_xyzw, v / np.linalg.norm(v, axis=1, keepdims=True))
+        return p, u
+
+    return fn
+
+
 def ranges(
     track: PoseTrack, clock: ClockModel, *, seed: int, noise_m: float = 0.02, t_start: float = 1.0,
     t_end: float | None = None, outliers: float = 0.0, nlos_stretch: bool = False,
@@ -170,3 +192,77 @@ def test_error_when_tag_stands_still() -> None:
             t_host, link, rng_m, distance_fn_for(track), link_names=["A0", "A1", "A2"],
             mocap_span_s=(track.t_s[0], track.t_s[-1]),
         )
+
+
+def pose_biased_ranges(track: PoseTrack, clock: ClockModel, *, seed: int) -> tuple[np.ndarray, ...]:
+    """10 Hz ranges whose bias follows the tag's pose, as multipath and the antenna pattern make it: a 6 cm field
+    over the room (a different one per anchor) and 4 cm towards the board's back, plus 1 cm of white noise."""
+    rng = np.random.default_rng(seed)
+    phase = rng.uniform(0.0, 2.0 * math.pi, (len(ANCHORS), 2))
+    ts, links, rs = [], [], []
+    for a in range(len(ANCHORS)):
+        tm = np.arange(1.0 + a / 30.0, track.t_s[-1] - 1.0, 0.1)
+        at = track.interpolate(tm)
+        v = ANCHORS[a] - at.p_site
+        d = np.linalg.norm(v, axis=1)
+        u = to_body(at.q_xyzw, v / d[:, None])
+        x, y = at.p_site[:, 0], at.p_site[:, 1]
+        field = 0.06 * np.sin(2 * math.pi * x / 1.5 + phase[a, 0]) * np.cos(2 * math.pi * y / 1.8 + phase[a, 1])
+        ts.append(clock.host_from_mocap(tm))
+        links.append(np.full(len(tm), a))
+        rs.append(d + 0.05 * (a + 1) + field + 0.04 * u[:, 0] + rng.normal(0.0, 0.01, len(d)))
+    return np.concatenate(ts), np.concatenate(links), np.concatenate(rs)
+
+
+def test_a_pose_dependent_bias_is_modelled_not_taken_for_the_clock() -> None:
+    track = walk(1, 240.0)
+    truth = ClockModel(0.3, 20.0, 120.0)
+    t_host, link, rng_m = pose_biased_ranges(track, truth, seed=11)
+    kw = dict(link_names=["A0", "A1", "A2"], mocap_span_s=(track.t_s[0], track.t_s[-1]))
+    plain = align_clocks(t_host, link, rng_m, distance_fn_for(track), **kw).clock.rebased(120.0)
+    posed = align_clocks(t_host, link, rng_m, distance_fn_for(track), tag_pose_fn=pose_fn_for(track), **kw)
+    est = posed.clock.rebased(120.0)
+    # Left in the residuals the bias is noise three times the white noise; modelled, the drift is three times
+    # better determined, and still within its own uncertainty.
+    assert est.drift_sigma_ppm < 0.5 * plain.drift_sigma_ppm
+    assert abs(est.drift_ppm - 20.0) < 3 * est.drift_sigma_ppm and est.drift_sigma_ppm < 5.0
+    assert abs(est.offset_s - 0.3) < 0.001
+    assert posed.residual_rms_m < 0.015  # the bias model took the field and the pattern out
+
+
+def test_the_pose_model_costs_nothing_where_the_bias_does_not_follow_the_pose() -> None:
+    track = walk(1, 200.0)
+    truth = ClockModel(0.32, 25.0, 100.0)
+    t_host, link, rng_m = ranges(track, truth, seed=2, noise_m=0.01)
+    kw = dict(link_names=["A0", "A1", "A2"], mocap_span_s=(track.t_s[0], track.t_s[-1]))
+    plain = align_clocks(t_host, link, rng_m, distance_fn_for(track), **kw).clock
+    posed = align_clocks(t_host, link, rng_m, distance_fn_for(track), tag_pose_fn=pose_fn_for(track), **kw).clock
+    # Its prior, estimated from the data, shrinks to nothing: the clock comes out as without it.
+    assert posed.drift_sigma_ppm < 1.05 * plain.drift_sigma_ppm
+    assert abs(posed.rebased(100.0).drift_ppm - plain.rebased(100.0).drift_ppm) < 0.2 * plain.drift_sigma_ppm
+
+
+def test_ranges_with_a_blocked_first_path_are_left_out() -> None:
+    """The carrier's body shadows an anchor whenever the tag moves away from it: the first-path level drops 10 dB
+    and the range reads 5-15 cm long. That excess follows the direction of motion, as a clock offset does (here it
+    passes for one of 50 ms); the level, far below what the link receives at that pose, gives it away."""
+    track = walk(4, 240.0)
+    truth = ClockModel(0.45, -15.0, 120.0)
+    rng = np.random.default_rng(5)
+    ts, links, rs, levels = [], [], [], []
+    for a in range(len(ANCHORS)):
+        tm = np.arange(1.0 + a / 30.0, track.t_s[-1] - 1.0, 0.1)
+        d = np.linalg.norm(track.interpolate(tm).p_site - ANCHORS[a], axis=1)
+        away = (np.linalg.norm(track.interpolate(tm + 0.05).p_site - ANCHORS[a], axis=1) - d) / 0.05 > 0.3
+        ts.append(truth.host_from_mocap(tm))
+        links.append(np.full(len(tm), a))
+        excess = np.where(away, rng.uniform(0.05, 0.15, len(d)), 0.0)
+        rs.append(d + 0.05 * (a + 1) + rng.normal(0.0, 0.01, len(d)) + excess)
+        levels.append(-75.0 - 20.0 * np.log10(d) + rng.normal(0.0, 0.7, len(d)) - np.where(away, 10.0, 0.0))
+    t_host, link, rng_m, fppl = (np.concatenate(v) for v in (ts, links, rs, levels))
+    kw = dict(link_names=["A0", "A1", "A2"], mocap_span_s=(track.t_s[0], track.t_s[-1]), tag_pose_fn=pose_fn_for(track))
+    fooled = align_clocks(t_host, link, rng_m, distance_fn_for(track), **kw).clock.rebased(120.0)
+    assert abs(fooled.offset_s - 0.45) > 0.02
+    est = align_clocks(t_host, link, rng_m, distance_fn_for(track), first_path_dbm=fppl, **kw).clock.rebased(120.0)
+    assert abs(est.offset_s - 0.45) < 0.002 and abs(est.offset_s - 0.45) < 4 * est.offset_sigma_s
+    assert abs(est.drift_ppm + 15.0) < 3 * est.drift_sigma_ppm

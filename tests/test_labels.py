@@ -19,13 +19,12 @@ from calib.labels import (
     AntennaTrack, label_measurements, obstacle_boxes, resolve_rig, segments_blocked, site_with_survey,
 )
 from calib.measurement import UwbTable
-from calib.mocap import MocapTake, motive_from_site
+from calib.mocap import MocapTake, motive_from_site, read_mocap
 from calib.pose import PoseTrack
 from calib.sim.radio import DEFAULT_PROFILE
 from calib.sim.run import DEFAULT_RIG, simulate
 from calib.site import Site, read_site, write_site
-from calib.trajectory import read_trajectory
-from calib.uwbcsv import read_uwb_csv, write_uwb_csv
+from calib.uwbcsv import read_measurements, read_uwb_csv, write_uwb_csv
 from test_mocap import motive_text
 
 RATE_HZ = 120.0
@@ -397,10 +396,16 @@ def test_noiseless_simulation_is_labelled_exactly(tmp_path: Path, capsys: pytest
 
 @pytest.mark.slow
 def test_simulated_lab_los_acceptance(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    """Issue 4 acceptance on a 5-minute lab-los session: the injected clock offset within 2 ms (mid-session, where
-    the data pin it best) and within 4 sigma at the simulator's t0; the drift within 4 sigma of its own reported
-    uncertainty (about 7 ppm here: the 5 ppm target is at the information limit of the frozen radio profile's
-    ~4 cm white range noise); true ranges within 2 mm RMS of the simulator's labels."""
+    """Issue 4 acceptance on a 5-minute lab-los session (seed 1): the injected clock offset within 2 ms
+    (mid-session, where the data pin it best) and within 4 sigma at the simulator's t0; the drift within 5 ppm and
+    within 3 sigma of its own reported uncertainty; true ranges within 2 mm RMS of the simulator's labels.
+
+    The alignment models each link's range bias as a function of the tag's pose from mocap (position, height,
+    anchor direction in the tag frame) and of the received levels, and leaves out ranges whose first path was
+    blocked (the carrier's body). Its drift sigma here is about 5 ppm: what remains is the white range noise and
+    the noise of the reported levels (0.65 and 0.75 dB in the frozen profile, 2.5 cm per dB of the bias-to-level
+    relation), which no bias model can take out. So 5 ppm is about one sigma: this seed meets it (-1.6 ppm), not
+    every session will (test_simulated_lab_los_over_seeds)."""
     run = tmp_path / "run"
     simulate("lab-los", run, seed=1)
     injected = _sim_clock(run)
@@ -428,10 +433,39 @@ def test_simulated_lab_los_acceptance(tmp_path: Path, capsys: pytest.CaptureFixt
           f"{summary['n_labelled']} of {summary['n_in']} labelled, {summary['n_in_gap']} in mocap gaps")
     assert abs(mid_err_ms) < 2.0
     assert abs(offset_err_ms) < 4e3 * at_t0.offset_sigma_s
-    assert abs(drift_err_ppm) < 4 * est.drift_sigma_ppm and est.drift_sigma_ppm < 12.0
+    assert abs(drift_err_ppm) < 5.0
+    assert abs(drift_err_ppm) < 3 * est.drift_sigma_ppm and est.drift_sigma_ppm < 7.0
     assert rms_sim < 0.002
     assert summary["n_in_gap"] < 0.03 * summary["n_in"] and summary["n_outside_mocap"] == 0
     assert rms_given < 1e-3
+
+
+@pytest.mark.slow
+def test_simulated_lab_los_over_seeds(tmp_path: Path) -> None:
+    """Issue 4 over ten 5-minute lab-los sessions (seeds 0-9), through label_measurements: every offset within
+    2 ms mid-session, every true-range RMS under 2 mm, every drift error within 3 of its reported sigmas (the
+    sigma is honest), and the drift errors' RMS under 7 ppm (measured 5.6; the alignment without the pose model
+    gave 9.6 here). Half or more of the sessions meet 5 ppm (measured 6 of 10): with a drift sigma of about 5 ppm
+    on this radio profile, all of them cannot (see test_simulated_lab_los_acceptance)."""
+    latency_s = DEFAULT_RIG.serial_latency_s + DEFAULT_RIG.serial_latency_jitter_s
+    rows = []
+    for seed in range(10):
+        run = tmp_path / f"s{seed}"
+        simulate("lab-los", run, seed=seed)
+        take = read_mocap(run / "mocap.csv", up_axis="y")  # the simulator's site says [mocap] up_axis = "Y"
+        labelled, report = label_measurements(read_measurements(run / "uwb.log"), take, read_site(run / "site.toml"),
+                                              latency_s=latency_s)
+        injected, est = _sim_clock(run), report.clock
+        rms = float(np.sqrt(np.mean(_joined_diff(labelled, read_uwb_csv(run / "labels.uwb.csv")) ** 2)))
+        rows.append((est.drift_ppm - injected.drift_ppm, est.drift_sigma_ppm,
+                     1e3 * (est.offset_s - injected.offset_at(est.t0_s)), rms))
+        print(f"lab-los seed {seed}: drift error {rows[-1][0]:+6.2f} ppm (sd {rows[-1][1]:.2f}), offset error "
+              f"{rows[-1][2]:+.3f} ms mid-session, true range RMS {1e3 * rms:.2f} mm")
+    drift, sigma, offset_ms, rms = (np.array(c) for c in zip(*rows))
+    assert np.all(np.abs(offset_ms) < 2.0) and np.all(rms < 0.002)
+    assert np.all(np.abs(drift) < 3 * sigma)
+    assert float(np.sqrt(np.mean(drift**2))) < 7.0
+    assert np.sum(np.abs(drift) < 5.0) >= 5
 
 
 # --- real data -------------------------------------------------------------------------------------------------

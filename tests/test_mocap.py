@@ -106,13 +106,13 @@ def test_y_up_export_in_mm_with_lost_frames(tmp_path: Path) -> None:
     np.testing.assert_allclose(tag.p_site[:, 1], -3.0, atol=1e-9)
     np.testing.assert_allclose(tag.p_site[:, 2], 2.0, atol=1e-9)
     # A turn about Motive's up axis is a turn about the site's z axis, same sense (both frames right-handed).
-    rot_x_body = _rotate(tag.q_xyzw[0], np.array([1.0, 0.0, 0.0]))
+    rot_x_body = rotate(tag.q_xyzw[0], np.array([1.0, 0.0, 0.0]))
     # Body x: Motive X turned +90 about Y -> Motive -Z -> site +y.
     np.testing.assert_allclose(rot_x_body, [0.0, 1.0, 0.0], atol=1e-6)
     np.testing.assert_allclose(take.bodies["Anchor 1"].p_site, np.tile([0.0, 0.0, 1.5], (n, 1)), atol=1e-9)
 
 
-def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     return PoseTrack(np.zeros(1), np.zeros((1, 3)), q.reshape(1, 4)).points_site(v)[0]
 
 
