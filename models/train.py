@@ -38,6 +38,7 @@ import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, replace
+from functools import cached_property
 from multiprocessing import get_context
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
@@ -183,7 +184,7 @@ class Labelled:
     true_range_m: NDArray[np.float64]
     n_dropped: int
 
-    @property
+    @cached_property
     def fault(self) -> NDArray[np.bool_]:
         """(N,) True on an isolated fault (see :func:`isolated_faults`): left out of the regressors' rows."""
         return isolated_faults(self.bias_m, self.table.link_ids(), self.table.t_s if self.table.has("t") else None)
