@@ -1,0 +1,174 @@
+"""Simulated venue walks (issue 6): the cascade trained on the lab, run on the venue, against raw ranges and against
+the best any per-range corrector could do on the same radio profile.
+
+    python bench/accuracy_venue.py [--work DIR] [--minutes M] [--walks venue-line-1 ...] [--seed S] [--json]
+
+What runs (CLI steps in-process, as ``oluc demo`` runs them, so the figures are the demo's):
+
+1. ``oluc simulate lab-los`` / ``lab-nlos`` (seeds S, S+1), ``oluc calib labels`` from each Motive export (clock
+   aligned automatically; lab-los labelled LoS, lab-nlos from its obstacle geometry), ``oluc train --split blocked
+   --seed S``: the cascade sees the lab only.
+2. Each venue walk simulated with the demo's seed (S + 100 + its place in ``app.demo.VENUES``), its labelled rows
+   corrected by the cascade (p-weighted mixture, the default), and localized by RLS and by the GTSAM smoother
+   (2-D at the tag's height from the site file), raw and corrected; scored against the simulator's truth in the
+   site's evaluation window (mean 2-D error, RMSE).
+3. The ceiling (:func:`calib.sim.ceiling.per_range_ceiling`): the same walk's ranges as a perfect per-range corrector
+   would give them (every term fixed by the link's state removed exactly, the expected late-detection excess
+   included; the noise, the multipath field and the late excess's spread about its expectation kept), with its
+   exact sigma, localized the same way. No corrector that sees one range at a time does better on this profile.
+
+"cut" is 1 - mean error / mean error of raw+RLS, the paper's bias reduction rate (Fig. 11: 63-67 %).
+
+Measured (``--work /tmp/venue``, 5-minute walks, seed 0, about 8 min on two cores) in the README.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from app.cli import run_captured  # noqa: E402
+from app.demo import LAB_SCENARIOS, VENUES  # noqa: E402
+from calib.measurement import UwbTable  # noqa: E402
+from calib.sim.ceiling import per_range_ceiling  # noqa: E402
+from calib.site import read_site  # noqa: E402
+from calib.trajectory import Trajectory, read_trajectory  # noqa: E402
+from fusion.localize import RangeSource, localize, measurements_for_tags, site_anchors  # noqa: E402
+from fusion.metrics import score  # noqa: E402
+from fusion.rls import RlsConfig  # noqa: E402
+from fusion.smoother import SmootherConfig  # noqa: E402
+from models.artifact import load_model  # noqa: E402
+
+ESTIMATORS = ("rls", "gtsam")
+
+
+def train_on_lab(work: Path, *, seed: int, minutes: float | None) -> Path:
+    """Steps 1: simulate, label from mocap and train, as the demo does. Returns the model's path."""
+    dur = () if minutes is None else ("--minutes", str(minutes))
+    labels = []
+    for k, (sc, nlos) in enumerate(LAB_SCENARIOS.items()):
+        run = work / "sim" / sc
+        run_captured(["simulate", sc, "--out", run, "--seed", seed + k, *dur])
+        f = run / "labels.mocap.uwb.csv"
+        run_captured(["calib", "labels", "--mocap", run / "mocap.csv", "--uwb", run / "uwb.log",
+                      "--site", run / "site.toml", "--out", f, "--nlos", nlos])
+        labels.append(f)
+    model = work / "oluc.json"
+    run_captured(["train", *labels, "--out", model, "--split", "blocked", "--seed", seed])
+    return model
+
+
+def _figures(table: UwbTable, range_m: np.ndarray, sigma_m: np.ndarray, p_los: np.ndarray | None,
+             run: Path) -> dict[str, dict[str, float]]:
+    site = read_site(run / "site.toml")
+    anchors = site_anchors(site)
+    truth = read_trajectory(run / "truth.csv")
+    height = site.tag_height_m(table.tag[0] if len(table) else "")
+    cols = {"r": range_m, "s": sigma_m, "p": np.full(len(table), np.nan) if p_los is None else p_los}
+    meas = measurements_for_tags(table, anchors, source=RangeSource(range_column="r", sigma_column="s",
+                                                                     p_los_column="p"), columns=cols)[0].meas
+    out = {}
+    for est_name in ESTIMATORS:
+        est, _ = localize(meas, anchors, method=est_name, rls_config=RlsConfig(height_m=height),
+                          smoother_config=SmootherConfig(height_m=height))
+        sc = score(Trajectory(est.t_s, est.p_site), truth, window_s=site.eval_window_s)
+        out[est_name] = {"mean_2d_m": float(sc.mean_2d_m), "rmse_2d_m": float(sc.rmse_2d_m)}
+    return out
+
+
+def _range_rmse(err: np.ndarray, rows: np.ndarray) -> float:
+    # Gross outliers (|raw error| > 1 m, one range in 2,000) are left out: a handful of them would set the figure.
+    return float(np.sqrt(np.mean(err[rows] ** 2))) if rows.any() else float("nan")
+
+
+def score_walk(walk: str, model_path: Path, work: Path, *, seed: int, minutes: float | None) -> dict:
+    """Steps 2-3 for one walk."""
+    run = work / "sim" / walk
+    walk_seed = seed + 100 + VENUES.index(walk)
+    dur = () if minutes is None else ("--minutes", str(minutes))
+    run_captured(["simulate", walk, "--out", run, "--seed", walk_seed, *dur])
+    ceiling = per_range_ceiling(walk, seed=walk_seed, minutes=minutes)
+    lab = ceiling.labels
+    model = load_model(model_path)
+    cor = model.predict_table(lab, warn=False)
+    n = len(lab)
+    res = {
+        "raw": _figures(lab, lab.range_m, np.full(n, 0.1), None, run),
+        "oluc": _figures(lab, cor.range_m, cor.sigma_m, cor.p_los, run),
+        "ceiling": _figures(lab, ceiling.range_mean_m, ceiling.sigma_m, None, run),
+    }
+    truth_m, nlos = lab.true_range_m, lab.nlos == 1
+    clean = np.abs(lab.range_m - truth_m) <= 1.0
+    res["range_rmse_m"] = {
+        name: {"los": _range_rmse(r - truth_m, clean & ~nlos), "nlos": _range_rmse(r - truth_m, clean & nlos)}
+        for name, r in (("raw", lab.range_m), ("oluc", cor.range_m), ("ceiling", ceiling.range_mean_m))
+    }
+    res["nlos_fraction"] = float(nlos.mean())
+    res["accuracy"] = float(np.mean((cor.p_los < 0.5) == nlos))
+    base = res["raw"]["rls"]["mean_2d_m"]
+    res["cut"] = {f"{m}+{e}": 1.0 - res[m][e]["mean_2d_m"] / base for m in ("oluc", "ceiling") for e in ESTIMATORS}
+    return res
+
+
+def run_bench(work: Path, *, walks: Sequence[str], seed: int = 0, minutes: float | None = None) -> dict:
+    t0 = time.perf_counter()
+    with contextlib.redirect_stdout(sys.stderr):
+        model = train_on_lab(work, seed=seed, minutes=minutes)
+        walks_out = {w: score_walk(w, model, work, seed=seed, minutes=minutes) for w in walks}
+    return {"seed": seed, "minutes": minutes, "walks": walks_out, "seconds": time.perf_counter() - t0}
+
+
+def format_table(res: dict) -> str:
+    head = ("| walk | NLoS share | LaNANN acc. | raw+RLS | OLUC+RLS (cut) | ceiling+RLS (cut) | raw+GTSAM | "
+            "OLUC+GTSAM (cut) | ceiling+GTSAM (cut) | range RMSE LoS / NLoS raw, OLUC, ceiling |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for w, r in res["walks"].items():
+        m = lambda k, e: r[k][e]["mean_2d_m"]  # noqa: E731
+        c = lambda k: f"{100 * r['cut'][k]:.0f} %"  # noqa: E731
+        rr = r["range_rmse_m"]
+        lines.append(
+            f"| {w} | {r['nlos_fraction']:.2f} | {r['accuracy']:.3f} | {m('raw', 'rls'):.3f} | "
+            f"{m('oluc', 'rls'):.3f} ({c('oluc+rls')}) | {m('ceiling', 'rls'):.3f} ({c('ceiling+rls')}) | "
+            f"{m('raw', 'gtsam'):.3f} | {m('oluc', 'gtsam'):.3f} ({c('oluc+gtsam')}) | "
+            f"{m('ceiling', 'gtsam'):.3f} ({c('ceiling+gtsam')}) | "
+            + ", ".join(f"{rr[k]['los']:.3f} / {rr[k]['nlos']:.3f}" for k in ("raw", "oluc", "ceiling")) + " |")
+    cuts = {k: [r["cut"][k] for r in res["walks"].values()] for k in next(iter(res["walks"].values()))["cut"]}
+    lines.append("")
+    lines.append("mean 2-D error, m (cut: against raw+RLS); " + "; ".join(
+        f"{k} cut {100 * min(v):.0f}-{100 * max(v):.0f} %" for k, v in cuts.items()))
+    lines.append(f"{res['seconds']:.0f} s")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--work", type=Path, help="where the runs go (default: a temporary directory)")
+    ap.add_argument("--minutes", type=float, help="every session's length (default: each scenario's own, 5 min)")
+    ap.add_argument("--walks", nargs="+", default=list(VENUES), choices=VENUES, metavar="WALK")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", action="store_true", help="print the figures as JSON")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    logging.getLogger("models").setLevel(logging.ERROR)  # the domain check warns once per walk; the table says it
+    with tempfile.TemporaryDirectory(prefix="oluc-venue-") as tmp:
+        work = args.work or Path(tmp)
+        res = run_bench(work, walks=args.walks, seed=args.seed, minutes=args.minutes)
+    print(json.dumps(res, indent=1) if args.json else format_table(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
