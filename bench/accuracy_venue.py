@@ -15,7 +15,10 @@ What runs (CLI steps in-process, as ``oluc demo`` runs them, so the figures are 
 3. The ceiling (:func:`calib.sim.ceiling.per_range_ceiling`): the same walk's ranges as a perfect per-range corrector
    would give them (every term fixed by the link's state removed exactly, the expected late-detection excess
    included; the noise, the multipath field and the late excess's spread about its expectation kept), with its
-   exact sigma, localized the same way. No corrector that sees one range at a time does better on this profile.
+   exact sigma, localized the same way; "median ceiling" outputs the conditional median instead of the mean (the
+   late excess is skewed, and RLS, a least-squares filter, does a little better on the median). The geometric
+   delay of a slab or of the detour round a person counts as fixed by the link's state, so the ceiling is generous.
+   No corrector that sees one range at a time does better on this profile.
 
 "cut" is 1 - mean error / mean error of raw+RLS, the paper's bias reduction rate (Fig. 11: 63-67 %).
 
@@ -109,6 +112,7 @@ def score_walk(walk: str, model_path: Path, work: Path, *, seed: int, minutes: f
         "raw": _figures(lab, lab.range_m, np.full(n, 0.1), None, run),
         "oluc": _figures(lab, cor.range_m, cor.sigma_m, cor.p_los, run),
         "ceiling": _figures(lab, ceiling.range_mean_m, ceiling.sigma_m, None, run),
+        "ceiling_median": _figures(lab, ceiling.range_median_m, ceiling.sigma_m, None, run),
     }
     truth_m, nlos = lab.true_range_m, lab.nlos == 1
     clean = np.abs(lab.range_m - truth_m) <= 1.0
@@ -119,7 +123,8 @@ def score_walk(walk: str, model_path: Path, work: Path, *, seed: int, minutes: f
     res["nlos_fraction"] = float(nlos.mean())
     res["accuracy"] = float(np.mean((cor.p_los < 0.5) == nlos))
     base = res["raw"]["rls"]["mean_2d_m"]
-    res["cut"] = {f"{m}+{e}": 1.0 - res[m][e]["mean_2d_m"] / base for m in ("oluc", "ceiling") for e in ESTIMATORS}
+    res["cut"] = {f"{m}+{e}": 1.0 - res[m][e]["mean_2d_m"] / base
+                  for m in ("oluc", "ceiling", "ceiling_median") for e in ESTIMATORS}
     return res
 
 
@@ -133,7 +138,8 @@ def run_bench(work: Path, *, walks: Sequence[str], seed: int = 0, minutes: float
 
 def format_table(res: dict) -> str:
     head = ("| walk | NLoS share | LaNANN acc. | raw+RLS | OLUC+RLS (cut) | ceiling+RLS (cut) | raw+GTSAM | "
-            "OLUC+GTSAM (cut) | ceiling+GTSAM (cut) | range RMSE LoS / NLoS raw, OLUC, ceiling |")
+            "OLUC+GTSAM (cut) | ceiling+GTSAM (cut) | median ceiling+RLS (cut) | "
+            "range RMSE LoS / NLoS raw, OLUC, ceiling |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for w, r in res["walks"].items():
         m = lambda k, e: r[k][e]["mean_2d_m"]  # noqa: E731
@@ -144,6 +150,7 @@ def format_table(res: dict) -> str:
             f"{m('oluc', 'rls'):.3f} ({c('oluc+rls')}) | {m('ceiling', 'rls'):.3f} ({c('ceiling+rls')}) | "
             f"{m('raw', 'gtsam'):.3f} | {m('oluc', 'gtsam'):.3f} ({c('oluc+gtsam')}) | "
             f"{m('ceiling', 'gtsam'):.3f} ({c('ceiling+gtsam')}) | "
+            f"{m('ceiling_median', 'rls'):.3f} ({c('ceiling_median+rls')}) | "
             + ", ".join(f"{rr[k]['los']:.3f} / {rr[k]['nlos']:.3f}" for k in ("raw", "oluc", "ceiling")) + " |")
     cuts = {k: [r["cut"][k] for r in res["walks"].values()] for k in next(iter(res["walks"].values()))["cut"]}
     lines.append("")

@@ -4,30 +4,20 @@ by running the bench, not here."""
 
 from __future__ import annotations
 
-import functools
-import importlib.util
 import json
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from bench_support import load_bench
 
 from calib.measurement import UwbTable
 from models.artifact import load_model
 
-BENCH = Path(__file__).resolve().parents[1] / "bench" / "accuracy_rcv.py"
 
-
-@functools.cache
 def _bench():
-    spec = importlib.util.spec_from_file_location("accuracy_rcv", BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    # dataclasses resolve their module through sys.modules while the class is built
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return load_bench("accuracy_rcv")
 
 
 def test_anchor_geometry_names_what_the_anchors_leave_observable() -> None:

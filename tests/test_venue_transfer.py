@@ -4,26 +4,15 @@ per-range ceiling. The full nine-walk table is measured by running the bench."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import pytest
-
-BENCH = Path(__file__).resolve().parents[1] / "bench" / "accuracy_venue.py"
-
-
-def _bench():
-    spec = importlib.util.spec_from_file_location("accuracy_venue", BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+from bench_support import load_bench
 
 
 @pytest.mark.slow
 def test_lab_trained_cascade_transfers_to_a_venue_walk(tmp_path: Path) -> None:
-    res = _bench().run_bench(tmp_path, walks=["venue-lemniscate-2"], seed=0, minutes=1.5)
+    res = load_bench("accuracy_venue").run_bench(tmp_path, walks=["venue-lemniscate-2"], seed=0, minutes=1.5)
     r = res["walks"]["venue-lemniscate-2"]
     mean = {f"{m}+{e}": r[m][e]["mean_2d_m"] for m in ("raw", "oluc", "ceiling") for e in ("rls", "gtsam")}
     rmse = {f"{m}+{e}": r[m][e]["rmse_2d_m"] for m in ("raw", "oluc", "ceiling") for e in ("rls", "gtsam")}
