@@ -22,7 +22,7 @@ What runs (CLI steps in-process, as ``oluc demo`` runs them, so the figures are 
 
 "cut" is 1 - mean error / mean error of raw+RLS, the paper's bias reduction rate (Fig. 11: 63-67 %).
 
-Measured (``--work /tmp/venue``, 5-minute walks, seed 0, about 8 min on two cores) in the README.
+Measured (5-minute walks, seed 0, about 4 min on two cores): the table in the README.
 """
 
 from __future__ import annotations
