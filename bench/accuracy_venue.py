@@ -15,7 +15,7 @@ What runs (CLI steps in-process, as ``oluc demo`` runs them, so the figures are 
 3. The ceiling (:func:`calib.sim.ceiling.per_range_ceiling`): the same walk's ranges as a perfect per-range corrector
    would give them (every term fixed by the link's state removed exactly, the expected late-detection excess
    included; the noise, the multipath field and the late excess's spread about its expectation kept), with its
-   exact sigma, localized the same way; "median ceiling" outputs the conditional median instead of the mean (the
+   sigma, localized the same way; "median ceiling" outputs the conditional median instead of the mean (the
    late excess is skewed, and RLS, a least-squares filter, does a little better on the median). The geometric
    delay of a slab or of the detour round a person counts as fixed by the link's state, so the ceiling is generous.
    No corrector that sees one range at a time does better on this profile.

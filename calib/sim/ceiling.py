@@ -41,7 +41,8 @@ class CeilingRanges:
     """Per row of the session's ``labels.uwb.csv`` (same order): the session's labelled rows, and what a perfect
     per-range corrector outputs. range_mean_m: the conditional-mean correction (what a net trained for squared
     error approaches); range_median_m: the conditional median (the late excess's lognormal median removed);
-    sigma_m: the standard deviation of what is left, known exactly."""
+    sigma_m: the standard deviation of what is left, from the profile (the white noise at its floor: on a weak first
+    path it is larger)."""
 
     labels: UwbTable
     range_mean_m: NDArray[np.float64]
