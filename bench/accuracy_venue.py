@@ -34,6 +34,7 @@ import logging
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -47,13 +48,15 @@ from app.cli import run_captured  # noqa: E402
 from app.demo import LAB_SCENARIOS, VENUES  # noqa: E402
 from calib.measurement import UwbTable  # noqa: E402
 from calib.sim.ceiling import per_range_ceiling  # noqa: E402
-from calib.site import read_site  # noqa: E402
+from calib.site import Site, read_site  # noqa: E402
 from calib.trajectory import Trajectory, read_trajectory  # noqa: E402
-from fusion.localize import RangeSource, localize, measurements_for_tags, site_anchors  # noqa: E402
+from fusion.localize import DEFAULT_SIGMA_M, RangeSource, localize, measurements_for_tags, site_anchors  # noqa: E402
 from fusion.metrics import score  # noqa: E402
 from fusion.rls import RlsConfig  # noqa: E402
 from fusion.smoother import SmootherConfig  # noqa: E402
+from fusion.types import Anchors  # noqa: E402
 from models.artifact import load_model  # noqa: E402
+from models.cascade import CascadeModel  # noqa: E402
 
 ESTIMATORS = ("rls", "gtsam")
 
@@ -74,20 +77,32 @@ def train_on_lab(work: Path, *, seed: int, minutes: float | None) -> Path:
     return model
 
 
+@dataclass(frozen=True)
+class _Venue:
+    """What every method of one walk is localized in and scored against, read once."""
+
+    site: Site
+    anchors: Anchors
+    truth: Trajectory
+    height_m: float | None
+
+    @classmethod
+    def read(cls, run: Path, table: UwbTable) -> "_Venue":
+        site = read_site(run / "site.toml")
+        return cls(site, site_anchors(site), read_trajectory(run / "truth.csv"),
+                   site.tag_height_m(table.tag[0] if len(table) else ""))
+
+
 def _figures(table: UwbTable, range_m: np.ndarray, sigma_m: np.ndarray, p_los: np.ndarray | None,
-             run: Path) -> dict[str, dict[str, float]]:
-    site = read_site(run / "site.toml")
-    anchors = site_anchors(site)
-    truth = read_trajectory(run / "truth.csv")
-    height = site.tag_height_m(table.tag[0] if len(table) else "")
+             venue: _Venue) -> dict[str, dict[str, float]]:
     cols = {"r": range_m, "s": sigma_m, "p": np.full(len(table), np.nan) if p_los is None else p_los}
-    meas = measurements_for_tags(table, anchors, source=RangeSource(range_column="r", sigma_column="s",
-                                                                     p_los_column="p"), columns=cols)[0].meas
+    meas = measurements_for_tags(table, venue.anchors, source=RangeSource(range_column="r", sigma_column="s",
+                                                                           p_los_column="p"), columns=cols)[0].meas
     out = {}
     for est_name in ESTIMATORS:
-        est, _ = localize(meas, anchors, method=est_name, rls_config=RlsConfig(height_m=height),
-                          smoother_config=SmootherConfig(height_m=height))
-        sc = score(Trajectory(est.t_s, est.p_site), truth, window_s=site.eval_window_s)
+        est, _ = localize(meas, venue.anchors, method=est_name, rls_config=RlsConfig(height_m=venue.height_m),
+                          smoother_config=SmootherConfig(height_m=venue.height_m))
+        sc = score(Trajectory(est.t_s, est.p_site), venue.truth, window_s=venue.site.eval_window_s)
         out[est_name] = {"mean_2d_m": float(sc.mean_2d_m), "rmse_2d_m": float(sc.rmse_2d_m)}
     return out
 
@@ -97,7 +112,7 @@ def _range_rmse(err: np.ndarray, rows: np.ndarray) -> float:
     return float(np.sqrt(np.mean(err[rows] ** 2))) if rows.any() else float("nan")
 
 
-def score_walk(walk: str, model_path: Path, work: Path, *, seed: int, minutes: float | None) -> dict:
+def score_walk(walk: str, model: CascadeModel, work: Path, *, seed: int, minutes: float | None) -> dict:
     """Steps 2-3 for one walk."""
     run = work / "sim" / walk
     walk_seed = seed + 100 + VENUES.index(walk)
@@ -105,14 +120,13 @@ def score_walk(walk: str, model_path: Path, work: Path, *, seed: int, minutes: f
     run_captured(["simulate", walk, "--out", run, "--seed", walk_seed, *dur])
     ceiling = per_range_ceiling(walk, seed=walk_seed, minutes=minutes)
     lab = ceiling.labels
-    model = load_model(model_path)
+    venue = _Venue.read(run, lab)
     cor = model.predict_table(lab, warn=False)
-    n = len(lab)
     res = {
-        "raw": _figures(lab, lab.range_m, np.full(n, 0.1), None, run),
-        "oluc": _figures(lab, cor.range_m, cor.sigma_m, cor.p_los, run),
-        "ceiling": _figures(lab, ceiling.range_mean_m, ceiling.sigma_m, None, run),
-        "ceiling_median": _figures(lab, ceiling.range_median_m, ceiling.sigma_m, None, run),
+        "raw": _figures(lab, lab.range_m, np.full(len(lab), DEFAULT_SIGMA_M), None, venue),
+        "oluc": _figures(lab, cor.range_m, cor.sigma_m, cor.p_los, venue),
+        "ceiling": _figures(lab, ceiling.range_mean_m, ceiling.sigma_m, None, venue),
+        "ceiling_median": _figures(lab, ceiling.range_median_m, ceiling.sigma_m, None, venue),
     }
     truth_m, nlos = lab.true_range_m, lab.nlos == 1
     clean = np.abs(lab.range_m - truth_m) <= 1.0
@@ -131,7 +145,7 @@ def score_walk(walk: str, model_path: Path, work: Path, *, seed: int, minutes: f
 def run_bench(work: Path, *, walks: Sequence[str], seed: int = 0, minutes: float | None = None) -> dict:
     t0 = time.perf_counter()
     with contextlib.redirect_stdout(sys.stderr):
-        model = train_on_lab(work, seed=seed, minutes=minutes)
+        model = load_model(train_on_lab(work, seed=seed, minutes=minutes))
         walks_out = {w: score_walk(w, model, work, seed=seed, minutes=minutes) for w in walks}
     return {"seed": seed, "minutes": minutes, "walks": walks_out, "seconds": time.perf_counter() - t0}
 
