@@ -46,3 +46,13 @@ class ModelError(OlucError):
 
 class AlignmentError(OlucError):
     """Two streams (mocap and UWB) that do not overlap or do not agree."""
+
+
+class OutputError(OlucError):
+    """An output that cannot be written: a read-only or full file system, no permission, a directory where a file
+    is wanted or the reverse, or a directory the command may not replace. Names the path the user gave."""
+
+    def __init__(self, reason: str, *, path: str | Path) -> None:
+        self.path = str(path)
+        self.reason = reason
+        super().__init__(f"{self.path}: {reason}")
