@@ -17,6 +17,7 @@ from typing import Iterator, Sequence
 import numpy as np
 
 from app.cli import run_captured
+from calib.atomic import make_dirs
 from calib.trajectory import Trajectory, read_trajectory, write_trajectory
 
 log = logging.getLogger(__name__)
@@ -106,7 +107,7 @@ def run_demo(
     (None: the scenarios' own)."""
     res = DemoResult(out, out / "report.html")
     sim, models_dir = out / "sim", out / "models"
-    models_dir.mkdir(parents=True, exist_ok=True)
+    make_dirs(models_dir)
     dur = () if minutes is None else ("--minutes", str(minutes))
 
     def step(name: str) -> None:

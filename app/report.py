@@ -20,6 +20,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from calib.atomic import write_text_atomic  # noqa: E402
 from calib.errors import InputError  # noqa: E402
 from calib.measurement import UwbTable  # noqa: E402
 from calib.site import Site, read_site  # noqa: E402
@@ -291,6 +292,5 @@ def build_report(inputs: list[Path], out: Path, *, title: str = "OLUC report") -
         f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
         f"<style>{CSS}</style></head><body><h1>{html.escape(title)}</h1>{''.join(sections)}</body></html>"
     )
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(doc, encoding="utf-8")
+    write_text_atomic(out, doc)
     return runs

@@ -15,6 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib.csvtext import read_records
+from calib.atomic import write_text_atomic
 from calib.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -170,6 +171,4 @@ def write_pose_csv(track: PoseTrack, path: str | Path) -> None:
         bad = int(np.flatnonzero(~np.all(np.isfinite(values), axis=1))[0])
         raise ValueError(f"pose row {bad} holds a non-finite value")
     lines = [",".join(POSE_COLUMNS)] + [",".join(map(repr, row)) for row in values.tolist()]
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", encoding="utf-8", newline="") as fh:
-        fh.write("\n".join(lines) + "\n")
+    write_text_atomic(path, "\n".join(lines) + "\n")

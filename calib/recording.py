@@ -7,6 +7,7 @@ second, so a crash loses nothing already received.
 
 from __future__ import annotations
 
+import errno
 import logging
 import math
 import os
@@ -18,6 +19,7 @@ from types import TracebackType
 
 import numpy as np
 
+from calib.atomic import make_dirs, output_error, output_errors
 from calib.errors import InputError
 from calib.measurement import UwbTable
 from calib.protocol import BadLine, Reading, parse_line, readings_to_columns
@@ -109,8 +111,11 @@ class RecordingWriter:
 
     def __init__(self, path: str | Path, *, fsync_interval_s: float = 1.0) -> None:
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = open(self.path, "ab", buffering=0)
+        if self.path.is_dir():
+            raise output_error(OSError(errno.EISDIR, "is a directory"), self.path)
+        make_dirs(self.path.parent)
+        with output_errors(self.path):
+            self._fh = open(self.path, "ab", buffering=0)
         self._fsync_interval_s = fsync_interval_s
         self._last_sync = time.monotonic()
         self._unsynced = False

@@ -13,6 +13,7 @@ import numpy as np
 import tomli_w
 from numpy.typing import NDArray
 
+from calib.atomic import write_text_atomic
 from calib.errors import InputError
 
 
@@ -125,6 +126,4 @@ def site_to_dict(site: Site) -> dict[str, Any]:
 
 
 def write_site(site: Site, path: str | Path) -> None:
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "wb") as fh:
-        tomli_w.dump(site_to_dict(site), fh)
+    write_text_atomic(path, tomli_w.dumps(site_to_dict(site)))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import errno
 import io
 import math
 from dataclasses import dataclass
@@ -12,6 +13,7 @@ from types import TracebackType
 import numpy as np
 from numpy.typing import NDArray
 
+from calib.atomic import atomic_file, make_dirs, output_error, output_errors
 from calib.errors import InputError
 
 _COV = ("cov_xx", "cov_yy", "cov_zz")
@@ -125,8 +127,7 @@ def _row(t: float, p: NDArray, cov: NDArray | None, tag: str | None) -> list[str
 
 
 def write_trajectory(traj: Trajectory, path: str | Path) -> None:
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", encoding="utf-8", newline="") as fh:
+    with atomic_file(path, "w", newline="") as fh:
         w = csv.writer(fh, lineterminator="\n")
         w.writerow(_header(traj.cov_site is not None, traj.tag is not None))
         for i in range(len(traj)):
@@ -139,8 +140,7 @@ def write_trajectory(traj: Trajectory, path: str | Path) -> None:
 
 def write_tum(traj: Trajectory, path: str | Path) -> None:
     """TUM format ``t tx ty tz qx qy qz qw`` (identity orientation: UWB gives no attitude)."""
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", encoding="utf-8") as fh:
+    with atomic_file(path, "w", newline="") as fh:
         for t, p in zip(traj.t_s.tolist(), traj.p_site.tolist()):
             fh.write(f"{t:.6f} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f} 0 0 0 1\n")
 
@@ -150,9 +150,12 @@ class TrajectoryWriter:
 
     def __init__(self, path: str | Path, *, with_cov: bool = True, with_tag: bool = True) -> None:
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if self.path.is_dir():
+            raise output_error(OSError(errno.EISDIR, "is a directory"), self.path)
+        make_dirs(self.path.parent)
         new = not self.path.exists() or self.path.stat().st_size == 0
-        self._fh = open(self.path, "a", encoding="utf-8", newline="")
+        with output_errors(self.path):
+            self._fh = open(self.path, "a", encoding="utf-8", newline="")
         self._w = csv.writer(self._fh, lineterminator="\n")
         self._with_cov, self._with_tag = with_cov, with_tag
         if new:

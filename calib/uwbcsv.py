@@ -11,6 +11,7 @@ from typing import Iterable
 
 import numpy as np
 
+from calib.atomic import write_text_atomic
 from calib.errors import InputError
 from calib.measurement import COLUMNS, DERIVED_COLUMNS, UwbTable
 
@@ -156,9 +157,7 @@ def _fmt_float(x: float) -> str:
 def write_uwb_csv(table: UwbTable, path: str | Path) -> None:
     """Write a UWB CSV: known columns in canonical order, then extras. Missing values are empty cells."""
     text = format_uwb_csv(table)
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", encoding="utf-8", newline="") as fh:
-        fh.write(text)
+    write_text_atomic(path, text)
 
 
 def format_uwb_csv(table: UwbTable) -> str:

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from calib.atomic import atomic_file
 from calib.errors import InputError, ModelError
 
 log = logging.getLogger(__name__)
@@ -71,8 +72,12 @@ class AnnFusion:
 
     def save(self, path: str | Path) -> None:
         arrays = {f"w{i}": w for i, w in enumerate(self.weights)} | {f"b{i}": b for i, b in enumerate(self.biases)}
-        np.savez(path, format=np.array(_FORMAT), n_layers=np.array(len(self.weights)), x_mean_m=self.x_mean_m,
-                 x_scale_m=self.x_scale_m, y_scale_m=np.array(self.y_scale_m), **arrays)
+        p = Path(path)
+        if p.suffix != ".npz":  # what np.savez does with a file name
+            p = p.with_name(p.name + ".npz")
+        with atomic_file(p, "wb") as fh:
+            np.savez(fh, format=np.array(_FORMAT), n_layers=np.array(len(self.weights)), x_mean_m=self.x_mean_m,
+                     x_scale_m=self.x_scale_m, y_scale_m=np.array(self.y_scale_m), **arrays)
 
     @classmethod
     def load(cls, path: str | Path) -> "AnnFusion":

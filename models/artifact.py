@@ -23,6 +23,7 @@ import math
 from pathlib import Path
 from typing import Any, Mapping
 
+from calib.atomic import write_text_atomic
 from calib.errors import ModelError
 from models.cascade import CLASSES, CascadeModel, Regressor
 from models.features import ALL_FEATURES, Domain, Standardizer
@@ -110,11 +111,7 @@ def save_model(model: CascadeModel, path: str | Path) -> None:
     body = model_to_dict(model)
     doc = {"format": FORMAT, "format_version": FORMAT_VERSION,
            "sha256": hashlib.sha256(_canonical(body).encode()).hexdigest(), "model": body}
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(p.name + ".tmp")
-    tmp.write_text(json.dumps(doc, allow_nan=False) + "\n", encoding="utf-8")
-    tmp.replace(p)
+    write_text_atomic(path, json.dumps(doc, allow_nan=False) + "\n")
 
 
 def load_model(path: str | Path) -> CascadeModel:

@@ -13,6 +13,7 @@ from typing import Sequence
 
 import numpy as np
 
+from calib.atomic import make_dirs, write_text_atomic
 from calib.errors import InputError
 from models.cascade import CLASSES, CascadeModel
 from models.infer import Mlp
@@ -216,9 +217,8 @@ void {name}_measurement(float range_m, float rss_dbm, float fppl_dbm, {name}_res
 def export_c(model: CascadeModel, out_dir: str | Path, *, name: str = "oluc_cascade") -> list[Path]:
     """Write ``<name>.h`` and ``<name>.c`` into ``out_dir``; returns their paths."""
     header, source = generate_c(model, name)
-    d = Path(out_dir)
-    d.mkdir(parents=True, exist_ok=True)
+    d = make_dirs(out_dir)
     h, c = d / f"{name}.h", d / f"{name}.c"
-    h.write_text(header, encoding="utf-8")
-    c.write_text(source, encoding="utf-8")
+    write_text_atomic(h, header)
+    write_text_atomic(c, source)
     return [h, c]

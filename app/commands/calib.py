@@ -9,6 +9,7 @@ import tomllib
 from pathlib import Path
 
 from app.commands._common import print_json
+from calib.atomic import check_output_file
 from calib.clock import ClockModel
 from calib.errors import InputError
 from calib.labels import LabelReport, label_measurements, site_with_survey
@@ -202,6 +203,9 @@ def run(args: argparse.Namespace) -> int:
     session = args.session or _session_name(uwb_path)
     if out.resolve() == uwb_path.resolve():
         raise InputError("--out would overwrite the UWB input", path=out)
+    for target in (out, args.site_out):
+        if target is not None:
+            check_output_file(target)
     labelled, report = label_measurements(
         uwb, take, site, time_offset_s=args.time_offset, nlos=args.nlos, session=session,
         max_gap_s=args.max_gap, bodies=bodies, clock=clock, latency_s=args.latency,

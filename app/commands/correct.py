@@ -12,6 +12,7 @@ import logging
 
 import numpy as np
 
+from calib.atomic import check_output_file
 from calib.uwbcsv import read_measurements, write_uwb_csv
 from models.artifact import load_model
 
@@ -31,6 +32,7 @@ def _cells(values: np.ndarray) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_output_file(args.out)
     model = load_model(args.model)
     table = read_measurements(args.uwb)
     out = model.predict_table(table)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from calib.atomic import check_output_dir
 from models.artifact import load_model
 from models.export_c import export_c
 
@@ -17,6 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_output_dir(args.out)
     paths = export_c(load_model(args.model), args.out, name=args.name)
     print("\n".join(str(p) for p in paths))
     return 0

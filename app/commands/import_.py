@@ -7,6 +7,7 @@ import importlib
 from pathlib import Path
 
 from app.commands._common import print_json
+from calib.atomic import check_output_dir
 from calib.errors import InputError
 from calib.importers import NAMES
 
@@ -24,6 +25,7 @@ def run(args: argparse.Namespace) -> int:
     src = Path(args.src)
     if not src.is_dir():
         raise InputError("not a folder", path=src)
+    check_output_dir(args.out)
     mod = importlib.import_module(f"calib.importers.{args.dataset}")
     report = mod.import_dataset(src, Path(args.out))
     if args.json:

@@ -14,6 +14,7 @@ import logging
 import numpy as np
 
 from app.commands._common import print_json
+from calib.atomic import check_output_file
 from calib.errors import InputError
 from calib.measurement import UwbTable, concat
 from calib.site import read_site
@@ -97,6 +98,9 @@ def _model_columns(model_path: str, table: UwbTable) -> dict[str, np.ndarray]:
 
 
 def run(args: argparse.Namespace) -> int:
+    for out in (args.out, args.tum):
+        if out is not None:
+            check_output_file(out)
     site = read_site(args.site)
     anchors = site_anchors(site)
     table = read_measurements(args.uwb)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from calib.atomic import check_output_file
 from calib.errors import InputError
 
 
@@ -24,6 +25,7 @@ def run(args: argparse.Namespace) -> int:
         if not p.exists():
             raise InputError("no such file or directory", path=p)
     out = Path(args.out)
+    check_output_file(out)
     build_report(inputs, out, title=args.title)
     print(f"report written to {out}")
     return 0

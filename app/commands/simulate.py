@@ -21,7 +21,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         f"Scenarios: {', '.join(scenario_names())}.",
     )
     p.add_argument("scenario", metavar="SCENARIO", help="e.g. lab-los, venue-line-2, office-loop")
-    p.add_argument("--out", required=True, metavar="DIR", help="run directory to write (created if missing)")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="run directory to write, whole or not at all; an existing one is replaced only if it is "
+                        "empty or an earlier simulated run (whatever was added to it since goes too)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0); a seed fixes every byte written")
     p.add_argument("--minutes", type=float, default=None, metavar="M", help="duration (default: the scenario's)")
     p.set_defaults(func=run)
@@ -29,11 +31,16 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     try:
-        get_scenario(args.scenario)
+        sc = get_scenario(args.scenario)
     except ValueError as exc:
         raise InputError(str(exc), column="SCENARIO") from None
-    if args.minutes is not None and not args.minutes >= 0.5:
-        raise InputError(f"must be at least 0.5, got {args.minutes:g}", column="--minutes")
+    if args.minutes is not None and not args.minutes >= sc.min_minutes:
+        why = ""
+        if sc.walk == "stationary":
+            dwell_s = sc.min_minutes * 60.0 / sc.stationary_points
+            why = f" ({sc.stationary_points} tripod placements of {dwell_s:g} s each, setting up included)"
+        raise InputError(f"{sc.name} needs at least {sc.min_minutes:g} minutes{why}, got {args.minutes:g}",
+                         column="--minutes")
     t0 = time.perf_counter()
     s = simulate(args.scenario, args.out, seed=args.seed, minutes=args.minutes)
     print(

@@ -10,6 +10,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from app.commands._common import print_json
+from calib.atomic import check_output_file
 from calib.errors import InputError
 from calib.measurement import UwbTable, concat
 from calib.uwbcsv import read_measurements
@@ -105,6 +106,7 @@ def run(args: argparse.Namespace) -> int:
     # torch loads here, not when the CLI starts: the other commands never need it
     from models.train import DEFAULT_GRID, TrainConfig, cross_validate, train_cascade
 
+    check_output_file(args.out)  # before minutes of training, not after
     table = _read(args.data)
     features = parse_feature_list(args.features) if args.features else None
     config = replace(TrainConfig(), target=args.target, combine=args.combine, features=features)

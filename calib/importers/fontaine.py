@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from calib.atomic import make_dirs
 from calib.errors import InputError
 from calib.importers import ImportReport
 from calib.measurement import UwbTable
@@ -242,7 +243,7 @@ def import_dataset(src: Path, out: Path) -> ImportReport:
     """Write ``iiot19.uwb.csv``, ``iiot20.uwb.csv`` and ``iiot19.site.toml`` into ``out``."""
     src, out = Path(src), Path(out)
     report = ImportReport("fontaine")
-    out.mkdir(parents=True, exist_ok=True)
+    make_dirs(out)
     for subset in SUBSETS:
         table = load_subset(src, subset)
         path = out / f"{subset}.uwb.csv"

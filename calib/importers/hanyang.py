@@ -29,6 +29,7 @@ from typing import Literal
 
 import numpy as np
 
+from calib.atomic import make_dirs
 from calib.errors import InputError
 from calib.importers import ImportReport
 from calib.measurement import UwbTable, concat
@@ -570,7 +571,7 @@ def import_dataset(src: Path, out: Path) -> ImportReport:
     """Static: ``static_los.uwb.csv``, ``static_nlos.uwb.csv``. Walks: ``dynamic/<los|nlos>_<A|B>_case<N>/``."""
     src, out = Path(src), Path(out)
     report = ImportReport("hanyang")
-    out.mkdir(parents=True, exist_ok=True)
+    make_dirs(out)
     tables, cleaning = read_hanyang_static_all(src)
     for name, table in tables.items():
         path = out / f"static_{name}.uwb.csv"

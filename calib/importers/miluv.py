@@ -37,6 +37,7 @@ import numpy as np
 import tomli_w
 from numpy.typing import NDArray
 
+from calib.atomic import make_dirs, write_text_atomic
 from calib.csvtext import read_records, read_text
 from calib.errors import InputError
 from calib.importers import ImportReport
@@ -367,13 +368,13 @@ def _import_run(
         f"Obstacles: config/ does not say which anchors they shield (the devkit's example: {_DEVKIT_OBSTACLES});",
         "  uwb.csv leaves nlos empty.",
     ]
-    run_out.mkdir(parents=True, exist_ok=True)
+    make_dirs(run_out)
     uwb_out = run_out / "uwb.csv"
     pose_out = run_out / "mocap" / f"{robot}.pose.csv"
     site_out = run_out / "site.toml"
     write_uwb_csv(table, uwb_out)
     write_pose_csv(pose, pose_out)
-    site_out.write_text(_site_text(site, header), encoding="utf-8")
+    write_text_atomic(site_out, _site_text(site, header))
 
     # Rows are measured on what the project's readers load back, not on what was meant to be written.
     back = read_uwb_csv(uwb_out)

@@ -33,6 +33,7 @@ import numpy as np
 import tomli_w
 from numpy.typing import NDArray
 
+from calib.atomic import make_dirs, write_text_atomic
 from calib.csvtext import read_records, read_text
 from calib.errors import InputError
 from calib.importers import ImportReport
@@ -228,14 +229,14 @@ def _import_sequence(seq_dir: Path, run_out: Path, report: ImportReport) -> NDAr
         "[rcv] t0_wall_clock: the wall-clock stamp (no zone in the data) of t = 0 in uwb.csv, truth.csv, mocap/.",
         "[rcv.anchor_q_xyzw]: the anchors' mocap orientations, kept as published.",
     ]
-    run_out.mkdir(parents=True, exist_ok=True)
+    make_dirs(run_out)
     uwb_out, pose_out, truth_out, site_out = (
         run_out / "uwb.csv", run_out / "mocap" / "tag.pose.csv", run_out / "truth.csv", run_out / "site.toml"
     )
     write_uwb_csv(table, uwb_out)
     write_pose_csv(pose, pose_out)
     write_trajectory(Trajectory(pose.t_s, pose.p_site), truth_out)
-    site_out.write_text(_site_text(site, header), encoding="utf-8")
+    write_text_atomic(site_out, _site_text(site, header))
 
     # Rows are measured on what the project's readers load back, not on what was meant to be written.
     back = read_uwb_csv(uwb_out)

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from calib.atomic import write_text_atomic
 from calib.sim.motion import quat_xyzw_from_rotation
 
 SITE_TO_MOTIVE = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
@@ -104,6 +105,4 @@ def write_motive_csv(
             block[i] = ",,,,,,,"
         blocks.append(block)
     lines += [",".join(row) for row in zip(*blocks)]
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", encoding="utf-8", newline="") as fh:
-        fh.write("\r\n".join(lines) + "\r\n")
+    write_text_atomic(path, "\r\n".join(lines) + "\r\n")

@@ -26,6 +26,7 @@ import tomli_w
 from numpy.typing import NDArray
 
 from calib import dw1000
+from calib.atomic import atomic_dir, output_errors, write_text_atomic
 from calib.measurement import UwbTable
 from calib.protocol import with_checksum
 from calib.recording import RecordingWriter
@@ -36,7 +37,7 @@ from calib.sim.motion import (
 )
 from calib.sim.motive import RigidBodyTrack, SITE_TO_MOTIVE, write_motive_csv
 from calib.sim.radio import DEFAULT_PROFILE, FieldValues, LinkGeometry, RadioProfile, measure
-from calib.sim.scenarios import Scenario, get_scenario
+from calib.sim.scenarios import STATIONARY_SETUP_S, STATIONARY_STEP_AWAY_S, Scenario, get_scenario
 from calib.site import Site, TagSpec, write_site
 from calib.trajectory import Trajectory
 from calib.uwbcsv import write_uwb_csv
@@ -144,7 +145,7 @@ def _stationary_walk(sc: Scenario, duration_s: float, rate_hz: float, rng: np.ra
                 rotation_zyx(yaw[idx], np.zeros(n), np.zeros(n)))
     dwell = duration_s / k
     # The operator pauses the log while moving the tripod and stepping away.
-    windows = [(i * dwell + 3.0, (i + 1) * dwell - 2.0) for i in range(k)]
+    windows = [(i * dwell + STATIONARY_SETUP_S, (i + 1) * dwell - STATIONARY_STEP_AWAY_S) for i in range(k)]
     return walk, placements, windows
 
 
@@ -168,8 +169,7 @@ def _write_truth(traj: Trajectory, path: Path) -> None:
     has 36,000 rows. 1e-10 s and 1e-10 m are far below anything the truth is used for."""
     rows = np.column_stack([traj.t_s, traj.p_site]).tolist()
     text = "t,x,y,z\n" + "".join("%.10f,%.10f,%.10f,%.10f\n" % tuple(r) for r in rows)
-    with open(path, "w", encoding="utf-8", newline="") as fh:
-        fh.write(text)
+    write_text_atomic(path, text)
 
 
 def _capture_start(seed: int, name: str) -> str:
@@ -200,13 +200,32 @@ def simulate(
     profile: RadioProfile = DEFAULT_PROFILE,
     rig: RigProfile = DEFAULT_RIG,
 ) -> SimSummary:
-    """Simulate ``scenario`` and write its run directory to ``out_dir``. Deterministic for a seed."""
+    """Simulate ``scenario`` and write its run directory to ``out_dir``. Deterministic for a seed.
+
+    The directory appears whole or not at all (:func:`calib.atomic.atomic_dir`): an existing one is replaced at the
+    end only when it is empty or an earlier simulated run (:func:`is_simulated_run`), files added to it since
+    (labels, estimates of the old data) included; any other is refused before anything is simulated."""
     sc = get_scenario(scenario) if isinstance(scenario, str) else scenario
     duration_s = float((sc.minutes if minutes is None else minutes) * 60.0)
-    if not duration_s >= 30.0:
-        raise ValueError(f"minutes must be at least 0.5, got {duration_s / 60.0:g}")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    if not duration_s >= sc.min_minutes * 60.0 - 1e-9:
+        raise ValueError(f"{sc.name} needs at least {sc.min_minutes:g} minutes, got {duration_s / 60.0:g}")
+    final = Path(out_dir)
+    with atomic_dir(final, may_replace=is_simulated_run) as out:
+        return _simulate_into(sc, out, final, seed=seed, duration_s=duration_s, profile=profile, rig=rig)
+
+
+# What every simulated run directory holds (mocap.csv only where the scenario has mocap).
+SIM_FILES = ("uwb.log", "site.toml", "labels.uwb.csv", "truth.csv", "clock.toml")
+
+
+def is_simulated_run(path: Path) -> bool:
+    """A directory ``simulate`` wrote: it may be replaced by a new simulation."""
+    return all((path / name).is_file() for name in SIM_FILES)
+
+
+def _simulate_into(sc: Scenario, out: Path, final: Path, *, seed: int, duration_s: float, profile: RadioProfile,
+                   rig: RigProfile) -> SimSummary:
+    """Simulate into the (new, empty) folder ``out``, which becomes ``final`` once the run is complete."""
     env_ss, run_ss = _seed(seed, sc.venue), _seed(seed, sc.name)
     rng_motion, rng_people, rng_radio, rng_rig, rng_clock = (np.random.default_rng(s) for s in run_ss.spawn(5))
     rate = rig.mocap_rate_hz
@@ -332,8 +351,7 @@ def simulate(
         # Serial.println ends the line in CR LF; the recorder keeps everything before the LF.
         lines.append((float(t_host[i]), line.encode("ascii") + b"\r"))
     log_path = out / "uwb.log"
-    log_path.unlink(missing_ok=True)
-    with RecordingWriter(log_path) as writer:
+    with output_errors(log_path), RecordingWriter(log_path) as writer:
         # The firmware's greeting, as the port opens: not a reading, so every reader counts it as a bad line.
         t_boot = round(float(t_host[0]) - 0.3, 6) if n else 0.0
         writer.write(t_boot, b"OLUC DWM1000 tag fw 1.2 ready\r")
@@ -368,7 +386,7 @@ def simulate(
     else:
         cols["group"] = np.full(len(w), f"{sc.name}/seed{seed}", dtype=object)
         extra = {}
-    labels = UwbTable.from_arrays(extra=extra, source=str(out / "labels.uwb.csv"), **cols)
+    labels = UwbTable.from_arrays(extra=extra, source=str(final / "labels.uwb.csv"), **cols)
     write_uwb_csv(labels, out / "labels.uwb.csv")
 
     # Truth: the tag antenna at the frame times, on the host clock (the tape positions for the tripod set).
@@ -411,8 +429,8 @@ def simulate(
         extra=extra_tables,
     )
     write_site(site, out / "site.toml")
-    with open(out / "clock.toml", "wb") as fh:
-        tomli_w.dump({"offset_s": clock.offset_s, "drift_ppm": clock.drift_ppm, "t0_s": clock.t0_s}, fh)
+    write_text_atomic(out / "clock.toml", tomli_w.dumps(
+        {"offset_s": clock.offset_s, "drift_ppm": clock.drift_ppm, "t0_s": clock.t0_s}))
 
     files = ["uwb.log", "site.toml", "labels.uwb.csv", "truth.csv", "clock.toml"]
     mocap_path = out / "mocap.csv"
@@ -434,9 +452,7 @@ def simulate(
         write_motive_csv(mocap_path, bodies, rate_hz=rate, take_name=f"Take {_capture_start(seed, sc.name)[:-7]}",
                          capture_start=_capture_start(seed, sc.name))
         files.insert(1, "mocap.csv")
-    else:
-        mocap_path.unlink(missing_ok=True)
 
     nl = block.nlos[w]
-    return SimSummary(sc.name, out, duration_s, n, int(rec.sum()), len(w), float(nl.mean()) if len(w) else 0.0,
+    return SimSummary(sc.name, final, duration_s, n, int(rec.sum()), len(w), float(nl.mean()) if len(w) else 0.0,
                       tuple(files))

@@ -24,6 +24,14 @@ from calib.sim.motion import WalkStyle, lemniscate, rounded_polygon, stadium
 WalkKind = Literal["random", "path", "stationary"]
 SerialKind = Literal["R", "D"]
 
+# A session's shortest length: the log starts a second into the take and every exchange needs the walk around it.
+MIN_MINUTES = 0.5
+# A tripod placement: the operator resumes the log this long after moving the tripod, pauses it this long before
+# the next move, and logs at least this long in between (5 s: 50 ranges per anchor at 10 Hz).
+STATIONARY_SETUP_S = 3.0
+STATIONARY_STEP_AWAY_S = 2.0
+STATIONARY_MIN_LOG_S = 5.0
+
 
 @dataclass(frozen=True, eq=False)
 class Scenario:
@@ -45,6 +53,14 @@ class Scenario:
     minutes: float = 5.0  # default duration
     serial: SerialKind = "R"
     repeat: int = 1
+
+    @property
+    def min_minutes(self) -> float:
+        """The shortest session that logs ranges: for a tripod set, every placement needs its dwell time."""
+        if self.walk == "stationary":
+            dwell_s = STATIONARY_SETUP_S + STATIONARY_STEP_AWAY_S + STATIONARY_MIN_LOG_S
+            return max(MIN_MINUTES, self.stationary_points * dwell_s / 60.0)
+        return MIN_MINUTES
 
     def anchor_yaw_rad(self) -> dict[str, float]:
         """Each anchor's heading: its board faces the middle of the walking area."""
