@@ -72,6 +72,26 @@ def make_dirs(path: str | Path, *, shown: str | Path | None = None) -> Path:
     return p
 
 
+@contextlib.contextmanager
+def new_dirs(path: str | Path, *, shown: str | Path | None = None) -> Iterator[Path]:
+    """:func:`make_dirs` for the block's outputs; the folders it made are removed again (if still empty) when the
+    block fails, so a failed command leaves nothing behind."""
+    p = Path(path)
+    missing = []
+    q = p
+    while not q.exists() and q != q.parent:
+        missing.append(q)  # deepest first
+        q = q.parent
+    make_dirs(p, shown=shown)
+    try:
+        yield p
+    except BaseException:
+        for m in missing:
+            with contextlib.suppress(OSError):
+                m.rmdir()
+        raise
+
+
 def _nearest_existing(p: Path) -> Path:
     q = p
     while not q.exists() and q != q.parent:
@@ -142,7 +162,13 @@ def atomic_file(path: str | Path, mode: str = "w", *, encoding: str | None = "ut
     p = Path(path)
     if p.is_dir():
         raise output_error(OSError(errno.EISDIR, "is a directory"), p)
-    folder = make_dirs(p.parent, shown=p)
+    with new_dirs(p.parent, shown=p) as folder:
+        with _temporary(folder, p, mode, encoding, newline) as fh:
+            yield fh
+
+
+@contextlib.contextmanager
+def _temporary(folder: Path, p: Path, mode: str, encoding: str | None, newline: str | None) -> Iterator[IO[Any]]:
     with output_errors(p):
         fd, tmp = _open_new(folder, f".{p.name}")
     try:
@@ -235,9 +261,15 @@ def atomic_dir(path: str | Path, *, may_replace: Callable[[Path], bool]) -> Iter
             shutil.rmtree(partial)
         elif partial.exists() or partial.is_symlink():
             partial.unlink()
-    make_dirs(p.parent, shown=p)
-    with output_errors(p):
-        partial.mkdir()
+    with new_dirs(p.parent, shown=p):
+        with output_errors(p):
+            partial.mkdir()
+        with _committed(partial, p) as d:
+            yield d
+
+
+@contextlib.contextmanager
+def _committed(partial: Path, p: Path) -> Iterator[Path]:
     try:
         yield partial
         with output_errors(p):

@@ -113,7 +113,7 @@ class RecordingWriter:
         self.path = Path(path)
         if self.path.is_dir():
             raise output_error(OSError(errno.EISDIR, "is a directory"), self.path)
-        make_dirs(self.path.parent)
+        make_dirs(self.path.parent, shown=self.path)
         with output_errors(self.path):
             self._fh = open(self.path, "ab", buffering=0)
         self._fsync_interval_s = fsync_interval_s

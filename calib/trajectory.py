@@ -152,7 +152,7 @@ class TrajectoryWriter:
         self.path = Path(path)
         if self.path.is_dir():
             raise output_error(OSError(errno.EISDIR, "is a directory"), self.path)
-        make_dirs(self.path.parent)
+        make_dirs(self.path.parent, shown=self.path)
         new = not self.path.exists() or self.path.stat().st_size == 0
         with output_errors(self.path):
             self._fh = open(self.path, "a", encoding="utf-8", newline="")

@@ -7,13 +7,14 @@ live in flash (``static const``). The functions compute what :meth:`CascadeModel
 
 from __future__ import annotations
 
+import contextlib
 import re
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-from calib.atomic import make_dirs, write_text_atomic
+from calib.atomic import atomic_file, new_dirs
 from calib.errors import InputError
 from models.cascade import CLASSES, CascadeModel
 from models.infer import Mlp
@@ -217,8 +218,10 @@ void {name}_measurement(float range_m, float rss_dbm, float fppl_dbm, {name}_res
 def export_c(model: CascadeModel, out_dir: str | Path, *, name: str = "oluc_cascade") -> list[Path]:
     """Write ``<name>.h`` and ``<name>.c`` into ``out_dir``; returns their paths."""
     header, source = generate_c(model, name)
-    d = make_dirs(out_dir)
-    h, c = d / f"{name}.h", d / f"{name}.c"
-    write_text_atomic(h, header)
-    write_text_atomic(c, source)
+    with new_dirs(out_dir) as d:
+        h, c = d / f"{name}.h", d / f"{name}.c"
+        # Both written before either replaces its old version: a full disk leaves the old pair, not a mixed one.
+        with contextlib.ExitStack() as stack:
+            for path, text in ((h, header), (c, source)):
+                stack.enter_context(atomic_file(path)).write(text)
     return [h, c]
