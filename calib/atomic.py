@@ -18,6 +18,7 @@ import os
 import secrets
 import shutil
 import signal
+import stat
 import threading
 from pathlib import Path
 from typing import IO, Any, Callable, Iterator
@@ -162,15 +163,21 @@ def atomic_file(path: str | Path, mode: str = "w", *, encoding: str | None = "ut
     p = Path(path)
     if p.is_dir():
         raise output_error(OSError(errno.EISDIR, "is a directory"), p)
-    with new_dirs(p.parent, shown=p) as folder:
-        with _temporary(folder, p, mode, encoding, newline) as fh:
+    # Through a symlink, as open() would write: the link stays and its target gets the new content.
+    real = Path(os.path.realpath(p)) if p.is_symlink() else p
+    with new_dirs(real.parent, shown=p) as folder:
+        with _temporary(folder, real, p, mode, encoding, newline) as fh:
             yield fh
 
 
 @contextlib.contextmanager
-def _temporary(folder: Path, p: Path, mode: str, encoding: str | None, newline: str | None) -> Iterator[IO[Any]]:
+def _temporary(folder: Path, real: Path, p: Path, mode: str, encoding: str | None,
+               newline: str | None) -> Iterator[IO[Any]]:
+    """Write a temporary file in ``folder``, then rename it onto ``real``; errors name ``p`` (the user's path)."""
     with output_errors(p):
-        fd, tmp = _open_new(folder, f".{p.name}")
+        fd, tmp = _open_new(folder, f".{real.name}")
+        with contextlib.suppress(FileNotFoundError):
+            os.chmod(tmp, stat.S_IMODE(os.stat(real).st_mode))  # an existing file keeps its mode, as with open()
     try:
         with output_errors(p):
             fh = os.fdopen(fd, mode, encoding=None if "b" in mode else encoding,
@@ -181,7 +188,7 @@ def _temporary(folder: Path, p: Path, mode: str, encoding: str | None, newline: 
             fh.flush()
             os.fsync(fh.fileno())
         with output_errors(p):
-            os.replace(tmp, p)
+            os.replace(tmp, real)
     except BaseException:
         with contextlib.suppress(OSError):
             os.unlink(tmp)

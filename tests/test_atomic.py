@@ -113,6 +113,19 @@ def test_new_file_mode_follows_the_umask(tmp_path: Path) -> None:
     assert stat.S_IMODE((tmp_path / "a.txt").stat().st_mode) == 0o644
 
 
+def test_an_existing_file_keeps_its_mode_and_a_symlink_its_target(tmp_path: Path) -> None:
+    f = tmp_path / "private.csv"
+    f.write_text("old")
+    f.chmod(0o600)
+    write_text_atomic(f, "new")
+    assert stat.S_IMODE(f.stat().st_mode) == 0o600 and f.read_text() == "new"
+    link = tmp_path / "link.csv"
+    link.symlink_to(f)
+    write_text_atomic(link, "through")
+    assert link.is_symlink() and f.read_text() == "through"
+    assert _leftovers(tmp_path) == []
+
+
 def test_atomic_file_binary_with_numpy(tmp_path: Path) -> None:
     with atomic_file(tmp_path / "a.npz", "wb") as fh:
         np.savez(fh, x=np.arange(3))

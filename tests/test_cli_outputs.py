@@ -135,7 +135,8 @@ def test_failed_write_keeps_the_previous_file(
 
 
 def test_failed_simulate_keeps_the_previous_run(
-        inputs: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch) -> None:
+        inputs: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture,
+        monkeypatch: pytest.MonkeyPatch) -> None:
     shutil.copytree(inputs["run"], tmp_path / "sim")
     before = {p.name: p.read_bytes() for p in (tmp_path / "sim").iterdir()}
     monkeypatch.setattr(os, "fsync", _failing_fsync(errno.ENOSPC))
