@@ -201,11 +201,6 @@ def write_text_atomic(path: str | Path, text: str, *, encoding: str = "utf-8") -
         fh.write(text)
 
 
-def write_bytes_atomic(path: str | Path, data: bytes) -> None:
-    with atomic_file(path, "wb") as fh:
-        fh.write(data)
-
-
 @contextlib.contextmanager
 def _sigint_deferred() -> Iterator[None]:
     """Ctrl-C waits until the block is done (a rename pair or a clean-up must not be cut in half), then is raised."""

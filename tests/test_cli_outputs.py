@@ -324,3 +324,63 @@ def test_full_disk_out(inputs: dict[str, Path], tmp_path: Path, command: str) ->
     r = _run_in_namespace(_full(tmp_path), argv(inputs, tmp_path), tmp_path)
     _assert_one_line(r, command, tmp_path / name, "no space left on device")
     assert _left(r) == ["fill"]
+
+
+# --- every writer of the library goes through calib.atomic ---
+
+def _writers(inputs: dict[str, Path]) -> dict[str, tuple[str, Callable[[Path], object]]]:
+    import numpy as np
+
+    from calib.pose import PoseTrack, write_pose_csv
+    from calib.site import read_site, write_site
+    from calib.trajectory import read_trajectory, write_trajectory, write_tum
+    from calib.uwbcsv import read_uwb_csv
+    from fusion.ann_fusion import AnnFusion
+    from models.artifact import load_model
+    from models.export_c import export_c
+
+    run = inputs["run"]
+    site, truth = read_site(run / "site.toml"), read_trajectory(run / "truth.csv")
+    table = read_uwb_csv(run / "labels.uwb.csv")
+    pose = PoseTrack(truth.t_s, truth.p_site, np.tile([0.0, 0.0, 0.0, 1.0], (len(truth), 1)))
+    net = AnnFusion((np.eye(2),), (np.zeros(2),), np.zeros(2), np.ones(2), 1.0)
+    model = load_model(inputs["model"])
+    return {
+        "write_site": ("site.toml", lambda p: write_site(site, p)),
+        "write_uwb_csv": ("u.uwb.csv", lambda p: write_uwb_csv(table, p)),
+        "write_trajectory": ("t.csv", lambda p: write_trajectory(truth, p)),
+        "write_tum": ("t.tum", lambda p: write_tum(truth, p)),
+        "write_pose_csv": ("b.pose.csv", lambda p: write_pose_csv(pose, p)),
+        "save_model": ("m.json", lambda p: save_model(model, p)),
+        "AnnFusion.save": ("f.npz", lambda p: net.save(p)),
+        "export_c": ("oluc_cascade.c", lambda p: export_c(model, p.parent)),
+    }
+
+
+WRITERS = ["write_site", "write_uwb_csv", "write_trajectory", "write_tum", "write_pose_csv", "save_model",
+           "AnnFusion.save", "export_c"]
+
+
+@pytest.mark.parametrize("writer", WRITERS)
+def test_library_writer_is_atomic(inputs: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                  writer: str) -> None:
+    from calib.errors import OutputError
+
+    name, write = _writers(inputs)[writer]
+    target = tmp_path / name
+    write(target)
+    assert target.stat().st_size > 0
+    target.write_bytes(b"previous")
+    monkeypatch.setattr(os, "fsync", _failing_fsync(errno.ENOSPC))
+    with pytest.raises(OutputError, match="no space left on device"):
+        write(target)
+    assert target.read_bytes() == b"previous"
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_import_out_that_takes_no_files_is_one_line_exit_2_before_reading(
+        tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    (tmp_path / "ro").write_text("a file")
+    assert main(["import", "fontaine", str(tmp_path), "--out", str(tmp_path / "ro" / "out")]) == 2
+    assert _one_line(capsys, "import").endswith(
+        f"{tmp_path / 'ro' / 'out'}: cannot write: a part of the path is a file, not a directory")
