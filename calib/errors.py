@@ -40,6 +40,24 @@ class InputError(OlucError, ValueError):
         return f"{where}: {self.reason}" if where else self.reason
 
 
+class ConfigError(InputError):
+    """A bad configuration file (``site.toml``, ``clock.toml``): names the file, the line where known, and the key.
+
+    An :class:`InputError` too, so that callers catching bad input keep working; ``column`` holds the key.
+    """
+
+    def __init__(self, message: str, *, path: str | Path | None = None, line: int | None = None,
+                 key: str | None = None) -> None:
+        self.key = key
+        super().__init__(message, path=path, line=line, column=key)
+
+    def _format(self) -> str:
+        where = "" if self.path is None else self.path + ("" if self.line is None else f":{self.line}")
+        if self.key is not None:
+            where += f"{' ' if where else ''}key '{self.key}'"
+        return f"{where}: {self.reason}" if where else self.reason
+
+
 class ModelError(OlucError):
     """A model file that is corrupt, of another version, or does not fit the data."""
 

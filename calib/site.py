@@ -1,9 +1,12 @@
-"""Site files (``site.toml``, BRIEF sec. 2): anchors, lever arms, tags, surveyed points, evaluation window."""
+"""Site files (``site.toml``, BRIEF sec. 2): anchors, lever arms, tags, surveyed points, evaluation window, and
+(BRIEF sec. 6) each anchor's position sigma and constant range offset with its sigma.
+
+The reader checks every value (a ConfigError names the file, line and key); the writer writes only what the
+reader reads back to the same site.
+"""
 
 from __future__ import annotations
 
-import math
-import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -13,7 +16,8 @@ import numpy as np
 import tomli_w
 from numpy.typing import NDArray
 
-from calib.errors import InputError
+import calib.tomlfile as tf
+from calib.tomlfile import TomlDoc, load_toml
 
 
 @dataclass(frozen=True)
@@ -33,6 +37,11 @@ class Site:
     eval_window_s: tuple[float, float] | None = None
     obstacles: Mapping[str, Any] = field(default_factory=dict)
     extra: Mapping[str, Any] = field(default_factory=dict)  # other tables, kept through a round trip
+    # BRIEF sec. 6, per anchor id (each one in ``anchors``), metres: how well its position is known, and the
+    # constant range offset (antenna delay + LoS bias) to subtract from its raw ranges, with that offset's sigma.
+    anchors_sigma_m: Mapping[str, float] = field(default_factory=dict)
+    range_offsets_m: Mapping[str, float] = field(default_factory=dict)
+    range_offsets_sigma_m: Mapping[str, float] = field(default_factory=dict)
 
     def anchor_ids(self) -> list[str]:
         return list(self.anchors)
@@ -42,6 +51,14 @@ class Site:
         ids = self.anchor_ids() if ids is None else ids
         return np.array([self.anchors[i] for i in ids], dtype=np.float64).reshape(-1, 3)
 
+    def anchor_sigma_m(self, anchor: str) -> float:
+        """1-sigma of the anchor's surveyed position (``[anchors_sigma_m]``, default 0.02 m)."""
+        return self.anchors_sigma_m.get(anchor, DEFAULT_ANCHOR_SIGMA_M)
+
+    def range_offset_m(self, anchor: str) -> float:
+        """The anchor's constant range offset (``[range_offsets_m]``, default 0)."""
+        return self.range_offsets_m.get(anchor, 0.0)
+
     def tag_height_m(self, tag: str = "") -> float | None:
         if tag in self.tags:
             return self.tags[tag].height_m
@@ -50,60 +67,77 @@ class Site:
         return None
 
 
-def _vec3(value: Any, *, path: str, key: str) -> NDArray[np.float64]:
-    if not isinstance(value, (list, tuple)) or len(value) != 3:
-        raise InputError("must be a list of 3 numbers [x, y, z]", path=path, column=key)
-    out = []
-    for v in value:
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise InputError(f"{v!r} is not a finite number", path=path, column=key)
-        out.append(float(v))
-    return np.array(out)
+# Site coordinates are metres in a local frame: a value beyond 1,000 km is a typo or an attack, and squared
+# (multilateration, the smoother) anything near 1e308 overflows to inf.
+POSITION_LIMIT_M = 1e6
+RANGE_OFFSET_LIMIT_M = 1000.0  # a DW1000 reports ranges up to about 1 km; a larger offset cannot be one
+DEFAULT_ANCHOR_SIGMA_M = 0.02  # BRIEF sec. 6: anchors measured with a tape
+_PER_ANCHOR_TABLES = ("anchors_sigma_m", "range_offsets_m", "range_offsets_sigma_m")
 
 
 def read_site(path: str | Path) -> Site:
-    path_s = str(path)
-    try:
-        with open(path, "rb") as fh:
-            doc = tomllib.load(fh)
-    except OSError as exc:
-        raise InputError(f"cannot read: {exc.strerror}", path=path_s) from None
-    except tomllib.TOMLDecodeError as exc:
-        # Python 3.11's tomllib puts the position only in the message: "... (at line 3, column 6)".
-        m = re.search(r"\(at line (\d+), column (\d+)\)", str(exc))
-        line = int(m.group(1)) if m else None
-        reason = re.sub(r"\s*\(at line \d+, column \d+\)", "", str(exc))
-        col = f" (column {m.group(2)})" if m else ""
-        raise InputError(f"not valid TOML: {reason}{col}", path=path_s, line=line) from None
-    frame = doc.pop("frame", "ENU")
-    if not isinstance(frame, str):
-        raise InputError("must be a string", path=path_s, column="frame")
-    anchors_raw = doc.pop("anchors", None)
-    if not isinstance(anchors_raw, dict) or not anchors_raw:
-        raise InputError("needs an [anchors] table with at least one anchor", path=path_s, column="anchors")
-    anchors = {str(k): _vec3(v, path=path_s, key=f"anchors.{k}") for k, v in anchors_raw.items()}
-    levers = {str(k): _vec3(v, path=path_s, key=f"lever_arms_m.{k}") for k, v in doc.pop("lever_arms_m", {}).items()}
-    points = {str(k): _vec3(v, path=path_s, key=f"points.{k}") for k, v in doc.pop("points", {}).items()}
+    """Read and check ``site.toml``; any fault is a ConfigError naming the file, line and key."""
+    return site_from_toml(load_toml(path))
+
+
+def site_from_toml(doc: TomlDoc) -> Site:
+    data = dict(doc.data)
+    frame = tf.string(doc, "frame", data.pop("frame", "ENU"))
+    anchors = _positions(doc, "anchors", data.pop("anchors", None))
+    if not anchors:
+        raise doc.error("anchors", "needs an [anchors] table with at least one anchor")
+    levers = _positions(doc, "lever_arms_m", data.pop("lever_arms_m", {}))
+    points = _positions(doc, "points", data.pop("points", {}))
+    tags = _tags(doc, data.pop("tags", {}))
+    window = _eval_window(doc, data.pop("eval", {}))
+    obstacles = tf.table(doc, "obstacles", data.pop("obstacles", {}))
+    per_anchor = {
+        name: _per_anchor(doc, name, data.pop(name, {}), anchors, positive=name.endswith("sigma_m"))
+        for name in _PER_ANCHOR_TABLES
+    }
+    return Site(anchors, frame, levers, tags, points, window, obstacles, data, **per_anchor)
+
+
+def _positions(doc: TomlDoc, name: str, value: Any) -> dict[str, NDArray[np.float64]]:
+    if value is None:
+        raise doc.error(name, "needs an [anchors] table with at least one anchor")
+    items = tf.table(doc, name, value)
+    return {str(k): tf.vec3(doc, f"{name}.{k}", v, limit=POSITION_LIMIT_M) for k, v in items.items()}
+
+
+def _tags(doc: TomlDoc, value: Any) -> dict[str, TagSpec]:
     tags: dict[str, TagSpec] = {}
-    for k, v in doc.pop("tags", {}).items():
-        if not isinstance(v, dict):
-            raise InputError("must be a table", path=path_s, column=f"tags.{k}")
-        h = v.get("height_m")
-        if h is not None and (isinstance(h, bool) or not isinstance(h, (int, float)) or not math.isfinite(h)):
-            raise InputError(f"{h!r} is not a finite number", path=path_s, column=f"tags.{k}.height_m")
-        tags[str(k)] = TagSpec(None if h is None else float(h))
-    window = None
-    ev = doc.pop("eval", {})
-    if "window_s" in ev:
-        w = ev["window_s"]
-        if (
-            not isinstance(w, list) or len(w) != 2
-            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in w) or not w[0] < w[1]
-        ):
-            raise InputError("must be [t_start, t_end] with t_start < t_end", path=path_s, column="eval.window_s")
-        window = (float(w[0]), float(w[1]))
-    obstacles = doc.pop("obstacles", {})
-    return Site(anchors, frame, levers, tags, points, window, obstacles, doc)
+    for k, v in tf.table(doc, "tags", value).items():
+        spec = tf.table(doc, f"tags.{k}", v)
+        h = spec.get("height_m")
+        height = None if h is None else tf.number(doc, f"tags.{k}.height_m", h, limit=POSITION_LIMIT_M)
+        tags[str(k)] = TagSpec(height)
+    return tags
+
+
+def _eval_window(doc: TomlDoc, value: Any) -> tuple[float, float] | None:
+    ev = tf.table(doc, "eval", value)
+    if "window_s" not in ev:
+        return None
+    w = ev["window_s"]
+    if not isinstance(w, list) or len(w) != 2:
+        raise doc.error("eval.window_s", "must be [t_start, t_end] with t_start < t_end")
+    t0, t1 = (tf.number(doc, "eval.window_s", x) for x in w)
+    if not t0 < t1:
+        raise doc.error("eval.window_s", "must be [t_start, t_end] with t_start < t_end")
+    return (t0, t1)
+
+
+def _per_anchor(doc: TomlDoc, name: str, value: Any, anchors: Mapping[str, Any], *,
+                positive: bool) -> dict[str, float]:
+    """A table of one number per anchor (BRIEF sec. 6); every anchor it names must be in ``[anchors]``."""
+    out: dict[str, float] = {}
+    limit = POSITION_LIMIT_M if name == "anchors_sigma_m" else RANGE_OFFSET_LIMIT_M
+    for k, v in tf.table(doc, name, value).items():
+        if k not in anchors:
+            raise doc.error(f"{name}.{k}", f"anchor '{k}' is not in [anchors]")
+        out[str(k)] = tf.number(doc, f"{name}.{k}", v, limit=limit, positive=positive)
+    return out
 
 
 def site_to_dict(site: Site) -> dict[str, Any]:
@@ -119,12 +153,19 @@ def site_to_dict(site: Site) -> dict[str, Any]:
         doc["eval"] = {"window_s": [float(site.eval_window_s[0]), float(site.eval_window_s[1])]}
     if site.obstacles:
         doc["obstacles"] = dict(site.obstacles)
+    for name in _PER_ANCHOR_TABLES:
+        values = getattr(site, name)
+        if values:
+            doc[name] = {k: float(v) for k, v in values.items()}
     for k, v in site.extra.items():
         doc.setdefault(k, v)
     return doc
 
 
 def write_site(site: Site, path: str | Path) -> None:
+    """Write ``site.toml``; a site the reader would refuse (an anchor at NaN, say) is refused here, naming the key."""
+    text = tomli_w.dumps(site_to_dict(site))
+    site_from_toml(TomlDoc(str(path), text, tomllib.loads(text)))
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     with open(path, "wb") as fh:
-        tomli_w.dump(site_to_dict(site), fh)
+        fh.write(text.encode("utf-8"))

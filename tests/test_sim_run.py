@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from app.cli import main
+from calib.clockfile import read_clock
 from calib.mocap import read_motive_csv
 from calib.recording import iter_recording
 from calib.sim.radio import DEFAULT_PROFILE
@@ -39,6 +40,9 @@ def _clock(run: Path) -> Clock:
     with open(run / "clock.toml", "rb") as fh:
         doc = tomllib.load(fh)
     assert set(doc) == {"offset_s", "drift_ppm", "t0_s"}
+    # the project's reader (calib labels --clock) reads what the simulator wrote, to the bit
+    read = read_clock(run / "clock.toml")
+    assert (read.offset_s, read.drift_ppm, read.t0_s) == (doc["offset_s"], doc["drift_ppm"], doc["t0_s"])
     return Clock(doc["offset_s"], doc["drift_ppm"], doc["t0_s"])
 
 

@@ -5,11 +5,10 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import tomllib
 from pathlib import Path
 
 from app.commands._common import print_json
-from calib.clock import ClockModel
+from calib.clockfile import read_clock
 from calib.errors import InputError
 from calib.labels import LabelReport, label_measurements, site_with_survey
 from calib.mocap import read_mocap
@@ -157,25 +156,6 @@ def _fmt_sigma(v: float | None, scale: float, unit: str) -> str:
     return "" if v is None else f" +- {v * scale:.2f} {unit}"
 
 
-def _read_clock(path: str) -> ClockModel:
-    try:
-        with open(path, "rb") as fh:
-            doc = tomllib.load(fh)
-    except OSError as exc:
-        raise InputError(f"cannot read: {exc.strerror}", path=path) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"not valid TOML: {exc}", path=path) from None
-    values = {}
-    for key, default in (("offset_s", None), ("drift_ppm", 0.0), ("t0_s", 0.0)):
-        v = doc.get(key, default)
-        if v is None:
-            raise InputError("key is missing", path=path, column=key)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise InputError(f"{v!r} is not a finite number", path=path, column=key)
-        values[key] = float(v)
-    return ClockModel(values["offset_s"], values["drift_ppm"], values["t0_s"])
-
-
 def _up_axis(args: argparse.Namespace, site_extra: dict) -> str | None:
     if args.up_axis is not None:
         return args.up_axis
@@ -195,7 +175,7 @@ def run(args: argparse.Namespace) -> int:
     if not math.isfinite(args.latency):
         raise InputError("--latency must be a finite number of seconds")
     site = read_site(args.site)
-    clock = _read_clock(args.clock) if args.clock else None
+    clock = read_clock(args.clock) if args.clock else None
     uwb = read_measurements(uwb_path)
     take = read_mocap(args.mocap, up_axis=_up_axis(args, dict(site.extra)))
     bodies = dict(args.body)

@@ -22,10 +22,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import tomli_w
 from numpy.typing import NDArray
 
 from calib import dw1000
+from calib.clock import ClockModel
+from calib.clockfile import write_clock
 from calib.measurement import UwbTable
 from calib.protocol import with_checksum
 from calib.recording import RecordingWriter
@@ -411,8 +412,7 @@ def simulate(
         extra=extra_tables,
     )
     write_site(site, out / "site.toml")
-    with open(out / "clock.toml", "wb") as fh:
-        tomli_w.dump({"offset_s": clock.offset_s, "drift_ppm": clock.drift_ppm, "t0_s": clock.t0_s}, fh)
+    write_clock(ClockModel(clock.offset_s, clock.drift_ppm, clock.t0_s), out / "clock.toml")
 
     files = ["uwb.log", "site.toml", "labels.uwb.csv", "truth.csv", "clock.toml"]
     mocap_path = out / "mocap.csv"
