@@ -7,6 +7,7 @@ import contextlib
 import importlib
 import io
 import logging
+import re
 import sys
 from typing import Any, Sequence
 
@@ -54,6 +55,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 
+def one_line(exc: OlucError) -> str:
+    """The error as one line: control characters (a newline in a file name, an escape sequence read from a file)
+    are shown escaped, never written to the terminal. A failed sub-command run in-process already printed its own
+    error line: only its summary is repeated."""
+    text = str(exc).split("\n", 1)[0] if isinstance(exc, CommandError) else str(exc)
+    return re.sub(r"[\x00-\x1f\x7f]", lambda m: f"\\x{ord(m.group()):02x}", text)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -62,7 +71,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         rc = args.func(args)
     except OlucError as exc:
-        print(f"oluc {args.command}: error: {exc}", file=sys.stderr)
+        print(f"oluc {args.command}: error: {one_line(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"oluc {args.command}: interrupted", file=sys.stderr)
