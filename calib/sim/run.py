@@ -22,11 +22,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import tomli_w
 from numpy.typing import NDArray
 
 from calib import dw1000
 from calib.atomic import atomic_dir, output_errors, write_text_atomic
+from calib.clock import ClockModel
+from calib.clockfile import write_clock
 from calib.measurement import UwbTable
 from calib.protocol import with_checksum
 from calib.recording import RecordingWriter
@@ -429,8 +430,7 @@ def _simulate_into(sc: Scenario, out: Path, final: Path, *, seed: int, duration_
         extra=extra_tables,
     )
     write_site(site, out / "site.toml")
-    write_text_atomic(out / "clock.toml", tomli_w.dumps(
-        {"offset_s": clock.offset_s, "drift_ppm": clock.drift_ppm, "t0_s": clock.t0_s}))
+    write_clock(ClockModel(clock.offset_s, clock.drift_ppm, clock.t0_s), out / "clock.toml")
 
     files = ["uwb.log", "site.toml", "labels.uwb.csv", "truth.csv", "clock.toml"]
     mocap_path = out / "mocap.csv"
