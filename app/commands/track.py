@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 from app.commands._common import print_json
+from app.live.port_lock import PortLock, lock_port
 from app.live.serial_reader import SerialReader
 from app.live.session import build_session, format_summary, run_until, tag_names
 from app.live.wiring import estimator_factory, load_corrector, smoother_factory
@@ -58,6 +59,18 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("each --port may be given once: one tag per serial port")
     if args.baud <= 0:
         raise InputError(f"--baud must be > 0, got {args.baud}")
+    locks: list[PortLock] = []
+    try:
+        # Before anything is opened or written: a port another tracker reads is an error now, not half a recording.
+        for port in ports:
+            locks.append(lock_port(port))
+        return _track(args, ports)
+    finally:
+        for lock in locks:
+            lock.release()
+
+
+def _track(args: argparse.Namespace, ports: list[str]) -> int:
     site = read_site(args.site)
     corrector = load_corrector(args.model)
     factory = estimator_factory(site)

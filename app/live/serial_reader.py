@@ -70,7 +70,9 @@ PortOpener = Callable[[str, int, float], SerialPort]
 
 
 def open_pyserial(port: str, baud: int, timeout_s: float) -> SerialPort:
-    return serial.Serial(port, baud, timeout=timeout_s)
+    # exclusive: a flock on the device, so that a second reader (another tracker, a terminal program using the same
+    # lock) cannot take half the bytes; the tracker's lock file (app.live.port_lock) names the holder.
+    return serial.Serial(port, baud, timeout=timeout_s, exclusive=True)
 
 
 class SerialReader:
