@@ -23,14 +23,22 @@ are stamped late and look fast.
   to the next line delays that line, and shows in the estimate figures.
 
 Both are given over all lines (start-up included: the target applies to this one) and after ``--warmup-s`` seconds.
+
+Overload (issue 12): ``--lines-per-s 1000 --seconds 10`` runs 1,000 lines a second of one tag (``--rate-hz`` set to
+lines / anchors), smoother on, the smoother on its own thread as ``oluc track`` runs it (shedding its work when
+behind). Every run also checks what must never be lost: the recording holds every line written, byte for byte, and
+every line is accounted for, with an RLS estimate at the outputs, in the RLS's start (before its first fix), dropped
+by the reader or left unprocessed (the last two expected 0); ``unaccounted`` must be 0. The headline for it is the
+estimate latency from the line's write (target ``--target-p99-ms``, 20 ms there).
 Also reported: receipt -> RLS estimate, as the pipeline itself measures it. The host's load average is reported
 beside: on a shared machine the p99 measures the neighbours as much as the code (a thread descheduled while it holds
 the GIL stalls the others). CPU = CPU seconds / wall seconds, for the whole process (the simulated tag included) and
 for the reader, recording-sync and pipeline threads alone. Each repeat is one run; the figures are medians over the
 repeats.
 
-    python bench/bench_live_latency.py [--seconds 15] [--repeats 3] [--anchors 8] [--rate-hz 10] [--no-smoother]
-                                       [--viewer] [--warmup-s 2] [--json]
+    python bench/bench_live_latency.py [--seconds 15] [--repeats 3] [--anchors 8] [--rate-hz 10 | --lines-per-s N]
+                                       [--no-smoother] [--viewer] [--warmup-s 2] [--target-p99-ms 10] [--json]
+    python bench/bench_live_latency.py --lines-per-s 1000 --seconds 10 --repeats 3 --target-p99-ms 20
 """
 
 from __future__ import annotations
@@ -53,9 +61,10 @@ from numpy.typing import NDArray
 from app.live.pipeline import TagUpdate
 from app.live.serial_reader import SerialReader
 from app.live.session import build_session
+from app.live.secondary import SecondaryBudget
 from app.live.wiring import estimator_factory, load_corrector, smoother_factory
 from calib.protocol import with_checksum
-from calib.recording import RecordingWriter
+from calib.recording import RecordingWriter, iter_recording
 from calib.site import Site, TagSpec
 
 TAG = "T1"
@@ -151,6 +160,7 @@ def run_once(*, seconds: float, n_anchors: int, rate_hz: float, model: str, smoo
             live_viewer = LiveViewer(site, [TAG], port=0)
         session = build_session([TAG], site=site, corrector=corrector, estimator_factory=factory,
                                 smoother_factory=smoother_factory(site) if smoother else None,
+                                secondary_budget=SecondaryBudget(),
                                 make_source=make_source, out=Path(tmp) / "bench.csv", viewer=live_viewer,
                                 sinks=[measure], closers=[rec.close])
         session.start()
@@ -184,6 +194,7 @@ def run_once(*, seconds: float, n_anchors: int, rate_hz: float, model: str, smoo
             time.sleep(0.005)
         cpu1, th1, wall1 = time.process_time(), _thread_cpu_s(names), time.perf_counter()
         stats = session.close()[0]
+        recorded = [e.raw for e in iter_recording(rec.path)]
     os.close(master)
     os.close(slave)
     seqs = np.array([e[0] for e in est_s], dtype=np.int64)
@@ -197,8 +208,15 @@ def run_once(*, seconds: float, n_anchors: int, rate_hz: float, model: str, smoo
     late_ms = np.array([t_write[q] - t_due[q] for q in t_write]) * 1e3
     first = int(seqs.min()) if len(seqs) else -1
     wall = wall1 - wall0
+    # The RLS's start: the lines before its first estimate. Every line after it has one at the outputs, or was
+    # dropped (reader) or left unprocessed (shutdown): anything else is a line lost without a count.
+    n_start = first if first >= 0 else len(lines)
+    unaccounted = len(lines) - len(lat_ms) - n_start - stats.drops - stats.unprocessed - stats.n_bad
     return {
-        "lines": len(lines), "estimates": stats.estimates, "timed": len(lat_ms), "timed_after_warmup": int(steady.sum()),
+        "lines": len(lines), "recorded_exact": recorded == [ln[:-1] for _, _, ln in lines],
+        "unaccounted": unaccounted, "rls_start_lines": n_start, "unprocessed": stats.unprocessed,
+        "shed": stats.shed,
+        "estimates": stats.estimates, "timed": len(lat_ms), "timed_after_warmup": int(steady.sum()),
         "lines_without_estimate": len(lines) - len(lat_ms),
         "first_estimate_line": first, "first_estimate_due_s": due_of[first] if first >= 0 else math.nan,
         "smoothed": stats.smoothed, "drops": stats.drops, "bad": stats.n_bad, "errors": stats.errors,
@@ -225,7 +243,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=15.0, help="length of each run (default 15)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--anchors", type=int, default=8)
-    ap.add_argument("--rate-hz", type=float, default=10.0, help="epochs per second (each ranges every anchor)")
+    rate = ap.add_mutually_exclusive_group()
+    rate.add_argument("--rate-hz", type=float, default=10.0, help="epochs per second (each ranges every anchor)")
+    rate.add_argument("--lines-per-s", type=float, metavar="N",
+                      help="lines per second of the tag (sets --rate-hz to N / anchors), e.g. 1000 for overload")
     ap.add_argument("--model", default="raw", help="model file, or 'raw' (default)")
     ap.add_argument("--no-smoother", action="store_true", help="RLS only, as oluc track --no-smoother")
     ap.add_argument("--viewer", action="store_true", help="also run the viewer (redrawn at 10 Hz)")
@@ -235,6 +256,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--target-p99-ms", type=float, default=10.0)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
+    if args.lines_per_s is not None:
+        args.rate_hz = args.lines_per_s / args.anchors
     runs = []
     load_before = os.getloadavg()[0]
     for i in range(args.repeats):
@@ -251,6 +274,11 @@ def main(argv: list[str] | None = None) -> int:
                   f"{r['smoothed_all_p99_ms']:.3f} max {r['smoothed_all_max_ms']:.2f} ms; writer late p99 "
                   f"{r['writer_late_p99_ms']:.3f} ms; CPU process {r['cpu_process_pct']:.1f} %, live threads "
                   f"{r['cpu_live_threads_pct']:.1f} %; drops {r['drops']}", file=sys.stderr)
+            print(f"run {i + 1} accounting: {r['lines']} lines written, recording byte for byte: "
+                  f"{'yes' if r['recorded_exact'] else 'NO'}; {r['timed']} with an RLS estimate at the outputs, "
+                  f"{r['rls_start_lines']} in the RLS start, {r['drops']} dropped, {r['unprocessed']} unprocessed, "
+                  f"{r['bad']} bad: {r['unaccounted']} unaccounted; secondary estimators shed {r['shed']} ranges",
+                  file=sys.stderr)
     keys = [k for k, v in runs[0].items() if k.endswith(("_ms", "_pct"))]
     med = {k: float(np.median([r[k] for r in runs])) for k in keys}
     load_after = os.getloadavg()[0]
@@ -261,6 +289,9 @@ def main(argv: list[str] | None = None) -> int:
         "median": med, "runs": runs, "target_p99_ms": args.target_p99_ms,
         "load_avg_1min": [load_before, load_after], "cpu_count": os.cpu_count(),
         "meets_target": med["all_p99_ms"] <= args.target_p99_ms,
+        "meets_target_from_write": med["written_all_p99_ms"] <= args.target_p99_ms,
+        "all_recorded_exact": all(r["recorded_exact"] for r in runs),
+        "unaccounted": sum(r["unaccounted"] for r in runs), "drops": sum(r["drops"] for r in runs),
     }
     if args.json:
         print(json.dumps(_nan_to_null(result)))
@@ -281,6 +312,11 @@ def main(argv: list[str] | None = None) -> int:
               f"{med['cpu_process_pct']:.1f} % of a core (reader + sync + pipeline threads "
               f"{med['cpu_live_threads_pct']:.1f} %); host load {load_before:.1f} -> {load_after:.1f} on "
               f"{os.cpu_count()} CPUs")
+        print(f"{args.rate_hz * args.anchors:g} lines/s: estimate latency from the write p50 "
+              f"{med['written_all_p50_ms']:.3f} ms, p99 {med['written_all_p99_ms']:.3f} ms (target <= "
+              f"{args.target_p99_ms:g} ms: {'met' if result['meets_target_from_write'] else 'NOT met'}); every "
+              f"recording byte for byte: {'yes' if result['all_recorded_exact'] else 'NO'}; lines dropped "
+              f"{result['drops']}, unaccounted {result['unaccounted']} over {args.repeats} runs")
     return 0
 
 

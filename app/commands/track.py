@@ -16,6 +16,7 @@ from pathlib import Path
 from app.commands._common import print_json
 from app.live.port_lock import PortLock, lock_port
 from app.live.serial_reader import SerialReader
+from app.live.secondary import SecondaryBudget
 from app.live.session import build_session, format_summary, run_until, tag_names
 from app.live.wiring import estimator_factory, load_corrector, smoother_factory
 from calib.errors import InputError
@@ -88,7 +89,8 @@ def _track(args: argparse.Namespace, ports: list[str]) -> int:
 
     session = build_session(
         tags, site=site, corrector=corrector, estimator_factory=factory,
-        smoother_factory=None if args.no_smoother else smoother_factory(site), make_source=make_source, out=args.out,
+        smoother_factory=None if args.no_smoother else smoother_factory(site), secondary_budget=SecondaryBudget(),
+        make_source=make_source, out=args.out,
         viewer=viewer, closers=[r.close for r in recorders.values()],
     )
     for t in tags:

@@ -8,7 +8,12 @@ The pipeline depends on two small protocols so that it runs with any model and a
 Each tag runs two estimators side by side: one on corrected ranges (the OLUC estimate) and one on the raw ranges
 (what the same estimator makes of the radio's own numbers); optionally a :class:`Smoother`, slower, on the corrected
 ranges. The sinks get a line's two estimates first; only then does the smoother run, and where the line closed one
-of its epochs its estimate follows in a second update: the smoother never delays the per-range estimates. Bad lines
+of its epochs its estimate follows in a second update: the smoother never delays the per-range estimates. Given a
+:class:`~app.live.secondary.SecondaryBudget` (``oluc track``), the raw-range estimator and the smoother run on a
+thread of their own within that budget and shed their work when they fall behind (see :mod:`app.live.secondary`);
+their estimates then come in follow-up updates (``estimate`` None). Every line still gets its RLS estimate, and every
+line is counted (good, bad, dropped by the source, or unprocessed at shutdown). Without a budget (``oluc replay``,
+tests) both run on the line's thread and see every range. Bad lines
 are counted by reason and logged at most once a second; they never stop the worker.
 """
 
@@ -29,6 +34,7 @@ from numpy.typing import NDArray
 
 from app.live._throttle import Throttle
 from app.live.serial_reader import ReceivedLine, SourceCounters
+from app.live.secondary import SecondaryBudget, SecondaryWorker
 from calib.protocol import BadLine, Reading, parse_line
 from calib.site import Site
 
@@ -142,8 +148,9 @@ class TagUpdate:
 
     The line's update: estimate, on corrected ranges; raw_estimate, the same estimator on raw ranges; smoothed None.
     Where the line closed a smoother epoch a second update follows, once the smoother has run: the same line and
-    correction, smoothed set, estimate and raw_estimate None (so a sink takes each estimate exactly once).
-    latency_s: line receipt -> this update's estimates made."""
+    correction, smoothed set, estimate and raw_estimate None (so a sink takes each estimate exactly once). With the
+    secondary estimators on their own thread (a budget given) raw_estimate comes in that second update too, not in
+    the first. latency_s: line receipt -> this update's estimates made."""
 
     tag: str
     line: ReceivedLine
@@ -183,6 +190,9 @@ class TagStats:
     nlos_share_total: float
     smoothed: int = 0
     queued: int = 0
+    shed: int = 0  # ranges the secondary estimators (raw-range RLS, smoother) left out under overload; each line
+    # still had its RLS estimate
+    unprocessed: int = 0  # lines still queued when the pipeline stopped (its worker stuck past its timeout)
 
     @property
     def n_bad(self) -> int:
@@ -197,7 +207,7 @@ class TagStats:
             "tag": self.tag, "lines": self.lines, "good": self.good, "bad": dict(self.bad), "n_bad": self.n_bad,
             "unknown_anchor": self.unknown_anchor, "uncorrectable": self.uncorrectable, "drops": self.drops,
             "reconnects": self.reconnects, "estimates": self.estimates, "smoothed": self.smoothed,
-            "errors": self.errors,
+            "shed": self.shed, "unprocessed": self.unprocessed, "errors": self.errors,
             "rate_hz": self.rate_hz, "latency_p50_ms": self.latency_p50_ms, "latency_p99_ms": self.latency_p99_ms,
             "nlos_share": self.nlos_share, "nlos_share_total": self.nlos_share_total,
         }
@@ -214,6 +224,31 @@ class _Counts:
     errors: int = 0
     n_nlos: int = 0
     n_classified: int = 0
+    unprocessed: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class _Secondary:
+    """One line's work for the secondary estimators: the corrected range for the smoother (None where it is not
+    usable), the corrected estimate after it (the smoother's prior), the raw range for the raw-range estimator and
+    the line's update."""
+
+    m: RangeMeasurement | None
+    prior: PositionEstimate | None
+    raw: RangeMeasurement
+    update: TagUpdate
+
+    @property
+    def anchor(self) -> str:
+        return self.raw.anchor
+
+    @property
+    def t_host_s(self) -> float:
+        return self.raw.t_host_s
+
+    @property
+    def t_rx_perf_s(self) -> float:
+        return self.update.line.t_rx_perf_s
 
 
 class TagPipeline:
@@ -230,6 +265,7 @@ class TagPipeline:
         estimator: Estimator,
         raw_estimator: Estimator | None = None,
         smoother: Smoother | None = None,
+        secondary_budget: SecondaryBudget | None = None,
         sinks: Sequence[Sink] = (),
         source: Callable[[], SourceCounters] | None = None,
         raw_sigma_m: float = 0.10,
@@ -261,13 +297,19 @@ class TagPipeline:
         self._uncorrectable_warned = False
         self._stopping = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"pipeline-{tag}", daemon=True)
+        # With a budget, the raw-range estimator and the smoother (the secondary estimates, for comparison and
+        # the smoothed track) run on a thread of their own, off the line path: at 1000 lines/s the raw-range RLS
+        # alone doubled a line's cost, and with the smoother the line thread no longer kept up.
+        self._worker: SecondaryWorker[_Secondary] | None = None
+        if secondary_budget is not None and (smoother is not None or raw_estimator is not None):
+            self._worker = SecondaryWorker(tag, self._secondary, budget=secondary_budget, clock=clock)
 
     # -- synchronous path ------------------------------------------------------------------------------------------
 
     def process(self, line: ReceivedLine) -> TagUpdate | None:
         """One line through parser, corrector and estimators; the update goes to every sink, then the smoother runs
-        and its estimate, if any, follows to every sink. Returns the line's update (the first); None for a bad
-        line."""
+        (here, or queued for its own thread) and its estimate, if any, follows to every sink. Returns the line's
+        update (the first); None for a bad line."""
         try:
             reading = parse_line(line.raw)
         except BadLine as exc:
@@ -305,11 +347,10 @@ class TagPipeline:
             self._uncorrectable_warned = True
             log.warning("%s: model %s cannot correct a %s line (a feature it needs is missing, e.g. FP power); "
                         "such ranges feed only the raw estimate", self.tag, self._corrector.name, reading.kind)
+        raw = RangeMeasurement(line.t_host_s, reading.anchor, p_anchor, reading.range_m, self._raw_sigma_m, 1.0)
         raw_estimate = None
-        if self._raw_estimator is not None:
-            raw_estimate = self._raw_estimator.update(
-                RangeMeasurement(line.t_host_s, reading.anchor, p_anchor, reading.range_m, self._raw_sigma_m, 1.0)
-            )
+        if self._raw_estimator is not None and self._worker is None:
+            raw_estimate = self._raw_estimator.update(raw)
         t_done_s = self._clock()
         latency_s = t_done_s - line.t_rx_perf_s
         nlos = (p_los < 0.5) if math.isfinite(p_los) else None
@@ -329,14 +370,34 @@ class TagPipeline:
             self._trim(t_done_s)
         update = TagUpdate(self.tag, line, reading, p_los, range_m, sigma_m, estimate, raw_estimate, latency_s)
         self._emit(update)
-        if usable and self._smoother is not None:
-            smoothed = self._smoother.update(corrected, estimate)
+        if self._worker is not None:
+            self._worker.submit(_Secondary(corrected if usable else None, estimate, raw, update))
+        elif usable and self._smoother is not None:
+            self._run_secondary(_Secondary(corrected, estimate, raw, update), raw_estimator=None)
+        return update
+
+    def _run_secondary(self, item: _Secondary, *, raw_estimator: Estimator | None) -> None:
+        """The raw-range estimate (where ``raw_estimator``) and the smoother's; one update with what they gave."""
+        raw_estimate = None if raw_estimator is None else raw_estimator.update(item.raw)
+        smoothed = None
+        if item.m is not None and self._smoother is not None:
+            smoothed = self._smoother.update(item.m, item.prior)
             if smoothed is not None:
                 with self._lock:
                     self._counts.smoothed += 1
-                self._emit(dataclasses.replace(update, estimate=None, raw_estimate=None, smoothed=smoothed,
-                                               latency_s=self._clock() - line.t_rx_perf_s))
-        return update
+        if raw_estimate is not None or smoothed is not None:
+            self._emit(dataclasses.replace(item.update, estimate=None, raw_estimate=raw_estimate, smoothed=smoothed,
+                                           latency_s=self._clock() - item.update.line.t_rx_perf_s))
+
+    def _secondary(self, item: _Secondary) -> None:
+        """The secondary thread's step: a failure is counted and logged, and the thread goes on."""
+        try:
+            self._run_secondary(item, raw_estimator=self._raw_estimator)
+        except Exception:
+            with self._lock:
+                self._counts.errors += 1
+            if self._error_log.tick() is not None:
+                log.exception("%s: a secondary estimator failed", self.tag)
 
     def _emit(self, update: TagUpdate) -> None:
         for sink in self._sinks:
@@ -355,17 +416,35 @@ class TagPipeline:
     # -- worker thread ---------------------------------------------------------------------------------------------
 
     def start(self) -> None:
+        if self._worker is not None:
+            self._worker.start()
         self._thread.start()
 
     def stop(self, *, timeout_s: float = 10.0) -> None:
-        """Process what is queued, then end the worker. Stop the line source first, or this never drains."""
+        """Process what is queued, then end the worker (and the smoother's, after it). Stop the line source first,
+        or this never drains. Lines a stuck worker leaves queued past ``timeout_s`` are counted as unprocessed."""
         self._stopping.set()
         if self._thread.is_alive():
             self._thread.join(timeout_s)
+        n_left = 0
+        while True:
+            try:
+                self.lines.get_nowait()
+            except queue.Empty:
+                break
+            self.lines.task_done()
+            n_left += 1
+        if n_left:
+            with self._lock:
+                self._counts.unprocessed += n_left
+            log.error("%s: %d lines were still queued at shutdown (recorded, not processed)", self.tag, n_left)
+        if self._worker is not None:
+            self._worker.stop(timeout_s=timeout_s)
 
     def idle(self) -> bool:
-        """True when the worker has processed every line put into its queue."""
-        return self.lines.unfinished_tasks == 0
+        """True when the worker has processed every line put into its queue (and the smoother's thread, if any,
+        every range handed to it)."""
+        return self.lines.unfinished_tasks == 0 and (self._worker is None or self._worker.idle())
 
     def _run(self) -> None:
         while True:
@@ -396,8 +475,8 @@ class TagPipeline:
             recent = list(self._recent)
             lat_ms = np.asarray(self._latency_s, dtype=np.float64) * 1e3
             counts = (cnt.good, dict(cnt.bad), sum(cnt.unknown_anchor.values()), cnt.uncorrectable, cnt.estimates,
-                      cnt.errors, cnt.n_nlos, cnt.n_classified, cnt.smoothed)
-        good, bad, unknown, uncorrectable, estimates, errors, n_nlos, n_classified, n_smoothed = counts
+                      cnt.errors, cnt.n_nlos, cnt.n_classified, cnt.smoothed, cnt.unprocessed)
+        good, bad, unknown, uncorrectable, estimates, errors, n_nlos, n_classified, n_smoothed, unprocessed = counts
         # Until a whole window has passed since the first reading, divide by the time that has.
         span_s = min(self._window_s, now_s - self._t_first_s) if self._t_first_s is not None else 0.0
         rate_hz = len(recent) / span_s if span_s > 0.0 else 0.0
@@ -412,4 +491,6 @@ class TagPipeline:
             nlos_share_total=n_nlos / n_classified if n_classified else math.nan,
             smoothed=n_smoothed,
             queued=self.lines.qsize(),
+            shed=0 if self._worker is None else self._worker.shed,
+            unprocessed=unprocessed,
         )

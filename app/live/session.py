@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Callable, Protocol, Sequence
 
 from app.live.pipeline import Corrector, EstimatorFactory, Sink, SmootherFactory, TagPipeline, TagStats, TagUpdate
 from app.live.serial_reader import ReceivedLine, SourceCounters
+from app.live.secondary import SecondaryBudget
 from calib.site import Site
 from calib.trajectory import TrajectoryWriter
 
@@ -138,6 +139,7 @@ def build_session(
     corrector: Corrector,
     estimator_factory: EstimatorFactory,
     smoother_factory: SmootherFactory | None = None,
+    secondary_budget: SecondaryBudget | None = None,
     make_source: SourceFactory,
     out: str | Path | None = None,
     viewer: LiveViewer | None = None,
@@ -147,8 +149,9 @@ def build_session(
     raw_sigma_m: float = 0.10,
 ) -> LiveSession:
     """One bounded queue, source and pipeline per tag. Per tag: ``estimator_factory`` makes the OLUC and the raw
-    estimators, ``smoother_factory`` (optional) the smoother. ``out`` gets the smoother's estimates where there is
-    one, else the OLUC ones; ``viewer`` shows them all. ``sinks`` run after those outputs, so a sink that times an
+    estimators, ``smoother_factory`` (optional) the smoother. With ``secondary_budget`` (live) the raw-range
+    estimator and the smoother run on a thread of their own, shedding their work under overload, else on the line's
+    thread, seeing every range (replay). ``out`` gets the smoother's estimates where there is one, else the OLUC ones; ``viewer`` shows them all. ``sinks`` run after those outputs, so a sink that times an
     update sees it when the file and the viewer have it."""
     all_sinks: list[Sink] = []
     all_closers: list[Callable[[], None]] = []
@@ -167,7 +170,7 @@ def build_session(
         pipelines.append(TagPipeline(
             tag, q, site=site, corrector=corrector, estimator=estimator_factory(tag),
             raw_estimator=estimator_factory(tag),
-            smoother=None if smoother_factory is None else smoother_factory(tag),
+            smoother=None if smoother_factory is None else smoother_factory(tag), secondary_budget=secondary_budget,
             sinks=all_sinks, source=source.counters, raw_sigma_m=raw_sigma_m,
         ))
         sources.append(source)
@@ -206,8 +209,10 @@ def format_summary(stats: Sequence[TagStats]) -> str:
     for s in stats:
         bad = ", ".join(f"{k} {v}" for k, v in sorted(s.bad.items())) or "none"
         nlos = "n/a" if not math.isfinite(s.nlos_share_total) else f"{100 * s.nlos_share_total:.1f} %"
+        unprocessed = f", unprocessed {s.unprocessed}" if s.unprocessed else ""
         lines.append(
-            f"{s.tag}: {s.lines} lines, {s.good} good, bad: {bad}; {s.estimates} estimates; drops {s.drops}; "
-            f"reconnects {s.reconnects}; NLoS {nlos}; latency p50 {ms(s.latency_p50_ms)} p99 {ms(s.latency_p99_ms)}"
+            f"{s.tag}: {s.lines} lines, {s.good} good, bad: {bad}; {s.estimates} estimates, {s.smoothed} smoothed "
+            f"(secondary estimators shed {s.shed} ranges); drops {s.drops}{unprocessed}; reconnects {s.reconnects}; "
+            f"NLoS {nlos}; latency p50 {ms(s.latency_p50_ms)} p99 {ms(s.latency_p99_ms)}"
         )
     return "\n".join(lines)

@@ -1,0 +1,172 @@
+"""The secondary estimators off the line path: their own thread per tag, a bounded share of the time, shedding
+their work when behind.
+
+The secondary estimators are the raw-range RLS (what the estimator makes of the radio's own numbers, for
+comparison) and the fixed-lag smoother. Why off the line path: a smoother update (GTSAM's ISAM2, which holds the GIL)
+takes milliseconds, growing with the epochs in its lag; run after every line on the line's thread, it made the lines
+wait for it, and past a few hundred lines a second their latency grew without bound and the queue dropped lines. The
+raw-range RLS costs as much as the line's own RLS, and at 1000 lines/s, both on the line thread, it no longer kept up
+on a busy machine. Under overload their work is shed, never the lines: each line gets its RLS estimate on the line
+thread and hands its ranges to this worker, which never blocks it (an append to a deque).
+
+First, each anchor feeds the secondary estimators at most ``max_anchor_hz`` ranges a second of host time (twice a
+tag's usual 10 Hz): an ISAM2 update costs more the more epochs its lag holds, and a tag ranging far faster would fill
+the lag with epochs (at 1000 lines/s, 375 of them: 10-40 ms an update). This thinning depends on the ranges' times
+alone, never on the threads' timing. Then the worker takes whatever has piled up. When the oldest range waiting is
+more than ``max_behind_s`` old it is behind: it keeps the newest range of each anchor among those waiting (one round,
+the freshest) and sheds the rest; every range left out is counted. After each step it rests so that its steps take
+at most ``duty`` of the wall time: while a smoother update runs it holds the GIL, and every line arriving meanwhile
+waits for it, so the share bounds how many lines it can delay. At an ordinary rate (a tag's 10 rounds a second) it
+never falls behind and sees every range, as when they ran on the line thread.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Callable, Generic, Protocol, TypeVar
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SecondaryBudget:
+    """duty: at most this share of the wall time in smoother updates, (0, 1]. max_behind_s: ranges waiting longer
+    than this when the worker gets to them are coalesced to the newest per anchor, s. max_anchor_hz: at most this
+    many ranges a second of each anchor go to the smoother (by host time), Hz."""
+
+    duty: float = 0.3
+    max_behind_s: float = 0.25
+    max_anchor_hz: float = 20.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.duty <= 1.0:
+            raise ValueError(f"duty must be in (0, 1], got {self.duty}")
+        if not self.max_behind_s > 0.0:
+            raise ValueError(f"max_behind_s must be > 0, got {self.max_behind_s}")
+        if not self.max_anchor_hz > 0.0:
+            raise ValueError(f"max_anchor_hz must be > 0, got {self.max_anchor_hz}")
+
+
+class Pending(Protocol):
+    """What the worker needs to know of a queued range: its anchor, its host time (s) and when its line was received
+    (perf clock, s)."""
+
+    @property
+    def anchor(self) -> str: ...
+
+    @property
+    def t_host_s(self) -> float: ...
+
+    @property
+    def t_rx_perf_s(self) -> float: ...
+
+
+P = TypeVar("P", bound=Pending)
+
+
+class SecondaryWorker(Generic[P]):
+    """Runs ``step(item)`` for queued items on its own thread (``start``/``stop``), within ``budget``.
+    ``step`` must not raise (the pipeline's counts and logs its own failures)."""
+
+    def __init__(self, name: str, step: Callable[[P], None], *, budget: SecondaryBudget = SecondaryBudget(),
+                 clock: Callable[[], float] = time.perf_counter) -> None:
+        self._step = step
+        self._budget = budget
+        self._clock = clock
+        self._pending: deque[P] = deque()
+        self._wake = threading.Event()
+        self._stopping = threading.Event()
+        self._busy = False
+        self._lock = threading.Lock()
+        self.fed = 0  # items stepped
+        self.shed = 0  # items left out under overload
+        self._min_gap_s = 1.0 / budget.max_anchor_hz
+        self._last_fed_s: dict[str, float] = {}  # host time of each anchor's last range fed
+        self._thread = threading.Thread(target=self._run, name=f"smoother-{name}", daemon=True)
+
+    def submit(self, item: P) -> None:
+        """Queue one item; never blocks."""
+        self._pending.append(item)
+        self._wake.set()
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self, *, timeout_s: float = 10.0) -> None:
+        """Work off what is queued (shedding as usual, without resting), then end the thread."""
+        self._stopping.set()
+        self._wake.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout_s)
+
+    def idle(self) -> bool:
+        with self._lock:
+            return not self._pending and not self._busy
+
+    def backlog(self) -> int:
+        return len(self._pending)
+
+    def _take(self) -> list[P]:
+        with self._lock:
+            batch = [self._pending.popleft() for _ in range(len(self._pending))]
+            self._busy = bool(batch)
+        return batch
+
+    def _run(self) -> None:
+        while True:
+            batch = self._take()
+            if not batch:
+                if self._stopping.is_set():
+                    return
+                self._wake.wait(0.05)
+                self._wake.clear()
+                continue
+            batch = self._thin(batch)
+            if len(batch) > 1 and self._clock() - batch[0].t_rx_perf_s > self._budget.max_behind_s:
+                batch = self._coalesce(batch)
+            for item in batch:
+                t0 = self._clock()
+                self._step(item)
+                self.fed += 1
+                if not self._stopping.is_set():
+                    self._rest(self._clock() - t0)
+            with self._lock:
+                self._busy = False
+
+    def _thin(self, batch: list[P]) -> list[P]:
+        """Leave out a range that comes less than 1 / max_anchor_hz after the last one fed of its anchor."""
+        keep: list[P] = []
+        last = self._last_fed_s
+        # A hair under the gap: a 20 Hz anchor's ranges, 50 ms apart give or take float rounding, all pass.
+        gap_s = self._min_gap_s * (1.0 - 1e-6)
+        for item in batch:
+            t_prev = last.get(item.anchor)
+            if t_prev is None or item.t_host_s - t_prev >= gap_s or item.t_host_s < t_prev:
+                last[item.anchor] = item.t_host_s
+                keep.append(item)
+        self.shed += len(batch) - len(keep)
+        return keep
+
+    def _coalesce(self, batch: list[P]) -> list[P]:
+        """The newest item of each anchor, in their order."""
+        seen: set[str] = set()
+        keep: list[P] = []
+        for item in reversed(batch):
+            if item.anchor not in seen:
+                seen.add(item.anchor)
+                keep.append(item)
+        keep.reverse()
+        n_shed = len(batch) - len(keep)
+        self.shed += n_shed
+        log.debug("smoother behind by %.3f s: shed %d of %d ranges", self._clock() - batch[0].t_rx_perf_s,
+                  n_shed, len(batch))
+        return keep
+
+    def _rest(self, busy_s: float) -> None:
+        duty = self._budget.duty
+        if duty < 1.0 and busy_s > 1e-4:  # a range that closed no epoch costs microseconds: no rest for it
+            self._stopping.wait(busy_s * (1.0 - duty) / duty)
