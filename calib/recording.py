@@ -18,6 +18,7 @@ from types import TracebackType
 
 import numpy as np
 
+from calib.appender import Appender, AppendStatus
 from calib.errors import InputError
 from calib.measurement import UwbTable
 from calib.protocol import BadLine, Reading, parse_line, readings_to_columns
@@ -105,12 +106,17 @@ def read_recording(path: str | Path, *, tag: str = "") -> UwbTable:
 
 
 class RecordingWriter:
-    """Appends received lines to a recording: flushed per line, fsynced at least once a second."""
+    """Appends received lines to a recording: flushed per line, fsynced at least once a second.
 
-    def __init__(self, path: str | Path, *, fsync_interval_s: float = 1.0) -> None:
+    ``retry=True`` (the live tracker): a full disk never raises; what cannot be written is held in memory, exactly,
+    and retried with every later line and every :meth:`sync_if_due` (:class:`calib.appender.Appender`); ``status()``
+    tells what happened. Without it a write error raises OSError."""
+
+    def __init__(self, path: str | Path, *, fsync_interval_s: float = 1.0, retry: bool = False) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = open(self.path, "ab", buffering=0)
+        self._appender = Appender(self.path) if retry else None
+        self._fh = None if retry else open(self.path, "ab", buffering=0)
         self._fsync_interval_s = fsync_interval_s
         self._last_sync = time.monotonic()
         self._unsynced = False
@@ -120,7 +126,11 @@ class RecordingWriter:
         """Append one entry. ``sync=False``: never fsync here; the caller then calls :meth:`sync_if_due` (from any
         thread) at least once an interval, e.g. to keep the fsync off a latency-critical path."""
         # One write call per entry: a reader never sees half a prefix, and a kill -9 loses at most that entry.
-        self._fh.write(f"{t_host_s:.6f} ".encode("ascii") + raw + b"\n")
+        entry = f"{t_host_s:.6f} ".encode("ascii") + raw + b"\n"
+        if self._appender is not None:
+            self._appender.append(entry)
+        else:
+            self._fh.write(entry)
         self.lines_written += 1
         self._unsynced = True
         if sync:
@@ -130,7 +140,15 @@ class RecordingWriter:
         """fsync what was written since the last sync once the interval has passed. A reader calls it while the
         port is quiet too, so the last lines before a pause reach the disk within the interval."""
         now = time.monotonic()
+        if self._appender is not None:
+            # The port may stay quiet while the disk fills and frees: the unwritten lines go out from here too.
+            self._appender.retry()
         if self._unsynced and now - self._last_sync >= self._fsync_interval_s:
+            if self._appender is not None:
+                self._unsynced = False
+                self._appender.sync()
+                self._last_sync = now
+                return
             # Cleared before the fsync: an entry written meanwhile by another thread marks the file again.
             self._unsynced = False
             try:
@@ -140,7 +158,14 @@ class RecordingWriter:
                 raise
             self._last_sync = now
 
+    def status(self) -> AppendStatus | None:
+        """With ``retry``: what was written, failed, is pending or was lost; else None."""
+        return None if self._appender is None else self._appender.status()
+
     def close(self) -> None:
+        if self._appender is not None:
+            self._appender.close()
+            return
         if not self._fh.closed:
             os.fsync(self._fh.fileno())
             self._fh.close()

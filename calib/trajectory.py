@@ -12,6 +12,7 @@ from types import TracebackType
 import numpy as np
 from numpy.typing import NDArray
 
+from calib.appender import Appender, AppendStatus
 from calib.errors import InputError
 
 _COV = ("cov_xx", "cov_yy", "cov_zz")
@@ -146,18 +147,35 @@ def write_tum(traj: Trajectory, path: str | Path) -> None:
 
 
 class TrajectoryWriter:
-    """Appends estimates as they are made (``--out`` of track/replay): one flushed line each."""
+    """Appends estimates as they are made (``--out`` of track/replay): one flushed line each.
 
-    def __init__(self, path: str | Path, *, with_cov: bool = True, with_tag: bool = True) -> None:
+    ``retry=True`` (the live tracker): a full disk never raises; whole rows only, held in memory while they cannot
+    be written and retried with every later row (:class:`calib.appender.Appender`); ``status()`` tells what
+    happened. Without it a write error raises OSError."""
+
+    def __init__(self, path: str | Path, *, with_cov: bool = True, with_tag: bool = True,
+                 retry: bool = False) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         new = not self.path.exists() or self.path.stat().st_size == 0
-        self._fh = open(self.path, "a", encoding="utf-8", newline="")
+        self._appender = Appender(self.path) if retry else None
+        # With retry, rows are formatted into a string and appended as whole rows.
+        self._fh = io.StringIO() if retry else open(self.path, "a", encoding="utf-8", newline="")
         self._w = csv.writer(self._fh, lineterminator="\n")
         self._with_cov, self._with_tag = with_cov, with_tag
         if new:
             self._w.writerow(_header(with_cov, with_tag))
+            self._flush()
+
+    def _flush(self) -> None:
+        if self._appender is None:
             self._fh.flush()
+            return
+        assert isinstance(self._fh, io.StringIO)
+        row = self._fh.getvalue()
+        self._fh.seek(0)
+        self._fh.truncate()
+        self._appender.append(row.encode("utf-8"))
 
     def write(self, t_s: float, p_site: NDArray, cov_site: NDArray | None = None, tag: str = "") -> None:
         row = _row(t_s, p_site, None, tag if self._with_tag else None)
@@ -165,9 +183,15 @@ class TrajectoryWriter:
             cov = ["", "", ""] if cov_site is None else [repr(float(v)) for v in cov_site]
             row[4:4] = cov
         self._w.writerow(row)
-        self._fh.flush()
+        self._flush()
+
+    def status(self) -> AppendStatus | None:
+        """With ``retry``: what was written, failed, is pending or was lost; else None."""
+        return None if self._appender is None else self._appender.status()
 
     def close(self) -> None:
+        if self._appender is not None:
+            self._appender.close()
         self._fh.close()
 
     def __enter__(self) -> "TrajectoryWriter":

@@ -88,4 +88,5 @@ def run(args: argparse.Namespace) -> int:
         print_json({"tags": [s.as_dict() for s in final], "interrupted": interrupted})
     else:
         print(format_summary(final))
+    session.check_outputs()  # --out on a full disk: one line, exit 2, after the stats
     return 130 if interrupted else 0

@@ -77,7 +77,8 @@ def _track(args: argparse.Namespace, ports: list[str]) -> int:
     factory = estimator_factory(site)
     tags = tag_names(site, len(ports))
     port_of = dict(zip(tags, ports))
-    recorders = {t: RecordingWriter(p) for t, p in recording_paths(args.record, tags).items()}
+    # retry: on a full disk the lines wait in memory and go out once there is space; the stats still come
+    recorders = {t: RecordingWriter(p, retry=True) for t, p in recording_paths(args.record, tags).items()}
     viewer = None
     if not args.no_viewer:
         from app.live.viewer import LiveViewer  # viser starts threads; only load it when a viewer is wanted
@@ -91,7 +92,7 @@ def _track(args: argparse.Namespace, ports: list[str]) -> int:
         tags, site=site, corrector=corrector, estimator_factory=factory,
         smoother_factory=None if args.no_smoother else smoother_factory(site), secondary_budget=SecondaryBudget(),
         make_source=make_source, out=args.out,
-        viewer=viewer, closers=[r.close for r in recorders.values()],
+        viewer=viewer, closers=[r.close for r in recorders.values()], statuses=[r.status for r in recorders.values()],
     )
     for t in tags:
         print(f"oluc track: {t} on {port_of[t]}, recording to {recorders[t].path}", file=sys.stderr)
@@ -103,8 +104,11 @@ def _track(args: argparse.Namespace, ports: list[str]) -> int:
         run_until(session)
     finally:
         final = session.close()
+    outputs = [{"path": str(st.path), "entries": st.entries, "failures": st.failures, "error": st.error,
+                "lost": st.lost_entries} for st in session.output_statuses()]
     if args.json:
-        print_json({"tags": [s.as_dict() for s in final]})
+        print_json({"tags": [s.as_dict() for s in final], "outputs": outputs})
     else:
         print(format_summary(final))
+    session.check_outputs()  # a file that lost entries (full disk): one line, exit 2, after the stats
     return 0

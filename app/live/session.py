@@ -24,6 +24,8 @@ from typing import TYPE_CHECKING, Callable, Protocol, Sequence
 from app.live.pipeline import Corrector, EstimatorFactory, Sink, SmootherFactory, TagPipeline, TagStats, TagUpdate
 from app.live.serial_reader import ReceivedLine, SourceCounters
 from app.live.secondary import SecondaryBudget
+from calib.appender import AppendStatus
+from calib.errors import OlucError
 from calib.site import Site
 from calib.trajectory import TrajectoryWriter
 
@@ -31,6 +33,13 @@ if TYPE_CHECKING:  # the viewer pulls in viser, which a run without one should n
     from app.live.viewer import LiveViewer
 
 log = logging.getLogger(__name__)
+
+
+class OutputError(OlucError):
+    """An output file (recording, trajectory) could not be written in full: the disk was full, or went away."""
+
+
+StatusFn = Callable[[], "AppendStatus | None"]
 
 
 class LineSource(Protocol):
@@ -79,11 +88,13 @@ class LiveSession:
         sources: Sequence[LineSource],
         viewer: LiveViewer | None = None,
         closers: Sequence[Callable[[], None]] = (),
+        statuses: Sequence[StatusFn] = (),
     ) -> None:
         self.pipelines = tuple(pipelines)
         self.sources = tuple(sources)
         self.viewer = viewer
         self._closers = tuple(closers)
+        self._statuses = tuple(statuses)
         self._closed = False
         self._frozen = False
 
@@ -124,12 +135,34 @@ class LiveSession:
                 self.viewer.close()
         try:
             for close in self._closers:
-                close()
+                try:
+                    close()
+                except OSError as exc:  # one file failing to close must not keep the others open, nor the stats
+                    log.error("closing an output failed: %s", exc)
         finally:
             if self._frozen:
                 self._frozen = False
                 gc.unfreeze()  # the process may go on (tests, a second run): give the collector its objects back
         return final
+
+    def output_statuses(self) -> list[AppendStatus]:
+        """What each retrying output file (recording, trajectory) wrote, failed, holds or lost."""
+        return [st for fn in self._statuses if (st := fn()) is not None]
+
+    def check_outputs(self) -> None:
+        """After :meth:`close`: OutputError, one line naming each file that had a write failure and what it lost,
+        where any had one."""
+        bad = [st for st in self.output_statuses() if st.failures]
+        if not bad:
+            return
+        parts = []
+        for st in bad:
+            if st.complete:
+                parts.append(f"{st.path}: complete after retrying")
+            else:
+                parts.append(f"{st.path}: the last {st.lost_entries + st.pending_entries} of {st.entries} entries "
+                             f"could not be written")
+        raise OutputError(f"writing failed ({bad[0].error}): " + "; ".join(parts))
 
 
 def build_session(
@@ -145,6 +178,7 @@ def build_session(
     viewer: LiveViewer | None = None,
     sinks: Sequence[Sink] = (),
     closers: Sequence[Callable[[], None]] = (),
+    statuses: Sequence[StatusFn] = (),
     queue_size: int = 2048,
     raw_sigma_m: float = 0.10,
 ) -> LiveSession:
@@ -155,14 +189,18 @@ def build_session(
     update sees it when the file and the viewer have it."""
     all_sinks: list[Sink] = []
     all_closers: list[Callable[[], None]] = []
+    all_statuses: list[StatusFn] = []
     if out is not None:
-        writer = TrajectoryWriter(out, with_cov=True, with_tag=True)
+        # retry: a full disk holds the rows in memory and retries them, never a traceback or half a row
+        writer = TrajectoryWriter(out, with_cov=True, with_tag=True, retry=True)
         all_sinks.append(TrajectorySink(writer, smoothed=smoother_factory is not None))
         all_closers.append(writer.close)
+        all_statuses.append(writer.status)
     if viewer is not None:
         all_sinks.append(viewer.sink)
     all_sinks.extend(sinks)
     all_closers.extend(closers)
+    all_statuses.extend(statuses)
     pipelines, sources = [], []
     for tag in tags:
         q: queue.Queue[ReceivedLine] = queue.Queue(maxsize=queue_size)
@@ -174,7 +212,8 @@ def build_session(
             sinks=all_sinks, source=source.counters, raw_sigma_m=raw_sigma_m,
         ))
         sources.append(source)
-    return LiveSession(pipelines=pipelines, sources=sources, viewer=viewer, closers=all_closers)
+    return LiveSession(pipelines=pipelines, sources=sources, viewer=viewer, closers=all_closers,
+                       statuses=all_statuses)
 
 
 def run_until(session: LiveSession, *, finished: Callable[[], bool] | None = None,
