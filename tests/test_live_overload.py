@@ -64,6 +64,10 @@ def test_a_stuck_smoother_never_holds_up_a_line_and_every_range_is_counted():
     assert [u.line.raw for u in sunk if u.smoothed is not None][-3:] == [R(f"A{i % 3 + 1}", 3.0, t_ms=i)
                                                                          for i in range(n - 3, n)]
     assert (s.good, s.n_bad, s.unprocessed, s.errors) == (n, 0, 0, 0)
+    # The secondary estimates come in follow-ups (marked, so the viewer keeps each anchor's newest range).
+    follow = [u for u in sunk if u.follow_up]
+    assert len(follow) == sm.calls and all(u.estimate is None and u.raw_estimate is not None for u in follow)
+    assert all(u.raw_estimate is None for u in sunk if not u.follow_up)
 
 
 @dataclass(frozen=True)

@@ -3,6 +3,17 @@
 
 One tag per serial port. Every received line is recorded as it arrives; Ctrl-C stops cleanly (what has been
 received is processed, files are closed) and prints the final stats.
+
+What it promises (issue 12):
+- One tracker per port: a port (under any of its names: a symlink and its device) another tracker holds is an
+  error naming the port and the holder's PID, exit 2, before anything is written (app.live.port_lock; the port is
+  also opened with pyserial's ``exclusive``).
+- A full disk loses nothing it need not: the recording and the trajectory keep what they cannot write in memory,
+  exactly, and retry it with every later line, so they catch up byte for byte once there is space; the full disk is
+  logged once per file, tracking goes on, the final stats are printed, and the exit is 2 with one line saying what
+  each file lost (calib.appender).
+- Under overload the secondary estimators (raw-range RLS, smoother) shed their work, never the lines: every line
+  gets its RLS estimate and is counted as processed, bad, dropped or unprocessed (app.live.secondary).
 """
 
 from __future__ import annotations

@@ -162,6 +162,7 @@ class TagUpdate:
     raw_estimate: PositionEstimate | None
     latency_s: float
     smoothed: PositionEstimate | None = None
+    follow_up: bool = False  # the second update of a line (its secondary estimates), not the line's own
 
 
 Sink = Callable[[TagUpdate], None]
@@ -387,7 +388,7 @@ class TagPipeline:
                     self._counts.smoothed += 1
         if raw_estimate is not None or smoothed is not None:
             self._emit(dataclasses.replace(item.update, estimate=None, raw_estimate=raw_estimate, smoothed=smoothed,
-                                           latency_s=self._clock() - item.update.line.t_rx_perf_s))
+                                           latency_s=self._clock() - item.update.line.t_rx_perf_s, follow_up=True))
 
     def _secondary(self, item: _Secondary) -> None:
         """The secondary thread's step: a failure is counted and logged, and the thread goes on."""

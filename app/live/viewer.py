@@ -222,8 +222,9 @@ class LiveViewer:
         if st is None:
             return
         with self._lock:
-            st.ranges[update.reading.anchor] = _AnchorRange(
-                time.perf_counter(), update.reading.range_m, update.range_m, update.p_los)
+            if not update.follow_up:  # a follow-up comes later, and may be older than the anchor's newest range
+                st.ranges[update.reading.anchor] = _AnchorRange(
+                    time.perf_counter(), update.reading.range_m, update.range_m, update.p_los)
             if update.estimate is not None:
                 st.estimate = update.estimate.p_tag_site
                 st.trail.append(update.estimate.p_tag_site)
