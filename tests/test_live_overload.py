@@ -100,6 +100,26 @@ def test_each_anchor_feeds_the_secondary_estimators_at_most_max_anchor_hz_by_hos
     assert (w.fed, w.shed) == (60, 0)
 
 
+def test_a_stuck_secondary_estimator_holds_at_most_max_backlog_ranges():
+    go = threading.Event()
+    fed: list[Item] = []
+
+    def stuck(it: Item) -> None:
+        go.wait(30.0)
+        fed.append(it)
+
+    w = SecondaryWorker("T1", stuck, budget=SecondaryBudget(max_backlog=50, max_anchor_hz=1e6, max_behind_s=1e9))
+    w.start()
+    w.submit(Item("A1", 0.0, time.perf_counter()))
+    _wait(lambda: w.backlog() == 0)  # the first is being worked on (stuck)
+    for k in range(1, 501):
+        w.submit(Item("A1", float(k), time.perf_counter()))
+    assert w.backlog() == 50 and w.shed == 450
+    go.set()
+    w.stop()
+    assert [it.t_host_s for it in fed] == [0.0] + [float(k) for k in range(451, 501)]
+
+
 def test_the_worker_rests_to_keep_within_its_duty():
     # A step that takes 20 ms at duty 0.25 rests 60 ms after it: 5 steps take >= 0.4 s (a lower bound, not timing).
     def slow(_: Item) -> None:

@@ -36,11 +36,13 @@ log = logging.getLogger(__name__)
 class SecondaryBudget:
     """duty: at most this share of the wall time in smoother updates, (0, 1]. max_behind_s: ranges waiting longer
     than this when the worker gets to them are coalesced to the newest per anchor, s. max_anchor_hz: at most this
-    many ranges a second of each anchor go to the smoother (by host time), Hz."""
+    many ranges a second of each anchor go to the smoother (by host time), Hz. max_backlog: at most this many ranges
+    wait; beyond, the oldest is shed (a stuck estimator must not grow the memory without bound)."""
 
     duty: float = 0.3
     max_behind_s: float = 0.25
     max_anchor_hz: float = 20.0
+    max_backlog: int = 4096
 
     def __post_init__(self) -> None:
         if not 0.0 < self.duty <= 1.0:
@@ -49,6 +51,8 @@ class SecondaryBudget:
             raise ValueError(f"max_behind_s must be > 0, got {self.max_behind_s}")
         if not self.max_anchor_hz > 0.0:
             raise ValueError(f"max_anchor_hz must be > 0, got {self.max_anchor_hz}")
+        if self.max_backlog < 1:
+            raise ValueError(f"max_backlog must be >= 1, got {self.max_backlog}")
 
 
 class Pending(Protocol):
@@ -89,7 +93,12 @@ class SecondaryWorker(Generic[P]):
         self._thread = threading.Thread(target=self._run, name=f"smoother-{name}", daemon=True)
 
     def submit(self, item: P) -> None:
-        """Queue one item; never blocks."""
+        """Queue one item; never blocks. Past ``max_backlog`` waiting, the oldest is shed."""
+        if len(self._pending) >= self._budget.max_backlog:
+            with self._lock:  # the worker counts its shedding too: one lock for the count
+                if self._pending:
+                    self._pending.popleft()
+                    self.shed += 1
         self._pending.append(item)
         self._wake.set()
 
@@ -148,7 +157,8 @@ class SecondaryWorker(Generic[P]):
             if t_prev is None or item.t_host_s - t_prev >= gap_s or item.t_host_s < t_prev:
                 last[item.anchor] = item.t_host_s
                 keep.append(item)
-        self.shed += len(batch) - len(keep)
+        with self._lock:
+            self.shed += len(batch) - len(keep)
         return keep
 
     def _coalesce(self, batch: list[P]) -> list[P]:
@@ -161,7 +171,8 @@ class SecondaryWorker(Generic[P]):
                 keep.append(item)
         keep.reverse()
         n_shed = len(batch) - len(keep)
-        self.shed += n_shed
+        with self._lock:
+            self.shed += n_shed
         log.debug("smoother behind by %.3f s: shed %d of %d ranges", self._clock() - batch[0].t_rx_perf_s,
                   n_shed, len(batch))
         return keep
