@@ -3,6 +3,17 @@
 
 One tag per serial port. Every received line is recorded as it arrives; Ctrl-C stops cleanly (what has been
 received is processed, files are closed) and prints the final stats.
+
+What it promises (issue 12):
+- One tracker per port: a port (under any of its names: a symlink and its device) another tracker holds is an
+  error naming the port and the holder's PID, exit 2, before anything is written (app.live.port_lock; the port is
+  also opened with pyserial's ``exclusive``).
+- A full disk loses nothing it need not: the recording and the trajectory keep what they cannot write in memory,
+  exactly, and retry it with every later line, so they catch up byte for byte once there is space; the full disk is
+  logged once per file, tracking goes on, the final stats are printed, and the exit is 2 with one line saying what
+  each file lost (calib.appender).
+- Under overload the secondary estimators (raw-range RLS, smoother) shed their work, never the lines: every line
+  gets its RLS estimate and is counted as processed, bad, dropped or unprocessed (app.live.secondary).
 """
 
 from __future__ import annotations
@@ -14,7 +25,9 @@ import time
 from pathlib import Path
 
 from app.commands._common import print_json
+from app.live.port_lock import PortLock, lock_port
 from app.live.serial_reader import SerialReader
+from app.live.secondary import SecondaryBudget
 from app.live.session import build_session, format_summary, run_until, tag_names
 from app.live.wiring import estimator_factory, load_corrector, smoother_factory
 from calib.errors import InputError
@@ -58,12 +71,25 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("each --port may be given once: one tag per serial port")
     if args.baud <= 0:
         raise InputError(f"--baud must be > 0, got {args.baud}")
+    locks: list[PortLock] = []
+    try:
+        # Before anything is opened or written: a port another tracker reads is an error now, not half a recording.
+        for port in ports:
+            locks.append(lock_port(port))
+        return _track(args, ports)
+    finally:
+        for lock in locks:
+            lock.release()
+
+
+def _track(args: argparse.Namespace, ports: list[str]) -> int:
     site = read_site(args.site)
     corrector = load_corrector(args.model)
     factory = estimator_factory(site)
     tags = tag_names(site, len(ports))
     port_of = dict(zip(tags, ports))
-    recorders = {t: RecordingWriter(p) for t, p in recording_paths(args.record, tags).items()}
+    # retry: on a full disk the lines wait in memory and go out once there is space; the stats still come
+    recorders = {t: RecordingWriter(p, retry=True) for t, p in recording_paths(args.record, tags).items()}
     viewer = None
     if not args.no_viewer:
         from app.live.viewer import LiveViewer  # viser starts threads; only load it when a viewer is wanted
@@ -75,8 +101,9 @@ def run(args: argparse.Namespace) -> int:
 
     session = build_session(
         tags, site=site, corrector=corrector, estimator_factory=factory,
-        smoother_factory=None if args.no_smoother else smoother_factory(site), make_source=make_source, out=args.out,
-        viewer=viewer, closers=[r.close for r in recorders.values()],
+        smoother_factory=None if args.no_smoother else smoother_factory(site), secondary_budget=SecondaryBudget(),
+        make_source=make_source, out=args.out,
+        viewer=viewer, closers=[r.close for r in recorders.values()], statuses=[r.status for r in recorders.values()],
     )
     for t in tags:
         print(f"oluc track: {t} on {port_of[t]}, recording to {recorders[t].path}", file=sys.stderr)
@@ -88,8 +115,11 @@ def run(args: argparse.Namespace) -> int:
         run_until(session)
     finally:
         final = session.close()
+    outputs = [{"path": str(st.path), "entries": st.entries, "failures": st.failures, "error": st.error,
+                "lost": st.lost_entries} for st in session.output_statuses()]
     if args.json:
-        print_json({"tags": [s.as_dict() for s in final]})
+        print_json({"tags": [s.as_dict() for s in final], "outputs": outputs})
     else:
         print(format_summary(final))
+    session.check_outputs()  # a file that lost entries (full disk): one line, exit 2, after the stats
     return 0

@@ -23,6 +23,9 @@ from typing import TYPE_CHECKING, Callable, Protocol, Sequence
 
 from app.live.pipeline import Corrector, EstimatorFactory, Sink, SmootherFactory, TagPipeline, TagStats, TagUpdate
 from app.live.serial_reader import ReceivedLine, SourceCounters
+from app.live.secondary import SecondaryBudget
+from calib.appender import AppendStatus
+from calib.errors import OlucError
 from calib.site import Site
 from calib.trajectory import TrajectoryWriter
 
@@ -30,6 +33,13 @@ if TYPE_CHECKING:  # the viewer pulls in viser, which a run without one should n
     from app.live.viewer import LiveViewer
 
 log = logging.getLogger(__name__)
+
+
+class OutputError(OlucError):
+    """An output file (recording, trajectory) could not be written in full: the disk was full, or went away."""
+
+
+StatusFn = Callable[[], "AppendStatus | None"]
 
 
 class LineSource(Protocol):
@@ -78,11 +88,13 @@ class LiveSession:
         sources: Sequence[LineSource],
         viewer: LiveViewer | None = None,
         closers: Sequence[Callable[[], None]] = (),
+        statuses: Sequence[StatusFn] = (),
     ) -> None:
         self.pipelines = tuple(pipelines)
         self.sources = tuple(sources)
         self.viewer = viewer
         self._closers = tuple(closers)
+        self._statuses = tuple(statuses)
         self._closed = False
         self._frozen = False
 
@@ -123,12 +135,34 @@ class LiveSession:
                 self.viewer.close()
         try:
             for close in self._closers:
-                close()
+                try:
+                    close()
+                except OSError as exc:  # one file failing to close must not keep the others open, nor the stats
+                    log.error("closing an output failed: %s", exc)
         finally:
             if self._frozen:
                 self._frozen = False
                 gc.unfreeze()  # the process may go on (tests, a second run): give the collector its objects back
         return final
+
+    def output_statuses(self) -> list[AppendStatus]:
+        """What each retrying output file (recording, trajectory) wrote, failed, holds or lost."""
+        return [st for fn in self._statuses if (st := fn()) is not None]
+
+    def check_outputs(self) -> None:
+        """After :meth:`close`: OutputError, one line naming each file that had a write failure and what it lost,
+        where any had one."""
+        bad = [st for st in self.output_statuses() if st.failures]
+        if not bad:
+            return
+        parts = []
+        for st in bad:
+            if st.complete:
+                parts.append(f"{st.path}: complete after retrying")
+            else:
+                parts.append(f"{st.path}: the last {st.lost_entries + st.pending_entries} of {st.entries} entries "
+                             f"could not be written")
+        raise OutputError(f"writing failed ({bad[0].error}): " + "; ".join(parts))
 
 
 def build_session(
@@ -138,28 +172,35 @@ def build_session(
     corrector: Corrector,
     estimator_factory: EstimatorFactory,
     smoother_factory: SmootherFactory | None = None,
+    secondary_budget: SecondaryBudget | None = None,
     make_source: SourceFactory,
     out: str | Path | None = None,
     viewer: LiveViewer | None = None,
     sinks: Sequence[Sink] = (),
     closers: Sequence[Callable[[], None]] = (),
+    statuses: Sequence[StatusFn] = (),
     queue_size: int = 2048,
     raw_sigma_m: float = 0.10,
 ) -> LiveSession:
     """One bounded queue, source and pipeline per tag. Per tag: ``estimator_factory`` makes the OLUC and the raw
-    estimators, ``smoother_factory`` (optional) the smoother. ``out`` gets the smoother's estimates where there is
-    one, else the OLUC ones; ``viewer`` shows them all. ``sinks`` run after those outputs, so a sink that times an
+    estimators, ``smoother_factory`` (optional) the smoother. With ``secondary_budget`` (live) the raw-range
+    estimator and the smoother run on a thread of their own, shedding their work under overload, else on the line's
+    thread, seeing every range (replay). ``out`` gets the smoother's estimates where there is one, else the OLUC ones; ``viewer`` shows them all. ``sinks`` run after those outputs, so a sink that times an
     update sees it when the file and the viewer have it."""
     all_sinks: list[Sink] = []
     all_closers: list[Callable[[], None]] = []
+    all_statuses: list[StatusFn] = []
     if out is not None:
-        writer = TrajectoryWriter(out, with_cov=True, with_tag=True)
+        # retry: a full disk holds the rows in memory and retries them, never a traceback or half a row
+        writer = TrajectoryWriter(out, with_cov=True, with_tag=True, retry=True)
         all_sinks.append(TrajectorySink(writer, smoothed=smoother_factory is not None))
         all_closers.append(writer.close)
+        all_statuses.append(writer.status)
     if viewer is not None:
         all_sinks.append(viewer.sink)
     all_sinks.extend(sinks)
     all_closers.extend(closers)
+    all_statuses.extend(statuses)
     pipelines, sources = [], []
     for tag in tags:
         q: queue.Queue[ReceivedLine] = queue.Queue(maxsize=queue_size)
@@ -167,11 +208,12 @@ def build_session(
         pipelines.append(TagPipeline(
             tag, q, site=site, corrector=corrector, estimator=estimator_factory(tag),
             raw_estimator=estimator_factory(tag),
-            smoother=None if smoother_factory is None else smoother_factory(tag),
+            smoother=None if smoother_factory is None else smoother_factory(tag), secondary_budget=secondary_budget,
             sinks=all_sinks, source=source.counters, raw_sigma_m=raw_sigma_m,
         ))
         sources.append(source)
-    return LiveSession(pipelines=pipelines, sources=sources, viewer=viewer, closers=all_closers)
+    return LiveSession(pipelines=pipelines, sources=sources, viewer=viewer, closers=all_closers,
+                       statuses=all_statuses)
 
 
 def run_until(session: LiveSession, *, finished: Callable[[], bool] | None = None,
@@ -206,8 +248,10 @@ def format_summary(stats: Sequence[TagStats]) -> str:
     for s in stats:
         bad = ", ".join(f"{k} {v}" for k, v in sorted(s.bad.items())) or "none"
         nlos = "n/a" if not math.isfinite(s.nlos_share_total) else f"{100 * s.nlos_share_total:.1f} %"
+        unprocessed = f", unprocessed {s.unprocessed}" if s.unprocessed else ""
         lines.append(
-            f"{s.tag}: {s.lines} lines, {s.good} good, bad: {bad}; {s.estimates} estimates; drops {s.drops}; "
-            f"reconnects {s.reconnects}; NLoS {nlos}; latency p50 {ms(s.latency_p50_ms)} p99 {ms(s.latency_p99_ms)}"
+            f"{s.tag}: {s.lines} lines, {s.good} good, bad: {bad}; {s.estimates} estimates, {s.smoothed} smoothed "
+            f"(secondary estimators shed {s.shed} ranges); drops {s.drops}{unprocessed}; reconnects {s.reconnects}; "
+            f"NLoS {nlos}; latency p50 {ms(s.latency_p50_ms)} p99 {ms(s.latency_p99_ms)}"
         )
     return "\n".join(lines)
