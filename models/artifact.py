@@ -20,11 +20,15 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import re
 from pathlib import Path
 from typing import Any, Mapping
 
+import numpy as np
+
 from calib.errors import ModelError
 from models.cascade import CLASSES, CascadeModel, Regressor
+from models.check import check_model_body, check_model_outputs
 from models.features import ALL_FEATURES, Domain, Standardizer
 from models.infer import Mlp
 
@@ -106,8 +110,9 @@ def model_from_dict(d: Mapping) -> CascadeModel:
 
 
 def save_model(model: CascadeModel, path: str | Path) -> None:
-    """Write the model file (parent folders are created)."""
+    """Write the model file (parent folders are created); a model :func:`load_model` would refuse is refused here."""
     body = model_to_dict(model)
+    check_model_body(body)
     doc = {"format": FORMAT, "format_version": FORMAT_VERSION,
            "sha256": hashlib.sha256(_canonical(body).encode()).hexdigest(), "model": body}
     p = Path(path)
@@ -117,26 +122,72 @@ def save_model(model: CascadeModel, path: str | Path) -> None:
     tmp.replace(p)
 
 
-def load_model(path: str | Path) -> CascadeModel:
-    """Read a model file; anything that is not an intact OLUC cascade of a known version is a ModelError."""
-    p = Path(path)
+# A model file is a few megabytes at most; reading anything larger would only fill memory.
+MAX_BYTES = 256 * 1024 * 1024
+# The format nests about seven levels (model.regressors.los.nets[0].weights[0][0]); the free-form info block a few
+# more. Deeper is no model file, and Python's JSON parser would hit its recursion limit with a traceback.
+MAX_DEPTH = 64
+_STRING = re.compile(r'"(?:[^"\\]|\\.)*"')
+
+
+def _depth(text: str) -> int:
+    """How deeply the JSON text nests arrays and objects (strings left out)."""
+    b = np.frombuffer(_STRING.sub("", text).encode("utf-8"), dtype=np.uint8)
+    step = np.isin(b, (ord("["), ord("{"))).astype(np.int64) - np.isin(b, (ord("]"), ord("}")))
+    return int(np.cumsum(step).max(initial=0))
+
+
+def _no_constant(name: str) -> float:
+    raise ModelError(f"{name} is not a number a model file may hold (only finite numbers)")
+
+
+def _finite_float(text: str) -> float:
+    v = float(text)
+    if not math.isfinite(v):  # 1e400 parses as inf
+        raise ModelError(f"{text[:40]} is out of the float range")
+    return v
+
+
+def _parse(text: str, p: Path) -> Any:
+    if _depth(text) > MAX_DEPTH:
+        raise ModelError(f"{p}: not an OLUC model file (arrays or objects nested {_depth(text)} deep, "
+                         f"at most {MAX_DEPTH})")
     try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ModelError(f"{p}: model file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ModelError(f"{p}: cannot read the model file ({exc})") from None
-    try:
-        doc = json.loads(text)
+        return json.loads(text, parse_constant=_no_constant, parse_float=_finite_float)
+    except ModelError as exc:
+        raise ModelError(f"{p}: not an OLUC model file ({exc})") from None
     except json.JSONDecodeError as exc:
         raise ModelError(f"{p}: not an OLUC model file (invalid JSON at line {exc.lineno}: {exc.msg}); "
                          f"it may be truncated or corrupt") from None
+    except RecursionError:
+        raise ModelError(f"{p}: not an OLUC model file (nested too deeply)") from None
+
+
+def load_model(path: str | Path) -> CascadeModel:
+    """Read a model file; anything that is not an intact OLUC cascade of a known version, with every value checked
+    by :func:`models.check.check_model_body` and finite outputs, is a ModelError naming the file and the field."""
+    p = Path(path)
+    try:
+        with open(p, "rb") as fh:
+            raw = fh.read(MAX_BYTES + 1)
+    except FileNotFoundError:
+        raise ModelError(f"{p}: model file not found") from None
+    except OSError as exc:
+        raise ModelError(f"{p}: cannot read the model file ({exc.strerror or exc})") from None
+    if len(raw) > MAX_BYTES:
+        raise ModelError(f"{p}: larger than {MAX_BYTES // (1024 * 1024)} MiB: not an OLUC model file")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ModelError(f"{p}: not an OLUC model file (not UTF-8 text at byte {exc.start})") from None
+    doc = _parse(text, p)
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
-        raise ModelError(f"{p}: not an OLUC model file (format is {doc.get('format') if isinstance(doc, dict) else None!r}, "
-                         f"expected {FORMAT!r})")
+        fmt = doc.get("format") if isinstance(doc, dict) else None
+        raise ModelError(f"{p}: not an OLUC model file (format is {str(fmt)[:40]!r}, expected {FORMAT!r})")
     version = doc.get("format_version")
     if version != FORMAT_VERSION:
-        raise ModelError(f"{p}: model file format version {version!r}; this OLUC reads version {FORMAT_VERSION}")
+        raise ModelError(f"{p}: model file format version {str(version)[:20]!r}; "
+                         f"this OLUC reads version {FORMAT_VERSION}")
     body = doc.get("model")
     if not isinstance(body, dict):
         raise ModelError(f"{p}: the model file has no model section")
@@ -144,8 +195,12 @@ def load_model(path: str | Path) -> CascadeModel:
     if digest != doc.get("sha256"):
         raise ModelError(f"{p}: checksum mismatch: the model file is corrupt or was edited")
     try:
-        return model_from_dict(body)
+        check_model_body(body)
+        model = model_from_dict(body)
+        check_model_outputs(model)
     except ModelError as exc:
         raise ModelError(f"{p}: {exc}") from None
-    except (KeyError, TypeError, ValueError, IndexError) as exc:
+    except (KeyError, TypeError, ValueError, IndexError, OverflowError) as exc:
+        # What the checker let through but the classes refuse (their own invariants): still one line.
         raise ModelError(f"{p}: the model file is inconsistent ({type(exc).__name__}: {exc})") from None
+    return model

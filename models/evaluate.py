@@ -19,6 +19,7 @@ from typing import Mapping, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from calib.errors import ModelError
 from calib.measurement import UwbTable
 from models.baselines import ConstantOffset, PmThreshold
 from models.cascade import CascadeModel, CascadeOutput
@@ -97,8 +98,17 @@ def predictions(model: CascadeModel, table: UwbTable, *, warn: bool = True) -> P
     return predictions_from_output(model, model.predict_table(table, warn=warn), table)
 
 
+def missing_baselines(model: CascadeModel) -> list[str]:
+    """The stored baselines :func:`predictions_from_output` needs that the model lacks (a hand-made model file)."""
+    return [k for k in ("constant_offset", "pm_tuned_threshold_db") if k not in model.baselines]
+
+
 def predictions_from_output(model: CascadeModel, out: CascadeOutput, table: UwbTable) -> Predictions:
     """Per-row figures' inputs from the model's outputs on ``table`` and the baselines stored in the model."""
+    missing = missing_baselines(model)
+    if missing:
+        raise ModelError(f"the model holds no baseline(s) {', '.join(missing)} to evaluate beside it "
+                         f"(a model from `oluc train` has them)")
     offset = ConstantOffset.from_dict(model.baselines["constant_offset"])
     pm_tuned = PmThreshold(float(model.baselines["pm_tuned_threshold_db"]))
     offsets, pm_nlos, thr = baseline_predictions(

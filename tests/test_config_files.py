@@ -302,3 +302,9 @@ def test_fuzzed_clock_files_read_or_fail_as_oluc_errors(key, value, delete, at, 
             return
     assert all(math.isfinite(v) for v in (clock.offset_s, clock.drift_ppm, clock.t0_s))
     assert math.isfinite(float(clock.mocap_from_host(clock.host_from_mocap(1.0))))
+
+
+def test_cli_error_is_one_line_even_for_a_file_name_with_a_newline(tmp_path, capsys):
+    rc, err = _cli(capsys, "localize", tmp_path / "none.csv", "--site", tmp_path / "bad\nname\x1b[31m.toml",
+                   "--out", tmp_path / "t.csv")
+    assert rc == 2 and len(err.splitlines()) == 1 and "bad\\x0aname\\x1b[31m.toml" in err, err

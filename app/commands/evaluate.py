@@ -6,10 +6,11 @@ import argparse
 
 from app.commands._common import print_json
 from app.commands.train import format_figures
+from calib.errors import ModelError
 from calib.measurement import concat
 from calib.uwbcsv import read_measurements
 from models.artifact import load_model
-from models.evaluate import metrics, predictions
+from models.evaluate import metrics, missing_baselines, predictions
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -22,6 +23,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     model = load_model(args.model)
+    missing = missing_baselines(model)
+    if missing:
+        raise ModelError(f"{args.model}: the model holds no baseline(s) {', '.join(missing)} to evaluate beside it "
+                         f"(a model from `oluc train` has them)")
     tables = [read_measurements(p) for p in args.data]
     table = tables[0] if len(tables) == 1 else concat(tables)
     fig = metrics(predictions(model, table))
