@@ -308,3 +308,39 @@ def test_cli_error_is_one_line_even_for_a_file_name_with_a_newline(tmp_path, cap
     rc, err = _cli(capsys, "localize", tmp_path / "none.csv", "--site", tmp_path / "bad\nname\x1b[31m.toml",
                    "--out", tmp_path / "t.csv")
     assert rc == 2 and len(err.splitlines()) == 1 and "bad\\x0aname\\x1b[31m.toml" in err, err
+
+
+# --- train --grid-file (a JSON configuration file) --------------------------------------------------------------
+
+@pytest.mark.parametrize(("text", "reason"), [
+    (b'{"units": [NaN]}', "must be an integer"),
+    (b'{"lr_factor": [1e400]}', "must be a number in"),
+    (b'{"lr_factor": [Infinity]}', "must be a number in"),
+    (b'{"units": [100000000]}', "must be an integer in [1, 1024]"),
+    (b'{"layers": [2.5]}', "must be an integer"),
+    (b'{"layers": [true]}', "must be an integer"),
+    (b'{"activation": ["swish"]}', "is not one of"),
+    (b'{"speed": [1]}', "unknown grid key"),
+    (b'{"units": 5}', "non-empty lists"),
+    (b'{"units": [1' + b"\xff" + b']}', "not UTF-8"),
+    (b"[" * 200_000 + b"]" * 200_000, "too deeply nested"),
+])
+def test_bad_grid_files_are_one_config_error_line(tmp_path, text, reason):
+    import argparse
+
+    from app.commands.train import _grid
+
+    p = _write(tmp_path, text, "grid.json")
+    with pytest.raises(ConfigError) as exc:
+        _grid(argparse.Namespace(grid_file=str(p), grid=False), {})
+    assert reason in str(exc.value) and str(p) in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_a_grid_file_with_a_bom_is_read(tmp_path):
+    import argparse
+
+    from app.commands.train import _grid
+
+    p = _write(tmp_path, BOM + b'{"units": [10, 18], "activation": ["relu"], "lr_factor": [1, 0.2]}', "grid.json")
+    assert _grid(argparse.Namespace(grid_file=str(p), grid=False), {}) == {
+        "units": [10, 18], "activation": ["relu"], "lr_factor": [1, 0.2]}

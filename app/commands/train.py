@@ -10,11 +10,12 @@ from dataclasses import replace
 from pathlib import Path
 
 from app.commands._common import print_json
-from calib.errors import InputError
+from calib.errors import ConfigError, InputError
 from calib.measurement import UwbTable, concat
 from calib.uwbcsv import read_measurements
 from models.artifact import save_model
 from models.features import parse_feature_list
+from models.infer import ACTIVATIONS
 from models.splits import SPLITS
 
 log = logging.getLogger(__name__)
@@ -52,18 +53,49 @@ def _read(paths: list[str]) -> UwbTable:
     return tables[0] if len(tables) == 1 else concat(tables)
 
 
+# What each --grid-file key may hold: (type, least, most). The bounds keep a typo (units 100000) from trying to
+# allocate networks no UWB corrector needs.
+_GRID_VALUES: dict[str, tuple[type, float, float]] = {
+    "layers": (int, 1, 16), "units": (int, 1, 1024), "batch_size": (int, 1, 1 << 20), "lr_factor": (float, 1e-6, 1e3),
+}
+
+
+def _grid_value(key: str, v: object, path: str) -> object:
+    if key == "activation":
+        if v not in ACTIVATIONS:
+            raise ConfigError(f"{str(v)[:40]!r} is not one of {', '.join(ACTIVATIONS)}", path=path, key=key)
+        return v
+    if key not in _GRID_VALUES:
+        raise ConfigError(f"unknown grid key; allowed: activation, {', '.join(_GRID_VALUES)}", path=path, key=key)
+    kind, lo, hi = _GRID_VALUES[key]
+    ok_type = isinstance(v, int) if kind is int else isinstance(v, (int, float))
+    if isinstance(v, bool) or not ok_type or not (lo <= v <= hi):  # type: ignore[operator]
+        what = "an integer" if kind is int else "a number"
+        raise ConfigError(f"{str(v)[:40]} must be {what} in [{lo:g}, {hi:g}]", path=path, key=key)
+    return v
+
+
 def _grid(args: argparse.Namespace, default: dict) -> dict | None:
-    if args.grid_file:
-        try:
-            grid = json.loads(Path(args.grid_file).read_text(encoding="utf-8"))
-        except OSError as exc:
-            raise InputError(f"cannot read: {exc.strerror}", path=args.grid_file) from None
-        except json.JSONDecodeError as exc:
-            raise InputError(f"invalid JSON: {exc.msg}", path=args.grid_file, line=exc.lineno) from None
-        if not isinstance(grid, dict) or not all(isinstance(v, list) and v for v in grid.values()):
-            raise InputError("a grid is a JSON object of non-empty lists", path=args.grid_file)
-        return grid
-    return dict(default) if args.grid else None
+    if not args.grid_file:
+        return dict(default) if args.grid else None
+    path = args.grid_file
+    try:
+        text = Path(path).read_bytes().decode("utf-8-sig")  # a BOM is accepted
+    except OSError as exc:
+        raise ConfigError(f"cannot read: {exc.strerror or exc}", path=path) from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"not UTF-8 text (byte {exc.start})", path=path) from None
+    if len(text) > 1_000_000 or max(text.count("["), text.count("{")) > 10_000:
+        raise ConfigError("too large or too deeply nested for a grid", path=path)
+    try:
+        grid = json.loads(text, parse_constant=lambda c: c)  # NaN/Infinity stay strings: refused as values
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"invalid JSON: {exc.msg}", path=path, line=exc.lineno) from None
+    except RecursionError:
+        raise ConfigError("too deeply nested for a grid", path=path) from None
+    if not isinstance(grid, dict) or not all(isinstance(v, list) and v for v in grid.values()):
+        raise ConfigError("a grid is a JSON object of non-empty lists", path=path)
+    return {k: [_grid_value(k, v, path) for v in vals] for k, vals in grid.items()}
 
 
 def _fmt(v: float | None, unit: str = " m") -> str:
