@@ -107,7 +107,8 @@ def test_too_deep_or_too_large_config_is_one_line(tmp_path):
 
 # --- BRIEF sec. 6 per-anchor tables ----------------------------------------------------------------------------
 
-SEC6 = SITE + "[anchors_sigma_m]\nA1 = 0.3\n[range_offsets_m]\nA1 = 0.21\nA2 = -0.05\n[range_offsets_sigma_m]\nA1 = 0.01\n"
+SEC6 = (SITE + "[anchors_sigma_m]\nA1 = 0.3\n[range_offsets_m]\nA1 = 0.21\nA2 = -0.05\n"
+        "[range_offsets_sigma_m]\nA1 = 0.01\n")
 
 
 def test_sec6_tables_are_read_typed_and_round_trip(tmp_path):

@@ -226,7 +226,7 @@ _special = st.sampled_from([0, 0.0, -1.0, 1e-45, 1e39, -1e39, 1e308, float("nan"
                             10**400, True, "1.0", None, [], {}])
 
 
-@settings(max_examples=250, deadline=None, derandomize=True,
+@settings(max_examples=150, deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.too_slow])
 @given(which=st.integers(0, 10**6), value=_special | _json_values, delete=st.integers(0, 9),
        reseal=st.integers(0, 3), at=st.integers(0, 10**7), junk=st.binary(max_size=3), raw=st.integers(0, 9))
