@@ -116,7 +116,9 @@ def test_track_record_that_cannot_be_opened_is_one_line_exit_2(
 
     def refuse(*a: object, **k: object) -> None:
         raise OSError(err, os.strerror(err))
+    # The live recording appends through an Appender (retry on a full disk); other writers use open().
     monkeypatch.setattr(calib.recording, "open", refuse, raising=False)
+    monkeypatch.setattr(calib.recording, "Appender", refuse)
     assert main(argv_of("track", inputs, tmp_path)) == 2
     assert _one_line(capsys, "track").endswith(f"{tmp_path / 'rec.uwb.log'}: cannot write: {reason}")
 
