@@ -9,11 +9,16 @@ Targets: batch smoothing of a 5-minute walk within 1 s; fixed-lag update p99 <= 
 walk length (1, 5, 20, 60 minutes). Figures are medians over the repeats; each repeat's own figure is listed too.
 
 Baselines measured in the same run, on the same walk, so that a loaded machine shows in both: the RLS pass over
-the walk (the smoother's start; its time per epoch for the fixed-lag update). The fixed-lag update is timed in
+the walk (the smoother's start; its time per epoch for the fixed-lag update).
+
+The RLS pass itself (issue 19, "rls"): the scalar RLS against the filterpy implementation it replaced
+(fusion.rls_filterpy), on the same walk, the two timed alternately in each repeat; targets <= 0.1 s for the
+5-minute walk and >= 10 x faster than filterpy, with the largest difference of their estimates. The fixed-lag update is timed in
 wall-clock and in CPU time of its thread: on a shared machine the wall-clock tail is mostly the scheduler running
 other processes in the middle of an update (the load average is printed), the CPU-time tail is the update's own.
 
-    python bench/bench_smoother.py [--walk-min 5] [--lengths 1 5 20 60] [--repeats 3] [--lag-s 3] [--json]
+    python bench/bench_smoother.py [--walk-min 5] [--lengths 1 5 20 60] [--repeats 3] [--lag-s 3] [--only rls]
+                                   [--json]
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from typing import Sequence
 import numpy as np
 
 from fusion.rls import Rls, RlsConfig
+from fusion.rls_filterpy import FilterpyRls
 from fusion.smoother import SmootherConfig, smooth_batch, smooth_fixed_lag
 from fusion.synthetic import DEFAULT_ANCHORS, synthetic_walk
 from fusion.types import group_epochs
@@ -81,6 +87,28 @@ def bench_batch(minutes: float, repeats: int, cfg: SmootherConfig, *, rls_repeat
     }
 
 
+def bench_rls(minutes: float, repeats: int) -> dict:
+    """The RLS pass over the batch walk, scalar and filterpy, alternately; medians and each repeat."""
+    walk = _walk(minutes, seed=0)
+    cfg = RlsConfig(height_m=HEIGHT_M, output_epoch_s=0.0)
+    fast_runs, ref_runs = [], []
+    for _ in range(repeats):
+        for impl, runs in ((Rls, fast_runs), (FilterpyRls, ref_runs)):
+            t0 = time.perf_counter()
+            res = impl(walk.anchors, config=cfg).run(walk.meas)
+            runs.append(time.perf_counter() - t0)
+            if impl is Rls:
+                fast = res
+            else:
+                ref = res
+    fast_s, ref_s = _median(fast_runs), _median(ref_runs)
+    diff = float(np.max(np.abs(fast.estimate.p_site - ref.estimate.p_site)))
+    return {"minutes": minutes, "ranges": len(walk.meas), "epochs": len(fast.estimate), "rls_s": fast_s,
+            "rls_runs_s": fast_runs, "filterpy_s": ref_s, "filterpy_runs_s": ref_runs,
+            "speedup_vs_filterpy": ref_s / fast_s, "us_per_range": fast_s * 1e6 / len(walk.meas),
+            "max_abs_diff_m": diff, "same_rejections": bool(np.array_equal(fast.accepted, ref.accepted))}
+
+
 def bench_fixed_lag(minutes: float, repeats: int, cfg: SmootherConfig) -> dict:
     walk = _walk(minutes, seed=1)
     _, rls_s, rls_est = _rls(walk, cfg)
@@ -111,14 +139,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--lag-s", type=float, default=3.0)
     ap.add_argument("--motion", choices=("random_walk", "constant_velocity"), default="constant_velocity")
+    ap.add_argument("--only", choices=("all", "rls"), default="all", help="rls: the RLS pass alone")
     ap.add_argument("--json", action="store_true", help="one JSON object on stdout")
     args = ap.parse_args(argv)
     if args.repeats < 1:
         ap.error("--repeats must be at least 1")
+    if args.only == "rls":
+        return _report_rls(args)
     base = SmootherConfig(height_m=HEIGHT_M, motion=args.motion, lag_s=args.lag_s, covariance=False)
     with_cov = SmootherConfig(height_m=HEIGHT_M, motion=args.motion, lag_s=args.lag_s, covariance=True)
     out: dict = {"setting": f"3 anchors x 10 Hz, 2-D, {args.motion}, Huber, repeats {args.repeats}",
                  "load_avg_1min": {"start": os.getloadavg()[0]}}
+    out["rls"] = bench_rls(args.walk_min, args.repeats)
     out["batch"] = bench_batch(args.walk_min, args.repeats, with_cov, rls_repeats=args.repeats)
     out["fixed_lag"] = bench_fixed_lag(args.walk_min, args.repeats, with_cov)
     scaling = [out["batch"] if (m == args.walk_min) else bench_batch(m, args.repeats, base) for m in args.lengths]
@@ -132,6 +164,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "batch_within_1s": out["batch"]["batch_s"] <= 1.0,
         "fixed_lag_p99_le_5ms": out["fixed_lag"]["p99_ms"] <= 5.0,
         "fixed_lag_cpu_p99_le_5ms": out["fixed_lag"]["cpu_p99_ms"] <= 5.0,
+        **_rls_targets(out["rls"]),
     }
     if args.json:
         sys.stdout.write(json.dumps(out) + "\n")
@@ -139,6 +172,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     b, f = out["batch"], out["fixed_lag"]
     load = out["load_avg_1min"]
     print(f"{out['setting']}; load average {load['start']:.2f} -> {load['end']:.2f} on {os.cpu_count()} CPUs")
+    _print_rls(out["rls"])
     runs = ", ".join(f"{x:.3f}" for x in b["batch_runs_s"])
     print(f"batch {b['minutes']:g} min ({b['epochs']} epochs, {b['ranges']} ranges): {b['batch_s']:.3f} s "
           f"(build {b['build_s']:.3f} + solve {b['solve_s']:.3f}, {b['iterations']} iterations; runs {runs}) "
@@ -160,6 +194,34 @@ def main(argv: Sequence[str] | None = None) -> int:
     if "scaling_exponent" in out:
         e = out["scaling_exponent"]
         print(f"log-log slope {e:.3f} (1 = linear){'' if math.isfinite(e) else ' (n/a)'}")
+    return 0
+
+
+def _rls_targets(r: dict) -> dict:
+    return {"rls_le_0_1s": r["rls_s"] <= 0.1, "rls_ge_10x_filterpy": r["speedup_vs_filterpy"] >= 10.0}
+
+
+def _print_rls(r: dict) -> None:
+    runs = ", ".join(f"{x:.4f}" for x in r["rls_runs_s"])
+    ref = ", ".join(f"{x:.3f}" for x in r["filterpy_runs_s"])
+    print(f"RLS {r['minutes']:g} min ({r['ranges']} ranges): {r['rls_s']:.4f} s ({r['us_per_range']:.2f} us per "
+          f"range; runs {runs}) [target <= 0.1 s]; filterpy {r['filterpy_s']:.3f} s (runs {ref}); "
+          f"speed-up {r['speedup_vs_filterpy']:.1f} x [target >= 10 x]; max |diff| {r['max_abs_diff_m']:.1e} m, "
+          f"same rejections: {r['same_rejections']}")
+
+
+def _report_rls(args: argparse.Namespace) -> int:
+    out: dict = {"setting": f"3 anchors x 10 Hz, 2-D, repeats {args.repeats}",
+                 "load_avg_1min": {"start": os.getloadavg()[0]}}
+    out["rls"] = bench_rls(args.walk_min, args.repeats)
+    out["load_avg_1min"]["end"] = os.getloadavg()[0]
+    out["targets"] = _rls_targets(out["rls"])
+    if args.json:
+        sys.stdout.write(json.dumps(out) + "\n")
+        return 0
+    load = out["load_avg_1min"]
+    print(f"{out['setting']}; load average {load['start']:.2f} -> {load['end']:.2f} on {os.cpu_count()} CPUs")
+    _print_rls(out["rls"])
     return 0
 
 

@@ -127,26 +127,88 @@ class ConditioningReport:
     rejected: dict[str, int]
 
 
+# Codes of condition_arrays: index into REASONS (0: accepted).
+REASONS: tuple[str | None, ...] = (None, REJECT_LOW, REJECT_HIGH, REJECT_RATE)
+
+
+def condition_arrays(
+    t_s: NDArray[np.float64], anchor_idx: NDArray[np.int64], range_m: NDArray[np.float64], *, n_anchors: int,
+    config: ConditioningConfig = ConditioningConfig(),
+) -> tuple[NDArray[np.float64], NDArray[np.int8]]:
+    """:meth:`RangeConditioner.step` over a whole walk from the initial state, without a state object per range
+    (``t_s`` non-decreasing, as :class:`RangeMeasurements` holds it).
+
+    Returns the conditioned range per measurement (the input range where rejected) and its code, an index into
+    :data:`REASONS`. Without a rate rule or smoothing no range depends on an earlier one, and it is vectorised."""
+    c = config
+    r = np.asarray(range_m, dtype=np.float64)
+    code = np.zeros(len(r), dtype=np.int8)
+    if c.max_rate_mps is None and c.smoothing_window == 1 and c.smoothing_max_gap_s >= 0:
+        high = np.zeros(len(r), dtype=bool) if c.max_range_m is None else r > c.max_range_m
+        code[high] = 2
+        code[r <= c.min_range_m] = 1
+        return r.copy(), code
+    return _condition_loop(np.asarray(t_s, dtype=np.float64).tolist(), np.asarray(anchor_idx).tolist(),
+                           r.tolist(), n_anchors, c)
+
+
+def _condition_loop(
+    t_s: list[float], anchor_idx: list[int], range_m: list[float], n_anchors: int, c: ConditioningConfig
+) -> tuple[NDArray[np.float64], NDArray[np.int8]]:
+    """The sequential rules of :meth:`RangeConditioner.step`, per anchor in mutable lists."""
+    hist_t: list[list[float]] = [[] for _ in range(n_anchors)]
+    hist_r: list[list[float]] = [[] for _ in range(n_anchors)]
+    run = [0] * n_anchors
+    out = list(range_m)
+    code = [0] * len(range_m)
+    lo, hi, rate, margin, max_run = c.min_range_m, c.max_range_m, c.max_rate_mps, c.rate_margin_m, \
+        c.max_consecutive_rejects
+    window, gap = c.smoothing_window, c.smoothing_max_gap_s
+    for k, (t, a, r) in enumerate(zip(t_s, anchor_idx, range_m)):
+        ts, rs = hist_t[a], hist_r[a]
+        if r <= lo:
+            code[k] = 1
+            continue
+        if hi is not None and r > hi:
+            code[k] = 2
+            continue
+        if rate is not None and ts and abs(r - rs[-1]) > rate * max(t - ts[-1], 0.0) + margin:
+            if run[a] + 1 < max_run:
+                code[k] = 3
+                run[a] += 1
+                continue
+            # The last accepted range was the outlier: restart this anchor's history from here.
+            ts.clear()
+            rs.clear()
+        ts.append(t)
+        rs.append(r)
+        if len(ts) > window or t - ts[0] > gap:
+            keep = [j for j in range(len(ts)) if t - ts[j] <= gap][-window:]
+            hist_t[a] = ts = [ts[j] for j in keep]
+            hist_r[a] = rs = [rs[j] for j in keep]
+        run[a] = 0
+        out[k] = math.fsum(rs) / len(rs)
+    return np.asarray(out, dtype=np.float64), np.asarray(code, dtype=np.int8)
+
+
 def condition(
     meas: RangeMeasurements, *, n_anchors: int, config: ConditioningConfig = ConditioningConfig()
 ) -> tuple[RangeMeasurements, ConditioningReport]:
     """Batch form for recorded walks: the kept measurements with smoothed ranges, and what was rejected."""
     if len(meas) and int(meas.anchor_idx.max()) >= n_anchors:
         raise InputError(f"anchor_idx {int(meas.anchor_idx.max())} but only {n_anchors} anchors are known")
-    cond = RangeConditioner(n_anchors, config=config)
-    state = cond.initial_state()
-    kept = np.zeros(len(meas), dtype=bool)
-    out = meas.range_m.copy()
-    counts: dict[str, int] = {}
-    for k in range(len(meas)):
-        state, res = cond.step(state, float(meas.t_s[k]), int(meas.anchor_idx[k]), float(meas.range_m[k]))
-        if res.range_m is None:
-            reason = str(res.rejected)
-            counts[reason] = counts.get(reason, 0) + 1
-        else:
-            kept[k] = True
-            out[k] = res.range_m
+    out, code = condition_arrays(meas.t_s, meas.anchor_idx, meas.range_m, n_anchors=n_anchors, config=config)
+    kept = code == 0
+    counts = count_codes(code, REASONS)
     if counts:
         log.info("conditioning rejected %s of %d ranges", counts, len(meas))
     smoothed = RangeMeasurements(meas.t_s, meas.anchor_idx, out, meas.sigma_m, meas.p_los)
     return smoothed.select(kept), ConditioningReport(kept, counts)
+
+
+def count_codes(code: NDArray[np.int8], names: tuple[str | None, ...]) -> dict[str, int]:
+    """Count per named code (code 0, accepted, is not counted), keys in the order each code first occurs, as a
+    per-range loop filling a dict would have them."""
+    present = np.flatnonzero(np.bincount(code, minlength=len(names)))
+    first = {int(c): int(np.argmax(code == c)) for c in present if c != 0}
+    return {str(names[c]): int(np.count_nonzero(code == c)) for c in sorted(first, key=first.__getitem__)}

@@ -1,4 +1,4 @@
-"""The paper's recursive least squares (eqs. 3-5), one range at a time, on filterpy.
+"""The paper's recursive least squares (eqs. 3-5), one range at a time, in scalar arithmetic.
 
 Per range z_n to anchor n at time k:
     x_k = x_{k-1} + K_k (z_n - ||A_n - x_{k-1}||)            (3)
@@ -7,8 +7,11 @@ Per range z_n to anchor n at time k:
 A plain RLS freezes once S shrinks; a walker moves, so between ranges S grows by a random-walk process noise
 q * dt * I, q in m^2/s ("process noise sized for walking": over 1 s the position spread grows by sqrt(q) m).
 
-The range is linearised at the prior: filterpy's linear update is handed z' = z - h(x) + H x, so that its residual
-z' - H x is the nonlinear innovation z - h(x).
+The range is linearised at the prior (the residual is the nonlinear innovation z - h(x)). The state has at most 3
+components and a range is one scalar, so eqs. 3-5 are a few dozen float operations: they are written out on Python
+floats (:class:`_Filter`, the covariance as its 6 upper-triangle entries, S_k = P - u u^T / s with u = P H^T, which is
+the Joseph form's value), with no array or state object per range in :meth:`Rls.run`. :mod:`fusion.rls_filterpy` keeps
+the filterpy implementation this replaced; the tests hold the two to the same estimates.
 
 Before the filter a range passes :mod:`fusion.conditioning` (extreme-value rejection, moving average); inside it an
 innovation gate drops ranges more than ``gate_sigma`` innovation sigmas off, unless the same anchor's last
@@ -25,12 +28,11 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from filterpy.kalman import predict as kf_predict
-from filterpy.kalman import update as kf_update
 from numpy.typing import NDArray
 
 from calib.errors import InputError
-from fusion.conditioning import ConditioningConfig, ConditioningState, RangeConditioner
+from fusion.conditioning import (REASONS, ConditioningConfig, ConditioningState, RangeConditioner, condition_arrays,
+                                 count_codes)
 from fusion.multilateration import Fix, initial_fix
 from fusion.range_model import AnchorRange
 from fusion.types import Anchors, HeightProfile, RangeMeasurements, TrackEstimate, group_epochs
@@ -39,6 +41,12 @@ log = logging.getLogger(__name__)
 
 REJECT_GATE = "innovation_gate"
 REJECT_BEFORE_FIX = "before_fix"  # before the first span in which enough anchors answered to fix the tag
+# Codes of :meth:`_Filter.sweep`: the conditioning's (fusion.conditioning.REASONS), then the gate's, then before-fix.
+_CODE_GATE = len(REASONS)
+_CODE_BEFORE_FIX = _CODE_GATE + 1
+_CODE_NAMES = REASONS + (REJECT_GATE, REJECT_BEFORE_FIX)
+# Below this distance the range's direction is undefined (fusion.range_model uses the same).
+_MIN_DISTANCE_M = 1e-9
 
 
 @dataclass(frozen=True)
@@ -110,6 +118,7 @@ class Rls:
         self.models = tuple(AnchorRange(a, h0) for a in anchors.p_site)
         self.dim = 2 if planar else 3
         self._conditioner = RangeConditioner(len(anchors), config=config.conditioning)
+        self._anchor_xyz = [tuple([v] for v in a) for a in anchors.p_site.tolist()]  # update()'s sweep of one
 
     def height_at(self, t_s: float) -> float | None:
         """The known tag z at ``t_s`` (2-D mode), or None (3-D)."""
@@ -142,40 +151,28 @@ class Rls:
 
     def predict(self, state: RlsState, t_s: float) -> RlsState:
         dt = max(float(t_s) - state.t_s, 0.0)
-        q = self.config.process_psd_m2_s * dt
-        x, cov = kf_predict(state.x, state.cov, F=np.eye(self.dim), Q=np.eye(self.dim) * q)
-        return RlsState(max(float(t_s), state.t_s), x, cov, state.conditioning, state.gate_rejects)
+        cov = state.cov + np.eye(self.dim) * (self.config.process_psd_m2_s * dt)
+        return RlsState(max(float(t_s), state.t_s), state.x.copy(), cov, state.conditioning, state.gate_rejects)
 
     def update(
         self, state: RlsState, t_s: float, anchor_idx: int, range_m: float, sigma_m: float
     ) -> tuple[RlsState, RlsStep]:
         """Predict to ``t_s`` and take one range (eqs. 3-5). Returns the new state and what the range did."""
-        prior = self.predict(state, t_s)
-        cstate, cond = self._conditioner.step(prior.conditioning, float(t_s), int(anchor_idx), float(range_m))
+        flt = _Filter.from_state(self, state)
+        cstate, cond = self._conditioner.step(state.conditioning, float(t_s), int(anchor_idx), float(range_m))
+        if cond.range_m is not None and not sigma_m > 0:
+            raise InputError(f"sigma_m must be positive, got {sigma_m}")
+        xyz = self._anchor_xyz[anchor_idx]
+        tag_z = self.height_at(max(float(t_s), state.t_s))
+        codes, _, innov, innov_sigma = flt.sweep([float(t_s)], xyz, [cond.range_m], [float(sigma_m) ** 2],
+                                                 [0.0 if tag_z is None else tag_z], [int(anchor_idx)], [False])
+        code = codes[0]
+        counts = state.gate_rejects if cond.range_m is None else tuple(flt.counts)
+        new = RlsState(flt.t_s, flt.x_array(), flt.cov_array(), cstate, counts)
         if cond.range_m is None:
-            return RlsState(prior.t_s, prior.x, prior.cov, cstate, prior.gate_rejects), RlsStep(False, cond.rejected)
-        model = self.model(anchor_idx, prior.t_s)
-        h = model.jacobian(prior.x)
-        r_cov = model.covariance(sigma_m)
-        innov = cond.range_m - model.evaluate(prior.x)
-        s = float((h @ prior.cov @ h.T)[0, 0] + r_cov[0, 0])
-        innov_sigma = math.sqrt(s)
-        gate = self.config.gate_sigma
-        cov_prior = prior.cov
-        counts = list(prior.gate_rejects) or [0] * len(self.anchors)
-        if gate is not None and abs(innov) > gate * innov_sigma:
-            if counts[anchor_idx] + 1 < self.config.max_gate_rejects:
-                counts[anchor_idx] += 1
-                new = RlsState(prior.t_s, prior.x, prior.cov, cstate, tuple(counts))
-                return new, RlsStep(False, REJECT_GATE, innov, innov_sigma)
-            # Lost track: the filter was too sure of itself. Widen it by the size of the miss so that the ranges
-            # that follow pass the gate and pull it back, instead of one in max_gate_rejects.
-            cov_prior = cov_prior + np.eye(self.dim) * max(self.config.init_sigma_m**2, innov * innov)
-        z_lin = np.array([innov + float((h @ prior.x)[0])])
-        x, cov = kf_update(prior.x, cov_prior, z_lin, r_cov, h)
-        cov = 0.5 * (cov + cov.T)
-        counts[anchor_idx] = 0
-        new = RlsState(prior.t_s, np.asarray(x).reshape(-1), cov, cstate, tuple(counts))
+            return new, RlsStep(False, cond.rejected)
+        if code == _CODE_GATE:
+            return new, RlsStep(False, REJECT_GATE, innov, innov_sigma)
         return new, RlsStep(True, None, innov, innov_sigma)
 
     def run(self, meas: RangeMeasurements, *, fix: Fix | None = None) -> RlsResult:
@@ -190,32 +187,143 @@ class Rls:
             fix = initial_fix(meas, self.anchors, height_m=self.height_at(float(meas.t_s[0])),
                               window_s=self.config.init_window_s)
         n = len(meas)
-        accepted = np.zeros(n, dtype=bool)
-        rejected: dict[str, int] = {}
         k0 = int(np.searchsorted(meas.t_s, fix.t_start_s, side="left"))
         if k0 >= n:
             raise InputError("no ranges after the initial fix's window")
-        if k0:
-            rejected[REJECT_BEFORE_FIX] = k0
-        state = self.initial_state(float(meas.t_s[k0]), fix)
         epochs = group_epochs(meas.t_s[k0:], meas.anchor_idx[k0:], epoch_s=self.config.output_epoch_s)
         last = epochs.start[1:] - 1 + k0
-        t_out = meas.t_s[last]
-        p_out = np.empty((len(epochs), 3))
-        c_out = np.empty((len(epochs), 3, 3))
-        e = 0
-        for k in range(k0, n):
-            state, step = self.update(
-                state, float(meas.t_s[k]), int(meas.anchor_idx[k]), float(meas.range_m[k]), float(meas.sigma_m[k])
-            )
-            accepted[k] = step.accepted
-            if not step.accepted:
-                key = str(step.rejected)
-                rejected[key] = rejected.get(key, 0) + 1
-            if k == last[e]:
-                p_out[e] = self.position(state)
-                c_out[e] = self.cov_site(state)
-                e += 1
+        flt = _Filter.from_state(self, self.initial_state(float(meas.t_s[k0]), fix))
+        code = np.full(n, _CODE_BEFORE_FIX, dtype=np.int8)
+        p_out, c_out = self._track(flt, meas.select(slice(k0, n)), last - k0, code[k0:])
+        accepted = code == 0
+        rejected = count_codes(code, _CODE_NAMES)
         if rejected:
             log.info("RLS rejected %s of %d ranges", rejected, n)
-        return RlsResult(TrackEstimate(t_out, p_out, c_out), accepted, rejected, fix)
+        return RlsResult(TrackEstimate(meas.t_s[last], p_out, c_out), accepted, rejected, fix)
+
+    def _track(
+        self, flt: "_Filter", meas: RangeMeasurements, last: NDArray[np.int64], code_out: NDArray[np.int8]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Run ``flt`` over every range of ``meas``; write each range's code into ``code_out``; return the position
+        (E, 3) and covariance (E, 3, 3) after each range listed in ``last`` (increasing)."""
+        r_cond, c_code = condition_arrays(meas.t_s, meas.anchor_idx, meas.range_m, n_anchors=len(self.anchors),
+                                          config=self.config.conditioning)
+        t_s = meas.t_s.tolist()
+        idx = meas.anchor_idx.tolist()
+        ax, ay, az = (self.anchors.p_site[meas.anchor_idx, j].tolist() for j in range(3))
+        z_cond = [r if c == 0 else None for r, c in zip(r_cond.tolist(), c_code.tolist())]
+        var = (meas.sigma_m * meas.sigma_m).tolist()
+        # The tag's z at each range's time in 2-D mode (the state's time: times never go back within a walk).
+        tag_z = (self._profile.at_many(np.maximum(meas.t_s, flt.t_s)).tolist() if self._profile is not None
+                 else [self.config.height_m or 0.0] * len(meas))
+        out_at = np.zeros(len(meas), dtype=bool)
+        out_at[last] = True
+        codes, rows, _, _ = flt.sweep(t_s, (ax, ay, az), z_cond, var, tag_z, idx, out_at.tolist())
+        codes = [g or c for g, c in zip(codes, c_code.tolist())]
+        code_out[:] = codes
+        table = np.asarray(rows, dtype=np.float64).reshape(len(rows), 9)
+        cov = np.zeros((len(rows), 3, 3))
+        iu = np.triu_indices(3)
+        cov[:, iu[0], iu[1]] = table[:, 3:]
+        cov[:, iu[1], iu[0]] = table[:, 3:]
+        return table[:, :3].copy(), cov
+
+
+class _Filter:
+    """One tag's RLS state in Python floats: position x, covariance P as its upper triangle (xx, xy, xz, yy, yz,
+    zz), time and the per-anchor gate counts. In 2-D mode the z entries stay 0 and the Jacobian's z part is 0, so
+    the 3-D formulas give the 2-D filter exactly."""
+
+    __slots__ = ("t_s", "x", "p", "counts", "planar", "psd", "gate", "max_rejects", "widen_min")
+
+    def __init__(self, rls: Rls, t_s: float, x: list[float], p: list[float], counts: list[int]) -> None:
+        self.t_s, self.x, self.p, self.counts = t_s, x, p, counts
+        self.planar = rls.dim == 2
+        cfg = rls.config
+        self.psd, self.gate, self.max_rejects = cfg.process_psd_m2_s, cfg.gate_sigma, cfg.max_gate_rejects
+        self.widen_min = cfg.init_sigma_m**2
+
+    @classmethod
+    def from_state(cls, rls: Rls, state: RlsState) -> "_Filter":
+        x = state.x.tolist()
+        c = state.cov.tolist()
+        if c[0][1] != c[1][0] or (rls.dim == 3 and (c[0][2] != c[2][0] or c[1][2] != c[2][1])):
+            c = (0.5 * (state.cov + state.cov.T)).tolist()  # a covariance given from outside, rounded unevenly
+        if rls.dim == 2:
+            x.append(0.0)
+            p = [c[0][0], c[0][1], 0.0, c[1][1], 0.0, 0.0]
+        else:
+            p = [c[0][0], c[0][1], c[0][2], c[1][1], c[1][2], c[2][2]]
+        counts = list(state.gate_rejects) or [0] * len(rls.anchors)
+        return cls(rls, state.t_s, x, p, counts)
+
+    def x_array(self) -> NDArray[np.float64]:
+        return np.array(self.x[:2] if self.planar else self.x)
+
+    def cov_array(self) -> NDArray[np.float64]:
+        a, b, c, d, e, f = self.p
+        if self.planar:
+            return np.array([[a, b], [b, d]])
+        return np.array([[a, b, c], [b, d, e], [c, e, f]])
+
+    def sweep(
+        self, t_s: list[float], anchor_xyz: tuple[list[float], list[float], list[float]], z_m: list[float | None],
+        var_m2: list[float], tag_z: list[float], anchor_idx: list[int], out_at: list[bool],
+    ) -> tuple[list[int], list[tuple[float, ...]], float, float]:
+        """Take ranges one after the other: predict to each ``t_s``, then the conditioned range ``z_m`` (None:
+        conditioning rejected it; predict only) to the anchor at ``anchor_xyz``, variance ``var_m2``; ``tag_z`` is
+        the known height in 2-D mode. Returns per range its code (0 accepted or predict-only, _CODE_GATE gated
+        out), the (x, y, z, P triangle) rows after the ranges flagged in ``out_at``, and the last range's
+        innovation and its sigma. All in locals: this loop is the RLS's whole cost."""
+        a, b, c, d, e, f = self.p
+        x0, x1, x2 = self.x
+        t_prev, counts, planar = self.t_s, self.counts, self.planar
+        psd, gate, max_rejects, widen_min = self.psd, self.gate, self.max_rejects, self.widen_min
+        codes = [0] * len(t_s)
+        rows: list[tuple[float, ...]] = []
+        innov = innov_sigma = math.nan
+        for k, (t, ax, ay, az, z, zt, i) in enumerate(zip(t_s, *anchor_xyz, z_m, tag_z, anchor_idx)):
+            if t > t_prev:
+                q = psd * (t - t_prev)
+                a += q
+                d += q
+                if not planar:
+                    f += q
+                t_prev = t
+            if z is not None:
+                gated = False
+                dx, dy, dz = x0 - ax, x1 - ay, (zt if planar else x2) - az
+                dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+                if dist < _MIN_DISTANCE_M:
+                    h0, h1, h2 = 1.0, 0.0, 0.0
+                else:
+                    h0, h1, h2 = dx / dist, dy / dist, (0.0 if planar else dz / dist)
+                innov = z - dist
+                u0, u1, u2 = a * h0 + b * h1 + c * h2, b * h0 + d * h1 + e * h2, c * h0 + e * h1 + f * h2
+                s = h0 * u0 + h1 * u1 + h2 * u2 + var_m2[k]
+                innov_sigma = math.sqrt(s)
+                if gate is not None and abs(innov) > gate * innov_sigma:
+                    n_rej = counts[i] + 1
+                    if n_rej < max_rejects:
+                        counts[i] = n_rej
+                        codes[k] = _CODE_GATE
+                        gated = True
+                    else:
+                        # Lost track: the filter was too sure of itself. Widen it by the size of the miss so that
+                        # the ranges that follow pass the gate and pull it back, instead of one in max_gate_rejects.
+                        w = max(widen_min, innov * innov)
+                        a += w
+                        d += w
+                        if not planar:
+                            f += w
+                        u0, u1, u2 = a * h0 + b * h1 + c * h2, b * h0 + d * h1 + e * h2, c * h0 + e * h1 + f * h2
+                        s = h0 * u0 + h1 * u1 + h2 * u2 + var_m2[k]
+                if not gated:
+                    k0, k1, k2 = u0 / s, u1 / s, u2 / s
+                    x0, x1, x2 = x0 + k0 * innov, x1 + k1 * innov, x2 + k2 * innov
+                    a, b, c, d, e, f = a - k0 * u0, b - k0 * u1, c - k0 * u2, d - k1 * u1, e - k1 * u2, f - k2 * u2
+                    counts[i] = 0
+            if out_at[k]:
+                rows.append((x0, x1, zt if planar else x2, a, b, c, d, e, f))
+        self.p, self.x, self.t_s = [a, b, c, d, e, f], [x0, x1, x2], t_prev
+        return codes, rows, innov, innov_sigma

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -158,27 +160,38 @@ def group_epochs(
     idx = None if anchor_idx is None else np.asarray(anchor_idx, dtype=np.int64)
     # Rounds at exactly epoch_s spacing must not merge through float rounding (0.3 - 0.2 < 0.1).
     span = epoch_s * (1.0 - 1e-9)
-    of = np.empty(n, dtype=np.int64)
+    if epoch_s == 0:
+        new = np.ones(n, dtype=bool)
+        # The epoch's first time is the largest before k (an epoch starts only at a new maximum).
+        new[1:] = t[1:] > np.maximum.accumulate(t)[:-1]
+        starts = np.flatnonzero(new).tolist()
+        of = np.cumsum(new) - 1
+    else:
+        starts, of = _group_rounds(t.tolist(), list(range(n)) if idx is None else idx.tolist(), span)
+    return _epochs(t, np.asarray(of, dtype=np.int64), starts)
+
+
+def _epochs(t: NDArray[np.float64], of: NDArray[np.int64], starts: list[int]) -> Epochs:
+    start = np.asarray(starts + [len(t)], dtype=np.int64)
+    t_epoch = np.add.reduceat(t, start[:-1]) / np.diff(start) if len(t) else np.zeros(0)
+    return Epochs(of, t_epoch, start)
+
+
+def _group_rounds(t: list[float], idx: list[int], span: float) -> tuple[list[int], list[int]]:
+    """Epochs by time span and anchor repeat: sequential (each start depends on the last)."""
+    of = [0] * len(t)
     starts: list[int] = []
-    seen: set[int] = set()
+    epoch_of_anchor: dict[int, int] = {}  # the last epoch each anchor answered in
     e = -1
-    t_first = -np.inf
-    for k in range(n):
-        tk = float(t[k])
-        new = k == 0 or (tk - t_first >= span if epoch_s > 0 else tk > t_first)
-        if not new and idx is not None and epoch_s > 0 and int(idx[k]) in seen:
-            new = True
-        if new:
+    t_first = -math.inf
+    for k, (tk, a) in enumerate(zip(t, idx)):
+        if k == 0 or tk - t_first >= span or epoch_of_anchor.get(a) == e:
             e += 1
             starts.append(k)
             t_first = tk
-            seen = set()
-        if idx is not None:
-            seen.add(int(idx[k]))
+        epoch_of_anchor[a] = e
         of[k] = e
-    start = np.asarray(starts + [n], dtype=np.int64)
-    t_epoch = np.add.reduceat(t, start[:-1]) / np.diff(start) if n else np.zeros(0)
-    return Epochs(of, t_epoch, start)
+    return starts, of
 
 
 @dataclass(frozen=True, eq=False)

@@ -24,7 +24,19 @@ def test_bench_smoother_main_runs(capsys):
     assert min(b["batch_runs_s"]) <= b["batch_s"] <= max(b["batch_runs_s"])
     assert b["batch_over_rls"] == b["batch_s"] / b["rls_init_s"]
     assert f["mean_over_rls"] == f["mean_ms"] / f["rls_per_epoch_ms"]
-    assert set(out["targets"]) == {"batch_within_1s", "fixed_lag_p99_le_5ms", "fixed_lag_cpu_p99_le_5ms"}
+    assert set(out["targets"]) == {"batch_within_1s", "fixed_lag_p99_le_5ms", "fixed_lag_cpu_p99_le_5ms",
+                                   "rls_le_0_1s", "rls_ge_10x_filterpy"}
+    r = out["rls"]  # the scalar RLS beside filterpy's on the same walk: same estimates, its speed-up
+    assert r["max_abs_diff_m"] < 1e-9 and r["same_rejections"] and len(r["filterpy_runs_s"]) == 2
+    assert r["speedup_vs_filterpy"] == r["filterpy_s"] / r["rls_s"]
+
+
+def test_bench_smoother_rls_only(capsys):
+    spec = importlib.util.spec_from_file_location("bench_smoother", BENCH)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--walk-min", "0.2", "--repeats", "1", "--only", "rls"]) == 0
+    assert "speed-up" in capsys.readouterr().out
 
 
 def test_bench_smoother_prints_the_figures(capsys):

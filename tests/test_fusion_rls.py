@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -183,3 +185,154 @@ def test_rls_rejects_bad_input():
         RlsConfig(process_psd_m2_s=-1.0)
     with pytest.raises(InputError):
         Rls(ANCHORS).run(RangeMeasurements.create(t_s=[], anchor_idx=[], range_m=[], sigma_m=0.1))
+
+
+# --- the scalar RLS against filterpy (issue 19): same estimates to 1e-9, same rejections, same order ---
+
+def _spiky(walk, *, frac=0.05, seed=2, jump_at=None):
+    """The walk's ranges with gross spikes, a few too-short ones, and (``jump_at``) one anchor's ranges off for
+    good from there, so that the gate, its lost-track widening and every conditioning rule fire."""
+    rng = np.random.default_rng(seed)
+    r = walk.meas.range_m.copy()
+    spikes = rng.random(len(r)) < frac
+    r[spikes] += rng.uniform(2.0, 8.0, spikes.sum())
+    r[rng.random(len(r)) < 0.01] = 0.0
+    if jump_at is not None:
+        r[(walk.meas.anchor_idx == 0) & (walk.meas.t_s > jump_at)] += 1.5
+    sigma = np.where(rng.random(len(r)) < 0.5, walk.meas.sigma_m, 2 * walk.meas.sigma_m)
+    return RangeMeasurements(walk.meas.t_s, walk.meas.anchor_idx, r, sigma, walk.meas.p_los)
+
+
+_COND_ALL = ConditioningConfig(min_range_m=0.05, max_range_m=14.0, max_rate_mps=3.0, max_consecutive_rejects=4,
+                               smoothing_window=3, smoothing_max_gap_s=0.25)
+_CONFIGS = [
+    RlsConfig(height_m=1.2),
+    RlsConfig(height_m=1.2, output_epoch_s=0.0, gate_sigma=2.0, max_gate_rejects=3),
+    RlsConfig(height_m=1.2, gate_sigma=3.0, max_gate_rejects=2, conditioning=_COND_ALL, process_psd_m2_s=0.3),
+    RlsConfig(gate_sigma=3.0, max_gate_rejects=3, conditioning=_COND_ALL),  # 3-D
+    RlsConfig(gate_sigma=None, output_epoch_s=0.5),  # 3-D, gate off
+]
+
+
+def _same_result(fast, ref):
+    np.testing.assert_allclose(fast.estimate.p_site, ref.estimate.p_site, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(fast.estimate.cov_site, ref.estimate.cov_site, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(fast.estimate.t_s, ref.estimate.t_s)
+    np.testing.assert_array_equal(fast.accepted, ref.accepted)
+    assert list(fast.rejected.items()) == list(ref.rejected.items())
+
+
+@pytest.mark.parametrize("cfg", _CONFIGS, ids=range(len(_CONFIGS)))
+def test_run_matches_filterpy_reference(cfg):
+    from fusion.rls_filterpy import FilterpyRls
+
+    walk = synthetic_walk(shape="lemniscate", duration_s=40.0, anchors=ANCHORS, noise_sigma_m=0.1, seed=4)
+    meas = _spiky(walk, jump_at=25.0)
+    fast, ref = Rls(ANCHORS, config=cfg).run(meas), FilterpyRls(ANCHORS, config=cfg).run(meas)
+    _same_result(fast, ref)
+    assert ref.rejected.get(REJECT_GATE, 0) > 0 or cfg.gate_sigma is None
+    if cfg.conditioning is _COND_ALL:
+        assert {REJECT_LOW, REJECT_RATE} <= set(ref.rejected)
+
+
+def test_run_matches_filterpy_with_a_height_profile_and_a_fix_given():
+    from fusion.rls_filterpy import FilterpyRls
+    from fusion.types import HeightProfile
+
+    walk = synthetic_walk(shape="rectangle", duration_s=20.0, anchors=ANCHORS, noise_sigma_m=0.05, seed=6)
+    cfg = RlsConfig(height_profile=HeightProfile(np.array([0.0, 10.0, 20.0]), np.array([1.0, 1.6, 1.1])),
+                    gate_sigma=2.5, max_gate_rejects=3)
+    meas = _spiky(walk, seed=7)
+    fix = multilaterate(ANCHORS.p_site, np.linalg.norm(ANCHORS.p_site - walk.p_truth_site[300], axis=1),
+                        height_m=1.0)
+    fix = dataclasses.replace(fix, t_start_s=3.0)  # the ranges before 3 s are "before_fix"
+    fast = Rls(ANCHORS, config=cfg).run(meas, fix=fix)
+    _same_result(fast, FilterpyRls(ANCHORS, config=cfg).run(meas, fix=fix))
+    assert fast.rejected["before_fix"] == int(np.searchsorted(meas.t_s, 3.0)) and REJECT_GATE in fast.rejected
+
+
+@pytest.mark.parametrize("cfg", [_CONFIGS[2], _CONFIGS[3]], ids=["2d", "3d"])
+def test_update_matches_filterpy_step_by_step(cfg):
+    """The live path: update() one range at a time gives the reference's states and steps, gate counts
+    included."""
+    from fusion.rls_filterpy import FilterpyRls
+
+    walk = synthetic_walk(shape="rectangle", duration_s=12.0, anchors=ANCHORS, noise_sigma_m=0.1, seed=8)
+    meas = _spiky(walk, frac=0.1, jump_at=6.0)
+    fast, ref = Rls(ANCHORS, config=cfg), FilterpyRls(ANCHORS, config=cfg)
+    fix = multilaterate(ANCHORS.p_site, np.linalg.norm(ANCHORS.p_site - walk.p_truth_site[0], axis=1),
+                        height_m=cfg.height_m)
+    s_fast = s_ref = fast.initial_state(0.0, fix)
+    kinds = set()
+    for k in range(len(meas)):
+        args = (float(meas.t_s[k]), int(meas.anchor_idx[k]), float(meas.range_m[k]), float(meas.sigma_m[k]))
+        s_fast, st_fast = fast.update(s_fast, *args)
+        s_ref, st_ref = ref.update(s_ref, *args)
+        np.testing.assert_allclose(s_fast.x, s_ref.x, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(s_fast.cov, s_ref.cov, rtol=0, atol=1e-9)
+        assert s_fast.t_s == s_ref.t_s and s_fast.gate_rejects == s_ref.gate_rejects
+        assert (st_fast.accepted, st_fast.rejected) == (st_ref.accepted, st_ref.rejected)
+        np.testing.assert_allclose([st_fast.innovation_m, st_fast.innovation_sigma_m],
+                                   [st_ref.innovation_m, st_ref.innovation_sigma_m], rtol=1e-9, atol=1e-9)
+        assert s_fast.conditioning == s_ref.conditioning
+        kinds.add(st_ref.rejected)
+    assert {None, REJECT_GATE, REJECT_RATE} <= kinds
+
+
+def test_condition_arrays_matches_the_stepwise_conditioner():
+    from fusion.conditioning import REASONS, condition_arrays
+
+    rng = np.random.default_rng(3)
+    n = 3000
+    t = np.cumsum(rng.exponential(0.05, n))
+    t = np.sort(np.round(t, 2))  # repeated stamps too
+    idx = rng.integers(0, 3, n)
+    r = 5.0 + np.cumsum(rng.normal(0, 0.05, n))
+    bad = rng.random(n) < 0.08
+    r[bad] += rng.uniform(-6.0, 12.0, bad.sum())
+    for cfg in (_COND_ALL, ConditioningConfig(), ConditioningConfig(max_range_m=9.0, min_range_m=1.0),
+                ConditioningConfig(smoothing_window=4, smoothing_max_gap_s=0.1)):
+        cond = RangeConditioner(3, config=cfg)
+        state = cond.initial_state()
+        want_r, want_code = [], []
+        for k in range(n):
+            state, res = cond.step(state, float(t[k]), int(idx[k]), float(r[k]))
+            want_r.append(r[k] if res.range_m is None else res.range_m)
+            want_code.append(REASONS.index(res.rejected))
+        got_r, got_code = condition_arrays(t, idx, r, n_anchors=3, config=cfg)
+        np.testing.assert_array_equal(got_code, want_code)
+        np.testing.assert_array_equal(got_r, want_r)
+
+
+def _group_epochs_loop(t, idx, epoch_s):
+    """group_epochs as it was written before it was vectorised (issue 19): the reference."""
+    span = epoch_s * (1.0 - 1e-9)
+    of, starts, seen, e, t_first = np.empty(len(t), dtype=np.int64), [], set(), -1, -np.inf
+    for k in range(len(t)):
+        tk = float(t[k])
+        new = k == 0 or (tk - t_first >= span if epoch_s > 0 else tk > t_first)
+        if not new and idx is not None and epoch_s > 0 and int(idx[k]) in seen:
+            new = True
+        if new:
+            e, t_first, seen = e + 1, tk, set()
+            starts.append(k)
+        if idx is not None:
+            seen.add(int(idx[k]))
+        of[k] = e
+    return of, np.asarray(starts + [len(t)])
+
+
+@pytest.mark.parametrize("epoch_s", [0.0, 0.1, 0.35])
+def test_group_epochs_matches_the_loop_it_replaced(epoch_s):
+    from fusion.types import group_epochs
+
+    rng = np.random.default_rng(11)
+    t = np.sort(np.round(np.cumsum(rng.exponential(0.03, 2000)), 2))
+    idx = rng.integers(0, 4, len(t))
+    for anchor_idx in (idx, None):
+        ep = group_epochs(t, anchor_idx, epoch_s=epoch_s)
+        of, start = _group_epochs_loop(t, anchor_idx, epoch_s)
+        np.testing.assert_array_equal(ep.of_meas, of)
+        np.testing.assert_array_equal(ep.start, start)
+        np.testing.assert_allclose(ep.t_s, [t[a:b].mean() for a, b in zip(start[:-1], start[1:])], rtol=1e-12)
+    assert len(group_epochs(t[:0], idx[:0], epoch_s=epoch_s)) == 0
