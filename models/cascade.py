@@ -20,6 +20,7 @@ from calib.errors import InputError
 from calib.measurement import UwbTable
 from models.features import Domain, Standardizer, feature_matrix, usable_rows
 from models.infer import FusedStack, Head, MemberStack, Mlp, item_picker
+from models.native import NativeCascade, load_library
 
 log = logging.getLogger(__name__)
 
@@ -223,6 +224,20 @@ class CascadeModel:
                 for dt in (np.float32, np.float64)}
 
     @cached_property
+    def native(self) -> NativeCascade | None:
+        """The C kernel for this model (:mod:`models.native`), or None where numpy runs instead."""
+        lib = load_library()
+        if lib is None:
+            return None
+        try:
+            return NativeCascade(lib, self._heads(), self.standardizer.mean, self.standardizer.std,
+                                 features=self.features, bias=self._one_row[1], p_threshold=self.p_threshold,
+                                 mixture=self.combine == "mixture")
+        except ValueError as exc:
+            log.info("cascade inference runs on numpy: %s", exc)
+            return None
+
+    @cached_property
     def _one_row(self):
         idx = [("range_m", "rss_dbm", "fppl_dbm", "pm_db").index(f) for f in self.features]
         pick = item_picker(idx)
@@ -232,12 +247,21 @@ class CascadeModel:
     def predict(self, x: NDArray[np.float64], *, exact: bool = False) -> CascadeOutput:
         """(N, F) raw features in ``features`` order -> outputs; rows with a missing feature give NaN.
 
-        The networks run in float32 (about 1e-7 of each output, well inside 1e-6 of the float64 reference),
-        ``exact`` runs them in float64. Ranges are formed in float64 either way.
+        The networks run in float32 (about 1e-7 of each output, well inside 1e-6 of the float64 reference), on
+        the C kernel where it is built (:attr:`native`), else on numpy; ``exact`` runs them in float64 on numpy.
+        Ranges are formed in float64 either way.
         """
         x = np.asarray(x, dtype=np.float64)
         if x.ndim != 2 or x.shape[1] != len(self.features):
             raise InputError(f"expected an (N, {len(self.features)}) feature matrix, got shape {x.shape}")
+        if not exact and self.native is not None:
+            o = self.native.forward(x)
+            return CascadeOutput(p_los=o[0], range_los_m=o[1], sigma_los_m=o[2], range_nlos_m=o[3],
+                                 sigma_nlos_m=o[4], range_routed_m=o[5], sigma_routed_m=o[6], range_mix_m=o[7],
+                                 sigma_mix_m=o[8], combine=self.combine, p_threshold=self.p_threshold)
+        return self._predict_numpy(x, exact=exact)
+
+    def _predict_numpy(self, x: NDArray[np.float64], *, exact: bool) -> CascadeOutput:
         n = x.shape[0]
         ok = usable_rows(x)
         stack = self.batched[np.float64 if exact else np.float32]
@@ -270,6 +294,12 @@ class CascadeModel:
     def predict_one(self, range_m: float, rss_dbm: float = math.nan, fppl_dbm: float = math.nan) -> Corrected:
         """One measurement (the real-time path): float32 networks, outputs within about 1e-6 of :meth:`predict`.
         Not thread-safe: it reuses preallocated buffers."""
+        native = self.native
+        if native is not None:
+            return Corrected._make(native.forward_one(range_m, rss_dbm, fppl_dbm))
+        return self._predict_one_numpy(range_m, rss_dbm, fppl_dbm)
+
+    def _predict_one_numpy(self, range_m: float, rss_dbm: float = math.nan, fppl_dbm: float = math.nan) -> Corrected:
         pick, (bias_l, bias_n) = self._one_row
         a, b, c, s_l, s_n = self.fused.forward_one(pick((range_m, rss_dbm, fppl_dbm, rss_dbm - fppl_dbm)))
         # p(LoS) = sigmoid(-a), in the form that cannot overflow

@@ -1,0 +1,267 @@
+/* OLUC cascade inference kernel, loaded through ctypes by models/native.py (issue 19).
+ *
+ * Generic: the networks come as data (a program of layer sizes and activations, and one float32 weight array), so
+ * one build serves every model. Rows are taken in blocks of OLUC_BLOCK; inside a block each unit's values for all
+ * rows lie side by side, so every multiply-add of a layer is one vector operation across the rows and only the
+ * real (per-member) weights are used: no block-diagonal zeros. The input scaling and the outputs (p(LoS), the
+ * class ranges, sigmas, the routed range and the mixture) are computed in double, the networks in float, as the
+ * numpy path does.
+ */
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+#define OLUC_BLOCK 16
+#define OLUC_MAXW 128
+#define OLUC_MAXF 8
+#define OLUC_NHEAD 5
+#define OLUC_NOUT 9
+#define OLUC_PAD (2 * OLUC_BLOCK)  /* spare floats the caller appends to the weights */
+
+enum { ACT_SIGMOID = 0, ACT_RELU = 1, ACT_TANH = 2 };
+enum { FEAT_RANGE = 0, FEAT_RSS = 1, FEAT_FPPL = 2, FEAT_PM = 3 };
+
+typedef struct {
+    const int32_t *prog;   /* n_nets, then per net: L, head, dims[L + 1], acts[L - 1] */
+    const float *weights;  /* per net, per layer: W (n_in x n_out, row per input), then b (n_out) */
+    const double *mean;    /* (n_feat,) */
+    const double *std;     /* (n_feat,) */
+    const double *head_offset;  /* (5,): added to each head's sum */
+    const int32_t *feat_code;   /* (n_feat,): which raw value each feature is (FEAT_*) */
+    int32_t n_feat;
+    int32_t range_col;     /* the feature column holding range_m */
+    int32_t bias_los, bias_nlos;  /* 1: the regressor predicts the bias (range = raw - y) */
+    double p_threshold;
+} oluc_model;
+
+/* GNU C vectors (gcc, clang): one value per row of a block. Lowered to whatever the target has (AVX-512: one
+   register, AVX2: two, SSE: four). */
+typedef float oluc_vf __attribute__((vector_size(OLUC_BLOCK * 4)));
+typedef int32_t oluc_vi __attribute__((vector_size(OLUC_BLOCK * 4)));
+
+/* exp, branch-free on a vector (Cephes' polynomial, about 1 ulp). The argument is clamped to where the result
+   stays a normal float; callers only need the limits 0 and large there. */
+static inline oluc_vf oluc_vexpf(oluc_vf x)
+{
+    const oluc_vf lo = x * 0.0f - 87.0f, hi = x * 0.0f + 88.0f;
+    oluc_vf n, r, z, y, t;
+    oluc_vi ni, e;
+    x = (oluc_vf)(((oluc_vi)x & (x >= lo)) | ((oluc_vi)lo & (x < lo)));  /* max(x, lo), NaN-free inputs */
+    x = (oluc_vf)(((oluc_vi)x & (x <= hi)) | ((oluc_vi)hi & (x > hi)));
+    t = x * 1.44269504088896341f + 0.5f;
+    ni = __builtin_convertvector(t, oluc_vi);           /* truncates toward zero */
+    ni += (oluc_vi)(__builtin_convertvector(ni, oluc_vf) > t);  /* -1 where that rounded up: floor */
+    n = __builtin_convertvector(ni, oluc_vf);
+    r = x - n * 0.693359375f;
+    r = r + n * 2.12194440e-4f;
+    z = r * r;
+    y = ((((1.9875691500e-4f * r + 1.3981999507e-3f) * r + 8.3334519073e-3f) * r + 4.1665795894e-2f) * r
+         + 1.6666665459e-1f) * r + 5.0000001201e-1f;
+    y = y * z + r + 1.0f;
+    e = (ni + 127) << 23;
+    return y * (oluc_vf)e;
+}
+
+static inline oluc_vf oluc_vactivate(int act, oluc_vf a)
+{
+    if (act == ACT_RELU) return (oluc_vf)((oluc_vi)a & (a > 0.0f));
+    if (act == ACT_SIGMOID) return 1.0f / (1.0f + oluc_vexpf(-a));
+    return 1.0f - 2.0f / (oluc_vexpf(2.0f * a) + 1.0f);  /* tanh */
+}
+
+/* All networks on one block of rows, z[f] the standardised feature f; acc[h] += each network's output. A layer's
+   weights are W (n_in x n_out, row per input) then b (n_out). */
+static void oluc_nets_block(const oluc_model *m, const oluc_vf *z, oluc_vf *acc)
+{
+    oluc_vf h[2][OLUC_MAXW];
+    const int32_t *p = m->prog + 1;
+    const float *w = m->weights;
+    int k, l, j, i;
+    for (k = 0; k < m->prog[0]; ++k) {
+        const int L = p[0], head = p[1];
+        const int32_t *dims = p + 2, *acts = p + 3 + L;
+        const oluc_vf *src = z;
+        for (l = 0; l < L; ++l) {
+            const int n_in = dims[l], n_out = dims[l + 1];
+            const float *b = w + n_out * n_in;
+            oluc_vf *dst = h[l & 1];
+            /* four units at a time: four independent chains of multiply-adds keep the pipeline full */
+            for (j = 0; j + 4 <= n_out; j += 4) {
+                oluc_vf a0 = src[0] * w[j] + b[j], a1 = src[0] * w[j + 1] + b[j + 1];
+                oluc_vf a2 = src[0] * w[j + 2] + b[j + 2], a3 = src[0] * w[j + 3] + b[j + 3];
+                for (i = 1; i < n_in; ++i) {
+                    const float *wi = w + i * n_out + j;
+                    const oluc_vf si = src[i];
+                    a0 += si * wi[0];
+                    a1 += si * wi[1];
+                    a2 += si * wi[2];
+                    a3 += si * wi[3];
+                }
+                dst[j] = oluc_vactivate(acts[l], a0);
+                dst[j + 1] = oluc_vactivate(acts[l], a1);
+                dst[j + 2] = oluc_vactivate(acts[l], a2);
+                dst[j + 3] = oluc_vactivate(acts[l], a3);
+            }
+            for (; j < n_out; ++j) {
+                oluc_vf a = src[0] * w[j] + b[j];
+                for (i = 1; i < n_in; ++i) a += src[i] * w[i * n_out + j];
+                if (l == L - 1) acc[head] += a;
+                else dst[j] = oluc_vactivate(acts[l], a);
+            }
+            w += n_out * n_in + n_out;
+            src = dst;
+        }
+        p += 2 + (L + 1) + (L - 1);
+    }
+}
+
+/* One layer of one row: the loops run over the layer's units, which vectorise, instead of a dot product each.
+   Up to two vectors of units stay in registers; their lanes past n_out read the following weights (the weight
+   array has OLUC_PAD spare floats at its end) and are never used. */
+static inline void oluc_dense_one(const float *restrict w, const float *restrict src, int n_in, int n_out,
+                                  float *restrict dst)
+{
+    const float *restrict b = w + n_out * n_in;
+    int i, j;
+    if (n_out <= 2 * OLUC_BLOCK) {
+        oluc_vf a0, a1, w0, w1;
+        memcpy(&a0, b, sizeof a0);
+        memcpy(&a1, b + OLUC_BLOCK, sizeof a1);
+        for (i = 0; i < n_in; ++i) {
+            memcpy(&w0, w + i * n_out, sizeof w0);
+            memcpy(&w1, w + i * n_out + OLUC_BLOCK, sizeof w1);
+            a0 += src[i] * w0;
+            if (n_out > OLUC_BLOCK) a1 += src[i] * w1;
+        }
+        memcpy(dst, &a0, sizeof a0);
+        memcpy(dst + OLUC_BLOCK, &a1, sizeof a1);
+        return;
+    }
+    for (j = 0; j < n_out; ++j) dst[j] = b[j];
+    for (i = 0; i < n_in; ++i) {
+        const float s = src[i];
+        const float *restrict wi = w + i * n_out;
+        for (j = 0; j < n_out; ++j) dst[j] += s * wi[j];
+    }
+}
+
+static void oluc_nets_one(const oluc_model *m, const float *z, double *acc)
+{
+    /* OLUC_BLOCK spare floats: activations run a whole vector at a time past a layer's last unit */
+    float h[2][OLUC_MAXW + 2 * OLUC_BLOCK];
+    oluc_vf v;
+    const int32_t *p = m->prog + 1;
+    const float *w = m->weights;
+    int k, l, j;
+    memset(h, 0, sizeof h);
+    for (k = 0; k < m->prog[0]; ++k) {
+        const int L = p[0], head = p[1];
+        const int32_t *dims = p + 2, *acts = p + 3 + L;
+        const float *src = z;
+        for (l = 0; l < L; ++l) {
+            const int n_in = dims[l], n_out = dims[l + 1];
+            float *dst = h[l & 1];
+            oluc_dense_one(w, src, n_in, n_out, dst);
+            if (l == L - 1) {
+                acc[head] += (double)dst[0];
+            } else if (acts[l] == ACT_RELU) {
+                for (j = 0; j < n_out; ++j) dst[j] = dst[j] > 0.0f ? dst[j] : 0.0f;
+            } else {
+                for (j = 0; j < n_out; j += OLUC_BLOCK) {
+                    memcpy(&v, dst + j, sizeof v);
+                    v = oluc_vactivate(acts[l], v);
+                    memcpy(dst + j, &v, sizeof v);
+                }
+            }
+            w += n_out * n_in + n_out;
+            src = dst;
+        }
+        p += 2 + (L + 1) + (L - 1);
+    }
+}
+
+/* The nine outputs of one row from its five head sums: p_los, range/sigma LoS, NLoS, routed, mixture. */
+static void oluc_finish(const oluc_model *m, const double *acc5, double raw_range, double *o)
+{
+    double p, r_l, r_n, s_l, s_n, q, d;
+    p = 1.0 / (1.0 + exp(acc5[0]));  /* sigmoid(-logit); exp overflowing to inf gives 0 */
+    r_l = m->bias_los ? raw_range - acc5[1] : acc5[1];
+    r_n = m->bias_nlos ? raw_range - acc5[2] : acc5[2];
+    s_l = exp(acc5[3]);
+    s_n = exp(acc5[4]);
+    o[0] = p;
+    o[1] = r_l;
+    o[2] = s_l;
+    o[3] = r_n;
+    o[4] = s_n;
+    if (p >= m->p_threshold) { o[5] = r_l; o[6] = s_l; }
+    else { o[5] = r_n; o[6] = s_n; }
+    q = 1.0 - p;
+    d = r_l - r_n;
+    o[7] = p * d + r_n;
+    o[8] = sqrt(d * d * p * q + s_l * s_l * p + s_n * s_n * q);
+}
+
+/* Every row of x (n x n_feat, row-major, raw features in model order) -> out (9 x n, one row per output). A row
+   with a non-finite feature gives NaN outputs. Returns 0, or -1 if the model does not fit the kernel's limits. */
+int oluc_batch(const oluc_model *m, const double *x, int64_t n, double *out)
+{
+    oluc_vf z[OLUC_MAXF], acc[OLUC_NHEAD];
+    double acc5[OLUC_NHEAD], o[OLUC_NOUT];
+    int bad[OLUC_BLOCK];
+    const int nf = m->n_feat;
+    int64_t s;
+    int r, f, h;
+    if (nf > OLUC_MAXF || nf < 1) return -1;
+    for (s = 0; s < n; s += OLUC_BLOCK) {
+        const int rows = (n - s) < OLUC_BLOCK ? (int)(n - s) : OLUC_BLOCK;
+        for (r = 0; r < OLUC_BLOCK; ++r) {
+            bad[r] = 0;
+            for (f = 0; f < nf; ++f) {
+                double v = r < rows ? x[(s + r) * nf + f] : m->mean[f];
+                if (!isfinite(v)) { bad[r] = 1; v = m->mean[f]; }
+                z[f][r] = (float)((v - m->mean[f]) / m->std[f]);
+            }
+        }
+        for (h = 0; h < OLUC_NHEAD; ++h) acc[h] = z[0] * 0.0f;
+        oluc_nets_block(m, z, acc);
+        for (r = 0; r < rows; ++r) {
+            for (h = 0; h < OLUC_NHEAD; ++h) acc5[h] = m->head_offset[h] + (double)acc[h][r];
+            oluc_finish(m, acc5, x[(s + r) * nf + m->range_col], o);
+            for (h = 0; h < OLUC_NOUT; ++h) out[h * n + s + r] = bad[r] ? NAN : o[h];
+        }
+    }
+    return 0;
+}
+
+/* One measurement from the radio's values (pm_db = rss - fppl): the seven values of models.cascade.Corrected
+   (p_los, the combined range and sigma under ``mixture`` 0/1, then LoS and NLoS range and sigma). */
+void oluc_one(const oluc_model *m, double range_m, double rss_dbm, double fppl_dbm, int mixture, double *out7)
+{
+    float z[OLUC_MAXF];
+    double acc[OLUC_NHEAD], o[OLUC_NOUT];
+    const double raw[4] = {range_m, rss_dbm, fppl_dbm, rss_dbm - fppl_dbm};
+    int f, h, bad = 0;
+    for (f = 0; f < m->n_feat; ++f) {
+        double v = raw[m->feat_code[f]];
+        if (!isfinite(v)) { bad = 1; v = m->mean[f]; }
+        z[f] = (float)((v - m->mean[f]) / m->std[f]);
+    }
+    for (h = 0; h < OLUC_NHEAD; ++h) acc[h] = m->head_offset[h];
+    oluc_nets_one(m, z, acc);
+    oluc_finish(m, acc, range_m, o);
+    out7[0] = o[0];
+    out7[1] = mixture ? o[7] : o[5];
+    out7[2] = mixture ? o[8] : o[6];
+    for (h = 0; h < 4; ++h) out7[3 + h] = o[1 + h];
+    if (bad)
+        for (h = 0; h < 7; ++h) out7[h] = NAN;
+}
+
+/* The kernel's limits: widest layer, most features; returns the weight padding it needs (OLUC_PAD). */
+int oluc_limits(int32_t *max_width, int32_t *max_features)
+{
+    *max_width = OLUC_MAXW;
+    *max_features = OLUC_MAXF;
+    return OLUC_PAD;
+}
