@@ -3,7 +3,8 @@
 Three paths compute the same function:
 
 - :class:`Mlp` runs one network layer by layer in float64: the reference, and what the C export mirrors.
-- :class:`MemberStack` runs many rows: every network separately, in float32 on chunks that stay in cache, with
+- :class:`MemberStack` runs many rows where the C kernel (:mod:`models.native`) is not built: every network
+  separately (its own weights only: no block-diagonal zeros), in float32 on chunks that stay in cache, with
   each layer's bias folded into its matrix through a constant unit, so a layer is one matrix product and one
   in-place activation. Block-diagonal fusion would waste most of its products on zeros here.
 - :class:`FusedStack` runs one row, in float32. The networks share their input, so each depth of all of them
@@ -131,9 +132,11 @@ class Head:
         return self.nets[0].n_out
 
 
-def _in_place(act: str, h: NDArray) -> None:
+def _in_place(act: str, h: NDArray, zeros: NDArray | None = None) -> None:
+    """Activation in place; ``zeros`` (same shape) makes the ReLU about three times faster than against the scalar
+    0, which numpy does not vectorise."""
     if act == "relu":
-        np.maximum(h, 0.0, out=h)
+        np.maximum(h, 0.0 if zeros is None else zeros, out=h)
     elif act == "tanh":
         np.tanh(h, out=h)
     else:  # sigmoid = 1 / (1 + exp(-z)); exp overflowing to inf gives the right limit 0
@@ -184,7 +187,7 @@ class MemberStack:
         wa = np.vstack([w * scale[None, :], ((b * head.out_scale + head.out_offset) / members / const)[None, :]])
         return hidden, wa.astype(self.dtype), cols
 
-    def forward(self, x: NDArray[np.float64], *, chunk_rows: int = 8192) -> NDArray[np.float64]:
+    def forward(self, x: NDArray[np.float64], *, chunk_rows: int = 2048) -> NDArray[np.float64]:
         x = np.asarray(x)
         if x.ndim != 2 or x.shape[1] != self.n_features:
             raise ValueError(f"expected an (N, {self.n_features}) feature matrix, got shape {x.shape}")
@@ -194,6 +197,7 @@ class MemberStack:
         za = np.empty((rows, self.n_features + 1), dtype=self.dtype)
         za[:, -1] = 1.0
         bufs = [[np.empty((rows, w.shape[1]), dtype=self.dtype) for w, _ in hidden] for hidden, _, _ in self.nets]
+        zeros = np.zeros((rows, max(w.shape[1] for hidden, _, _ in self.nets for w, _ in hidden)), self.dtype)
         with np.errstate(over="ignore"):
             for s in range(0, n, chunk_rows):
                 e = min(n, s + chunk_rows)
@@ -204,7 +208,7 @@ class MemberStack:
                     for (w, act), buf in zip(hidden, nb):
                         dst = buf[:m]
                         np.matmul(h, w, out=dst)
-                        _in_place(act, dst)
+                        _in_place(act, dst, zeros[:m, : dst.shape[1]])
                         h = dst
                     out[s:e, cols] += h @ w_out
         return out
