@@ -43,8 +43,10 @@ _ACT_CODES = {"sigmoid": 0, "relu": 1, "tanh": 2}
 _OFF = ("0", "false", "no", "off")
 
 
-_ONE_PROTO = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_double,
-                              ctypes.c_int, ctypes.c_void_p)
+# The one-row call keeps the GIL (PYFUNCTYPE): it takes well under a microsecond, releasing and taking the lock
+# back costs about a tenth of that. The batched call (CDLL) releases it.
+_ONE_PROTO = ctypes.PYFUNCTYPE(None, ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_double,
+                               ctypes.c_int, ctypes.c_void_p)
 
 
 class _Model(ctypes.Structure):
