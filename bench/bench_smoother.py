@@ -91,12 +91,13 @@ def bench_rls(minutes: float, repeats: int) -> dict:
     """The RLS pass over the batch walk, scalar and filterpy, alternately; medians and each repeat."""
     walk = _walk(minutes, seed=0)
     cfg = RlsConfig(height_m=HEIGHT_M, output_epoch_s=0.0)
-    fast_runs, ref_runs = [], []
+    fast_runs, ref_runs, fast_cpu, ref_cpu = [], [], [], []
     for _ in range(repeats):
-        for impl, runs in ((Rls, fast_runs), (FilterpyRls, ref_runs)):
-            t0 = time.perf_counter()
+        for impl, runs, cpu in ((Rls, fast_runs, fast_cpu), (FilterpyRls, ref_runs, ref_cpu)):
+            t0, c0 = time.perf_counter(), time.process_time()
             res = impl(walk.anchors, config=cfg).run(walk.meas)
             runs.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)  # what the wall time would be on an idle core
             if impl is Rls:
                 fast = res
             else:
@@ -105,7 +106,8 @@ def bench_rls(minutes: float, repeats: int) -> dict:
     diff = float(np.max(np.abs(fast.estimate.p_site - ref.estimate.p_site)))
     return {"minutes": minutes, "ranges": len(walk.meas), "epochs": len(fast.estimate), "rls_s": fast_s,
             "rls_runs_s": fast_runs, "filterpy_s": ref_s, "filterpy_runs_s": ref_runs,
-            "speedup_vs_filterpy": ref_s / fast_s, "us_per_range": fast_s * 1e6 / len(walk.meas),
+            "speedup_vs_filterpy": ref_s / fast_s, "rls_cpu_s": _median(fast_cpu), "filterpy_cpu_s": _median(ref_cpu),
+            "speedup_vs_filterpy_cpu": _median(ref_cpu) / _median(fast_cpu), "us_per_range": fast_s * 1e6 / len(walk.meas),
             "max_abs_diff_m": diff, "same_rejections": bool(np.array_equal(fast.accepted, ref.accepted))}
 
 
@@ -208,6 +210,8 @@ def _print_rls(r: dict) -> None:
           f"range; runs {runs}) [target <= 0.1 s]; filterpy {r['filterpy_s']:.3f} s (runs {ref}); "
           f"speed-up {r['speedup_vs_filterpy']:.1f} x [target >= 10 x]; max |diff| {r['max_abs_diff_m']:.1e} m, "
           f"same rejections: {r['same_rejections']}")
+    print(f"  CPU time of this process: RLS {r['rls_cpu_s']:.4f} s, filterpy {r['filterpy_cpu_s']:.3f} s, "
+          f"{r['speedup_vs_filterpy_cpu']:.1f} x")
 
 
 def _report_rls(args: argparse.Namespace) -> int:
