@@ -197,6 +197,13 @@ class CascadeModel:
         if not 0.0 < self.p_threshold < 1.0:
             raise ValueError("p_threshold must lie in (0, 1)")
 
+    def __getstate__(self) -> dict:
+        """Pickled without the C kernel's handle (ctypes pointers do not pickle): a copy in another process
+        builds its own on first use."""
+        state = dict(self.__dict__)
+        state.pop("native", None)
+        return state
+
     # --- inference ---------------------------------------------------------------------------------------------
 
     def _heads(self) -> list[Head]:

@@ -125,3 +125,13 @@ def test_build_goes_to_the_cache_folder_once(monkeypatch, tmp_path):
     finally:
         monkeypatch.undo()
         native.load_library.cache_clear()
+
+
+def test_a_model_that_ran_on_the_kernel_still_pickles():
+    import pickle
+
+    model = random_cascade(seed=9)
+    first = model.predict_one(4.0, -88.0, -93.0)
+    copy = pickle.loads(pickle.dumps(model))
+    assert "native" not in copy.__dict__
+    assert copy.predict_one(4.0, -88.0, -93.0) == first
