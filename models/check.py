@@ -199,10 +199,15 @@ def check_model_outputs(model: Any) -> None:
         for q in ("p01", "p99"):
             rows.append(np.array([getattr(model.domain.features[f], q) for f in model.features]))
     x = np.array(rows, dtype=np.float64)
+    # Every path inference may take: the C kernel's ReLU (fmaxf) turns a NaN from an overflow into 0, so it alone
+    # could pass a model whose float32 numpy path gives NaN.
+    paths = [("float32", lambda: model._predict_numpy(x, exact=False)),
+             ("float64", lambda: model._predict_numpy(x, exact=True)),
+             ("float32, C kernel", lambda: model.predict(x))]
     with np.errstate(all="ignore"):
-        for exact in (False, True):
-            out = model.predict(x, exact=exact)
+        for label, run in paths:
+            out = run()
             for name, col in out.columns().items():
                 if not np.all(np.isfinite(col)) or (name.startswith("sigma") and not np.all(col > 0)):
                     raise ModelError(f"model: gives {name} = {col.tolist()} where it was trained "
-                                     f"({'float64' if exact else 'float32'}): its weights overflow")
+                                     f"({label}): its weights overflow")
