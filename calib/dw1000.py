@@ -14,6 +14,22 @@ A_DB: dict[int, float] = {16: 113.77, 64: 121.74}
 HIGH_POWER_K: dict[int, float] = {16: 2.3334, 64: 1.1667}
 HIGH_POWER_KNEE_DBM = -88.0
 
+# What a DW1000 can report, so that a corrupted number (1e300, a cut field) is an error and not a measurement.
+# Powers: the radio transmits at most about -14 dBm (-41.3 dBm/MHz over 500 MHz) and the register formulas cannot
+# exceed about -13 dBm (16-bit registers, RXPACC >= 1), so a received power above 0 dBm is no measurement; below
+# -150 dBm lies far under the receiver's sensitivity (about -105 dBm) and under the formulas' floor (-143 dBm for a
+# CIR_PWR of 1). The public data sets lie within -115 .. -58 dBm.
+POWER_DBM_LIMITS = (-150.0, 0.0)
+# Ranges on the serial line: the DW1000's link budget ends at a few hundred metres, and a range below -1 m is no
+# antenna-delay error but a failed exchange; the tracker counts such a line as bad (the recording keeps its bytes).
+LINE_RANGE_M_LIMITS = (-1.0, 1000.0)
+# Ranges in a UWB CSV (a data set): failed exchanges are data there. RCV-inha, a public DW1000 set the project
+# imports, holds 56 ranges from -143.07 to -1.16 m that its importer keeps on purpose; so the lower limit is the
+# upper one mirrored, and only what no exchange within the link budget gives (|range| > 1 km, 1e300) is an error.
+CSV_RANGE_M_LIMITS = (-1000.0, 1000.0)
+# RXPACC counts the preamble symbols accumulated: 0 means nothing was received and both power formulas divide by it.
+RXPACC_MIN = 1.0
+
 
 def _a_db(prf_mhz: NDArray[np.float64]) -> NDArray[np.float64]:
     out = np.full(prf_mhz.shape, np.nan)

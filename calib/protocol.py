@@ -19,7 +19,20 @@ import numpy as np
 from calib import dw1000
 from calib.errors import OlucError
 
-BadReason = Literal["checksum", "format", "number", "empty"]
+# The reasons a line is counted as bad: the four kinds below, and for a well-formed line whose values a DW1000 cannot
+# report, the rule it broke (e.g. "range_m out of [-1, 1000] m"), so that the counts say what was wrong.
+BadReason = str
+
+
+def _limits_text(name: str, limits: tuple[float, float], unit: str) -> str:
+    return f"{name} out of [{limits[0]:g}, {limits[1]:g}] {unit}"
+
+
+RANGE_REASON = _limits_text("range_m", dw1000.LINE_RANGE_M_LIMITS, "m")
+RSS_REASON = _limits_text("rss_dbm", dw1000.POWER_DBM_LIMITS, "dBm")
+FPPL_REASON = _limits_text("fppl_dbm", dw1000.POWER_DBM_LIMITS, "dBm")
+RXPACC_REASON = f"rxpacc below {dw1000.RXPACC_MIN:g}"
+REGISTER_REASON = "register below 0"
 
 
 class BadLine(OlucError):
@@ -75,6 +88,29 @@ def _num(field: bytes, what: str) -> float:
     return v
 
 
+def _check_values(range_m: float, rss_dbm: float, fppl_dbm: float) -> None:
+    """BadLine unless the range and the powers (NaN: not carried) are values a DW1000 can report."""
+    lo, hi = dw1000.LINE_RANGE_M_LIMITS
+    if not lo <= range_m <= hi:
+        raise BadLine(RANGE_REASON, f"range {range_m:g} m")
+    plo, phi = dw1000.POWER_DBM_LIMITS
+    for reason, value in ((RSS_REASON, rss_dbm), (FPPL_REASON, fppl_dbm)):
+        if not (math.isnan(value) or plo <= value <= phi):
+            raise BadLine(reason, f"{value:g} dBm")
+
+
+def _d_powers(regs: tuple[float, ...]) -> tuple[float, float]:
+    """RSS and FPPL of a D line's registers (fp_ampl1..3, cir_pwr, rxpacc, prf_mhz)."""
+    f1, f2, f3, cir, rxpacc, prf = regs
+    if prf not in dw1000.A_DB:
+        raise BadLine("number", f"PRF {prf:g} MHz is neither 16 nor 64")
+    if min(f1, f2, f3, cir) < 0.0:
+        raise BadLine(REGISTER_REASON, f"registers {f1:g}, {f2:g}, {f3:g}, {cir:g}")
+    if rxpacc < dw1000.RXPACC_MIN:
+        raise BadLine(RXPACC_REASON, f"rxpacc {rxpacc:g}: no preamble accumulated, the powers are undefined")
+    return float(dw1000.rss_dbm(cir, rxpacc, prf)), float(dw1000.fppl_dbm(f1, f2, f3, rxpacc, prf))
+
+
 def parse_line(raw: bytes) -> Reading:
     """Parse one received line (with or without its line ending). Raises BadLine."""
     line = raw.rstrip(b"\r\n")
@@ -95,25 +131,24 @@ def parse_line(raw: bytes) -> Reading:
         if m is None:
             raise BadLine("format", "DW1000Ranging line not understood")
         fp = _num(m.group(4), "FP power") if m.group(4) is not None else math.nan
-        return Reading(
-            math.nan, m.group(1).decode("ascii").upper(), _num(m.group(2), "range"),
-            _num(m.group(3), "RX power"), fp, "arduino",
-        )
+        rng, rss = _num(m.group(2), "range"), _num(m.group(3), "RX power")
+        _check_values(rng, rss, fp)
+        return Reading(math.nan, m.group(1).decode("ascii").upper(), rng, rss, fp, "arduino")
     fields = line.split(b",")
     kind = fields[0]
     if kind == b"R" and len(fields) == 6:
         t_ms, rng, rss, fppl = (_num(fields[i], n) for i, n in ((1, "t_ms"), (3, "range"), (4, "rss"), (5, "fppl")))
-        return Reading(t_ms, _anchor(fields[2]), rng, rss, fppl, "R")
+        anchor = _anchor(fields[2])
+        _check_values(rng, rss, fppl)
+        return Reading(t_ms, anchor, rng, rss, fppl, "R")
     if kind == b"D" and len(fields) == 10:
         t_ms = _num(fields[1], "t_ms")
         rng = _num(fields[3], "range")
         regs = tuple(_num(fields[i], f"register {i - 3}") for i in range(4, 10))
-        f1, f2, f3, cir, rxpacc, prf = regs
-        if prf not in dw1000.A_DB:
-            raise BadLine("number", f"PRF {prf:g} MHz is neither 16 nor 64")
-        rss = float(dw1000.rss_dbm(cir, rxpacc, prf))
-        fppl = float(dw1000.fppl_dbm(f1, f2, f3, rxpacc, prf))
-        return Reading(t_ms, _anchor(fields[2]), rng, rss, fppl, "D", regs)  # type: ignore[arg-type]
+        rss, fppl = _d_powers(regs)
+        anchor = _anchor(fields[2])
+        _check_values(rng, rss, fppl)
+        return Reading(t_ms, anchor, rng, rss, fppl, "D", regs)  # type: ignore[arg-type]
     raise BadLine("format", f"unknown line {line[:40]!r}")
 
 

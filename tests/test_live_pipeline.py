@@ -223,3 +223,12 @@ def test_throttle_lets_one_through_per_interval_and_counts_the_rest():
         out.append(th.tick())
     assert [i for i, v in enumerate(out) if v is not None] == [0, 10, 20]
     assert out[10] == 9 and out[20] == 9
+
+
+def test_impossible_values_are_bad_lines_by_rule_not_uncorrectable_ranges():
+    p, est, raw = make()
+    for bad in (b"R,1,A1,1e300,-80.00,-82.00", b"R,1,A1,-5.00,-80.00,-82.00", b"D,1,A1,3.0,8000,9000,7000,6000,0,64"):
+        assert p.process(line(bad)) is None
+    s = p.stats()
+    assert dict(s.bad) == {"range_m out of [-1, 1000] m": 2, "rxpacc below 1": 1}
+    assert s.good == 0 and s.uncorrectable == 0 and est.seen == [] and raw.seen == []

@@ -63,3 +63,35 @@ def test_garbage_raises_badline_with_reason(raw, reason):
     with pytest.raises(BadLine) as exc:
         parse_line(raw)
     assert exc.value.reason == reason
+
+
+@pytest.mark.parametrize(
+    ("raw", "reason"),
+    [
+        (b"R,1,A1,1e300,-80,-81", "range_m out of [-1, 1000] m"),
+        (b"R,1,A1,1000.5,-80,-81", "range_m out of [-1, 1000] m"),
+        (b"R,1,A1,-1.01,-80,-81", "range_m out of [-1, 1000] m"),
+        (b"R,1,A1,3.2,12,-81", "rss_dbm out of [-150, 0] dBm"),
+        (b"R,1,A1,3.2,-80,-151", "fppl_dbm out of [-150, 0] dBm"),
+        (b"R,1,A1,3.2,-80,1e300", "fppl_dbm out of [-150, 0] dBm"),
+        (b"D,1,A1,1e300,8000,9000,7000,6000,1000,64", "range_m out of [-1, 1000] m"),
+        (b"D,1,A1,3.0,8000,9000,7000,6000,0,64", "rxpacc below 1"),
+        (b"D,1,A1,3.0,8000,9000,7000,6000,-5,64", "rxpacc below 1"),
+        (b"D,1,A1,3.0,8000,-9000,7000,6000,1000,64", "register below 0"),
+        (b"D,1,A1,3.0,8000,9000,7000,1e9,1,16", "rss_dbm out of [-150, 0] dBm"),
+        (b"from: 1A2B\t Range: 1e300 m\t RX power: -80.12 dBm", "range_m out of [-1, 1000] m"),
+        (b"from: 1A2B\t Range: 3 m\t RX power: -80.12 dBm\t FP power: 5 dBm", "fppl_dbm out of [-150, 0] dBm"),
+    ],
+)
+def test_values_a_dw1000_cannot_report_are_bad_lines_with_their_rule(raw, reason):
+    with pytest.raises(BadLine) as exc:
+        parse_line(raw)
+    assert exc.value.reason == reason
+
+
+def test_limits_are_inclusive_and_missing_fp_power_is_no_fault():
+    assert parse_line(b"R,1,A1,-1.00,-150.00,0.00").range_m == -1.0
+    assert parse_line(b"R,1,A1,1000.00,-80,-81").range_m == 1000.0
+    assert math.isnan(parse_line(b"from: 1A2B\t Range: 3 m\t RX power: -80.12 dBm").fppl_dbm)
+    # A zero CIR_PWR register means "not measured" (IIoT20 has such rows): NaN RSS, the line stays good.
+    assert math.isnan(parse_line(b"D,1,A1,3.0,8000,9000,7000,0,1000,64").rss_dbm)
