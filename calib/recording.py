@@ -15,53 +15,99 @@ from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
+from typing import Iterator
 
 import numpy as np
 
 from calib.errors import InputError
-from calib.measurement import UwbTable
-from calib.protocol import BadLine, Reading, parse_line, readings_to_columns
+from calib.measurement import COLUMNS, UwbTable
+from calib.linescan import REGISTERS, Block, PrefixProblem, scan_block
+from calib.protocol import BadLine, Reading, parse_line
 
 log = logging.getLogger(__name__)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class RecordedLine:
     t_host_s: float
     raw: bytes  # exactly as received, line ending included where it came
 
 
-def iter_recording(path: str | Path) -> list[RecordedLine]:
-    """Every line of a recording. A malformed time prefix is an InputError naming the line."""
+# A recording is read in blocks of whole lines of about this size: memory stays a few blocks above the result.
+BLOCK_BYTES = 4 << 20
+# The reason counted for a last entry without its line end: the recorder stopped inside that write (killed, disk
+# full), so its last field may be cut short ("4.25" -> "4.") and the line is no reading.
+CUT_REASON = "cut (last entry has no line end)"
+
+
+def _blocks(path: str | Path, block_bytes: int = BLOCK_BYTES) -> Iterator[tuple[int, bytes, bool]]:
+    """(first line number, bytes, ends in a line end) of consecutive blocks of whole lines; the last may be cut."""
     path_s = str(path)
     try:
-        data = Path(path).read_bytes()
+        fh = open(path, "rb")
     except OSError as exc:
         raise InputError(f"cannot read: {exc.strerror}", path=path_s) from None
-    out: list[RecordedLine] = []
+    line, carry = 1, b""
+    with fh:
+        while True:
+            try:
+                chunk = fh.read(block_bytes)
+            except OSError as exc:
+                raise InputError(f"cannot read: {exc.strerror}", path=path_s) from None
+            if not chunk:
+                break
+            data = carry + chunk if carry else chunk
+            cut = data.rfind(b"\n") + 1
+            carry = data[cut:]
+            if cut:
+                yield line, data[:cut], True
+                line += data.count(b"\n", 0, cut)
+    if carry:
+        yield line, carry, False
+
+
+def _entries(data: bytes, path_s: str, line: int, prev_t_s: float) -> Iterator[tuple[int, float, bytes]]:
+    """(line, host time, raw) of each entry of ``data``; a malformed time prefix is an InputError naming the line."""
     pos = 0
-    lineno = 0
     while pos < len(data):
-        lineno += 1
         end = data.find(b"\n", pos)
         if end < 0:
-            # The recorder ends every entry with \n; a missing one means the recorder died mid-write. Keep it.
-            log.warning("%s:%d: last entry has no line end (recorder stopped mid-write)", path_s, lineno)
             end = len(data)
         entry = data[pos:end]
         pos = end + 1
         sp = entry.find(b" ")
         if sp <= 0:
-            raise InputError("entry lacks '<t_host_s> ' prefix", path=path_s, line=lineno, column="t")
+            raise InputError("entry lacks '<t_host_s> ' prefix", path=path_s, line=line, column="t")
         try:
             t = float(entry[:sp].decode("ascii"))
         except (UnicodeDecodeError, ValueError):
-            raise InputError(f"host time {entry[:sp][:20]!r} is not a number", path=path_s, line=lineno, column="t") from None
+            raise InputError(f"host time {entry[:sp][:20]!r} is not a number", path=path_s, line=line, column="t") from None
         if not math.isfinite(t):
-            raise InputError("host time is not finite", path=path_s, line=lineno, column="t")
-        if out and t < out[-1].t_host_s:
-            raise InputError("host time goes backwards", path=path_s, line=lineno, column="t")
-        out.append(RecordedLine(t, entry[sp + 1 :]))
+            raise InputError("host time is not finite", path=path_s, line=line, column="t")
+        if t < prev_t_s:
+            raise InputError("host time goes backwards", path=path_s, line=line, column="t")
+        prev_t_s = t
+        yield line, t, entry[sp + 1 :]
+        line += 1
+
+
+def _warn_cut(path_s: str, line: int) -> None:
+    # The recorder ends every entry with \n; a missing one means the recorder died mid-write.
+    log.warning("%s:%d: last entry has no line end (recorder stopped mid-write)", path_s, line)
+
+
+def iter_recording(path: str | Path) -> list[RecordedLine]:
+    """Every line of a recording, a last one cut mid-write included. A malformed time prefix is an InputError
+    naming the line."""
+    path_s = str(path)
+    out: list[RecordedLine] = []
+    prev_t_s = -math.inf
+    for first, data, whole in _blocks(path):
+        for line, t, raw in _entries(data, path_s, first, prev_t_s):
+            out.append(RecordedLine(t, raw))
+            prev_t_s = t
+            if not whole:
+                _warn_cut(path_s, line)
     return out
 
 
@@ -91,17 +137,63 @@ def parse_recorded(lines: list[RecordedLine]) -> tuple[list[float], list[Reading
     return times, readings, stats
 
 
+def _block(data: bytes, path_s: str, line: int, prev_t_s: float) -> Block:
+    try:
+        return scan_block(data, prev_t_s)
+    except PrefixProblem:
+        for _ in _entries(data, path_s, line, prev_t_s):
+            pass  # raises the InputError that names the line
+        raise RuntimeError(f"{path_s}:{line}: the columnar and the exact reader disagree on a time prefix") from None
+
+
+def scan_recording(path: str | Path, *, tag: str = "") -> tuple[UwbTable, ParseStats]:
+    """A recording as a UwbTable (``t`` the host time, ``t_dev_ms`` the tag's) and the count of good and bad lines,
+    read block-wise and column-wise: memory about the table's size, well under 3x the file's."""
+    path_s = str(path)
+    blocks: list[Block] = []
+    stats = ParseStats()
+    prev_t_s = -math.inf
+    for first, data, whole in _blocks(path):
+        if not whole:
+            for line, t, _ in _entries(data, path_s, first, prev_t_s):
+                _warn_cut(path_s, line)
+                stats.bad[CUT_REASON] += 1
+            break
+        b = _block(data, path_s, first, prev_t_s)
+        prev_t_s = b.last_t_s
+        stats.good += len(b.range_m)
+        stats.bad.update(b.bad)
+        blocks.append(b)
+    if stats.n_bad:
+        log.info("%s: %d line(s) not readings (%s)", path_s, stats.n_bad, dict(stats.bad))
+    cols = _join(blocks, tag)
+    return UwbTable({k: cols[k] for k in COLUMNS if k in cols}, {}, path_s), stats
+
+
+def _join(blocks: list[Block], tag: str) -> dict[str, np.ndarray]:
+    """The blocks' columns end to end; each column's parts are dropped once joined, to keep the peak low."""
+    lengths = [len(b.range_m) for b in blocks]
+    cols: dict[str, np.ndarray] = {}
+    for attr, key in (("t_host_s", "t"), ("t_dev_ms", "t_dev_ms"), ("anchor", "anchor"), ("range_m", "range_m"),
+                      ("rss_dbm", "rss_dbm"), ("fppl_dbm", "fppl_dbm")):
+        parts = [getattr(b, attr) for b in blocks]
+        for b in blocks:
+            setattr(b, attr, None)
+        cols[key] = np.concatenate(parts) if parts else np.zeros(0, dtype=object if key == "anchor" else np.float64)
+        del parts
+    if any(b.registers is not None for b in blocks):
+        regs = np.concatenate([b.registers if b.registers is not None else np.full((n, 6), np.nan)
+                               for b, n in zip(blocks, lengths)])
+        for i, name in enumerate(REGISTERS):
+            cols[name] = np.ascontiguousarray(regs[:, i])
+    if tag:
+        cols["tag"] = np.full(len(cols["range_m"]), tag, dtype=object)
+    return cols
+
+
 def read_recording(path: str | Path, *, tag: str = "") -> UwbTable:
     """A recording as a UwbTable: ``t`` is the host time, ``t_dev_ms`` the tag's. Bad lines are counted and logged."""
-    lines = iter_recording(path)
-    times, readings, stats = parse_recorded(lines)
-    if stats.n_bad:
-        log.info("%s: %d line(s) not readings (%s)", path, stats.n_bad, dict(stats.bad))
-    cols = readings_to_columns(readings)
-    table = UwbTable.from_arrays(t=np.asarray(times, dtype=np.float64), source=str(path), **cols)
-    if tag:
-        table = table.with_columns(tag=np.full(len(table), tag, dtype=object))
-    return table
+    return scan_recording(path, tag=tag)[0]
 
 
 class RecordingWriter:

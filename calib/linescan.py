@@ -1,0 +1,239 @@
+"""Columnar parsing of a block of recorded lines, for reading large recordings fast (BRIEF sec. 2).
+
+A recording's lines are ``<t_host_s> <bytes as received>\\n``. :func:`scan_block` classifies every line of a block
+with numpy and parses the plain ``R`` and ``D`` lines (one prefix space, the right number of commas, at most a
+trailing CR and an ``*HH`` checksum) column-wise; every other line goes through :func:`calib.protocol.parse_line`,
+the one definition of the rules. The fast path accepts a line only where ``parse_line`` would accept it with the same
+values, and gives every line it is unsure of to ``parse_line``: the two never disagree (tests/test_linescan.py).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calib import dw1000
+from calib.decimals import parse_floats
+from calib.protocol import BadLine, parse_line
+
+REGISTERS = ("fp_ampl1", "fp_ampl2", "fp_ampl3", "cir_pwr", "rxpacc", "prf_mhz")
+_NL, _CR, _SP, _COMMA, _STAR, _DOT = 10, 13, 32, 44, 42, 46
+_LANES = np.zeros(256, dtype=np.uint32)
+_LANES[[_SP, _CR, _COMMA, _STAR]] = [1, 1 << 8, 1 << 16, 1 << 24]
+_HEX = np.full(256, 255, dtype=np.uint8)
+for _i, _c in enumerate(b"0123456789ABCDEF"):
+    _HEX[_c] = _i
+    _HEX[bytes([_c]).lower()[0]] = _i
+
+
+class PrefixProblem(Exception):
+    """A line's time prefix is missing, not a finite number, or goes backwards: the caller's exact reader says how."""
+
+
+@dataclass
+class Block:
+    """The readings of one block, in line order. ``registers`` is None when no line of the block carried them."""
+
+    t_host_s: NDArray[np.float64]
+    t_dev_ms: NDArray[np.float64]
+    anchor: NDArray  # object, str
+    range_m: NDArray[np.float64]
+    rss_dbm: NDArray[np.float64]
+    fppl_dbm: NDArray[np.float64]
+    registers: NDArray[np.float64] | None  # (N, 6)
+    bad: Counter
+    last_t_s: float  # host time of the block's last line, good or bad
+
+
+class _Positions:
+    """Sorted positions of the bytes the rules look at, and per-line counts of them."""
+
+    def __init__(self, a: NDArray[np.uint8]) -> None:
+        self.a = a
+        self.at = {byte: np.flatnonzero(a == byte) for byte in (_SP, _COMMA)}
+
+    @staticmethod
+    def line_counts(a: NDArray[np.uint8], starts: NDArray[np.intp], ends: NDArray[np.intp]):
+        """Per line: the number of spaces, CRs, commas and stars. One pass: each byte adds 1 to its 8-bit lane of
+        a running uint32 sum; a lane cannot carry over within a line shorter than 256 bytes, and no longer line
+        is taken by the columnar path."""
+        sums = np.cumsum(_LANES[a], dtype=np.uint32)
+        total = sums[ends] - np.where(starts > 0, sums[np.maximum(starts - 1, 0)], 0).astype(np.uint32)
+        short = (ends - starts) < 256
+        return [((total >> (8 * k)) & 0xFF).astype(np.intp) for k in range(4)], short
+
+
+def _prefix_times(pp: _Positions, starts: NDArray[np.intp], ends: NDArray[np.intp], prev_t_s: float):
+    """(time of each line, position of its prefix space). PrefixProblem where any prefix is not a good time."""
+    spaces = pp.at[_SP]
+    k = np.searchsorted(spaces, starts)
+    if np.any(k >= len(spaces)):
+        raise PrefixProblem
+    sp = spaces[k]
+    if np.any(sp >= ends) or np.any(sp == starts):
+        raise PrefixProblem
+    t, ok = parse_floats(pp.a, starts, sp)
+    if not ok.all() or t[0] < prev_t_s or np.any(np.diff(t) < 0):
+        raise PrefixProblem
+    return t, sp
+
+
+def _plain_lines(pp: _Positions, starts, ends, body) -> tuple[NDArray[np.bool_], NDArray[np.intp], NDArray[np.intp]]:
+    """Lines the columnar path may take (one space, no CR but a trailing one, no ``*`` but a good checksum, no
+    comma outside the payload), each line's payload end, and its number of commas in the payload."""
+    a = pp.a
+    last = len(a) - 1
+    cr = a[ends - 1] == _CR
+    pay_end = ends - cr
+    star = (pay_end - body >= 4) & (a[np.maximum(pay_end - 3, 0)] == _STAR)
+    pay_end = pay_end - 3 * star
+    # The prefix holds no comma (its time parsed) and a good checksum none: every comma is in the payload.
+    (n_sp, n_cr, n_comma, n_star), short = pp.line_counts(a, starts, ends)
+    plain = short & (n_sp == 1) & (n_cr == cr) & (n_star == star)
+    plain &= (pay_end > body + 1) & (a[np.minimum(body + 1, last)] == _COMMA)
+    if np.any(star):
+        hi, lo = _HEX[a[np.minimum(pay_end + 1, last)]], _HEX[a[np.minimum(pay_end + 2, last)]]
+        xor = np.bitwise_xor.reduceat(a, np.column_stack([body, pay_end]).ravel())[::2]
+        good_sum = (hi != 255) & (lo != 255) & (xor == hi.astype(np.uint16) * 16 + lo)
+        plain &= ~star | good_sum
+    return plain, pay_end, n_comma
+
+
+def _fields(pp: _Positions, body, pay_end, n_fields: int) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """(start, end) of every field of lines whose payloads hold exactly n_fields - 1 commas: (N, n_fields) each."""
+    commas = pp.at[_COMMA]
+    c = commas[np.searchsorted(commas, body)[:, None] + np.arange(n_fields - 1)]
+    return np.column_stack([body, c + 1]), np.column_stack([c, pay_end])
+
+
+def scan_block(buf: bytes, prev_t_s: float = -math.inf) -> Block:
+    """Parse ``buf``: whole recorded lines, each ending in ``\\n``. ``prev_t_s``: host time of the line before."""
+    a = np.frombuffer(buf, dtype=np.uint8)
+    ends = np.flatnonzero(a == _NL)
+    n = len(ends)
+    if n == 0:
+        empty = np.zeros(0)
+        return Block(empty, empty, np.zeros(0, dtype=object), empty, empty, empty, None, Counter(), prev_t_s)
+    starts = np.empty(n, dtype=np.intp)
+    starts[0] = 0
+    starts[1:] = ends[:-1] + 1
+    pp = _Positions(a)
+    t, sp = _prefix_times(pp, starts, ends, prev_t_s)
+    body = sp + 1
+    plain, pay_end, n_comma = _plain_lines(pp, starts, ends, body)
+    kind = a[body]
+    out = _Columns(n)
+    for letter, n_fields, parse in ((b"R", 6, _r_fields), (b"D", 10, _d_fields)):
+        idx = np.flatnonzero(plain & (kind == letter[0]) & (n_comma == n_fields - 1))
+        if len(idx):
+            fs, fe = _fields(pp, body[idx], pay_end[idx], n_fields)
+            parse(pp, fs, fe, idx, out)
+    bad: Counter = Counter()
+    for i in np.flatnonzero(~out.good).tolist():
+        try:
+            out.put(i, parse_line(buf[int(body[i]) : int(ends[i])]))
+        except BadLine as exc:
+            bad[exc.reason] += 1
+    good = out.good
+    regs = out.registers[good] if out.any_registers else None
+    return Block(t[good], out.t_dev_ms[good], out.anchor[good], out.range_m[good], out.rss_dbm[good],
+                 out.fppl_dbm[good], regs, bad, float(t[-1]))
+
+
+class _Columns:
+    """Per-line result arrays of a block, filled by the fast path and by parse_line."""
+
+    def __init__(self, n: int) -> None:
+        self.t_dev_ms = np.full(n, np.nan)
+        self.anchor = np.full(n, "", dtype=object)
+        self.range_m = np.full(n, np.nan)
+        self.rss_dbm = np.full(n, np.nan)
+        self.fppl_dbm = np.full(n, np.nan)
+        self.registers = np.full((n, 6), np.nan)
+        self.good = np.zeros(n, dtype=np.bool_)
+        self.any_registers = False
+
+    def put(self, i: int, r) -> None:
+        self.t_dev_ms[i], self.anchor[i], self.range_m[i] = r.t_dev_ms, r.anchor, r.range_m
+        self.rss_dbm[i], self.fppl_dbm[i] = r.rss_dbm, r.fppl_dbm
+        if r.registers is not None:
+            self.registers[i] = r.registers
+            self.any_registers = True
+        self.good[i] = True
+
+
+def _anchors(a: NDArray[np.uint8], s: NDArray[np.intp], e: NDArray[np.intp]) -> tuple[NDArray, NDArray[np.bool_]]:
+    """Anchor ids as str objects shared between equal ids, and where an id is one the fast path may take: what
+    parse_line's _anchor gives (the ASCII id stripped, not empty). Ids of 1..7 bytes are keyed in numpy."""
+    width = e - s
+    short = (width >= 1) & (width <= 7)
+    grid = a[np.minimum(s[:, None] + np.arange(8), len(a) - 1)].copy()
+    grid[np.arange(8)[None, :] >= width[:, None]] = 0
+    grid[:, 7] = np.minimum(width, 255)
+    keys = grid.view(np.uint64).ravel()
+    uniq, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    raw = a.tobytes()
+    names_u = np.empty(len(uniq), dtype=object)
+    for j, i in enumerate(first.tolist()):
+        names_u[j] = _anchor_or_none(raw[s[i] : e[i]]) if short[i] else None
+    names = names_u[inverse.ravel()]
+    ok = names != None  # noqa: E711 (elementwise)
+    return names, ok
+
+
+def _anchor_or_none(f: bytes) -> str | None:
+    return (f.decode("ascii").strip() or None) if f.isascii() else None
+
+
+def _check(range_m: NDArray, rss: NDArray, fppl: NDArray) -> NDArray[np.bool_]:
+    lo, hi = dw1000.LINE_RANGE_M_LIMITS
+    plo, phi = dw1000.POWER_DBM_LIMITS
+    with np.errstate(invalid="ignore"):
+        ok = (range_m >= lo) & (range_m <= hi) & (rss >= plo) & (rss <= phi)
+        return ok & (fppl >= plo) & (fppl <= phi)
+
+
+def _numbers(pp: _Positions, fs: NDArray[np.intp], fe: NDArray[np.intp], cols: tuple[int, ...]):
+    vals, oks = zip(*(parse_floats(pp.a, fs[:, c], fe[:, c]) for c in cols))
+    return np.column_stack(vals), np.logical_and.reduce(oks)
+
+
+def _r_fields(pp: _Positions, fs, fe, idx: NDArray[np.intp], out: _Columns) -> None:
+    v, ok = _numbers(pp, fs, fe, (1, 3, 4, 5))
+    names, ok_a = _anchors(pp.a, fs[:, 2], fe[:, 2])
+    t_ms, rng, rss, fppl = v.T
+    ok &= ok_a & _check(rng, rss, fppl)
+    j = idx[ok]
+    out.t_dev_ms[j], out.anchor[j], out.range_m[j] = t_ms[ok], names[ok], rng[ok]
+    out.rss_dbm[j], out.fppl_dbm[j], out.good[j] = rss[ok], fppl[ok], True
+
+
+def _d_fields(pp: _Positions, fs, fe, idx: NDArray[np.intp], out: _Columns) -> None:
+    v, ok = _numbers(pp, fs, fe, (1, 3, 4, 5, 6, 7, 8, 9))
+    names, ok_a = _anchors(pp.a, fs[:, 2], fe[:, 2])
+    ok &= ok_a
+    t_ms, rng = v[:, 0], v[:, 1]
+    regs = np.ascontiguousarray(v[:, 2:])
+    f1, f2, f3, cir, rxpacc, prf = regs.T
+    with np.errstate(invalid="ignore"):
+        ok &= ((prf == 16) | (prf == 64)) & (np.minimum(np.minimum(f1, f2), np.minimum(f3, cir)) >= 0)
+        ok &= rxpacc >= dw1000.RXPACC_MIN
+    rss, fppl = np.full(len(idx), np.nan), np.full(len(idx), np.nan)
+    rss[ok] = dw1000.rss_dbm(cir[ok], rxpacc[ok], prf[ok])
+    fppl[ok] = dw1000.fppl_dbm(f1[ok], f2[ok], f3[ok], rxpacc[ok], prf[ok])
+    # NaN powers (a zero register) are allowed: parse_line keeps them as "not measured".
+    plo, phi = dw1000.POWER_DBM_LIMITS
+    lo, hi = dw1000.LINE_RANGE_M_LIMITS
+    with np.errstate(invalid="ignore"):
+        ok &= (rng >= lo) & (rng <= hi)
+        ok &= np.isnan(rss) | ((rss >= plo) & (rss <= phi))
+        ok &= np.isnan(fppl) | ((fppl >= plo) & (fppl <= phi))
+    j = idx[ok]
+    out.t_dev_ms[j], out.anchor[j], out.range_m[j] = t_ms[ok], names[ok], rng[ok]
+    out.rss_dbm[j], out.fppl_dbm[j], out.registers[j], out.good[j] = rss[ok], fppl[ok], regs[ok], True
+    if len(j):
+        out.any_registers = True
