@@ -55,9 +55,11 @@ def parse_floats(a: NDArray[np.uint8], s: NDArray[np.intp], e: NDArray[np.intp])
     if len(s) == 0:
         return np.zeros(0), np.zeros(0, dtype=np.bool_)
     value, done = _plain(a, s, np.maximum(width, 0))
-    if not done.all():
+    value[~done] = math.nan
+    rest = ~done & (width > 0)  # an empty field is no number: NaN, without asking float()
+    if rest.any():
         raw = a.tobytes()
-        for i in np.flatnonzero(~done).tolist():
+        for i in np.flatnonzero(rest).tolist():
             try:
                 value[i] = float(raw[s[i] : s[i] + width[i]])
             except ValueError:

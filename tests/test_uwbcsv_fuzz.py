@@ -17,6 +17,9 @@ from calib.uwbcsv import format_uwb_csv, read_uwb_csv
 FUZZ = settings(max_examples=150, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64, min_value=-1e9, max_value=1e9)
+# Within what a DW1000 reports (calib.dw1000): values beyond are errors, tested in test_uwbcsv.py.
+ranges = st.floats(allow_nan=False, allow_infinity=False, width=64, min_value=-1000.0, max_value=1000.0)
+powers = st.floats(allow_nan=False, allow_infinity=False, width=64, min_value=-150.0, max_value=0.0)
 ident = st.text(alphabet=st.characters(codec="utf-8", exclude_categories=("Cs", "Cc", "Zl", "Zp")), min_size=1, max_size=6).filter(
     lambda s: s.strip() == s and s != "" and "\x00" not in s and "\ufeff" not in s
 )
@@ -26,11 +29,11 @@ ident = st.text(alphabet=st.characters(codec="utf-8", exclude_categories=("Cs", 
 def tables(draw) -> UwbTable:
     n = draw(st.integers(0, 12))
     t = sorted(draw(st.lists(finite, min_size=n, max_size=n)))
-    opt = st.one_of(st.just(math.nan), finite)
+    opt = st.one_of(st.just(math.nan), powers)
     return UwbTable.from_arrays(
         t=t,
         anchor=draw(st.lists(ident, min_size=n, max_size=n)),
-        range_m=draw(st.lists(finite, min_size=n, max_size=n)),
+        range_m=draw(st.lists(ranges, min_size=n, max_size=n)),
         rss_dbm=draw(st.lists(opt, min_size=n, max_size=n)),
         fppl_dbm=draw(st.lists(opt, min_size=n, max_size=n)),
         nlos=draw(st.lists(st.sampled_from([-1, 0, 1]), min_size=n, max_size=n)),

@@ -1,0 +1,205 @@
+"""Reading large headed CSV files block-wise as columns, and the rule for a last row cut short.
+
+A file is read in blocks of whole lines. A block without quotes and without a lone CR holds one row per line and one
+field per comma: its fields are located with numpy and parsed as columns (:mod:`calib.decimals`), with no Python
+object per cell. A reader hands any block it is unsure of to its exact row-by-row parser (the csv module), which
+gives the error, file, line and column; from a block with a quote on, the rest of the file is read that way, since a
+quoted field may hold a line end.
+
+A cut last row (BRIEF sec. 2: writers end every row with a line end; a writer stopped mid-row by a kill or a full
+disk leaves none): the last row is *cut* when the file does not end in a line end and that row fails its checks,
+has fewer fields than the header, or ends in a cell no complete row ends in: an empty cell, or a number that stops
+in ``.``, ``e``, ``E``, ``+`` or ``-`` (``4.25`` cut to ``4.``). A cut row is dropped with a warning naming it; a
+last row without a line end that passes all of these is kept (an editor that saves no final newline).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import BinaryIO, Iterator
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calib.decimals import parse_floats
+from calib.errors import InputError
+
+log = logging.getLogger(__name__)
+
+BLOCK_BYTES = 4 << 20
+_NUMBER_PREFIX_ENDS = (".", "e", "E", "+", "-")
+
+
+def cut_reason(cells: list[str], ncol: int, numeric_last: bool) -> str | None:
+    """Why an unterminated last row looks cut short, or None when it looks complete (its checks aside)."""
+    if len(cells) < ncol:
+        return f"has {len(cells)} of {ncol} fields"
+    last = cells[-1].strip() if cells else ""
+    if last == "":
+        return "ends in an empty cell"
+    if numeric_last and last.endswith(_NUMBER_PREFIX_ENDS):
+        return f"ends in '{last}', the start of a number"
+    return None
+
+
+def warn_cut(path: str, line: int, why: str) -> None:
+    log.warning("%s:%d: last row has no line end and %s: dropped as cut short (the writer stopped mid-row)",
+                path, line, why)
+
+
+def open_bytes(path: str | Path) -> BinaryIO:
+    try:
+        return open(path, "rb")
+    except OSError as exc:
+        raise InputError(f"cannot read: {exc.strerror}", path=str(path)) from None
+
+
+def check_text(path: str | Path, fh: BinaryIO | None, data: bytes | None = None) -> None:
+    """The checks the exact readers make on the whole text first: UTF-8 throughout, then no NUL byte.
+    Streams ``fh`` (rewound after) or checks ``data``. Lines are counted only to name a fault."""
+    path_s = str(path)
+    offset, nul_at, first = 0, None, True
+    for block in _raw_blocks(fh, data):
+        bom = 3 if first and block.startswith(b"\xef\xbb\xbf") else 0
+        first = False
+        if not block.isascii():
+            try:
+                block[bom:].decode("utf-8")
+            except UnicodeDecodeError as exc:
+                at = offset + bom + exc.start
+                raise InputError("not UTF-8 text", path=path_s, line=_line_at(fh, data, at)) from None
+        if nul_at is None and (k := block.find(b"\x00")) >= 0:
+            nul_at = offset + k
+        offset += len(block)
+    if nul_at is not None:
+        raise InputError("NUL byte in a CSV file", path=path_s, line=_line_at(fh, data, nul_at))
+    if fh is not None:
+        fh.seek(0)
+
+
+def _line_at(fh: BinaryIO | None, data: bytes | None, offset: int) -> int:
+    """The line number of byte ``offset`` of the file (read again from its start) or of ``data``."""
+    if data is not None:
+        return data.count(b"\n", 0, offset) + 1
+    assert fh is not None
+    fh.seek(0)
+    line, pos = 1, 0
+    while pos < offset and (chunk := fh.read(min(BLOCK_BYTES, offset - pos))):
+        line += chunk.count(b"\n")
+        pos += len(chunk)
+    return line
+
+
+def _raw_blocks(fh: BinaryIO | None, data: bytes | None) -> Iterator[bytes]:
+    """Blocks cut after a line end, so no UTF-8 character and no line is split between two."""
+    if data is not None:
+        yield data
+        return
+    assert fh is not None
+    carry = b""
+    while chunk := fh.read(BLOCK_BYTES):
+        buf = carry + chunk if carry else chunk
+        cut = buf.rfind(b"\n") + 1
+        if cut:
+            yield buf[:cut]
+        carry = buf[cut:]
+    if carry:
+        yield carry
+
+
+@dataclass
+class TextBlock:
+    """Whole lines of the file from ``line``; ``plain``: no quote and no lone CR (one row per line, one field per
+    comma); ``final``: the file's last block; ``terminated``: it ends in a line end."""
+
+    data: bytes
+    line: int
+    plain: bool
+    final: bool
+    terminated: bool
+
+
+def text_blocks(fh: BinaryIO | None, data: bytes | None = None) -> Iterator[TextBlock]:
+    """The file (after its header line, which the caller reads first with :func:`header_line`) block by block."""
+    blocks = _raw_blocks(fh, data)
+    pending: bytes | None = None
+    line = 1
+    for block in blocks:
+        if pending is not None:
+            yield _text_block(pending, line, final=False)
+            line += pending.count(b"\n")
+        pending = block
+    if pending is not None:
+        yield _text_block(pending, line, final=True)
+
+
+def _text_block(data: bytes, line: int, *, final: bool) -> TextBlock:
+    terminated = data.endswith((b"\n", b"\r"))
+    plain = b'"' not in data and data.count(b"\r") == data.count(b"\r\n")
+    return TextBlock(data, line, plain, final, terminated)
+
+
+@dataclass
+class Fields:
+    """The fields of a plain block whose every line holds exactly ``ncol`` fields: (N, ncol) starts and ends."""
+
+    a: NDArray[np.uint8]
+    start: NDArray[np.intp]
+    end: NDArray[np.intp]
+    first_line: int
+    cells: list[bytes]  # every field, row after row: column j is cells[j::ncol]
+
+    def __len__(self) -> int:
+        return len(self.start)
+
+    def column_width(self, j: int) -> NDArray[np.intp]:
+        return self.end[:, j] - self.start[:, j]
+
+
+def split_fields(data: bytes, ncol: int, first_line: int) -> Fields | None:
+    """Fields of a plain block of terminated lines, or None where a line has another number of fields (or is
+    blank): the exact reader then says which."""
+    if b"\r" in data:
+        data = data.replace(b"\r\n", b"\n")
+    a = np.frombuffer(data, dtype=np.uint8)
+    ends = np.flatnonzero(a == 10)
+    commas = np.flatnonzero(a == 44)
+    n = len(ends)
+    if len(commas) != n * (ncol - 1):
+        return None
+    line_of_comma = np.searchsorted(ends, commas)
+    if np.any(np.bincount(line_of_comma, minlength=n) != ncol - 1):
+        return None
+    starts = np.empty(n, dtype=np.intp)
+    starts[:1] = 0
+    starts[1:] = ends[:-1] + 1
+    c = commas.reshape(n, ncol - 1)
+    cells = data.replace(b"\n", b",").split(b",")[:-1]
+    return Fields(a, np.column_stack([starts, c + 1]), np.column_stack([c, ends]), first_line, cells)
+
+
+def strings(f: Fields, j: int, ncol: int, *, strip: bool) -> tuple[NDArray, NDArray[np.int64], list[str]]:
+    """Column j as str objects (one object per distinct value), each row's code, and the distinct values."""
+    col = f.cells[j::ncol]
+    names: list[str] = []
+    code_of: dict[str, int] = {}
+    code_for: dict[bytes, int] = {}
+    for cell in set(col):
+        name = cell.decode("utf-8")
+        name = name.strip() if strip else name
+        code_for[cell] = code_of.setdefault(name, len(names))
+        if code_for[cell] == len(names):
+            names.append(name)
+    codes = np.fromiter(map(code_for.__getitem__, col), dtype=np.int64, count=len(col))
+    return np.array(names + [""], dtype=object)[:-1][codes] if names else np.zeros(0, dtype=object), codes, names
+
+
+def floats(f: Fields, j: int, ncol: int) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """``float()`` of column j, and where it is a finite number; NaN for an empty or unparsable cell."""
+    try:
+        values = np.fromiter(map(float, f.cells[j::ncol]), dtype=np.float64, count=len(f))
+        return values, np.isfinite(values)
+    except ValueError:  # empty or bad cells: parsed one by one in numpy, float() only for the odd ones
+        return parse_floats(f.a, f.start[:, j], f.end[:, j])
