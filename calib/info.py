@@ -20,8 +20,9 @@ def _mean(x: np.ndarray) -> float | None:
     return float(np.mean(x)) if len(x) else None
 
 
-def summarize(table: UwbTable) -> dict[str, Any]:
-    """A JSON-ready summary. Bias = raw range - true range, per true class."""
+def summarize(table: UwbTable, *, bad_lines: dict[str, int] | None = None) -> dict[str, Any]:
+    """A JSON-ready summary. Bias = raw range - true range, per true class. ``bad_lines``: a recording's lines that
+    are no readings, per reason (the key is left out for a CSV)."""
     t = table.t_s
     finite_t = t[np.isfinite(t)]
     nlos = table.nlos
@@ -41,6 +42,8 @@ def summarize(table: UwbTable) -> dict[str, Any]:
         "n_unlabelled": int(np.sum(nlos < 0)),
         "n_with_truth": int(np.sum(np.isfinite(table.true_range_m))),
     }
+    if bad_lines is not None:
+        out["bad_lines"] = dict(sorted(bad_lines.items()))
     for name, mask in (("los", nlos == 0), ("nlos", nlos == 1), ("all", np.ones(len(table), bool))):
         out[f"raw_bias_mean_{name}_m"] = _mean(bias[mask])
         out[f"raw_bias_rmse_{name}_m"] = _rms(bias[mask])
@@ -66,6 +69,9 @@ def format_summary(s: dict[str, Any]) -> str:
         f"  features    range_m{''.join(', ' + x for x in s['features'])}",
         f"  classes     LoS {s['n_los']}, NLoS {s['n_nlos']}, unlabelled {s['n_unlabelled']}",
     ]
+    if s.get("bad_lines"):
+        bad = s["bad_lines"]
+        lines.append(f"  bad lines   {sum(bad.values())}: " + ", ".join(f"{k} {v}" for k, v in bad.items()))
     if s["n_with_truth"]:
         lines.append(
             f"  raw bias    LoS mean {f(s['raw_bias_mean_los_m'])} RMSE {f(s['raw_bias_rmse_los_m'])}; "

@@ -12,6 +12,7 @@ from types import TracebackType
 import numpy as np
 from numpy.typing import NDArray
 
+from calib.csvblocks import cut_reason, warn_cut
 from calib.errors import InputError
 
 _COV = ("cov_xx", "cov_yy", "cov_zz")
@@ -51,6 +52,8 @@ class Trajectory:
 
 
 def read_trajectory(path: str | Path) -> Trajectory:
+    """A trajectory CSV. Bad input is an InputError naming file, line and column; a last row cut short (no line
+    end, see :mod:`calib.csvblocks`: e.g. a tracker stopped by a full disk mid-row) is dropped with a warning."""
     path_s = str(path)
     try:
         text = Path(path).read_text(encoding="utf-8-sig")
@@ -66,24 +69,59 @@ def read_trajectory(path: str | Path) -> Trajectory:
     for name in ("t", "x", "y", "z"):
         if name not in header:
             raise InputError("required column is missing from the header", path=path_s, line=1, column=name)
-    idx = {n: header.index(n) for n in header}
-    has_cov = all(c in idx for c in _COV)
-    has_tag = "tag" in idx
-    t: list[float] = []
-    p: list[list[float]] = []
-    cov: list[list[float]] = []
-    tags: list[str] = []
-    last_t: dict[str, float] = {}
-    num_cols = ["t", "x", "y", "z"] + (list(_COV) if has_cov else [])
+    parser = _RowParser(path_s, header)
+    unterminated = not text.endswith(("\n", "\r"))
+    pending: tuple[int, list[str]] | None = None
     for cells in rows:
-        line = rows.line_num
+        if pending is not None:
+            parser.add(*pending)
+        pending = (rows.line_num, cells)
+    if pending is not None:
+        if unterminated:
+            parser.add_last(*pending)
+        else:
+            parser.add(*pending)
+    return parser.trajectory()
+
+
+class _RowParser:
+    def __init__(self, path_s: str, header: list[str]) -> None:
+        self.path = path_s
+        self.header = header
+        self.idx = {n: header.index(n) for n in header}
+        self.has_cov = all(c in self.idx for c in _COV)
+        self.has_tag = "tag" in self.idx
+        self.num_cols = ["t", "x", "y", "z"] + (list(_COV) if self.has_cov else [])
+        self.t: list[float] = []
+        self.p: list[list[float]] = []
+        self.cov: list[list[float]] = []
+        self.tags: list[str] = []
+        self.last_t: dict[str, float] = {}
+
+    def add_last(self, line: int, cells: list[str]) -> None:
+        """The file's last row, which has no line end: dropped with a warning where it looks cut or is bad."""
         if not cells or all(c.strip() == "" for c in cells):
-            continue
-        if len(cells) != len(header):
-            raise InputError(f"expected {len(header)} fields, found {len(cells)}", path=path_s, line=line)
+            return
+        n = len(self.header)
+        numeric_last = 0 < len(cells) <= n and self.header[len(cells) - 1] in self.num_cols
+        why = cut_reason(cells, n, numeric_last)
+        if why is None:
+            try:
+                self.add(line, cells)
+                return
+            except InputError as exc:
+                why = f"fails its checks ({exc.reason})"
+        warn_cut(self.path, line, why)
+
+    def add(self, line: int, cells: list[str]) -> None:
+        path_s = self.path
+        if not cells or all(c.strip() == "" for c in cells):
+            return
+        if len(cells) != len(self.header):
+            raise InputError(f"expected {len(self.header)} fields, found {len(cells)}", path=path_s, line=line)
         vals = {}
-        for name in num_cols:
-            cell = cells[idx[name]].strip()
+        for name in self.num_cols:
+            cell = cells[self.idx[name]].strip()
             if cell == "" and name in _COV:
                 vals[name] = math.nan  # an estimator that gave no covariance for this sample
                 continue
@@ -94,21 +132,23 @@ def read_trajectory(path: str | Path) -> Trajectory:
             if not math.isfinite(v):
                 raise InputError(f"'{cell}' is not a finite number", path=path_s, line=line, column=name)
             vals[name] = v
-        tag = cells[idx["tag"]].strip() if has_tag else ""
-        if tag in last_t and vals["t"] < last_t[tag]:
+        tag = cells[self.idx["tag"]].strip() if self.has_tag else ""
+        if tag in self.last_t and vals["t"] < self.last_t[tag]:
             raise InputError("time goes backwards", path=path_s, line=line, column="t")
-        last_t[tag] = vals["t"]
-        t.append(vals["t"])
-        p.append([vals["x"], vals["y"], vals["z"]])
-        if has_cov:
-            cov.append([vals[c] for c in _COV])
-        tags.append(tag)
-    return Trajectory(
-        np.asarray(t, dtype=np.float64),
-        np.asarray(p, dtype=np.float64).reshape(-1, 3),
-        np.asarray(cov, dtype=np.float64).reshape(-1, 3) if has_cov else None,
-        np.asarray(tags, dtype=object) if has_tag else None,
-    )
+        self.last_t[tag] = vals["t"]
+        self.t.append(vals["t"])
+        self.p.append([vals["x"], vals["y"], vals["z"]])
+        if self.has_cov:
+            self.cov.append([vals[c] for c in _COV])
+        self.tags.append(tag)
+
+    def trajectory(self) -> Trajectory:
+        return Trajectory(
+            np.asarray(self.t, dtype=np.float64),
+            np.asarray(self.p, dtype=np.float64).reshape(-1, 3),
+            np.asarray(self.cov, dtype=np.float64).reshape(-1, 3) if self.has_cov else None,
+            np.asarray(self.tags, dtype=object) if self.has_tag else None,
+        )
 
 
 def _header(traj_has_cov: bool, traj_has_tag: bool) -> list[str]:

@@ -403,19 +403,31 @@ def format_uwb_csv(table: UwbTable) -> str:
     return buf.getvalue()
 
 
-def read_measurements(path: str | Path, **kwargs) -> UwbTable:
-    """Read any measurement file: a UWB CSV, a recording (``*.log``), or a run directory."""
+def measurement_file(path: str | Path) -> Path:
+    """The measurement file at ``path``: the file itself, or a run directory's ``uwb.csv`` or ``uwb.log``."""
     p = Path(path)
     if p.is_dir():
         for name in ("uwb.csv", "uwb.log"):
             if (p / name).exists():
-                return read_measurements(p / name, **kwargs)
+                return p / name
         raise InputError("run directory holds neither uwb.csv nor uwb.log", path=p)
-    if p.suffix == ".log":
-        from calib.recording import read_recording
+    return p
 
-        return read_recording(p)
-    return read_uwb_csv(p, **kwargs)
+
+def scan_measurements(path: str | Path, **kwargs) -> tuple[UwbTable, dict[str, int] | None]:
+    """Like :func:`read_measurements`, with the count of bad lines per reason where the file is a recording."""
+    p = measurement_file(path)
+    if p.suffix == ".log":
+        from calib.recording import scan_recording
+
+        table, stats = scan_recording(p)
+        return table, dict(stats.bad)
+    return read_uwb_csv(p, **kwargs), None
+
+
+def read_measurements(path: str | Path, **kwargs) -> UwbTable:
+    """Read any measurement file: a UWB CSV, a recording (``*.log``), or a run directory."""
+    return scan_measurements(path, **kwargs)[0]
 
 
 def read_many(paths: Iterable[str | Path]) -> list[UwbTable]:

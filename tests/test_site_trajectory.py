@@ -106,3 +106,28 @@ def test_bad_trajectory_names_line_and_column(tmp_path, text, line, column):
     with pytest.raises(InputError) as exc:
         read_trajectory(p)
     assert (exc.value.line, exc.value.column) == (line, column)
+
+
+@pytest.mark.parametrize(
+    ("tail", "why"),
+    [("2.0,1.0,2.0,0.", "start of a number"), ("2.0,1.0,2", "3 of 4 fields"), ("2.0,1.0,2.0,", "empty cell"),
+     ("0.5,1.0,2.0,1.5", "fails its checks")],
+)
+def test_score_reads_a_trajectory_whose_last_row_is_cut(tmp_path, tail, why, caplog):
+    p = tmp_path / "traj.csv"
+    p.write_text("t,x,y,z\n1.0,0.5,0.5,1.5\n" + tail, encoding="utf-8")
+    with caplog.at_level("WARNING"):
+        tr = read_trajectory(p)
+    assert tr.t_s.tolist() == [1.0]
+    assert f"{p}:3: last row has no line end" in caplog.text and why in caplog.text
+
+
+def test_a_cut_tracker_row_with_cov_and_tag_drops_only_that_row(tmp_path, caplog):
+    p = tmp_path / "track.csv"
+    p.write_text("t,x,y,z,cov_xx,cov_yy,cov_zz,tag\n1.0,0,0,1,0.1,0.1,0.1,T1\n2.0,0,0,1,,,,", encoding="utf-8")
+    with caplog.at_level("WARNING"):
+        tr = read_trajectory(p)
+    assert len(tr) == 1 and "empty cell" in caplog.text
+    # A complete last row without a line end is kept.
+    p.write_text("t,x,y,z\n1.0,0,0,1\n2.0,0,0,1.25", encoding="utf-8")
+    assert read_trajectory(p).p_site[-1].tolist() == [0.0, 0.0, 1.25]

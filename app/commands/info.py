@@ -6,7 +6,7 @@ import argparse
 
 from app.commands._common import print_json
 from calib.info import format_summary, summarize
-from calib.uwbcsv import read_measurements
+from calib.uwbcsv import scan_measurements
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -17,7 +17,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    summaries = [summarize(read_measurements(f)) for f in args.files]
+    summaries = []
+    for f in args.files:
+        table, bad = scan_measurements(f)
+        summaries.append(summarize(table, bad_lines=bad))
+        del table  # one file's columns in memory at a time
     if args.json:
         print_json(summaries[0] if len(summaries) == 1 else {"files": summaries})
     else:
