@@ -15,6 +15,7 @@ last row without a line end that passes all of these is kept (an editor that sav
 
 from __future__ import annotations
 
+import io
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -149,7 +150,7 @@ class Fields:
     start: NDArray[np.intp]
     end: NDArray[np.intp]
     first_line: int
-    cells: list[bytes]  # every field, row after row: column j is cells[j::ncol]
+    data: bytes  # the block's text (CR LF as LF)
 
     def __len__(self) -> int:
         return len(self.start)
@@ -169,20 +170,31 @@ def split_fields(data: bytes, ncol: int, first_line: int) -> Fields | None:
     n = len(ends)
     if len(commas) != n * (ncol - 1):
         return None
-    line_of_comma = np.searchsorted(ends, commas)
-    if np.any(np.bincount(line_of_comma, minlength=n) != ncol - 1):
+    per_line = np.diff(np.searchsorted(commas, ends), prepend=0)
+    if np.any(per_line != ncol - 1):
         return None
     starts = np.empty(n, dtype=np.intp)
     starts[:1] = 0
     starts[1:] = ends[:-1] + 1
     c = commas.reshape(n, ncol - 1)
-    cells = data.replace(b"\n", b",").split(b",")[:-1]
-    return Fields(a, np.column_stack([starts, c + 1]), np.column_stack([c, ends]), first_line, cells)
+    return Fields(a, np.column_stack([starts, c + 1]), np.column_stack([c, ends]), first_line, data)
+
+
+def column_cells(f: Fields, j: int) -> list[bytes]:
+    """The cells of column j as bytes: the column's bytes and the separator after each, split at those."""
+    s, e = f.start[:, j], f.end[:, j]
+    marks = np.zeros(len(f.a) + 1, dtype=np.int8)
+    marks[s] = 1  # starts are distinct, ends too; an empty cell has its start at its end: 1 - 1 = 0
+    marks[e] -= 1
+    keep = np.cumsum(marks[:-1], dtype=np.int8).view(np.bool_)
+    keep[e] = True
+    sep = b"\n" if j == f.start.shape[1] - 1 else b","
+    return f.a[keep].tobytes().split(sep)[:-1]
 
 
 def strings(f: Fields, j: int, ncol: int, *, strip: bool) -> tuple[NDArray, NDArray[np.int64], list[str]]:
     """Column j as str objects (one object per distinct value), each row's code, and the distinct values."""
-    col = f.cells[j::ncol]
+    col = column_cells(f, j)
     names: list[str] = []
     code_of: dict[str, int] = {}
     code_for: dict[bytes, int] = {}
@@ -196,10 +208,24 @@ def strings(f: Fields, j: int, ncol: int, *, strip: bool) -> tuple[NDArray, NDAr
     return np.array(names + [""], dtype=object)[:-1][codes] if names else np.zeros(0, dtype=object), codes, names
 
 
+def loadtxt_columns(data: bytes, usecols: list[int]) -> NDArray[np.float64] | None:
+    """numpy.loadtxt of the columns of an ASCII block, (N, len(usecols)), or None where it refuses a cell.
+
+    numpy's C parser reads a float as float() does (the same correctly rounded strtod on the stripped cell); it
+    refuses underscores and empty cells, which float() or the readers' rules take: None hands those on."""
+    if not usecols or not data.isascii():
+        return None
+    try:
+        return np.loadtxt(io.StringIO(data.decode("ascii")), delimiter=",", comments=None, usecols=usecols,
+                          dtype=np.float64, ndmin=2, quotechar=None)
+    except ValueError:
+        return None
+
+
 def floats(f: Fields, j: int, ncol: int) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
     """``float()`` of column j, and where it is a finite number; NaN for an empty or unparsable cell."""
     try:
-        values = np.fromiter(map(float, f.cells[j::ncol]), dtype=np.float64, count=len(f))
+        values = np.fromiter(map(float, column_cells(f, j)), dtype=np.float64, count=len(f))
         return values, np.isfinite(values)
     except ValueError:  # empty or bad cells: parsed one by one in numpy, float() only for the odd ones
         return parse_floats(f.a, f.start[:, j], f.end[:, j])

@@ -14,7 +14,8 @@ import numpy as np
 
 from calib import dw1000
 from calib.csvblocks import (
-    Fields, TextBlock, check_text, cut_reason, floats, open_bytes, split_fields, strings, text_blocks, warn_cut,
+    Fields, TextBlock, check_text, column_cells, cut_reason, floats, loadtxt_columns, open_bytes, split_fields, strings, text_blocks,
+    warn_cut,
 )
 from calib.errors import InputError
 from calib.measurement import COLUMNS, DERIVED_COLUMNS, ColumnSpec, UwbTable
@@ -302,10 +303,18 @@ def _fast_columns(reader: _Reader, f: Fields) -> dict[str, np.ndarray] | None:
     bad = np.zeros(len(f), dtype=np.bool_)
     tags = None
     ncol = reader.ncol
+    float_cols = [i for i, name in reader.known if COLUMNS[name].kind == "float"]
+    grid = loadtxt_columns(f.data, float_cols)
+    if grid is not None and len(grid) != len(f):
+        grid = None
     for i, name in reader.known:
         spec = COLUMNS[name]
         if spec.kind == "float":
-            v, ok = floats(f, i, ncol)
+            if grid is not None:
+                v = np.ascontiguousarray(grid[:, float_cols.index(i)])
+                ok = np.isfinite(v)
+            else:
+                v, ok = floats(f, i, ncol)
             bad |= ~ok if spec.required else ~ok & (f.column_width(i) != 0)
             if name in LIMITS:
                 lo, hi, _ = LIMITS[name]
@@ -314,7 +323,7 @@ def _fast_columns(reader: _Reader, f: Fields) -> dict[str, np.ndarray] | None:
             cols[name] = v
         elif spec.kind == "label":
             try:
-                cols[name] = np.fromiter(map(_LABELS.__getitem__, f.cells[i::ncol]), dtype=np.int8, count=len(f))
+                cols[name] = np.fromiter(map(_LABELS.__getitem__, column_cells(f, i)), dtype=np.int8, count=len(f))
             except KeyError:
                 return None
         else:
