@@ -9,6 +9,7 @@ values, and gives every line it is unsure of to ``parse_line``: the two never di
 
 from __future__ import annotations
 
+import io
 import math
 from collections import Counter
 from dataclasses import dataclass
@@ -67,6 +68,33 @@ class _Positions:
         return [((total >> (8 * k)) & 0xFF).astype(np.intp) for k in range(4)], short
 
 
+def _lines_text(a: NDArray[np.uint8], s: NDArray[np.intp], e: NDArray[np.intp]) -> str | None:
+    """The bytes a[s[i]:e[i]] of each i as one line each (ASCII text), or None where they are not all ASCII."""
+    marks = np.zeros(len(a) + 1, dtype=np.int8)
+    marks[s] = 1  # starts are distinct, ends too, and s[i] < e[i]
+    marks[e] -= 1
+    keep = np.cumsum(marks[:-1], dtype=np.int8).view(np.bool_)
+    keep[e] = True
+    out = a[keep]
+    out[np.cumsum(e - s + 1) - 1] = _NL
+    raw = out.tobytes()
+    return raw.decode("ascii") if raw.isascii() else None
+
+
+def _loadtxt(a: NDArray[np.uint8], s, e, usecols: tuple[int, ...]) -> NDArray[np.float64] | None:
+    """numpy.loadtxt (its C parser: float()'s strtod on the stripped field) of comma-separated fields a[s:e], or
+    None where it refuses any: the callers' parsers then decide field by field."""
+    text = _lines_text(a, s, e)
+    if text is None:
+        return None
+    try:
+        grid = np.loadtxt(io.StringIO(text), delimiter=",", comments=None, usecols=usecols, dtype=np.float64,
+                          ndmin=2, quotechar=None)
+    except ValueError:
+        return None
+    return grid if len(grid) == len(s) else None
+
+
 def _prefix_times(pp: _Positions, starts: NDArray[np.intp], ends: NDArray[np.intp], prev_t_s: float):
     """(time of each line, position of its prefix space). PrefixProblem where any prefix is not a good time."""
     spaces = pp.at[_SP]
@@ -76,10 +104,21 @@ def _prefix_times(pp: _Positions, starts: NDArray[np.intp], ends: NDArray[np.int
     sp = spaces[k]
     if np.any(sp >= ends) or np.any(sp == starts):
         raise PrefixProblem
-    t, ok = parse_floats(pp.a, starts, sp)
+    # A time with a comma would be split by loadtxt: those go to float() field by field.
+    grid = _loadtxt(pp.a, starts, sp, (0,)) if not _has_comma_before(pp, starts, sp) else None
+    if grid is not None:
+        t = np.ascontiguousarray(grid[:, 0])
+        ok = np.isfinite(t)
+    else:
+        t, ok = parse_floats(pp.a, starts, sp)
     if not ok.all() or t[0] < prev_t_s or np.any(np.diff(t) < 0):
         raise PrefixProblem
     return t, sp
+
+
+def _has_comma_before(pp: _Positions, starts: NDArray[np.intp], sp: NDArray[np.intp]) -> bool:
+    commas = pp.at[_COMMA]
+    return bool(np.any(np.searchsorted(commas, sp) != np.searchsorted(commas, starts)))
 
 
 def _plain_lines(pp: _Positions, starts, ends, body) -> tuple[NDArray[np.bool_], NDArray[np.intp], NDArray[np.intp]]:
@@ -203,7 +242,11 @@ def _numbers(pp: _Positions, fs: NDArray[np.intp], fe: NDArray[np.intp], cols: t
 
 
 def _r_fields(pp: _Positions, fs, fe, idx: NDArray[np.intp], out: _Columns) -> None:
-    v, ok = _numbers(pp, fs, fe, (1, 3, 4, 5))
+    grid = _loadtxt(pp.a, fs[:, 0], fe[:, -1], (1, 3, 4, 5))
+    if grid is not None:
+        v, ok = grid, np.all(np.isfinite(grid), axis=1)
+    else:
+        v, ok = _numbers(pp, fs, fe, (1, 3, 4, 5))
     names, ok_a = _anchors(pp.a, fs[:, 2], fe[:, 2])
     t_ms, rng, rss, fppl = v.T
     ok &= ok_a & _check(rng, rss, fppl)
@@ -213,7 +256,12 @@ def _r_fields(pp: _Positions, fs, fe, idx: NDArray[np.intp], out: _Columns) -> N
 
 
 def _d_fields(pp: _Positions, fs, fe, idx: NDArray[np.intp], out: _Columns) -> None:
-    v, ok = _numbers(pp, fs, fe, (1, 3, 4, 5, 6, 7, 8, 9))
+    cols = (1, 3, 4, 5, 6, 7, 8, 9)
+    grid = _loadtxt(pp.a, fs[:, 0], fe[:, -1], cols)
+    if grid is not None:
+        v, ok = grid, np.all(np.isfinite(grid), axis=1)
+    else:
+        v, ok = _numbers(pp, fs, fe, cols)
     names, ok_a = _anchors(pp.a, fs[:, 2], fe[:, 2])
     ok &= ok_a
     t_ms, rng = v[:, 0], v[:, 1]
