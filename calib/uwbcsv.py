@@ -208,6 +208,10 @@ class _Reader:
                 values[name].append(v)
             for (_, name), v in zip(self.extra, ext):
                 extras[name].append(v)
+            if len(values["range_m"]) >= _ROWS_PER_PART:  # Python lists cost ~4x numpy's memory: flush often
+                self.parts.append(_lists_to_columns(values, extras))
+                values = {n: [] for n in values}
+                extras = {n: [] for n in extras}
         self.parts.append(_lists_to_columns(values, extras))
 
     def _last_row(self, cells: list[str], line: int):
@@ -259,6 +263,7 @@ class _Reader:
 
 
 _NO_SPEC = ColumnSpec("str")
+_ROWS_PER_PART = 65536
 
 
 def _mark_last(rows: Iterator[tuple[int, list[str]]], flag: bool) -> Iterator[tuple[int, list[str], bool]]:

@@ -170,6 +170,7 @@ def test_blocks_keep_every_row_line_numbers_and_per_tag_time(tmp_path, monkeypat
 
 def test_a_quote_in_a_later_block_reads_the_rest_exactly(tmp_path, monkeypatch):
     monkeypatch.setattr(csvblocks, "BLOCK_BYTES", 40)
+    monkeypatch.setattr(uwbcsv, "_ROWS_PER_PART", 7)  # the exact reader's rows go to arrays in parts
     path = tmp_path / "q.uwb.csv"
     rows = [f"A{i % 3},{i}.5,n{i}" for i in range(60)] + ['A1,7.5,"multi\nline"', "A2,8.5,x", "A2,abc,y"]
     path.write_text("anchor,range_m,note\n" + "\n".join(rows) + "\n", encoding="utf-8")
