@@ -220,7 +220,7 @@ def _anchors(a: NDArray[np.uint8], s: NDArray[np.intp], e: NDArray[np.intp]) -> 
     for j, i in enumerate(first.tolist()):
         names_u[j] = _anchor_or_none(raw[s[i] : e[i]]) if short[i] else None
     names = names_u[inverse.ravel()]
-    ok = names != None  # noqa: E711 (elementwise)
+    ok = names.astype(np.bool_)  # None where refused; every name taken is a non-empty str
     return names, ok
 
 

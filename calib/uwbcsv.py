@@ -7,14 +7,24 @@ import csv
 import io
 import logging
 import math
+from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import Iterable, Iterator
 
 import numpy as np
 
 from calib import dw1000
 from calib.csvblocks import (
-    Fields, TextBlock, check_text, column_cells, cut_reason, floats, loadtxt_columns, open_bytes, split_fields, strings, text_blocks,
+    Fields,
+    TextBlock,
+    check_text,
+    column_cells,
+    cut_reason,
+    floats,
+    loadtxt_columns,
+    open_bytes,
+    split_fields,
+    strings,
+    text_blocks,
     warn_cut,
 )
 from calib.errors import InputError

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from bench_support import load_bench
+
 from calib.recording import scan_recording
 from calib.uwbcsv import read_uwb_csv
 

@@ -11,8 +11,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import calib.csvblocks as csvblocks
-import calib.uwbcsv as uwbcsv
+from calib import csvblocks, uwbcsv
 from calib.errors import InputError
 from calib.uwbcsv import read_uwb_csv
 
