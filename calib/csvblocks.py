@@ -195,6 +195,9 @@ def column_cells(f: Fields, j: int) -> list[bytes]:
 
 def strings(f: Fields, j: int, ncol: int, *, strip: bool) -> tuple[NDArray, NDArray[np.int64], list[str]]:
     """Column j as str objects (one object per distinct value), each row's code, and the distinct values."""
+    width = f.column_width(j)
+    if len(width) and width.max() <= 8:
+        return _short_strings(f, j, width, strip=strip)
     col = column_cells(f, j)
     names: list[str] = []
     code_of: dict[str, int] = {}
@@ -221,6 +224,28 @@ def loadtxt_columns(data: bytes, usecols: list[int]) -> NDArray[np.float64] | No
                           dtype=np.float64, ndmin=2, quotechar=None)
     except ValueError:
         return None
+
+
+def _short_strings(f: Fields, j: int, width: NDArray[np.intp], *, strip: bool):
+    """:func:`strings` of a column whose cells are 8 bytes or less: each cell is keyed in numpy as its bytes
+    zero-padded to a uint64 (the text holds no NUL, checked first, so equal keys are equal cells)."""
+    s = f.start[:, j]
+    grid = f.a[np.minimum(s[:, None] + np.arange(8), len(f.a) - 1)]
+    grid[np.arange(8)[None, :] >= width[:, None]] = 0
+    keys = np.ascontiguousarray(grid).view(np.uint64).ravel()
+    uniq, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    raw = f.a.tobytes()
+    names: list[str] = []
+    code_of: dict[str, int] = {}
+    code_for = np.empty(len(uniq), dtype=np.int64)
+    for k, i in enumerate(first.tolist()):
+        name = raw[s[i] : s[i] + width[i]].decode("utf-8")
+        name = name.strip() if strip else name
+        code_for[k] = code_of.setdefault(name, len(names))
+        if code_for[k] == len(names):
+            names.append(name)
+    codes = code_for[inverse.ravel()]
+    return np.array(names + [""], dtype=object)[:-1][codes], codes, names
 
 
 def floats(f: Fields, j: int, ncol: int) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
