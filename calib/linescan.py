@@ -23,8 +23,6 @@ from calib.protocol import BadLine, parse_line
 
 REGISTERS = ("fp_ampl1", "fp_ampl2", "fp_ampl3", "cir_pwr", "rxpacc", "prf_mhz")
 _NL, _CR, _SP, _COMMA, _STAR, _DOT = 10, 13, 32, 44, 42, 46
-_LANES = np.zeros(256, dtype=np.uint32)
-_LANES[[_SP, _CR, _COMMA, _STAR]] = [1, 1 << 8, 1 << 16, 1 << 24]
 _HEX = np.full(256, 255, dtype=np.uint8)
 for _i, _c in enumerate(b"0123456789ABCDEF"):
     _HEX[_c] = _i
@@ -53,19 +51,14 @@ class Block:
 class _Positions:
     """Sorted positions of the bytes the rules look at, and per-line counts of them."""
 
-    def __init__(self, a: NDArray[np.uint8]) -> None:
+    def __init__(self, a: NDArray[np.uint8], buf: bytes) -> None:
         self.a = a
-        self.at = {byte: np.flatnonzero(a == byte) for byte in (_SP, _COMMA)}
+        self.text = buf.decode("ascii") if buf.isascii() else None
+        self.at = {byte: np.flatnonzero(a == byte) for byte in (_SP, _COMMA, _CR, _STAR)}
 
-    @staticmethod
-    def line_counts(a: NDArray[np.uint8], starts: NDArray[np.intp], ends: NDArray[np.intp]):
-        """Per line: the number of spaces, CRs, commas and stars. One pass: each byte adds 1 to its 8-bit lane of
-        a running uint32 sum; a lane cannot carry over within a line shorter than 256 bytes, and no longer line
-        is taken by the columnar path."""
-        sums = np.cumsum(_LANES[a], dtype=np.uint32)
-        total = sums[ends] - np.where(starts > 0, sums[np.maximum(starts - 1, 0)], 0).astype(np.uint32)
-        short = (ends - starts) < 256
-        return [((total >> (8 * k)) & 0xFF).astype(np.intp) for k in range(4)], short
+    def per_line(self, byte: int, ends: NDArray[np.intp]) -> NDArray[np.intp]:
+        """How many of ``byte`` each line holds (the lines end at ``ends`` and cover the block)."""
+        return np.diff(np.searchsorted(self.at[byte], ends), prepend=0)
 
 
 def _lines_text(a: NDArray[np.uint8], s: NDArray[np.intp], e: NDArray[np.intp]) -> str | None:
@@ -85,18 +78,22 @@ def _loadtxt(a: NDArray[np.uint8], s, e, usecols: tuple[int, ...]) -> NDArray[np
     """numpy.loadtxt (its C parser: float()'s strtod on the stripped field) of comma-separated fields a[s:e], or
     None where it refuses any: the callers' parsers then decide field by field."""
     text = _lines_text(a, s, e)
-    if text is None:
-        return None
+    return _loadtxt_text(text, ",", usecols, len(s)) if text is not None else None
+
+
+def _loadtxt_text(text: str, delimiter: str, usecols: tuple[int, ...], n: int) -> NDArray[np.float64] | None:
+    """numpy.loadtxt of ``usecols`` of ASCII text that must hold ``n`` rows; None where it refuses a field or sees
+    another number of rows (it skips blank lines, and may end a line at a lone CR)."""
     try:
-        grid = np.loadtxt(io.StringIO(text), delimiter=",", comments=None, usecols=usecols, dtype=np.float64,
-                          ndmin=2, quotechar=None)
+        grid = np.loadtxt(io.StringIO(text, newline="\n"), delimiter=delimiter, comments=None, usecols=usecols,
+                          dtype=np.float64, ndmin=2, quotechar=None)
     except ValueError:
         return None
-    return grid if len(grid) == len(s) else None
+    return grid if len(grid) == n else None
 
 
-def _prefix_times(pp: _Positions, starts: NDArray[np.intp], ends: NDArray[np.intp], prev_t_s: float):
-    """(time of each line, position of its prefix space). PrefixProblem where any prefix is not a good time."""
+def _prefix_spaces(pp: _Positions, starts: NDArray[np.intp], ends: NDArray[np.intp]) -> NDArray[np.intp]:
+    """Each line's first space, which ends its time prefix. PrefixProblem where a line has none or no time."""
     spaces = pp.at[_SP]
     k = np.searchsorted(spaces, starts)
     if np.any(k >= len(spaces)):
@@ -104,16 +101,33 @@ def _prefix_times(pp: _Positions, starts: NDArray[np.intp], ends: NDArray[np.int
     sp = spaces[k]
     if np.any(sp >= ends) or np.any(sp == starts):
         raise PrefixProblem
+    return sp
+
+
+def _check_times(t: NDArray[np.float64], prev_t_s: float) -> None:
+    if not np.isfinite(t).all() or t[0] < prev_t_s or np.any(np.diff(t) < 0):
+        raise PrefixProblem
+
+
+def _prefix_times(pp: _Positions, starts: NDArray[np.intp], sp: NDArray[np.intp], prev_t_s: float):
+    """The time of each line. PrefixProblem where any prefix is not a good time."""
     # A time with a comma would be split by loadtxt: those go to float() field by field.
     grid = _loadtxt(pp.a, starts, sp, (0,)) if not _has_comma_before(pp, starts, sp) else None
-    if grid is not None:
-        t = np.ascontiguousarray(grid[:, 0])
-        ok = np.isfinite(t)
-    else:
-        t, ok = parse_floats(pp.a, starts, sp)
-    if not ok.all() or t[0] < prev_t_s or np.any(np.diff(t) < 0):
-        raise PrefixProblem
-    return t, sp
+    t = np.ascontiguousarray(grid[:, 0]) if grid is not None else parse_floats(pp.a, starts, sp)[0]
+    _check_times(t, prev_t_s)
+    return t
+
+
+def _whole_r_block(pp: _Positions, sp, pay_end, ends) -> NDArray[np.float64] | None:
+    """Where every line of an ASCII block is a plain R line: (t, t_ms, range, rss, fppl) of each, read by one
+    numpy.loadtxt over the block with the prefix space made a comma and the checksum and CR made spaces (which
+    loadtxt, like float(), strips). None where loadtxt refuses a field."""
+    m = pp.a.copy()
+    m[sp] = _COMMA
+    for k in range(4):  # at most "*HH" and a CR follow the payload
+        pos = pay_end + k
+        m[pos[pos < ends]] = _SP
+    return _loadtxt_text(m.tobytes().decode("ascii"), ",", (0, 2, 4, 5, 6), len(sp))
 
 
 def _has_comma_before(pp: _Positions, starts: NDArray[np.intp], sp: NDArray[np.intp]) -> bool:
@@ -130,9 +144,10 @@ def _plain_lines(pp: _Positions, starts, ends, body) -> tuple[NDArray[np.bool_],
     pay_end = ends - cr
     star = (pay_end - body >= 4) & (a[np.maximum(pay_end - 3, 0)] == _STAR)
     pay_end = pay_end - 3 * star
-    # The prefix holds no comma (its time parsed) and a good checksum none: every comma is in the payload.
-    (n_sp, n_cr, n_comma, n_star), short = pp.line_counts(a, starts, ends)
-    plain = short & (n_sp == 1) & (n_cr == cr) & (n_star == star)
+    # Every comma is in the payload where the prefix holds none (the callers check, or its time would not parse)
+    # and a good checksum none.
+    n_sp, n_cr, n_comma, n_star = (pp.per_line(b, ends) for b in (_SP, _CR, _COMMA, _STAR))
+    plain = (n_sp == 1) & (n_cr == cr) & (n_star == star)
     plain &= (pay_end > body + 1) & (a[np.minimum(body + 1, last)] == _COMMA)
     if np.any(star):
         hi, lo = _HEX[a[np.minimum(pay_end + 1, last)]], _HEX[a[np.minimum(pay_end + 2, last)]]
@@ -160,17 +175,28 @@ def scan_block(buf: bytes, prev_t_s: float = -math.inf) -> Block:
     starts = np.empty(n, dtype=np.intp)
     starts[0] = 0
     starts[1:] = ends[:-1] + 1
-    pp = _Positions(a)
-    t, sp = _prefix_times(pp, starts, ends, prev_t_s)
+    pp = _Positions(a, buf)
+    sp = _prefix_spaces(pp, starts, ends)
     body = sp + 1
     plain, pay_end, n_comma = _plain_lines(pp, starts, ends, body)
     kind = a[body]
     out = _Columns(n)
-    for letter, n_fields, parse in ((b"R", 6, _r_fields), (b"D", 10, _d_fields)):
-        idx = np.flatnonzero(plain & (kind == letter[0]) & (n_comma == n_fields - 1))
-        if len(idx):
-            fs, fe = _fields(pp, body[idx], pay_end[idx], n_fields)
-            parse(pp, fs, fe, idx, out)
+    r_lines = plain & (kind == ord("R")) & (n_comma == 5)
+    whole = None
+    if pp.text is not None and r_lines.all() and not _has_comma_before(pp, starts, sp):
+        whole = _whole_r_block(pp, sp, pay_end, ends)
+    if whole is not None:
+        t = np.ascontiguousarray(whole[:, 0])
+        _check_times(t, prev_t_s)
+        fs, fe = _fields(pp, body, pay_end, 6)
+        _r_fields(pp, fs, fe, np.arange(n), out, numbers=whole[:, 1:])
+    else:
+        t = _prefix_times(pp, starts, sp, prev_t_s)
+        for letter, n_fields, parse in ((b"R", 6, _r_fields), (b"D", 10, _d_fields)):
+            idx = np.flatnonzero(plain & (kind == letter[0]) & (n_comma == n_fields - 1))
+            if len(idx):
+                fs, fe = _fields(pp, body[idx], pay_end[idx], n_fields)
+                parse(pp, fs, fe, idx, out)
     bad: Counter = Counter()
     for i in np.flatnonzero(~out.good).tolist():
         try:
@@ -241,8 +267,9 @@ def _numbers(pp: _Positions, fs: NDArray[np.intp], fe: NDArray[np.intp], cols: t
     return np.column_stack(vals), np.logical_and.reduce(oks)
 
 
-def _r_fields(pp: _Positions, fs, fe, idx: NDArray[np.intp], out: _Columns) -> None:
-    grid = _loadtxt(pp.a, fs[:, 0], fe[:, -1], (1, 3, 4, 5))
+def _r_fields(pp: _Positions, fs, fe, idx: NDArray[np.intp], out: _Columns, *, numbers=None) -> None:
+    """R lines: ``numbers`` (t_ms, range, rss, fppl) where the caller has them already."""
+    grid = numbers if numbers is not None else _loadtxt(pp.a, fs[:, 0], fe[:, -1], (1, 3, 4, 5))
     if grid is not None:
         v, ok = grid, np.all(np.isfinite(grid), axis=1)
     else:

@@ -146,3 +146,22 @@ def test_empty_block_and_empty_file(tmp_path):
     path.write_bytes(b"")
     table, stats = scan_recording(path)
     assert len(table) == 0 and stats.good == 0
+
+
+def test_a_block_of_plain_r_lines_is_read_whole_as_the_exact_rules_read_it(tmp_path, monkeypatch):
+    import calib.linescan as ls
+
+    rng = np.random.default_rng(3)
+    raws = []
+    for i in range(400):
+        payload = f"R,{i * 7},A{i % 5},{rng.uniform(-1, 999):.3f},{rng.uniform(-150, 0):.2f},-{rng.uniform(0, 150):.4f}"
+        line = with_checksum(payload).encode() if i % 3 else payload.encode()
+        raws.append(line + (b"\r" if i % 2 else b""))
+    path = tmp_path / "r.uwb.log"
+    _write(path, raws, t0=1_734_430_000.0)
+    whole = []
+    exact_whole = ls._whole_r_block
+    monkeypatch.setattr(ls, "_whole_r_block", lambda *a: whole.append(1) or exact_whole(*a))
+    table, stats = scan_recording(path)
+    assert whole and stats.good == 400
+    _same(table, stats, _exact(path))
