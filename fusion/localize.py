@@ -21,6 +21,8 @@ from fusion.baselines import ConstantOffset, pm_exclusion_mask
 from fusion.noise import NoiseRule, combine_classes
 from fusion.multilateration import initial_fix
 from fusion.rls import Rls, RlsConfig
+from fusion.selfcal import SelfCalPrior, Walk, self_calibrate
+from fusion.site_offsets import apply_range_offsets
 from fusion.smoother import SmootherConfig, smooth_batch, smooth_fixed_lag
 from fusion.types import Anchors, RangeMeasurements, TrackEstimate
 
@@ -66,6 +68,8 @@ class RangeSource:
     p unknown). offset: a constant-offset baseline subtracted from the range. pm_threshold_db: exclude ranges whose
     PM exceeds it (the PM-threshold baseline). noise_rule: build range and sigma from the corrector's per-class
     columns (:data:`CLASS_COLUMNS`) by the class or mixture rule of :mod:`fusion.noise`, instead of range_column.
+    range_offsets_m: the site's ``[range_offsets_m]`` by anchor id, subtracted from the range finally chosen
+    (:func:`fusion.site_offsets.apply_range_offsets`).
     """
 
     range_column: str | None = None
@@ -75,6 +79,7 @@ class RangeSource:
     offset: ConstantOffset | None = None
     pm_threshold_db: float | None = None
     noise_rule: NoiseRule | None = None
+    range_offsets_m: Mapping[str, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, eq=False)
@@ -111,6 +116,7 @@ def measurements_for_tags(
         r, sig = np.full(len(table), np.nan), np.full(len(table), np.nan)
         r[usable], sig[usable] = combine_classes(p[usable], rl[usable], sl[usable], rn[usable], sn[usable],
                                                  rule=source.noise_rule)
+    r = apply_range_offsets(table.anchor, r, source.range_offsets_m)
     keep_pm = np.ones(len(table), dtype=bool)
     if source.pm_threshold_db is not None:
         if not table.has("pm_db"):
@@ -145,9 +151,12 @@ def localize(
     rls_config: RlsConfig = RlsConfig(),
     smoother_config: SmootherConfig = SmootherConfig(),
     near_site: NDArray[np.float64] | None = None,
+    self_calibration: SelfCalPrior | None = None,
 ) -> tuple[TrackEstimate, dict]:
     """Estimate the trajectory. Every method starts from a multilateration over the first ``init_window_s`` of
-    the ranges themselves; ``near_site`` (3,), a rough start position, only chooses between mirror fixes."""
+    the ranges themselves; ``near_site`` (3,), a rough start position, only chooses between mirror fixes.
+    self_calibration (``gtsam`` only): estimate the per-anchor offsets (and anchors) jointly with this track
+    (:mod:`fusion.selfcal`); the info then holds their summary under ``self_calibration``."""
     if len(meas) == 0:
         raise InputError("no usable ranges to localize from")
     if method not in METHODS:
@@ -158,6 +167,11 @@ def localize(
     if method == "rls":
         res = rls.run(meas, fix=fix)
         return res.estimate, {"rejected": res.rejected, "fix_rms_residual_m": res.fix.rms_residual_m}
+    if self_calibration is not None:
+        if method != "gtsam":
+            raise InputError(f"self-calibration needs the batch smoother (--method gtsam), not '{method}'")
+        sc = self_calibrate([Walk(meas, smoother_config, fix)], anchors, self_calibration)
+        return sc.tracks[0], {"iterations": sc.iterations, "self_calibration": sc.summary()}
     if method == "gtsam":
         sm = smooth_batch(meas, anchors, config=smoother_config, fix=fix)
         return sm.estimate, {"iterations": sm.iterations, "error_initial": sm.error_initial,

@@ -148,10 +148,16 @@ class FactorBuilder:
             self._noise_cache[key] = model
         return model
 
-    def add_anchors(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
+    def add_anchors(
+        self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, sigma_m: NDArray[np.float64] | None = None,
+    ) -> None:
+        """Anchor variables at their surveyed positions; sigma_m: (A,) prior sigma per anchor, m (default: pinned
+        by ``config.anchor_sigma_m``; the self-calibrating smoother passes the site's ``[anchors_sigma_m]``)."""
         for j, p in enumerate(self.anchors.p_site):
             pt = gtsam.Point3(*p)
-            graph.add(gtsam.PriorFactorPoint3(A(j), pt, self._anchor_noise))
+            noise = (self._anchor_noise if sigma_m is None
+                     else gtsam.noiseModel.Isotropic.Sigma(3, float(sigma_m[j])))
+            graph.add(gtsam.PriorFactorPoint3(A(j), pt, noise))
             values.insert(A(j), pt)
 
     def add_first(self, graph: gtsam.NonlinearFactorGraph, k: int, p_site: NDArray[np.float64]) -> None:
@@ -185,22 +191,29 @@ class FactorBuilder:
             graph.add(gtsam.BetweenFactorPoint3(X(k0), X(k1), self._zero3, gtsam.noiseModel.Isotropic.Sigma(3, sigma)))
 
     def add_walk(
-        self, graph: gtsam.NonlinearFactorGraph, epochs: Epochs, meas: RangeMeasurements,
+        self, graph: gtsam.NonlinearFactorGraph, epochs: Epochs, meas: RangeMeasurements, *, base: int = 0,
+        range_mask: NDArray[np.bool_] | None = None,
     ) -> None:
         """The factors :meth:`add_epoch` and :meth:`add_motion` make for every epoch of a recorded walk, built in
         bulk: per factor one constructor and one ``add``, keys and noise models computed up front (graph building
-        was a quarter of the batch's time)."""
+        was a quarter of the batch's time).
+
+        base: index of the walk's first epoch (several walks in one graph, :mod:`fusion.selfcal`); range_mask: (N,)
+        the ranges that get a plain range factor (default all; the self-calibrating smoother adds the others)."""
         n = len(epochs)
         if n == 0:
             return
         add = graph.add
-        x_keys = _keys("x", n)
+        x_keys = _keys("x", n, base)
         a_keys = _keys("a", len(self.anchors))
         x_of_range = [x_keys[e] for e in epochs.of_meas.tolist()]
         sigmas, which = np.unique(meas.sigma_m, return_inverse=True)
         noises = [self.range_noise(float(sg)) for sg in sigmas]
         range_factor = gtsam.RangeFactor3
-        for xk, j, r, m in zip(x_of_range, meas.anchor_idx.tolist(), meas.range_m.tolist(), which.tolist()):
+        rows = zip(x_of_range, meas.anchor_idx.tolist(), meas.range_m.tolist(), which.tolist())
+        if range_mask is not None:
+            rows = (row for row, use in zip(rows, range_mask.tolist()) if use)
+        for xk, j, r, m in rows:
             add(range_factor(xk, a_keys[j], r, noises[m]))
         t_e = epochs.t_s
         if self.planar:
@@ -220,7 +233,7 @@ class FactorBuilder:
             # step is not rounded at host-clock magnitudes.
             t_rel = np.concatenate([[0.0], np.cumsum(dt)]).tolist()
             state = gtsam.StateData
-            states = [state(xk, vk, t) for xk, vk, t in zip(x_keys, _keys("v", n), t_rel)]
+            states = [state(xk, vk, t) for xk, vk, t in zip(x_keys, _keys("v", n, base), t_rel)]
             motion, q = gtsam.WnoaMotionFactorPoint3, self._q_psd
             for s0, s1 in zip(states[:-1], states[1:]):
                 add(motion(s0, s1, q))
@@ -232,12 +245,16 @@ class FactorBuilder:
                 add(between(x0, x1, zero, iso(3, sg)))
 
 
-def _keys(char: str, n: int) -> list[int]:
-    """The gtsam Symbol keys char(0) .. char(n - 1) (the character in the top byte, the index below it)."""
-    return (gtsam.symbol(char, 0) + np.arange(n, dtype=np.int64)).tolist()
+def _keys(char: str, n: int, base: int = 0) -> list[int]:
+    """The gtsam Symbol keys char(base) .. char(base + n - 1) (the character in the top byte, the index below)."""
+    return (gtsam.symbol(char, base) + np.arange(n, dtype=np.int64)).tolist()
 
 
 def _chain_ordering(n_epochs: int, *, velocity: bool, n_anchors: int) -> gtsam.Ordering:
+    return gtsam.Ordering(chain_order_keys(n_epochs, velocity=velocity) + _keys("a", n_anchors))
+
+
+def chain_order_keys(n_epochs: int, *, velocity: bool, base: int = 0) -> list[int]:
     """Nested dissection of the epoch chain (each half before the epoch that separates them), anchors last.
 
     Every range factor touches an anchor, so the anchors share a factor with every epoch. Eliminated in time order
@@ -259,10 +276,10 @@ def _chain_ordering(n_epochs: int, *, velocity: bool, n_anchors: int) -> gtsam.O
             stack.append((lo, hi, True))
             stack.append((mid + 1, hi, False))
             stack.append((lo, mid, False))
-    idx = np.asarray(order, dtype=np.int64)
+    idx = np.asarray(order, dtype=np.int64) + base
     x = gtsam.symbol("x", 0) + idx
     keys = np.column_stack([x, gtsam.symbol("v", 0) + idx]).reshape(-1) if velocity else x
-    return gtsam.Ordering(keys.tolist() + _keys("a", n_anchors))
+    return keys.tolist()
 
 
 @dataclass(frozen=True, eq=False)

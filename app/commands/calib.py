@@ -8,6 +8,7 @@ import math
 from pathlib import Path
 
 from app.commands._common import print_json
+from app.commands.calib_site import register_site
 from calib.atomic import check_output_file
 from calib.clockfile import read_clock
 from calib.errors import InputError
@@ -96,6 +97,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                           "(default: F's name with .site.toml; give S to update it in place)")
     lab.add_argument("--json", action="store_true", help="one JSON object on stdout")
     lab.set_defaults(func=run)
+    register_site(csub)
 
 
 def _session_name(uwb_path: Path) -> str:

@@ -26,6 +26,8 @@ from fusion.localize import (
     CORRECTED_COLUMNS, DEFAULT_SIGMA_M, METHODS, RangeSource, localize, measurements_for_tags, site_anchors,
 )
 from fusion.rls import RlsConfig
+from fusion.selfcal import prior_from_site
+from fusion.site_offsets import site_range_offsets
 from fusion.smoother import SmootherConfig
 from fusion.types import HeightProfile
 from models.artifact import load_model
@@ -79,6 +81,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--lag-s", type=float, default=3.0, help="fixed-lag window, s")
     s.add_argument("--accel-psd", type=float, default=1.0, help="constant-velocity acceleration PSD, m^2/s^3")
     s.add_argument("--no-covariance", action="store_true", help="skip the marginal covariances")
+    s.add_argument("--self-calibrate", action="store_true",
+                   help="estimate each anchor's constant range offset jointly with this walk's track (gtsam; "
+                        "prior from the site's [range_offsets_sigma_m], else 0 +- 0.5 m); unresolved ones named")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=run)
 
@@ -97,6 +102,13 @@ def _model_columns(model_path: str, table: UwbTable) -> dict[str, np.ndarray]:
     return model.predict_table(table).columns()
 
 
+def _say_unresolved(tag: str, summary: dict | None) -> None:
+    """Observability is reported, not assumed: name what the walk could not resolve (on stderr, via logging)."""
+    if summary and summary["unresolved_offsets"]:
+        log.warning("tag '%s': the walk does not resolve the range offsets of anchors %s: kept at their priors",
+                    tag, ", ".join(summary["unresolved_offsets"]))
+
+
 def run(args: argparse.Namespace) -> int:
     for out in (args.out, args.tum):
         if out is not None:
@@ -112,7 +124,9 @@ def run(args: argparse.Namespace) -> int:
     source = RangeSource(
         range_column=cols["range"], sigma_column=cols["sigma"], p_los_column=cols["p_los"],
         default_sigma_m=args.sigma_m, offset=offset, pm_threshold_db=args.pm_threshold_db, noise_rule=args.noise,
+        range_offsets_m=site_range_offsets(site),
     )
+    selfcal = prior_from_site(site, anchors) if args.self_calibrate else None
     inputs = measurements_for_tags(table, anchors, source=source, columns=given)
     if args.tag is not None:
         inputs = [i for i in inputs if i.tag == args.tag]
@@ -144,7 +158,8 @@ def run(args: argparse.Namespace) -> int:
                                 accel_psd_m2_s3=args.accel_psd, covariance=not args.no_covariance)
         near = None if args.start_near is None else np.array(args.start_near)
         est, info = localize(inp.meas, anchors, method=args.method, rls_config=rls_cfg, smoother_config=sm_cfg,
-                             near_site=near)
+                             near_site=near, self_calibration=selfcal)
+        _say_unresolved(inp.tag, info.get("self_calibration"))
         t_all.append(est.t_s)
         p_all.append(est.p_site)
         cd = est.cov_diag()

@@ -1,0 +1,107 @@
+"""``oluc calib site WALK... --site S --out S2 [--model MODEL] [--refine-anchors] [--json]``
+
+Per-anchor constant range offsets (and, with ``--refine-anchors``, anchor positions within ``[anchors_sigma_m]``)
+from ordinary walks, no truth: every walk's track and the shared offsets solved in one graph
+(:func:`fusion.selfcal.self_calibrate`). The site written holds ``[range_offsets_m]`` (the input site's plus what
+the walks add), ``[range_offsets_sigma_m]`` and, refined, ``[anchors]``; an offset or anchor the walks do not
+resolve keeps its prior value and is named.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+
+import numpy as np
+
+from app.commands._common import print_json
+from calib.atomic import check_output_file
+from calib.errors import InputError
+from calib.site import Site, read_site, write_site
+from calib.uwbcsv import read_measurements
+from fusion.localize import CORRECTED_COLUMNS, DEFAULT_SIGMA_M, RangeSource, measurements_for_tags, site_anchors
+from fusion.multilateration import initial_fix
+from fusion.selfcal import SelfCalConfig, SelfCalResult, Walk, prior_from_site, self_calibrate
+from fusion.site_offsets import site_range_offsets
+from fusion.smoother import SmootherConfig
+from fusion.types import Anchors
+
+log = logging.getLogger(__name__)
+
+
+def register_site(csub: argparse._SubParsersAction) -> None:
+    p = csub.add_parser("site", help="per-anchor range offsets (and anchor positions) from walks, no truth")
+    p.add_argument("walks", nargs="+", metavar="WALK", help="UWB CSV, recording or run directory (one or more)")
+    p.add_argument("--site", required=True, metavar="S", help="site.toml: anchors and their priors")
+    p.add_argument("--out", required=True, metavar="S2", help="site.toml to write")
+    p.add_argument("--model", help="cascade model: offsets of its corrected ranges, LoS-probable ranges inform them")
+    p.add_argument("--refine-anchors", action="store_true",
+                   help="also estimate anchor positions, prior sigma from [anchors_sigma_m] (default 0.02 m)")
+    p.add_argument("--dim", choices=("auto", "2", "3"), default="auto",
+                   help="2: tags at their site height; auto: 2 where the site gives a height")
+    p.add_argument("--start-near", nargs=3, type=float, metavar=("X", "Y", "Z"),
+                   help="a rough start position, only to choose between mirror fixes")
+    p.add_argument("--sigma-m", type=float, default=DEFAULT_SIGMA_M, help="sigma of a raw range, m")
+    p.add_argument("--offset-spread-m", type=float, default=SelfCalConfig().offset_spread_m,
+                   help="sigma of each anchor's offset about their common offset, m")
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    p.set_defaults(func=run)
+
+
+def _walks(args: argparse.Namespace, site: Site, anchors: Anchors) -> list[Walk]:
+    """One walk per file and tag, the site's offsets already subtracted (the graph estimates what remains)."""
+    from models.artifact import load_model
+
+    model = load_model(args.model) if args.model else None
+    cols = CORRECTED_COLUMNS if model is not None else {"range": None, "sigma": None, "p_los": None}
+    source = RangeSource(range_column=cols["range"], sigma_column=cols["sigma"], p_los_column=cols["p_los"],
+                         default_sigma_m=args.sigma_m, range_offsets_m=site_range_offsets(site))
+    near = None if args.start_near is None else np.array(args.start_near)
+    walks = []
+    for path in args.walks:
+        table = read_measurements(path)
+        given = model.predict_table(table).columns() if model is not None else None
+        for inp in measurements_for_tags(table, anchors, source=source, columns=given):
+            if len(inp.meas) == 0:
+                raise InputError(f"no usable ranges of tag '{inp.tag}'", path=path)
+            height = None if args.dim == "3" else site.tag_height_m(inp.tag)
+            if args.dim == "2" and height is None:
+                raise InputError(f"--dim 2 needs [tags.{inp.tag or 'T'}] height_m", path=args.site)
+            cfg = SmootherConfig(height_m=height, covariance=False)
+            fix = initial_fix(inp.meas, anchors, height_m=height, near_site=near)
+            walks.append(Walk(inp.meas, cfg, fix))
+    return walks
+
+
+def calibrated_site(site: Site, result: SelfCalResult) -> Site:
+    """The input site with the estimated offsets, their sigmas and (refined) anchors."""
+    ids = result.anchor_ids
+    anchors = {a: np.array(p, dtype=np.float64) for a, p in zip(ids, result.p_anchors_site)}
+    return dataclasses.replace(
+        site, anchors={**site.anchors, **anchors},
+        range_offsets_m={a: float(v) for a, v in zip(ids, result.total_offset_m)},
+        range_offsets_sigma_m={a: float(v) for a, v in zip(ids, result.offset_sigma_m)},
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    check_output_file(args.out)
+    site = read_site(args.site)
+    anchors = site_anchors(site)
+    prior = prior_from_site(site, anchors, refine_anchors=args.refine_anchors)
+    result = self_calibrate(_walks(args, site, anchors), anchors, prior,
+                            config=SelfCalConfig(offset_spread_m=args.offset_spread_m))
+    write_site(calibrated_site(site, result), args.out)
+    summary = {**result.summary(), "out": str(args.out)}
+    if result.unresolved_offsets or result.unresolved_anchors:
+        log.warning("the walks do not resolve: offsets of %s, positions of %s: kept at their priors",
+                    ", ".join(result.unresolved_offsets) or "none", ", ".join(result.unresolved_anchors) or "none")
+    if args.json:
+        print_json(summary)
+    else:
+        for a in result.anchor_ids:
+            print(f"anchor {a}: offset {summary['offsets_m'][a]:+.3f} +- {summary['offsets_sigma_m'][a]:.3f} m, "
+                  f"moved {summary['anchors_moved_m'][a]:.3f} m ({summary['n_ranges_informing'][a]} ranges)")
+        print(f"-> {args.out}")
+    return 0

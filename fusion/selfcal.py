@@ -1,0 +1,408 @@
+"""Self-calibrating smoother: per-anchor constant range offsets (and, optionally, anchor positions) estimated jointly
+with the track of one or several walks in one GTSAM graph (issue 15, BRIEF sec. 6).
+
+Measurement model of a range that informs the offsets: ``range_m = |p_tag - p_anchor| + b_anchor + noise``, where
+``range_m`` is what the estimators take after the site's ``[range_offsets_m]`` were subtracted
+(:func:`fusion.site_offsets.apply_range_offsets`); ``b`` is the remaining per-anchor offset, a variable B(j) with a
+Gaussian prior (mean 0, sigma the site's ``[range_offsets_sigma_m]`` or :data:`DEFAULT_OFFSET_SIGMA_M`). The final
+offset written to a site file is the site's plus b.
+
+Which ranges inform b: those the cascade calls LoS-probable (p_los >= ``los_p_min``), and every range whose class
+is unknown (raw ranges). A range called NLoS enters with b held at its prior mean (a plain RangeFactor3): its
+excess path is a per-link, position-dependent bias, not the antenna's constant delay, and letting it pull on b
+would fold the NLoS bias into every LoS range of that anchor. The robust kernel still applies to every range.
+
+Observability is measured, not assumed: from the joint marginal covariance, an offset whose posterior sigma is not
+below ``resolved_ratio`` x its prior sigma (or an anchor whose largest posterior axis is not below that share of
+its prior sigma) is named unresolved and the graph is solved again with it held at its prior (collinear or
+coplanar anchors, too little motion, an anchor that hardly answered).
+
+The range-with-offset factor is a python :class:`gtsam.CustomFactor` (its Jacobians are tested against finite
+differences); it costs about 40 us per range per linearisation here, against about 1 us for RangeFactor3, so it is
+only used on this path.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import A, B
+from numpy.typing import NDArray
+
+from calib.errors import InputError
+from calib.site import Site
+from fusion.multilateration import Fix, initial_fix
+from fusion.smoother import (
+    FactorBuilder, SmootherConfig, _from_fix, _heights, _initial_positions, _keys, chain_order_keys,
+)
+from fusion.types import Anchors, Epochs, RangeMeasurements, TrackEstimate, group_epochs
+
+log = logging.getLogger(__name__)
+
+DEFAULT_OFFSET_SIGMA_M = 0.5   # no site offset: a DW1000's antenna delay is a few decimetres at most
+_PINNED_SIGMA_M = 1e-4         # what "held at its prior" means in the graph
+
+
+@dataclass(frozen=True, eq=False)
+class SelfCalPrior:
+    """Per anchor, in the :class:`Anchors` order: offset_sigma_m (A,) m, prior sigma of the remaining offset b
+    (mean 0); anchor_sigma_m (A,) m, prior sigma of each position (used with refine_anchors); site_offset_m (A,)
+    m, the offsets already subtracted from the ranges (reported totals are these plus b; default 0)."""
+
+    offset_sigma_m: NDArray[np.float64]
+    anchor_sigma_m: NDArray[np.float64]
+    refine_anchors: bool = False
+    site_offset_m: NDArray[np.float64] | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("offset_sigma_m", "anchor_sigma_m"):
+            v = np.asarray(getattr(self, name), dtype=np.float64).reshape(-1)
+            if not np.all(np.isfinite(v) & (v > 0)):
+                raise InputError(f"{name} must be finite and positive")
+            object.__setattr__(self, name, v)
+        base = np.zeros(len(self.offset_sigma_m)) if self.site_offset_m is None else self.site_offset_m
+        object.__setattr__(self, "site_offset_m", np.asarray(base, dtype=np.float64).reshape(-1))
+        if not len(self.offset_sigma_m) == len(self.anchor_sigma_m) == len(self.site_offset_m):
+            raise ValueError("offset_sigma_m, anchor_sigma_m and site_offset_m need one value per anchor")
+
+
+def prior_from_site(site: Site, anchors: Anchors, *, refine_anchors: bool = False) -> SelfCalPrior:
+    """The priors the site file gives (``[range_offsets_m]``, ``[range_offsets_sigma_m]``, ``[anchors_sigma_m]``);
+    an anchor without an offset sigma gets :data:`DEFAULT_OFFSET_SIGMA_M`."""
+    ids = anchors.ids
+    return SelfCalPrior(
+        offset_sigma_m=np.array([site.range_offsets_sigma_m.get(a, DEFAULT_OFFSET_SIGMA_M) for a in ids]),
+        anchor_sigma_m=np.array([site.anchor_sigma_m(a) for a in ids]),
+        refine_anchors=refine_anchors,
+        site_offset_m=np.array([site.range_offset_m(a) for a in ids]),
+    )
+
+
+@dataclass(frozen=True)
+class SelfCalConfig:
+    """los_p_min: a range with p_los at or above this (or unknown) informs the offsets. resolved_ratio: a
+    posterior sigma at or above this share of the prior sigma is unresolved. offset_spread_m: sigma of each
+    anchor's offset about a common one (a variable without prior of its own; None: independent offsets).
+
+    Why the common offset: the radios are one type, so most of each offset (the antenna delay) is shared and the
+    spread between units is centimetres, while the difference of two opposite anchors' offsets trades off against
+    the tag's position along the line between them. On RCV sequence 4 (a hover, little motion) independent offsets
+    came out 0.93 / -0.01 / -0.50 / 0.31 m against 0.24 / 0.34 / 0.23 / 0.30 fitted with truth, each with a
+    posterior sigma near 0.1 m: the ranges' errors are correlated in time, so the marginals overstate what a
+    short walk resolves."""
+
+    los_p_min: float = 0.5
+    resolved_ratio: float = 0.7
+    offset_spread_m: float | None = 0.03
+
+    def __post_init__(self) -> None:
+        if self.offset_spread_m is not None and not self.offset_spread_m > 0:
+            raise InputError(f"offset_spread_m must be positive, got {self.offset_spread_m}")
+
+
+@dataclass(frozen=True, eq=False)
+class Walk:
+    """One tag's ranges of one walk, and its smoother settings (height for 2-D mode, epochs, motion)."""
+
+    meas: RangeMeasurements
+    config: SmootherConfig = SmootherConfig()
+    fix: Fix | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class SelfCalResult:
+    """tracks: one estimate per walk. offset_m / offset_sigma_m (A,): the estimated remaining offset b and its
+    posterior sigma (an unresolved one: 0 and its prior sigma). p_anchors_site (A, 3): refined (or the surveyed)
+    positions; anchor_sigma_m (A,): largest posterior axis (or the prior sigma). n_informing (A,): ranges that
+    informed each offset. unresolved_*: anchor ids."""
+
+    tracks: list[TrackEstimate]
+    anchor_ids: tuple[str, ...]
+    offset_m: NDArray[np.float64]
+    offset_sigma_m: NDArray[np.float64]
+    p_anchors_site: NDArray[np.float64]
+    anchor_sigma_m: NDArray[np.float64]
+    n_informing: NDArray[np.int64]
+    n_ranges: int
+    unresolved_offsets: tuple[str, ...]
+    unresolved_anchors: tuple[str, ...]
+    iterations: int
+    site_offset_m: NDArray[np.float64]
+    p_anchors_prior_site: NDArray[np.float64]
+
+    @property
+    def total_offset_m(self) -> NDArray[np.float64]:
+        """(A,) the offset to subtract from the range source: the site's plus the estimated remainder."""
+        return self.site_offset_m + self.offset_m
+
+    def summary(self) -> dict:
+        """The ``calib site --json`` keys (BRIEF sec. 6) and what could not be resolved."""
+        ids = self.anchor_ids
+        moved = np.linalg.norm(self.p_anchors_site - self.p_anchors_prior_site, axis=1)
+        return {
+            "offsets_m": {a: float(v) for a, v in zip(ids, self.total_offset_m)},
+            "offsets_sigma_m": {a: float(v) for a, v in zip(ids, self.offset_sigma_m)},
+            "anchors_moved_m": {a: float(v) for a, v in zip(ids, moved)},
+            "n_ranges": self.n_ranges,
+            "n_ranges_informing": {a: int(v) for a, v in zip(ids, self.n_informing)},
+            "unresolved_offsets": list(self.unresolved_offsets),
+            "unresolved_anchors": list(self.unresolved_anchors),
+        }
+
+
+def range_offset_residual(
+    p_tag_site: NDArray[np.float64], p_anchor_site: NDArray[np.float64], offset_m: float, range_m: float,
+) -> tuple[float, NDArray[np.float64], NDArray[np.float64]]:
+    """Whitening-free residual ``|p_tag - p_anchor| + offset - range`` (m) and its Jacobians (3,) with respect to
+    the tag and the anchor position; with respect to the offset it is 1."""
+    d = np.asarray(p_tag_site, dtype=np.float64) - np.asarray(p_anchor_site, dtype=np.float64)
+    dist = math.sqrt(float(d @ d))
+    # At the anchor the direction is undefined; any unit vector is a subgradient, zero keeps the step finite.
+    u = d / dist if dist > 1e-9 else np.zeros(3)
+    return dist + float(offset_m) - float(range_m), u, -u
+
+
+def range_offset_factor(
+    noise: gtsam.noiseModel.Base, x_key: int, a_key: int, b_key: int, range_m: float,
+) -> gtsam.CustomFactor:
+    """A range from tag X to anchor A whose radio adds the offset B (Vector1)."""
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, jac: list[NDArray[np.float64]] | None) -> NDArray:
+        keys = this.keys()
+        e, jx, ja = range_offset_residual(v.atPoint3(keys[0]), v.atPoint3(keys[1]), v.atVector(keys[2])[0],
+                                          range_m)
+        if jac is not None:
+            jac[0] = jx.reshape(1, 3)
+            jac[1] = ja.reshape(1, 3)
+            jac[2] = np.ones((1, 1))
+        return np.array([e])
+
+    return gtsam.CustomFactor(noise, [x_key, a_key, b_key], error)
+
+
+@dataclass(frozen=True, eq=False)
+class _Prepared:
+    meas: RangeMeasurements
+    epochs: Epochs
+    fix: Fix
+    config: SmootherConfig
+    init_p_site: NDArray[np.float64]
+    base: int
+
+
+def _prepare(walks: list[Walk], anchors: Anchors) -> list[_Prepared]:
+    """Each walk from its fix on, grouped into epochs, with an RLS start: epoch indices run on across walks."""
+    out, base = [], 0
+    for w in walks:
+        if len(w.meas) == 0:
+            raise InputError("a walk has no usable ranges")
+        w.meas.check_anchors(anchors)
+        fb = FactorBuilder(anchors, w.config)
+        fix = w.fix or initial_fix(w.meas, anchors, height_m=fb.height_at(float(w.meas.t_s[0])))
+        meas = _from_fix(w.meas, fix)
+        epochs = group_epochs(meas.t_s, meas.anchor_idx, epoch_s=w.config.epoch_s)
+        init = _initial_positions(meas, anchors, epochs, w.config, fix)
+        h = _heights(w.config, epochs.t_s)
+        if h is not None:
+            init[:, 2] = h
+        out.append(_Prepared(meas, epochs, fix, w.config, init, base))
+        base += len(epochs)
+    return out
+
+
+def _informs(meas: RangeMeasurements, free_offset: NDArray[np.bool_], cfg: SelfCalConfig) -> NDArray[np.bool_]:
+    """(N,) the ranges that inform their anchor's offset: LoS-probable (or unclassified) to a free offset."""
+    p = meas.p_los
+    los = ~np.isfinite(p) | (p >= cfg.los_p_min)
+    return los & free_offset[meas.anchor_idx]
+
+
+def _add_walk(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, w: _Prepared, anchors: Anchors,
+              informs: NDArray[np.bool_]) -> None:
+    fb = FactorBuilder(anchors, w.config)
+    fb.add_first(graph, w.base, w.fix.p_site)
+    fb.add_walk(graph, w.epochs, w.meas, base=w.base, range_mask=~informs)
+    x_keys = _keys("x", len(w.epochs), w.base)
+    m = w.meas
+    for i in np.flatnonzero(informs).tolist():
+        j = int(m.anchor_idx[i])
+        graph.add(range_offset_factor(fb.range_noise(float(m.sigma_m[i])), x_keys[int(w.epochs.of_meas[i])],
+                                      A(j), B(j), float(m.range_m[i])))
+    for key, p in zip(x_keys, w.init_p_site):
+        values.insert(key, p)
+    if fb.constant_velocity:
+        t = w.epochs.t_s
+        vel = np.zeros_like(w.init_p_site)
+        if len(t) > 1:
+            vel[1:] = np.diff(w.init_p_site, axis=0) / np.maximum(np.diff(t), 1e-3)[:, None]
+            vel[0] = vel[1]
+        for key, v0 in zip(_keys("v", len(t), w.base), vel):
+            values.insert(key, v0)
+
+
+def gauss_newton(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, ordering: gtsam.Ordering, config: SmootherConfig,
+) -> tuple[gtsam.Values, int, float, float]:
+    """Gauss-Newton (robust kernels reweighted at each linearisation) with step halving: the result, iterations,
+    error before and after.
+
+    Why not gtsam's optimizers: with python CustomFactors in the graph they took 1.4 s per iteration on RCV
+    sequence 4 (2,123 ranges) where this loop's linearise + solve + error take 0.12 s (measured); the time goes
+    inside the optimizer, not in the python error function (cProfile: 3 of 36 s)."""
+    err0 = err = graph.error(values)
+    it = 0
+    for it in range(1, config.max_iterations + 1):
+        try:
+            delta = graph.linearize(values).optimize(ordering)
+        except RuntimeError as exc:  # gtsam's IndeterminantLinearSystemException
+            raise InputError(f"the self-calibration graph is singular ({str(exc).strip().splitlines()[0]})") from None
+        step, new_err, cand = 1.0, math.inf, values
+        for _ in range(8):  # halve a step that raises the error (far from the answer, a robust kernel's bend)
+            cand = values.retract(delta.scale(step))
+            new_err = graph.error(cand)
+            if new_err <= err:
+                break
+            step *= 0.5
+        if not new_err <= err:
+            break
+        values, done = cand, err - new_err <= config.relative_error_tol * max(err, 1e-12)
+        err = new_err
+        if done:
+            break
+    return values, it, err0, err
+
+
+_COMMON_KEY = gtsam.symbol("c", 0)
+
+
+def _add_offset_priors(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, prior: SelfCalPrior,
+                       free_offset: NDArray[np.bool_], cfg: SelfCalConfig) -> None:
+    """Each free offset's prior (mean 0, the site's sigma) and, with ``offset_spread_m``, its tie to the common
+    offset C."""
+    free = np.flatnonzero(free_offset).tolist()
+    for j in free:
+        graph.add(gtsam.PriorFactorVector(B(j), np.zeros(1),
+                                          gtsam.noiseModel.Isotropic.Sigma(1, float(prior.offset_sigma_m[j]))))
+        values.insert(B(j), np.zeros(1))
+    if cfg.offset_spread_m is None or not free:
+        return
+    spread = gtsam.noiseModel.Isotropic.Sigma(1, cfg.offset_spread_m)
+    for j in free:
+        graph.add(gtsam.BetweenFactorVector(_COMMON_KEY, B(j), np.zeros(1), spread))
+    values.insert(_COMMON_KEY, np.zeros(1))
+
+
+@dataclass(frozen=True, eq=False)
+class _Solved:
+    values: gtsam.Values
+    marginals: gtsam.Marginals | None
+    n_informing: NDArray[np.int64]
+    iterations: int
+
+
+def _solve(walks: list[_Prepared], anchors: Anchors, prior: SelfCalPrior, free_offset: NDArray[np.bool_],
+           free_anchor: NDArray[np.bool_], cfg: SelfCalConfig, start: gtsam.Values | None) -> _Solved:
+    """One joint solve with the given offsets and anchors free (the others pinned at their priors)."""
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    n_inf = np.zeros(len(anchors), dtype=np.int64)
+    sig_a = np.where(free_anchor, prior.anchor_sigma_m, _PINNED_SIGMA_M)
+    FactorBuilder(anchors, walks[0].config).add_anchors(graph, values, sig_a)
+    _add_offset_priors(graph, values, prior, free_offset, cfg)
+    order: list[int] = []
+    for w in walks:
+        informs = _informs(w.meas, free_offset, cfg)
+        n_inf += np.bincount(w.meas.anchor_idx[informs], minlength=len(anchors))
+        _add_walk(graph, values, w, anchors, informs)
+        order += chain_order_keys(len(w.epochs), velocity=w.config.motion == "constant_velocity", base=w.base)
+    if start is not None:  # warm start from the previous solve (the same keys, fewer offsets)
+        for key in values.keys():
+            if start.exists(key):
+                values.update(key, start.atVector(key) if gtsam.Symbol(key).chr() in (ord("b"), ord("c"), ord("v"))
+                              else start.atPoint3(key))
+    order += _keys("a", len(anchors)) + [B(j) for j in np.flatnonzero(free_offset).tolist()]
+    if values.exists(_COMMON_KEY):
+        order.append(_COMMON_KEY)
+    result, iterations, err0, err1 = gauss_newton(graph, values, gtsam.Ordering(order), walks[0].config)
+    log.info("self-calibration: %d factors, %d iterations, error %.1f -> %.1f", graph.size(), iterations, err0, err1)
+    try:
+        marginals = gtsam.Marginals(graph, result)
+    except RuntimeError as exc:  # indeterminant: a variable the graph does not constrain
+        log.warning("self-calibration: no marginals (%s)", str(exc).strip().splitlines()[0])
+        marginals = None
+    return _Solved(result, marginals, n_inf, iterations)
+
+
+def _posterior_sigmas(s: _Solved, free_offset: NDArray[np.bool_], free_anchor: NDArray[np.bool_]
+                      ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(A,) posterior sigma of each free offset and largest posterior axis of each free anchor (inf where there
+    are no marginals; NaN where not free)."""
+    n = len(free_offset)
+    sig_b, sig_a = np.full(n, np.nan), np.full(n, np.nan)
+    for j in range(n):
+        if s.marginals is None:
+            sig_b[j] = sig_a[j] = math.inf
+            continue
+        if free_offset[j]:
+            sig_b[j] = math.sqrt(float(s.marginals.marginalCovariance(B(j))[0, 0]))
+        if free_anchor[j]:
+            sig_a[j] = math.sqrt(float(np.max(np.linalg.eigvalsh(s.marginals.marginalCovariance(A(j))))))
+    return sig_b, sig_a
+
+
+def _tracks(s: _Solved, walks: list[_Prepared]) -> list[TrackEstimate]:
+    out = []
+    for w in walks:
+        keys = _keys("x", len(w.epochs), w.base)
+        p = np.array([s.values.atPoint3(k) for k in keys], dtype=np.float64).reshape(-1, 3)
+        h = _heights(w.config, w.epochs.t_s)
+        if h is not None:
+            p[:, 2] = h
+        cov = None
+        if w.config.covariance and s.marginals is not None:
+            cov = np.array([s.marginals.marginalCovariance(k) for k in keys])
+            if h is not None:
+                cov[:, 2, :] = 0.0
+                cov[:, :, 2] = 0.0
+        out.append(TrackEstimate(w.epochs.t_s.copy(), p, cov))
+    return out
+
+
+def self_calibrate(
+    walks: list[Walk], anchors: Anchors, prior: SelfCalPrior, *, config: SelfCalConfig = SelfCalConfig(),
+) -> SelfCalResult:
+    """Offsets (and with ``prior.refine_anchors`` anchor positions) jointly with the tracks of ``walks``.
+
+    Solved once with everything free; what the marginals show unresolved is held at its prior and the graph is
+    solved again, warm-started. The figures reported for the resolved ones come from that second solve."""
+    if not walks:
+        raise InputError("no walks to calibrate from")
+    if len(prior.offset_sigma_m) != len(anchors):
+        raise ValueError(f"the prior has {len(prior.offset_sigma_m)} anchors, the site {len(anchors)}")
+    prepared = _prepare(walks, anchors)
+    free_b = np.ones(len(anchors), dtype=bool)
+    free_a = np.full(len(anchors), prior.refine_anchors)
+    s = _solve(prepared, anchors, prior, free_b, free_a, config, None)
+    iterations = s.iterations
+    sig_b, sig_a = _posterior_sigmas(s, free_b, free_a)
+    weak_b = free_b & ~(sig_b < config.resolved_ratio * prior.offset_sigma_m)
+    weak_a = free_a & ~(sig_a < config.resolved_ratio * prior.anchor_sigma_m)
+    if np.any(weak_b) or np.any(weak_a):
+        log.info("self-calibration: held at their priors: offsets %s, anchors %s",
+                 [anchors.ids[j] for j in np.flatnonzero(weak_b)], [anchors.ids[j] for j in np.flatnonzero(weak_a)])
+        free_b, free_a = free_b & ~weak_b, free_a & ~weak_a
+        s2 = _solve(prepared, anchors, prior, free_b, free_a, config, s.values)
+        iterations += s2.iterations
+        s = _Solved(s2.values, s2.marginals, s.n_informing, iterations)
+        sig_b, sig_a = _posterior_sigmas(s, free_b, free_a)
+    offset = np.array([s.values.atVector(B(j))[0] if free_b[j] else 0.0 for j in range(len(anchors))])
+    p_a = np.array([s.values.atPoint3(A(j)) for j in range(len(anchors))], dtype=np.float64).reshape(-1, 3)
+    return SelfCalResult(
+        _tracks(s, prepared), tuple(anchors.ids), offset, np.where(free_b, sig_b, prior.offset_sigma_m),
+        np.where(free_a[:, None], p_a, anchors.p_site), np.where(free_a, sig_a, prior.anchor_sigma_m),
+        s.n_informing, int(sum(len(w.meas) for w in prepared)),
+        tuple(anchors.ids[j] for j in np.flatnonzero(weak_b)), tuple(anchors.ids[j] for j in np.flatnonzero(weak_a)),
+        iterations, prior.site_offset_m, anchors.p_site.copy(),
+    )
