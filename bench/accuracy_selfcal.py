@@ -1,0 +1,174 @@
+"""Self-calibration without truth (issue 15): per-anchor range offsets from a walk's own ranges, scored against truth.
+
+    python bench/accuracy_selfcal.py [--data DIR] [--work DIR] [--sequences 1 2 3 4 5] [--hanyang] [--json]
+
+RCV (per sequence N; the truth is used only to score):
+1. ``oluc import rcv`` and ``oluc calib labels`` as bench/accuracy_rcv.py does (``prepare``): the labels give the
+   score, and the per-anchor offset fitted with truth on the same sequence (``fit_constant_offset``, faults
+   trimmed), the reference the target is set against.
+2. ``oluc calib site R --site R/site.toml --out W/selfcal/sequenceN.site.toml --start-near 0 0 0 --dim 3 --json``:
+   the offsets from the sequence's own ``uwb.csv`` (every flight takes off at the mocap origin; ``--start-near``
+   only chooses between mirror fixes).
+3. Range RMSE over the labelled ranges without gross faults (|raw bias| <= 1 m): raw, truth-fitted offset, self-
+   calibrated offset. Target (sequences 1, 3, 4): self-calibrated <= 1.25 x truth-fitted and <= 0.6 x raw.
+   Sequences 2 and 5 have collinear anchors: reported, no target.
+
+Hanyang (``--hanyang``, the six dynamic walks): the cascade trained on the static sets as bench/accuracy_hanyang.py
+trains it, then ``oluc localize R --site R/site.toml --method gtsam --model M [--self-calibrate]`` and ``oluc score
+T --truth R/truth.csv --site R/site.toml``: 2-D RMSE with and without self-calibration. Target: with <= without on
+every walk.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+TARGETS = (1, 3, 4)
+RATIO_TRUTH_OFFSET = 1.25
+RATIO_RAW = 0.6
+
+
+def _rcv_bench():
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import accuracy_rcv
+
+    return accuracy_rcv
+
+
+def _rmse(err: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(err * err)))
+
+
+def rcv_sequence(n: int, run: Path, labels: Path, work: Path) -> dict:
+    """Figures of one RCV sequence (see the module doc)."""
+    from calib.importers.rcv import GROSS_OUTLIER_M
+    from calib.uwbcsv import read_uwb_csv
+    from fusion.baselines import fit_constant_offset
+    from fusion.site_offsets import apply_range_offsets
+
+    bench = _rcv_bench()
+    lab = read_uwb_csv(labels)
+    clean = np.abs(lab.bias_m) <= GROSS_OUTLIER_M
+    truth_off = fit_constant_offset(lab.anchor, lab.range_m, lab.true_range_m)
+    out = work / "selfcal" / f"sequence{n}.site.toml"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig: dict = {"raw_m": _rmse(lab.bias_m[clean]),
+                 "truth_offset_m": _rmse((truth_off.apply(lab.anchor, lab.range_m) - lab.true_range_m)[clean]),
+                 "truth_offsets_m": dict(truth_off.per_anchor_m)}
+    t0 = time.perf_counter()
+    try:
+        cal = bench.oluc_json(["calib", "site", run, "--site", run / "site.toml", "--out", out,
+                               "--start-near", *bench.START_NEAR, "--dim", "3", "--json"])
+    except Exception as exc:  # collinear anchors may leave no solvable graph: that is the figure
+        fig.update({"selfcal_m": None, "error": str(exc).strip().splitlines()[-1] if str(exc) else repr(exc)})
+        return fig
+    corrected = apply_range_offsets(lab.anchor, lab.range_m, cal["offsets_m"])
+    fig.update({"selfcal_m": _rmse((corrected - lab.true_range_m)[clean]), "seconds": time.perf_counter() - t0,
+                "offsets_m": cal["offsets_m"], "offsets_sigma_m": cal["offsets_sigma_m"],
+                "unresolved_offsets": cal["unresolved_offsets"]})
+    fig["ratio_to_truth_offset"] = fig["selfcal_m"] / fig["truth_offset_m"]
+    fig["ratio_to_raw"] = fig["selfcal_m"] / fig["raw_m"]
+    if n in TARGETS:
+        fig["meets_target"] = bool(fig["ratio_to_truth_offset"] <= RATIO_TRUTH_OFFSET
+                                   and fig["ratio_to_raw"] <= RATIO_RAW)
+    return fig
+
+
+def run_rcv(data: Path, work: Path, sequences: Sequence[int]) -> dict:
+    runs, labels, _ = _rcv_bench().prepare(data, work)
+    out = {}
+    for n in sequences:
+        geo = _rcv_bench().anchor_geometry(_site_anchors(runs[n]))
+        out[f"sequence{n}"] = {"geometry": geo.kind, **rcv_sequence(n, runs[n], labels[n], work)}
+    return out
+
+
+def _site_anchors(run: Path) -> np.ndarray:
+    from calib.site import read_site
+
+    site = read_site(run / "site.toml")
+    return site.p_anchors_site(site.anchor_ids())
+
+
+def run_hanyang(data: Path, work: Path) -> dict:
+    from app.cli import run_captured
+
+    imp = work / "hanyang" / "import"
+    model = work / "hanyang" / "hanyang.json"
+    if not model.exists():
+        run_captured(["import", "hanyang", str(data / "hanyang-outdoor"), "--out", str(imp)])
+        static = [imp / "static_los.uwb.csv", imp / "static_nlos.uwb.csv"]
+        run_captured(["train", *map(str, static), "--out", str(model), "--split", "grouped"])
+    runs = {}
+    for run in sorted(p for p in (imp / "dynamic").iterdir() if p.is_dir()):
+        site, truth = run / "site.toml", run / "truth.csv"
+        fig = {}
+        for name, extra in (("without", []), ("with", ["--self-calibrate"])):
+            traj = work / "hanyang" / "tracks" / run.name / f"oluc+gtsam_{name}.csv"
+            traj.parent.mkdir(parents=True, exist_ok=True)
+            t0 = time.perf_counter()
+            info = json.loads(run_captured(["localize", str(run), "--site", str(site), "--method", "gtsam",
+                                            "--model", str(model), "--out", str(traj), "--json", *extra]))
+            score = json.loads(run_captured(["score", str(traj), "--truth", str(truth), "--site", str(site),
+                                             "--json"]))
+            fig[f"{name}_rmse_2d_m"] = score["rmse_2d_m"]
+            fig[f"{name}_seconds"] = round(time.perf_counter() - t0, 1)
+            if name == "with":
+                tag = next(iter(info["tags"].values()))["self_calibration"]
+                fig["offsets_m"] = tag["offsets_m"]
+                fig["unresolved_offsets"] = tag["unresolved_offsets"]
+        fig["with_le_without"] = bool(fig["with_rmse_2d_m"] <= fig["without_rmse_2d_m"])
+        runs[run.name] = fig
+    return runs
+
+
+def format_table(res: dict) -> str:
+    lines = ["RCV range RMSE, m (labelled ranges, |raw bias| <= 1 m); self-calibrated from the sequence's own "
+             "uwb.csv, no truth",
+             f"{'sequence':<11}{'anchors':<11}{'raw':>7}{'truth-off':>10}{'selfcal':>9}{'/truth':>8}{'/raw':>7}"
+             "  target  unresolved"]
+    for s, f in res.get("rcv", {}).items():
+        sc = f.get("selfcal_m")
+        cells = (f"{sc:9.3f}{f['ratio_to_truth_offset']:8.2f}{f['ratio_to_raw']:7.2f}" if sc is not None
+                 else f"{'failed':>9}{'':>15}")
+        target = {True: "met", False: "MISSED"}.get(f.get("meets_target"), "none")
+        lines.append(f"{s:<11}{f['geometry']:<11}{f['raw_m']:7.3f}{f['truth_offset_m']:10.3f}{cells}  {target:<7} "
+                     f"{','.join(f.get('unresolved_offsets', [])) or '-'}")
+    if "hanyang" in res:
+        lines += ["", "Hanyang 2-D RMSE, m: OLUC+GTSAM without / with --self-calibrate",
+                  f"{'walk':<28}{'without':>9}{'with':>9}  with<=without"]
+        for name, f in res["hanyang"].items():
+            lines.append(f"{name:<28}{f['without_rmse_2d_m']:9.3f}{f['with_rmse_2d_m']:9.3f}  {f['with_le_without']}")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=Path(os.environ.get("OLUC_DATA", REPO.parent / "shared" / "data")))
+    ap.add_argument("--work", type=Path, help="keep the imported runs and site files here")
+    ap.add_argument("--sequences", type=int, nargs="+", default=[1, 2, 3, 4, 5], choices=[1, 2, 3, 4, 5])
+    ap.add_argument("--hanyang", action="store_true", help="also the six Hanyang walks (trains the cascade)")
+    ap.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    args = ap.parse_args(argv)
+    with contextlib.ExitStack() as stack:
+        work = args.work or Path(stack.enter_context(tempfile.TemporaryDirectory()))
+        res: dict = {"rcv": run_rcv(args.data, work, args.sequences)}
+        if args.hanyang:
+            res["hanyang"] = run_hanyang(args.data, work)
+    print(json.dumps(res, indent=2) if args.json else format_table(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
