@@ -161,6 +161,8 @@ def localize(
         raise InputError("no usable ranges to localize from")
     if method not in METHODS:
         raise InputError(f"unknown method '{method}' (one of {', '.join(METHODS)})")
+    if self_calibration is not None and method != "gtsam":
+        raise InputError(f"self-calibration needs the batch smoother (--method gtsam), not '{method}'")
     rls = Rls(anchors, config=rls_config)
     fix = initial_fix(meas, anchors, height_m=rls.height_at(float(meas.t_s[0])),
                       window_s=rls_config.init_window_s, near_site=near_site)
@@ -168,8 +170,6 @@ def localize(
         res = rls.run(meas, fix=fix)
         return res.estimate, {"rejected": res.rejected, "fix_rms_residual_m": res.fix.rms_residual_m}
     if self_calibration is not None:
-        if method != "gtsam":
-            raise InputError(f"self-calibration needs the batch smoother (--method gtsam), not '{method}'")
         sc = self_calibrate([Walk(meas, smoother_config, fix)], anchors, self_calibration)
         return sc.tracks[0], {"iterations": sc.iterations, "self_calibration": sc.summary()}
     if method == "gtsam":

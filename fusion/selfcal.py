@@ -93,11 +93,13 @@ class SelfCalConfig:
     the tag's position along the line between them. On RCV sequence 4 (a hover, little motion) independent offsets
     came out 0.93 / -0.01 / -0.50 / 0.31 m against 0.24 / 0.34 / 0.23 / 0.30 fitted with truth, each with a
     posterior sigma near 0.1 m: the ranges' errors are correlated in time, so the marginals overstate what a
-    short walk resolves."""
+    short walk resolves. min_informing: an offset informed by fewer ranges is unresolved whatever its marginal
+    says (through the common offset, an anchor never heard would otherwise borrow the others' precision)."""
 
     los_p_min: float = 0.5
     resolved_ratio: float = 0.7
     offset_spread_m: float | None = 0.03
+    min_informing: int = 20
 
     def __post_init__(self) -> None:
         if self.offset_spread_m is not None and not self.offset_spread_m > 0:
@@ -387,7 +389,8 @@ def self_calibrate(
     s = _solve(prepared, anchors, prior, free_b, free_a, config, None)
     iterations = s.iterations
     sig_b, sig_a = _posterior_sigmas(s, free_b, free_a)
-    weak_b = free_b & ~(sig_b < config.resolved_ratio * prior.offset_sigma_m)
+    weak_b = free_b & (~(sig_b < config.resolved_ratio * prior.offset_sigma_m)
+                       | (s.n_informing < config.min_informing))
     weak_a = free_a & ~(sig_a < config.resolved_ratio * prior.anchor_sigma_m)
     if np.any(weak_b) or np.any(weak_a):
         log.info("self-calibration: held at their priors: offsets %s, anchors %s",
