@@ -7,8 +7,8 @@ Measurement model of a range that informs the offsets: ``range_m = |p_tag - p_an
 Gaussian prior (mean 0, sigma the site's ``[range_offsets_sigma_m]`` or :data:`DEFAULT_OFFSET_SIGMA_M`). The final
 offset written to a site file is the site's plus b.
 
-Which ranges inform b: those the cascade calls LoS-probable (p_los >= ``los_p_min``), and every range whose class
-is unknown (raw ranges). A range called NLoS enters with b held at its prior mean (a plain RangeFactor3): its
+Which ranges inform b: those the cascade calls LoS with confidence (p_los >= ``los_p_min``, 0.9), and every range
+whose class is unknown (raw ranges). Any other range enters with b held at its prior mean (a plain RangeFactor3): its
 excess path is a per-link, position-dependent bias, not the antenna's constant delay, and letting it pull on b
 would fold the NLoS bias into every LoS range of that anchor. The robust kernel still applies to every range.
 
@@ -85,7 +85,9 @@ def prior_from_site(site: Site, anchors: Anchors, *, refine_anchors: bool = Fals
 @dataclass(frozen=True)
 class SelfCalConfig:
     """los_p_min: a range with p_los at or above this (or unknown) informs the offsets. resolved_ratio: a
-    posterior sigma at or above this share of the prior sigma is unresolved. offset_spread_m: sigma of each
+    posterior sigma at or above this share of the prior sigma is unresolved (why 0.9 and not 0.5: on the Hanyang
+    walks, ranges the cascade called LoS at 0.5 to 0.9 pulled the offsets 2 to 5 cm and the track's 2-D RMSE up by
+    up to 0.11 m; at 0.9 the offsets hardly move there, see bench/accuracy_selfcal.py). offset_spread_m: sigma of each
     anchor's offset about a common one (a variable without prior of its own; None: independent offsets).
 
     Why the common offset: the radios are one type, so most of each offset (the antenna delay) is shared and the
@@ -96,7 +98,7 @@ class SelfCalConfig:
     short walk resolves. min_informing: an offset informed by fewer ranges is unresolved whatever its marginal
     says (through the common offset, an anchor never heard would otherwise borrow the others' precision)."""
 
-    los_p_min: float = 0.5
+    los_p_min: float = 0.9
     resolved_ratio: float = 0.7
     offset_spread_m: float | None = 0.03
     min_informing: int = 20

@@ -95,7 +95,7 @@ def test_nlos_ranges_do_not_inform_and_an_uninformed_offset_keeps_its_prior() ->
     meas = _walk_with_offsets(3)
     # The cascade calls every range of A3 NLoS: its NLoS class output (bias removed, a wide sigma).
     nlos = meas.anchor_idx == 2
-    p = np.where(nlos, 0.1, 0.9)
+    p = np.where(nlos, 0.1, 0.95)
     r = np.where(nlos, meas.range_m - OFFSETS_M[2], meas.range_m)
     meas = RangeMeasurements(meas.t_s, meas.anchor_idx, r, np.where(nlos, 0.3, meas.sigma_m), p)
     cfg = SmootherConfig(height_m=1.2, covariance=False)
