@@ -115,3 +115,38 @@ def test_site_offsets_are_subtracted_from_the_estimators_ranges() -> None:
                                [4.8, 6.1, 7.0])
     meas = measurements_for_tags(table, anchors, source=RangeSource(range_offsets_m={"A1": 0.2}))[0].meas
     np.testing.assert_allclose(meas.range_m, [4.8, 6.0, 7.0])
+
+
+SIX = np.array([[0, 0, 2.5], [12, 0, 0.8], [12, 9, 2.8], [0, 9, 1.0], [6, -2, 3.0], [6, 11, 0.5]], dtype=float)
+
+
+def _rigid_rms_m(p: np.ndarray, q: np.ndarray) -> float:
+    """RMS distance between point sets (A, 3) after the best rotation and translation of p onto q (Kabsch)."""
+    pc, qc = p - p.mean(axis=0), q - q.mean(axis=0)
+    u, _, vt = np.linalg.svd(pc.T @ qc)
+    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
+    return float(np.sqrt(np.mean(np.sum((pc @ (u @ d @ vt) - qc) ** 2, axis=1))))
+
+
+def test_refined_anchors_recover_the_layout_from_walks_at_three_heights() -> None:
+    ids = tuple(f"A{i}" for i in range(6))
+    offsets = np.array([0.25, 0.30, 0.22, 0.28, 0.26, 0.24])
+    rng = np.random.default_rng(0)
+    perturbed = SIX + rng.normal(0.0, 0.3 / np.sqrt(3), SIX.shape)  # 0.3 m RMS per anchor
+    assert _rigid_rms_m(perturbed, SIX) > 0.2
+    walks = []
+    for k, (shape, h) in enumerate((("lemniscate", 1.2), ("rectangle", 0.6), ("circle", 1.8))):
+        w = synthetic_walk(shape=shape, duration_s=40.0, anchors=Anchors(ids, SIX), noise_sigma_m=0.03,
+                           seed=10 + k, height_m=h)
+        m = w.meas
+        meas = RangeMeasurements(m.t_s, m.anchor_idx, m.range_m + offsets[m.anchor_idx], np.full(len(m), 0.03),
+                                 m.p_los)
+        walks.append(Walk(meas, SmootherConfig(height_m=h, covariance=False)))
+    prior = SelfCalPrior(offset_sigma_m=np.full(6, 0.5), anchor_sigma_m=np.full(6, 0.5), refine_anchors=True)
+    res = self_calibrate(walks, Anchors(ids, perturbed), prior)
+    assert _rigid_rms_m(res.p_anchors_site, SIX) <= 0.05
+    # The offsets trade against the anchors' radial positions: 3.1 cm worst here (issue 15 asks 3 cm on hall-8).
+    np.testing.assert_allclose(res.total_offset_m, offsets, atol=0.035)
+    assert res.unresolved_anchors == ()
+    moved = res.summary()["anchors_moved_m"]
+    assert all(v > 0.0 for v in moved.values())
