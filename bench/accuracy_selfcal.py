@@ -17,6 +17,16 @@ Hanyang (``--hanyang``, the six dynamic walks): the cascade trained on the stati
 trains it, then ``oluc localize R --site R/site.toml --method gtsam --model M [--self-calibrate]`` and ``oluc score
 T --truth R/truth.csv --site R/site.toml``: 2-D RMSE with and without self-calibration. Target: with <= without on
 every walk.
+
+Measured (``--work /tmp/selfcal/rcv --hanyang``, two shared cores): RCV range RMSE, m, raw / truth-fitted offset /
+self-calibrated (ratio to truth-fitted): sequence 1 0.319 / 0.147 / 0.150 (1.02, met); 3 0.258 / 0.118 / 0.584
+(4.96, MISSED: in 3-D the solve settles at tag z = -0.9 m with offsets near -0.4 m, truth z = +1.0 m and +0.23 m:
+the anchors leave height and the common offset trading off, and the marginals, at sigma 0.08 m, do not show it);
+4 0.291 / 0.081 / 0.090 (1.12, met); collinear 2 0.224 / 0.064 / 0.082 and 5 0.233 / 0.057 / 0.065 (no target).
+Hanyang 2-D RMSE, m, without / with: los_A_case1 0.6167 / 0.6166, los_A_case2 0.4957 / 0.4957 (+0.05 mm),
+los_B_case3 0.3076 / 0.3071, nlos_A_case1 0.6457 / 0.6456, nlos_A_case2 0.7937 / 0.7936, nlos_B_case3 0.3600 /
+0.3603: few ranges reach p(LoS) >= 0.9, so the offsets hardly move (several unresolved, named); with the LoS gate at
+0.5 they moved 2-5 cm and four walks got worse (nlos_A_case1 0.646 -> 0.758).
 """
 
 from __future__ import annotations
@@ -52,6 +62,7 @@ def _rmse(err: np.ndarray) -> float:
 
 def rcv_sequence(n: int, run: Path, labels: Path, work: Path) -> dict:
     """Figures of one RCV sequence (see the module doc)."""
+    from app.cli import CommandError
     from calib.importers.rcv import GROSS_OUTLIER_M
     from calib.uwbcsv import read_uwb_csv
     from fusion.baselines import fit_constant_offset
@@ -70,7 +81,7 @@ def rcv_sequence(n: int, run: Path, labels: Path, work: Path) -> dict:
     try:
         cal = bench.oluc_json(["calib", "site", run, "--site", run / "site.toml", "--out", out,
                                "--start-near", *bench.START_NEAR, "--dim", "3", "--json"])
-    except Exception as exc:  # collinear anchors may leave no solvable graph: that is the figure
+    except CommandError as exc:  # collinear anchors may leave no solvable graph: that is the figure
         fig.update({"selfcal_m": None, "error": str(exc).strip().splitlines()[-1] if str(exc) else repr(exc)})
         return fig
     corrected = apply_range_offsets(lab.anchor, lab.range_m, cal["offsets_m"])

@@ -182,4 +182,8 @@ def run(args: argparse.Namespace) -> int:
         for tag, s in summary["tags"].items():
             print(f"tag '{tag}': {s['n_estimates']} estimates from {s['n_ranges']} ranges ({args.method}, "
                   f"{s['dim']}-D) -> {args.out}")
+            if "self_calibration" in s:
+                sc = s["self_calibration"]
+                print("  range offsets, m: " + ", ".join(
+                    f"{a} {v:+.3f} +- {sc['offsets_sigma_m'][a]:.3f}" for a, v in sc["offsets_m"].items()))
     return 0
