@@ -80,3 +80,22 @@ def test_an_anchor_the_walks_never_hear_is_named_and_keeps_its_prior(tmp_path: P
     res = json.loads(capsys.readouterr().out)
     assert res["unresolved_offsets"] == ["A5"]
     assert res["offsets_m"]["A5"] == pytest.approx(0.1) and res["offsets_sigma_m"]["A5"] == pytest.approx(0.2)
+
+
+def test_offset_baseline_replaces_the_sites_offsets_rather_than_adding_to_them(tmp_path: Path) -> None:
+    uwb, site, w = _walk(tmp_path)
+    from calib.uwbcsv import read_uwb_csv
+
+    t = read_uwb_csv(uwb)
+    true = t.range_m - OFFSETS_M[np.searchsorted(np.array(IDS), t.anchor.astype(str))]
+    labelled = tmp_path / "lab.uwb.csv"
+    write_uwb_csv(UwbTable.from_arrays(t=t.t_s, anchor=t.anchor, range_m=t.range_m, true_range_m=true), labelled)
+    with_offsets = tmp_path / "site_off.toml"
+    with_offsets.write_text(site.read_text() + "\n[range_offsets_m]\n" + "".join(f"{a} = 0.5\n" for a in IDS))
+    trajs = []
+    for s in (site, with_offsets):
+        out = tmp_path / f"{s.stem}.csv"
+        run_captured(["localize", str(uwb), "--site", str(s), "--method", "rls", "--out", str(out),
+                      "--offset-from", str(labelled)])
+        trajs.append(read_trajectory(out).p_site)
+    np.testing.assert_allclose(trajs[0], trajs[1])

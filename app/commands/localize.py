@@ -17,7 +17,7 @@ from app.commands._common import print_json
 from calib.atomic import check_output_file
 from calib.errors import InputError
 from calib.measurement import UwbTable, concat
-from calib.site import read_site
+from calib.site import Site, read_site
 from calib.trajectory import Trajectory, read_trajectory, write_trajectory, write_tum
 from calib.uwbcsv import read_measurements
 from fusion.baselines import ConstantOffset, fit_constant_offset
@@ -102,6 +102,16 @@ def _model_columns(model_path: str, table: UwbTable) -> dict[str, np.ndarray]:
     return model.predict_table(table).columns()
 
 
+def _site_offsets(site: Site, *, baseline: bool) -> dict[str, float]:
+    """The site's [range_offsets_m], unless the constant-offset baseline (--offset-from) replaces them: both are
+    the same per-anchor offset, and subtracting both would take it out twice."""
+    offsets = site_range_offsets(site)
+    if baseline and offsets:
+        log.info("--offset-from given: the site's [range_offsets_m] are not applied")
+        return {}
+    return offsets
+
+
 def _say_unresolved(tag: str, summary: dict | None) -> None:
     """Observability is reported, not assumed: name what the walk could not resolve (on stderr, via logging)."""
     if summary and summary["unresolved_offsets"]:
@@ -124,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
     source = RangeSource(
         range_column=cols["range"], sigma_column=cols["sigma"], p_los_column=cols["p_los"],
         default_sigma_m=args.sigma_m, offset=offset, pm_threshold_db=args.pm_threshold_db, noise_rule=args.noise,
-        range_offsets_m=site_range_offsets(site),
+        range_offsets_m=_site_offsets(site, baseline=offset is not None),
     )
     selfcal = prior_from_site(site, anchors) if args.self_calibrate else None
     inputs = measurements_for_tags(table, anchors, source=source, columns=given)
