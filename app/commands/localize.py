@@ -17,7 +17,7 @@ from app.commands._common import print_json
 from calib.atomic import check_output_file
 from calib.errors import InputError
 from calib.measurement import UwbTable, concat
-from calib.site import read_site
+from calib.site import Site, read_site
 from calib.trajectory import Trajectory, read_trajectory, write_trajectory, write_tum
 from calib.uwbcsv import read_measurements
 from fusion.baselines import ConstantOffset, fit_constant_offset
@@ -26,6 +26,8 @@ from fusion.localize import (
     CORRECTED_COLUMNS, DEFAULT_SIGMA_M, METHODS, RangeSource, localize, measurements_for_tags, site_anchors,
 )
 from fusion.rls import RlsConfig
+from fusion.selfcal import prior_from_site
+from fusion.site_offsets import site_range_offsets
 from fusion.smoother import SmootherConfig
 from fusion.types import HeightProfile
 from models.artifact import load_model
@@ -79,6 +81,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--lag-s", type=float, default=3.0, help="fixed-lag window, s")
     s.add_argument("--accel-psd", type=float, default=1.0, help="constant-velocity acceleration PSD, m^2/s^3")
     s.add_argument("--no-covariance", action="store_true", help="skip the marginal covariances")
+    s.add_argument("--self-calibrate", action="store_true",
+                   help="estimate each anchor's constant range offset jointly with this walk's track (gtsam; "
+                        "prior from the site's [range_offsets_sigma_m], else 0 +- 0.5 m); unresolved ones named")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=run)
 
@@ -97,6 +102,23 @@ def _model_columns(model_path: str, table: UwbTable) -> dict[str, np.ndarray]:
     return model.predict_table(table).columns()
 
 
+def _site_offsets(site: Site, *, baseline: bool) -> dict[str, float]:
+    """The site's [range_offsets_m], unless the constant-offset baseline (--offset-from) replaces them: both are
+    the same per-anchor offset, and subtracting both would take it out twice."""
+    offsets = site_range_offsets(site)
+    if baseline and offsets:
+        log.info("--offset-from given: the site's [range_offsets_m] are not applied")
+        return {}
+    return offsets
+
+
+def _say_unresolved(tag: str, summary: dict | None) -> None:
+    """Observability is reported, not assumed: name what the walk could not resolve (on stderr, via logging)."""
+    if summary and summary["unresolved_offsets"]:
+        log.warning("tag '%s': the walk does not resolve the range offsets of anchors %s: kept at their priors",
+                    tag, ", ".join(summary["unresolved_offsets"]))
+
+
 def run(args: argparse.Namespace) -> int:
     for out in (args.out, args.tum):
         if out is not None:
@@ -112,7 +134,9 @@ def run(args: argparse.Namespace) -> int:
     source = RangeSource(
         range_column=cols["range"], sigma_column=cols["sigma"], p_los_column=cols["p_los"],
         default_sigma_m=args.sigma_m, offset=offset, pm_threshold_db=args.pm_threshold_db, noise_rule=args.noise,
+        range_offsets_m=_site_offsets(site, baseline=offset is not None),
     )
+    selfcal = prior_from_site(site, anchors) if args.self_calibrate else None
     inputs = measurements_for_tags(table, anchors, source=source, columns=given)
     if args.tag is not None:
         inputs = [i for i in inputs if i.tag == args.tag]
@@ -144,7 +168,8 @@ def run(args: argparse.Namespace) -> int:
                                 accel_psd_m2_s3=args.accel_psd, covariance=not args.no_covariance)
         near = None if args.start_near is None else np.array(args.start_near)
         est, info = localize(inp.meas, anchors, method=args.method, rls_config=rls_cfg, smoother_config=sm_cfg,
-                             near_site=near)
+                             near_site=near, self_calibration=selfcal)
+        _say_unresolved(inp.tag, info.get("self_calibration"))
         t_all.append(est.t_s)
         p_all.append(est.p_site)
         cd = est.cov_diag()
@@ -167,4 +192,8 @@ def run(args: argparse.Namespace) -> int:
         for tag, s in summary["tags"].items():
             print(f"tag '{tag}': {s['n_estimates']} estimates from {s['n_ranges']} ranges ({args.method}, "
                   f"{s['dim']}-D) -> {args.out}")
+            if "self_calibration" in s:
+                sc = s["self_calibration"]
+                print("  range offsets, m: " + ", ".join(
+                    f"{a} {v:+.3f} +- {sc['offsets_sigma_m'][a]:.3f}" for a, v in sc["offsets_m"].items()))
     return 0
