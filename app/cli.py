@@ -25,6 +25,7 @@ COMMAND_MODULES = (
     "app.commands.track",
     "app.commands.replay",
     "app.commands.localize",
+    "app.commands.batch",
     "app.commands.train",
     "app.commands.evaluate",
     "app.commands.correct",

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -28,6 +29,9 @@ from fusion.rls import RlsConfig
 from fusion.smoother import SmootherConfig
 from fusion.types import HeightProfile
 from models.artifact import load_model
+
+if TYPE_CHECKING:
+    from models.cascade import CascadeModel
 
 log = logging.getLogger(__name__)
 
@@ -90,17 +94,19 @@ def _fit_offset(paths: list[str]) -> ConstantOffset:
     return fit_constant_offset(lab.anchor, lab.range_m, lab.true_range_m)
 
 
-def _model_columns(model_path: str, table: UwbTable) -> dict[str, np.ndarray]:
+def _model_columns(model_path: str, table: UwbTable, model: CascadeModel | None = None) -> dict[str, np.ndarray]:
     """The cascade's outputs for every row (numpy inference), by the column names ``oluc correct`` writes."""
-    model = load_model(model_path)
+    model = load_model(model_path) if model is None else model
     return model.predict_table(table).columns()
 
 
-def run(args: argparse.Namespace) -> int:
+def compute_trajectory(args: argparse.Namespace, *, model: CascadeModel | None = None) -> tuple[Trajectory, dict]:
+    """What ``oluc localize`` computes from its parsed ``args``, without writing it. ``model``: the cascade
+    already loaded from ``args.model`` (``oluc batch`` loads it once per worker, not once per run)."""
     site = read_site(args.site)
     anchors = site_anchors(site)
     table = read_measurements(args.uwb)
-    given = _model_columns(args.model, table) if args.model else None
+    given = _model_columns(args.model, table, model) if args.model else None
     offset = _fit_offset(args.offset_from) if args.offset_from else None
     cols = {"range": args.range_column, "sigma": args.sigma_column, "p_los": args.p_los_column}
     if args.corrected or (given is not None and args.noise is None):
@@ -153,6 +159,11 @@ def run(args: argparse.Namespace) -> int:
     multi = len(inputs) > 1
     traj = Trajectory(np.concatenate(t_all), np.concatenate(p_all), np.concatenate(c_all),
                       np.concatenate(tag_all) if multi else None)
+    return traj, summary
+
+
+def run(args: argparse.Namespace) -> int:
+    traj, summary = compute_trajectory(args)
     write_trajectory(traj, args.out)
     if args.tum:
         write_tum(traj, args.tum)
