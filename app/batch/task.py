@@ -24,7 +24,7 @@ import numpy as np
 
 from app.batch.plan import RECORD_FORMAT, TaskSpec, file_sha256, split_method
 from app.commands._common import _clean
-from calib.errors import ModelError
+from calib.errors import ModelError, OlucError
 from calib.site import read_site
 from calib.trajectory import Trajectory, read_trajectory, write_trajectory, write_tum
 
@@ -90,8 +90,24 @@ def score_tags(est: Trajectory, task: TaskSpec, tags: list[str]) -> tuple[list[d
     return rows, errors
 
 
+class TaskError(OlucError):
+    """A task's own error (bad input, a model that does not fit), carried back to the client as its message."""
+
+
 def run_task(task: TaskSpec) -> dict:
-    """Localize and score one (run, method); write its CSV, TUM and record; return the record."""
+    """Localize and score one (run, method); write its CSV, TUM and record; return the record.
+
+    OLUC's errors come back as :class:`TaskError` raised afresh, without their ``__context__``: Dask pickles an
+    exception with its chain (tblib), and a chain that refers back to itself (an error re-raised from the wrapper
+    that held it) cannot be pickled, which would leave only the exception's repr."""
+    try:
+        return _run_task(task)
+    except OlucError as exc:
+        message = str(exc)
+    raise TaskError(message)
+
+
+def _run_task(task: TaskSpec) -> dict:
     from app.commands.localize import compute_trajectory
 
     t0 = time.perf_counter()
