@@ -161,3 +161,16 @@ def test_scheduler_and_workers_give_the_same_summary_when_a_worker_dies(
     with Client(address, timeout=30) as c:
         loads = c.run(lambda: cached_model.cache_info().misses)
     assert list(loads.values()) == [1]  # the survivor loaded the model once for all its oluc+ tasks
+
+
+def test_bench_runs_both_modes_on_a_small_case(capsys: pytest.CaptureFixture) -> None:
+    from bench_support import load_bench
+
+    bench = load_bench("bench_batch")
+    bench.main(["--mode", "speedup", "--walks", "2", "--minutes", "0.5", "--json"])
+    res = json.loads(capsys.readouterr().out)
+    assert res["runs"]["1"][0]["tasks"] == 8 and res["speedup"] > 0
+    assert 0 < res["scheduler_overhead"]["per_task_s"] < 1.0
+    bench.main(["--mode", "resume", "--walks", "2", "--minutes", "0.5", "--json"])
+    res = json.loads(capsys.readouterr().out)
+    assert res["max_abs_difference"] <= 1e-9 and res["identical_runs"] and res["second_skipped_tasks"] == 8
