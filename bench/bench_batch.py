@@ -122,6 +122,7 @@ def time_batch(walks: list[Path], out: Path, *, model: Path, workers: int) -> di
         raise RuntimeError(f"tasks failed: {res.failed[:3]}")
     busy = sum(r["elapsed_s"] for r in res.records)
     return {"workers": workers, "wall_s": wall, "tasks": len(res.records), "task_s_sum": busy,
+            "task_cpu_s_sum": sum(r["cpu_s"] for r in res.records),
             "outside_tasks_per_task_s": (wall * workers - busy) / len(res.records), "load_1min_before": load,
             "load_1min_after": os.getloadavg()[0]}
 
@@ -168,7 +169,7 @@ def _print(res: dict) -> None:
         for n, v in res["runs"].items():
             x = v[len(v) // 2]
             print(f"  {n} worker{'s' if n > 1 else ' '}: {res['median_wall_s'][n]:7.1f} s wall, {x['tasks']} tasks, "
-                  f"{x['task_s_sum']:.1f} s inside tasks, {x['outside_tasks_per_task_s'] * 1e3:.0f} ms per task "
+                  f"{x['task_s_sum']:.1f} s inside tasks ({x['task_cpu_s_sum']:.1f} s CPU), {x['outside_tasks_per_task_s'] * 1e3:.0f} ms per task "
                   f"outside them; load {x['load_1min_before']:.1f} -> {x['load_1min_after']:.1f}")
         so = res["scheduler_overhead"]
         print(f"  speed-up 2 vs 1: {res['speedup']:.2f} x (target >= {res['target']:g} x)")

@@ -211,6 +211,25 @@ class _Run:
     name = "walk"
 
 
+def test_progress_bar_counts_tasks_and_failures() -> None:
+    out = io.StringIO()
+    p = Progress(2, stream=out, bar=True)
+    fake = TaskSpec(_Run(), "raw+rls", None, None, Path("o"), "k")  # type: ignore[arg-type]
+    p.update(fake, None)
+    p.update(fake, "boom")
+    p.close()
+    text = out.getvalue()
+    assert "2/2" in text and "failed=1" in text and "ETA" not in text  # the bar, not the plain lines
+
+
+def test_unreachable_scheduler_is_one_line_exit_2(tmp_path: Path, monkeypatch, capsys) -> None:
+    monkeypatch.setattr(engine, "_CONNECT_TIMEOUT_S", 1)
+    run = _fake_run(tmp_path / "r")
+    assert main(["batch", str(run), "--out", str(tmp_path / "o"), "--scheduler", "tcp://127.0.0.1:1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("oluc batch: error: cannot reach the Dask scheduler at tcp://127.0.0.1:1") and "\n" not in err
+
+
 def test_one_line_errors() -> None:
     assert one_line(InputError("bad\nthing", path="f.csv", line=3)) == "f.csv:3: bad thing"
     assert one_line(KeyError("k")) == "KeyError: 'k'"
@@ -324,3 +343,11 @@ def test_cli_bad_input_is_one_line_exit_2(tmp_path: Path, capsys: pytest.Capture
     assert "--model" in capsys.readouterr().err
     assert main(["batch", str(run), "--out", str(tmp_path / "o"), "--workers", "0"]) == 2
     assert "at least 1" in capsys.readouterr().err
+
+
+def test_paths_are_absolute_for_workers_elsewhere(tmp_path: Path, monkeypatch) -> None:
+    _fake_run(tmp_path / "runs" / "a")
+    monkeypatch.chdir(tmp_path)
+    (task,) = plan_tasks(discover_runs(["runs/a"]), ["raw+rls"], Path("out"))
+    assert task.run.uwb == tmp_path / "runs" / "a" / "uwb.csv" and task.out_dir == tmp_path / "out" / "a"
+    assert task.run.site.is_absolute()

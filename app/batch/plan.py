@@ -94,7 +94,10 @@ def _run_name(path: Path) -> str:
 
 
 def _run_input(path: Path, site: Path | None) -> RunInput | None:
-    """The run at ``path``, or None when it is neither a run directory nor a measurement file."""
+    """The run at ``path``, or None when it is neither a run directory nor a measurement file. Paths are made
+    absolute: the workers of an existing cluster do not share the client's working directory."""
+    path = path.absolute()
+    site = None if site is None else site.absolute()
     if path.is_dir():
         uwb = next((path / n for n in ("uwb.csv", "uwb.log") if (path / n).exists()), None)
         if uwb is None:
@@ -196,6 +199,8 @@ def plan_tasks(runs: Sequence[RunInput], methods: Sequence[str], out_dir: Path, 
     if model is not None and not model.is_file():
         raise InputError("model file not found", path=model)
     model_sha = file_sha256(model) if model is not None else None
+    model = None if model is None else model.absolute()
+    out_dir = out_dir.absolute()
     hashes: dict[Path, str] = {}
     tasks = []
     for run in runs:

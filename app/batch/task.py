@@ -110,7 +110,7 @@ def run_task(task: TaskSpec) -> dict:
 def _run_task(task: TaskSpec) -> dict:
     from app.commands.localize import compute_trajectory
 
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     task.out_dir.mkdir(parents=True, exist_ok=True)
     args = localize_args(task, task.csv_path)
     model = cached_model(str(task.model), task.model_sha256) if task.model is not None else None
@@ -124,7 +124,7 @@ def _run_task(task: TaskSpec) -> dict:
                    "truth": None if task.run.truth is None else str(task.run.truth),
                    "model": None if task.model is None else str(task.model)},
         "rows": rows, "err_2d_m": errors, "localize": info["tags"],
-        "elapsed_s": time.perf_counter() - t0, "host": socket.gethostname(), "pid": os.getpid(),
+        "elapsed_s": time.perf_counter() - t0, "cpu_s": time.process_time() - cpu0, "host": socket.gethostname(), "pid": os.getpid(),
     })
     text = json.dumps(record, allow_nan=False)
     write_atomically(task.record_path, lambda p: p.write_text(text + "\n", encoding="utf-8"))
