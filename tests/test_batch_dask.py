@@ -174,3 +174,26 @@ def test_bench_runs_both_modes_on_a_small_case(capsys: pytest.CaptureFixture) ->
     bench.main(["--mode", "resume", "--walks", "2", "--minutes", "0.5", "--json"])
     res = json.loads(capsys.readouterr().out)
     assert res["max_abs_difference"] <= 1e-9 and res["identical_runs"] and res["second_skipped_tasks"] == 8
+
+
+def test_interrupted_batch_resumes_where_it_stopped(local_batch: tuple[dict, Path], walks: list[Path], model: Path,
+                                                    tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "app.cli", "batch", *map(str, walks), "--out", str(out), "--model", str(model),
+           "--workers", "1"]
+    batch = subprocess.Popen(cmd, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while len(list(out.glob("*/*.json"))) < 3:
+            assert batch.poll() is None and time.monotonic() < deadline, "the batch did not get going"
+            time.sleep(0.05)
+        batch.send_signal(signal.SIGINT)
+        _, stderr = batch.communicate(timeout=60)
+    finally:
+        if batch.poll() is None:
+            batch.kill()
+    assert batch.returncode == 130, stderr[-2000:]
+    assert not (out / "summary.json").exists()
+    done = len(list(out.glob("*/*.json")))
+    res, _ = _batch(*walks, "--out", out, "--model", model, "--workers", "2")
+    assert len(res["skipped_tasks"]) == done >= 3 and res["runs"] == local_batch[0]["runs"]
