@@ -174,7 +174,7 @@ def test_multi_tag_run_scores_each_tag(walks: list[Path], tmp_path: Path) -> Non
 
     src = walks[0]
     rows = list(csv.reader(io.StringIO(format_uwb_csv(read_measurements(src)))))
-    truth = list(csv.reader(open(src / "truth.csv", newline="")))
+    truth = list(csv.reader(io.StringIO((src / "truth.csv").read_text())))
     run = tmp_path / "two-tags"
     run.mkdir()
     (run / "site.toml").write_text((src / "site.toml").read_text())
@@ -322,7 +322,7 @@ def test_summary_csv_and_report_are_complete_and_offline(tmp_path: Path) -> None
                rec("loop", "oluc+gtsam", None, 0.4), rec("loop", "raw+gtsam", None, 0.7)]
     failed = [{"run": "broken", "method": "raw+gtsam", "error": "f.csv:2: <oops>"}]
     write_summary_csv([r for x in records for r in x["rows"]], tmp_path / "summary.csv")
-    back = list(csv.DictReader(open(tmp_path / "summary.csv")))
+    back = list(csv.DictReader(io.StringIO((tmp_path / "summary.csv").read_text())))
     assert len(back) == 6 and float(back[0]["rmse_2d_m"]) == 0.1 and back[4]["rmse_2d_m"] == ""
     write_report(records, failed, methods, tmp_path / "report.html")
     doc = (tmp_path / "report.html").read_text()

@@ -29,7 +29,7 @@ def _env() -> dict[str, str]:
 
 def _batch(*args: object, timeout_s: float = 300) -> tuple[dict, float]:
     t0 = time.perf_counter()
-    p = subprocess.run([sys.executable, "-m", "app.cli", "batch", *map(str, args), "--json"], env=_env(),
+    p = subprocess.run([sys.executable, "-m", "app.cli", "batch", *map(str, args), "--json"], env=_env(), check=False,
                        capture_output=True, text=True, timeout=timeout_s)
     assert p.returncode == 0, p.stderr[-3000:]
     return json.loads(p.stdout), time.perf_counter() - t0
