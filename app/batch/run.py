@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import time
@@ -91,6 +92,6 @@ def run_batch(
     records = [rec for t in tasks if (rec := done.get(t.record_path) or new.get((t.run.name, t.method)))]
     skipped = [(t.run.name, t.method) for t in tasks if t.record_path in done]
     out_dir.mkdir(parents=True, exist_ok=True)
-    result = BatchResult(records, skipped, outcome.failed, chosen, len(tasks), time.perf_counter() - t0)
+    result = BatchResult(records, skipped, outcome.failed, chosen, len(tasks), 0.0)
     write_outputs(out_dir, result)
-    return result
+    return dataclasses.replace(result, elapsed_s=time.perf_counter() - t0)
