@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
         print_json(res.as_json())
     else:
         print(f"{res.n_tasks} tasks ({len({r for r, _ in res.skipped})} runs with results reused, "
-              f"{len(res.skipped)} tasks skipped), {len(res.failed)} failed, in {res.elapsed_s:.1f} s -> "
+              f"{len(res.skipped)} tasks skipped), {len(res.failed)} failed, in {res.elapsed_s:.2f} s -> "
               f"{out / 'summary.csv'}, {out / 'report.html'}")
         for f in res.failed:
             print(f"failed: {f['run']} {f['method']}: {f['error']}")
