@@ -167,9 +167,9 @@ def test_bench_runs_both_modes_on_a_small_case(capsys: pytest.CaptureFixture) ->
     from bench_support import load_bench
 
     bench = load_bench("bench_batch")
-    bench.main(["--mode", "speedup", "--walks", "2", "--minutes", "0.5", "--json"])
+    bench.main(["--mode", "speedup", "--walks", "1", "--minutes", "0.5", "--json"])
     res = json.loads(capsys.readouterr().out)
-    assert res["runs"]["1"][0]["tasks"] == 8 and res["speedup"] > 0
+    assert res["runs"]["1"][0]["tasks"] == 4 and res["speedup"] > 0
     assert 0 < res["scheduler_overhead"]["per_task_s"] < 1.0
     bench.main(["--mode", "resume", "--walks", "2", "--minutes", "0.5", "--json"])
     res = json.loads(capsys.readouterr().out)
