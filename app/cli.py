@@ -26,6 +26,7 @@ COMMAND_MODULES = (
     "app.commands.track",
     "app.commands.replay",
     "app.commands.localize",
+    "app.commands.batch",
     "app.commands.train",
     "app.commands.evaluate",
     "app.commands.correct",
