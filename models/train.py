@@ -57,6 +57,9 @@ from models.features import ALL_FEATURES, Domain, Standardizer, choose_features,
 from models.infer import Mlp
 from models.networks import MlpShape, build_mlp, mlp_from_torch
 from models.splits import SplitKind, assign_parts, kfold
+from models.stacked import (
+    StackedMlp, StackSettings, fit_stacked, seeded_nets,
+)
 
 log = logging.getLogger(__name__)
 
@@ -113,12 +116,22 @@ class TrainConfig:
     # correction (on IIoT19's held-out links 18 % of LoS rows, at -0.3 m each), the mixture only its p-weighted share.
     combine: Combine = "mixture"
     features: tuple[str, ...] | None = None  # None: every default feature the data holds
+    # "stacked": networks of one depth and activation on one partition train as one batched network (issue 19);
+    # "legacy": one network at a time, the loop before it
+    scheme: str = "stacked"
+
+    def __post_init__(self) -> None:
+        if self.scheme not in SCHEMES:
+            raise ValueError(f"unknown training scheme {self.scheme!r}, expected one of {SCHEMES}")
 
     def net(self, name: str) -> NetConfig:
         return {"lanann": self.lanann, "lbcann": self.lbcann, "nbcann": self.nbcann}[name]
 
     def as_dict(self) -> dict:
         return asdict(self)
+
+
+SCHEMES = ("stacked", "legacy")
 
 
 # The default --grid: small on purpose (16 settings per network), around Table I.
@@ -439,20 +452,122 @@ def run_job(job: Job, progress: bool = False) -> JobResult:
         torch.set_num_threads(threads)
 
 
-def run_jobs(jobs: Sequence[Job], *, workers: int = 1, progress: bool = False, desc: str = "training"
-             ) -> list[JobResult]:
-    """Results in job order. ``workers > 1`` trains jobs in that many spawned processes (one torch thread each)."""
-    if workers <= 1 or len(jobs) <= 1:
-        return [run_job(j, progress) for j in jobs]
+def _stack_key(j: Job) -> tuple:
+    """Jobs with one key train as one stack: one network on one partition, settings that differ only in width,
+    learning rate and weight decay (the grid's units and lr_factor axes, and an ensemble's members)."""
+    c = j.cfg
+    return (j.name, repr(j.key), j.seed, j.cols, j.sigma_cfg, c.layers, c.activation, c.batch_size, c.input_noise,
+            c.max_epochs, c.patience, c.patience_rows)
+
+
+def _stacks(jobs: Sequence[Job]) -> list[list[int]]:
+    groups: dict[tuple, list[int]] = {}
+    for i, j in enumerate(jobs):
+        groups.setdefault(_stack_key(j), []).append(i)
+    return list(groups.values())
+
+
+def run_stack(jobs: Sequence[Job]) -> list[JobResult]:
+    """Train jobs of one :func:`_stack_key` at once (single-threaded torch: the caller runs stacks side by side)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _run_stack(jobs)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _settings(cfgs: Sequence[NetConfig], n_train: int) -> StackSettings:
+    c = cfgs[0]
+    return StackSettings(tuple(k.lr for k in cfgs), tuple(k.weight_decay for k in cfgs), c.batch_size,
+                         c.input_noise, c.max_epochs, c.patience_epochs(n_train))
+
+
+def _run_stack(jobs: Sequence[Job]) -> list[JobResult]:
+    j0 = jobs[0]
+    n_in = j0.x.shape[1]
+    cols = list(j0.cols) if j0.cols is not None else list(range(n_in))
+    x, y = torch.from_numpy(np.ascontiguousarray(j0.x[:, cols])), torch.from_numpy(j0.y)
+    xv, yv = torch.from_numpy(np.ascontiguousarray(j0.xv[:, cols])), torch.from_numpy(j0.yv)
+    classifier = j0.name == "lanann"
+    owner = [i for i, j in enumerate(jobs) for _ in range(j.cfg.members)]
+    cfgs = [j.cfg for j in jobs for _ in range(j.cfg.members)]
+    seeds = [j.seed + 1000 * m for j in jobs for m in range(j.cfg.members)]
+    specs = [(x.shape[1], c.layers, c.units, c.activation) for c in cfgs]
+    stack = StackedMlp(seeded_nets(specs, seeds, zero_output=not classifier), j0.cfg.activation)
+    rep = fit_stacked(stack, "bce" if classifier else "mse", x, y, xv, yv,
+                      _settings(cfgs, len(x)), seed=j0.seed)
+    with torch.no_grad():
+        out_t, out_v = stack.forward(x), stack.forward(xv)
+    per_job = []
+    for i, job in enumerate(jobs):
+        ks = [k for k, o in enumerate(owner) if o == i]
+        reports = tuple(FitReport(rep.epochs[k], rep.best_epoch[k], rep.best_val_loss[k], rep.seconds / len(owner))
+                        for k in ks)
+        nets = tuple(_widen(stack.member(k), cols, n_in) for k in ks)
+        per_job.append((nets, reports, out_t[ks].mean(dim=0), out_v[ks].mean(dim=0)))
+    if classifier:
+        return [JobResult(j.name, j.key, j.cfg, nets, None, 0.0, float(_bce(ev.unsqueeze(1), yv)), reports, None, 1.0)
+                for j, (nets, reports, _, ev) in zip(jobs, per_job)]
+    shrink = [_shrinkage(ev, yv) for (_, _, _, ev) in per_job]
+    r = torch.stack([y - s * et for s, (_, _, et, _) in zip(shrink, per_job)])
+    rv = torch.stack([yv - s * ev for s, (_, _, _, ev) in zip(shrink, per_job)])
+    sc = j0.sigma_cfg or SIGMA_DEFAULT
+    snets = seeded_nets([(x.shape[1], sc.layers, sc.units, sc.activation)] * len(jobs), [j0.seed + 1] * len(jobs),
+                        zero_output=True)
+    with torch.no_grad():
+        for net, res in zip(snets, r):
+            net[-1].bias.fill_(math.log(max(float(res.std()), 1e-6)))
+    sig = StackedMlp(snets, sc.activation)
+    srep = fit_stacked(sig, "nll", x, r, xv, rv, _settings([sc] * len(jobs), len(x)), seed=j0.seed + 1)
+    with torch.no_grad():
+        sv = torch.exp(sig.forward(xv))
+        scale = torch.sqrt(torch.mean((rv / sv) ** 2, dim=1))
+    out = []
+    for i, (job, (nets, reports, _, _)) in enumerate(zip(jobs, per_job)):
+        nets = tuple(_scale_output(n, shrink[i]) for n in nets)
+        sigma_net = _widen(sig.member(i), cols, n_in)
+        if job.clamp is not None:
+            nets = tuple(_clamped(n, *job.clamp) for n in nets)
+            sigma_net = _clamped(sigma_net, *job.clamp)
+        sr = FitReport(srep.epochs[i], srep.best_epoch[i], srep.best_val_loss[i], srep.seconds / len(jobs))
+        out.append(JobResult(job.name, job.key, job.cfg, nets, sigma_net, math.log(float(scale[i])),
+                             float(torch.mean(rv[i] * rv[i])), reports, sr, shrink[i]))
+    return out
+
+
+def run_jobs(jobs: Sequence[Job], *, workers: int = 1, progress: bool = False, desc: str = "training",
+             scheme: str = "stacked") -> list[JobResult]:
+    """Results in job order. ``scheme`` "stacked" trains the jobs of one :func:`_stack_key` as one stacked network
+    (models.stacked); "legacy" trains each network alone (the loop before issue 19). ``workers > 1`` trains them in
+    that many spawned processes (one torch thread each)."""
+    if scheme not in SCHEMES:
+        raise ValueError(f"unknown training scheme {scheme!r}, expected one of {SCHEMES}")
+    if scheme == "legacy":
+        units: list[list[int]] = [[i] for i in range(len(jobs))]
+        fn: Callable[[list[Job]], list[JobResult]] = _run_alone
+    else:
+        units, fn = _stacks(jobs), run_stack
     results: list[JobResult | None] = [None] * len(jobs)
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=get_context("spawn")) as pool:
-        futures = {pool.submit(run_job, j): i for i, j in enumerate(jobs)}
+    if workers <= 1 or len(units) <= 1:
+        for u in units:
+            for i, r in zip(u, fn([jobs[i] for i in u])):
+                results[i] = r
+        return [r for r in results if r is not None]
+    with ProcessPoolExecutor(max_workers=min(workers, len(units)), mp_context=get_context("spawn")) as pool:
+        futures = {pool.submit(fn, [jobs[i] for i in u]): u for u in units}
         bar = tqdm(total=len(jobs), desc=desc, disable=not progress, file=sys.stderr, unit="net")
         for fut in as_completed(futures):
-            results[futures[fut]] = fut.result()
-            bar.update(1)
+            u = futures[fut]
+            for i, r in zip(u, fut.result()):
+                results[i] = r
+            bar.update(len(u))
         bar.close()
     return [r for r in results if r is not None]
+
+
+def _run_alone(jobs: list[Job]) -> list[JobResult]:
+    return [run_job(j) for j in jobs]
 
 
 # --- the cascade --------------------------------------------------------------------------------------------------
@@ -674,7 +789,8 @@ def train_cascade(
     p = prepare(data, parts == 0, parts == 1, config.target)
     nets = grid_configs(config, grid) if grid is not None else None
     jobs = make_jobs(p, config, seed=seed, nets=nets)
-    results = _best(run_jobs(jobs, workers=workers, progress=progress, desc="grid" if grid else "training"))
+    results = _best(run_jobs(jobs, workers=workers, progress=progress, desc="grid" if grid else "training",
+                                 scheme=config.scheme))
     fit_rows = data.select(parts < 2)
     info = {
         "data_sha256": data.sha256(),
@@ -733,7 +849,7 @@ def cross_validate(
         p = prepare(data, tr, va, config.target)
         preps.append(p)
         jobs += make_jobs(p, config, seed=seed, key=f, nets=nets)
-    results = run_jobs(jobs, workers=workers, progress=progress, desc=f"{k}-fold CV")
+    results = run_jobs(jobs, workers=workers, progress=progress, desc=f"{k}-fold CV", scheme=config.scheme)
     per_fold: list[dict] = []
     preds: list[Predictions] = []
     fits: list[dict] = []

@@ -207,3 +207,96 @@ def test_shrinkage_fits_the_validation_rows_and_stays_in_0_1() -> None:
     assert _shrinkage(-target, target) == 0.0
     assert _shrinkage(torch.randn(5000, generator=g), target) < 0.05
     assert _shrinkage(torch.zeros(5000), target) == 1.0  # an untrained output is the offset already
+
+
+# --- the stacked scheme (issue 19) ---------------------------------------------------------------------------------
+
+
+def test_stacked_adam_is_torch_adam_per_member() -> None:
+    """The flat-block Adam with per-member lr and weight decay takes torch.optim.Adam's steps, member by member."""
+    import torch
+
+    from models.stacked import _adam_step
+
+    g = torch.Generator().manual_seed(0)
+    p0 = torch.randn(3, 7, generator=g)
+    grads = [torch.randn(3, 7, generator=g) for _ in range(5)]
+    lr, wd = [0.05, 0.01, 0.2], [0.0, 1e-3, 0.1]
+    p = p0.clone()
+    state = {"t": 0, "m": torch.zeros_like(p), "v": torch.zeros_like(p)}
+    for gr in grads:
+        _adam_step(p, gr, state, torch.tensor(lr).unsqueeze(1), torch.tensor(wd).unsqueeze(1))
+    for i in range(3):
+        q = p0[i].clone().requires_grad_(True)
+        opt = torch.optim.Adam([q], lr=lr[i], weight_decay=wd[i])
+        for gr in grads:
+            q.grad = gr[i].clone()
+            opt.step()
+        torch.testing.assert_close(p[i], q.detach(), rtol=1e-5, atol=1e-6)
+
+
+def test_stacked_members_of_different_widths_are_their_own_networks() -> None:
+    """Padding a narrow member to the stack's width changes nothing: the stack's outputs are each member's Mlp
+    (unpadded, its own width) on the same inputs, before and after training, and each member stops on its own."""
+    import torch
+
+    from models.stacked import StackedMlp, StackSettings, fit_stacked, mse_per_member, seeded_nets
+
+    g = torch.Generator().manual_seed(1)
+    x, xv = torch.randn(600, 3, generator=g), torch.randn(200, 3, generator=g)
+    f = lambda a: torch.sin(2 * a[:, 0]) + a[:, 1] * a[:, 2]  # noqa: E731
+    y, yv = f(x), f(xv)
+    nets = seeded_nets([(3, 2, 4, "relu"), (3, 2, 12, "relu"), (3, 2, 7, "relu")], [0, 1, 2], zero_output=False)
+    stack = StackedMlp(nets, "relu")
+    with torch.no_grad():
+        for i, net in enumerate(nets):
+            torch.testing.assert_close(stack.forward(x)[i], net(x)[:, 0])
+    rep = fit_stacked(stack, "mse", x, y, xv, yv,
+                      StackSettings((0.02, 0.02, 1e-5), (0.0, 1e-3, 0.0), 64, 0.0, 60, 4), seed=0)
+    with torch.no_grad():
+        out_v = stack.forward(xv)
+        val = mse_per_member(out_v, yv.expand(3, -1))
+    for i, units in enumerate((4, 12, 7)):
+        mlp = stack.member(i)
+        assert mlp.hidden_units == (units, units)
+        np.testing.assert_allclose(mlp.forward(xv.double().numpy())[:, 0], out_v[i].double().numpy(), atol=1e-5)
+        assert float(val[i]) == pytest.approx(rep.best_val_loss[i], rel=1e-5)   # left at its best state
+    assert rep.best_val_loss[1] < 0.5 * rep.best_val_loss[2]   # a tiny learning rate learns little
+    assert len(set(rep.epochs)) > 1    # members stop on their own
+
+
+@pytest.mark.parametrize("activation,loss", [("sigmoid", "bce"), ("relu", "mse"), ("tanh", "nll")])
+def test_stacked_gradient_is_autograds(activation, loss) -> None:
+    import torch
+
+    from models.stacked import LOSSES, StackedMlp, seeded_nets
+
+    g = torch.Generator().manual_seed(2)
+    nets = seeded_nets([(4, 3, 5, activation), (4, 3, 9, activation)], [3, 4], zero_output=False)
+    stack = StackedMlp(nets, activation)
+    x = torch.randn(2, 50, 4, generator=g)
+    y = (torch.rand(2, 50, generator=g) > 0.5).float() if loss == "bce" else torch.randn(2, 50, generator=g)
+    (auto,) = torch.autograd.grad(LOSSES[loss](stack.forward(x), y).sum(), stack.params)
+    torch.testing.assert_close(stack.gradient(x, y, loss), auto, rtol=1e-4, atol=1e-6)
+    assert torch.all(stack.gradient(x, y, loss)[stack.mask == 0] == 0)
+
+
+def test_grid_trains_in_stacks_and_the_legacy_scheme_stays(table) -> None:
+    """The default grid's 16 settings of a network on one partition are 4 stacks (layers x activation); the legacy
+    scheme trains each alone and gives a model of the same quality."""
+    from models.train import _stacks, make_jobs, prepare
+    from models.train import Labelled
+
+    data = Labelled.of(table)
+    parts = np.arange(len(data.x)) % 5 == 0
+    p = prepare(data, ~parts, parts, "bias")
+    jobs = make_jobs(p, TrainConfig(), seed=0, nets=grid_configs(TrainConfig()))
+    stacks = _stacks(jobs)
+    assert len(jobs) == 48 and len(stacks) == 12 and all(len(s) == 4 for s in stacks)
+    assert all(len({jobs[i].name for i in s}) == 1 for s in stacks)
+    legacy = train_cascade(table, config=replace(fast(members=1), scheme="legacy"), seed=0).figures["test"]
+    stacked = train_cascade(table, config=fast(members=1), seed=0).figures["test"]
+    assert abs(legacy["accuracy"] - stacked["accuracy"]) < 0.03
+    assert stacked["nbcann_rmse_nlos_m"] < 1.3 * legacy["nbcann_rmse_nlos_m"]
+    with pytest.raises(ValueError, match="scheme"):
+        train_cascade(table, config=replace(fast(), scheme="bogus"))

@@ -1,4 +1,5 @@
-"""``oluc train DATA... --out MODEL [--split grouped|blocked|random] [--cv K] [--grid] [--seed N] [--json]``"""
+"""``oluc train DATA... --out MODEL [--split grouped|blocked|random] [--cv K] [--grid] [--seed N]
+[--scheme stacked|legacy] [--json]``"""
 
 from __future__ import annotations
 
@@ -41,6 +42,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--combine", choices=("routed", "mixture"), default="mixture",
                    help="corrected range: the p-weighted mixture (default) or the paper's eq. (8) routing at p = 0.5")
     p.add_argument("--workers", type=int, default=2, help="training processes (default 2)")
+    p.add_argument("--scheme", choices=("stacked", "legacy"), default="stacked",
+                   help="stacked: a network's grid settings and ensemble members train as one batched network "
+                        "(default); legacy: one network at a time (the loop before issue 19)")
     p.add_argument("--val-frac", type=float, default=0.15, help="validation share (default 0.15)")
     p.add_argument("--test-frac", type=float, default=0.15, help="held-out test share without --cv (default 0.15)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
@@ -107,7 +111,8 @@ def run(args: argparse.Namespace) -> int:
 
     table = _read(args.data)
     features = parse_feature_list(args.features) if args.features else None
-    config = replace(TrainConfig(), target=args.target, combine=args.combine, features=features)
+    config = replace(TrainConfig(), target=args.target, combine=args.combine, features=features,
+                     scheme=args.scheme)
     grid = _grid(args, dict(DEFAULT_GRID))
     progress = sys.stderr.isatty()
     if args.workers < 1:
