@@ -23,6 +23,10 @@ Design choices (measured on Fontaine IIoT19 with whole links held out; see the r
   onto a late path) are left out of the regressors' rows; LaNANN keeps them (their class label is sound).
 - Each regressor has a small sigma head trained with the Gaussian NLL on the regressor's training residuals, then
   scaled so that its validation residuals have unit variance in sigma units (calibration on validation residuals).
+- Speed (issue 19): a training step of one Table I network is Python and autograd overhead, not arithmetic. The
+  networks of one depth and activation on one partition (a grid's widths and learning rates, an ensemble's members,
+  and then their sigma heads) train as one stacked network (models.stacked); stacks, not networks, go to the
+  worker processes. ``TrainConfig(scheme="legacy")`` (``oluc train --scheme legacy``) keeps the one-network loop.
 """
 
 from __future__ import annotations
@@ -57,9 +61,7 @@ from models.features import ALL_FEATURES, Domain, Standardizer, choose_features,
 from models.infer import Mlp
 from models.networks import MlpShape, build_mlp, mlp_from_torch
 from models.splits import SplitKind, assign_parts, kfold
-from models.stacked import (
-    StackedMlp, StackSettings, fit_stacked, seeded_nets,
-)
+from models.stacked import StackedMlp, StackSettings, fit_stacked, seeded_nets
 
 log = logging.getLogger(__name__)
 
