@@ -165,13 +165,14 @@ def isolated_faults(
     the running median with it and is kept.
     """
     b = np.asarray(bias_m, dtype=np.float64)
-    g = np.asarray(group).astype(str)
+    _, code = np.unique(np.asarray(group).astype(str), return_inverse=True)
     out = np.zeros(len(b), dtype=bool)
     h = window // 2
-    for key in np.unique(g):
-        idx = np.flatnonzero(g == key)
-        if t_s is not None:
-            idx = idx[np.argsort(np.asarray(t_s)[idx], kind="stable")]
+    # one sort by (link, time or row) instead of a pass over all rows per link: links become contiguous runs
+    order = np.lexsort((np.asarray(t_s), code) if t_s is not None else (np.arange(len(b)), code))
+    starts = np.flatnonzero(np.r_[True, np.diff(code[order]) != 0, True])
+    for a, e in zip(starts[:-1], starts[1:]):
+        idx = order[a:e]
         if len(idx) < 3:
             continue
         padded = np.pad(b[idx], h, mode="edge")

@@ -300,3 +300,26 @@ def test_grid_trains_in_stacks_and_the_legacy_scheme_stays(table) -> None:
     assert stacked["nbcann_rmse_nlos_m"] < 1.3 * legacy["nbcann_rmse_nlos_m"]
     with pytest.raises(ValueError, match="scheme"):
         train_cascade(table, config=replace(fast(), scheme="bogus"))
+
+
+def test_isolated_faults_match_a_per_link_reference() -> None:
+    """The one-sort form flags what a pass per link (in time order, ties in row order) flags."""
+    from models.train import isolated_faults
+
+    def reference(b, g, t):
+        out = np.zeros(len(b), dtype=bool)
+        for key in np.unique(g):
+            idx = np.flatnonzero(g == key)
+            if t is not None:
+                idx = idx[np.argsort(t[idx], kind="stable")]
+            if len(idx) >= 3:
+                med = np.median(np.lib.stride_tricks.sliding_window_view(np.pad(b[idx], 4, mode="edge"), 9), axis=1)
+                out[idx] = np.abs(b[idx] - med) > 0.75
+        return out
+
+    rng = np.random.default_rng(5)
+    for n in (0, 1, 2, 500, 2000):
+        g = rng.integers(0, 40, n).astype(str)
+        b, t = rng.standard_t(2, n) * 0.5, np.round(rng.uniform(0, 20, n), 1)   # rounded: ties in time
+        for ts in (t, None):
+            np.testing.assert_array_equal(isolated_faults(b, g, ts), reference(b, g, ts))
