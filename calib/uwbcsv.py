@@ -210,11 +210,16 @@ class _Reader:
             else:
                 try:
                     got, ext = self._row(cells, line)
+                    failed = None
                 except _RowError as exc:
                     if self.drop:
                         self.dropped += 1
                         continue
-                    raise exc.err from None
+                    failed = exc.err
+                if failed is not None:
+                    # Raised outside the handler: inside it, the error's context would be the _RowError that holds
+                    # it, a cycle that Dask's and multiprocessing's traceback pickling recurse on without end.
+                    raise failed
             for (_, name), v in zip(self.known, got):
                 values[name].append(v)
             for (_, name), v in zip(self.extra, ext):

@@ -162,3 +162,16 @@ def test_non_utf8_is_input_error(tmp_path):
     with pytest.raises(InputError) as exc:
         read_uwb_csv(p)
     assert exc.value.line == 2
+
+
+def test_a_row_error_has_no_exception_chain_back_to_itself(tmp_path):
+    """Dask and multiprocessing pickle an error with its context chain; a cycle there never ends."""
+    p = tmp_path / "bad.csv"
+    p.write_text("t,anchor,range_m\n1,A1,abc\n")
+    with pytest.raises(InputError) as info:
+        read_measurements(p)
+    seen, e = set(), info.value
+    while e is not None:
+        assert id(e) not in seen, "the error's __context__ chain loops"
+        seen.add(id(e))
+        e = e.__context__ or e.__cause__
