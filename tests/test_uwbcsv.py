@@ -170,8 +170,9 @@ def test_a_row_error_has_no_exception_chain_back_to_itself(tmp_path):
     p.write_text("t,anchor,range_m\n1,A1,abc\n")
     with pytest.raises(InputError) as info:
         read_measurements(p)
-    seen, e = set(), info.value
-    while e is not None:
-        assert id(e) not in seen, "the error's __context__ chain loops"
+    seen, todo = set(), [info.value]
+    while todo:  # the chain and every exception an exception holds, as a pickler walks them
+        e = todo.pop()
+        assert id(e) not in seen, "the error's chain loops back"
         seen.add(id(e))
-        e = e.__context__ or e.__cause__
+        todo += [x for x in (e.__context__, e.__cause__, *vars(e).values()) if isinstance(x, BaseException)]
