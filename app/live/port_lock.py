@@ -91,15 +91,24 @@ def lock_port(port: str, *, lock_dir: Path | None = None) -> PortLock:
     return PortLock(port, fds)
 
 
-def _lock_one(port: str, name: str, path: Path) -> int:
+# The lock directory is world-writable: a lock file planted there as a symlink must not be followed (the PID write
+# would truncate whatever it points at).
+_OPEN_FLAGS = os.O_CLOEXEC | os.O_NOFOLLOW
+
+
+def _open_lock_file(port: str, path: Path) -> tuple[int, bool]:
     try:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
-        writable = True
-    except PermissionError:  # another user's lock file: locking it still works read-only
-        fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC)
-        writable = False
+        try:
+            return os.open(path, os.O_RDWR | os.O_CREAT | _OPEN_FLAGS, 0o644), True
+        except PermissionError:  # another user's lock file: locking it still works read-only
+            return os.open(path, os.O_RDONLY | _OPEN_FLAGS), False
     except OSError as exc:
-        raise PortBusy(f"cannot create the lock file {path} for port {port}: {exc.strerror}") from None
+        why = "it is a symbolic link, not a lock file" if exc.errno == errno.ELOOP else exc.strerror
+        raise PortBusy(f"cannot create the lock file {path} for port {port}: {why}") from None
+
+
+def _lock_one(port: str, name: str, path: Path) -> int:
+    fd, writable = _open_lock_file(port, path)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError as exc:
