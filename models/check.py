@@ -199,10 +199,14 @@ def check_model_outputs(model: Any) -> None:
         for q in ("p01", "p99"):
             rows.append(np.array([getattr(model.domain.features[f], q) for f in model.features]))
     x = np.array(rows, dtype=np.float64)
+    # The C kernel clamps its exp and takes NaN-free inputs, so a hidden layer that overflowed comes out finite
+    # (and wrong) there: numpy's float32 run, which carries the inf/NaN through, is checked beside it.
+    runs = (("float32", lambda: model.predict(x)), ("float32", lambda: model._predict_numpy(x, exact=False)),
+            ("float64", lambda: model.predict(x, exact=True)))
     with np.errstate(all="ignore"):
-        for exact in (False, True):
-            out = model.predict(x, exact=exact)
+        for precision, run in runs:
+            out = run()
             for name, col in out.columns().items():
                 if not np.all(np.isfinite(col)) or (name.startswith("sigma") and not np.all(col > 0)):
                     raise ModelError(f"model: gives {name} = {col.tolist()} where it was trained "
-                                     f"({'float64' if exact else 'float32'}): its weights overflow")
+                                     f"({precision}): its weights overflow")
