@@ -7,11 +7,15 @@ import contextlib
 import importlib
 import io
 import logging
+import os
 import re
+import signal
 import sys
-from typing import Any, Sequence
+import threading
+from pathlib import Path
+from typing import Any, Iterator, Sequence
 
-from calib.errors import OlucError
+from calib.errors import OlucError, OutputError
 
 log = logging.getLogger(__name__)
 
@@ -63,21 +67,82 @@ def one_line(exc: OlucError) -> str:
     return re.sub(r"[\x00-\x1f\x7f]", lambda m: f"\\x{ord(m.group()):02x}", text)
 
 
+# The arguments that name files a command writes; every other string argument may name something it reads.
+_OUTPUT_DESTS = ("out", "tum", "record")
+# What a command reads from a run directory given as input (the files ``simulate`` and ``import`` write).
+_RUN_DIR_INPUTS = ("uwb.log", "uwb.csv", "labels.uwb.csv", "mocap.csv", "site.toml", "clock.toml", "truth.csv")
+
+
+def _input_paths(args: argparse.Namespace) -> Iterator[Path]:
+    for dest, value in vars(args).items():
+        if dest in _OUTPUT_DESTS or dest == "func":
+            continue
+        for v in value if isinstance(value, (list, tuple)) else [value]:
+            if isinstance(v, str) and v:
+                p = Path(v)
+                yield p
+                if p.is_dir():
+                    yield from (p / name for name in _RUN_DIR_INPUTS)
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return os.path.samefile(a, b) and a.is_file()
+    except (OSError, ValueError):
+        return False
+
+
+def refuse_output_onto_input(args: argparse.Namespace) -> None:
+    """An output file that is also one of the command's inputs (the same file by any name) would be replaced by
+    what was computed from it: refused before any work."""
+    outputs = [Path(v) for d in _OUTPUT_DESTS if isinstance(v := getattr(args, d, None), str) and v]
+    if not outputs:
+        return
+    inputs = list(_input_paths(args))
+    for out in outputs:
+        for src in inputs:
+            if _same_file(out, src):
+                raise OutputError(f"is also an input of this command ({src}); give another path", path=out)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where Ctrl-C would be, so that the same clean-up runs (no ``DIR.partial``, no temporary)."""
+
+
+def _raise_terminated(signum: int, frame: object) -> None:
+    raise Terminated
+
+
+def install_termination_handler() -> Any:
+    """SIGTERM raises :class:`Terminated` (on the main thread); returns the previous handler."""
+    if threading.current_thread() is not threading.main_thread():
+        return signal.getsignal(signal.SIGTERM)
+    return signal.signal(signal.SIGTERM, _raise_terminated)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    previous = install_termination_handler()
     try:
+        refuse_output_onto_input(args)
         rc = args.func(args)
     except OlucError as exc:
         print(f"oluc {args.command}: error: {one_line(exc)}", file=sys.stderr)
         return 2
+    except Terminated:
+        print(f"oluc {args.command}: terminated", file=sys.stderr)
+        return 128 + signal.SIGTERM
     except KeyboardInterrupt:
         print(f"oluc {args.command}: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:
         return 0
+    finally:
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, previous)
     return int(rc or 0)
 
 

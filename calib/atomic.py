@@ -203,21 +203,30 @@ def write_text_atomic(path: str | Path, text: str, *, encoding: str = "utf-8") -
 
 @contextlib.contextmanager
 def _sigint_deferred() -> Iterator[None]:
-    """Ctrl-C waits until the block is done (a rename pair or a clean-up must not be cut in half), then is raised."""
+    """Ctrl-C and SIGTERM wait until the block is done (a rename pair or a clean-up must not be cut in half), then
+    the signal's own handler runs (raising KeyboardInterrupt for Ctrl-C)."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     got: list[int] = []
-    before = signal.signal(signal.SIGINT, lambda signum, frame: got.append(signum))
+    before = {sig: signal.signal(sig, lambda signum, frame: got.append(signum))
+              for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, before)
-    if not got or before is signal.SIG_IGN:
+        for sig, handler in before.items():
+            signal.signal(sig, handler)
+    if not got:
         return
-    if callable(before):
-        before(signal.SIGINT, None)
-    raise KeyboardInterrupt
+    sig = got[0]
+    handler = before[sig]
+    if handler is signal.SIG_IGN:
+        return
+    if callable(handler):
+        handler(sig, None)
+    if sig == signal.SIGINT:
+        raise KeyboardInterrupt
+    os.kill(os.getpid(), sig)  # SIG_DFL: delivered again now that the block is done
 
 
 def _fsync_tree(root: Path) -> None:
