@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib.errors import ConfigError
+from calib.inputfile import read_regular
 
 _BOM = b"\xef\xbb\xbf"
 # A configuration file is a few kilobytes; a larger one is something else, and tomllib would hold all of it.
@@ -39,8 +40,7 @@ class TomlDoc:
 def load_toml(path: str | Path) -> TomlDoc:
     path_s = str(path)
     try:
-        with open(path, "rb") as fh:
-            raw = fh.read(MAX_BYTES + 1)
+        raw = read_regular(path, MAX_BYTES)
     except OSError as exc:
         raise ConfigError(f"cannot read: {exc.strerror or exc}", path=path_s) from None
     if len(raw) > MAX_BYTES:

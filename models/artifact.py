@@ -28,6 +28,7 @@ import numpy as np
 
 from calib.atomic import write_text_atomic
 from calib.errors import ModelError
+from calib.inputfile import read_regular
 from models.cascade import CLASSES, CascadeModel, Regressor
 from models.check import check_model_body, check_model_outputs
 from models.features import ALL_FEATURES, Domain, Standardizer
@@ -165,8 +166,7 @@ def load_model(path: str | Path) -> CascadeModel:
     by :func:`models.check.check_model_body` and finite outputs, is a ModelError naming the file and the field."""
     p = Path(path)
     try:
-        with open(p, "rb") as fh:
-            raw = fh.read(MAX_BYTES + 1)
+        raw = read_regular(p, MAX_BYTES)
     except FileNotFoundError:
         raise ModelError(f"{p}: model file not found") from None
     except OSError as exc:

@@ -12,6 +12,7 @@ from pathlib import Path
 from app.commands._common import print_json
 from calib.atomic import check_output_file
 from calib.errors import ConfigError, InputError
+from calib.inputfile import read_regular
 from calib.measurement import UwbTable, concat
 from calib.uwbcsv import read_measurements
 from models.artifact import save_model
@@ -76,17 +77,21 @@ def _grid_value(key: str, v: object, path: str) -> object:
     return v
 
 
+# A grid is a few lines; a larger file is something else (and /dev/zero never ends).
+_MAX_GRID_BYTES = 1_000_000
+
+
 def _grid(args: argparse.Namespace, default: dict) -> dict | None:
     if not args.grid_file:
         return dict(default) if args.grid else None
     path = args.grid_file
     try:
-        text = Path(path).read_bytes().decode("utf-8-sig")  # a BOM is accepted
+        text = read_regular(path, _MAX_GRID_BYTES).decode("utf-8-sig")  # a BOM is accepted
     except OSError as exc:
         raise ConfigError(f"cannot read: {exc.strerror or exc}", path=path) from None
     except UnicodeDecodeError as exc:
         raise ConfigError(f"not UTF-8 text (byte {exc.start})", path=path) from None
-    if len(text) > 1_000_000 or max(text.count("["), text.count("{")) > 10_000:
+    if len(text) > _MAX_GRID_BYTES or max(text.count("["), text.count("{")) > 10_000:
         raise ConfigError("too large or too deeply nested for a grid", path=path)
     try:
         grid = json.loads(text, parse_constant=lambda c: c)  # NaN/Infinity stay strings: refused as values
