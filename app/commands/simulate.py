@@ -12,6 +12,9 @@ from calib.sim.scenarios import get_scenario, scenario_names
 
 log = logging.getLogger(__name__)
 
+# A day of session; the generator holds a run in memory, and ``inf`` would never end.
+MAX_MINUTES = 24 * 60.0
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -34,6 +37,11 @@ def run(args: argparse.Namespace) -> int:
         sc = get_scenario(args.scenario)
     except ValueError as exc:
         raise InputError(str(exc), column="SCENARIO") from None
+    if args.seed < 0:
+        raise InputError(f"must be 0 or more, got {args.seed}", column="--seed")
+    if args.minutes is not None and args.minutes > MAX_MINUTES:
+        raise InputError(f"at most {MAX_MINUTES:g} minutes (a day) can be simulated, got {args.minutes:g}",
+                         column="--minutes")
     if args.minutes is not None and not args.minutes >= sc.min_minutes:
         why = ""
         if sc.walk == "stationary":
