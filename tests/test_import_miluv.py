@@ -214,4 +214,4 @@ def test_cli_reports_bad_input_in_one_line_and_exits_2(miluv_dir, tmp_path, caps
     err = capsys.readouterr().err.strip()
     assert rc == 2
     assert len(err.splitlines()) == 1
-    assert f"uwb_range.csv:12 column 'fpp1'" in err
+    assert "uwb_range.csv:12 column 'fpp1'" in err

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from calib.errors import InputError
-from calib.site import Site, TagSpec, read_site, write_site
+from calib.site import read_site, write_site
 from calib.trajectory import Trajectory, TrajectoryWriter, read_trajectory, write_trajectory, write_tum
 
 SITE_TOML = """
