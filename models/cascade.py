@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Literal, Mapping, NamedTuple
@@ -202,6 +203,7 @@ class CascadeModel:
         builds its own on first use."""
         state = dict(self.__dict__)
         state.pop("native", None)
+        state.pop("_one_native", None)
         return state
 
     # --- inference ---------------------------------------------------------------------------------------------
@@ -301,10 +303,15 @@ class CascadeModel:
     def predict_one(self, range_m: float, rss_dbm: float = math.nan, fppl_dbm: float = math.nan) -> Corrected:
         """One measurement (the real-time path): float32 networks, outputs within about 1e-6 of :meth:`predict`.
         Not thread-safe: it reuses preallocated buffers."""
-        native = self.native
-        if native is not None:
-            return Corrected._make(native.forward_one(range_m, rss_dbm, fppl_dbm))
+        one = self._one_native
+        if one is not None:
+            return one(range_m, rss_dbm, fppl_dbm)
         return self._predict_one_numpy(range_m, rss_dbm, fppl_dbm)
+
+    @cached_property
+    def _one_native(self) -> Callable[[float, float, float], Corrected] | None:
+        native = self.native
+        return None if native is None else native.bind_one(Corrected)
 
     def _predict_one_numpy(self, range_m: float, rss_dbm: float = math.nan, fppl_dbm: float = math.nan) -> Corrected:
         pick, (bias_l, bias_n) = self._one_row

@@ -17,15 +17,17 @@ from __future__ import annotations
 import ctypes
 import functools
 import hashlib
+import importlib.util
 import logging
 import os
 import platform
 import shutil
 import subprocess
 import sys
+import sysconfig
 import tempfile
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -35,6 +37,7 @@ from models.infer import Head
 log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("native_kernel.c")
+ONE_SOURCE = Path(__file__).with_name("native_one.c")
 # -ffp-contract=fast: multiply-adds may fuse (ISO C mode forbids it by default), as BLAS does
 FLAGS = ("-O3", "-march=native", "-ffp-contract=fast", "-std=c99", "-shared", "-fPIC")
 N_OUT = 9  # p_los, range_los, sigma_los, range_nlos, sigma_nlos, routed range, sigma, mixture range, sigma
@@ -84,13 +87,13 @@ def _own_folder(folder: Path) -> bool:
     return (not hasattr(os, "getuid") or st.st_uid == os.getuid()) and not st.st_mode & 0o022
 
 
-def _compile(cc: str, out: Path) -> bool:
+def _compile(cc: str, out: Path, source: Path = SOURCE, extra: Sequence[str] = ()) -> bool:
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
     os.close(fd)
     try:
         for flags in (FLAGS, tuple(f for f in FLAGS if f != "-march=native")):
-            res = subprocess.run([cc, *flags, "-o", tmp, str(SOURCE), "-lm"], capture_output=True, text=True,
-                                 timeout=120)
+            res = subprocess.run([cc, *flags, *extra, "-o", tmp, str(source), "-lm"], capture_output=True,
+                                 text=True, timeout=120)
             if res.returncode == 0:
                 os.replace(tmp, out)
                 return True
@@ -102,10 +105,8 @@ def _compile(cc: str, out: Path) -> bool:
 
 
 @functools.cache
-def load_library() -> ctypes.CDLL | None:
-    """The kernel, built if needed; None where it is switched off or cannot be built (numpy is used then)."""
-    if os.environ.get("OLUC_NATIVE", "1").strip().lower() in _OFF:
-        return None
+def _compiler() -> tuple[str, str] | None:
+    """The C compiler and its version text; None where no compiler runs."""
     if sys.platform == "win32":
         return None
     cc = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc") or shutil.which("clang")
@@ -117,23 +118,68 @@ def load_library() -> ctypes.CDLL | None:
     except (OSError, subprocess.SubprocessError) as exc:
         log.info("the C compiler %s does not run (%s): cascade inference runs on numpy", cc, exc)
         return None
-    key = hashlib.sha256("\0".join([SOURCE.read_text(encoding="utf-8"), cc, version, " ".join(FLAGS),
-                                    _cpu_id()]).encode()).hexdigest()[:16]
-    name = f"oluc_kernel_{key}.so"
+    return cc, version
+
+
+def _built(prefix: str, sources: Sequence[Path], extra: Sequence[str] = ()) -> Path | None:
+    """The shared object built from ``sources[0]`` (which may include the others), from the cache or compiled
+    now; None where it cannot be had."""
+    found = _compiler()
+    if found is None:
+        return None
+    cc, version = found
+    key = hashlib.sha256("\0".join([*(p.read_text(encoding="utf-8") for p in sources), cc, version,
+                                    " ".join((*FLAGS, *extra)), _cpu_id()]).encode()).hexdigest()[:16]
     uid = os.getuid() if hasattr(os, "getuid") else 0
     for folder in (_cache_dir(), Path(tempfile.gettempdir()) / f"oluc-{uid}"):
-        path = folder / name
+        path = folder / f"{prefix}_{key}.so"
         try:
             if not _own_folder(folder):
-                log.debug("not building the C kernel in %s: not ours alone", folder)
+                log.debug("not building %s in %s: not ours alone", prefix, folder)
                 continue
-            if path.exists() or _compile(cc, path):
-                lib = ctypes.CDLL(str(path))
-                break
+            if path.exists() or _compile(cc, path, sources[0], extra):
+                return path
         except (OSError, subprocess.SubprocessError) as exc:
-            log.debug("no C kernel in %s: %s", folder, exc)
-    else:
-        log.info("the C kernel did not build with %s: cascade inference runs on numpy", cc)
+            log.debug("no %s in %s: %s", prefix, folder, exc)
+    return None
+
+
+@functools.cache
+def load_one_module() -> Any:
+    """The one-measurement call as a CPython extension (``native_one.c``), or None (the ctypes call serves then)."""
+    include = sysconfig.get_paths().get("include")
+    if load_library() is None or not include or not Path(include, "Python.h").exists():
+        return None
+    path = _built("oluc_native_one", [ONE_SOURCE, SOURCE], ("-I" + include, "-I" + str(SOURCE.parent)))
+    if path is None:
+        log.info("the one-measurement extension did not build: the ctypes call serves")
+        return None
+    spec = importlib.util.spec_from_file_location("oluc_native_one", path)
+    if spec is None or spec.loader is None:
+        return None
+    try:
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    except ImportError as exc:
+        log.info("the one-measurement extension does not load (%s): the ctypes call serves", exc)
+        return None
+    return module
+
+
+@functools.cache
+def load_library() -> ctypes.CDLL | None:
+    """The kernel, built if needed; None where it is switched off or cannot be built (numpy is used then)."""
+    if os.environ.get("OLUC_NATIVE", "1").strip().lower() in _OFF:
+        return None
+    path = _built("oluc_kernel", [SOURCE])
+    if path is None:
+        if _compiler() is not None:
+            log.info("the C kernel did not build: cascade inference runs on numpy")
+        return None
+    try:
+        lib = ctypes.CDLL(str(path))
+    except OSError as exc:
+        log.info("the C kernel does not load (%s): cascade inference runs on numpy", exc)
         return None
     ptr, c_int = ctypes.c_void_p, ctypes.c_int
     lib.oluc_batch.argtypes = [ctypes.POINTER(_Model), ptr, ctypes.c_int64, ptr]
@@ -206,6 +252,15 @@ class NativeCascade:
         if self._lib.oluc_batch(self._ref, x.ctypes.data, x.shape[0], out.ctypes.data) != 0:
             raise ValueError("the model does not fit the C kernel")
         return out
+
+    def bind_one(self, result_type: type) -> Callable[[float, float, float], Any]:
+        """(range_m, rss_dbm, fppl_dbm) -> ``result_type`` (a 7-tuple type, e.g. Corrected) of
+        :meth:`forward_one`'s values, through the CPython extension where it builds. The callable holds this object's
+        kernel model: keep this object alive while it is used."""
+        module = load_one_module()
+        if module is None:
+            return lambda r, s, f: result_type._make(self.forward_one(r, s, f))
+        return functools.partial(module.one, ctypes.addressof(self._model), self._mixture, result_type)
 
     def forward_one(self, range_m: float, rss_dbm: float, fppl_dbm: float) -> list[float]:
         """One measurement -> its seven Corrected values. Not thread-safe (one output buffer)."""

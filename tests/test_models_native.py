@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -135,3 +137,18 @@ def test_a_model_that_ran_on_the_kernel_still_pickles():
     copy = pickle.loads(pickle.dumps(model))
     assert "native" not in copy.__dict__
     assert copy.predict_one(4.0, -88.0, -93.0) == first
+
+
+@needs_cc
+def test_one_measurement_through_the_extension_equals_the_ctypes_call():
+    from models.cascade import Corrected
+
+    model = random_cascade(seed=10)
+    assert native.load_one_module() is not None, "the CPython extension should build where the kernel does"
+    for args in ((4.0, -88.0, -93.0), (12.5, -101.0, -110.0), (0.3, -70.0, -71.0), (4.0, math.nan, -93.0)):
+        got = model.predict_one(*args)
+        assert type(got) is Corrected
+        ref = Corrected._make(model.native.forward_one(*args))
+        np.testing.assert_array_equal(np.array(got), np.array(ref))
+    with pytest.raises(TypeError):
+        native.load_one_module().one(0, 1, tuple, 1.0, 2.0, 3.0)  # no model at address 0
