@@ -72,3 +72,11 @@ def test_run_captured_returns_stdout_and_raises_with_the_command_and_its_stderr(
     assert f"{bad}:3 column 'range_m'" in capsys.readouterr().err  # stderr still reaches the terminal
     with pytest.raises(CommandError, match="exited with 2"):
         run_captured(["info", "--no-such-option"])  # argparse's exit is an error too, not SystemExit
+
+
+def test_version_names_the_installed_release():
+    from importlib.metadata import version
+
+    r = subprocess.run([sys.executable, "-m", "app.cli", "--version"], capture_output=True, text=True)
+    assert r.returncode == 0
+    assert r.stdout.strip() == f"oluc {version('oluc')}"
