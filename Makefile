@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 OUT ?= demo-out
 
-.PHONY: install demo test test-fast bench clean
+.PHONY: install demo lint test test-fast bench clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -18,7 +18,10 @@ install: $(VENV)/.installed
 demo: install
 	$(VENV)/bin/oluc demo --out $(OUT)
 
-test: install
+lint: install
+	$(VENV)/bin/ruff check app calib fusion models tests bench
+
+test: install lint
 	$(PY) -m pytest -q
 
 test-fast: install

@@ -59,9 +59,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.live.pipeline import TagUpdate
+from app.live.secondary import SecondaryBudget
 from app.live.serial_reader import SerialReader
 from app.live.session import build_session
-from app.live.secondary import SecondaryBudget
 from app.live.wiring import estimator_factory, load_corrector, smoother_factory
 from calib.protocol import with_checksum
 from calib.recording import RecordingWriter, iter_recording

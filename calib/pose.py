@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from calib.csvtext import read_records
 from calib.atomic import write_text_atomic
+from calib.csvtext import read_records
 from calib.errors import InputError
 
 log = logging.getLogger(__name__)

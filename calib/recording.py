@@ -23,8 +23,8 @@ import numpy as np
 from calib.appender import Appender, AppendStatus
 from calib.atomic import make_dirs, output_error, output_errors
 from calib.errors import InputError
-from calib.measurement import COLUMNS, UwbTable
 from calib.linescan import REGISTERS, Block, PrefixProblem, scan_block
+from calib.measurement import COLUMNS, UwbTable
 from calib.protocol import BadLine, Reading, parse_line
 
 log = logging.getLogger(__name__)

@@ -18,8 +18,8 @@ from calib.errors import InputError
 from calib.measurement import UwbTable
 from calib.site import Site
 from fusion.baselines import ConstantOffset, pm_exclusion_mask
-from fusion.noise import NoiseRule, combine_classes
 from fusion.multilateration import initial_fix
+from fusion.noise import NoiseRule, combine_classes
 from fusion.rls import Rls, RlsConfig
 from fusion.selfcal import SelfCalPrior, Walk, self_calibrate
 from fusion.site_offsets import apply_range_offsets

@@ -31,8 +31,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib.errors import InputError
-from fusion.conditioning import (REASONS, ConditioningConfig, ConditioningState, RangeConditioner, condition_arrays,
-                                 count_codes)
+from fusion.conditioning import (
+    REASONS,
+    ConditioningConfig,
+    ConditioningState,
+    RangeConditioner,
+    condition_arrays,
+    count_codes,
+)
 from fusion.multilateration import Fix, initial_fix
 from fusion.range_model import AnchorRange
 from fusion.types import Anchors, HeightProfile, RangeMeasurements, TrackEstimate, group_epochs

@@ -37,7 +37,13 @@ from calib.errors import InputError
 from calib.site import Site
 from fusion.multilateration import Fix, initial_fix
 from fusion.smoother import (
-    FactorBuilder, SmootherConfig, _from_fix, _heights, _initial_positions, _keys, chain_order_keys,
+    FactorBuilder,
+    SmootherConfig,
+    _from_fix,
+    _heights,
+    _initial_positions,
+    _keys,
+    chain_order_keys,
 )
 from fusion.types import Anchors, Epochs, RangeMeasurements, TrackEstimate, group_epochs
 

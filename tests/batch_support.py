@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Sequence
 
 from bench_support import load_bench
+
 from calib.sim.run import simulate
 
 command_figures = load_bench("bench_batch").command_figures

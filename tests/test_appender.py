@@ -12,7 +12,6 @@ from calib.appender import Appender
 from calib.recording import RecordingWriter, iter_recording
 from calib.trajectory import TrajectoryWriter, read_trajectory
 
-
 _os_write = os.write
 
 

@@ -11,7 +11,13 @@ import numpy as np
 import pytest
 
 from calib.atomic import (
-    atomic_dir, atomic_file, check_output_dir, check_output_file, output_error, partial_path, write_text_atomic,
+    atomic_dir,
+    atomic_file,
+    check_output_dir,
+    check_output_file,
+    output_error,
+    partial_path,
+    write_text_atomic,
 )
 from calib.errors import OlucError, OutputError
 

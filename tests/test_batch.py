@@ -10,17 +10,23 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from batch_support import assert_figures_equal, command_figures, make_walks
 
 from app.batch import engine
 from app.batch.engine import Progress, one_line
 from app.batch.plan import (
-    TaskSpec, default_methods, discover_runs, finished_record, method_names, plan_tasks, split_method,
+    TaskSpec,
+    default_methods,
+    discover_runs,
+    finished_record,
+    method_names,
+    plan_tasks,
+    split_method,
 )
 from app.batch.run import run_batch
 from app.batch.summary import batch_json, write_report, write_summary_csv
 from app.batch.task import cached_model, run_task
 from app.cli import main
-from batch_support import assert_figures_equal, command_figures, make_walks
 from calib.errors import InputError, ModelError
 from calib.trajectory import read_trajectory
 from fusion.localize import METHODS

@@ -13,7 +13,6 @@ from pathlib import Path
 from typing import Iterator
 
 import pytest
-
 from batch_support import assert_figures_equal, command_figures, make_walks
 
 pytestmark = pytest.mark.slow

@@ -3,15 +3,20 @@ noisy synthetic walks, what the walks cannot resolve named, and the site's offse
 
 from __future__ import annotations
 
-import numpy as np
 import gtsam
+import numpy as np
 import pytest
 from gtsam.symbol_shorthand import A, B, X
 
 from calib.measurement import UwbTable
 from fusion.localize import RangeSource, measurements_for_tags
 from fusion.selfcal import (
-    DEFAULT_OFFSET_SIGMA_M, SelfCalConfig, SelfCalPrior, Walk, range_offset_factor, range_offset_residual,
+    DEFAULT_OFFSET_SIGMA_M,
+    SelfCalConfig,
+    SelfCalPrior,
+    Walk,
+    range_offset_factor,
+    range_offset_residual,
     self_calibrate,
 )
 from fusion.site_offsets import apply_range_offsets

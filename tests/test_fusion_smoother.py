@@ -13,8 +13,15 @@ from calib.errors import InputError
 from fusion.multilateration import multilaterate
 from fusion.range_model import AnchorRange
 from fusion.rls import Rls, RlsConfig
-from fusion.smoother import (FactorBuilder, FixedLagSmoother, SmootherConfig, _chain_ordering, _optimize,
-                             smooth_batch, smooth_fixed_lag)
+from fusion.smoother import (
+    FactorBuilder,
+    FixedLagSmoother,
+    SmootherConfig,
+    _chain_ordering,
+    _optimize,
+    smooth_batch,
+    smooth_fixed_lag,
+)
 from fusion.synthetic import synthetic_walk
 from fusion.types import Anchors, HeightProfile, RangeMeasurements, group_epochs
 

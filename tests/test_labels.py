@@ -11,12 +11,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_mocap import motive_text
 
 from app.cli import main
 from calib.clock import ClockModel
 from calib.errors import AlignmentError, InputError
 from calib.labels import (
-    AntennaTrack, label_measurements, obstacle_boxes, resolve_rig, segments_blocked, site_with_survey,
+    AntennaTrack,
+    label_measurements,
+    obstacle_boxes,
+    resolve_rig,
+    segments_blocked,
+    site_with_survey,
 )
 from calib.measurement import UwbTable
 from calib.mocap import MocapTake, motive_from_site, read_mocap
@@ -25,7 +31,6 @@ from calib.sim.radio import DEFAULT_PROFILE
 from calib.sim.run import DEFAULT_RIG, simulate
 from calib.site import Site, read_site, write_site
 from calib.uwbcsv import read_measurements, read_uwb_csv, write_uwb_csv
-from test_mocap import motive_text
 
 RATE_HZ = 120.0
 LEVER_TAG = np.array([0.10, -0.02, 0.05])

@@ -14,11 +14,11 @@ import time
 from pathlib import Path
 
 import pytest
+from live_support import make_site, open_raw_pty, synthetic_walk, wait_drained, write_all
+from test_live_track_pty import StderrWatch
 
 from calib.recording import iter_recording
 from calib.trajectory import read_trajectory
-from live_support import make_site, open_raw_pty, synthetic_walk, wait_drained, write_all
-from test_live_track_pty import StderrWatch
 
 UNSHARE = ["unshare", "-m"] if os.geteuid() == 0 else ["unshare", "-rm"]
 DISK_KB, FREE_KB = 512, 32

@@ -13,12 +13,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from bench_support import load_bench
+from test_live_pipeline import SITE, FixedCorrector, R, Recorder
 
 from app.live.pipeline import PositionEstimate, RangeMeasurement, TagPipeline, TagUpdate
 from app.live.secondary import SecondaryBudget, SecondaryWorker
 from app.live.serial_reader import ReceivedLine
-from bench_support import load_bench
-from test_live_pipeline import SITE, FixedCorrector, R, Recorder
 
 
 class BlockedSmoother:

@@ -10,15 +10,20 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from live_support import LatestRangesLS, synthetic_walk
 
 from app.live._throttle import Throttle
 from app.live.pipeline import (
-    Correction, PassThroughCorrector, PositionEstimate, RangeMeasurement, TagPipeline, TagUpdate,
+    Correction,
+    PassThroughCorrector,
+    PositionEstimate,
+    RangeMeasurement,
+    TagPipeline,
+    TagUpdate,
 )
 from app.live.serial_reader import ReceivedLine
 from calib.protocol import with_checksum
 from calib.site import Site
-from live_support import LatestRangesLS, synthetic_walk
 
 SITE = Site({"A1": np.array([0.0, 0.0, 2.0]), "A2": np.array([8.0, 0.0, 2.2]), "A3": np.array([4.0, 7.0, 2.1])})
 

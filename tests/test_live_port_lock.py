@@ -10,12 +10,12 @@ import time
 
 import pytest
 import serial
+from live_support import make_site, open_raw_pty, point_link, synthetic_walk, write_all
+from test_live_track_pty import StderrWatch
 
 from app.live.port_lock import PortBusy, lock_port
 from app.live.serial_reader import open_pyserial
 from calib.recording import iter_recording
-from live_support import make_site, open_raw_pty, point_link, synthetic_walk, write_all
-from test_live_track_pty import StderrWatch
 
 
 def test_a_second_lock_on_a_port_names_the_port_and_the_holder(tmp_path):

@@ -12,6 +12,7 @@ import time
 
 import numpy as np
 import pytest
+from live_support import LatestRangesLS, make_site, open_raw_pty, synthetic_walk, write_all
 
 import app.commands.replay as replay_cmd
 import app.commands.track as track_cmd
@@ -20,7 +21,6 @@ from app.commands.track import recording_paths
 from app.live.replay import DirectFeeder, ReplayClock
 from calib.recording import RecordedLine, RecordingWriter, iter_recording
 from calib.trajectory import read_trajectory
-from live_support import LatestRangesLS, make_site, open_raw_pty, synthetic_walk, write_all
 
 
 @pytest.fixture

@@ -8,10 +8,10 @@ import threading
 import time
 
 import pytest
+from live_support import open_raw_pty, point_link, write_all
 
 from app.live.serial_reader import SerialReader
 from calib.recording import RecordingWriter, iter_recording
-from live_support import open_raw_pty, point_link, write_all
 
 
 def _wait(cond, timeout_s: float = 5.0) -> None:

@@ -20,12 +20,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from live_support import make_site, open_raw_pty, point_link, synthetic_walk, wait_drained, write_all
 from scipy.spatial import cKDTree
 
 from calib.protocol import with_checksum
 from calib.recording import iter_recording
 from calib.trajectory import read_trajectory
-from live_support import make_site, open_raw_pty, point_link, synthetic_walk, wait_drained, write_all
 
 # The estimator is the app's own (fusion's RLS, wired in app.live.wiring).
 TRACK = [sys.executable, "-m", "app.cli", "-v", "track"]

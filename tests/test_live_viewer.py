@@ -8,14 +8,14 @@ import time
 
 import numpy as np
 import pytest
+from browser_support import chromium_cmd
+from live_support import LatestRangesLS, synthetic_walk
 from PIL import Image
 
 from app.live.pipeline import Correction, TagPipeline
 from app.live.serial_reader import ReceivedLine
 from app.live.viewer import LiveViewer, los_colour, ring_segments
 from calib.site import Site
-from browser_support import chromium_cmd
-from live_support import LatestRangesLS, synthetic_walk
 
 SITE = Site({"A1": np.array([0.0, 0.0, 2.0]), "A2": np.array([8.0, 0.0, 2.2]), "A3": np.array([4.0, 7.0, 2.1])})
 

@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 import pytest
+from live_support import TAG_HEIGHT_M, make_site, synthetic_walk
 
 from app.cli import main
 from app.live import wiring
@@ -24,7 +25,6 @@ from fusion.multilateration import Fix, initial_fix
 from fusion.rls import Rls, RlsConfig
 from fusion.smoother import FixedLagSmoother, SmootherConfig, smooth_fixed_lag
 from fusion.types import RangeMeasurements
-from live_support import TAG_HEIGHT_M, make_site, synthetic_walk
 from models.artifact import save_model
 from models.synthetic import random_cascade
 

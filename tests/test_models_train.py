@@ -10,7 +10,13 @@ import pytest
 from calib.errors import InputError
 from models.synthetic import synthetic_links
 from models.train import (
-    LANANN_DEFAULT, LBCANN_DEFAULT, NBCANN_DEFAULT, NetConfig, TrainConfig, cross_validate, grid_configs,
+    LANANN_DEFAULT,
+    LBCANN_DEFAULT,
+    NBCANN_DEFAULT,
+    NetConfig,
+    TrainConfig,
+    cross_validate,
+    grid_configs,
     train_cascade,
 )
 
@@ -284,8 +290,7 @@ def test_stacked_gradient_is_autograds(activation, loss) -> None:
 def test_grid_trains_in_stacks_and_the_legacy_scheme_stays(table) -> None:
     """The default grid's 16 settings of a network on one partition are 4 stacks (layers x activation); the legacy
     scheme trains each alone and gives a model of the same quality."""
-    from models.train import _stacks, make_jobs, prepare
-    from models.train import Labelled
+    from models.train import Labelled, _stacks, make_jobs, prepare
 
     data = Labelled.of(table)
     parts = np.arange(len(data.x)) % 5 == 0

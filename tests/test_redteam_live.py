@@ -5,9 +5,9 @@ from __future__ import annotations
 import os
 
 import pytest
+from live_support import open_raw_pty
 
 from app.live.port_lock import PortBusy, lock_path, lock_port
-from live_support import open_raw_pty
 
 
 def test_a_lock_file_planted_as_a_symlink_does_not_truncate_its_target(tmp_path):

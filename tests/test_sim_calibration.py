@@ -13,7 +13,14 @@ import numpy as np
 import pytest
 
 from calib.sim.calibration import (
-    DEFAULT_HALL, PM_QUANTILES, class_stats, format_table, iiot19_links, main, simulate_links, simulate_pooled,
+    DEFAULT_HALL,
+    PM_QUANTILES,
+    class_stats,
+    format_table,
+    iiot19_links,
+    main,
+    simulate_links,
+    simulate_pooled,
 )
 from calib.sim.radio import DEFAULT_PROFILE
 from calib.sim.run import DEFAULT_RIG

@@ -6,8 +6,17 @@ import numpy as np
 import pytest
 
 from calib.sim.motion import (
-    MAX_SPEED_MPS, MIN_SPEED_MPS, WalkStyle, lemniscate, quat_xyzw_from_rotation, random_waypoints,
-    path_length_m, rotation_zyx, rounded_polygon, stadium, walk_path,
+    MAX_SPEED_MPS,
+    MIN_SPEED_MPS,
+    WalkStyle,
+    lemniscate,
+    path_length_m,
+    quat_xyzw_from_rotation,
+    random_waypoints,
+    rotation_zyx,
+    rounded_polygon,
+    stadium,
+    walk_path,
 )
 
 

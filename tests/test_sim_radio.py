@@ -10,8 +10,15 @@ import pytest
 from calib import dw1000
 from calib.sim.geometry import Box, blockage, box_chords_m, box_from_corners, cylinder_crossing
 from calib.sim.radio import (
-    APS011_PRF64_500MHZ_CM, DEFAULT_PROFILE, Blockage, FieldValues, LinkGeometry, level_bias_m, measure,
-    pattern_loss_db, reported_level_dbm,
+    APS011_PRF64_500MHZ_CM,
+    DEFAULT_PROFILE,
+    Blockage,
+    FieldValues,
+    LinkGeometry,
+    level_bias_m,
+    measure,
+    pattern_loss_db,
+    reported_level_dbm,
 )
 
 

@@ -13,7 +13,12 @@ from typing import IO, TYPE_CHECKING, Sequence
 from app.batch.engine import Outcome, Progress, dask_client, run_tasks
 from app.batch.plan import TaskSpec, default_methods, discover_runs, finished_record, plan_tasks
 from app.batch.summary import (
-    batch_json, report_is_current, summary_rows, write_report, write_summary_csv, write_summary_json,
+    batch_json,
+    report_is_current,
+    summary_rows,
+    write_report,
+    write_summary_csv,
+    write_summary_json,
 )
 from calib.errors import InputError
 

@@ -24,7 +24,13 @@ from calib.uwbcsv import read_measurements
 from fusion.baselines import ConstantOffset, fit_constant_offset
 from fusion.conditioning import ConditioningConfig
 from fusion.localize import (
-    CORRECTED_COLUMNS, DEFAULT_SIGMA_M, METHODS, RangeSource, localize, measurements_for_tags, site_anchors,
+    CORRECTED_COLUMNS,
+    DEFAULT_SIGMA_M,
+    METHODS,
+    RangeSource,
+    localize,
+    measurements_for_tags,
+    site_anchors,
 )
 from fusion.rls import RlsConfig
 from fusion.selfcal import prior_from_site

@@ -11,13 +11,12 @@ from __future__ import annotations
 import argparse
 import sys
 
-from app.commands._common import print_json
+from app.commands._common import add_live_output_options, print_json
 from app.live.replay import DirectSource, PtyReplaySource, check_speed, load_recording
 from app.live.session import build_session, format_summary, run_until, tag_names
 from app.live.wiring import estimator_factory, load_corrector, smoother_factory
 from calib.errors import OlucError
 from calib.site import read_site
-from app.commands._common import add_live_output_options
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -24,16 +24,15 @@ import sys
 import time
 from pathlib import Path
 
-from app.commands._common import print_json
+from app.commands._common import add_live_output_options, print_json
 from app.live.port_lock import PortLock, lock_port
-from app.live.serial_reader import SerialReader
 from app.live.secondary import SecondaryBudget
+from app.live.serial_reader import SerialReader
 from app.live.session import build_session, format_summary, run_until, tag_names
 from app.live.wiring import estimator_factory, load_corrector, smoother_factory
 from calib.errors import InputError
 from calib.recording import RecordingWriter
 from calib.site import read_site
-from app.commands._common import add_live_output_options
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -33,8 +33,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.live._throttle import Throttle
-from app.live.serial_reader import ReceivedLine, SourceCounters
 from app.live.secondary import SecondaryBudget, SecondaryWorker
+from app.live.serial_reader import ReceivedLine, SourceCounters
 from calib.protocol import BadLine, Reading, parse_line
 from calib.site import Site
 

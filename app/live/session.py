@@ -22,8 +22,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Protocol, Sequence
 
 from app.live.pipeline import Corrector, EstimatorFactory, Sink, SmootherFactory, TagPipeline, TagStats, TagUpdate
-from app.live.serial_reader import ReceivedLine, SourceCounters
 from app.live.secondary import SecondaryBudget
+from app.live.serial_reader import ReceivedLine, SourceCounters
 from calib.appender import AppendStatus
 from calib.errors import OlucError
 from calib.site import Site

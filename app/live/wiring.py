@@ -14,7 +14,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.live.pipeline import (
-    Correction, Corrector, EstimatorFactory, PassThroughCorrector, PositionEstimate, RangeMeasurement,
+    Correction,
+    Corrector,
+    EstimatorFactory,
+    PassThroughCorrector,
+    PositionEstimate,
+    RangeMeasurement,
     SmootherFactory,
 )
 from calib.errors import InputError

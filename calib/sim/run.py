@@ -34,9 +34,14 @@ from calib.recording import RecordingWriter
 from calib.sim.fields import make_field
 from calib.sim.geometry import blockage
 from calib.sim.motion import (
-    Walk, WalkStyle, random_waypoints, rotation_zyx, stand_still, walk_path,
+    Walk,
+    WalkStyle,
+    random_waypoints,
+    rotation_zyx,
+    stand_still,
+    walk_path,
 )
-from calib.sim.motive import RigidBodyTrack, SITE_TO_MOTIVE, write_motive_csv
+from calib.sim.motive import SITE_TO_MOTIVE, RigidBodyTrack, write_motive_csv
 from calib.sim.radio import DEFAULT_PROFILE, FieldValues, LinkGeometry, RadioProfile, measure
 from calib.sim.scenarios import STATIONARY_SETUP_S, STATIONARY_STEP_AWAY_S, Scenario, get_scenario
 from calib.site import Site, TagSpec, write_site
