@@ -15,7 +15,6 @@ last row without a line end that passes all of these is kept (an editor that sav
 
 from __future__ import annotations
 
-import io
 import logging
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -25,7 +24,7 @@ from typing import BinaryIO
 import numpy as np
 from numpy.typing import NDArray
 
-from calib.decimals import parse_floats
+from calib.decimals import loadtxt_rows, parse_floats
 from calib.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -212,18 +211,11 @@ def strings(f: Fields, j: int, ncol: int, *, strip: bool) -> tuple[NDArray, NDAr
     return np.array(names + [""], dtype=object)[:-1][codes] if names else np.zeros(0, dtype=object), codes, names
 
 
-def loadtxt_columns(data: bytes, usecols: list[int]) -> NDArray[np.float64] | None:
-    """numpy.loadtxt of the columns of an ASCII block, (N, len(usecols)), or None where it refuses a cell.
-
-    numpy's C parser reads a float as float() does (the same correctly rounded strtod on the stripped cell); it
-    refuses underscores and empty cells, which float() or the readers' rules take: None hands those on."""
+def loadtxt_columns(data: bytes, usecols: list[int], n_rows: int) -> NDArray[np.float64] | None:
+    """:func:`calib.decimals.loadtxt_rows` of an ASCII block of ``n_rows`` rows, or None (non-ASCII included)."""
     if not usecols or not data.isascii():
         return None
-    try:
-        return np.loadtxt(io.StringIO(data.decode("ascii")), delimiter=",", comments=None, usecols=usecols,
-                          dtype=np.float64, ndmin=2, quotechar=None)
-    except ValueError:
-        return None
+    return loadtxt_rows(data.decode("ascii"), usecols, n_rows)
 
 
 def _short_strings(f: Fields, j: int, width: NDArray[np.intp], *, strip: bool):

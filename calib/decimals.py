@@ -8,7 +8,9 @@ division gives the correctly rounded value, which is what ``float()`` returns. A
 
 from __future__ import annotations
 
+import io
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -16,6 +18,19 @@ from numpy.typing import NDArray
 MAX_WIDTH = 20  # wider fields go to float()
 _EXACT = 2**53
 _POW10 = 10.0 ** np.arange(23)
+
+
+def loadtxt_rows(text: str, usecols: Sequence[int], n_rows: int) -> NDArray[np.float64] | None:
+    """numpy.loadtxt (its C parser: float()'s strtod on the stripped field) of ``usecols`` of comma-separated
+    ASCII text that must hold ``n_rows`` rows, (n_rows, len(usecols)); None where it refuses a field (underscores,
+    empty cells, which float() or the readers' rules take) or sees another number of rows (it skips blank lines,
+    and may end a line at a lone CR): the callers' parsers then decide field by field."""
+    try:
+        grid = np.loadtxt(io.StringIO(text, newline="\n"), delimiter=",", comments=None, usecols=list(usecols),
+                          dtype=np.float64, ndmin=2, quotechar=None)
+    except ValueError:
+        return None
+    return grid if len(grid) == n_rows else None
 
 
 def _plain(a: NDArray[np.uint8], s: NDArray[np.intp], width: NDArray[np.intp]):

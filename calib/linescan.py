@@ -9,7 +9,6 @@ values, and gives every line it is unsure of to ``parse_line``: the two never di
 
 from __future__ import annotations
 
-import io
 import math
 from collections import Counter
 from dataclasses import dataclass
@@ -18,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib import dw1000
-from calib.decimals import parse_floats
+from calib.decimals import loadtxt_rows, parse_floats
 from calib.protocol import BadLine, parse_line
 
 REGISTERS = ("fp_ampl1", "fp_ampl2", "fp_ampl3", "cir_pwr", "rxpacc", "prf_mhz")
@@ -78,18 +77,7 @@ def _loadtxt(a: NDArray[np.uint8], s, e, usecols: tuple[int, ...]) -> NDArray[np
     """numpy.loadtxt (its C parser: float()'s strtod on the stripped field) of comma-separated fields a[s:e], or
     None where it refuses any: the callers' parsers then decide field by field."""
     text = _lines_text(a, s, e)
-    return _loadtxt_text(text, ",", usecols, len(s)) if text is not None else None
-
-
-def _loadtxt_text(text: str, delimiter: str, usecols: tuple[int, ...], n: int) -> NDArray[np.float64] | None:
-    """numpy.loadtxt of ``usecols`` of ASCII text that must hold ``n`` rows; None where it refuses a field or sees
-    another number of rows (it skips blank lines, and may end a line at a lone CR)."""
-    try:
-        grid = np.loadtxt(io.StringIO(text, newline="\n"), delimiter=delimiter, comments=None, usecols=usecols,
-                          dtype=np.float64, ndmin=2, quotechar=None)
-    except ValueError:
-        return None
-    return grid if len(grid) == n else None
+    return loadtxt_rows(text, usecols, len(s)) if text is not None else None
 
 
 def _prefix_spaces(pp: _Positions, starts: NDArray[np.intp], ends: NDArray[np.intp]) -> NDArray[np.intp]:
@@ -127,7 +115,7 @@ def _whole_r_block(pp: _Positions, sp, pay_end, ends) -> NDArray[np.float64] | N
     for k in range(4):  # at most "*HH" and a CR follow the payload
         pos = pay_end + k
         m[pos[pos < ends]] = _SP
-    return _loadtxt_text(m.tobytes().decode("ascii"), ",", (0, 2, 4, 5, 6), len(sp))
+    return loadtxt_rows(m.tobytes().decode("ascii"), (0, 2, 4, 5, 6), len(sp))
 
 
 def _has_comma_before(pp: _Positions, starts: NDArray[np.intp], sp: NDArray[np.intp]) -> bool:

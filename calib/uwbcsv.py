@@ -325,9 +325,7 @@ def _fast_columns(reader: _Reader, f: Fields) -> dict[str, np.ndarray] | None:
     tags = None
     ncol = reader.ncol
     float_cols = [i for i, name in reader.known if COLUMNS[name].kind == "float"]
-    grid = loadtxt_columns(f.data, float_cols)
-    if grid is not None and len(grid) != len(f):
-        grid = None
+    grid = loadtxt_columns(f.data, float_cols, len(f))
     for i, name in reader.known:
         spec = COLUMNS[name]
         if spec.kind == "float":
