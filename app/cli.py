@@ -15,6 +15,7 @@ import threading
 from pathlib import Path
 from typing import Any, Iterator, Sequence
 
+from app import installed_version
 from calib.errors import OlucError, OutputError
 
 log = logging.getLogger(__name__)
@@ -39,23 +40,13 @@ COMMAND_MODULES = (
 )
 
 
-def _version() -> str:
-    """The installed distribution's version (pyproject.toml); a source tree that is not installed says so."""
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("oluc")
-    except PackageNotFoundError:
-        return "(not installed)"
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="oluc",
         description="Learned UWB ranging bias correction (LaNANN/LBCANN/NBCANN) and pedestrian tracking.",
     )
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
-    parser.add_argument("--version", action="version", version=f"oluc {_version()}")
+    parser.add_argument("--version", action="version", version=f"oluc {installed_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMAND_MODULES:
         try:

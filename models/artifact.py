@@ -147,9 +147,9 @@ def _finite_float(text: str) -> float:
 
 
 def _parse(text: str, p: Path) -> Any:
-    if _depth(text) > MAX_DEPTH:
-        raise ModelError(f"{p}: not an OLUC model file (arrays or objects nested {_depth(text)} deep, "
-                         f"at most {MAX_DEPTH})")
+    depth = _depth(text)
+    if depth > MAX_DEPTH:
+        raise ModelError(f"{p}: not an OLUC model file (arrays or objects nested {depth} deep, at most {MAX_DEPTH})")
     try:
         return json.loads(text, parse_constant=_no_constant, parse_float=_finite_float)
     except ModelError as exc:

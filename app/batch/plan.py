@@ -13,10 +13,10 @@ import hashlib
 import json
 import logging
 from dataclasses import dataclass
-from importlib import metadata
 from pathlib import Path
 from typing import Sequence
 
+from app import installed_version
 from calib.errors import InputError
 from fusion.localize import METHODS as ESTIMATORS
 
@@ -166,13 +166,6 @@ def file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _oluc_version() -> str:
-    try:
-        return metadata.version("oluc")
-    except metadata.PackageNotFoundError:
-        return "unknown"
-
-
 def task_key(run: RunInput, method: str, model_sha256: str | None, hashes: dict[Path, str]) -> str:
     """The content hash a finished task's record carries. ``hashes``: file hashes already computed (a site file
     shared by many runs is read once)."""
@@ -184,7 +177,7 @@ def task_key(run: RunInput, method: str, model_sha256: str | None, hashes: dict[
         return hashes[p]
 
     uses_model = split_method(method)[0] == "oluc"
-    body = {"format": RECORD_FORMAT, "oluc": _oluc_version(), "method": method, "uwb": h(run.uwb),
+    body = {"format": RECORD_FORMAT, "oluc": installed_version(), "method": method, "uwb": h(run.uwb),
             "site": h(run.site), "truth": h(run.truth), "model": model_sha256 if uses_model else None}
     return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
 
