@@ -1,31 +1,83 @@
-"""``oluc report RUN... --out report.html``"""
+"""``oluc report INPUT... --out report.html``"""
 
 from __future__ import annotations
 
 import argparse
+import shlex
 from pathlib import Path
 
 from calib.atomic import check_output_file
 from calib.errors import InputError
 
 
+def _layout() -> str:
+    from app.report.inputs import RUN_LAYOUT  # calib, fusion and numpy: no matplotlib or plotly at start-up
+
+    return RUN_LAYOUT
+
+
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("report", help="self-contained HTML report comparing methods (runs) or drawing data sets")
-    p.add_argument("inputs", nargs="+", metavar="RUN", help="run directories and/or labelled UWB CSVs")
-    p.add_argument("--out", required=True, metavar="HTML")
-    p.add_argument("--title", default="OLUC report")
+    p = sub.add_parser(
+        "report", help="self-contained HTML report comparing methods (runs, trajectories) or drawing data sets",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="One HTML file (figures, interactive plots and plotly.js inside it; opens offline) and TUM "
+                    "copies of every reported trajectory in <OUT stem>_tum/ beside it, for evo.\n\n" + _layout(),
+        epilog="examples:\n"
+               "  oluc report runs/walk1 runs/walk2 --out report.html --model models/oluc.json\n"
+               "  oluc report runs/walk1/estimates/oluc+gtsam.csv mine.csv --truth runs/walk1/truth.csv "
+               "--out cmp.html\n"
+               "  oluc report data/lab.uwb.csv --out data.html")
+    p.add_argument("inputs", nargs="+", metavar="INPUT",
+                   help="run directories, trajectory CSVs and/or labelled UWB CSVs (layouts above)")
+    p.add_argument("--out", required=True, metavar="HTML", help="the report file (required)")
+    p.add_argument("--title", default="OLUC report", help="page title (default: %(default)s)")
+    p.add_argument("--truth", metavar="TRUTH", help="truth CSV the trajectory-file inputs are scored against "
+                                                    "(default: the truth.csv of the run each lies in, or beside it)")
+    p.add_argument("--site", metavar="S", help="site.toml for trajectory-file inputs: anchors and [eval] window_s "
+                                               "(default: the site.toml beside their truth)")
+    p.add_argument("--loop", action="store_true",
+                   help="report loop closure for every walk, not only for those whose truth closes "
+                        "(default: off)")
+    p.add_argument("--model", action="append", default=[], metavar="MODEL",
+                   help="model file the estimates were made with; its SHA-256 goes into the report's provenance "
+                        "(repeatable; default: none)")
+    p.add_argument("--commands", metavar="FILE",
+                   help="text file of the commands that made the inputs, one a line, copied into the provenance "
+                        "(default: none)")
     p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    from app.report import build_report  # matplotlib only when a report is made
+def _command_line(args: argparse.Namespace) -> str:
+    argv = ["oluc", "report", *args.inputs, "--out", args.out]
+    if args.title != "OLUC report":
+        argv += ["--title", args.title]
+    for opt in ("truth", "site", "commands"):
+        if getattr(args, opt):
+            argv += [f"--{opt}", getattr(args, opt)]
+    if args.loop:
+        argv.append("--loop")
+    for m in args.model:
+        argv += ["--model", m]
+    return shlex.join(argv)
 
-    inputs = [Path(p) for p in args.inputs]
-    for p in inputs:
+
+def run(args: argparse.Namespace) -> int:
+    from app.report import build_report, tum_dir_of  # matplotlib and plotly only when a report is made
+
+    paths = [Path(p) for p in args.inputs]
+    extra = [Path(p) for p in (args.truth, args.site, args.commands, *args.model) if p]
+    for p in paths + extra:
         if not p.exists():
             raise InputError("no such file or directory", path=p)
+    commands = Path(args.commands).read_text(encoding="utf-8").splitlines() if args.commands else []
     out = Path(args.out)
     check_output_file(out)
-    build_report(inputs, out, title=args.title)
+    runs = build_report(paths, out, title=args.title, loop=args.loop,
+                        truth=Path(args.truth) if args.truth else None, site=Path(args.site) if args.site else None,
+                        models=[Path(m) for m in args.model], command=_command_line(args),
+                        commands=[c for c in commands if c.strip()])
+    n = sum(len(r.methods) for r in runs)
     print(f"report written to {out}")
+    if n:
+        print(f"TUM copies of its {n} trajectories written to {tum_dir_of(out)}/")
     return 0
