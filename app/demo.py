@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import shlex
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,7 +18,7 @@ from typing import Iterator, Sequence
 import numpy as np
 
 from app.cli import run_captured
-from calib.atomic import make_dirs
+from calib.atomic import make_dirs, write_text_atomic
 from calib.trajectory import Trajectory, read_trajectory, write_trajectory
 
 log = logging.getLogger(__name__)
@@ -47,6 +48,7 @@ class DemoResult:
     out: Path
     report: Path
     runs: list[Path] = field(default_factory=list)
+    commands: list[str] = field(default_factory=list)  # every oluc command run, for the report's provenance
     seconds: dict[str, float] = field(default_factory=dict)
 
 
@@ -110,6 +112,10 @@ def run_demo(
     make_dirs(models_dir)
     dur = () if minutes is None else ("--minutes", str(minutes))
 
+    def oluc(argv: Sequence) -> None:
+        res.commands.append(shlex.join(["oluc", *map(str, argv)]))
+        run_captured(argv)
+
     def step(name: str) -> None:
         res.seconds[name] = time.perf_counter()
         print(f"[demo] {name} ...", flush=True)
@@ -119,9 +125,9 @@ def run_demo(
 
     step("simulate lab sessions")
     for k, sc in enumerate(LAB_SCENARIOS):
-        run_captured(["simulate", sc, "--out", sim / sc, "--seed", seed + k, *dur])
+        oluc(["simulate", sc, "--out", sim / sc, "--seed", seed + k, *dur])
     # The stationary set keeps its own length: each tape-measured placement needs its dwell time.
-    run_captured(["simulate", "lab-stationary", "--out", sim / "lab-stationary", "--seed", seed + len(LAB_SCENARIOS)])
+    oluc(["simulate", "lab-stationary", "--out", sim / "lab-stationary", "--seed", seed + len(LAB_SCENARIOS)])
     done("simulate lab sessions")
 
     step("label lab sessions from mocap")
@@ -129,21 +135,21 @@ def run_demo(
     for sc, nlos in LAB_SCENARIOS.items():
         run = sim / sc
         f = run / "labels.mocap.uwb.csv"
-        run_captured(["calib", "labels", "--mocap", run / "mocap.csv", "--uwb", run / "uwb.log",
-                      "--site", run / "site.toml", "--out", f, "--nlos", nlos])
+        oluc(["calib", "labels", "--mocap", run / "mocap.csv", "--uwb", run / "uwb.log",
+              "--site", run / "site.toml", "--out", f, "--nlos", nlos])
         lab_labels.append(f)
     done("label lab sessions from mocap")
 
     step("train cascade and stationary-ANN")
-    run_captured(["train", *lab_labels, "--out", models_dir / "oluc.json", "--split", "blocked", "--seed", seed])
-    run_captured(["train", sim / "lab-stationary" / "labels.uwb.csv", "--out", models_dir / "stationary.json",
-                  "--seed", seed])
+    oluc(["train", *lab_labels, "--out", models_dir / "oluc.json", "--split", "blocked", "--seed", seed])
+    oluc(["train", sim / "lab-stationary" / "labels.uwb.csv", "--out", models_dir / "stationary.json",
+          "--seed", seed])
     done("train cascade and stationary-ANN")
 
     step("simulate evaluation walks")
     runs = []
     for k, sc in enumerate((*venues, LOOP)):
-        run_captured(["simulate", sc, "--out", sim / sc, "--seed", seed + 100 + k, *dur])
+        oluc(["simulate", sc, "--out", sim / sc, "--seed", seed + 100 + k, *dur])
         runs.append(sim / sc)
     done("simulate evaluation walks")
 
@@ -151,16 +157,20 @@ def run_demo(
     with _quiet("models"):
         for run in runs:
             for m in methods(models_dir, lab_labels):
-                run_captured(["localize", run / "uwb.log", "--site", run / "site.toml", "--method", m.estimator,
-                              "--out", run / "estimates" / f"{m.name}.csv", *m.args])
-            run_captured(["correct", "--model", models_dir / "oluc.json", run / "uwb.log",
-                          "--out", run / "corrected.uwb.csv"])
+                oluc(["localize", run / "uwb.log", "--site", run / "site.toml", "--method", m.estimator,
+                      "--out", run / "estimates" / f"{m.name}.csv", *m.args])
+            oluc(["correct", "--model", models_dir / "oluc.json", run / "uwb.log",
+                  "--out", run / "corrected.uwb.csv"])
     _ann_fusion(runs[:-1], runs[-1], models_dir)
+    res.commands.append("# ann-fusion+rls: app.demo._ann_fusion, a net from raw+rls to truth on the venue walks")
     done("localize with every method")
 
     step("report")
-    run_captured(["report", *runs, sim / "lab-los" / "labels.mocap.uwb.csv", "--out", res.report,
-                  "--title", "OLUC demo: simulated venue walks and office loop"])
+    commands = out / "commands.txt"
+    write_text_atomic(commands, "\n".join(res.commands) + "\n")
+    oluc(["report", *runs, sim / "lab-los" / "labels.mocap.uwb.csv", "--out", res.report,
+          "--title", "OLUC demo: simulated venue walks and office loop", "--commands", commands,
+          "--model", models_dir / "oluc.json", "--model", models_dir / "stationary.json"])
     done("report")
     res.runs = runs
     return res

@@ -21,7 +21,7 @@ def test_demo_writes_a_report_with_every_method(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert f"report: {(out / 'report.html').resolve()}" in printed
     doc = (out / "report.html").read_text()
-    imgs = re.findall(r"data:image/png;base64,([A-Za-z0-9+/=]+)", doc)
+    imgs = re.findall(r'<img alt="[^"]*" src="data:image/png;base64,([A-Za-z0-9+/=]+)"', doc)
     assert len(imgs) >= 3 * 10
     for data in imgs[:5]:
         assert np.asarray(Image.open(io.BytesIO(base64.b64decode(data))).convert("L")).std() > 5
