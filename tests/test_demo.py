@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import hashlib
 import io
 import re
 
@@ -22,7 +23,11 @@ def test_demo_writes_a_report_with_every_method(tmp_path, capsys):
     assert f"report: {(out / 'report.html').resolve()}" in printed
     doc = (out / "report.html").read_text()
     imgs = re.findall(r'<img alt="[^"]*" src="data:image/png;base64,([A-Za-z0-9+/=]+)"', doc)
-    assert len(imgs) >= 3 * 10
+    assert len(imgs) >= 2 * 10 + 4  # per run: bias per anchor, class timeline; the lab data set's four
+    assert doc.count("Plotly.newPlot(") >= 3 * 10  # per run: trajectories, errors, calibration curve
+    prov = doc.split('id="provenance"')[1]
+    assert hashlib.sha256((out / "models" / "oluc.json").read_bytes()).hexdigest() in prov
+    assert "oluc train " in prov and "oluc report " in prov
     for data in imgs[:5]:
         assert np.asarray(Image.open(io.BytesIO(base64.b64decode(data))).convert("L")).std() > 5
     run = load_run(out / "sim" / "venue-line-1")

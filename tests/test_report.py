@@ -90,10 +90,10 @@ def test_run_report_scores_methods_and_embeds_figures(tmp_path):
     assert methods["authors LS"].mean_2d_reduction is None
     assert "reduction of mean 2-D error vs raw ranges, same estimator" in doc and "bias reduction" not in doc
     imgs = _images(doc)
-    assert len(imgs) == 3  # per-anchor bias, class timeline, calibration curve
+    assert len(imgs) == 2  # per-anchor bias, class timeline
     for im in imgs:
         assert np.asarray(im.convert("L")).std() > 5
-    assert [f["id"] for f in _plotly_figures(doc)] == ["traj-walk", "err-walk"]
+    assert [f["id"] for f in _plotly_figures(doc)] == ["traj-walk", "err-walk", "calib-walk"]
     assert not re.search(r"<script[^>]+src=", doc)  # plotly.js inline, nothing fetched
     assert len(list((tmp_path / "r" / "report_tum").glob("*.tum"))) == 4
 
@@ -101,7 +101,7 @@ def test_run_report_scores_methods_and_embeds_figures(tmp_path):
 def test_method_selector_lists_every_method_and_marks_start_and_end(tmp_path):
     out = tmp_path / "report.html"
     build_report([_run_dir(tmp_path)], out)
-    traj, err = _plotly_figures(out.read_text())
+    traj, err, _ = _plotly_figures(out.read_text())
     names = ["oluc+gtsam", "oluc+rls", "raw+rls", "authors LS"]
     for fig in (traj, err):
         buttons = fig["layout"]["updatemenus"][0]["buttons"]
@@ -306,10 +306,11 @@ def test_report_renders_in_headless_chromium(tmp_path):
     assert dom.returncode == 0, dom.stderr[-2000:]
     body = re.search(r"<body([^>]*)>", dom.stdout).group(1)
     attrs = dict(re.findall(r'data-([a-z]+)="([^"]*)"', body))
-    assert attrs["decoded"] == "3/3"
-    assert attrs["plots"] == "2" and attrs["menus"] == "2"  # trajectories and errors, each with its selector
-    # Trajectories: truth + its ends + 4 methods x (line, ends) + anchors; errors: 4 x (time, CDF).
-    assert int(attrs["traces"]) == 2 + 8 + 1 + 8
+    assert attrs["decoded"] == "2/2"
+    assert attrs["plots"] == "3" and attrs["menus"] == "2"  # trajectories and errors with selectors; calibration
+    # Trajectories: truth + its ends + 4 methods x (line, ends) + anchors; errors: 4 x (time, CDF); calibration:
+    # the diagonal and the curve.
+    assert int(attrs["traces"]) == 2 + 8 + 1 + 8 + 2
     assert attrs["tables"] == "2"  # methods, confusion matrix
     assert json.loads(attrs["text"].replace("&quot;", '"')) == ["Provenance", "Confusion matrix",
                                                                "reduction of mean 2-D error", "not a loop"]

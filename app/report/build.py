@@ -9,7 +9,7 @@ from typing import Sequence
 from app.report.classes import class_section, rows_of_run
 from app.report.dataset import dataset_section
 from app.report.inputs import LOOP_CLOSED_M, MethodResult, RunResult, input_kind, load_run, load_trajectories
-from app.report.interactive import error_figure, plotly_script, trajectory_figure
+from app.report.interactive import PLOTLY_CALL, error_figure, plotly_script, trajectory_figure
 from app.report.provenance import provenance_html
 from app.report.static import CSS, bias_figure
 from calib.atomic import write_text_atomic
@@ -149,9 +149,11 @@ def build_report(
     if len(runs) > 1:
         sections.insert(0, _summary_table(runs))
     sections.append(provenance_html(inputs, models=models, command=command, commands=commands))
+    # plotly.js (4.8 MB) only in pages with an interactive figure: a data-set page stays small.
+    script = plotly_script() if any(PLOTLY_CALL in s for s in sections) else ""
     doc = (
         f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
-        f"<style>{CSS}</style>{plotly_script() if runs else ''}</head><body><h1>{html.escape(title)}</h1>"
+        f"<style>{CSS}</style>{script}</head><body><h1>{html.escape(title)}</h1>"
         f"{''.join(sections)}</body></html>"
     )
     write_text_atomic(out, doc)

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from app.report.interactive import figure_html, make_subplots
 from app.report.static import fig_to_img, plt
 from calib.measurement import UwbTable
 
@@ -131,20 +132,24 @@ def calibration(p_los: np.ndarray, nlos_true: np.ndarray, bins: int = CALIBRATIO
 
 
 def reliability_figure(rows: ClassRows, run_name: str) -> str:
+    """Reliability diagram (interactive: each bin's count on hover) with the bins' counts below."""
     ok = np.isfinite(rows.p_los) & (rows.nlos_true >= 0)
     cal = calibration(rows.p_los[ok], rows.nlos_true[ok])
-    fig, (ax, axh) = plt.subplots(2, 1, figsize=(5, 5.5), sharex=True, gridspec_kw={"height_ratios": [3, 1]})
-    ax.plot([0, 1], [0, 1], "k--", lw=0.8, label="perfectly calibrated")
-    ax.plot(cal.p_mean, cal.los_rate, "o-", color="tab:blue", label=f"cascade (ECE {cal.ece:.3f})")
-    ax.set_ylabel("fraction truly LoS")
-    ax.legend(fontsize=7, loc="upper left")
-    axh.bar(cal.p_mean, cal.count, width=0.08, color="tab:blue")
-    axh.set_yscale("log")
-    axh.set_xlabel("predicted p(LoS), bin mean")
-    axh.set_ylabel("count")
+    fig = make_subplots(rows=2, cols=1, shared_xaxes=True, row_heights=[0.75, 0.25], vertical_spacing=0.05)
+    fig.add_scatter(x=[0, 1], y=[0, 1], mode="lines", name="perfectly calibrated",
+                    line=dict(color="black", dash="dash", width=1), row=1, col=1)
+    fig.add_scatter(x=cal.p_mean, y=cal.los_rate, mode="lines+markers", name=f"cascade (ECE {cal.ece:.3f})",
+                    customdata=cal.count, hovertemplate="p(LoS) %{x:.2f}: %{y:.2f} truly LoS, n = %{customdata}",
+                    line=dict(color="#1f77b4"), row=1, col=1)
+    fig.add_bar(x=cal.p_mean, y=cal.count, name="measurements per bin", width=0.08, marker_color="#1f77b4",
+                showlegend=False, row=2, col=1)
+    fig.update_layout(height=480, width=560, legend=dict(x=0.02, y=0.98), margin=dict(t=30))
+    fig.update_yaxes(title_text="fraction truly LoS", range=[-0.02, 1.02], row=1, col=1)
+    fig.update_yaxes(title_text="count", type="log", row=2, col=1)
+    fig.update_xaxes(title_text="predicted p(LoS), bin mean", range=[0, 1], row=2, col=1)
     caption = (f"{run_name}: calibration curve (reliability diagram) of p(LoS) in {CALIBRATION_BINS} bins against "
                f"the true class; expected calibration error ECE = {cal.ece:.3f}; counts per bin below")
-    return fig_to_img(fig, caption)
+    return figure_html(fig, f"calib-{run_name}", caption)
 
 
 def class_section(rows: ClassRows | None, run_name: str) -> list[str]:

@@ -15,6 +15,7 @@ from plotly.subplots import make_subplots
 from app.report.inputs import MethodResult, RunResult
 
 MAX_TRACE_POINTS = 2000
+PLOTLY_CALL = "Plotly.newPlot("  # what every interactive figure's script calls
 TRUTH_COLOUR = "#222222"
 PALETTE = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22",
            "#17becf")
@@ -41,14 +42,11 @@ def _selector(names: list[str], owners: list[str | None]) -> list[dict]:
     return [dict(buttons=buttons, direction="down", x=0, xanchor="left", y=1.12, yanchor="top", showactive=True)]
 
 
-def _div(fig: go.Figure, div_id: str, caption: str) -> str:
-    body = pio.to_html(fig, full_html=False, include_plotlyjs=False, div_id=div_id,
+def figure_html(fig: go.Figure, name: str, caption: str) -> str:
+    """A figure's div and script (plotly.js itself is in the page's head, once) with its caption."""
+    body = pio.to_html(fig, full_html=False, include_plotlyjs=False, div_id=re.sub(r"[^A-Za-z0-9_-]", "_", name),
                        config={"displaylogo": False, "responsive": True})
     return f'<figure class="interactive">{body}<figcaption>{html.escape(caption)}</figcaption></figure>'
-
-
-def div_id(run_name: str, what: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_-]", "_", f"{what}-{run_name}")
 
 
 def _ends(m: MethodResult, colour: str) -> go.Scatter:
@@ -84,7 +82,7 @@ def trajectory_figure(run: RunResult) -> str:
     caption = (f"{run.name}: estimated trajectories (x-y, site frame) of {len(run.methods)} methods over the truth "
                "(thick black); circle = start, square = end of each; red triangles: anchors. Pick one method in the "
                "drop-down, or click legend entries to hide or show them")
-    return _div(fig, div_id(run.name, "traj"), caption)
+    return figure_html(fig, f"traj-{run.name}", caption)
 
 
 def error_figure(run: RunResult) -> str | None:
@@ -110,7 +108,7 @@ def error_figure(run: RunResult) -> str | None:
     fig.update_yaxes(title_text="fraction of estimates", row=1, col=2)
     caption = (f"{run.name}: horizontal (2-D) position error of each method against time inside the evaluation "
                "window (left) and its cumulative distribution (right; further left is better)")
-    return _div(fig, div_id(run.name, "err"), caption)
+    return figure_html(fig, f"err-{run.name}", caption)
 
 
 def _with_colour(scored: list[MethodResult], run: RunResult):
