@@ -20,7 +20,7 @@ CSS = (
     "body{font-family:sans-serif;max-width:1200px;margin:2em auto;color:#222}"
     "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #bbb;padding:4px 8px;text-align:right}"
     "td:first-child,th:first-child{text-align:left}figure{margin:1em 0}img{max-width:100%}"
-    "figcaption{font-size:90%;color:#444}caption{text-align:left;font-size:90%;color:#444;padding:2px 0}"
+    "figcaption{font-size:90%;color:#444}caption{text-align:left;font-size:90%;color:#444;padding:2px 0;white-space:nowrap}"
     "dl.provenance dt{font-weight:bold}dl.provenance dd{font-family:monospace;white-space:pre-wrap}"
 )
 
