@@ -1,0 +1,377 @@
+"""Fitting a trained cascade to a new site from a few labelled ranges (``oluc adapt``).
+
+What moves: only each network's output layer, in two nested families, both pulled toward the trained values by
+a ridge penalty:
+
+- ``offset``: the output bias alone. For LBCANN and NBCANN that is the class offset (the site's antenna delay and
+  mean excess path, in metres after the output scaling); for LaNANN it is the decision bias (a shift of the NLoS
+  logit, i.e. of the p(LoS) threshold).
+- ``output``: the whole output layer (the last hidden layer's read-out and the bias).
+
+The hidden layers stay as trained: 20-50 labels cannot re-learn features, but a linear read-out of the learned ones
+is a small, convex problem (ridge regression for the regressors, ridge logistic regression for LaNANN), solved in
+milliseconds. Each network is fitted on the rows of its own role (a regressor on its true class's rows, LaNANN on
+all), as in training.
+
+How much moves is chosen by K-fold cross-validation on the labels themselves: candidates are "no change", then
+each family over a grid of penalties; the out-of-fold loss (squared bias error, or log-loss) decides. Folds hold out
+single rows by default (the labels stand for the site's ranges as they come), or whole links where the labels cover
+at least K of them (``folds_by="links"``: the adapted model must carry to links no label covers). Of the candidates whose
+out-of-fold loss is within one standard error of the best, the most regularised wins (the one-standard-error rule),
+so noise in the labels leaves the model unchanged and a change must show itself on held-out labels first.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field, replace
+from typing import Callable, Literal, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calib.errors import InputError
+from calib.measurement import UwbTable
+from models.cascade import CLASSES, CascadeModel, Regressor
+from models.features import usable_rows
+from models.infer import Mlp, sigmoid
+
+log = logging.getLogger(__name__)
+
+Family = Literal["none", "offset", "output"]
+FoldBy = Literal["rows", "links"]
+# Ridge strengths, relative to the number of rows fitted (so a value means the same for 20 rows as for 500).
+DEFAULT_PENALTIES: tuple[float, ...] = (10.0, 3.0, 1.0, 0.3, 0.1, 0.03, 0.01, 3e-3, 1e-3, 3e-4, 1e-4)
+MIN_ROWS = 8  # fewer labelled rows of a network's role: that network keeps its trained weights
+
+
+@dataclass(frozen=True)
+class AdaptConfig:
+    """folds: K of the cross-validation. folds_by: what a fold holds out, single rows (the labels stand for the
+    site's rows as they come) or whole links (the adapted model must carry to links no label covers). penalties:
+    the ridge grid (relative to the rows fitted). seed: fold draw. one_se: apply the one-standard-error rule
+    (False: the lowest out-of-fold loss wins)."""
+
+    folds: int = 5
+    folds_by: FoldBy = "rows"
+    penalties: tuple[float, ...] = DEFAULT_PENALTIES
+    seed: int = 0
+    one_se: bool = True
+
+    def __post_init__(self) -> None:
+        if self.folds_by not in ("rows", "links"):
+            raise ValueError(f"folds_by must be 'rows' or 'links', got {self.folds_by!r}")
+        if self.folds < 2:
+            raise ValueError(f"cross-validation needs at least 2 folds, got {self.folds}")
+        if not self.penalties or any(not (p > 0 and math.isfinite(p)) for p in self.penalties):
+            raise ValueError("penalties must be finite and positive")
+
+
+@dataclass(frozen=True)
+class Candidate:
+    family: Family
+    penalty: float  # relative ridge strength (inf for "none")
+
+    @property
+    def label(self) -> str:
+        return "none" if self.family == "none" else f"{self.family}@{self.penalty:g}"
+
+
+NO_CHANGE = Candidate("none", math.inf)
+
+
+@dataclass(frozen=True)
+class HeadChoice:
+    """What cross-validation chose for one network and why: out-of-fold loss per candidate (label -> mean loss)."""
+
+    network: str
+    n_rows: int
+    chosen: Candidate
+    cv_loss: dict[str, float] = field(default_factory=dict)
+    folds: str = "rows"
+
+    def as_dict(self) -> dict:
+        return {"rows": self.n_rows, "chosen": self.chosen.label, "folds": self.folds,
+                "cv_loss": {k: float(v) for k, v in self.cv_loss.items()}}
+
+
+@dataclass(frozen=True, eq=False)
+class AdaptResult:
+    model: CascadeModel
+    choices: tuple[HeadChoice, ...]
+    n_labels: int
+
+    @property
+    def changed(self) -> bool:
+        return any(c.chosen.family != "none" for c in self.choices)
+
+
+# --- one output layer as a linear model ---------------------------------------------------------------------------
+
+
+def last_hidden(net: Mlp, z: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(N, H) the activations the output layer reads (standardised inputs ``z``), float64."""
+    h = np.asarray(z, dtype=np.float64)
+    for w, b, a in zip(net.weights[:-1], net.biases[:-1], net.activations):
+        h = h @ w + b
+        h = np.maximum(h, 0.0) if a == "relu" else np.tanh(h) if a == "tanh" else sigmoid(h)
+    return h
+
+
+def design(nets: Sequence[Mlp], z: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The ensemble mean output as ``X @ theta``: X (N, sum H + 1) holds each member's last hidden layer over the
+    member count and a column of ones; theta the members' read-outs and their mean output bias."""
+    m = len(nets)
+    cols = [last_hidden(n, z) / m for n in nets]
+    x = np.hstack(cols + [np.ones((len(z), 1))])
+    theta = np.concatenate([n.weights[-1][:, 0] for n in nets] + [[np.mean([n.biases[-1][0] for n in nets])]])
+    return x, theta
+
+
+def with_delta(nets: Sequence[Mlp], delta: NDArray[np.float64]) -> tuple[Mlp, ...]:
+    """The ensemble with its read-outs moved by ``delta`` (layout of :func:`design`): each member's output bias
+    moves by the last entry, so their mean moves by it."""
+    out, k = [], 0
+    for n in nets:
+        h = n.weights[-1].shape[0]
+        w = n.weights[-1] + delta[k:k + h, None]
+        b = n.biases[-1] + delta[-1]
+        out.append(Mlp(n.weights[:-1] + (w,), n.biases[:-1] + (b,), n.activations))
+        k += h
+    return tuple(out)
+
+
+def _penalty_diag(n_cols: int, family: Family) -> NDArray[np.float64]:
+    """Per column: 1 where the family lets the parameter move under the ridge, inf where it is held."""
+    d = np.full(n_cols, np.inf)
+    if family == "output":
+        d[:] = 1.0
+    d[-1] = 1.0  # the output bias moves in both families
+    return d
+
+
+def fit_linear(x: NDArray, r: NDArray, family: Family, penalty: float) -> NDArray[np.float64]:
+    """Ridge step ``delta`` minimising |r - x delta|^2 + penalty * n * |delta|^2 over the family's columns."""
+    delta = np.zeros(x.shape[1])
+    if family == "none" or not len(r):
+        return delta
+    free = np.isfinite(_penalty_diag(x.shape[1], family))
+    xf = x[:, free]
+    a = xf.T @ xf + penalty * len(r) * np.eye(xf.shape[1])
+    delta[free] = np.linalg.solve(a, xf.T @ r)
+    return delta
+
+
+def fit_logistic(x: NDArray, logit0: NDArray, y: NDArray, family: Family, penalty: float) -> NDArray[np.float64]:
+    """Ridge logistic step: ``delta`` minimising the log-loss of ``logit0 + x delta`` against y (1 = NLoS) plus
+    penalty * n / 2 * |delta|^2, by Newton's method (the problem is strictly convex)."""
+    delta = np.zeros(x.shape[1])
+    if family == "none" or not len(y):
+        return delta
+    free = np.isfinite(_penalty_diag(x.shape[1], family))
+    xf = x[:, free]
+    lam = penalty * len(y)
+    d = np.zeros(xf.shape[1])
+    for _ in range(50):
+        p = sigmoid(logit0 + xf @ d)
+        g = xf.T @ (p - y) + lam * d
+        hess = (xf * (p * (1.0 - p))[:, None]).T @ xf + lam * np.eye(len(d))
+        step = np.linalg.solve(hess, g)
+        d -= step
+        if float(np.max(np.abs(step))) < 1e-10:
+            break
+    delta[free] = d
+    return delta
+
+
+def log_loss(logit: NDArray, y: NDArray) -> NDArray[np.float64]:
+    """Per-row binary log-loss of an NLoS logit (stable for large |logit|)."""
+    return np.logaddexp(0.0, logit) - y * logit
+
+
+# --- cross-validation ---------------------------------------------------------------------------------------------
+
+
+def candidates(config: AdaptConfig) -> list[Candidate]:
+    """From the most to the least regularised: no change, the bias alone, then the whole output layer."""
+    pens = sorted(config.penalties, reverse=True)
+    return [NO_CHANGE] + [Candidate("offset", p) for p in pens] + [Candidate("output", p) for p in pens]
+
+
+def folds_for(groups: NDArray, k: int, seed: int, *, by: FoldBy = "rows") -> tuple[NDArray[np.intp], str]:
+    """Fold of each row: single rows, or (``by="links"``) whole groups where there are at least k of them."""
+    rng = np.random.default_rng(seed)
+    uniq, inv = np.unique(np.asarray(groups).astype(str), return_inverse=True)
+    if by == "links" and len(uniq) >= k:
+        order = rng.permutation(len(uniq))
+        fold_of_group = np.empty(len(uniq), dtype=np.intp)
+        fold_of_group[order] = np.arange(len(uniq)) % k
+        return fold_of_group[inv], "links"
+    return rng.permutation(len(groups)) % k, "rows"
+
+
+def _within_se(a: NDArray[np.float64], b: NDArray[np.float64]) -> bool:
+    """Is the mean of the paired difference a - b at most one standard error of it?"""
+    diff = a - b
+    se = float(np.std(diff, ddof=1) / math.sqrt(len(diff))) if len(diff) > 1 else 0.0
+    return float(np.mean(diff)) <= se
+
+
+def _choose(losses: dict[Candidate, NDArray[np.float64]], order: list[Candidate], one_se: bool,
+            guard: dict[Candidate, NDArray[np.float64]] | None = None) -> Candidate:
+    """The lowest mean out-of-fold loss, or (one-SE rule) the first in ``order`` within one standard error of the
+    paired difference to it. With ``guard`` (a second out-of-fold loss), a candidate is admissible only where that
+    loss is within one standard error of no change's."""
+    admissible = [c for c in order if guard is None or _within_se(guard[c], guard[NO_CHANGE])]
+    best = min(admissible, key=lambda c: float(np.mean(losses[c])))
+    if not one_se:
+        return best
+    return next(c for c in admissible if _within_se(losses[c], losses[best]))
+
+
+@dataclass(frozen=True, eq=False)
+class _Problem:
+    """One network's adaptation problem: design X, trained theta, and the rows' target (regressor: standardised
+    bias; LaNANN: the label)."""
+
+    name: str
+    x: NDArray[np.float64]
+    y: NDArray[np.float64]
+    base: NDArray[np.float64]  # the trained output, x @ theta
+    classifier: bool
+
+    def delta(self, rows: NDArray, c: Candidate) -> NDArray[np.float64]:
+        x, y = self.x[rows], self.y[rows]
+        if self.classifier:
+            return fit_logistic(x, self.base[rows], y, c.family, c.penalty)
+        return fit_linear(x, y - self.base[rows], c.family, c.penalty)
+
+    def loss(self, rows: NDArray, delta: NDArray) -> NDArray[np.float64]:
+        out = self.base[rows] + self.x[rows] @ delta
+        if self.classifier:
+            return log_loss(out, self.y[rows])
+        e = self.y[rows] - out
+        return e * e
+
+
+GuardLoss = Callable[[NDArray[np.bool_], NDArray[np.float64]], NDArray[np.float64]]
+
+
+def choose_and_fit(prob: _Problem, groups: NDArray, config: AdaptConfig, *, guard: GuardLoss | None = None
+                   ) -> tuple[NDArray[np.float64], HeadChoice]:
+    """Cross-validate every candidate on the problem's rows, refit the chosen one on all of them. ``guard(rows,
+    out)``: a second per-row loss of the network's output on those rows that no candidate may worsen."""
+    n = len(prob.y)
+    if n < max(MIN_ROWS, config.folds):
+        return np.zeros(prob.x.shape[1]), HeadChoice(prob.name, n, NO_CHANGE, {}, "too few rows")
+    fold, kind = folds_for(groups, config.folds, config.seed, by=config.folds_by)
+    order = candidates(config)
+    losses = {c: np.empty(n) for c in order}
+    guards = {c: np.empty(n) for c in order} if guard is not None else None
+    for f in range(config.folds):
+        test, train = fold == f, fold != f
+        if not test.any() or not train.any():
+            continue
+        for c in order:
+            delta = prob.delta(train, c)
+            losses[c][test] = prob.loss(test, delta)
+            if guards is not None and guard is not None:
+                guards[c][test] = guard(test, prob.base[test] + prob.x[test] @ delta)
+    chosen = _choose(losses, order, config.one_se, guards)
+    choice = HeadChoice(prob.name, n, chosen, {c.label: float(np.mean(v)) for c, v in losses.items()}, kind)
+    return prob.delta(np.ones(n, dtype=bool), chosen), choice
+
+
+# --- the cascade --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class Labels:
+    """Labelled rows for adaptation: features (N, F) raw in the model's order, nlos (N,) 0/1, bias_m (N,) raw -
+    true range, groups (N,) link or walk ids (what a fold holds out)."""
+
+    x: NDArray[np.float64]
+    nlos: NDArray[np.int8]
+    bias_m: NDArray[np.float64]
+    groups: NDArray
+
+    @classmethod
+    def of(cls, model: CascadeModel, table: UwbTable, *, groups: NDArray | None = None) -> "Labels":
+        """Rows with every feature the model reads, a class label and a true range; the others are left out and
+        counted (a log line). No usable row is an error naming the file."""
+        x = model.table_features(table)
+        ok = usable_rows(x) & (table.nlos >= 0) & np.isfinite(table.true_range_m)
+        n_drop = int((~ok).sum())
+        if n_drop:
+            log.warning("%s: %d of %d row(s) lack a label, the truth or a feature: not used for adaptation",
+                        table.source or "labels", n_drop, len(table))
+        if not ok.any():
+            raise InputError("no labelled rows to adapt on (each needs true_range_m, nlos and the model's "
+                             "features)", path=table.source)
+        g = table.link_ids() if groups is None else np.asarray(groups)
+        return cls(x[ok], table.nlos[ok], table.bias_m[ok], g[ok])
+
+    def __len__(self) -> int:
+        return len(self.nlos)
+
+
+def _regressor_problem(reg: Regressor, z: NDArray, lab: Labels, rows: NDArray, name: str) -> _Problem:
+    x, theta = design(reg.nets, z[rows])
+    if reg.target == "bias":
+        y = (lab.bias_m[rows] - reg.out_mean) / reg.out_std
+    else:  # the regressor predicts the true range itself
+        raw = lab.x[rows, 0]
+        y = (raw - lab.bias_m[rows] - reg.out_mean) / reg.out_std
+    return _Problem(name, x, y, x @ theta, classifier=False)
+
+
+def _range_guard(model: CascadeModel, labels: Labels) -> GuardLoss:
+    """Squared error (m^2) of the cascade's combined range on labelled rows, as a function of LaNANN's NLoS logit
+    there (the regressors as ``model`` has them)."""
+    out = model.predict(labels.x, exact=True)
+    true_m = labels.x[:, 0] - labels.bias_m
+
+    def loss(rows: NDArray[np.bool_], logit: NDArray[np.float64]) -> NDArray[np.float64]:
+        p = sigmoid(-logit)
+        rl, rn = out.range_los_m[rows], out.range_nlos_m[rows]
+        r = p * rl + (1.0 - p) * rn if model.combine == "mixture" else np.where(p >= model.p_threshold, rl, rn)
+        return (r - true_m[rows]) ** 2
+
+    return loss
+
+
+def adapt_cascade(model: CascadeModel, labels: Labels, *, config: AdaptConfig = AdaptConfig()) -> AdaptResult:
+    """The cascade fitted to ``labels`` (see the module docstring); a network whose role has too few rows, or for
+    which cross-validation prefers no change, keeps its trained weights exactly.
+
+    The regressors are fitted first (each on its true class's rows); LaNANN then, on its log-loss, among the
+    candidates that do not worsen the out-of-fold error of the combined range under those regressors: a shifted
+    decision that classifies better but routes ranges to the worse correction is refused."""
+    if model.features[0] != "range_m":
+        raise InputError("adaptation expects range_m as the model's first feature")
+    z = model.standardizer.transform(labels.x)
+    choices = []
+    regs = dict(model.regressors)
+    for k, cls in enumerate(CLASSES):
+        rows = labels.nlos == k
+        reg = model.regressors[cls]
+        prob = _regressor_problem(reg, z, labels, rows, "lbcann" if cls == "los" else "nbcann")
+        delta, ch = choose_and_fit(prob, labels.groups[rows], config)
+        choices.append(ch)
+        if ch.chosen.family != "none":
+            regs[cls] = replace(reg, nets=with_delta(reg.nets, delta))
+    with_regs = replace(model, regressors=regs)
+    lx, ltheta = design(model.lanann, z)
+    lan = _Problem("lanann", lx, labels.nlos.astype(np.float64), lx @ ltheta, classifier=True)
+    delta, ch = choose_and_fit(lan, labels.groups, config, guard=_range_guard(with_regs, labels))
+    choices.insert(0, ch)
+    lanann = model.lanann if ch.chosen.family == "none" else with_delta(model.lanann, delta)
+    record = {"n_labels": len(labels), "networks": {c.network: c.as_dict() for c in choices},
+              "folds": config.folds, "folds_by": config.folds_by, "penalties": list(config.penalties),
+              "seed": config.seed}
+    info = {**model.info, "adaptations": [*model.info.get("adaptations", []), record]}
+    adapted = replace(model, lanann=lanann, regressors=regs, info=info)
+    for c in choices:
+        log.info("adapt %s: %d rows, chose %s (%s folds)", c.network, c.n_rows, c.chosen.label, c.folds)
+    return AdaptResult(adapted, tuple(choices), len(labels))
