@@ -33,6 +33,7 @@ COMMAND_MODULES = (
     "app.commands.localize",
     "app.commands.batch",
     "app.commands.train",
+    "app.commands.adapt",
     "app.commands.evaluate",
     "app.commands.correct",
     "app.commands.export_c",

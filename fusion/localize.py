@@ -88,6 +88,7 @@ class TagInput:
     meas: RangeMeasurements
     n_rows: int
     dropped: dict[str, int] = field(default_factory=dict)
+    rows: NDArray[np.int64] | None = None  # (len(meas),) the table row of each measurement
 
 
 def measurements_for_tags(
@@ -139,7 +140,7 @@ def measurements_for_tags(
         meas = RangeMeasurements(t[rows], idx_all[rows], r[rows], sig[rows], np.clip(pt, 0.0, 1.0))
         if dropped:
             log.info("tag '%s': dropped %s of %d rows", tag, dropped, int(sel.sum()))
-        out.append(TagInput(str(tag), meas, int(sel.sum()), dropped))
+        out.append(TagInput(str(tag), meas, int(sel.sum()), dropped, rows))
     return out
 
 

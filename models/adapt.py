@@ -185,9 +185,17 @@ def fit_logistic(x: NDArray, logit0: NDArray, y: NDArray, family: Family, penalt
     return delta
 
 
+# The cross-validation scores LaNANN by its log-loss with p clipped to [P_CLIP, 1 - P_CLIP]: a change that only
+# makes confident right answers more confident gains nothing (unclipped, on separable labels any shift that
+# sharpens the logit would win, a change without a decision or a calibration behind it).
+P_CLIP = 0.02
+_LOGIT_CLIP = math.log((1.0 - P_CLIP) / P_CLIP)
+
+
 def log_loss(logit: NDArray, y: NDArray) -> NDArray[np.float64]:
-    """Per-row binary log-loss of an NLoS logit (stable for large |logit|)."""
-    return np.logaddexp(0.0, logit) - y * logit
+    """Per-row binary log-loss of an NLoS logit, the logit clipped to p in [P_CLIP, 1 - P_CLIP]."""
+    z = np.clip(logit, -_LOGIT_CLIP, _LOGIT_CLIP)
+    return np.logaddexp(0.0, z) - y * z
 
 
 # --- cross-validation ---------------------------------------------------------------------------------------------

@@ -1,0 +1,146 @@
+"""``oluc adapt --model MODEL (--labels FEW.uwb.csv | WALK... --site S) --out MODEL2 [--seed N] [--json]``
+
+Fits a trained cascade to a new site (:mod:`models.adapt`): from a few labelled ranges (``--labels``), or from
+walks without truth, whose labels the self-calibrated smoother gives (:mod:`fusion.pseudolabels`).
+
+Guarding the self-supervised path against confirming its own errors:
+
+- the labels' true ranges come from the track of all anchors and walks solved jointly with the per-anchor offsets,
+  kept only where the track's marginal covariance is small, and their class from the residual against geometry,
+  not from the cascade's p(LoS) (which only sets each anchor's LoS reference level);
+- cross-validation holds out whole walks: a change is accepted only if it improves the labels of walks it was not
+  fitted on, with "no change" a candidate and the one-standard-error rule favouring it;
+- the walks are then smoothed again with the adapted model and its labels recomputed; the adapted model is kept
+  only if its corrected ranges agree better with those new labels than the unadapted model's do with its own
+  (``--no-check`` skips this).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from app.commands._common import print_json
+from calib.atomic import check_output_file
+from calib.errors import InputError
+from calib.measurement import UwbTable, concat
+from calib.site import read_site
+from calib.uwbcsv import read_measurements
+from fusion.localize import CORRECTED_COLUMNS, RangeSource, measurements_for_tags, site_anchors
+from fusion.multilateration import initial_fix
+from fusion.pseudolabels import PseudoLabelConfig, label_walks
+from fusion.selfcal import Walk, prior_from_site
+from fusion.site_offsets import site_range_offsets
+from fusion.smoother import SmootherConfig
+from models.adapt import AdaptConfig, AdaptResult, Labels, adapt_cascade
+from models.artifact import load_model, save_model
+from models.cascade import CascadeModel
+
+log = logging.getLogger(__name__)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("adapt", help="fit a trained cascade to a new site (few labels, or walks without truth)")
+    p.add_argument("walks", nargs="*", metavar="WALK", help="walks without truth (UWB CSV, recording, run dir)")
+    p.add_argument("--model", required=True, help="the trained cascade")
+    p.add_argument("--labels", metavar="FEW.uwb.csv", help="a few labelled ranges of the new site")
+    p.add_argument("--site", help="site.toml of the walks (self-supervised mode)")
+    p.add_argument("--out", required=True, metavar="MODEL2", help="adapted model file to write")
+    p.add_argument("--seed", type=int, default=0, help="seed of the cross-validation folds")
+    p.add_argument("--folds", type=int, default=5, help="K of the cross-validation (default 5)")
+    p.add_argument("--folds-by", choices=("rows", "links"), default="rows",
+                   help="few-shot: hold out single rows (default) or whole links in the cross-validation")
+    p.add_argument("--no-check", action="store_true", help="self-supervised: skip the re-smoothing check")
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    p.set_defaults(func=run)
+
+
+@dataclass(frozen=True, eq=False)
+class _Pseudo:
+    table: UwbTable          # labelled rows, group = the walk (and tag) they came from
+    agreement_m: float       # RMS of corrected range - pseudo true range over the labelled rows
+
+
+def pseudo_label_table(model: CascadeModel, paths: list[str], site_path: str, *,
+                       config: PseudoLabelConfig = PseudoLabelConfig()) -> _Pseudo:
+    """The walks' ranges labelled by the self-calibrated smoother run on ``model``'s corrections."""
+    site = read_site(site_path)
+    anchors = site_anchors(site)
+    source = RangeSource(range_column=CORRECTED_COLUMNS["range"], sigma_column=CORRECTED_COLUMNS["sigma"],
+                         p_los_column=CORRECTED_COLUMNS["p_los"], range_offsets_m=site_range_offsets(site))
+    walks, raws, parts = [], [], []
+    for path in paths:
+        table = read_measurements(path)
+        given = model.predict_table(table, warn=False).columns()
+        for inp in measurements_for_tags(table, anchors, source=source, columns=given):
+            if len(inp.meas) < 10 or inp.rows is None:
+                log.warning("%s: tag '%s' has too few usable ranges to label", path, inp.tag)
+                continue
+            height = site.tag_height_m(inp.tag)
+            fix = initial_fix(inp.meas, anchors, height_m=height)
+            walks.append(Walk(inp.meas, SmootherConfig(height_m=height, covariance=True), fix))
+            raws.append(table.range_m[inp.rows])
+            parts.append((path, inp, table, given["range_corrected_m"][inp.rows]))
+    if not walks:
+        raise InputError("no walk with usable ranges to label")
+    labels, _ = label_walks(walks, anchors, prior_from_site(site, anchors), raw_range_m=raws, config=config)
+    tables, err = [], []
+    for (path, inp, table, corrected), lab in zip(parts, labels):
+        keep = lab.labelled
+        rows = inp.rows[keep]
+        tables.append(table.select(rows).with_columns(
+            true_range_m=lab.true_range_m[keep], nlos=lab.nlos[keep], group=[f"{path}:{inp.tag}"] * len(rows)))
+        err.append(corrected[keep] - lab.true_range_m[keep])
+    e = np.concatenate(err)
+    return _Pseudo(concat(tables), float(np.sqrt(np.mean(e * e))) if len(e) else float("nan"))
+
+
+def _few_shot(model: CascadeModel, args: argparse.Namespace) -> tuple[AdaptResult, dict]:
+    table = read_measurements(args.labels)
+    cfg = AdaptConfig(folds=args.folds, folds_by=args.folds_by, seed=args.seed)
+    res = adapt_cascade(model, Labels.of(model, table), config=cfg)
+    return res, {"n_labels": res.n_labels, "n_pseudo_labels": 0}
+
+
+def _self_supervised(model: CascadeModel, args: argparse.Namespace) -> tuple[AdaptResult, dict]:
+    pseudo = pseudo_label_table(model, args.walks, args.site)
+    if len(pseudo.table) == 0:
+        raise InputError("the walks gave no pseudo-labels (the track is nowhere certain enough)")
+    n_walks = len(np.unique(pseudo.table.link_ids()))
+    folds = max(2, min(args.folds, n_walks))
+    cfg = AdaptConfig(folds=folds, folds_by="links", seed=args.seed)
+    res = adapt_cascade(model, Labels.of(model, pseudo.table), config=cfg)
+    extra = {"n_labels": 0, "n_pseudo_labels": len(pseudo.table), "walks": n_walks,
+             "pseudo_agreement_m": {"unadapted": pseudo.agreement_m}}
+    if res.changed and not args.no_check:
+        again = pseudo_label_table(res.model, args.walks, args.site)
+        extra["pseudo_agreement_m"]["adapted"] = again.agreement_m
+        if not again.agreement_m < pseudo.agreement_m:
+            log.warning("the adapted model agrees no better with the re-smoothed walks (%.3f m against %.3f m): "
+                        "the model is written unchanged", again.agreement_m, pseudo.agreement_m)
+            res = AdaptResult(model, res.choices, res.n_labels)
+            extra["rejected"] = True
+    return res, extra
+
+
+def run(args: argparse.Namespace) -> int:
+    if (args.labels is None) == (not args.walks):
+        raise InputError("give either --labels FEW.uwb.csv or walks (WALK... --site S), not both or neither")
+    if args.walks and not args.site:
+        raise InputError("adapting from walks needs --site S")
+    check_output_file(args.out)
+    model = load_model(args.model)
+    res, summary = _few_shot(model, args) if args.labels is not None else _self_supervised(model, args)
+    save_model(res.model, args.out)
+    summary.update({"changed": res.model is not model and res.changed,
+                    "networks": {c.network: c.as_dict() for c in res.choices}, "out": str(args.out)})
+    if args.json:
+        print_json(summary)
+    else:
+        for c in res.choices:
+            print(f"{c.network}: {c.n_rows} rows, {c.chosen.label}")
+        print(f"-> {args.out}")
+    return 0
