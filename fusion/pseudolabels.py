@@ -2,10 +2,13 @@
 
 The true range of a measurement is taken as the distance from its anchor to the smoothed track at its time (linear
 interpolation between epochs), kept only where the track is well determined: the largest axis of the epoch's
-marginal covariance below ``max_position_sigma_m``. Its class comes from the residual: the excess of the raw range
-over that distance, relative to the anchor's LoS level (the median excess of the ranges the corrector called LoS
-with confidence, after the self-calibrated offsets): within ``los_excess_m`` it is LoS, beyond ``nlos_excess_m``
-NLoS, and in between (or below -``los_excess_m``, a range shorter than any path) no label is given.
+marginal covariance below ``max_position_sigma_m``. Its class comes from the corrector's posterior, checked
+against the residual: the excess of the raw range over that distance, relative to the anchor's LoS level (the
+median excess of the ranges the corrector called LoS with confidence). An excess beyond ``nlos_excess_m`` is NLoS
+whatever the corrector said (geometry shows the detour); a range the corrector calls LoS is labelled LoS only
+where its excess is within ``los_excess_m``; one it calls NLoS is labelled NLoS unless it is shorter than the LoS
+level by more than ``los_excess_m`` (no path is shorter than the direct one). Everything else gets no label. The
+residual alone is a poor detector: much NLoS adds only centimetres, which the track's own error hides.
 
 This module sees no model: the caller hands it the track, the measurements and p(LoS) as arrays.
 """
@@ -89,8 +92,12 @@ def pseudo_labels(
         pick = sure if sure.sum() >= 10 else mine
         level[j] = float(np.median(excess[pick])) if pick.any() else 0.0
     e = excess - level[anchor_idx]
+    said_nlos = pl < 0.5
+    said_los = pl >= 0.5
+    unknown = ~np.isfinite(pl)
     nlos = np.full(len(e), -1, dtype=np.int8)
-    nlos[good & (np.abs(e) <= config.los_excess_m)] = 0
+    nlos[good & (said_los | unknown) & (np.abs(e) <= config.los_excess_m)] = 0
+    nlos[good & said_nlos & (e >= -config.los_excess_m)] = 1
     nlos[good & (e > config.nlos_excess_m)] = 1
     true = np.where(nlos >= 0, dist, np.nan)
     return PseudoLabels(true, nlos, sig)

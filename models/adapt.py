@@ -55,11 +55,14 @@ class AdaptConfig:
 
     folds: int = 5
     folds_by: FoldBy = "rows"
+    families: tuple[Family, ...] = ("offset", "output")
     penalties: tuple[float, ...] = DEFAULT_PENALTIES
     seed: int = 0
     one_se: bool = True
 
     def __post_init__(self) -> None:
+        if not set(self.families) <= {"offset", "output"}:
+            raise ValueError(f"families must be among 'offset' and 'output', got {self.families}")
         if self.folds_by not in ("rows", "links"):
             raise ValueError(f"folds_by must be 'rows' or 'links', got {self.folds_by!r}")
         if self.folds < 2:
@@ -204,7 +207,7 @@ def log_loss(logit: NDArray, y: NDArray) -> NDArray[np.float64]:
 def candidates(config: AdaptConfig) -> list[Candidate]:
     """From the most to the least regularised: no change, the bias alone, then the whole output layer."""
     pens = sorted(config.penalties, reverse=True)
-    return [NO_CHANGE] + [Candidate("offset", p) for p in pens] + [Candidate("output", p) for p in pens]
+    return [NO_CHANGE] + [Candidate(f, p) for f in ("offset", "output") if f in config.families for p in pens]
 
 
 def folds_for(groups: NDArray, k: int, seed: int, *, by: FoldBy = "rows") -> tuple[NDArray[np.intp], str]:

@@ -41,6 +41,11 @@ from models.cascade import CascadeModel
 
 log = logging.getLogger(__name__)
 
+# From pseudo-labels only the output biases move (class offsets, LaNANN's decision bias): the labels share the
+# track's errors across walks, which a whole output layer fitted to thousands of them learns as if they were signal
+# (on the simulated venue walks it passed the walk-held-out cross-validation and still lost against truth).
+SELF_SUPERVISED_FAMILIES = ("offset",)
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("adapt", help="fit a trained cascade to a new site (few labels, or walks without truth)")
@@ -111,7 +116,7 @@ def _self_supervised(model: CascadeModel, args: argparse.Namespace) -> tuple[Ada
         raise InputError("the walks gave no pseudo-labels (the track is nowhere certain enough)")
     n_walks = len(np.unique(pseudo.table.link_ids()))
     folds = max(2, min(args.folds, n_walks))
-    cfg = AdaptConfig(folds=folds, folds_by="links", seed=args.seed)
+    cfg = AdaptConfig(folds=folds, folds_by="links", seed=args.seed, families=SELF_SUPERVISED_FAMILIES)
     res = adapt_cascade(model, Labels.of(model, pseudo.table), config=cfg)
     extra = {"n_labels": 0, "n_pseudo_labels": len(pseudo.table), "walks": n_walks,
              "pseudo_agreement_m": {"unadapted": pseudo.agreement_m}}
