@@ -233,8 +233,8 @@ def _choose(losses: dict[Candidate, NDArray[np.float64]], order: list[Candidate]
             guard: dict[Candidate, NDArray[np.float64]] | None = None) -> Candidate:
     """The lowest mean out-of-fold loss, or (one-SE rule) the first in ``order`` within one standard error of the
     paired difference to it. With ``guard`` (a second out-of-fold loss), a candidate is admissible only where that
-    loss is within one standard error of no change's."""
-    admissible = [c for c in order if guard is None or _within_se(guard[c], guard[NO_CHANGE])]
+    loss is no higher than no change's."""
+    admissible = [c for c in order if guard is None or float(np.mean(guard[c] - guard[NO_CHANGE])) <= 0.0]
     best = min(admissible, key=lambda c: float(np.mean(losses[c])))
     if not one_se:
         return best
