@@ -6,8 +6,11 @@ walks without truth, whose labels the self-calibrated smoother gives (:mod:`fusi
 Guarding the self-supervised path against confirming its own errors:
 
 - the labels' true ranges come from the track of all anchors and walks solved jointly with the per-anchor offsets,
-  kept only where the track's marginal covariance is small, and their class from the residual against geometry,
-  not from the cascade's p(LoS) (which only sets each anchor's LoS reference level);
+  kept only where the track's marginal covariance is small; a class is the cascade's own call only where the
+  residual against geometry does not contradict it (a large excess makes a range NLoS whatever the cascade said;
+  a LoS call with an excess is left unlabelled);
+- only the output biases may move (class offsets, LaNANN's decision bias), not whole output layers: the labels share
+  the track's errors across walks, which a richer fit learns as signal;
 - cross-validation holds out whole walks: a change is accepted only if it improves the labels of walks it was not
   fitted on, with "no change" a candidate and the one-standard-error rule favouring it;
 - the walks are then smoothed again with the adapted model and its labels recomputed; the adapted model is kept
@@ -41,9 +44,8 @@ from models.cascade import CascadeModel
 
 log = logging.getLogger(__name__)
 
-# From pseudo-labels only the output biases move (class offsets, LaNANN's decision bias): the labels share the
-# track's errors across walks, which a whole output layer fitted to thousands of them learns as if they were signal
-# (on the simulated venue walks it passed the walk-held-out cross-validation and still lost against truth).
+# From pseudo-labels only the output biases move: fitted to them, whole output layers passed the walk-held-out
+# cross-validation on the simulated venue walks and still lost against truth on 7 of 9.
 SELF_SUPERVISED_FAMILIES = ("offset",)
 
 
