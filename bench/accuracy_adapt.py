@@ -11,6 +11,11 @@ b) IIoT19 leave-a-region-out: links whose tag lies at x above the median tag x (
 c) The demo's chain (lab sessions -> calib labels -> train, as bench/accuracy_venue.py), then ``oluc adapt`` from
    the nine simulated venue walks without truth (self-supervised), and each walk localized with OLUC+GTSAM by the
    lab model and by the adapted one; truth only to score (``oluc score``, rmse_2d_m).
+
+Measured (seed 0, scenarios' own 5-minute walks for c): a) adapted RMSE 0.098-0.103 m in all five draws against
+raw 0.140, unadapted 0.129 and the 50-row per-anchor offset 0.127-0.132; b) x-split: accuracy 0.82 -> 0.83-0.87
+and NLoS RMSE 0.433 -> 0.317-0.420 in 5 of 5 draws; y-split: no gain (mostly no change chosen); c) the adapted
+model lost the re-smoothing check and was written unchanged (0 of 9 walks better; with ``--no-check`` 3 of 9).
 """
 
 from __future__ import annotations
