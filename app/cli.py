@@ -16,6 +16,8 @@ from pathlib import Path
 from typing import Any, Iterator, Sequence
 
 from app import installed_version
+from app.argtools import Parser, examples
+from app.configfile import DEFAULT_NAME, apply_config, find_config
 from calib.errors import OlucError, OutputError
 
 log = logging.getLogger(__name__)
@@ -40,26 +42,60 @@ COMMAND_MODULES = (
 )
 
 
+_DESCRIPTION = "Learned UWB ranging bias correction (LaNANN/LBCANN/NBCANN) and pedestrian tracking."
+_EPILOG = f"""config file:
+  ./{DEFAULT_NAME} (or --config F) holds a table per command whose keys are its long options, for example
+
+    [localize]
+    method = "gtsam"
+    robust = "cauchy"
+    [calib.labels]
+    up-axis = "y"
+    [track]
+    no-viewer = true
+
+  The command line overrides the file. An unknown table or key, or a value of the wrong type, is an error naming
+  the file, the table and the key.
+
+{examples("oluc demo", "oluc simulate lab-los --out run/", "oluc localize run/ --site run/site.toml --out traj.csv",
+          "oluc localize --help")}"""
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="oluc",
-        description="Learned UWB ranging bias correction (LaNANN/LBCANN/NBCANN) and pedestrian tracking.",
-    )
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    parser = Parser(prog="oluc", description=_DESCRIPTION, epilog=_EPILOG)
+    parser.add_argument("-v", "--verbose", action="count", default=0,
+                        help="more log output: -v the detail of warnings, -vv debug (default: warnings only)")
     parser.add_argument("--version", action="version", version=f"oluc {installed_version()}")
+    parser.add_argument("--config", metavar="F", help=f"options from this TOML file (default: ./{DEFAULT_NAME} if "
+                                                      "there is one)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMAND_MODULES:
-        try:
-            mod = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            # A command whose module is not installed yet must not take the whole CLI down.
-            if exc.name == name:
-                continue
-            raise
-        mod.register(sub)
+        importlib.import_module(name).register(sub)
     return parser
 
 
+def _config_option(argv: Sequence[str]) -> str | None:
+    """``--config F`` from the options before the command, read before the command line is parsed (the file sets
+    the defaults it is parsed with)."""
+    pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    pre.add_argument("--config")
+    known, _ = pre.parse_known_args(list(argv))
+    return known.config
+
+
+def parse_args(argv: Sequence[str] | None, *, read_config: bool = True) -> argparse.Namespace:
+    """The parsed command line, over the defaults of the config file (``--config F`` or ``./oluc.toml``)."""
+    words = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    if read_config:
+        path = find_config(_config_option(words))
+        if path is not None:
+            try:
+                apply_config(path, parser, words)
+            except OlucError as exc:
+                print(f"oluc: error: {one_line(exc)}", file=sys.stderr)
+                raise SystemExit(2) from None
+    return parser.parse_args(words)
 
 
 def one_line(exc: OlucError) -> str:
@@ -123,9 +159,10 @@ def install_termination_handler() -> Any:
     return signal.signal(signal.SIGTERM, _raise_terminated)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+def main(argv: Sequence[str] | None = None, *, read_config: bool = True) -> int:
+    """``oluc ARGV``; ``read_config`` False: the command line alone (the sub-commands a command runs in-process
+    follow their own arguments, not the user's config file)."""
+    args = parse_args(argv, read_config=read_config)
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     previous = install_termination_handler()
@@ -195,7 +232,7 @@ def run_captured(argv: Sequence[str]) -> str:
     try:
         with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
             try:
-                rc = main(args)
+                rc = main(args, read_config=False)
             except SystemExit as exc:  # argparse: bad arguments (2) or --help (0)
                 rc = exc.code if isinstance(exc.code, int) else 1
     finally:

@@ -11,13 +11,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from app.argtools import examples
 from app.batch.plan import default_methods, method_names
 from app.commands._common import print_json
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("batch", help="localize + score + report every run directory on Dask",
-                       description=__doc__.split("\n\n", 1)[1])
+                       description=__doc__.split("\n\n", 1)[1],
+                       epilog=examples("oluc batch runs/* --out batch/ --model oluc.json --workers 2"))
     p.add_argument("runs", nargs="+", metavar="RUN",
                    help="run directories (uwb.csv or uwb.log, site.toml, truth.csv where it exists), UWB CSVs or "
                         "recordings; glob patterns are expanded (quote them to let oluc do it)")

@@ -7,6 +7,7 @@ import logging
 import math
 from pathlib import Path
 
+from app.argtools import examples
 from app.commands._common import print_json
 from app.commands.calib_site import register_site
 from calib.atomic import check_output_file
@@ -62,6 +63,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     csub = p.add_subparsers(dest="calib_command", metavar="SUBCOMMAND", required=True)
     lab = csub.add_parser(
         "labels", help="label UWB ranges with the mocap antenna-to-antenna distance",
+        epilog=examples("oluc calib labels --mocap run/mocap.csv --uwb run/uwb.log --site run/site.toml --out run/labels.uwb.csv"),
         description=(
             "Aligns the mocap and UWB host clocks (t_host = t_mocap + offset + drift_ppm*1e-6*(t_mocap - t0)), "
             "interpolates the tag's rigid body at each range (linear position, slerp orientation, no extrapolation), "

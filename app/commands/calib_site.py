@@ -15,6 +15,7 @@ import logging
 
 import numpy as np
 
+from app.argtools import examples
 from app.commands._common import print_json
 from calib.atomic import check_output_file
 from calib.errors import InputError
@@ -31,7 +32,8 @@ log = logging.getLogger(__name__)
 
 
 def register_site(csub: argparse._SubParsersAction) -> None:
-    p = csub.add_parser("site", help="per-anchor range offsets (and anchor positions) from walks, no truth")
+    p = csub.add_parser("site", help="per-anchor range offsets (and anchor positions) from walks, no truth",
+                       epilog=examples("oluc calib site walk1/ walk2/ --site site.toml --out site2.toml --model oluc.json"))
     p.add_argument("walks", nargs="+", metavar="WALK", help="UWB CSV, recording or run directory (one or more)")
     p.add_argument("--site", required=True, metavar="S", help="site.toml: anchors and their priors")
     p.add_argument("--out", required=True, metavar="S2", help="site.toml to write")

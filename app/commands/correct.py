@@ -12,6 +12,7 @@ import logging
 
 import numpy as np
 
+from app.argtools import examples
 from calib.atomic import check_output_file
 from calib.uwbcsv import read_measurements, write_uwb_csv
 from models.artifact import load_model
@@ -20,8 +21,9 @@ log = logging.getLogger(__name__)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("correct", help="write measurements with the cascade's corrected ranges and sigmas")
-    p.add_argument("--model", required=True, metavar="MODEL")
+    p = sub.add_parser("correct", help="write measurements with the cascade's corrected ranges and sigmas",
+                       epilog=examples("oluc correct --model oluc.json run/uwb.log --out run/corrected.uwb.csv"))
+    p.add_argument("--model", required=True, metavar="MODEL", help="model file from `oluc train`")
     p.add_argument("uwb", metavar="UWB", help="UWB CSV, recording (.log) or run directory")
     p.add_argument("--out", required=True, metavar="F", help="UWB CSV to write")
     p.set_defaults(func=run)

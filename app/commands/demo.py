@@ -5,17 +5,19 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from app.argtools import examples
 from calib.errors import InputError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="end to end on simulated data: simulate, label, train, localize, report")
+    p = sub.add_parser("demo", help="end to end on simulated data: simulate, label, train, localize, report",
+                       epilog=examples("oluc demo", "oluc demo --out /tmp/demo --minutes 1 --view"))
     p.add_argument("--out", default="demo-out", metavar="DIR", help="where everything is written (default demo-out)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="random seed of the simulations and the training")
     p.add_argument("--minutes", type=float, default=2.0,
                    help="length of every simulated session (default 2; 0: each scenario's own length)")
     p.add_argument("--view", action="store_true", help="afterwards, replay a walk live in the viewer")
-    p.add_argument("--viewer-port", type=int, default=8080)
+    p.add_argument("--viewer-port", type=int, default=8080, metavar="PORT", help="viewer port for --view")
     p.set_defaults(func=run)
 
 

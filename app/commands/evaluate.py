@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from app.argtools import examples
 from app.commands._common import print_json
 from app.commands.train import format_figures
 from calib.errors import ModelError
@@ -14,8 +15,10 @@ from models.evaluate import metrics, missing_baselines, predictions
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("evaluate", help="accuracy and corrected-range RMSE of a model on labelled data")
-    p.add_argument("--model", required=True, metavar="MODEL")
+    p = sub.add_parser("evaluate", help="accuracy and corrected-range RMSE of a model on labelled data",
+                       epilog=examples("oluc evaluate --model oluc.json run/labels.uwb.csv",
+                                       "oluc evaluate --model oluc.json test/*.uwb.csv --json"))
+    p.add_argument("--model", required=True, metavar="MODEL", help="model file from `oluc train`")
     p.add_argument("data", nargs="+", metavar="DATA", help="labelled UWB CSV(s), recordings or run directories")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=run)

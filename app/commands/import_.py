@@ -6,6 +6,7 @@ import argparse
 import importlib
 from pathlib import Path
 
+from app.argtools import examples
 from app.commands._common import print_json
 from calib.atomic import check_output_dir
 from calib.errors import InputError
@@ -13,10 +14,12 @@ from calib.importers import NAMES
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("import", help="canonical files from a public data set's own layout")
-    p.add_argument("dataset", choices=NAMES)
+    p = sub.add_parser("import", help="canonical files from a public data set's own layout",
+                       epilog=examples("oluc import hanyang ~/data/hanyang --out data/hanyang"))
+    p.add_argument("dataset", choices=NAMES, help="which data set SRC is")
     p.add_argument("src", metavar="SRC", help="the data set's folder as published")
-    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="folder to write the canonical files to (one run directory per session)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=run)
 

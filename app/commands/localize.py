@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from app.argtools import add_field_option, config_from_args, examples, field_default
 from app.commands._common import print_json
 from calib.atomic import check_output_file
 from calib.errors import InputError
@@ -25,7 +26,6 @@ from fusion.baselines import ConstantOffset, fit_constant_offset
 from fusion.conditioning import ConditioningConfig
 from fusion.localize import (
     CORRECTED_COLUMNS,
-    DEFAULT_SIGMA_M,
     METHODS,
     RangeSource,
     localize,
@@ -45,55 +45,101 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 
+# The options that fill each config field by field (dest = the field's name; default and choices from the class).
+_RANGE_FIELDS = ("range_column", "sigma_column", "p_los_column", "default_sigma_m", "pm_threshold_db", "noise_rule")
+_CONDITIONING_FIELDS = ("smoothing_window", "max_rate_mps", "max_range_m", "min_range_m")
+_RLS_FIELDS = ("process_psd_m2_s",)
+_SMOOTHER_FIELDS = ("epoch_s", "motion", "robust", "robust_k", "lag_s", "accel_psd_m2_s3", "covariance")
+
+_METHOD_HELP = ("rls: recursive least squares, one estimate per --epoch-s (fast, causal); gtsam: batch smoother "
+                "over the whole walk; gtsam-fixed-lag: the smoother over a --lag-s window, as live")
+
+
+def _add_range_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("ranges")
+    add_field_option(g, "--sigma-m", RangeSource, "default_sigma_m", metavar="M",
+                     help="sigma of a range without its own, m")
+    add_field_option(g, "--range-column", RangeSource, "range_column", metavar="COL",
+                     help="use this column as the range, a corrector's output (default: range_m)")
+    add_field_option(g, "--sigma-column", RangeSource, "sigma_column", metavar="COL",
+                     help="per-range sigma column, m (default: --sigma-m for every range)")
+    add_field_option(g, "--p-los-column", RangeSource, "p_los_column", metavar="COL",
+                     help="per-range p(LoS) column (default: p(LoS) unknown)")
+    g.add_argument("--corrected", action="store_true",
+                   help="take the corrector's columns: " + ", ".join(CORRECTED_COLUMNS.values()))
+    add_field_option(g, "--noise", RangeSource, "noise_rule",
+                     help="range and sigma from the corrector's per-class columns by this rule (default: its "
+                          "range_corrected_m and sigma_corrected_m)")
+    g.add_argument("--offset-from", nargs="+", metavar="LABELLED",
+                   help="constant-offset baseline: fit the mean bias per anchor on these labelled files (default: "
+                        "the site's [range_offsets_m], if any)")
+    add_field_option(g, "--pm-threshold-db", RangeSource, "pm_threshold_db", metavar="DB",
+                     help="PM-threshold baseline: drop ranges with PM above this (default: keep all)")
+
+
+def _add_rls_options(p: argparse.ArgumentParser) -> None:
+    r = p.add_argument_group("RLS")
+    add_field_option(r, "--smooth-window", ConditioningConfig, "smoothing_window", metavar="N",
+                     help="moving average over N ranges per anchor (1: off)")
+    add_field_option(r, "--max-rate-mps", ConditioningConfig, "max_rate_mps", metavar="MPS",
+                     help="reject a range changing faster than this, m/s (default: no limit)")
+    add_field_option(r, "--max-range-m", ConditioningConfig, "max_range_m", metavar="M",
+                     help="reject ranges above this, m (default: no limit)")
+    add_field_option(r, "--min-range-m", ConditioningConfig, "min_range_m", metavar="M",
+                     help="reject ranges at or below this, m")
+    r.add_argument("--gate-sigma", type=float, default=field_default(RlsConfig, "gate_sigma"), metavar="K",
+                   help="innovation gate in sigmas (0: off)")
+    add_field_option(r, "--process-psd", RlsConfig, "process_psd_m2_s", metavar="Q",
+                     help="random-walk diffusion, m^2/s")
+
+
+def _add_smoother_options(p: argparse.ArgumentParser) -> None:
+    s = p.add_argument_group("smoother")
+    add_field_option(s, "--motion", SmootherConfig, "motion", help="motion model between epochs")
+    add_field_option(s, "--robust", SmootherConfig, "robust", help="robust kernel on each range")
+    add_field_option(s, "--robust-k", SmootherConfig, "robust_k", metavar="K",
+                     help="robust threshold in sigmas (default: the kernel's usual constant)")
+    add_field_option(s, "--epoch-s", SmootherConfig, "epoch_s", metavar="S",
+                     help="ranges within this span share one position, s (the RLS's output step too)")
+    add_field_option(s, "--lag-s", SmootherConfig, "lag_s", metavar="S", help="fixed-lag window, s")
+    add_field_option(s, "--accel-psd", SmootherConfig, "accel_psd_m2_s3", metavar="Q",
+                     help="constant-velocity acceleration PSD, m^2/s^3")
+    s.add_argument("--no-covariance", dest="covariance", action="store_false",
+                   default=field_default(SmootherConfig, "covariance"),
+                   help="skip the marginal covariances (default: computed)")
+    s.add_argument("--self-calibrate", action="store_true",
+                   help="estimate each anchor's constant range offset jointly with this walk's track (gtsam; "
+                        "prior from the site's [range_offsets_sigma_m], else 0 +- 0.5 m); unresolved ones named")
+
+
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("localize", help="trajectory from recorded ranges (RLS or GTSAM smoother)")
+    p = sub.add_parser(
+        "localize", help="trajectory from recorded ranges (RLS or GTSAM smoother)",
+        epilog=examples("oluc localize run/ --site run/site.toml --out traj.csv",
+                        "oluc localize run/uwb.log --site run/site.toml --model oluc.json --method gtsam "
+                        "--out traj.csv --tum traj.tum"))
     p.add_argument("uwb", metavar="UWB", help="UWB CSV, recording or run directory")
-    p.add_argument("--site", required=True, help="site.toml with the anchor positions")
-    p.add_argument("--model", help="cascade model file: its corrected range, sigma and p(LoS) per range (with "
-                                   "--noise, range and sigma from its per-class outputs)")
-    p.add_argument("--method", choices=METHODS, default="rls")
+    p.add_argument("--site", required=True, metavar="S", help="site.toml with the anchor positions")
+    p.add_argument("--model", metavar="MODEL",
+                   help="cascade model file: its corrected range, sigma and p(LoS) per range (with --noise, range "
+                        "and sigma from its per-class outputs; default: the raw ranges)")
+    p.add_argument("--method", choices=METHODS, default="rls", help=_METHOD_HELP)
     p.add_argument("--out", required=True, metavar="TRAJ", help="trajectory CSV to write")
     p.add_argument("--tum", metavar="F", help="also write the TUM format for evo")
-    p.add_argument("--tag", help="localize only this tag")
+    p.add_argument("--tag", help="localize only this tag (default: every tag, each on its own)")
     p.add_argument("--dim", choices=("auto", "2", "3"), default="auto",
                    help="2: track x, y at the tag's known height; auto: 2 where the site gives a height")
-    p.add_argument("--height-m", type=float, help="the tag's height for 2-D (overrides the site file)")
+    p.add_argument("--height-m", type=float, metavar="M",
+                   help="the tag's height for 2-D, m (default: the site file's [tags] height_m)")
     p.add_argument("--start-near", nargs=3, type=float, metavar=("X", "Y", "Z"),
                    help="a rough start position (m, site frame), only to choose between mirror fixes that "
                         "collinear or coplanar anchors leave")
     p.add_argument("--height-from", metavar="TRAJ",
                    help="2-D with the height taken, over time, from this trajectory's z (e.g. the truth where the "
                         "anchors are coplanar and z is unobservable: the result then uses truth z, say so)")
-    g = p.add_argument_group("ranges")
-    g.add_argument("--sigma-m", type=float, default=DEFAULT_SIGMA_M, help="sigma of a range without its own, m")
-    g.add_argument("--range-column", help="use this column as the range (a corrector's output)")
-    g.add_argument("--sigma-column", help="per-range sigma column, m")
-    g.add_argument("--p-los-column", help="per-range p(LoS) column")
-    g.add_argument("--corrected", action="store_true",
-                   help="take the corrector's columns: range_corrected_m, sigma_corrected_m, p_los")
-    g.add_argument("--noise", choices=("class", "mixture"),
-                   help="range and sigma from the corrector's per-class columns by this rule")
-    g.add_argument("--offset-from", nargs="+", metavar="LABELLED",
-                   help="constant-offset baseline: fit the mean bias per anchor on these labelled files")
-    g.add_argument("--pm-threshold-db", type=float, help="PM-threshold baseline: drop ranges with PM above this")
-    r = p.add_argument_group("RLS")
-    r.add_argument("--smooth-window", type=int, default=1, help="moving average over N ranges per anchor (1: off)")
-    r.add_argument("--max-rate-mps", type=float, help="reject a range changing faster than this (extreme values)")
-    r.add_argument("--max-range-m", type=float, help="reject ranges above this")
-    r.add_argument("--min-range-m", type=float, default=0.0, help="reject ranges at or below this")
-    r.add_argument("--gate-sigma", type=float, default=4.0, help="innovation gate in sigmas (0: off)")
-    r.add_argument("--process-psd", type=float, default=1.0, help="random-walk diffusion, m^2/s")
-    s = p.add_argument_group("smoother")
-    s.add_argument("--motion", choices=("random_walk", "constant_velocity"), default="constant_velocity")
-    s.add_argument("--robust", choices=("none", "huber", "cauchy"), default="huber")
-    s.add_argument("--robust-k", type=float, help="robust threshold in sigmas")
-    s.add_argument("--epoch-s", type=float, default=0.1, help="ranges within this span share one position")
-    s.add_argument("--lag-s", type=float, default=3.0, help="fixed-lag window, s")
-    s.add_argument("--accel-psd", type=float, default=1.0, help="constant-velocity acceleration PSD, m^2/s^3")
-    s.add_argument("--no-covariance", action="store_true", help="skip the marginal covariances")
-    s.add_argument("--self-calibrate", action="store_true",
-                   help="estimate each anchor's constant range offset jointly with this walk's track (gtsam; "
-                        "prior from the site's [range_offsets_sigma_m], else 0 +- 0.5 m); unresolved ones named")
+    _add_range_options(p)
+    _add_rls_options(p)
+    _add_smoother_options(p)
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=run)
 
@@ -125,8 +171,8 @@ def _site_offsets(site: Site, *, baseline: bool) -> dict[str, float]:
 def _say_unresolved(tag: str, summary: dict | None) -> None:
     """Observability is reported, not assumed: name what the walk could not resolve (on stderr, via logging)."""
     if summary and summary["unresolved_offsets"]:
-        log.warning("tag '%s': the walk does not resolve the range offsets of anchors %s: kept at their priors",
-                    tag, ", ".join(summary["unresolved_offsets"]))
+        log.warning("%sthe walk does not resolve the range offsets of anchors %s: kept at their priors",
+                    f"tag '{tag}': " if tag else "", ", ".join(summary["unresolved_offsets"]))
 
 
 def compute_trajectory(args: argparse.Namespace, *, model: CascadeModel | None = None) -> tuple[Trajectory, dict]:
@@ -137,14 +183,12 @@ def compute_trajectory(args: argparse.Namespace, *, model: CascadeModel | None =
     table = read_measurements(args.uwb)
     given = _model_columns(args.model, table, model) if args.model else None
     offset = _fit_offset(args.offset_from) if args.offset_from else None
-    cols = {"range": args.range_column, "sigma": args.sigma_column, "p_los": args.p_los_column}
-    if args.corrected or (given is not None and args.noise is None):
-        cols = {k: v or CORRECTED_COLUMNS[k] for k, v in cols.items()}
-    source = RangeSource(
-        range_column=cols["range"], sigma_column=cols["sigma"], p_los_column=cols["p_los"],
-        default_sigma_m=args.sigma_m, offset=offset, pm_threshold_db=args.pm_threshold_db, noise_rule=args.noise,
-        range_offsets_m=_site_offsets(site, baseline=offset is not None),
-    )
+    columns = {"range_column": args.range_column, "sigma_column": args.sigma_column,
+               "p_los_column": args.p_los_column}
+    if args.corrected or (given is not None and args.noise_rule is None):
+        columns = {k: v or CORRECTED_COLUMNS[k.removesuffix("_column")] for k, v in columns.items()}
+    source = config_from_args(RangeSource, args, [f for f in _RANGE_FIELDS if f not in columns], **columns,
+                              offset=offset, range_offsets_m=_site_offsets(site, baseline=offset is not None))
     selfcal = prior_from_site(site, anchors) if args.self_calibrate else None
     inputs = measurements_for_tags(table, anchors, source=source, columns=given)
     if args.tag is not None:
@@ -167,14 +211,11 @@ def compute_trajectory(args: argparse.Namespace, *, model: CascadeModel | None =
         elif args.dim == "2" and height is None:
             raise InputError(f"--dim 2 needs the tag's height: give --height-m or [tags.{inp.tag or 'T'}] height_m",
                              path=args.site)
-        cond = ConditioningConfig(smoothing_window=args.smooth_window, max_rate_mps=args.max_rate_mps,
-                                  max_range_m=args.max_range_m, min_range_m=args.min_range_m)
-        rls_cfg = RlsConfig(height_m=height, height_profile=profile, process_psd_m2_s=args.process_psd,
-                            gate_sigma=args.gate_sigma if args.gate_sigma > 0 else None, conditioning=cond,
-                            output_epoch_s=args.epoch_s)
-        sm_cfg = SmootherConfig(height_m=height, height_profile=profile, epoch_s=args.epoch_s, motion=args.motion,
-                                robust=args.robust, robust_k=args.robust_k, lag_s=args.lag_s,
-                                accel_psd_m2_s3=args.accel_psd, covariance=not args.no_covariance)
+        cond = config_from_args(ConditioningConfig, args, _CONDITIONING_FIELDS)
+        rls_cfg = config_from_args(RlsConfig, args, _RLS_FIELDS, height_m=height, height_profile=profile,
+                                   gate_sigma=args.gate_sigma if args.gate_sigma > 0 else None, conditioning=cond,
+                                   output_epoch_s=args.epoch_s)
+        sm_cfg = config_from_args(SmootherConfig, args, _SMOOTHER_FIELDS, height_m=height, height_profile=profile)
         near = None if args.start_near is None else np.array(args.start_near)
         est, info = localize(inp.meas, anchors, method=args.method, rls_config=rls_cfg, smoother_config=sm_cfg,
                              near_site=near, self_calibration=selfcal)
@@ -207,7 +248,8 @@ def run(args: argparse.Namespace) -> int:
         print_json(summary)
     else:
         for tag, s in summary["tags"].items():
-            print(f"tag '{tag}': {s['n_estimates']} estimates from {s['n_ranges']} ranges ({args.method}, "
+            who = f"tag '{tag}': " if tag else ""
+            print(f"{who}{s['n_estimates']} estimates from {s['n_ranges']} ranges ({args.method}, "
                   f"{s['dim']}-D) -> {args.out}")
             if "self_calibration" in s:
                 sc = s["self_calibration"]

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from app.argtools import examples
 from app.commands._common import add_live_output_options, print_json
 from app.live.replay import DirectSource, PtyReplaySource, check_speed, load_recording
 from app.live.session import build_session, format_summary, run_until, tag_names
@@ -20,7 +21,8 @@ from calib.site import read_site
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("replay", help="run the live path on a recording")
+    p = sub.add_parser("replay", help="run the live path on a recording",
+                       epilog=examples("oluc replay run/ --site run/site.toml --model oluc.json --speed 4", "oluc replay run/uwb.log --site run/site.toml --model raw --no-viewer --speed inf --json"))
     p.add_argument("recording", metavar="RECORDING", help="*.uwb.log recording, or a run directory with uwb.log")
     p.add_argument("--site", required=True, metavar="S", help="site.toml with the anchors")
     p.add_argument("--model", required=True, metavar="MODEL",

@@ -5,15 +5,17 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from app.argtools import examples
 from calib.atomic import check_output_file
 from calib.errors import InputError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("report", help="self-contained HTML report comparing methods (runs) or drawing data sets")
+    p = sub.add_parser("report", help="self-contained HTML report comparing methods (runs) or drawing data sets",
+                       epilog=examples("oluc report demo-out/runs/* --out report.html"))
     p.add_argument("inputs", nargs="+", metavar="RUN", help="run directories and/or labelled UWB CSVs")
-    p.add_argument("--out", required=True, metavar="HTML")
-    p.add_argument("--title", default="OLUC report")
+    p.add_argument("--out", required=True, metavar="HTML", help="the HTML file to write")
+    p.add_argument("--title", default="OLUC report", help="the report's title")
     p.set_defaults(func=run)
 
 

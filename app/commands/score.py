@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from app.argtools import examples
 from app.commands._common import print_json
 from calib.errors import InputError
 from calib.site import read_site
@@ -12,7 +13,8 @@ from fusion.metrics import score
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("score", help="position metrics against truth, or loop closure")
+    p = sub.add_parser("score", help="position metrics against truth, or loop closure",
+                       epilog=examples("oluc score traj.csv --truth run/truth.csv --site run/site.toml", "oluc score traj.csv --loop --json"))
     p.add_argument("traj", metavar="TRAJ", help="trajectory CSV (t,x,y,z)")
     p.add_argument("--truth", help="reference trajectory CSV")
     g = p.add_mutually_exclusive_group()

@@ -6,6 +6,7 @@ import argparse
 import logging
 import time
 
+from app.argtools import examples
 from calib.errors import InputError
 from calib.sim.run import simulate
 from calib.sim.scenarios import get_scenario, scenario_names
@@ -20,6 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "simulate",
         help="write a simulated run directory (mocap, serial log, site, labels, truth)",
+        epilog=examples("oluc simulate lab-los --out run/", "oluc simulate office-loop --out run2/ --seed 3 --minutes 5"),
         description="Simulate a session of the OptiTrack + DWM1000 rig with the frozen default radio profile. "
         f"Scenarios: {', '.join(scenario_names())}.",
     )

@@ -24,6 +24,7 @@ import sys
 import time
 from pathlib import Path
 
+from app.argtools import examples
 from app.commands._common import add_live_output_options, print_json
 from app.live.port_lock import PortLock, lock_port
 from app.live.secondary import SecondaryBudget
@@ -36,7 +37,8 @@ from calib.site import read_site
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("track", help="track tags live from serial ports, recording every line")
+    p = sub.add_parser("track", help="track tags live from serial ports, recording every line",
+                       epilog=examples("oluc track --port /dev/ttyUSB0 --site site.toml --model oluc.json --out traj.csv"))
     p.add_argument("--port", action="append", required=True, metavar="DEV",
                    help="serial port of one tag (repeat for several tags, each tracked on its own)")
     p.add_argument("--baud", type=int, default=115200, metavar="B", help="baud rate (default 115200)")

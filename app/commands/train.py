@@ -9,6 +9,7 @@ import logging
 import sys
 from dataclasses import replace
 
+from app.argtools import examples
 from app.commands._common import print_json
 from calib.atomic import check_output_file
 from calib.errors import ConfigError, InputError
@@ -24,7 +25,8 @@ log = logging.getLogger(__name__)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("train", help="train the LaNANN/LBCANN/NBCANN cascade on labelled measurements")
+    p = sub.add_parser("train", help="train the LaNANN/LBCANN/NBCANN cascade on labelled measurements",
+                       epilog=examples("oluc train run*/labels.uwb.csv --out oluc.json", "oluc train labels/*.uwb.csv --out oluc.json --cv 5 --json"))
     p.add_argument("data", nargs="+", metavar="DATA", help="labelled UWB CSV(s), recordings or run directories")
     p.add_argument("--out", required=True, metavar="MODEL", help="model file to write (JSON)")
     p.add_argument("--split", choices=SPLITS, default="grouped",
@@ -36,7 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--grid-file", metavar="JSON", help="grid to search instead of the default, e.g. "
                    '\'{"layers": [2, 3], "units": [10, 18], "activation": ["relu"], "lr_factor": [1, 0.2], '
                    '"batch_size": [256, 512]}\' in a file')
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="random seed of the split, the initial weights and the batches")
     p.add_argument("--features", metavar="LIST", help="comma-separated inputs (default: every one of range_m, "
                    "rss_dbm, fppl_dbm, pm_db the data holds)")
     p.add_argument("--target", choices=("bias", "range"), default="bias",
