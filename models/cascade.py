@@ -349,13 +349,27 @@ class CascadeModel:
         """Outputs for every row of ``table``; warns (log) where inputs leave the training domain."""
         x = self.table_features(table)
         if warn:
-            for note in self.domain_notes(table, x):
-                log.warning("%s: outside the model's training domain: %s", table.source or "data", note)
+            self._warn_domain(table, x)
             n_bad = int((~usable_rows(x)).sum())
             if n_bad:
                 log.warning("%s: %d row(s) lack a feature the model uses: their outputs are empty",
                             table.source or "data", n_bad)
         return self.predict(x)
+
+    def _warn_domain(self, table: UwbTable, x: NDArray[np.float64]) -> None:
+        """One warning line for the table (a few rows outside the range of a feature are usual); each feature's
+        detail at INFO (``oluc -v``)."""
+        notes = self.domain_notes(table, x)
+        if not notes or self.domain is None:
+            return
+        source = table.source or "data"
+        n_out = self.domain.rows_outside(x, self.features)
+        parts = [f"{n_out} of {len(x)} rows ({100.0 * n_out / max(len(x), 1):.1f} %)"] if n_out else []
+        parts += [n for n in notes if "outside the training range" not in n]  # channel, PRF: whole-table notes
+        log.warning("%s: outside the model's training domain: %s%s", source, "; ".join(parts),
+                    "" if log.isEnabledFor(logging.INFO) else " (-v: which features)")
+        for note in notes:
+            log.info("%s: %s", source, note)
 
     def domain_notes(self, table: UwbTable, x: NDArray[np.float64] | None = None) -> list[str]:
         if self.domain is None:

@@ -138,6 +138,16 @@ class Domain:
             notes.append(f"data at PRF {list(prf)} MHz, model trained at PRF {list(self.prf_mhz)} MHz")
         return notes
 
+    def rows_outside(self, x: NDArray[np.float64], features: Sequence[str]) -> int:
+        """How many rows have at least one feature outside its training range."""
+        outside = np.zeros(len(x), dtype=bool)
+        for j, name in enumerate(features):
+            fr = self.features.get(name)
+            if fr is not None:
+                col = x[:, j]
+                outside |= np.isfinite(col) & ((col < fr.min) | (col > fr.max))
+        return int(outside.sum())
+
     def as_dict(self) -> dict:
         return {
             "features": {k: vars(v).copy() for k, v in self.features.items()},

@@ -7,6 +7,7 @@ import argparse
 import json
 import logging
 import sys
+import typing
 from dataclasses import replace
 
 from app.argtools import examples
@@ -17,6 +18,7 @@ from calib.inputfile import read_regular
 from calib.measurement import UwbTable, concat
 from calib.uwbcsv import read_measurements
 from models.artifact import save_model
+from models.cascade import Combine, Target
 from models.features import parse_feature_list
 from models.infer import ACTIVATIONS
 from models.splits import SPLITS
@@ -41,14 +43,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="random seed of the split, the initial weights and the batches")
     p.add_argument("--features", metavar="LIST", help="comma-separated inputs (default: every one of range_m, "
                    "rss_dbm, fppl_dbm, pm_db the data holds)")
-    p.add_argument("--target", choices=("bias", "range"), default="bias",
+    p.add_argument("--target", choices=typing.get_args(Target), default="bias",
                    help="what the regressors predict: the range bias (default) or the range itself (the paper)")
-    p.add_argument("--combine", choices=("routed", "mixture"), default="mixture",
+    p.add_argument("--combine", choices=typing.get_args(Combine), default="mixture",
                    help="corrected range: the p-weighted mixture (default) or the paper's eq. (8) routing at p = 0.5")
     p.add_argument("--workers", type=int, default=2, help="training processes (default 2)")
     p.add_argument("--scheme", choices=("stacked", "legacy"), default="stacked",
                    help="stacked: a network's grid settings and ensemble members train as one batched network "
-                        "(default); legacy: one network at a time (the loop before issue 19)")
+                        "(default); legacy: one network at a time")
     p.add_argument("--val-frac", type=float, default=0.15, help="validation share (default 0.15)")
     p.add_argument("--test-frac", type=float, default=0.15, help="held-out test share without --cv (default 0.15)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
@@ -117,7 +119,7 @@ def format_figures(fig: dict, title: str) -> str:
     b = fig["baselines"]
     lines = [
         f"{title}: n {fig['n']}, LaNANN accuracy {_fmt(fig['accuracy'], '')}",
-        f"  {'':28s}{'LoS':>10s}{'NLoS':>10s}{'all':>10s}",
+        f"  {'range RMSE, m':28s}{'LoS':>10s}{'NLoS':>10s}{'all':>10s}",
     ]
 
     def row(name: str, d: dict, prefix: str = "") -> str:
@@ -126,7 +128,8 @@ def format_figures(fig: dict, title: str) -> str:
 
     lines.append(row("raw", fig, "raw_"))
     lines.append(row(f"cascade ({fig['combine']})", fig))
-    lines.append(row("cascade (mixture)", fig["mixture"]))
+    if fig["combine"] != "mixture":  # the model's own rule is the row above
+        lines.append(row("cascade (mixture)", fig["mixture"]))
     lines.append(f"  {'LBCANN / NBCANN, true class':28s}{_fmt(fig['lbcann_rmse_los_m'], ''):>10s}"
                  f"{_fmt(fig['nbcann_rmse_nlos_m'], ''):>10s}")
     for name in ("offset_class", "offset_class_anchor", "offset_anchor", "offset_class_lanann"):
