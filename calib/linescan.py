@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from calib import dw1000
 from calib.decimals import loadtxt_rows, parse_floats
-from calib.protocol import BadLine, parse_line
+from calib.protocol import BadLine, Banner, parse_line
 
 REGISTERS = ("fp_ampl1", "fp_ampl2", "fp_ampl3", "cir_pwr", "rxpacc", "prf_mhz")
 _NL, _CR, _SP, _COMMA, _STAR, _DOT = 10, 13, 32, 44, 42, 46
@@ -45,6 +45,7 @@ class Block:
     registers: NDArray[np.float64] | None  # (N, 6)
     bad: Counter
     last_t_s: float  # host time of the block's last line, good or bad
+    banners: int = 0  # device greetings: neither readings nor bad lines
 
 
 class _Positions:
@@ -186,15 +187,18 @@ def scan_block(buf: bytes, prev_t_s: float = -math.inf) -> Block:
                 fs, fe = _fields(pp, body[idx], pay_end[idx], n_fields)
                 parse(pp, fs, fe, idx, out)
     bad: Counter = Counter()
+    banners = 0
     for i in np.flatnonzero(~out.good).tolist():
         try:
             out.put(i, parse_line(buf[int(body[i]) : int(ends[i])]))
+        except Banner:
+            banners += 1
         except BadLine as exc:
             bad[exc.reason] += 1
     good = out.good
     regs = out.registers[good] if out.any_registers else None
     return Block(t[good], out.t_dev_ms[good], out.anchor[good], out.range_m[good], out.rss_dbm[good],
-                 out.fppl_dbm[good], regs, bad, float(t[-1]))
+                 out.fppl_dbm[good], regs, bad, float(t[-1]), banners)
 
 
 class _Columns:

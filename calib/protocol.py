@@ -43,6 +43,33 @@ class BadLine(OlucError):
         super().__init__(f"{reason}: {detail}")
 
 
+BANNER_REASON = "banner"
+
+
+class Banner(BadLine):
+    """Not a reading, and not a fault either: a device's greeting or boot message (``OLUC DWM1000 tag fw 1.2
+    ready``, ``### TAG ###``, ``device address: 7D:00:...``). Counted apart from the bad lines."""
+
+    def __init__(self, text: str) -> None:
+        super().__init__(BANNER_REASON, repr(text))
+        self.text = text
+
+
+# A banner is printable text of words (a space and a word of three letters) and none of a reading's structure: no comma (R and D lines have
+# five and nine; a garbled byte leaves the others), no tab (DW1000Ranging's lines), no "from:" and no checksum.
+_BANNER = re.compile(rb"^[#=*\[<>A-Za-z0-9][\x20-\x7e]{0,118}$")
+_WORD = re.compile(rb"[A-Za-z]{3,}")
+
+
+def is_banner(line: bytes) -> bool:
+    """Whether ``line`` (without its line ending) is a device banner rather than a damaged or unknown reading."""
+    return (_BANNER.match(line) is not None and b" " in line and b"," not in line and not line.startswith(b"from:")
+            and _WORD.search(line) is not None and not _CHECKSUM_TAIL.search(line))
+
+
+_CHECKSUM_TAIL = re.compile(rb"\*[0-9A-Fa-f]{2}$")
+
+
 @dataclass(frozen=True, slots=True)
 class Reading:
     """One range from the tag. Powers in dBm, NaN when the line did not carry them."""
@@ -116,6 +143,8 @@ def parse_line(raw: bytes) -> Reading:
     line = raw.rstrip(b"\r\n")
     if not line.strip():
         raise BadLine("empty", "blank line")
+    if is_banner(line):
+        raise Banner(line.decode("ascii"))
     star = line.rfind(b"*")
     if star >= 0 and len(line) - star == 3 and not line.startswith(b"from:"):
         try:

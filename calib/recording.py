@@ -25,7 +25,7 @@ from calib.atomic import make_dirs, output_error, output_errors
 from calib.errors import InputError
 from calib.linescan import REGISTERS, Block, PrefixProblem, scan_block
 from calib.measurement import COLUMNS, UwbTable
-from calib.protocol import BadLine, Reading, parse_line
+from calib.protocol import BadLine, Banner, Reading, parse_line
 
 log = logging.getLogger(__name__)
 
@@ -118,6 +118,7 @@ def iter_recording(path: str | Path) -> list[RecordedLine]:
 class ParseStats:
     good: int = 0
     bad: Counter = field(default_factory=Counter)
+    banners: int = 0  # device greetings (calib.protocol.Banner): not readings, not faults
 
     @property
     def n_bad(self) -> int:
@@ -131,6 +132,9 @@ def parse_recorded(lines: list[RecordedLine]) -> tuple[list[float], list[Reading
     for rl in lines:
         try:
             r = parse_line(rl.raw)
+        except Banner:
+            stats.banners += 1
+            continue
         except BadLine as exc:
             stats.bad[exc.reason] += 1
             continue
@@ -166,6 +170,7 @@ def scan_recording(path: str | Path, *, tag: str = "") -> tuple[UwbTable, ParseS
         prev_t_s = b.last_t_s
         stats.good += len(b.range_m)
         stats.bad.update(b.bad)
+        stats.banners += b.banners
         blocks.append(b)
     if stats.n_bad:
         log.info("%s: %d line(s) not readings (%s)", path_s, stats.n_bad, dict(stats.bad))

@@ -188,7 +188,7 @@ def _entries(path) -> int:
     return path.read_bytes().count(b"\n") if path.exists() else 0
 
 
-def test_replay_with_the_viewer_stays_up_until_ctrl_c_and_keeps_stdout_clean(tmp_path):
+def test_replay_with_the_viewer_stays_up_until_ctrl_c(tmp_path):
     """The real command in a child process: viewer on a free port, the end of the recording, then SIGINT."""
     import subprocess
     import sys
@@ -197,7 +197,7 @@ def test_replay_with_the_viewer_stays_up_until_ctrl_c_and_keeps_stdout_clean(tmp
     _recording(tmp_path / "walk.uwb.log", synthetic_walk(minutes=0.1), faults=False)
     proc = subprocess.Popen(
         [sys.executable, "-m", "app.cli", "replay", str(tmp_path / "walk.uwb.log"), "--site", str(tmp_path / "site.toml"),
-         "--model", "raw", "--speed", "inf", "--viewer-port", "0", "--json"],
+         "--model", "raw", "--speed", "inf", "--viewer-port", "0"],
         cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
         err = b""
@@ -215,7 +215,22 @@ def test_replay_with_the_viewer_stays_up_until_ctrl_c_and_keeps_stdout_clean(tmp
             proc.kill()
             proc.wait()
     assert proc.returncode == 0, (err + rest).decode(errors="replace")
-    doc = json.loads(out)  # the viewer's banner went to stderr: stdout is the one JSON object
+    assert out.decode().startswith("T1: 180 lines, 180 good")  # the summary, after the Ctrl-C
+
+
+def test_replay_json_with_the_viewer_exits_when_the_replay_ends_and_keeps_stdout_clean(tmp_path):
+    import subprocess
+    import sys
+
+    make_site(tmp_path / "site.toml")
+    _recording(tmp_path / "walk.uwb.log", synthetic_walk(minutes=0.1), faults=False)
+    proc = subprocess.run(
+        [sys.executable, "-m", "app.cli", "replay", str(tmp_path / "walk.uwb.log"), "--site", str(tmp_path / "site.toml"),
+         "--model", "raw", "--speed", "inf", "--viewer-port", "0", "--json"],
+        cwd=tmp_path, capture_output=True, timeout=90)
+    assert proc.returncode == 0, proc.stderr.decode(errors="replace")
+    assert b"viewer at http://127.0.0.1:" in proc.stderr and b"stays up" not in proc.stderr
+    doc = json.loads(proc.stdout)  # the viewer's banner went to stderr: stdout is the one JSON object
     assert doc["interrupted"] is False and doc["tags"][0]["good"] == 180
 
 

@@ -49,7 +49,7 @@ def test_arduino_dw1000_ranging_output_with_and_without_fp_power():
     [
         (b"", "empty"),
         (b"\r\n", "empty"),
-        (b"hello world", "format"),
+        (b"hello, world", "format"),
         (b"R,1,A1,3.2,-80", "format"),
         (b"R,1,A1,abc,-80,-81", "number"),
         (b"R,1,A1,nan,-80,-81", "number"),

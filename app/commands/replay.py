@@ -3,7 +3,7 @@
 
 The live path fed from a recording (a ``*.uwb.log`` file or a run directory with ``uwb.log``) at ``--speed`` times
 real time; ``--via-pty`` sends it through a pseudo-terminal read by the real serial reader. With the viewer on, the
-view stays up after the end until Ctrl-C.
+view stays up after the end until Ctrl-C, except with ``--json``: a script waits for its object.
 """
 
 from __future__ import annotations
@@ -31,7 +31,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="times real time (default 1; 'inf' as fast as possible, not with --via-pty)")
     p.add_argument("--via-pty", action="store_true", help="through a pseudo-terminal and the real serial reader")
     add_live_output_options(p)
-    p.add_argument("--json", action="store_true", help="at the end, the final stats as one JSON object on stdout")
+    p.add_argument("--json", action="store_true",
+                   help="at the end, the final stats as one JSON object on stdout; the command then exits when the "
+                        "replay ends, the viewer too")
     p.set_defaults(func=run)
 
 
@@ -69,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
         nonlocal said_done
         if not (source.finished() and session.idle()):
             return False
-        if viewer is None:
+        if viewer is None or args.json:
             return True
         if not said_done:  # inside the one run_until, so a Ctrl-C right after this line is still handled
             print("oluc replay: finished; the viewer stays up, Ctrl-C to quit", file=sys.stderr)

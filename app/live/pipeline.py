@@ -35,7 +35,7 @@ from numpy.typing import NDArray
 from app.live._throttle import Throttle
 from app.live.secondary import SecondaryBudget, SecondaryWorker
 from app.live.serial_reader import ReceivedLine, SourceCounters
-from calib.protocol import BadLine, Reading, parse_line
+from calib.protocol import BadLine, Banner, Reading, parse_line
 from calib.site import Site
 
 log = logging.getLogger(__name__)
@@ -194,6 +194,7 @@ class TagStats:
     shed: int = 0  # ranges the secondary estimators (raw-range RLS, smoother) left out under overload; each line
     # still had its RLS estimate
     unprocessed: int = 0  # lines still queued when the pipeline stopped (its worker stuck past its timeout)
+    banners: int = 0  # the device's greetings and boot messages: neither readings nor bad lines
 
     @property
     def n_bad(self) -> int:
@@ -208,7 +209,7 @@ class TagStats:
             "tag": self.tag, "lines": self.lines, "good": self.good, "bad": dict(self.bad), "n_bad": self.n_bad,
             "unknown_anchor": self.unknown_anchor, "uncorrectable": self.uncorrectable, "drops": self.drops,
             "reconnects": self.reconnects, "estimates": self.estimates, "smoothed": self.smoothed,
-            "shed": self.shed, "unprocessed": self.unprocessed, "errors": self.errors,
+            "shed": self.shed, "unprocessed": self.unprocessed, "errors": self.errors, "banners": self.banners,
             "rate_hz": self.rate_hz, "latency_p50_ms": self.latency_p50_ms, "latency_p99_ms": self.latency_p99_ms,
             "nlos_share": self.nlos_share, "nlos_share_total": self.nlos_share_total,
         }
@@ -226,6 +227,7 @@ class _Counts:
     n_nlos: int = 0
     n_classified: int = 0
     unprocessed: int = 0
+    banners: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -313,6 +315,11 @@ class TagPipeline:
         update (the first); None for a bad line."""
         try:
             reading = parse_line(line.raw)
+        except Banner as exc:
+            with self._lock:
+                self._counts.banners += 1
+            log.info("%s: device banner %s", self.tag, exc.text[:60])
+            return None
         except BadLine as exc:
             with self._lock:
                 self._counts.bad[exc.reason] += 1
@@ -476,8 +483,9 @@ class TagPipeline:
             recent = list(self._recent)
             lat_ms = np.asarray(self._latency_s, dtype=np.float64) * 1e3
             counts = (cnt.good, dict(cnt.bad), sum(cnt.unknown_anchor.values()), cnt.uncorrectable, cnt.estimates,
-                      cnt.errors, cnt.n_nlos, cnt.n_classified, cnt.smoothed, cnt.unprocessed)
-        good, bad, unknown, uncorrectable, estimates, errors, n_nlos, n_classified, n_smoothed, unprocessed = counts
+                      cnt.errors, cnt.n_nlos, cnt.n_classified, cnt.smoothed, cnt.unprocessed, cnt.banners)
+        good, bad, unknown, uncorrectable, estimates, errors, n_nlos, n_classified, n_smoothed, unprocessed, banners = (
+            counts)
         # Until a whole window has passed since the first reading, divide by the time that has.
         span_s = min(self._window_s, now_s - self._t_first_s) if self._t_first_s is not None else 0.0
         rate_hz = len(recent) / span_s if span_s > 0.0 else 0.0
@@ -494,4 +502,5 @@ class TagPipeline:
             queued=self.lines.qsize(),
             shed=0 if self._worker is None else self._worker.shed,
             unprocessed=unprocessed,
+            banners=banners,
         )

@@ -249,8 +249,9 @@ def format_summary(stats: Sequence[TagStats]) -> str:
         bad = ", ".join(f"{k} {v}" for k, v in sorted(s.bad.items())) or "none"
         nlos = "n/a" if not math.isfinite(s.nlos_share_total) else f"{100 * s.nlos_share_total:.1f} %"
         unprocessed = f", unprocessed {s.unprocessed}" if s.unprocessed else ""
+        banners = f", {s.banners} device banner{'s' if s.banners != 1 else ''}" if s.banners else ""
         lines.append(
-            f"{s.tag}: {s.lines} lines, {s.good} good, bad: {bad}; {s.estimates} estimates, {s.smoothed} smoothed "
+            f"{s.tag}: {s.lines} lines, {s.good} good, bad: {bad}{banners}; {s.estimates} estimates, {s.smoothed} smoothed "
             f"(secondary estimators shed {s.shed} ranges); drops {s.drops}{unprocessed}; reconnects {s.reconnects}; "
             f"NLoS {nlos}; latency p50 {ms(s.latency_p50_ms)} p99 {ms(s.latency_p99_ms)}"
         )

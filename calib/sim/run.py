@@ -358,7 +358,7 @@ def _simulate_into(sc: Scenario, out: Path, final: Path, *, seed: int, duration_
         lines.append((float(t_host[i]), line.encode("ascii") + b"\r"))
     log_path = out / "uwb.log"
     with output_errors(log_path), RecordingWriter(log_path) as writer:
-        # The firmware's greeting, as the port opens: not a reading, so every reader counts it as a bad line.
+        # The firmware's greeting, as the port opens: not a reading; every reader counts it as a banner, not a bad line.
         t_boot = round(float(t_host[0]) - 0.3, 6) if n else 0.0
         writer.write(t_boot, b"OLUC DWM1000 tag fw 1.2 ready\r")
         for t_line, raw in lines:
