@@ -5,7 +5,10 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import re
 from pathlib import Path
+
+import numpy as np
 
 from app.argtools import examples
 from app.commands._common import print_json
@@ -14,7 +17,8 @@ from calib.atomic import check_output_file
 from calib.clockfile import read_clock
 from calib.errors import InputError
 from calib.labels import LabelReport, label_measurements, site_with_survey
-from calib.mocap import read_mocap
+from calib.mocap import MocapTake, is_motive_csv, read_mocap
+from calib.pose import POSE_COLUMNS
 from calib.site import read_site, write_site
 from calib.uwbcsv import read_measurements, write_uwb_csv
 
@@ -173,8 +177,69 @@ def _up_axis(args: argparse.Namespace, site_extra: dict) -> str | None:
     return up.lower()
 
 
+def _file_kind(path: Path) -> str | None:
+    """"mocap" or "uwb" from a file's first line (None: a folder, unreadable, or neither)."""
+    if not path.is_file():
+        return None
+    if is_motive_csv(path):
+        return "mocap"
+    try:
+        with open(path, "rb") as fh:
+            head = fh.readline(4096).lstrip(b"\xef\xbb\xbf").rstrip(b"\r\n").decode("utf-8", "replace")
+    except OSError:
+        return None
+    fields = {f.strip() for f in head.split(",")}
+    if set(POSE_COLUMNS) <= fields:
+        return "mocap"
+    if "range_m" in fields or _RECORDING_LINE.match(head):
+        return "uwb"
+    return None
+
+
+_RECORDING_LINE = re.compile(r"^\d+(\.\d+)? \S")  # "<host time s> <line as received>"
+
+
+def check_not_swapped(mocap: Path, uwb: Path) -> None:
+    """--mocap and --uwb each given the other's kind of file is said in those words, before a reader's error about
+    a missing column."""
+    mocap_kind, uwb_kind = _file_kind(mocap), _file_kind(uwb)
+    if mocap_kind == "uwb" and uwb_kind == "mocap":
+        raise InputError(f"--mocap and --uwb are swapped: {mocap} holds UWB ranges and {uwb} motion capture; give "
+                         f"--mocap {uwb} --uwb {mocap}")
+    if uwb_kind == "mocap":
+        raise InputError("given as --uwb, but it is a motion-capture file: did you mean --mocap?", path=uwb)
+    if mocap_kind == "uwb":
+        raise InputError("given as --mocap, but it holds UWB ranges: did you mean --uwb?", path=mocap)
+
+
+# Below this median height (site frame, metres) the bodies are under the floor: the up axis is wrong.
+_UNDER_FLOOR_M = -0.1
+
+
+def _median_height_m(take: MocapTake) -> float:
+    z = [b.p_site[:, 2] for b in take.bodies.values() if len(b)]
+    return float(np.median(np.concatenate(z))) if z else math.nan
+
+
+def check_up_axis(args: argparse.Namespace, take: MocapTake, up: str | None) -> None:
+    """A take whose bodies lie under the floor was read with the wrong up axis: say which axis puts them above it
+    (nothing is written, no site with negative anchor heights)."""
+    height_m = _median_height_m(take)
+    if not height_m < _UNDER_FLOOR_M:
+        return
+    axis = up or take.info.get("Up Axis", "y").strip().lower()  # the file's key, else Motive's default
+    used = axis if up else f"{axis} (the file's; none given)"
+    other = "z" if axis == "y" else "y"
+    other_m = _median_height_m(read_mocap(args.mocap, up_axis=other))  # type: ignore[arg-type]
+    hint = (f"; with --up-axis {other} it is {other_m:+.2f} m: give --up-axis {other}" if other_m >= _UNDER_FLOOR_M
+            else "; check the export's axes")
+    raise InputError(f"read with up axis {used}, the bodies' median height is {height_m:+.2f} m, under the "
+                     f"floor{hint}", path=args.mocap)
+
+
 def run(args: argparse.Namespace) -> int:
     uwb_path, out = Path(args.uwb), Path(args.out)
+    check_not_swapped(Path(args.mocap), uwb_path)
     if args.clock is not None and args.time_offset is not None:
         raise InputError("give --time-offset or --clock, not both")
     if not math.isfinite(args.latency):
@@ -182,7 +247,9 @@ def run(args: argparse.Namespace) -> int:
     site = read_site(args.site)
     clock = read_clock(args.clock) if args.clock else None
     uwb = read_measurements(uwb_path)
-    take = read_mocap(args.mocap, up_axis=_up_axis(args, dict(site.extra)))
+    up = _up_axis(args, dict(site.extra))
+    take = read_mocap(args.mocap, up_axis=up)  # type: ignore[arg-type]
+    check_up_axis(args, take, up)
     bodies = dict(args.body)
     session = args.session or _session_name(uwb_path)
     if out.resolve() == uwb_path.resolve():
