@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
+from typing import Literal
 
 import pytest
 
@@ -89,3 +91,48 @@ def test_a_mistyped_choice_names_the_likely_one(capsys):
     with pytest.raises(SystemExit):
         main(["localize", "u.csv", "--site", "s", "--out", "o", "--method", "gtsm"])
     assert "did you mean 'gtsam'?" in capsys.readouterr().err
+
+
+def test_localize_options_take_defaults_and_choices_from_the_config_classes():
+    import typing
+
+    from fusion.conditioning import ConditioningConfig
+    from fusion.localize import RangeSource
+    from fusion.noise import NoiseRule
+    from fusion.rls import RlsConfig
+    from fusion.smoother import MotionModel, RobustKernel, SmootherConfig
+
+    args = build_parser().parse_args(["localize", "u.csv", "--site", "s", "--out", "o"])
+    for cls, names in ((RangeSource, ("default_sigma_m", "pm_threshold_db", "noise_rule")),
+                       (ConditioningConfig, ("smoothing_window", "max_rate_mps", "max_range_m", "min_range_m")),
+                       (RlsConfig, ("process_psd_m2_s", "gate_sigma")),
+                       (SmootherConfig, ("epoch_s", "motion", "robust", "robust_k", "lag_s", "accel_psd_m2_s3",
+                                         "covariance"))):
+        for name in names:
+            assert getattr(args, name) == getattr(cls(), name), name
+    (localize,) = [c for p, c in COMMANDS if p == ("localize",)]
+    choices = {a.dest: a.choices for a in localize._actions}
+    assert tuple(choices["motion"]) == typing.get_args(MotionModel)
+    assert tuple(choices["robust"]) == typing.get_args(RobustKernel)
+    assert tuple(choices["noise_rule"]) == typing.get_args(NoiseRule)
+
+
+@dataclasses.dataclass(frozen=True)
+class Cfg:
+    mode: Literal["a", "b"] = "b"
+    rate_hz: float | None = None
+    count: int = 3
+
+
+def test_add_field_option_reads_the_dataclass():
+    from app.argtools import add_field_option, config_from_args
+
+    p = argparse.ArgumentParser()
+    add_field_option(p, "--mode", Cfg, "mode", help="m")
+    add_field_option(p, "--rate", Cfg, "rate_hz", help="r")
+    add_field_option(p, "--count", Cfg, "count", help="c")
+    args = p.parse_args(["--rate", "2.5"])
+    assert config_from_args(Cfg, args, ("mode", "rate_hz", "count")) == Cfg(rate_hz=2.5)
+    assert p.parse_args(["--count", "7"]).count == 7
+    with pytest.raises(SystemExit):
+        p.parse_args(["--mode", "c"])

@@ -15,13 +15,13 @@ import logging
 
 import numpy as np
 
-from app.argtools import examples
+from app.argtools import add_field_option, examples
 from app.commands._common import print_json
 from calib.atomic import check_output_file
 from calib.errors import InputError
 from calib.site import Site, read_site, write_site
 from calib.uwbcsv import read_measurements
-from fusion.localize import CORRECTED_COLUMNS, DEFAULT_SIGMA_M, RangeSource, measurements_for_tags, site_anchors
+from fusion.localize import CORRECTED_COLUMNS, RangeSource, measurements_for_tags, site_anchors
 from fusion.multilateration import initial_fix
 from fusion.selfcal import SelfCalConfig, SelfCalResult, Walk, prior_from_site, self_calibrate
 from fusion.site_offsets import site_range_offsets
@@ -37,16 +37,18 @@ def register_site(csub: argparse._SubParsersAction) -> None:
     p.add_argument("walks", nargs="+", metavar="WALK", help="UWB CSV, recording or run directory (one or more)")
     p.add_argument("--site", required=True, metavar="S", help="site.toml: anchors and their priors")
     p.add_argument("--out", required=True, metavar="S2", help="site.toml to write")
-    p.add_argument("--model", help="cascade model: offsets of its corrected ranges, LoS-probable ranges inform them")
+    p.add_argument("--model", metavar="MODEL",
+                   help="cascade model: offsets of its corrected ranges, LoS-probable ranges inform them (default: "
+                        "the raw ranges, every one informing)")
     p.add_argument("--refine-anchors", action="store_true",
                    help="also estimate anchor positions, prior sigma from [anchors_sigma_m] (default 0.02 m)")
     p.add_argument("--dim", choices=("auto", "2", "3"), default="auto",
                    help="2: tags at their site height; auto: 2 where the site gives a height")
     p.add_argument("--start-near", nargs=3, type=float, metavar=("X", "Y", "Z"),
-                   help="a rough start position, only to choose between mirror fixes")
-    p.add_argument("--sigma-m", type=float, default=DEFAULT_SIGMA_M, help="sigma of a raw range, m")
-    p.add_argument("--offset-spread-m", type=float, default=SelfCalConfig().offset_spread_m,
-                   help="sigma of each anchor's offset about their common offset, m")
+                   help="a rough start position (m, site frame), only to choose between mirror fixes")
+    add_field_option(p, "--sigma-m", RangeSource, "default_sigma_m", metavar="M", help="sigma of a raw range, m")
+    add_field_option(p, "--offset-spread-m", SelfCalConfig, "offset_spread_m", metavar="M",
+                     help="sigma of each anchor's offset about their common offset, m")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=run)
 
@@ -58,7 +60,7 @@ def _walks(args: argparse.Namespace, site: Site, anchors: Anchors) -> list[Walk]
     model = load_model(args.model) if args.model else None
     cols = CORRECTED_COLUMNS if model is not None else {"range": None, "sigma": None, "p_los": None}
     source = RangeSource(range_column=cols["range"], sigma_column=cols["sigma"], p_los_column=cols["p_los"],
-                         default_sigma_m=args.sigma_m, range_offsets_m=site_range_offsets(site))
+                         default_sigma_m=args.default_sigma_m, range_offsets_m=site_range_offsets(site))
     near = None if args.start_near is None else np.array(args.start_near)
     walks = []
     for path in args.walks:
