@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from app.argtools import examples
 from app.commands._common import print_json
 from calib.atomic import check_output_file
 from calib.errors import InputError
@@ -50,7 +51,11 @@ SELF_SUPERVISED_FAMILIES = ("offset",)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("adapt", help="fit a trained cascade to a new site (few labels, or walks without truth)")
+    p = sub.add_parser(
+        "adapt", help="fit a trained cascade to a new site (few labels, or walks without truth)",
+        epilog=examples("oluc adapt --model models/oluc.json --labels site2/tape.uwb.csv --out models/site2.json",
+                        "oluc adapt --model models/oluc.json runs/walk1 runs/walk2 --site site2/site.toml "
+                        "--out models/site2.json"))
     p.add_argument("walks", nargs="*", metavar="WALK", help="walks without truth (UWB CSV, recording, run dir)")
     p.add_argument("--model", required=True, help="the trained cascade")
     p.add_argument("--labels", metavar="FEW.uwb.csv", help="a few labelled ranges of the new site")

@@ -6,6 +6,7 @@ import argparse
 import shlex
 from pathlib import Path
 
+from app.argtools import examples
 from calib.atomic import check_output_file
 from calib.errors import InputError
 
@@ -22,11 +23,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description="One HTML file (figures, interactive plots and plotly.js inside it; opens offline) and TUM "
                     "copies of every reported trajectory in <OUT stem>_tum/ beside it, for evo.\n\n" + _layout(),
-        epilog="examples:\n"
-               "  oluc report runs/walk1 runs/walk2 --out report.html --model models/oluc.json\n"
-               "  oluc report runs/walk1/estimates/oluc+gtsam.csv mine.csv --truth runs/walk1/truth.csv "
-               "--out cmp.html\n"
-               "  oluc report data/lab.uwb.csv --out data.html")
+        epilog=examples("oluc report runs/walk1 runs/walk2 --out report.html --model models/oluc.json",
+                        "oluc report runs/walk1/estimates/oluc+gtsam.csv mine.csv --truth runs/walk1/truth.csv "
+                        "--out cmp.html",
+                        "oluc report data/lab.uwb.csv --out data.html"))
     p.add_argument("inputs", nargs="+", metavar="INPUT",
                    help="run directories, trajectory CSVs and/or labelled UWB CSVs (layouts above)")
     p.add_argument("--out", required=True, metavar="HTML", help="the report file (required)")
