@@ -179,11 +179,34 @@ def write_trajectory(traj: Trajectory, path: str | Path) -> None:
             ))
 
 
+def _tum_lines(t_s: NDArray, p_site: NDArray) -> list[str]:
+    return [f"{t:.6f} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f} 0 0 0 1\n" for t, p in zip(t_s.tolist(), p_site.tolist())]
+
+
 def write_tum(traj: Trajectory, path: str | Path) -> None:
     """TUM format ``t tx ty tz qx qy qz qw`` (identity orientation: UWB gives no attitude)."""
     with atomic_file(path, "w", newline="") as fh:
-        for t, p in zip(traj.t_s.tolist(), traj.p_site.tolist()):
-            fh.write(f"{t:.6f} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f} 0 0 0 1\n")
+        fh.writelines(_tum_lines(traj.t_s, traj.p_site))
+
+
+def write_evo_pair(out_dir: str | Path, t_s: NDArray, p_est_site: NDArray, p_ref_site: NDArray, *,
+                   source: str | Path | None = None) -> tuple[Path, Path]:
+    """``out_dir/estimate.tum`` and ``out_dir/reference.tum``: the scored estimates and the truth at their times,
+    row for row, so that ``evo_ape tum reference.tum estimate.tum`` (no alignment) pairs each estimate with its own
+    truth and its RMSE is the 3-D RMSE. evo pairs poses by nearest time stamp: two estimates whose stamps are equal
+    as written (1 us) would pair with one truth, so they are an error naming ``source`` (the estimate file)."""
+    times = [f"{t:.6f}" for t in t_s.tolist()]
+    for i in range(1, len(times)):
+        if times[i] == times[i - 1]:
+            raise InputError(f"two scored estimates share the time stamp {times[i]} s; evo pairs poses by time and "
+                             "cannot tell them apart (score one tag with --tag)", path=source, column="t")
+    out = Path(out_dir)
+    make_dirs(out, shown=out)
+    est_path, ref_path = out / "estimate.tum", out / "reference.tum"
+    for path, p in ((est_path, p_est_site), (ref_path, p_ref_site)):
+        with atomic_file(path, "w", newline="") as fh:
+            fh.writelines(_tum_lines(t_s, p))
+    return est_path, ref_path
 
 
 class TrajectoryWriter:

@@ -33,17 +33,26 @@ def interpolate_truth(truth: Trajectory, t_s: NDArray[np.float64]) -> tuple[NDAr
     return p, inside
 
 
-def position_errors(
+def scored_pairs(
     est: Trajectory, truth: Trajectory, *, window_s: tuple[float, float] | None = None
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """Per-estimate (t_s, 2-D error m, 3-D error m) for the estimates scored under the protocol."""
+    """The estimates scored under the protocol and the truth beside each: (t_s (M,), p_est_site (M, 3),
+    p_true_site (M, 3)), metres, site frame; what ``oluc score --evo`` hands to evo."""
     if len(truth) < 2:
         raise InputError("truth needs at least two samples to interpolate")
     t0, t1 = window_s if window_s is not None else (truth.t_s[0], truth.t_s[-1])
     p_true, inside = interpolate_truth(truth, est.t_s)
     keep = inside & (est.t_s >= t0) & (est.t_s <= t1)
-    d = est.p_site[keep] - p_true[keep]
-    return est.t_s[keep], np.hypot(d[:, 0], d[:, 1]), np.linalg.norm(d, axis=1)
+    return est.t_s[keep], est.p_site[keep], p_true[keep]
+
+
+def position_errors(
+    est: Trajectory, truth: Trajectory, *, window_s: tuple[float, float] | None = None
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Per-estimate (t_s, 2-D error m, 3-D error m) for the estimates scored under the protocol."""
+    t_s, p_est, p_true = scored_pairs(est, truth, window_s=window_s)
+    d = p_est - p_true
+    return t_s, np.hypot(d[:, 0], d[:, 1]), np.linalg.norm(d, axis=1)
 
 
 def loop_closure_m(est: Trajectory, *, edge_s: float = 0.0) -> float | None:

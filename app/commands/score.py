@@ -7,8 +7,8 @@ import argparse
 from app.commands._common import print_json
 from calib.errors import InputError
 from calib.site import read_site
-from calib.trajectory import read_trajectory
-from fusion.metrics import score
+from calib.trajectory import read_trajectory, write_evo_pair
+from fusion.metrics import score, scored_pairs
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -22,6 +22,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--loop-edge-s", type=float, default=0.0, help="average the first/last S seconds for the loop")
     p.add_argument("--tag", help="score only this tag's estimates")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    p.add_argument("--evo", metavar="DIR",
+                   help="also write DIR/estimate.tum and DIR/reference.tum (the scored estimates and the truth "
+                        "interpolated at their times, inside the window) for `evo_ape tum DIR/reference.tum "
+                        "DIR/estimate.tum`, whose RMSE (no alignment, evo's default) is rmse_3d_m; default: none")
     p.set_defaults(func=run)
 
 
@@ -36,6 +40,10 @@ def run(args: argparse.Namespace) -> int:
     if args.site:
         window = read_site(args.site).eval_window_s
     s = score(est, truth, window_s=window, loop=args.loop, loop_edge_s=args.loop_edge_s)
+    if args.evo is not None:
+        if truth is None:
+            raise InputError("--evo needs --truth: evo compares against a reference trajectory")
+        write_evo_pair(args.evo, *scored_pairs(est, truth, window_s=window), source=args.traj)
     if args.json:
         print_json(s.as_dict())
     else:
