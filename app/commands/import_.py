@@ -1,4 +1,4 @@
-"""``oluc import {fontaine,hanyang,miluv,rcv} SRC --out DIR``"""
+"""``oluc import {fontaine,hanyang,miluv,rcv} SRC --out DIR``, ``oluc import rosbag BAG --out DIR [--topic T ...]``"""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import argparse
 import importlib
 from pathlib import Path
 
+from app.commands import import_rosbag
 from app.commands._common import print_json
 from calib.atomic import check_output_dir
 from calib.errors import InputError
@@ -14,20 +15,31 @@ from calib.importers import NAMES
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("import", help="canonical files from a public data set's own layout")
-    p.add_argument("dataset", choices=NAMES)
-    p.add_argument("src", metavar="SRC", help="the data set's folder as published")
+    p.add_argument("dataset", choices=(*NAMES, "rosbag"))
+    p.add_argument("src", metavar="SRC", help="the data set's folder as published (rosbag: the bag)")
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    import_rosbag.add_options(p)
     p.set_defaults(func=run)
+
+
+def _rosbag_options_given(args: argparse.Namespace) -> bool:
+    given = (args.topic, args.field, args.mapping, args.site, args.range_scale, args.tag)
+    return any(v not in (None, []) for v in given)
 
 
 def run(args: argparse.Namespace) -> int:
     src = Path(args.src)
-    if not src.is_dir():
-        raise InputError("not a folder", path=src)
-    check_output_dir(args.out)
-    mod = importlib.import_module(f"calib.importers.{args.dataset}")
-    report = mod.import_dataset(src, Path(args.out))
+    if args.dataset == "rosbag":
+        report = import_rosbag.run(args)
+    else:
+        if _rosbag_options_given(args):
+            raise InputError("--topic, --field, --range-scale, --tag, --mapping and --site are for `import rosbag`")
+        if not src.is_dir():
+            raise InputError("not a folder", path=src)
+        check_output_dir(args.out)
+        mod = importlib.import_module(f"calib.importers.{args.dataset}")
+        report = mod.import_dataset(src, Path(args.out))
     if args.json:
         print_json(report.as_dict())
     else:
