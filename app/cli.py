@@ -36,6 +36,7 @@ COMMAND_MODULES = (
     "app.commands.evaluate",
     "app.commands.correct",
     "app.commands.export_c",
+    "app.commands.export",
     "app.commands.demo",
 )
 

@@ -28,9 +28,10 @@ from app.commands._common import add_live_output_options, print_json
 from app.live.port_lock import PortLock, lock_port
 from app.live.secondary import SecondaryBudget
 from app.live.serial_reader import SerialReader
-from app.live.session import build_session, format_summary, run_until, tag_names
+from app.live.session import TrajectorySink, build_session, format_summary, run_until, tag_names
 from app.live.wiring import estimator_factory, load_corrector, smoother_factory
 from calib.errors import InputError
+from calib.mcapfile import McapTrajectoryWriter
 from calib.recording import RecordingWriter
 from calib.site import read_site
 
@@ -47,6 +48,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="recording to append to (default: oluc-track-<date>-<time>.uwb.log here); with several "
                         "ports one file per tag, the tag id put before .uwb.log")
     add_live_output_options(p)
+    p.add_argument("--mcap", metavar="F",
+                   help="also record the estimates --out gets as MCAP for Foxglove (poses with covariance, the "
+                        "anchors as a scene; see `oluc export mcap`), each appended and flushed as it is made "
+                        "(default: none)")
     p.add_argument("--json", action="store_true", help="at exit, the final stats as one JSON object on stdout")
     p.set_defaults(func=run)
 
@@ -98,11 +103,18 @@ def _track(args: argparse.Namespace, ports: list[str]) -> int:
     def make_source(tag: str, q):  # type: ignore[no-untyped-def]
         return SerialReader(port_of[tag], q, tag=tag, baud=args.baud, recorder=recorders[tag])
 
+    closers, statuses = [r.close for r in recorders.values()], [r.status for r in recorders.values()]
+    sinks = []
+    if args.mcap:
+        mcap = McapTrajectoryWriter(args.mcap, anchors=site.anchors)  # live: appended and flushed per estimate
+        sinks.append(TrajectorySink(mcap, smoothed=not args.no_smoother))
+        closers.append(mcap.close)
+        statuses.append(mcap.status)
     session = build_session(
         tags, site=site, corrector=corrector, estimator_factory=factory,
         smoother_factory=None if args.no_smoother else smoother_factory(site), secondary_budget=SecondaryBudget(),
         make_source=make_source, out=args.out,
-        viewer=viewer, closers=[r.close for r in recorders.values()], statuses=[r.status for r in recorders.values()],
+        viewer=viewer, sinks=sinks, closers=closers, statuses=statuses,
     )
     for t in tags:
         print(f"oluc track: {t} on {port_of[t]}, recording to {recorders[t].path}", file=sys.stderr)
