@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 from calib.appender import Appender, AppendStatus
 from calib.atomic import atomic_file, make_dirs, output_errors
+from calib.errors import OutputError
 
 POSE_TYPE = "geometry_msgs/msg/PoseWithCovarianceStamped"
 SCENE_SCHEMA_NAME = "foxglove.SceneUpdate"
@@ -143,8 +144,10 @@ class McapTrajectoryWriter:
         self._appender: Appender | None = None
         if stream is None:
             make_dirs(self.path.parent, shown=self.path)
+            if self.path.exists() and self.path.stat().st_size > 0:
+                # An MCAP has one header and one footer: it cannot be appended to, and a recording is not replaced.
+                raise OutputError("exists; an MCAP file cannot be appended to: give a new path", path=self.path)
             with output_errors(self.path):
-                self.path.unlink(missing_ok=True)  # an MCAP has one header and one footer: never appended to
                 self._appender = Appender(self.path)
             self._stream: Any = _AppendStream(self._appender)
         else:

@@ -23,7 +23,8 @@ from mcap.stream_reader import StreamReader
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from app.cli import main, run_captured
-from calib.mcapfile import ANCHOR_TOPIC, POSE_TYPE, SCENE_SCHEMA_NAME, UNKNOWN_ROTATION_VAR
+from calib.errors import OutputError
+from calib.mcapfile import ANCHOR_TOPIC, POSE_TYPE, SCENE_SCHEMA_NAME, UNKNOWN_ROTATION_VAR, McapTrajectoryWriter
 from calib.site import read_site
 from calib.trajectory import Trajectory, read_trajectory, write_trajectory
 
@@ -225,3 +226,10 @@ def test_track_records_the_mcap_live(tmp_path: Path) -> None:
     np.testing.assert_array_equal(cov[known][:, [0, 7, 14]], traj.cov_site[known])
     anchors = read_site(tmp_path / "site.toml").anchors
     assert {e["id"] for e in got[ANCHOR_TOPIC][0][1]["entities"]} == {f"anchor/{a}" for a in anchors}
+
+
+def test_live_mcap_never_replaces_a_file(tmp_path: Path) -> None:
+    (tmp_path / "old.mcap").write_bytes(b"an earlier recording")
+    with pytest.raises(OutputError, match="old.mcap: exists; an MCAP file cannot be appended to"):
+        McapTrajectoryWriter(tmp_path / "old.mcap", anchors=None)
+    assert (tmp_path / "old.mcap").read_bytes() == b"an earlier recording"
