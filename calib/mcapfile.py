@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from calib.appender import Appender, AppendStatus
 from calib.atomic import atomic_file, make_dirs, output_errors
-from calib.errors import OutputError
+from calib.errors import InputError, OutputError
 
 POSE_TYPE = "geometry_msgs/msg/PoseWithCovarianceStamped"
 SCENE_SCHEMA_NAME = "foxglove.SceneUpdate"
@@ -175,7 +175,12 @@ class McapTrajectoryWriter:
 
     def _channel(self, tag: str) -> int:
         if tag not in self._channels:
-            self._channels[tag] = self._writer.register_channel(pose_topic(tag), "cdr", self._pose_schema)
+            topic = pose_topic(tag)
+            other = next((t for t in self._channels if pose_topic(t) == topic), None)
+            if other is not None:
+                raise InputError(f"tags '{other}' and '{tag}' would share the topic {topic}: rename one",
+                                 path=self.path, column="tag")
+            self._channels[tag] = self._writer.register_channel(topic, "cdr", self._pose_schema)
         return self._channels[tag]
 
     def _write_scene(self, t_ns: int) -> None:

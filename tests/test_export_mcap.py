@@ -148,6 +148,10 @@ def test_export_bad_input_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixt
     (tmp_path / "bad.csv").write_text("t,x,y\n1,2,3\n")
     assert main(["export", "mcap", str(tmp_path / "bad.csv"), "--out", str(tmp_path / "f.mcap")]) == 2
     assert "column 'z'" in capsys.readouterr().err
+    tags = np.array(["T-1", "T_1"], dtype=object)
+    write_trajectory(Trajectory(np.array([1.0, 2.0]), np.zeros((2, 3)), tag=tags), tmp_path / "tags.csv")
+    assert main(["export", "mcap", str(tmp_path / "tags.csv"), "--out", str(tmp_path / "f.mcap")]) == 2
+    assert "tags 'T-1' and 'T_1' would share the topic /oluc/T_1/pose" in capsys.readouterr().err
     assert not (tmp_path / "f.mcap").exists()
 
 

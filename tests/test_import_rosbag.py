@@ -111,6 +111,22 @@ def write_mcap(path: Path, table: UwbTable) -> None:
         w.finish()
 
 
+def write_mcap_ros1(path: Path, table: UwbTable) -> None:
+    """A bare MCAP with ROS 1 serialised sensor_msgs/Range (ros1msg schema), as ROS 1 bag converters write it."""
+    store = _store(ros1=True)
+    msgdef, _ = store.generate_msgdef("sensor_msgs/msg/Range", ros_version=1)
+    with open(path, "wb") as fh:
+        w = McapWriter(fh)
+        w.start(profile="ros1")
+        ch = w.register_channel("/uwb/range", "ros1", w.register_schema("sensor_msgs/Range", "ros1msg",
+                                                                          msgdef.encode()))
+        for i in range(len(table)):
+            ns = _ns(table.t_s[i])
+            data = store.serialize_ros1(_range_msg(store, table, i, True), "sensor_msgs/msg/Range")
+            w.add_message(ch, log_time=ns, publish_time=ns, data=data)
+        w.finish()
+
+
 def write_mcap_json(path: Path, table: UwbTable) -> None:
     """JSON messages without a header, range in millimetres: t from the log time, a mapping file for the rest."""
     with open(path, "wb") as fh:
@@ -141,6 +157,7 @@ WRITERS: dict[str, tuple[Callable[[Path, UwbTable], None], str, tuple[str, ...]]
     "ros2": (write_ros2_bag, "walk_ros2", COMPARED),
     "ros2-mcap": (lambda p, t: write_ros2_bag(p, t, storage=StoragePlugin.MCAP), "walk_ros2_mcap", COMPARED),
     "mcap": (write_mcap, "walk.mcap", COMPARED),
+    "mcap-ros1": (write_mcap_ros1, "walk_ros1.mcap", ("t", "anchor", "range_m")),
 }
 
 

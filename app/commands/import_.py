@@ -31,7 +31,7 @@ def _rosbag_options_given(args: argparse.Namespace) -> bool:
 def run(args: argparse.Namespace) -> int:
     src = Path(args.src)
     if args.dataset == "rosbag":
-        report = import_rosbag.run(args)
+        report = import_rosbag.import_bag(args)
     else:
         if _rosbag_options_given(args):
             raise InputError("--topic, --field, --range-scale, --tag, --mapping and --site are for `import rosbag`")

@@ -59,7 +59,7 @@ def mapping_from_args(args: argparse.Namespace) -> FieldMap:
                           tag=args.tag)
 
 
-def run(args: argparse.Namespace) -> ImportReport:
+def import_bag(args: argparse.Namespace) -> ImportReport:
     mapping = mapping_from_args(args)
     site = read_site(args.site) if args.site else None
     out = Path(args.out)
