@@ -202,7 +202,7 @@ class _Columns:
 
 
 def read_bag_ranges(path: str | Path, mapping: FieldMap = FieldMap()) -> UwbTable:
-    """The UWB ranges of a bag, in log-time order per topic merged by time. Bad input (unreadable or corrupt bag,
+    """The UWB ranges of a bag, sorted by t (stable: ties keep the bag's order). Bad input (unreadable or corrupt bag,
     unknown topic, a field the mapping names that a message lacks) is an InputError naming the file and field."""
     p = Path(path)
     fmt = bag_format(p)
