@@ -46,15 +46,16 @@ if str(ROOT) not in sys.path:
 
 from app.cli import run_captured  # noqa: E402
 from app.demo import LAB_SCENARIOS, VENUES  # noqa: E402
+from calib.correction import Correction  # noqa: E402
 from calib.measurement import UwbTable  # noqa: E402
 from calib.sim.ceiling import per_range_ceiling  # noqa: E402
 from calib.site import Site, read_site  # noqa: E402
 from calib.trajectory import Trajectory, read_trajectory  # noqa: E402
-from fusion.localize import DEFAULT_SIGMA_M, RangeSource, localize, measurements_for_tags, site_anchors  # noqa: E402
+from fusion.estimator import EstimatorOptions  # noqa: E402
+from fusion.estimators import localize  # noqa: E402
+from fusion.localize import DEFAULT_SIGMA_M, measurements_for_tags, site_anchors  # noqa: E402
 from fusion.metrics import score  # noqa: E402
-from fusion.rls import RlsConfig  # noqa: E402
-from fusion.smoother import SmootherConfig  # noqa: E402
-from fusion.types import Anchors  # noqa: E402
+from fusion.types import Anchors, Height  # noqa: E402
 from models.artifact import load_model  # noqa: E402
 from models.cascade import CascadeModel  # noqa: E402
 
@@ -95,14 +96,13 @@ class _Venue:
 
 def _figures(table: UwbTable, range_m: np.ndarray, sigma_m: np.ndarray, p_los: np.ndarray | None,
              venue: _Venue) -> dict[str, dict[str, float]]:
-    cols = {"r": range_m, "s": sigma_m, "p": np.full(len(table), np.nan) if p_los is None else p_los}
-    meas = measurements_for_tags(table, venue.anchors, source=RangeSource(range_column="r", sigma_column="s",
-                                                                           p_los_column="p"), columns=cols)[0].meas
+    correction = Correction(np.full(len(table), np.nan) if p_los is None else p_los, range_m, sigma_m)
+    meas = measurements_for_tags(table, venue.anchors, correction=correction)[0].meas
     out = {}
     for est_name in ESTIMATORS:
-        est, _ = localize(meas, venue.anchors, method=est_name, rls_config=RlsConfig(height_m=venue.height_m),
-                          smoother_config=SmootherConfig(height_m=venue.height_m))
-        sc = score(Trajectory(est.t_s, est.p_site), venue.truth, window_s=venue.site.eval_window_s)
+        est = localize(meas, venue.anchors, method=est_name,
+                       options=EstimatorOptions(height=Height(venue.height_m)))
+        sc = score(Trajectory(est.t_s, est.p_tag_site), venue.truth, window_s=venue.site.eval_window_s)
         out[est_name] = {"mean_2d_m": float(sc.mean_2d_m), "rmse_2d_m": float(sc.rmse_2d_m)}
     return out
 

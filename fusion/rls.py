@@ -41,7 +41,7 @@ from fusion.conditioning import (
 )
 from fusion.multilateration import Fix, initial_fix
 from fusion.range_model import AnchorRange
-from fusion.types import Anchors, HeightProfile, RangeMeasurements, TrackEstimate, group_epochs
+from fusion.types import Anchors, Height, HeightProfile, RangeMeasurements, TrackEstimate, group_epochs
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +71,11 @@ class RlsConfig:
     init_window_s: float = 1.0
     init_sigma_m: float = 1.0
     output_epoch_s: float = 0.1
+
+    @property
+    def height(self) -> Height:
+        """height_m and height_profile as the one height value the filter runs on."""
+        return Height(self.height_m, self.height_profile)
 
     def __post_init__(self) -> None:
         if not self.process_psd_m2_s >= 0:
@@ -118,17 +123,17 @@ class Rls:
     def __init__(self, anchors: Anchors, *, config: RlsConfig = RlsConfig()) -> None:
         self.anchors = anchors
         self.config = config
-        self._profile = config.height_profile
-        planar = config.height_m is not None or self._profile is not None
-        h0 = None if not planar else (config.height_m if self._profile is None else self._profile.at(0.0))
+        self.height = config.height
+        self._profile = self.height.profile
+        h0 = self.height.at(0.0)
         self.models = tuple(AnchorRange(a, h0) for a in anchors.p_site)
-        self.dim = 2 if planar else 3
+        self.dim = self.height.dim
         self._conditioner = RangeConditioner(len(anchors), config=config.conditioning)
         self._anchor_xyz = [tuple([v] for v in a) for a in anchors.p_site.tolist()]  # update()'s sweep of one
 
     def height_at(self, t_s: float) -> float | None:
         """The known tag z at ``t_s`` (2-D mode), or None (3-D)."""
-        return self._profile.at(t_s) if self._profile is not None else self.config.height_m
+        return self.height.at(t_s)
 
     def model(self, anchor_idx: int, t_s: float) -> AnchorRange:
         """The range model of one anchor at time ``t_s`` (its height changes with a height profile)."""

@@ -40,14 +40,23 @@ from numpy.typing import NDArray
 from calib.errors import InputError
 from fusion.multilateration import Fix, initial_fix
 from fusion.rls import Rls, RlsConfig
-from fusion.types import Anchors, Epochs, HeightProfile, RangeMeasurements, TrackEstimate, group_epochs
+from fusion.types import (
+    MIN_EPOCH_STEP_S,
+    Anchors,
+    Epochs,
+    Height,
+    HeightProfile,
+    RangeMeasurements,
+    TrackEstimate,
+    group_epochs,
+)
 
 log = logging.getLogger(__name__)
 
 MotionModel = Literal["random_walk", "constant_velocity"]
 RobustKernel = Literal["none", "huber", "cauchy"]
 
-_MIN_STEP_S = 1e-3
+_MIN_STEP_S = MIN_EPOCH_STEP_S
 BatchSolver = Literal["levenberg-marquardt", "gauss-newton"]
 
 # The usual 95 %-efficiency tuning constants, in whitened units (residual / sigma).
@@ -84,6 +93,11 @@ class SmootherConfig:
     relative_error_tol: float = 1e-5
     covariance: bool = True
     batch_solver: BatchSolver = "levenberg-marquardt"
+
+    @property
+    def height(self) -> Height:
+        """height_m and height_profile as the one height value the smoother runs on."""
+        return Height(self.height_m, self.height_profile)
 
     def __post_init__(self) -> None:
         if self.batch_solver not in ("levenberg-marquardt", "gauss-newton"):
@@ -129,11 +143,10 @@ class FactorBuilder:
     @property
     def planar(self) -> bool:
         """2-D mode: z held at a known height."""
-        return self.config.height_m is not None or self.config.height_profile is not None
+        return self.config.height.planar
 
     def height_at(self, t_s: float) -> float | None:
-        c = self.config
-        return c.height_profile.at(t_s) if c.height_profile is not None else c.height_m
+        return self.config.height.at(t_s)
 
     def range_noise(self, sigma_m: float) -> gtsam.noiseModel.Base:
         """The (robust) noise model of a range of this sigma; shared between ranges of equal sigma (raw ranges all
@@ -313,9 +326,7 @@ def _from_fix(meas: RangeMeasurements, fix: Fix) -> RangeMeasurements:
 
 def _heights(config: SmootherConfig, t_s: NDArray[np.float64]) -> NDArray[np.float64] | None:
     """The known tag height at each time (2-D mode), None in 3-D."""
-    if config.height_profile is not None:
-        return config.height_profile.at_many(t_s)
-    return None if config.height_m is None else np.full(len(t_s), float(config.height_m))
+    return config.height.at_many(t_s)
 
 
 def _initial_positions(

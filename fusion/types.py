@@ -139,6 +139,17 @@ class Epochs:
         return len(self.t_s)
 
 
+# Ranges that arrive in one read share a receive time, so two epochs can have the same time, and a zero time step makes
+# a motion model singular: epochs closer than this are moved apart by it. A millisecond is simultaneous for a walker.
+MIN_EPOCH_STEP_S = 1e-3
+
+
+def epoch_span_s(epoch_s: float) -> float:
+    """The time span within which ranges share an epoch: just under ``epoch_s``, so that rounds at exactly
+    ``epoch_s`` spacing do not merge through float rounding (0.3 - 0.2 < 0.1)."""
+    return epoch_s * (1.0 - 1e-9)
+
+
 def group_epochs(
     t_s: NDArray[np.float64], anchor_idx: NDArray[np.int64] | None = None, *, epoch_s: float,
 ) -> Epochs:
@@ -157,8 +168,7 @@ def group_epochs(
     t = np.asarray(t_s, dtype=np.float64)
     n = len(t)
     idx = None if anchor_idx is None else np.asarray(anchor_idx, dtype=np.int64)
-    # Rounds at exactly epoch_s spacing must not merge through float rounding (0.3 - 0.2 < 0.1).
-    span = epoch_s * (1.0 - 1e-9)
+    span = epoch_span_s(epoch_s)
     if epoch_s == 0:
         new = np.ones(n, dtype=bool)
         # The epoch's first time is the largest before k (an epoch starts only at a new maximum).
@@ -216,6 +226,37 @@ class HeightProfile:
 
     def at_many(self, t_s: NDArray[np.float64]) -> NDArray[np.float64]:
         return np.interp(t_s, self.t_s, self.z_m)
+
+
+@dataclass(frozen=True, eq=False)
+class Height:
+    """The tag's known height, which makes an estimator 2-D (x, y at that z): a constant ``constant_m`` or a
+    ``profile`` over time (which wins where both are given); neither is 3-D. Metres, site frame."""
+
+    constant_m: float | None = None
+    profile: HeightProfile | None = None
+
+    def __post_init__(self) -> None:
+        if self.constant_m is not None and not math.isfinite(self.constant_m):
+            raise InputError(f"a tag height must be finite, got {self.constant_m}")
+
+    @property
+    def planar(self) -> bool:
+        return self.constant_m is not None or self.profile is not None
+
+    @property
+    def dim(self) -> int:
+        return 2 if self.planar else 3
+
+    def at(self, t_s: float) -> float | None:
+        """The height at ``t_s``, None in 3-D."""
+        return self.profile.at(t_s) if self.profile is not None else self.constant_m
+
+    def at_many(self, t_s: NDArray[np.float64]) -> NDArray[np.float64] | None:
+        """(N,) heights at ``t_s``, None in 3-D."""
+        if self.profile is not None:
+            return self.profile.at_many(t_s)
+        return None if self.constant_m is None else np.full(len(t_s), float(self.constant_m))
 
 
 @dataclass(frozen=True, eq=False)

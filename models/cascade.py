@@ -17,6 +17,16 @@ from typing import Literal, Mapping, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from calib.correction import (
+    CLASS_COLUMNS,
+    P_LOS_COLUMN,
+    RANGE_COLUMN,
+    SIGMA_COLUMN,
+    ClassRanges,
+    Correction,
+    mixture,
+    route,
+)
 from calib.errors import InputError
 from calib.measurement import UwbTable
 from models.features import Domain, Standardizer, feature_matrix, usable_rows
@@ -24,6 +34,9 @@ from models.infer import FusedStack, Head, MemberStack, Mlp, item_picker
 from models.native import NativeCascade, load_library
 
 log = logging.getLogger(__name__)
+
+__all__ = ["CLASSES", "CascadeModel", "CascadeOutput", "Combine", "Corrected", "Regressor", "Target", "mixture",
+           "route"]
 
 Combine = Literal["routed", "mixture"]
 Target = Literal["bias", "range"]
@@ -105,54 +118,26 @@ class CascadeOutput:
     def sigma_m(self) -> NDArray[np.float64]:
         return self.sigma_routed_m if self.combine == "routed" else self.sigma_mix_m
 
+    def correction(self) -> Correction:
+        """The correction the estimators take: p(LoS), the range and sigma under ``combine``, and each class's."""
+        return Correction(self.p_los, self.range_m, self.sigma_m,
+                          ClassRanges(self.p_los, self.range_los_m, self.sigma_los_m, self.range_nlos_m,
+                                      self.sigma_nlos_m))
+
     def columns(self) -> dict[str, NDArray[np.float64]]:
-        """Named output columns, as ``oluc correct`` writes them."""
+        """Named output columns, as ``oluc correct`` writes them (:mod:`calib.correction` reads them back)."""
+        classes = dict(zip(CLASS_COLUMNS, (self.p_los, self.range_los_m, self.sigma_los_m, self.range_nlos_m,
+                                           self.sigma_nlos_m)))
         return {
-            "p_los": self.p_los,
-            "range_corrected_m": self.range_m,
-            "sigma_corrected_m": self.sigma_m,
-            "range_los_m": self.range_los_m,
-            "sigma_los_m": self.sigma_los_m,
-            "range_nlos_m": self.range_nlos_m,
-            "sigma_nlos_m": self.sigma_nlos_m,
+            P_LOS_COLUMN: self.p_los,
+            RANGE_COLUMN: self.range_m,
+            SIGMA_COLUMN: self.sigma_m,
+            **classes,
             "range_routed_m": self.range_routed_m,
             "sigma_routed_m": self.sigma_routed_m,
             "range_mix_m": self.range_mix_m,
             "sigma_mix_m": self.sigma_mix_m,
         }
-
-
-def route(
-    p_los: NDArray, range_los_m: NDArray, sigma_los_m: NDArray, range_nlos_m: NDArray, sigma_nlos_m: NDArray,
-    *, p_threshold: float = 0.5,
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Eq. (8): the LoS regressor's range and sigma where p(LoS) >= threshold, else the NLoS one's."""
-    los = p_los >= p_threshold
-    return np.where(los, range_los_m, range_nlos_m), np.where(los, sigma_los_m, sigma_nlos_m)
-
-
-def mixture(
-    p_los: NDArray, range_los_m: NDArray, sigma_los_m: NDArray, range_nlos_m: NDArray, sigma_nlos_m: NDArray,
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Mean and standard deviation of the two-component Gaussian mixture weighted by p(LoS).
-
-    var = p s_L^2 + (1 - p) s_N^2 + p (1 - p) (r_L - r_N)^2: disagreement between the classes widens sigma.
-    """
-    # in place where possible: on a million rows the temporaries cost more than the arithmetic
-    q = 1.0 - p_los
-    d = range_los_m - range_nlos_m
-    mean = p_los * d
-    mean += range_nlos_m
-    d *= d
-    d *= p_los
-    d *= q
-    t = sigma_los_m * sigma_los_m
-    t *= p_los
-    d += t
-    np.multiply(sigma_nlos_m, sigma_nlos_m, out=t)
-    t *= q
-    d += t
-    return mean, np.sqrt(d, out=d)
 
 
 @dataclass(frozen=True, eq=False)
@@ -329,9 +314,7 @@ class CascadeModel:
         if self.combine == "routed":
             r, s = (r_l, sig_l) if p >= self.p_threshold else (r_n, sig_n)
         else:
-            q = 1.0 - p
-            r = p * r_l + q * r_n
-            s = math.sqrt(p * sig_l * sig_l + q * sig_n * sig_n + p * q * (r_l - r_n) ** 2)
+            r, s = mixture(p, r_l, sig_l, r_n, sig_n)
         return Corrected(p, r, s, r_l, sig_l, r_n, sig_n)
 
     def table_features(self, table: UwbTable) -> NDArray[np.float64]:

@@ -29,7 +29,7 @@ from app.batch.task import cached_model, run_task
 from app.cli import main
 from calib.errors import InputError, ModelError
 from calib.trajectory import read_trajectory
-from fusion.localize import METHODS
+from fusion.estimators import METHODS
 
 
 @pytest.fixture(scope="module")

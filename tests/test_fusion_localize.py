@@ -13,9 +13,12 @@ from calib.site import Site, TagSpec, write_site
 from calib.trajectory import Trajectory, read_trajectory, write_trajectory
 from calib.uwbcsv import write_uwb_csv
 from fusion.baselines import fit_constant_offset, pm_exclusion_mask, tune_pm_threshold
-from fusion.localize import localize, measurements_for_tags, site_anchors
+from fusion.estimator import EstimatorOptions
+from fusion.estimators import localize
+from fusion.localize import measurements_for_tags, site_anchors
 from fusion.metrics import score
 from fusion.synthetic import synthetic_walk
+from fusion.types import Height
 
 OFFSET_M = 0.25
 
@@ -196,14 +199,13 @@ def test_hanyang_walk_beats_the_authors_eskf(hanyang_dir):
     run = read_hanyang_dynamic_run(hanyang_dir / "Dynamic_measurements" / "LOS" / "Trajectory_B" / "Case_3")
     anchors = site_anchors(run.site)
     (inp,) = measurements_for_tags(run.uwb, anchors)
-    from fusion.rls import RlsConfig
     from fusion.smoother import SmootherConfig
 
     eskf = score(run.baselines["ESKF"], run.truth, window_s=run.site.eval_window_s).rmse_2d_m
     assert eskf == pytest.approx(run.reference["ESKF"]["rmse_2d_m"], abs=1e-3)
     h = run.site.tag_height_m("")
     for method in ("rls", "gtsam"):
-        est, _ = localize(inp.meas, anchors, method=method, rls_config=RlsConfig(height_m=h),
-                          smoother_config=SmootherConfig(height_m=h, covariance=False))
-        s = score(Trajectory(est.t_s, est.p_site), run.truth, window_s=run.site.eval_window_s)
+        options = EstimatorOptions(height=Height(h), smoother=SmootherConfig(covariance=False))
+        est = localize(inp.meas, anchors, method=method, options=options)
+        s = score(Trajectory(est.t_s, est.p_tag_site), run.truth, window_s=run.site.eval_window_s)
         assert s.rmse_2d_m < eskf, method

@@ -7,9 +7,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from calib.correction import ClassRanges, Correction
 from calib.errors import InputError
 from fusion.multilateration import initial_fix, multilaterate
-from fusion.noise import combine_classes
 from fusion.range_model import AnchorRange, predicted_ranges_m
 from fusion.types import Anchors, RangeMeasurements, group_epochs
 
@@ -61,22 +61,38 @@ def test_predicted_ranges_shape():
     np.testing.assert_allclose(r[0], np.linalg.norm(ANCHORS, axis=1))
 
 
-def test_combine_classes_rules():
+def _classes(p, rl, sl, rn, sn) -> Correction:
+    return Correction(p, np.full(len(p), np.nan), np.full(len(p), np.nan), ClassRanges(p, rl, sl, rn, sn))
+
+
+def test_correction_combined_rules():
     p = np.array([1.0, 0.0, 0.5, 0.8])
     rl, sl = np.array([5.0, 5.0, 5.0, 5.0]), np.full(4, 0.1)
     rn, sn = np.array([4.0, 4.0, 4.0, 4.0]), np.full(4, 0.3)
-    r, s = combine_classes(p, rl, sl, rn, sn, rule="class")
-    np.testing.assert_allclose(r, [5.0, 4.0, 5.0, 5.0])
-    np.testing.assert_allclose(s, [0.1, 0.3, 0.1, 0.1])
-    r, s = combine_classes(p, rl, sl, rn, sn, rule="mixture")
-    np.testing.assert_allclose(r, [5.0, 4.0, 4.5, 4.8])
+    c = _classes(p, rl, sl, rn, sn).combined("class")
+    np.testing.assert_allclose(c.range_m, [5.0, 4.0, 5.0, 5.0])
+    np.testing.assert_allclose(c.sigma_m, [0.1, 0.3, 0.1, 0.1])
+    c = _classes(p, rl, sl, rn, sn).combined("mixture")
+    np.testing.assert_allclose(c.range_m, [5.0, 4.0, 4.5, 4.8])
     # p = 0.5 and class ranges 1 m apart: the spread of the two means dominates the variance.
-    np.testing.assert_allclose(s[2], np.sqrt(0.5 * 0.01 + 0.5 * 0.09 + 0.25 * 1.0))
-    np.testing.assert_allclose(s[:2], [0.1, 0.3])
+    np.testing.assert_allclose(c.sigma_m[2], np.sqrt(0.5 * 0.01 + 0.5 * 0.09 + 0.25 * 1.0))
+    np.testing.assert_allclose(c.sigma_m[:2], [0.1, 0.3])
+    # a missing class output leaves that range uncorrected (NaN), the others combined
+    c = _classes(np.array([np.nan, 0.5]), rl[:2], sl[:2], rn[:2], sn[:2]).combined("mixture")
+    assert np.isnan(c.range_m[0]) and c.range_m[1] == pytest.approx(4.5)
     with pytest.raises(InputError):
-        combine_classes(np.array([1.2]), rl[:1], sl[:1], rn[:1], sn[:1])
+        _classes(np.array([1.2]), rl[:1], sl[:1], rn[:1], sn[:1]).combined("mixture")
     with pytest.raises(InputError):
-        combine_classes(p, rl, sl, rn, sn, rule="median")  # type: ignore[arg-type]
+        _classes(p, rl, sl, rn, sn).combined("median")  # type: ignore[arg-type]
+
+
+def test_mixture_same_for_floats_and_arrays():
+    from calib.correction import mixture
+
+    args = (0.3, 5.0, 0.1, 4.2, 0.4)
+    r1, s1 = mixture(*args)
+    ra, sa = mixture(*(np.array([a]) for a in args))
+    assert isinstance(r1, float) and r1 == ra[0] and s1 == sa[0]
 
 
 def test_range_measurements_validation():

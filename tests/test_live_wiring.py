@@ -12,13 +12,13 @@ import pytest
 from live_support import TAG_HEIGHT_M, make_site, synthetic_walk
 
 from app.cli import main
-from app.live import wiring
 from app.live.pipeline import PassThroughCorrector, RangeMeasurement
-from app.live.wiring import CascadeCorrector, LiveRls, estimator_factory, load_corrector, smoother_factory
+from app.live.wiring import CascadeCorrector, LiveEstimator, estimator_factory, load_corrector, smoother_factory
 from calib.errors import InputError, ModelError
 from calib.recording import RecordingWriter
 from calib.site import TagSpec
 from calib.trajectory import Trajectory, read_trajectory
+from fusion import streaming
 from fusion.localize import site_anchors
 from fusion.metrics import score
 from fusion.multilateration import Fix, initial_fix
@@ -78,7 +78,7 @@ def test_live_rls_hands_the_fix_over_at_the_same_range_however_slow_the_fix_is(t
         time.sleep(0.3)  # far longer than the whole walk takes to feed
         return initial_fix(*args, **kwargs)
 
-    monkeypatch.setattr(wiring, "initial_fix", slow_fix)
+    monkeypatch.setattr(streaming, "initial_fix", slow_fix)
     slow = [estimator_factory(site)("T1").update(m) for m in meas]
     assert [e is None for e in slow] == [e is None for e in fast]
     np.testing.assert_array_equal([e.p_tag_site for e in slow if e], [e.p_tag_site for e in fast if e])
@@ -137,7 +137,7 @@ def test_live_smoother_catches_up_a_backlog_one_epoch_per_range_and_restarts_aft
     meas, _ = _measurements(site, walk)
     rls = estimator_factory(site)("T1")
     priors = [rls.update(m) for m in meas]
-    monkeypatch.setattr(wiring, "FixedLagSmoother", _CountingSmoother)
+    monkeypatch.setattr(streaming, "FixedLagSmoother", _CountingSmoother)
     _CountingSmoother.updates, _CountingSmoother.fail_at = 0, None
     live = smoother_factory(site)("T1")
     # No prior for the first 0.6 s (18 ranges, 6 rounds), as when the RLS starts late: they wait in the backlog.
@@ -166,7 +166,7 @@ def test_live_rls_start_waits_for_enough_anchors():
     site = Site({"A1": np.array([0.0, 0.0, 2.0]), "A2": np.array([8.0, 0.0, 2.0]),
                  "A3": np.array([4.0, 7.0, 2.0])})
     live = estimator_factory(site)("T1")
-    assert isinstance(live, LiveRls)
+    assert isinstance(live, LiveEstimator)
     # Two anchors only, for two seconds: a 3-D fix needs more, so no estimate and a bounded buffer.
     for k in range(200):
         assert live.update(RangeMeasurement(0.01 * k, "A1" if k % 2 else "A2",

@@ -18,7 +18,7 @@ from typing import Sequence
 
 from app import installed_version
 from calib.errors import InputError
-from fusion.localize import METHODS as ESTIMATORS
+from fusion.estimators import METHODS as ESTIMATORS
 
 log = logging.getLogger(__name__)
 

@@ -20,7 +20,8 @@ from calib.atomic import check_output_file
 from calib.errors import InputError
 from calib.site import Site, read_site, write_site
 from calib.uwbcsv import read_measurements
-from fusion.localize import CORRECTED_COLUMNS, DEFAULT_SIGMA_M, RangeSource, measurements_for_tags, site_anchors
+from fusion.estimator import choose_height
+from fusion.localize import DEFAULT_SIGMA_M, RangeSource, measurements_for_tags, site_anchors
 from fusion.multilateration import initial_fix
 from fusion.selfcal import SelfCalConfig, SelfCalResult, Walk, prior_from_site, self_calibrate
 from fusion.site_offsets import site_range_offsets
@@ -54,22 +55,19 @@ def _walks(args: argparse.Namespace, site: Site, anchors: Anchors) -> list[Walk]
     from models.artifact import load_model
 
     model = load_model(args.model) if args.model else None
-    cols = CORRECTED_COLUMNS if model is not None else {"range": None, "sigma": None, "p_los": None}
-    source = RangeSource(range_column=cols["range"], sigma_column=cols["sigma"], p_los_column=cols["p_los"],
-                         default_sigma_m=args.sigma_m, range_offsets_m=site_range_offsets(site))
+    source = RangeSource(default_sigma_m=args.sigma_m, range_offsets_m=site_range_offsets(site))
     near = None if args.start_near is None else np.array(args.start_near)
     walks = []
     for path in args.walks:
         table = read_measurements(path)
-        given = model.predict_table(table).columns() if model is not None else None
-        for inp in measurements_for_tags(table, anchors, source=source, columns=given):
+        correction = model.predict_table(table).correction() if model is not None else None
+        for inp in measurements_for_tags(table, anchors, source=source, correction=correction):
             if len(inp.meas) == 0:
                 raise InputError(f"no usable ranges of tag '{inp.tag}'", path=path)
-            height = None if args.dim == "3" else site.tag_height_m(inp.tag)
-            if args.dim == "2" and height is None:
-                raise InputError(f"--dim 2 needs [tags.{inp.tag or 'T'}] height_m", path=args.site)
-            cfg = SmootherConfig(height_m=height, covariance=False)
-            fix = initial_fix(inp.meas, anchors, height_m=height, near_site=near)
+            height = choose_height(args.dim, site_height_m=site.tag_height_m(inp.tag), tag=inp.tag,
+                                   site_path=args.site)
+            cfg = SmootherConfig(height_m=height.constant_m, covariance=False)
+            fix = initial_fix(inp.meas, anchors, height_m=height.constant_m, near_site=near)
             walks.append(Walk(inp.meas, cfg, fix))
     return walks
 

@@ -16,6 +16,7 @@ import numpy as np
 
 from app.commands._common import print_json
 from calib.atomic import check_output_file
+from calib.correction import P_LOS_COLUMN, RANGE_COLUMN, SIGMA_COLUMN, Correction, read_correction
 from calib.errors import InputError
 from calib.measurement import UwbTable, concat
 from calib.site import Site, read_site
@@ -23,17 +24,11 @@ from calib.trajectory import Trajectory, read_trajectory, write_trajectory, writ
 from calib.uwbcsv import read_measurements
 from fusion.baselines import ConstantOffset, fit_constant_offset
 from fusion.conditioning import ConditioningConfig
-from fusion.localize import (
-    CORRECTED_COLUMNS,
-    DEFAULT_SIGMA_M,
-    METHODS,
-    RangeSource,
-    localize,
-    measurements_for_tags,
-    site_anchors,
-)
+from fusion.estimator import EstimatorOptions, Track, choose_height
+from fusion.estimators import METHODS, localize
+from fusion.localize import DEFAULT_SIGMA_M, RangeSource, measurements_for_tags, site_anchors
 from fusion.rls import RlsConfig
-from fusion.selfcal import prior_from_site
+from fusion.selfcal import SelfCalPrior, prior_from_site
 from fusion.site_offsets import site_range_offsets
 from fusion.smoother import SmootherConfig
 from fusion.types import HeightProfile
@@ -106,10 +101,28 @@ def _fit_offset(paths: list[str]) -> ConstantOffset:
     return fit_constant_offset(lab.anchor, lab.range_m, lab.true_range_m)
 
 
-def _model_columns(model_path: str, table: UwbTable, model: CascadeModel | None = None) -> dict[str, np.ndarray]:
-    """The cascade's outputs for every row (numpy inference), by the column names ``oluc correct`` writes."""
-    model = load_model(model_path) if model is None else model
-    return model.predict_table(table).columns()
+def _correction(args: argparse.Namespace, table: UwbTable, model: CascadeModel | None) -> Correction | None:
+    """The correction the estimators take: the cascade's (``--model``), one a corrector wrote into the file's
+    columns (``--corrected``, ``--range-column`` ..., ``--noise``), or None for the raw ranges."""
+    names = (args.range_column, args.sigma_column, args.p_los_column)
+    if args.model:
+        model = load_model(args.model) if model is None else model
+        out = model.predict_table(table)
+        if names == (None, None, None):
+            return out.correction()
+        cols = out.columns()  # a column of the cascade's other than the combined one, by name
+        pick = [n or d for n, d in zip(names, (RANGE_COLUMN, SIGMA_COLUMN, P_LOS_COLUMN))]
+        unknown = [n for n in pick if n not in cols]
+        if unknown:
+            raise InputError(f"the cascade has no output {unknown[0]} (it has {', '.join(cols)})")
+        return Correction(cols[pick[2]], cols[pick[0]], cols[pick[1]], out.correction().classes)
+    if args.corrected:
+        names = (args.range_column or RANGE_COLUMN, args.sigma_column or SIGMA_COLUMN,
+                 args.p_los_column or P_LOS_COLUMN)
+    if names == (None, None, None) and args.noise is None:
+        return None
+    return read_correction(table, range_column=names[0], sigma_column=names[1], p_los_column=names[2],
+                           classes=args.noise is not None, default_sigma_m=args.sigma_m)
 
 
 def _site_offsets(site: Site, *, baseline: bool) -> dict[str, float]:
@@ -129,69 +142,68 @@ def _say_unresolved(tag: str, summary: dict | None) -> None:
                     tag, ", ".join(summary["unresolved_offsets"]))
 
 
+def _options(args: argparse.Namespace, site: Site, tag: str, profile: HeightProfile | None,
+             selfcal: SelfCalPrior | None) -> EstimatorOptions:
+    """The estimator options ``args`` give for one tag."""
+    height = choose_height(args.dim, site_height_m=site.tag_height_m(tag), height_m=args.height_m, profile=profile,
+                           tag=tag, site_path=args.site)
+    cond = ConditioningConfig(smoothing_window=args.smooth_window, max_rate_mps=args.max_rate_mps,
+                              max_range_m=args.max_range_m, min_range_m=args.min_range_m)
+    rls = RlsConfig(process_psd_m2_s=args.process_psd, gate_sigma=args.gate_sigma if args.gate_sigma > 0 else None,
+                    conditioning=cond, output_epoch_s=args.epoch_s)
+    smoother = SmootherConfig(epoch_s=args.epoch_s, motion=args.motion, robust=args.robust, robust_k=args.robust_k,
+                              lag_s=args.lag_s, accel_psd_m2_s3=args.accel_psd, covariance=not args.no_covariance)
+    near = None if args.start_near is None else np.array(args.start_near)
+    return EstimatorOptions(height=height, rls=rls, smoother=smoother, near_site=near, self_calibration=selfcal)
+
+
+def _height_profile(args: argparse.Namespace) -> HeightProfile | None:
+    if not args.height_from:
+        return None
+    ref = read_trajectory(args.height_from)
+    if len(ref) == 0:
+        raise InputError("no samples to take the height from", path=args.height_from)
+    return HeightProfile(ref.t_s, ref.p_site[:, 2])
+
+
 def compute_trajectory(args: argparse.Namespace, *, model: CascadeModel | None = None) -> tuple[Trajectory, dict]:
     """What ``oluc localize`` computes from its parsed ``args``, without writing it. ``model``: the cascade
     already loaded from ``args.model`` (``oluc batch`` loads it once per worker, not once per run)."""
     site = read_site(args.site)
     anchors = site_anchors(site)
     table = read_measurements(args.uwb)
-    given = _model_columns(args.model, table, model) if args.model else None
+    correction = _correction(args, table, model)
     offset = _fit_offset(args.offset_from) if args.offset_from else None
-    cols = {"range": args.range_column, "sigma": args.sigma_column, "p_los": args.p_los_column}
-    if args.corrected or (given is not None and args.noise is None):
-        cols = {k: v or CORRECTED_COLUMNS[k] for k, v in cols.items()}
-    source = RangeSource(
-        range_column=cols["range"], sigma_column=cols["sigma"], p_los_column=cols["p_los"],
-        default_sigma_m=args.sigma_m, offset=offset, pm_threshold_db=args.pm_threshold_db, noise_rule=args.noise,
-        range_offsets_m=_site_offsets(site, baseline=offset is not None),
-    )
+    source = RangeSource(default_sigma_m=args.sigma_m, offset=offset, pm_threshold_db=args.pm_threshold_db,
+                         noise_rule=args.noise, range_offsets_m=_site_offsets(site, baseline=offset is not None))
     selfcal = prior_from_site(site, anchors) if args.self_calibrate else None
-    inputs = measurements_for_tags(table, anchors, source=source, columns=given)
+    inputs = measurements_for_tags(table, anchors, source=source, correction=correction)
     if args.tag is not None:
         inputs = [i for i in inputs if i.tag == args.tag]
         if not inputs:
             raise InputError(f"no measurements of tag '{args.tag}'", path=args.uwb)
-    t_all, p_all, c_all, tag_all = [], [], [], []
-    summary: dict = {"method": args.method, "tags": {}}
-    profile = None
-    if args.height_from:
-        ref = read_trajectory(args.height_from)
-        if len(ref) == 0:
-            raise InputError("no samples to take the height from", path=args.height_from)
-        profile = HeightProfile(ref.t_s, ref.p_site[:, 2])
+    profile = _height_profile(args)
+    tracks, summary = [], {"method": args.method, "tags": {}}
     for inp in inputs:
-        height = args.height_m if args.height_m is not None else site.tag_height_m(inp.tag)
-        if args.dim == "3":
-            height = None
-            profile = None
-        elif args.dim == "2" and height is None:
-            raise InputError(f"--dim 2 needs the tag's height: give --height-m or [tags.{inp.tag or 'T'}] height_m",
-                             path=args.site)
-        cond = ConditioningConfig(smoothing_window=args.smooth_window, max_rate_mps=args.max_rate_mps,
-                                  max_range_m=args.max_range_m, min_range_m=args.min_range_m)
-        rls_cfg = RlsConfig(height_m=height, height_profile=profile, process_psd_m2_s=args.process_psd,
-                            gate_sigma=args.gate_sigma if args.gate_sigma > 0 else None, conditioning=cond,
-                            output_epoch_s=args.epoch_s)
-        sm_cfg = SmootherConfig(height_m=height, height_profile=profile, epoch_s=args.epoch_s, motion=args.motion,
-                                robust=args.robust, robust_k=args.robust_k, lag_s=args.lag_s,
-                                accel_psd_m2_s3=args.accel_psd, covariance=not args.no_covariance)
-        near = None if args.start_near is None else np.array(args.start_near)
-        est, info = localize(inp.meas, anchors, method=args.method, rls_config=rls_cfg, smoother_config=sm_cfg,
-                             near_site=near, self_calibration=selfcal)
-        _say_unresolved(inp.tag, info.get("self_calibration"))
-        t_all.append(est.t_s)
-        p_all.append(est.p_site)
-        cd = est.cov_diag()
-        c_all.append(cd if cd is not None else np.full((len(est), 3), np.nan))
-        tag_all.append(np.full(len(est), inp.tag, dtype=object))
-        planar = height is not None or profile is not None
-        summary["tags"][inp.tag] = {"n_ranges": len(inp.meas), "n_estimates": len(est), "dim": 2 if planar else 3,
-                                    "height_from": args.height_from if profile is not None else None,
-                                    "dropped": inp.dropped, **info}
-    multi = len(inputs) > 1
-    traj = Trajectory(np.concatenate(t_all), np.concatenate(p_all), np.concatenate(c_all),
-                      np.concatenate(tag_all) if multi else None)
-    return traj, summary
+        options = _options(args, site, inp.tag, profile, selfcal)
+        track = localize(inp.meas, anchors, method=args.method, options=options)
+        _say_unresolved(inp.tag, track.info.get("self_calibration"))  # type: ignore[arg-type]
+        tracks.append((inp.tag, track))
+        summary["tags"][inp.tag] = {
+            "n_ranges": len(inp.meas), "n_estimates": len(track), "dim": options.height.dim,
+            "height_from": args.height_from if options.height.profile is not None else None,
+            "dropped": inp.dropped, **track.info}
+    return _trajectory(tracks), summary
+
+
+def _trajectory(tracks: list[tuple[str, Track]]) -> Trajectory:
+    """Every tag's track in one trajectory (tagged where there are several)."""
+    cov = [t.cov_diag() for _, t in tracks]
+    return Trajectory(np.concatenate([t.t_s for _, t in tracks]), np.concatenate([t.p_tag_site for _, t in tracks]),
+                      np.concatenate([c if c is not None else np.full((len(t), 3), np.nan)
+                                      for c, (_, t) in zip(cov, tracks)]),
+                      np.concatenate([np.full(len(t), tag, dtype=object) for tag, t in tracks])
+                      if len(tracks) > 1 else None)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -35,6 +35,7 @@ from numpy.typing import NDArray
 from app.live._throttle import Throttle
 from app.live.secondary import SecondaryBudget, SecondaryWorker
 from app.live.serial_reader import ReceivedLine, SourceCounters
+from calib.correction import Correction
 from calib.protocol import BadLine, Reading, parse_line
 from calib.site import Site
 
@@ -44,18 +45,8 @@ log = logging.getLogger(__name__)
 # -- correction ---------------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True, slots=True)
-class Correction:
-    """Per measurement, (N,) float64 each: p_los in [0, 1]; range_m the corrected range, m; sigma_m its 1-sigma, m.
-    A measurement the model cannot correct (a feature it needs is missing) has NaN range_m."""
-
-    p_los: NDArray[np.float64]
-    range_m: NDArray[np.float64]
-    sigma_m: NDArray[np.float64]
-
-
 class Corrector(Protocol):
-    """Raw readings in, :class:`Correction` out. Inputs: (N,) arrays; powers in dBm, NaN where not measured."""
+    """Raw readings in, :class:`~calib.correction.Correction` (the type files and fusion use too) out. Inputs: (N,) arrays; powers in dBm, NaN where not measured."""
 
     @property
     def name(self) -> str: ...
@@ -88,8 +79,7 @@ class PassThroughCorrector:
         rss_dbm: NDArray[np.float64],
         fppl_dbm: NDArray[np.float64],
     ) -> Correction:
-        r = np.asarray(range_m, dtype=np.float64)
-        return Correction(np.ones_like(r), r.copy(), np.full_like(r, self.sigma_m))
+        return Correction.uncorrected(range_m, sigma_m=self.sigma_m)
 
 
 # -- estimation ---------------------------------------------------------------------------------------------------

@@ -1,0 +1,29 @@
+"""The fixed-lag GTSAM smoother (:mod:`fusion.smoother`, ISAM2) as a registry estimator: a recorded walk replayed
+epoch by epoch, or live (:class:`fusion.streaming.FixedLagStream`, started from another estimator's estimate)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from fusion.estimator import EstimatorOptions, StreamingEstimator, Track
+from fusion.multilateration import Fix
+from fusion.smoother import smooth_fixed_lag
+from fusion.streaming import FixedLagStream
+from fusion.types import Anchors, RangeMeasurements
+
+
+@dataclass(frozen=True)
+class GtsamFixedLagEstimator:
+    name: str = "gtsam-fixed-lag"
+    self_calibrates: bool = False
+
+    def batch(self, meas: RangeMeasurements, anchors: Anchors, options: EstimatorOptions, fix: Fix) -> Track:
+        fl = smooth_fixed_lag(meas, anchors, config=options.smoother_config(), fix=fix)
+        return Track.of(self.name, fl.estimate, fix=fl.fix,
+                        info={"update_p50_ms": float(np.median(fl.update_s) * 1e3),
+                              "update_p99_ms": float(np.percentile(fl.update_s, 99) * 1e3)})
+
+    def stream(self, anchors: Anchors, options: EstimatorOptions) -> StreamingEstimator:
+        return FixedLagStream(anchors, config=options.smoother_config())

@@ -1,0 +1,201 @@
+"""The estimators fed one range at a time (the live path): their start-up and their epochs.
+
+:class:`RlsStream` starts from its own multilateration over the first full round of anchors; :class:`FixedLagStream`
+starts from another estimator's estimate (its ``prior``) and groups ranges into epochs by the rule of
+:func:`fusion.types.group_epochs`, so a live run and a replay of its recording make the same epochs.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
+
+import numpy as np
+
+from fusion.estimator import StreamFix
+from fusion.multilateration import Fix, initial_fix
+from fusion.rls import Rls, RlsState
+from fusion.smoother import FixedLagSmoother, SmootherConfig
+from fusion.types import MIN_EPOCH_STEP_S, Anchors, Height, RangeMeasurements, epoch_span_s
+
+log = logging.getLogger(__name__)
+
+_Range = tuple[float, int, float, float]  # (t_s, anchor_idx, range_m, sigma_m)
+
+
+class StartBuffer:
+    """Ranges held until an estimator can start, and the range-only fix it starts from.
+
+    The fix is a multilateration over the first full round of anchors: once every site anchor has answered, or one
+    answers a second time, or ``max_window_s`` has passed, with enough distinct anchors (dim + 1), over the buffered
+    ranges of the newest ``max_window_s``. A round rather than a fixed second: a tag polls its anchors every 0.1 s or
+    so, and every range of the wait runs through the estimator at once when it starts, delaying the lines behind.
+
+    The multilateration (tens of milliseconds: several Gauss-Newton starts) runs on a thread of its own while the
+    ranges of one more round come in (as many ranges as it heard anchors), and :meth:`add` hands the fix over at the
+    range that completes that round, waiting for it only if it is not done yet. The hand-over point depends on the
+    ranges alone, never on the thread's timing, so a run gives the same estimates however fast it is fed.
+    """
+
+    def __init__(self, anchors: Anchors, *, height: Height, max_window_s: float, max_buffer_s: float = 10.0) -> None:
+        self._anchors = anchors
+        self._height = height
+        self._max_window_s = max_window_s
+        self._max_buffer_s = max_buffer_s
+        self._need = min(height.dim + 1, len(anchors))
+        self.items: deque[_Range] = deque()
+        self._job: Future[Fix] | None = None
+        self._job_items = 0  # ranges the job's fix is taken over (the oldest in ``items``)
+        self._job_wait = 0  # ranges to buffer before the hand-over: one round, one per anchor the fix heard
+        self._since_job = 0
+
+    def add(self, t_s: float, idx: int, range_m: float, sigma_m: float) -> Fix | None:
+        """Buffer one range; the fix once it is ready to start from (then ``items`` holds every range to run through
+        the estimator from it, oldest first), else None."""
+        if self._job is not None:
+            self.items.append((t_s, idx, range_m, sigma_m))
+            self._since_job += 1
+            if self._since_job < self._job_wait:
+                return None
+            job, self._job = self._job, None
+            try:
+                return job.result()
+            except Exception:
+                for _ in range(self._job_items):  # the next round tries afresh
+                    self.items.popleft()
+                raise
+        again = any(b[1] == idx for b in self.items)
+        self.items.append((t_s, idx, range_m, sigma_m))
+        # Anchors that never answer must not grow the buffer without bound.
+        while self.items and self.items[0][0] < t_s - self._max_buffer_s:
+            self.items.popleft()
+        heard = {b[1] for b in self.items}
+        if len(heard) < self._need:
+            return None
+        if not (again or len(heard) == len(self._anchors) or t_s - self.items[0][0] >= self._max_window_s):
+            return None
+        while self.items[0][0] < t_s - self._max_window_s:
+            self.items.popleft()
+        if len({b[1] for b in self.items}) < self._need:
+            return None  # the anchors that made up the number answered before the window
+        snapshot = list(self.items)
+        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="live-start-fix")
+        self._job = pool.submit(self._fix, snapshot)
+        pool.shutdown(wait=False)  # the thread ends with the job
+        self._job_items = len(snapshot)
+        self._job_wait = len({b[1] for b in snapshot})
+        self._since_job = 0
+        return None
+
+    def _fix(self, items: list[_Range]) -> Fix:
+        t = np.array([b[0] for b in items])
+        meas = RangeMeasurements.create(t_s=t, anchor_idx=np.array([b[1] for b in items], dtype=np.int64),
+                                        range_m=[b[2] for b in items], sigma_m=np.array([b[3] for b in items]))
+        return initial_fix(meas, self._anchors, height_m=self._height.at(float(t[0])),
+                           window_s=float(t[-1] - t[0]))
+
+
+class RlsStream:
+    """The RLS one range at a time, for one tag.
+
+    Until it has a start it buffers ranges (:class:`StartBuffer`: a fix over the first full round of anchors, at
+    most ``init_window_s``, handed over a round later); then the buffered ranges run through the filter from that
+    fix, as ``Rls.run(meas, fix=fix)`` does offline. From then on every range gives an estimate, accepted or rejected
+    by the filter's own rules.
+    """
+
+    def __init__(self, rls: Rls) -> None:
+        self._rls = rls
+        self._start = StartBuffer(rls.anchors, height=rls.height, max_window_s=rls.config.init_window_s)
+        self._state: RlsState | None = None
+
+    def update(self, t_s: float, anchor_idx: int, range_m: float, sigma_m: float,
+               prior: StreamFix | None = None) -> StreamFix | None:
+        if self._state is None:
+            fix = self._start.add(t_s, anchor_idx, range_m, sigma_m)
+            if fix is None:
+                return None
+            state = self._rls.initial_state(self._start.items[0][0], fix)
+            for t, i, r, s in self._start.items:
+                state, _ = self._rls.update(state, t, i, r, s)
+            self._start.items.clear()
+        else:
+            state, _ = self._rls.update(self._state, t_s, anchor_idx, range_m, sigma_m)
+        self._state = state
+        return StreamFix(state.t_s, self._rls.position(state), self._rls.cov_site(state))
+
+
+class FixedLagStream:
+    """The fixed-lag smoother (GTSAM, ISAM2) fed one range at a time, for one tag.
+
+    Ranges collect into epochs as :func:`fusion.types.group_epochs` forms them (a new epoch ``epoch_s`` after the
+    first range of the current one, or when an anchor answers twice). An epoch is smoothed as soon as every anchor
+    has answered in it, else when the range that opens the next one arrives (its estimate then comes one range
+    late); the last epoch of a run stays open unless complete.
+
+    It starts from the ``prior`` it is handed (no multilateration of its own), over the ranges of the newest
+    ``start_window_s`` before it, and after a failure starts afresh the same way. At most one epoch is smoothed per
+    range: ranges waiting in a backlog (the start's, or several epochs' worth) are caught up an epoch per range, so no
+    caller waits for more than one smoother update.
+    """
+
+    def __init__(self, anchors: Anchors, *, config: SmootherConfig, start_window_s: float = 1.0) -> None:
+        self._anchors = anchors
+        self._config = config
+        self._start_window_s = start_window_s
+        self._span_s = epoch_span_s(config.epoch_s)
+        self._fls: FixedLagSmoother | None = None
+        self._backlog: deque[_Range] = deque()  # ranges not yet in an epoch
+        self._epoch: list[_Range] = []
+        self._epoch_anchors: set[int] = set()
+        self._t_prev_s = -math.inf
+
+    def update(self, t_s: float, anchor_idx: int, range_m: float, sigma_m: float,
+               prior: StreamFix | None = None) -> StreamFix | None:
+        self._backlog.append((t_s, anchor_idx, range_m, sigma_m))
+        if self._fls is None:
+            while self._backlog[0][0] < t_s - self._start_window_s:
+                self._backlog.popleft()
+            if prior is None:
+                return None
+            self._fls = FixedLagSmoother(self._anchors, config=self._config, fix=self._start_fix(prior))
+        return self._advance(self._fls)
+
+    def _start_fix(self, prior: StreamFix) -> Fix:
+        # The smoother's first-epoch prior and linearisation point; its own weak prior sigma (first_sigma_m) applies.
+        cov = prior.cov_site if prior.cov_site is not None else np.full((3, 3), np.inf)
+        return Fix(p_site=np.asarray(prior.p_tag_site, dtype=np.float64).copy(), cov_site=cov,
+                   rms_residual_m=math.nan, n_iter=0, converged=True, n_anchors=len({b[1] for b in self._backlog}),
+                   t_s=prior.t_s, t_start_s=self._backlog[0][0])
+
+    def _advance(self, fls: FixedLagSmoother) -> StreamFix | None:
+        """Move backlog ranges into epochs until one epoch is smoothed (its estimate returned) or the backlog is
+        empty (None)."""
+        while self._backlog:
+            t_s, idx, _, _ = self._backlog[0]
+            if self._epoch and (t_s - self._epoch[0][0] >= self._span_s or idx in self._epoch_anchors):
+                return self._close(fls)  # this range opens the next epoch: it stays in the backlog
+            self._epoch.append(self._backlog.popleft())
+            self._epoch_anchors.add(idx)
+            if self._config.epoch_s > 0 and len(self._epoch_anchors) == len(self._anchors):
+                return self._close(fls)  # every anchor is in: the next range opens a new epoch whatever it is
+        return None
+
+    def _close(self, fls: FixedLagSmoother) -> StreamFix | None:
+        ep = np.array(self._epoch)
+        self._epoch = []
+        self._epoch_anchors = set()
+        t_s = max(float(ep[:, 0].mean()), self._t_prev_s + MIN_EPOCH_STEP_S)
+        try:
+            est = fls.update(t_s, ep[:, 1].astype(np.int64), ep[:, 2], ep[:, 3])
+        except RuntimeError as exc:
+            # ISAM2 keeps half an update it could not solve: start afresh (from the next prior) rather than feed a
+            # broken graph. This epoch's ranges go with it.
+            log.warning("smoother failed at t=%.3f s (%s); restarting it", t_s, str(exc).strip().splitlines()[0])
+            self._fls = None
+            self._t_prev_s = -math.inf
+            return None
+        self._t_prev_s = t_s
+        return StreamFix(est.t_s, est.p_site, est.cov_site)
