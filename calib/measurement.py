@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib import dw1000
+from calib.features import DERIVED, FEATURE_NAMES, feature
 
 ColumnKind = Literal["float", "str", "label"]
 
@@ -45,8 +46,8 @@ COLUMNS: dict[str, ColumnSpec] = {
 }
 REGISTER_COLUMNS = ("fp_ampl1", "fp_ampl2", "fp_ampl3", "cir_pwr", "rxpacc", "prf_mhz")
 # Derived on every read and never stored: a stale PM in a file must not disagree with its RSS and FPPL.
-DERIVED_COLUMNS = ("pm_db",)
-FEATURES = ("range_m", "rss_dbm", "fppl_dbm", "pm_db")
+DERIVED_COLUMNS = DERIVED
+FEATURES = FEATURE_NAMES
 
 
 def _empty(kind: ColumnKind, n: int) -> NDArray:
@@ -126,8 +127,8 @@ class UwbTable:
 
     def has(self, name: str) -> bool:
         """True when the column is present and at least one value is measured."""
-        if name == "pm_db":
-            return bool(np.any(np.isfinite(self.pm_db)))
+        if name in DERIVED:
+            return bool(np.any(np.isfinite(self.get(name))))
         if name not in self.columns:
             return False
         arr = self.columns[name]
@@ -140,8 +141,9 @@ class UwbTable:
 
     def get(self, name: str) -> NDArray:
         """A known column, filled with its "missing" value when absent."""
-        if name == "pm_db":
-            return self.pm_db
+        if name in DERIVED:
+            f = feature(name)
+            return f.of({i: self.get(i) for i in f.inputs})
         if name in self.columns:
             return self.columns[name]
         return _empty(COLUMNS[name].kind, len(self))
@@ -177,7 +179,7 @@ class UwbTable:
 
     @property
     def pm_db(self) -> NDArray[np.float64]:
-        return self.get("rss_dbm") - self.get("fppl_dbm")
+        return self.get("pm_db")
 
     @property
     def true_range_m(self) -> NDArray[np.float64]:
@@ -203,7 +205,7 @@ class UwbTable:
         return np.where(grp != "", grp, fallback)
 
     def feature_matrix(self, features: Iterable[str] = FEATURES) -> NDArray[np.float64]:
-        """(N, F) float64 of the named features (``range_m``, ``rss_dbm``, ``fppl_dbm``, ``pm_db``)."""
+        """(N, F) float64 of the named features (:data:`calib.features.FEATURES`)."""
         return np.column_stack([self.get(f).astype(np.float64) for f in features])
 
     def select(self, index: NDArray) -> "UwbTable":

@@ -18,6 +18,7 @@ import numpy as np
 
 from calib import dw1000
 from calib.errors import OlucError
+from calib.features import MEASURED, feature
 
 # The reasons a line is counted as bad: the four kinds below, and for a well-formed line whose values a DW1000 cannot
 # report, the rule it broke (e.g. "range_m out of [-1, 1000] m"), so that the counts say what was wrong.
@@ -55,9 +56,17 @@ class Reading:
     kind: Literal["R", "D", "arduino"]
     registers: tuple[float, float, float, float, float, float] | None = None  # fp_ampl1..3, cir_pwr, rxpacc, prf
 
+    def measured(self) -> dict[str, float]:
+        """The measured quantities (:data:`calib.features.MEASURED`) by name."""
+        return {m: getattr(self, m) for m in MEASURED}
+
+    def feature(self, name: str) -> float:
+        """A cascade feature of this reading (:data:`calib.features.FEATURES`)."""
+        return feature(name).of(self.measured())
+
     @property
     def pm_db(self) -> float:
-        return self.rss_dbm - self.fppl_dbm
+        return self.feature("pm_db")
 
 
 def checksum(payload: bytes) -> int:
@@ -167,9 +176,7 @@ def readings_to_columns(readings: list[Reading]) -> dict[str, np.ndarray]:
     cols: dict[str, np.ndarray] = {
         "t_dev_ms": np.array([r.t_dev_ms for r in readings], dtype=np.float64),
         "anchor": np.array([r.anchor for r in readings], dtype=object),
-        "range_m": np.array([r.range_m for r in readings], dtype=np.float64),
-        "rss_dbm": np.array([r.rss_dbm for r in readings], dtype=np.float64),
-        "fppl_dbm": np.array([r.fppl_dbm for r in readings], dtype=np.float64),
+        **{m: np.array([getattr(r, m) for r in readings], dtype=np.float64) for m in MEASURED},
     }
     if any(r.registers is not None for r in readings):
         regs = np.array([r.registers if r.registers is not None else (np.nan,) * 6 for r in readings])

@@ -28,9 +28,10 @@ from calib.correction import (
     route,
 )
 from calib.errors import InputError
+from calib.features import RowBuilder
 from calib.measurement import UwbTable
 from models.features import Domain, Standardizer, feature_matrix, usable_rows
-from models.infer import FusedStack, Head, MemberStack, Mlp, item_picker
+from models.infer import FusedStack, Head, MemberStack, Mlp
 from models.native import NativeCascade, load_library
 
 log = logging.getLogger(__name__)
@@ -233,8 +234,7 @@ class CascadeModel:
 
     @cached_property
     def _one_row(self):
-        idx = [("range_m", "rss_dbm", "fppl_dbm", "pm_db").index(f) for f in self.features]
-        pick = item_picker(idx)
+        pick = RowBuilder(self.features)  # the measured values -> this model's features
         bias = tuple(self.regressors[c].target == "bias" for c in CLASSES)
         return pick, bias
 
@@ -300,7 +300,7 @@ class CascadeModel:
 
     def _predict_one_numpy(self, range_m: float, rss_dbm: float = math.nan, fppl_dbm: float = math.nan) -> Corrected:
         pick, (bias_l, bias_n) = self._one_row
-        a, b, c, s_l, s_n = self.fused.forward_one(pick((range_m, rss_dbm, fppl_dbm, rss_dbm - fppl_dbm)))
+        a, b, c, s_l, s_n = self.fused.forward_one(pick((range_m, rss_dbm, fppl_dbm)))
         # p(LoS) = sigmoid(-a), in the form that cannot overflow
         if a <= 0.0:
             p = 1.0 / (1.0 + math.exp(a))

@@ -14,11 +14,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib.errors import InputError, ModelError
-from calib.measurement import FEATURES, UwbTable
+from calib.features import FEATURE_NAMES
+from calib.measurement import UwbTable
 
 log = logging.getLogger(__name__)
 
-ALL_FEATURES: tuple[str, ...] = tuple(FEATURES)  # range_m, rss_dbm, fppl_dbm, pm_db: the paper's order
+ALL_FEATURES: tuple[str, ...] = FEATURE_NAMES  # declared in calib.features, in the paper's order
 
 
 def parse_feature_list(text: str) -> tuple[str, ...]:

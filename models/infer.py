@@ -16,7 +16,6 @@ Three paths compute the same function:
 
 from __future__ import annotations
 
-import operator
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -410,11 +409,3 @@ def _fuse(heads_in: Sequence[Head], mean: NDArray, std: NDArray, dtype: type) ->
                 w_f[prev_const, c: c + n] += b
             layers.append(_Layer(w=w_f.astype(dtype), segments=()))
     return layers
-
-
-def item_picker(indices: Sequence[int]):
-    """A callable taking a sequence and returning the items at ``indices`` as a tuple (fast for one-row paths)."""
-    if len(indices) == 1:
-        i = indices[0]
-        return lambda seq: (seq[i],)
-    return operator.itemgetter(*indices)

@@ -226,6 +226,9 @@ class NativeCascade:
         pad = lib.oluc_limits(ctypes.byref(max_w), ctypes.byref(max_f))
         prog, weights, offsets, widest = _program(heads)
         weights = np.concatenate([weights, np.zeros(pad, np.float32)])  # the one-row path reads past the end
+        uncoded = [f for f in features if f not in FEATURE_CODES]
+        if uncoded:
+            raise ValueError(f"the kernel does not compute feature(s) {uncoded}")
         if widest > max_w.value or len(features) > max_f.value:
             raise ValueError(f"a layer of {widest} units or {len(features)} features exceeds the kernel's limits")
         self._lib = lib

@@ -47,9 +47,10 @@ class FixedCorrector:
     def name(self) -> str:
         return "fixed"
 
-    def correct(self, *, anchor, range_m, rss_dbm, fppl_dbm) -> Correction:
+    def correct(self, *, anchor, measured) -> Correction:
+        range_m = measured["range_m"]
         p = np.where(anchor == "A2", 0.1, 0.9)
-        r = np.where(np.isfinite(fppl_dbm), range_m - 0.2, np.nan)
+        r = np.where(np.isfinite(measured["fppl_dbm"]), range_m - 0.2, np.nan)
         return Correction(p, r, np.full(len(range_m), 0.05))
 
 

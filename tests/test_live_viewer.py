@@ -25,7 +25,8 @@ class NlosA2:
 
     name = "test"
 
-    def correct(self, *, anchor, range_m, rss_dbm, fppl_dbm) -> Correction:
+    def correct(self, *, anchor, measured) -> Correction:
+        range_m = measured["range_m"]
         nlos = anchor == "A2"
         return Correction(np.where(nlos, 0.1, 0.95), np.where(nlos, range_m - 0.3, range_m),
                           np.full(len(range_m), 0.05))

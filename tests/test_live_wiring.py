@@ -228,8 +228,9 @@ def test_cascade_corrector_one_reading_equals_the_batch_path():
     fppl = rss - rng.uniform(0, 10, 20)
     fppl[3] = np.nan  # a DW1000Ranging line without FP power
     a = np.array(["A1"] * 20, dtype=object)
-    batch = corr.correct(anchor=a, range_m=r, rss_dbm=rss, fppl_dbm=fppl)
-    one = [corr.correct(anchor=a[i:i + 1], range_m=r[i:i + 1], rss_dbm=rss[i:i + 1], fppl_dbm=fppl[i:i + 1])
+    batch = corr.correct(anchor=a, measured={"range_m": r, "rss_dbm": rss, "fppl_dbm": fppl})
+    one = [corr.correct(anchor=a[i:i + 1], measured={"range_m": r[i:i + 1], "rss_dbm": rss[i:i + 1],
+                                                     "fppl_dbm": fppl[i:i + 1]})
            for i in range(20)]
     for field in ("p_los", "range_m", "sigma_m"):
         got = np.array([getattr(c, field)[0] for c in one])

@@ -46,19 +46,14 @@ log = logging.getLogger(__name__)
 
 
 class Corrector(Protocol):
-    """Raw readings in, :class:`~calib.correction.Correction` (the type files and fusion use too) out. Inputs: (N,) arrays; powers in dBm, NaN where not measured."""
+    """Raw readings in, :class:`~calib.correction.Correction` (the type files and fusion use too) out. Inputs: (N,)
+    anchor ids, and (N,) arrays of the measured quantities by name (:data:`calib.features.MEASURED`; powers in dBm,
+    NaN where not measured)."""
 
     @property
     def name(self) -> str: ...
 
-    def correct(
-        self,
-        *,
-        anchor: NDArray,
-        range_m: NDArray[np.float64],
-        rss_dbm: NDArray[np.float64],
-        fppl_dbm: NDArray[np.float64],
-    ) -> Correction: ...
+    def correct(self, *, anchor: NDArray, measured: Mapping[str, NDArray[np.float64]]) -> Correction: ...
 
 
 @dataclass(frozen=True)
@@ -71,15 +66,8 @@ class PassThroughCorrector:
     def name(self) -> str:
         return "raw"
 
-    def correct(
-        self,
-        *,
-        anchor: NDArray,
-        range_m: NDArray[np.float64],
-        rss_dbm: NDArray[np.float64],
-        fppl_dbm: NDArray[np.float64],
-    ) -> Correction:
-        return Correction.uncorrected(range_m, sigma_m=self.sigma_m)
+    def correct(self, *, anchor: NDArray, measured: Mapping[str, NDArray[np.float64]]) -> Correction:
+        return Correction.uncorrected(measured["range_m"], sigma_m=self.sigma_m)
 
 
 # -- estimation ---------------------------------------------------------------------------------------------------
@@ -322,12 +310,8 @@ class TagPipeline:
                 log.warning("%s: anchor %r is not in the site file; its ranges are ignored", self.tag, reading.anchor)
             return None
 
-        c = self._corrector.correct(
-            anchor=np.array([reading.anchor], dtype=object),
-            range_m=np.array([reading.range_m]),
-            rss_dbm=np.array([reading.rss_dbm]),
-            fppl_dbm=np.array([reading.fppl_dbm]),
-        )
+        c = self._corrector.correct(anchor=np.array([reading.anchor], dtype=object),
+                                    measured={m: np.array([v]) for m, v in reading.measured().items()})
         p_los, range_m, sigma_m = float(c.p_los[0]), float(c.range_m[0]), float(c.sigma_m[0])
         estimate = None
         usable = math.isfinite(range_m) and math.isfinite(sigma_m) and sigma_m > 0.0 and math.isfinite(p_los)

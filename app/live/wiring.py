@@ -6,7 +6,7 @@ from __future__ import annotations
 import logging
 import threading
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Mapping
 
 import numpy as np
 from numpy.typing import NDArray
@@ -21,6 +21,7 @@ from app.live.pipeline import (
 )
 from calib.correction import Correction
 from calib.errors import InputError
+from calib.features import MEASURED, feature_columns
 from calib.site import Site
 from fusion.estimator import EstimatorOptions, StreamFix, StreamingEstimator, choose_height
 from fusion.estimators import LIVE_ESTIMATOR, LIVE_SMOOTHER, get_estimator
@@ -48,24 +49,13 @@ class CascadeCorrector:
     def name(self) -> str:
         return self._name
 
-    def correct(
-        self,
-        *,
-        anchor: NDArray,
-        range_m: NDArray[np.float64],
-        rss_dbm: NDArray[np.float64],
-        fppl_dbm: NDArray[np.float64],
-    ) -> Correction:
-        r = np.asarray(range_m, dtype=np.float64).reshape(-1)
-        if len(r) == 1:
+    def correct(self, *, anchor: NDArray, measured: Mapping[str, NDArray[np.float64]]) -> Correction:
+        values = {m: np.asarray(measured[m], dtype=np.float64).reshape(-1) for m in MEASURED}
+        if len(values["range_m"]) == 1:
             with self._lock:
-                c = self.model.predict_one(float(r[0]), float(rss_dbm[0]), float(fppl_dbm[0]))
+                c = self.model.predict_one(*(float(values[m][0]) for m in MEASURED))
             return Correction(np.array([c.p_los]), np.array([c.range_m]), np.array([c.sigma_m]))
-        cols = {"range_m": r, "rss_dbm": np.asarray(rss_dbm, dtype=np.float64).reshape(-1),
-                "fppl_dbm": np.asarray(fppl_dbm, dtype=np.float64).reshape(-1)}
-        cols["pm_db"] = cols["rss_dbm"] - cols["fppl_dbm"]
-        out = self.model.predict(np.column_stack([cols[f] for f in self.model.features]))
-        return Correction(out.p_los, out.range_m, out.sigma_m)
+        return self.model.predict(feature_columns(self.model.features, values)).correction()
 
 
 def load_corrector(model: str) -> Corrector:
