@@ -77,16 +77,8 @@ def _net_code(prefix: str, net: Mlp) -> tuple[str, str, int]:
     return "".join(decl), fn, widest
 
 
-def generate_c(model: CascadeModel, name: str = "oluc_cascade") -> tuple[str, str]:
-    """(header text, source text) for ``model``.
-
-    Everything of the model that reaches the C text is checked here too, whoever built the model: the data hash is
-    a SHA-256 hex digest, the feature names, activations and combine mode are the known ones, every number is a
-    finite float32 (printed by :func:`_f`), and comment text holds nothing that could close the comment.
-    """
-    if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", name):
-        raise InputError(f"'{name}' is not a valid C identifier for the exported files")
-    _check_exportable(model)
+def _header(model: CascadeModel, name: str) -> str:
+    """The header text: the result type, and the two entry points (features, and the measured quantities)."""
     guard = name.upper() + "_H"
     nf = len(model.features)
     feats = _comment(", ".join(model.features))
@@ -129,6 +121,11 @@ void {name}_measurement({params}, {name}_result *out);
 
 #endif /* {guard} */
 """
+    return header
+
+
+def _networks(model: CascadeModel) -> tuple[list[str], list[str], dict[str, list[str]]]:
+    """Every network's C: (data definitions, functions, the function names of each output group)."""
     parts: list[str] = []
     fns: list[str] = []
     parts.append(_array("oluc_mean", model.standardizer.mean.tolist()))
@@ -146,6 +143,12 @@ void {name}_measurement({params}, {name}_result *out);
             parts.append(d)
             fns.append(fn)
             calls[gname].append(prefix)
+    return parts, fns, calls
+
+
+def _source(model: CascadeModel, name: str) -> str:
+    """The source text: the networks, the cascade, and the measurement entry point."""
+    parts, fns, calls = _networks(model)
 
     def mean_expr(gname: str) -> str:
         terms = " + ".join(f"{p}(z)" for p in calls[gname])
@@ -236,7 +239,20 @@ void {name}_measurement({_measured_params()}, {name}_result *out)
     {name}(f, out);
 }}
 """
-    return header, source
+    return source
+
+
+def generate_c(model: CascadeModel, name: str = "oluc_cascade") -> tuple[str, str]:
+    """(header text, source text) for ``model``.
+
+    Everything of the model that reaches the C text is checked here too, whoever built the model: the data hash is
+    a SHA-256 hex digest, the feature names, activations and combine mode are the known ones, every number is a
+    finite float32 (printed by :func:`_f`), and comment text holds nothing that could close the comment.
+    """
+    if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", name):
+        raise InputError(f"'{name}' is not a valid C identifier for the exported files")
+    _check_exportable(model)
+    return _header(model, name), _source(model, name)
 
 
 def _measured_params() -> str:
