@@ -19,6 +19,7 @@ import numpy as np
 from app.cli import run_captured
 from calib.atomic import make_dirs
 from calib.trajectory import Trajectory, read_trajectory, write_trajectory
+from fusion.estimators import get_estimator
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +37,9 @@ class Method:
     correction: str
     estimator: str
     args: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        get_estimator(self.estimator)  # a name the registry (``oluc localize --method``) knows
 
     @property
     def name(self) -> str:
