@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from typing import Mapping
 
 import numpy as np
+from numpy.typing import NDArray
 
 from calib.correction import Correction, NoiseRule
 from calib.errors import InputError
@@ -58,7 +59,9 @@ class TagInput:
     dropped: dict[str, int] = field(default_factory=dict)
 
 
-def _ranges(table: UwbTable, source: RangeSource, correction: Correction | None):
+def _ranges(
+    table: UwbTable, source: RangeSource, correction: Correction | None,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """(range_m, sigma_m, p_los), each (N,), before the site offsets."""
     n = len(table)
     if correction is not None and len(correction) != n:
