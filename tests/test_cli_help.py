@@ -96,9 +96,9 @@ def test_a_mistyped_choice_names_the_likely_one(capsys):
 def test_localize_options_take_defaults_and_choices_from_the_config_classes():
     import typing
 
+    from calib.correction import NoiseRule
     from fusion.conditioning import ConditioningConfig
     from fusion.localize import RangeSource
-    from fusion.noise import NoiseRule
     from fusion.rls import RlsConfig
     from fusion.smoother import MotionModel, RobustKernel, SmootherConfig
 
