@@ -61,7 +61,7 @@ from numpy.typing import NDArray
 if TYPE_CHECKING:
     from calib.measurement import UwbTable
     from models.cascade import CascadeModel
-    from models.train import TrainConfig
+    from models.training.config import TrainConfig
 
 REPO = Path(__file__).resolve().parents[1]
 SEQUENCES = (1, 2, 3, 4, 5)
@@ -87,7 +87,7 @@ class Variant:
     def config(self) -> TrainConfig:
         """The training settings: Table I's LBCANN with this size and the bench's short early stopping (RCV has
         no NLoS rows, so LaNANN and NBCANN are not trained and their settings do not matter)."""
-        from models.train import LBCANN_DEFAULT, SIGMA_DEFAULT, TrainConfig
+        from models.training.config import LBCANN_DEFAULT, SIGMA_DEFAULT, TrainConfig
 
         stop = {"max_epochs": MAX_EPOCHS, "patience": PATIENCE}
         return TrainConfig(lbcann=replace(LBCANN_DEFAULT, layers=self.layers, units=self.units, **stop),

@@ -65,7 +65,7 @@ def _reference_epoch_s(model_rows, repeats: int) -> float:
     from torch.utils.data import DataLoader, TensorDataset
 
     from models.networks import MlpShape, build_mlp
-    from models.train import LANANN_DEFAULT as cfg
+    from models.training.config import LANANN_DEFAULT as cfg
 
     torch.set_num_threads(1)
     x, y = model_rows
@@ -109,7 +109,9 @@ def _iiot19():
 def _grid_figures(schemes, workers: int, cv: bool) -> dict:
     from dataclasses import replace
 
-    from models.train import DEFAULT_GRID, TrainConfig, cross_validate, train_cascade
+    from models.train import train_cascade
+    from models.training.config import DEFAULT_GRID, TrainConfig
+    from models.training.cv import cross_validate
 
     table = _iiot19()
     out: dict = {}
@@ -151,7 +153,8 @@ def main() -> None:
     from dataclasses import replace
 
     from models.features import Standardizer
-    from models.train import TrainConfig, train_cascade
+    from models.train import train_cascade
+    from models.training.config import TrainConfig
 
     table, source = _table(args.rows, seed=0)
     schemes = ("stacked",) if args.no_legacy else ("stacked", "legacy")

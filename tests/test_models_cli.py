@@ -81,7 +81,7 @@ def test_correct_and_evaluate_do_not_load_the_training_code(trained: dict, files
         "from app.cli import main\n"
         f"assert main(['correct', '--model', {str(files['model'])!r}, {str(files['data'])!r}, '--out', {str(out)!r}]) == 0\n"
         f"rc = main(['evaluate', '--model', {str(files['model'])!r}, {str(files['data'])!r}, '--json'])\n"
-        "assert not {'models.train', 'models.networks'} & set(sys.modules), 'training code was imported'\n"
+        "assert not {'models.train', 'models.training', 'models.networks'} & set(sys.modules), 'training code was imported'\n"
         "sys.exit(rc)\n"
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=120)

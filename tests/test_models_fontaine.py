@@ -8,7 +8,8 @@ import pytest
 
 from calib.importers.fontaine import load_subset
 from models.evaluate import metrics, predictions
-from models.train import cross_validate, train_cascade
+from models.train import train_cascade
+from models.training.cv import cross_validate
 
 pytestmark = [pytest.mark.slow, pytest.mark.data]
 

@@ -9,16 +9,10 @@ import pytest
 
 from calib.errors import InputError
 from models.synthetic import synthetic_links
-from models.train import (
-    LANANN_DEFAULT,
-    LBCANN_DEFAULT,
-    NBCANN_DEFAULT,
-    NetConfig,
-    TrainConfig,
-    cross_validate,
-    grid_configs,
-    train_cascade,
-)
+from models.train import train_cascade
+from models.training.config import LANANN_DEFAULT, LBCANN_DEFAULT, NBCANN_DEFAULT, NetConfig, TrainConfig
+from models.training.cv import cross_validate
+from models.training.grid import grid_configs
 
 
 def fast(config: TrainConfig = TrainConfig(), **kw) -> TrainConfig:
@@ -136,7 +130,7 @@ def test_one_class_data_trains_that_class_only() -> None:
 
 def test_clamped_net_is_the_net_on_clipped_inputs() -> None:
     from models.infer import Mlp
-    from models.train import _clamped
+    from models.training.jobs import clamped as _clamped
 
     rng = np.random.default_rng(3)
     net = Mlp((rng.normal(size=(4, 6)), rng.normal(size=(6, 1))), (rng.normal(size=6), rng.normal(size=1)),
@@ -159,7 +153,7 @@ def test_regressors_do_not_extrapolate_beyond_their_class(trained, table) -> Non
 
 
 def test_isolated_faults_are_single_exchanges_not_nlos_stretches() -> None:
-    from models.train import isolated_faults
+    from models.training.data import isolated_faults
 
     t = np.arange(60) * 0.1
     bias = np.full(60, 0.05)
@@ -204,7 +198,7 @@ def test_cross_validation_pools_held_out_folds(table) -> None:
 def test_shrinkage_fits_the_validation_rows_and_stays_in_0_1() -> None:
     import torch
 
-    from models.train import _shrinkage
+    from models.training.jobs import shrinkage as _shrinkage
 
     g = torch.Generator().manual_seed(0)
     target = torch.randn(5000, generator=g)
@@ -290,7 +284,9 @@ def test_stacked_gradient_is_autograds(activation, loss) -> None:
 def test_grid_trains_in_stacks_and_the_legacy_scheme_stays(table) -> None:
     """The default grid's 16 settings of a network on one partition are 4 stacks (layers x activation); the legacy
     scheme trains each alone and gives a model of the same quality."""
-    from models.train import Labelled, _stacks, make_jobs, prepare
+    from models.training.assemble import make_jobs, prepare
+    from models.training.data import Labelled
+    from models.training.pool import _stacks
 
     data = Labelled.of(table)
     parts = np.arange(len(data.x)) % 5 == 0
@@ -309,7 +305,7 @@ def test_grid_trains_in_stacks_and_the_legacy_scheme_stays(table) -> None:
 
 def test_isolated_faults_match_a_per_link_reference() -> None:
     """The one-sort form flags what a pass per link (in time order, ties in row order) flags."""
-    from models.train import isolated_faults
+    from models.training.data import isolated_faults
 
     def reference(b, g, t):
         out = np.zeros(len(b), dtype=bool)
@@ -328,3 +324,28 @@ def test_isolated_faults_match_a_per_link_reference() -> None:
         b, t = rng.standard_t(2, n) * 0.5, np.round(rng.uniform(0, 20, n), 1)   # rounded: ties in time
         for ts in (t, None):
             np.testing.assert_array_equal(isolated_faults(b, g, ts), reference(b, g, ts))
+
+
+def test_network_seeds_are_distinct_across_networks_members_and_sigma_heads():
+    from models.training.jobs import ROLES, network_seeds
+
+    for seed in (0, 1, 7):
+        drawn = []
+        for role in ROLES:
+            s = network_seeds(seed, role, members=3)
+            drawn += [s.order, s.sigma, *s.members]
+        assert len(set(drawn)) == len(drawn)
+    # a member's seed does not depend on how many members the network has
+    assert network_seeds(0, "nbcann", 1).members == network_seeds(0, "nbcann", 2).members[:1]
+
+
+def test_jobs_of_one_partition_share_no_seed(table):
+    from models.training.assemble import make_jobs, prepare
+    from models.training.data import Labelled
+
+    data = Labelled.of(table)
+    parts = np.arange(len(data.x)) % 3
+    jobs = make_jobs(prepare(data, parts < 2, parts == 2, "bias"), TrainConfig(), seed=0)
+    used = [s for j in jobs for s in (j.seeds.order, j.seeds.sigma, *j.seeds.members)]
+    assert {j.name for j in jobs} == {"lanann", "lbcann", "nbcann"}
+    assert len(set(used)) == len(used)

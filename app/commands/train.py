@@ -144,7 +144,9 @@ def format_figures(fig: dict, title: str) -> str:
 
 def run(args: argparse.Namespace) -> int:
     # torch loads here, not when the CLI starts: the other commands never need it
-    from models.train import DEFAULT_GRID, TrainConfig, cross_validate, train_cascade
+    from models.train import train_cascade
+    from models.training.config import DEFAULT_GRID, TrainConfig
+    from models.training.cv import cross_validate
 
     check_output_file(args.out)  # before minutes of training, not after
     table = _read(args.data)

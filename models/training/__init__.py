@@ -1,0 +1,1 @@
+"""Training the cascade with torch, in parts (see :mod:`models.train`)."""
