@@ -79,7 +79,7 @@ def methods(models_dir: Path, lab_labels: Sequence[Path]) -> list[Method]:
 def _ann_fusion(runs: Sequence[Path], loop_run: Path, models_dir: Path) -> None:
     """The paper's ANN fusion: a net from raw+RLS positions to mocap positions, trained on the venue walks (and
     scored there, as the paper did), then applied to the unseen office loop."""
-    from fusion.ann_fusion import pair_with_truth, train_ann_fusion
+    from models.ann_fusion import pair_with_truth, train_ann_fusion
 
     xs, ys = [], []
     for run in runs:

@@ -262,7 +262,7 @@ def evaluate_held_out(
         "trained_on": [f"sequence{n}" for n in train_ids],
         "geometry": {"extent_m": list(geo.extent_m), "kind": geo.kind, "observability": geo.observability(),
                      "modes": list(geo.modes)},
-        "offset_m": {"per_anchor": dict(offset.per_anchor_m), "pooled": offset.global_m},
+        "offset_m": {"per_anchor": dict(offset.anchor_m), "pooled": offset.global_m},
         "range": ranges,
         "fits": fits,
         "position": position,

@@ -76,7 +76,7 @@ def rcv_sequence(n: int, run: Path, labels: Path, work: Path) -> dict:
     out.parent.mkdir(parents=True, exist_ok=True)
     fig: dict = {"raw_m": _rmse(lab.bias_m[clean]),
                  "truth_offset_m": _rmse((truth_off.apply(lab.anchor, lab.range_m) - lab.true_range_m)[clean]),
-                 "truth_offsets_m": dict(truth_off.per_anchor_m)}
+                 "truth_offsets_m": dict(truth_off.anchor_m)}
     t0 = time.perf_counter()
     try:
         cal = bench.oluc_json(["calib", "site", run, "--site", run / "site.toml", "--out", out,

@@ -4,15 +4,14 @@
   APS006) or the threshold that classifies labelled training rows best. A range without PM is never called NLoS.
 - The mean bias (range - truth) pooled and by key (anchor), with the gross faults around the median left out on
   request.
-
-``models.baselines`` builds the per-class and per-anchor offsets of the model evaluation on these, and
-``fusion.baselines`` the per-anchor offset and PM exclusion of ``oluc localize``.
+- The constant offset built on it: per class and anchor for the model evaluation, per anchor for ``oluc localize``
+  (``fusion.baselines.fit_constant_offset``).
 """
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Mapping
 
 import numpy as np
@@ -138,3 +137,92 @@ def mean_bias(
             if int(rows.sum()) >= min_rows:
                 by_key[str(key)] = float(np.mean(sel_b[rows]))
     return MeanBias(float(np.mean(sel_b)), by_key, int(ok.sum()), n_gross)
+
+
+@dataclass(frozen=True)
+class ConstantOffset:
+    """Mean bias (raw - true range, m) fitted on training rows: pooled, by anchor, and, where labels were given, by
+    class and by class and anchor. An anchor (or class) training did not see falls back to the pooled offset.
+
+    Applied as ``range - offset`` (antenna-delay calibration); applying a per-class offset needs a class, from the
+    true label (an oracle) or a classifier's decision.
+    """
+
+    global_m: float
+    anchor_m: Mapping[str, float] = field(default_factory=dict)       # anchor -> offset, classes pooled
+    class_m: Mapping[str, float | None] = field(default_factory=dict)  # "los"/"nlos" -> offset (None: absent)
+    class_anchor_m: Mapping[str, Mapping[str, float]] = field(default_factory=dict)  # class -> anchor -> offset
+    n_rows: int = field(default=0, compare=False)  # rows the pooled mean is over (not in the model file)
+
+    @classmethod
+    def fit(cls, bias_m: NDArray, nlos: NDArray, anchor: NDArray) -> "ConstantOffset":
+        """bias_m, nlos (0/1), anchor: (N,) training rows (all labelled, with truth; a non-finite bias is left out).
+
+        No gross-fault trimming here: around the pooled median it would cut the NLoS rows' real bias of metres.
+        """
+        if len(bias_m) == 0:
+            raise ValueError("cannot fit a constant offset on no rows")
+        anchor = np.asarray([str(a) for a in anchor], dtype=object)
+        bias_m = np.asarray(bias_m, dtype=np.float64)
+        nlos = np.asarray(nlos)
+        pooled = mean_bias(anchor, bias_m)
+        class_m: dict[str, float | None] = {}
+        class_anchor: dict[str, dict[str, float]] = {}
+        for name, c in _CLASS_CODES:
+            m = nlos == c
+            cls_bias = mean_bias(anchor[m], bias_m[m]) if m.any() else None
+            class_m[name] = None if cls_bias is None else cls_bias.pooled_m
+            class_anchor[name] = {} if cls_bias is None else dict(cls_bias.by_key_m)
+        return cls(global_m=pooled.pooled_m, anchor_m=dict(pooled.by_key_m), class_m=class_m,
+                   class_anchor_m=class_anchor, n_rows=pooled.n_rows)
+
+    @classmethod
+    def of_mean_bias(cls, fit: MeanBias) -> "ConstantOffset":
+        """The class-pooled offset of a :func:`mean_bias` fit keyed by anchor."""
+        return cls(global_m=fit.pooled_m, anchor_m=dict(fit.by_key_m), n_rows=fit.n_rows)
+
+    def offset_m(self, anchor: NDArray, nlos: NDArray | None = None, *, per_anchor: bool = True) -> NDArray[np.float64]:
+        """The offset for each row.
+
+        nlos: (N,) class to apply (0/1; from the truth or a classifier), or None for the class-pooled offset.
+        per_anchor: use the anchor's own offset where training saw that anchor (in that class).
+        """
+        anchor = [str(a) for a in anchor]
+        n = len(anchor)
+        if nlos is None:
+            if not per_anchor:
+                return np.full(n, self.global_m)
+            return np.array([self.anchor_m.get(a, self.global_m) for a in anchor], dtype=np.float64)
+        out = np.empty(n)
+        for name, c in _CLASS_CODES:
+            base = self.class_m.get(name)
+            base = self.global_m if base is None else base
+            table = self.class_anchor_m.get(name, {})
+            for i in np.flatnonzero(np.asarray(nlos) == c):
+                out[i] = table.get(anchor[i], base) if per_anchor else base
+        return out
+
+    def apply(self, anchor: NDArray, range_m: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``range - offset`` with each anchor's class-pooled offset."""
+        return np.asarray(range_m, dtype=np.float64) - self.offset_m(anchor)
+
+    def as_dict(self) -> dict:
+        return {
+            "global_m": self.global_m,
+            "class_m": dict(self.class_m),
+            "anchor_m": dict(self.anchor_m),
+            "class_anchor_m": {k: dict(v) for k, v in self.class_anchor_m.items()},
+        }
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> "ConstantOffset":
+        return cls(
+            global_m=float(d["global_m"]),
+            class_m={k: (None if v is None else float(v)) for k, v in d["class_m"].items()},
+            anchor_m={str(k): float(v) for k, v in d["anchor_m"].items()},
+            class_anchor_m={k: {str(a): float(v) for a, v in t.items()} for k, t in d["class_anchor_m"].items()},
+        )
+
+
+# the label value of each class key (calib sits below models.classes, which spells the same pair)
+_CLASS_CODES = (("los", 0), ("nlos", 1))

@@ -2,41 +2,23 @@
 
 Both act on arrays before an estimator and rest on :mod:`calib.baselines` (the PM rule, the trimmed mean bias),
 which models' baselines share; the learned baselines (the cascade, stationary-ANN) live in ``models``
-and ANN fusion (a position-level correction) in :mod:`fusion.ann_fusion`.
+and ANN fusion (a position-level correction) in :mod:`models.ann_fusion`.
 """
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
-from typing import Mapping
 
 import numpy as np
 from numpy.typing import NDArray
 
 # the PM rule is shared with models' PM baseline; PM_RULE_DB is re-exported for fusion's callers
-from calib.baselines import PM_RULE_DB, PmThreshold, mean_bias
+from calib.baselines import PM_RULE_DB, ConstantOffset, PmThreshold, mean_bias
 from calib.errors import InputError
 
 __all__ = ["PM_RULE_DB", "ConstantOffset", "fit_constant_offset", "pm_exclusion_mask", "tune_pm_threshold"]
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class ConstantOffset:
-    """Antenna-delay style correction: range - offset. per_anchor_m: offset per anchor id fitted on training
-    data; global_m: the pooled offset, used for an anchor the training data did not have."""
-
-    global_m: float
-    per_anchor_m: Mapping[str, float] = field(default_factory=dict)
-    n_train: int = 0
-
-    def offsets_m(self, anchor: NDArray) -> NDArray[np.float64]:
-        return np.array([self.per_anchor_m.get(str(a), self.global_m) for a in anchor], dtype=np.float64)
-
-    def apply(self, anchor: NDArray, range_m: NDArray[np.float64]) -> NDArray[np.float64]:
-        return np.asarray(range_m, dtype=np.float64) - self.offsets_m(anchor)
 
 
 def fit_constant_offset(
@@ -57,9 +39,9 @@ def fit_constant_offset(
     fit = mean_bias(a[ok] if per_anchor else None, r[ok] - tr[ok], min_rows=min_rows, trim_m=trim_m)
     if fit.n_gross:
         log.info("constant offset: %d of %d labelled ranges are gross faults, left out", fit.n_gross, int(ok.sum()))
-    off = ConstantOffset(fit.pooled_m, dict(fit.by_key_m), fit.n_rows)
-    log.info("constant offset: pooled %.4f m over %d ranges, %d anchors of their own", off.global_m, off.n_train,
-             len(off.per_anchor_m))
+    off = ConstantOffset.of_mean_bias(fit)
+    log.info("constant offset: pooled %.4f m over %d ranges, %d anchors of their own", off.global_m, off.n_rows,
+             len(off.anchor_m))
     return off
 
 

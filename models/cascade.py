@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 
 from calib.errors import InputError
 from calib.measurement import UwbTable
+from models.classes import CLASS_KEYS as CLASSES
 from models.features import Domain, Standardizer, feature_matrix, usable_rows
 from models.infer import FusedStack, Head, MemberStack, Mlp, item_picker
 from models.native import NativeCascade, load_library
@@ -27,7 +28,6 @@ log = logging.getLogger(__name__)
 
 Combine = Literal["routed", "mixture"]
 Target = Literal["bias", "range"]
-CLASSES = ("los", "nlos")
 
 
 @dataclass(frozen=True)
@@ -163,7 +163,7 @@ class CascadeModel:
     lanann: an ensemble of networks, standardised features -> logit of NLoS; the members' logits are averaged and
     p(LoS) = sigmoid(-logit). One logit is the paper's two-node softmax output in its equivalent form.
     regressors: ``"los"`` (LBCANN) and ``"nlos"`` (NBCANN).
-    baselines: parameters of the baselines fitted on the same training rows (see :mod:`models.baselines`).
+    baselines: parameters of the baselines fitted on the same training rows (see :mod:`calib.baselines`).
     info: training record (data hash, split, hyperparameters, metrics, versions); free-form, JSON-ready.
     """
 

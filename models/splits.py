@@ -13,7 +13,7 @@ from typing import Literal, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from calib.errors import InputError
+from calib.errors import ConfigError, InputError
 from calib.measurement import UwbTable
 
 SplitKind = Literal["grouped", "blocked", "random"]
@@ -49,7 +49,7 @@ def assign_parts(
 def kfold(table: UwbTable, k: int, *, kind: SplitKind = "grouped", seed: int = 0) -> NDArray[np.intp]:
     """Fold index (0 .. k - 1) of each row, equal shares."""
     if k < 2:
-        raise InputError(f"cross-validation needs k >= 2 folds, got {k}")
+        raise ConfigError(f"cross-validation needs k >= 2 folds, got {k}")
     parts = assign_parts(table, [1.0 / k] * k, kind=kind, seed=seed)
     if kind == "grouped":
         n_groups = len(np.unique(table.link_ids()))

@@ -40,7 +40,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from calib.errors import InputError
+from calib.errors import ConfigError
 from calib.measurement import UwbTable
 from models.cascade import CascadeModel
 from models.evaluate import metrics
@@ -80,7 +80,7 @@ def train_cascade(
     """
     data = Labelled.of(table, config.features)
     if not 0 < val_frac < 1 or not 0 <= test_frac < 1 or val_frac + test_frac >= 1:
-        raise InputError(f"invalid split fractions: validation {val_frac}, test {test_frac}")
+        raise ConfigError(f"invalid split fractions: validation {val_frac}, test {test_frac}")
     fr = [1.0 - val_frac - test_frac, val_frac] + ([test_frac] if test_frac > 0 else [])
     parts = assign_parts(data.table, fr, kind=split, seed=seed)
     p = prepare(data, parts == 0, parts == 1, config.target)

@@ -80,3 +80,53 @@ def test_version_names_the_installed_release():
     r = subprocess.run([sys.executable, "-m", "app.cli", "--version"], capture_output=True, text=True)
     assert r.returncode == 0
     assert r.stdout.strip() == f"oluc {version('oluc')}"
+
+
+def _subclasses(cls: type) -> list[type]:
+    out = []
+    for sub in cls.__subclasses__():
+        out += [sub, *_subclasses(sub)]
+    return out
+
+
+def _instance(cls: type, message: str):
+    """An instance of an OlucError subclass, whatever its constructor's keywords."""
+    import inspect
+
+    params = [p for p in inspect.signature(cls.__init__).parameters.values() if p.name != "self"]
+    kw = {}
+    args = []
+    for p in params:
+        if p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD) or p.default is not p.empty:
+            continue
+        value = {"path": "f.csv", "returncode": 2, "argv": ["bad"], "stderr": message}.get(p.name, message)
+        if p.kind == p.KEYWORD_ONLY:
+            kw[p.name] = value
+        else:
+            args.append(value)
+    if not args and not kw:
+        return cls(message)
+    return cls(*args, **kw)
+
+
+def test_every_oluc_error_is_one_line_on_stderr_and_exit_2(monkeypatch, capsys):
+    """Input, configuration, model and output errors (and every command's own) print one line, no traceback."""
+    import importlib
+
+    from app import cli
+    from calib.errors import ConfigError, InputError, ModelError, OlucError
+
+    for name in cli.COMMAND_MODULES:
+        importlib.import_module(name)
+    classes = _subclasses(OlucError)
+    assert {InputError, ConfigError, ModelError} <= set(classes)
+    for cls in classes:
+        exc = _instance(cls, "bad\nthing")
+
+        def boom(args, exc=exc):
+            raise exc
+
+        monkeypatch.setattr(importlib.import_module("app.commands.info"), "run", boom)
+        assert cli.main(["info", "x"]) == 2, cls
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("oluc info: error: ") and "bad" in err[0], (cls, err)

@@ -337,7 +337,7 @@ def _writers(inputs: dict[str, Path]) -> dict[str, tuple[str, Callable[[Path], o
     from calib.site import read_site, write_site
     from calib.trajectory import read_trajectory, write_trajectory, write_tum
     from calib.uwbcsv import read_uwb_csv
-    from fusion.ann_fusion import AnnFusion
+    from models.ann_fusion import AnnFusion
     from models.artifact import load_model
     from models.export_c import export_c
 

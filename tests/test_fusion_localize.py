@@ -176,9 +176,9 @@ def test_range_baselines():
     r = true_r + np.where(anchor == "a", 0.1, 0.3)
     r[7] = -100.0  # a gross fault is not antenna delay: trimmed from the fit
     off = fit_constant_offset(anchor, r, true_r)
-    assert off.per_anchor_m["a"] == pytest.approx(0.1) and off.per_anchor_m["b"] == pytest.approx(0.3)
-    assert off.n_train == 99
-    assert fit_constant_offset(anchor, r, true_r, trim_m=None).per_anchor_m["b"] < 0
+    assert off.anchor_m["a"] == pytest.approx(0.1) and off.anchor_m["b"] == pytest.approx(0.3)
+    assert off.n_rows == 99
+    assert fit_constant_offset(anchor, r, true_r, trim_m=None).anchor_m["b"] < 0
     np.testing.assert_allclose(off.apply(np.array(["a", "c"], dtype=object), np.array([1.1, 1.2])),
                                [1.0, 1.2 - off.global_m])
     pm = np.array([2.0, 5.0, 7.0, 12.0, np.nan])

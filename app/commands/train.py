@@ -11,7 +11,7 @@ from dataclasses import replace
 
 from app.commands._common import print_json
 from calib.atomic import check_output_file
-from calib.errors import ConfigError, InputError
+from calib.errors import ConfigError
 from calib.inputfile import read_regular
 from calib.measurement import UwbTable, concat
 from calib.uwbcsv import read_measurements
@@ -156,7 +156,7 @@ def run(args: argparse.Namespace) -> int:
     grid = _grid(args, dict(DEFAULT_GRID))
     progress = sys.stderr.isatty()
     if args.workers < 1:
-        raise InputError("--workers must be >= 1")
+        raise ConfigError("--workers must be >= 1")
     out: dict = {}
     if args.cv is not None:
         cv = cross_validate(table, k=args.cv, config=config, split=args.split, seed=args.seed,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from models.baselines import ConstantOffset, PmThreshold
+from calib.baselines import ConstantOffset, PmThreshold
 
 
 def test_constant_offset_by_class_and_anchor_with_fallbacks() -> None:

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from calib.errors import InputError, ModelError
-from fusion.ann_fusion import AnnFusion, AnnFusionConfig, pair_with_truth, train_ann_fusion
 from fusion.synthetic import path_site
+from models.ann_fusion import AnnFusion, AnnFusionConfig, pair_with_truth, train_ann_fusion
 
 CFG = AnnFusionConfig(hidden=(32, 32), epochs=600, max_pairs=400, seed=0)
 
