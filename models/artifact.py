@@ -32,6 +32,7 @@ from calib.inputfile import read_regular
 from models.cascade import CLASSES, CascadeModel, Regressor
 from models.check import check_model_body, check_model_outputs
 from models.features import ALL_FEATURES, Domain, Standardizer
+from models.guard import MixtureGuard
 from models.infer import Mlp
 
 FORMAT = "oluc-cascade"
@@ -78,6 +79,7 @@ def model_to_dict(model: CascadeModel) -> dict:
         "domain": None if model.domain is None else model.domain.as_dict(),
         "baselines": _json_safe(model.baselines),
         "info": _json_safe(model.info),
+        **({} if model.guard is None else {"guard": model.guard.as_dict()}),
     }
 
 
@@ -108,6 +110,7 @@ def model_from_dict(d: Mapping) -> CascadeModel:
         domain=None if d.get("domain") is None else Domain.from_dict(d["domain"]),
         baselines=dict(d.get("baselines") or {}),
         info=dict(d.get("info") or {}),
+        guard=None if d.get("guard") is None else MixtureGuard.from_dict(d["guard"]),
     )
 
 

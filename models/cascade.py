@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from typing import Literal, Mapping, NamedTuple
 
@@ -21,6 +21,7 @@ from calib.errors import InputError
 from calib.measurement import UwbTable
 from models.classes import CLASS_KEYS as CLASSES
 from models.features import Domain, Standardizer, feature_matrix, usable_rows
+from models.guard import MixtureGuard
 from models.infer import FusedStack, Head, MemberStack, Mlp, item_picker
 from models.native import NativeCascade, load_library
 
@@ -164,6 +165,7 @@ class CascadeModel:
     p(LoS) = sigmoid(-logit). One logit is the paper's two-node softmax output in its equivalent form.
     regressors: ``"los"`` (LBCANN) and ``"nlos"`` (NBCANN).
     baselines: parameters of the baselines fitted on the same training rows (see :mod:`calib.baselines`).
+    guard: the mixture guard (:mod:`models.guard`) the combined output is taken with; None: the plain mixture.
     info: training record (data hash, split, hyperparameters, metrics, versions); free-form, JSON-ready.
     """
 
@@ -176,6 +178,7 @@ class CascadeModel:
     domain: Domain | None = None
     baselines: Mapping = field(default_factory=dict)
     info: Mapping = field(default_factory=dict)
+    guard: MixtureGuard | None = None
 
     def __post_init__(self) -> None:
         if "range_m" not in self.features:
@@ -265,10 +268,16 @@ class CascadeModel:
             raise InputError(f"expected an (N, {len(self.features)}) feature matrix, got shape {x.shape}")
         if not exact and self.native is not None:
             o = self.native.forward(x)
-            return CascadeOutput(p_los=o[0], range_los_m=o[1], sigma_los_m=o[2], range_nlos_m=o[3],
-                                 sigma_nlos_m=o[4], range_routed_m=o[5], sigma_routed_m=o[6], range_mix_m=o[7],
-                                 sigma_mix_m=o[8], combine=self.combine, p_threshold=self.p_threshold)
-        return self._predict_numpy(x, exact=exact)
+            out = CascadeOutput(p_los=o[0], range_los_m=o[1], sigma_los_m=o[2], range_nlos_m=o[3],
+                                sigma_nlos_m=o[4], range_routed_m=o[5], sigma_routed_m=o[6], range_mix_m=o[7],
+                                sigma_mix_m=o[8], combine=self.combine, p_threshold=self.p_threshold)
+        else:
+            out = self._predict_numpy(x, exact=exact)
+        if self.guard is None:
+            return out
+        r_mix, s_mix = mixture(self.guard.mixture_p(out.p_los), out.range_los_m, out.sigma_los_m,
+                               out.range_nlos_m, out.sigma_nlos_m)
+        return replace(out, range_mix_m=r_mix, sigma_mix_m=s_mix)
 
     def _predict_numpy(self, x: NDArray[np.float64], *, exact: bool) -> CascadeOutput:
         n = x.shape[0]
@@ -304,9 +313,14 @@ class CascadeModel:
         """One measurement (the real-time path): float32 networks, outputs within about 1e-6 of :meth:`predict`.
         Not thread-safe: it reuses preallocated buffers."""
         one = self._one_native
-        if one is not None:
-            return one(range_m, rss_dbm, fppl_dbm)
-        return self._predict_one_numpy(range_m, rss_dbm, fppl_dbm)
+        c = one(range_m, rss_dbm, fppl_dbm) if one is not None else self._predict_one_numpy(range_m, rss_dbm, fppl_dbm)
+        if self.guard is None or self.combine != "mixture":
+            return c
+        p = self.guard.mixture_p_one(c.p_los)
+        q = 1.0 - p
+        r = p * c.range_los_m + q * c.range_nlos_m
+        s = math.sqrt(p * c.sigma_los_m ** 2 + q * c.sigma_nlos_m ** 2 + p * q * (c.range_los_m - c.range_nlos_m) ** 2)
+        return c._replace(range_m=r, sigma_m=s)
 
     @cached_property
     def _one_native(self) -> Callable[[float, float, float], Corrected] | None:

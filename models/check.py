@@ -187,6 +187,22 @@ def check_model_body(body: Any) -> None:
     _domain(d.get("domain"))
     _baselines(d.get("baselines"))
     check_info(d.get("info"))
+    _guard(d.get("guard"))
+
+
+def _guard(g: Any) -> None:
+    """The mixture guard (absent in older model files): knots increasing from 0 to 1, one weight in [0, 1] each."""
+    if g is None:
+        return
+    g = _dict(g, "model.guard")
+    knots = _list(g.get("knots_p"), "model.guard.knots_p", nonempty=True)
+    weights = _list(g.get("weights"), "model.guard.weights", nonempty=True)
+    k = [_num(v, f"model.guard.knots_p[{i}]") for i, v in enumerate(knots)]
+    w = [_num(v, f"model.guard.weights[{i}]") for i, v in enumerate(weights)]
+    if len(k) < 2 or len(w) != len(k) or k[0] != 0.0 or k[-1] != 1.0 or any(b <= a for a, b in zip(k, k[1:])):
+        raise _fail("model.guard", "needs knots increasing from 0 to 1 and one weight per knot")
+    if not all(0.0 <= v <= 1.0 for v in w):
+        raise _fail("model.guard.weights", "must lie in [0, 1]")
 
 
 def check_model_outputs(model: Any) -> None:

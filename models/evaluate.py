@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 from calib.baselines import ConstantOffset, PmThreshold
 from calib.errors import ModelError
 from calib.measurement import UwbTable
+from models.calibration import expected_calibration_error
 from models.cascade import CascadeModel, CascadeOutput
 
 
@@ -165,6 +166,8 @@ def metrics(p: Predictions) -> dict:
 
     res: dict = {"n": int(keep.sum())}
     res["accuracy"] = _share((pred_los == (nlos == 0))[labelled])
+    # expected calibration error of p(LoS) over ten bins (0: the share of LoS rows matches p in every bin)
+    res["p_los_ece"] = expected_calibration_error(o.p_los[keep][labelled], nlos[labelled] == 0)
     res.update(_class_rmse(err(o.range_m), nlos))
     res.update(_class_rmse(raw - truth, nlos, "raw_"))
     res["combine"] = o.combine

@@ -1,5 +1,7 @@
 """Train/validation/test partitions per BRIEF sec. 4.
 
+- ``auto`` (the default): chosen from the data by :func:`resolve_split`: grouped where each class has enough links,
+  else blocked where every row has a time, else random.
 - ``grouped`` (static data, the default): whole groups (links: ``group``, else tag|anchor) go to one part, so a link
   never appears on both sides; groups are stratified by their majority label so every part holds both classes.
 - ``blocked`` (walks): contiguous time blocks: each group (link) cut at the same shares of its rows in time order.
@@ -8,6 +10,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Literal, Sequence
 
 import numpy as np
@@ -16,8 +19,47 @@ from numpy.typing import NDArray
 from calib.errors import ConfigError, InputError
 from calib.measurement import UwbTable
 
-SplitKind = Literal["grouped", "blocked", "random"]
-SPLITS: tuple[str, ...] = ("grouped", "blocked", "random")
+SplitKind = Literal["auto", "grouped", "blocked", "random"]
+SPLITS: tuple[str, ...] = ("auto", "grouped", "blocked", "random")
+# A grouped split needs this many links of each class expected in its smallest part: with fewer, a part can get no
+# link of a class at all (two lab sessions have three links each).
+MIN_LINKS_PER_PART = 2
+
+
+@dataclass(frozen=True)
+class SplitChoice:
+    kind: SplitKind       # never "auto"
+    reason: str           # why, in words (for the output)
+
+
+def links_per_class(table: UwbTable) -> dict[int, int]:
+    """Links (groups) whose labelled rows are mostly of each class (0 LoS, 1 NLoS)."""
+    uniq, inv = np.unique(table.link_ids().astype(str), return_inverse=True)
+    lab = table.nlos >= 0
+    n_lab = np.bincount(inv, weights=lab.astype(np.float64), minlength=len(uniq))
+    n_nlos = np.bincount(inv, weights=(table.nlos == 1).astype(np.float64), minlength=len(uniq))
+    has = n_lab > 0
+    major = (n_nlos > 0.5 * n_lab)[has]
+    return {0: int(np.sum(~major)), 1: int(np.sum(major))}
+
+
+def resolve_split(table: UwbTable, fractions: Sequence[float], kind: SplitKind = "auto") -> SplitChoice:
+    """The split ``kind`` stands for on this data. "auto": grouped by link where each class present has at least
+    :data:`MIN_LINKS_PER_PART` links expected in the smallest part, else contiguous time blocks per link where
+    every row has a time, else random rows (which flatter: rows of one link fall on both sides)."""
+    if kind != "auto":
+        return SplitChoice(kind, "as asked")
+    links = links_per_class(table)
+    need = int(np.ceil(MIN_LINKS_PER_PART / min(fractions)))
+    present = {c: n for c, n in links.items() if n > 0}
+    counts = f"{links[0]} LoS and {links[1]} NLoS link(s)"
+    if all(n >= need for n in present.values()):
+        return SplitChoice("grouped", f"{counts}, at least {need} of each class: whole links held out")
+    if np.all(np.isfinite(table.t_s)):
+        return SplitChoice("blocked", f"{counts}, fewer than {need} of a class to hold whole links out: "
+                                      "contiguous time blocks of every link")
+    return SplitChoice("random", f"{counts} and rows without a time: random rows (figures flatter, rows of one "
+                                 "link fall on both sides)")
 
 
 def assign_parts(
@@ -32,6 +74,7 @@ def assign_parts(
     if fr.ndim != 1 or len(fr) < 2 or np.any(fr < 0) or not np.isclose(fr.sum(), 1.0):
         raise ValueError(f"fractions must be >= 2 non-negative shares summing to 1, got {list(fractions)}")
     n = len(table)
+    kind = resolve_split(table, fr, kind).kind
     if kind == "random":
         perm = np.random.default_rng(seed).permutation(n)
         cuts = np.round(np.cumsum(fr)[:-1] * n).astype(int)

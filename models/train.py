@@ -34,6 +34,7 @@ trained jobs (``assemble``), provenance and cross-validation (``cv``).
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass, replace
 from typing import Any, Mapping, Sequence
@@ -44,26 +45,30 @@ from calib.errors import ConfigError
 from calib.measurement import UwbTable
 from models.cascade import CascadeModel
 from models.evaluate import metrics
-from models.splits import SplitKind, assign_parts
+from models.splits import SplitKind, assign_parts, resolve_split
 from models.training.assemble import assemble, make_jobs, predict_rows, prepare
 from models.training.config import TrainConfig
 from models.training.data import Labelled
 from models.training.grid import best_results, grid_configs
+from models.training.health import part_warnings
 from models.training.pool import run_jobs
 from models.training.provenance import fit_report, versions
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class TrainResult:
     model: CascadeModel
     figures: dict            # "train", "validation", "test" (test: None without a test part) -> metrics
+    warnings: list[str]      # what makes the held-out figures or the classifier untrustworthy (models.training.health)
 
 
 def train_cascade(
     table: UwbTable,
     *,
     config: TrainConfig = TrainConfig(),
-    split: SplitKind = "grouped",
+    split: SplitKind = "auto",
     seed: int = 0,
     val_frac: float = 0.15,
     test_frac: float = 0.15,
@@ -82,7 +87,8 @@ def train_cascade(
     if not 0 < val_frac < 1 or not 0 <= test_frac < 1 or val_frac + test_frac >= 1:
         raise ConfigError(f"invalid split fractions: validation {val_frac}, test {test_frac}")
     fr = [1.0 - val_frac - test_frac, val_frac] + ([test_frac] if test_frac > 0 else [])
-    parts = assign_parts(data.table, fr, kind=split, seed=seed)
+    choice = resolve_split(data.table, fr, split)
+    parts = assign_parts(data.table, fr, kind=choice.kind, seed=seed)
     p = prepare(data, parts == 0, parts == 1, config.target)
     nets = grid_configs(config, grid) if grid is not None else None
     jobs = make_jobs(p, config, seed=seed, nets=nets)
@@ -95,7 +101,7 @@ def train_cascade(
         "rows": {"used": len(data.x), "dropped": data.n_dropped, "los": int(np.sum(data.nlos == 0)),
                  "nlos": int(np.sum(data.nlos == 1)), "groups": int(len(np.unique(data.table.link_ids()))),
                  "isolated_faults": int(data.fault.sum())},
-        "split": {"kind": split, "seed": seed, "fractions": fr},
+        "split": {"kind": choice.kind, "asked": split, "reason": choice.reason, "seed": seed, "fractions": fr},
         "config": config.as_dict(),
         "grid": None if grid is None else {k: list(v) for k, v in grid.items()},
         "networks": {k: fit_report(v) for k, v in results.items()},
@@ -108,7 +114,11 @@ def train_cascade(
         "validation": metrics(predict_rows(model, p.val)),
         "test": metrics(predict_rows(model, data.select(parts == 2))) if test_frac > 0 else None,
     }
-    model = replace(model, info={**model.info, "metrics": figures})
-    return TrainResult(model=model, figures=figures)
+    held_out = "test" if test_frac > 0 else "validation"
+    warnings = part_warnings(figures[held_out], held_out, classes=tuple(int(c) for c in data.classes))
+    for w in warnings:
+        log.warning("%s", w)
+    model = replace(model, info={**model.info, "metrics": figures, "warnings": warnings})
+    return TrainResult(model=model, figures=figures, warnings=warnings)
 
 

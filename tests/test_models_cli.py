@@ -42,7 +42,8 @@ def trained(files: dict[str, Path]) -> dict:
 def test_train_json_has_evaluate_keys_and_table_ii_parts(trained: dict, files: dict[str, Path]) -> None:
     for k in KEYS:
         assert k in trained
-    assert set(trained["split"]) == {"kind", "seed", "fractions"}
+    assert set(trained["split"]) == {"kind", "asked", "reason", "seed", "fractions"}
+    assert trained["split"]["asked"] == "auto" and trained["warnings"] == []
     for part in ("train", "validation", "test"):
         assert trained[part]["n"] > 0 and "lbcann_rmse_los_m" in trained[part]
     assert files["model"].exists() and trained["model"] == str(files["model"])
@@ -115,3 +116,18 @@ def test_train_cv_json(files: dict[str, Path], capsys: pytest.CaptureFixture) ->
         assert k in out
     assert out["cv"]["k"] == 3 and len(out["folds"]) == 3 and out["n"] == 360
     assert json.loads(model.read_text())["model"]["info"]["cv"]["n"] == 360
+
+
+def test_train_says_its_split_and_warns_loudly_when_lanann_learned_nothing(tmp_path: Path, capsys) -> None:
+    """Labels shuffled across rows: no feature predicts them, LaNANN collapses, and the table and --json say so."""
+    t = synthetic_links(n_links=30, rows_per_link=12, seed=5)
+    t = t.with_columns(nlos=np.random.default_rng(0).permutation(t.nlos))
+    data = tmp_path / "noise.uwb.csv"
+    write_uwb_csv(t, data)
+    assert main(["train", str(data), "--out", str(tmp_path / "m.json"), "--workers", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "split: random (auto: " in out
+    assert "WARNING: LaNANN collapsed on the test part" in out
+    assert main(["train", str(data), "--out", str(tmp_path / "m.json"), "--workers", "1", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert any("collapsed" in w for w in doc["warnings"])

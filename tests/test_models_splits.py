@@ -74,3 +74,24 @@ def test_split_errors() -> None:
         kfold(t, 2, kind="blocked")
     with pytest.raises(ValueError, match="fractions"):
         assign_parts(t, [0.5, 0.6])
+
+
+def test_auto_split_is_grouped_with_enough_links_of_each_class_else_blocked_else_random() -> None:
+    from models.splits import resolve_split
+
+    fr = [0.7, 0.15, 0.15]
+    many = synthetic_links(n_links=80, rows_per_link=5, seed=0)
+    assert resolve_split(many, fr).kind == "grouped"
+    assert resolve_split(many, fr, "random").kind == "random"
+    # two sessions of three links, one LoS and one NLoS: too few links to hold whole ones out
+    rows = [(f"s{s}", a, 0.1 * k, s) for s in (0, 1) for k in range(50) for a in ("A1", "A2", "A3")]
+    timed = UwbTable.from_arrays(anchor=[a for _, a, _, _ in rows], range_m=np.ones(len(rows)),
+                                 t=[t for *_, t, _ in rows], nlos=[c for *_, c in rows],
+                                 group=[f"{s}/{a}" for s, a, _, _ in rows])
+    choice = resolve_split(timed, fr)
+    assert choice.kind == "blocked" and "3 LoS and 3 NLoS" in choice.reason
+    parts = assign_parts(timed, fr, kind="auto")
+    assert set(parts.tolist()) == {0, 1, 2} and set(timed.nlos[parts == 2].tolist()) == {0, 1}
+    untimed = UwbTable.from_arrays(anchor=timed.anchor, range_m=timed.range_m, nlos=timed.nlos,
+                                   group=timed.link_ids())
+    assert resolve_split(untimed, fr).kind == "random"

@@ -190,8 +190,9 @@ def test_cross_validation_pools_held_out_folds(table) -> None:
     cv = cross_validate(table, k=3, config=fast(members=1), seed=0)
     assert cv["n"] == len(table) and len(cv["folds"]) == 3
     assert sum(f["n"] for f in cv["folds"]) == len(table)
-    assert cv["cv"] == {"k": 3, "split": "grouped", "seed": 0, "inner_val_frac": 0.2, "groups": 60,
-                        "target": "bias"}
+    assert cv["cv"] == {"k": 3, "split": "grouped", "split_reason": cv["cv"]["split_reason"], "seed": 0,
+                        "inner_val_frac": 0.2, "groups": 60, "target": "bias"}
+    assert "whole links held out" in cv["cv"]["split_reason"] and cv["warnings"] == []
     assert cv["accuracy"] > 0.9
 
 

@@ -83,7 +83,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help="serial/USB delay between a range's measurement and its host stamp, s (default 0); each "
                           "range is labelled at its measurement instant, and the reported offset is net of it")
     lab.add_argument("--nlos", type=_nlos, default=0, metavar="0|1|geometry",
-                     help="label every range LoS (0, default) or NLoS (1), or from the site's [obstacles]")
+                     help="how each range's class is set. 0 (default): every range LoS, for a session with a clear "
+                          "line of sight throughout (lab-los). 1: every range NLoS, for a session blocked "
+                          "throughout. geometry: NLoS where the segment from tag to anchor crosses one of the site's "
+                          "[obstacles], else LoS, for a session with obstacles in the room: lab-nlos sessions are "
+                          "labelled with --nlos geometry (a session labelled 1 throughout teaches LaNANN that its "
+                          "clear ranges are NLoS too)")
     lab.add_argument("--session", help="session name for group (<session>/<anchor>); default: the run directory "
                                        "as <parent>/<name>, or the UWB file's name")
     lab.add_argument("--max-gap", type=_positive, default=0.05, metavar="S",

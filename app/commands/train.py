@@ -1,4 +1,4 @@
-"""``oluc train DATA... --out MODEL [--split grouped|blocked|random] [--cv K] [--grid] [--seed N]
+"""``oluc train DATA... --out MODEL [--split auto|grouped|blocked|random] [--cv K] [--grid] [--seed N]
 [--scheme stacked|legacy] [--json]``"""
 
 from __future__ import annotations
@@ -27,8 +27,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train the LaNANN/LBCANN/NBCANN cascade on labelled measurements")
     p.add_argument("data", nargs="+", metavar="DATA", help="labelled UWB CSV(s), recordings or run directories")
     p.add_argument("--out", required=True, metavar="MODEL", help="model file to write (JSON)")
-    p.add_argument("--split", choices=SPLITS, default="grouped",
-                   help="grouped by link/session (static data, default), blocked in time (walks), random (paper)")
+    p.add_argument("--split", choices=SPLITS, default="auto",
+                   help="auto (default): grouped where each class has enough links, else blocked, said in the "
+                        "output; grouped: whole links held out (static data); blocked: contiguous time blocks of "
+                        "every link (walks); random: rows (the paper's; flatters, rows of one link on both sides)")
     p.add_argument("--cv", type=int, metavar="K", help="K-fold cross-validated figures (the model is then trained "
                    "on all rows, with a validation part for early stopping)")
     p.add_argument("--grid", action="store_true", help="grid search of layers, units, activation and learning "
@@ -46,7 +48,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=2, help="training processes (default 2)")
     p.add_argument("--scheme", choices=("stacked", "legacy"), default="stacked",
                    help="stacked: a network's grid settings and ensemble members train as one batched network "
-                        "(default); legacy: one network at a time (the loop before issue 19)")
+                        "(default); legacy: one network at a time")
     p.add_argument("--val-frac", type=float, default=0.15, help="validation share (default 0.15)")
     p.add_argument("--test-frac", type=float, default=0.15, help="held-out test share without --cv (default 0.15)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
@@ -114,7 +116,8 @@ def _fmt(v: float | None, unit: str = " m") -> str:
 def format_figures(fig: dict, title: str) -> str:
     b = fig["baselines"]
     lines = [
-        f"{title}: n {fig['n']}, LaNANN accuracy {_fmt(fig['accuracy'], '')}",
+        f"{title}: n {fig['n']}, LaNANN accuracy {_fmt(fig['accuracy'], '')}, "
+        f"p(LoS) calibration error (ECE) {_fmt(fig.get('p_los_ece'), '')}",
         f"  {'':28s}{'LoS':>10s}{'NLoS':>10s}{'all':>10s}",
     ]
 
@@ -166,6 +169,8 @@ def run(args: argparse.Namespace) -> int:
         summary = {k: v for k, v in cv.items() if k not in ("folds", "fits")}
         model = replace(res.model, info={**res.model.info, "cv": summary})
         out = dict(cv)
+        split = {"kind": cv["cv"]["split"], "reason": cv["cv"]["split_reason"]}
+        warnings = list(cv["warnings"])
     else:
         res = train_cascade(table, config=config, split=args.split, seed=args.seed, val_frac=args.val_frac,
                             test_frac=args.test_frac, workers=args.workers, grid=grid, progress=progress,
@@ -174,17 +179,23 @@ def run(args: argparse.Namespace) -> int:
         out = dict(res.figures["test"] or res.figures["validation"])
         out.update({"train": res.figures["train"], "validation": res.figures["validation"],
                     "test": res.figures["test"], "split": model.info["split"]})
+        split = model.info["split"]
+        warnings = list(res.warnings)
     save_model(model, args.out)
     out["model"] = str(args.out)
     out["networks"] = model.info["networks"]
+    out["warnings"] = warnings
     if args.json:
         print_json(out)
+        return 0
+    print(f"split: {split['kind']} ({'asked for' if args.split != 'auto' else 'auto: ' + split['reason']})")
+    if args.cv is not None:
+        print(format_figures(out, f"{args.cv}-fold {split['kind']} cross-validation, held-out rows"))
     else:
-        if args.cv is not None:
-            print(format_figures(out, f"{args.cv}-fold {args.split} cross-validation, held-out rows"))
-        else:
-            for part in ("train", "validation", "test"):
-                if res.figures[part] is not None:
-                    print(format_figures(res.figures[part], f"{part} ({args.split} split)"))
-        print(f"model written to {args.out}")
+        for part in ("train", "validation", "test"):
+            if res.figures[part] is not None:
+                print(format_figures(res.figures[part], f"{part} ({split['kind']} split)"))
+    for w in warnings:
+        print(f"WARNING: {w}")
+    print(f"model written to {args.out}")
     return 0

@@ -18,6 +18,7 @@ from models.classes import CLASSES, LOS, REGRESSOR_OF, RangeClass
 from models.evaluate import Predictions, predictions_from_output
 from models.features import Domain, Standardizer
 from models.infer import Mlp
+from models.training.calibrate import calibrate
 from models.training.config import NetConfig, TrainConfig
 from models.training.data import Labelled
 from models.training.jobs import ROLES, Job, JobResult, network_seeds
@@ -137,7 +138,7 @@ def assemble(p: Prepared, results: Mapping[str, JobResult], config: TrainConfig,
         logit = -ONE_CLASS_LOGIT if cls == LOS else ONE_CLASS_LOGIT
         lanann = (Mlp((np.zeros((nf, 1)), np.zeros((1, 1))), (np.zeros(1), np.array([logit])), ("sigmoid",)),)
         info = {**info, "one_class": f"trained on {cls.label} rows only: every range is called {cls.label}"}
-    return CascadeModel(
+    model = CascadeModel(
         features=p.train.features,
         standardizer=p.std,
         lanann=lanann,
@@ -147,6 +148,9 @@ def assemble(p: Prepared, results: Mapping[str, JobResult], config: TrainConfig,
         baselines={"constant_offset": offset.as_dict(), "pm_tuned_threshold_db": pm_tuned.threshold_db},
         info=dict(info),
     )
+    if "lanann" not in results:
+        return model  # one class: p(LoS) is fixed, there is nothing to calibrate
+    return calibrate(model, p.val, temperature=config.calibrate_p, guard=config.guard)
 
 
 def predict_rows(model: CascadeModel, rows: Labelled) -> Predictions:

@@ -66,6 +66,11 @@ class TrainConfig:
     # "stacked": networks of one depth and activation on one partition train as one batched network;
     # "legacy": one network at a time, the loop before it
     scheme: str = "stacked"
+    # temperature scaling of p(LoS) on the validation part (models.calibration)
+    calibrate_p: bool = True
+    # the mixture guard fitted on the validation part (models.guard): the combined output takes the NLoS share
+    # only where it helped there, and not so much that LoS rows got worse than raw
+    guard: bool = True
 
     def __post_init__(self) -> None:
         if self.scheme not in SCHEMES:

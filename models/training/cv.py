@@ -2,20 +2,24 @@
 
 from __future__ import annotations
 
+import logging
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from calib.measurement import UwbTable
 from models.evaluate import Predictions, concat_predictions, metrics
-from models.splits import SplitKind, assign_parts, kfold
+from models.splits import SplitKind, assign_parts, kfold, resolve_split
 from models.training.assemble import Prepared, assemble, make_jobs, predict_rows, prepare
 from models.training.config import TrainConfig
 from models.training.data import Labelled
 from models.training.grid import best_results, grid_configs
+from models.training.health import part_warnings
 from models.training.jobs import Job
 from models.training.pool import run_jobs
 from models.training.provenance import fit_report
+
+log = logging.getLogger(__name__)
 
 
 def cross_validate(
@@ -23,7 +27,7 @@ def cross_validate(
     *,
     k: int = 5,
     config: TrainConfig = TrainConfig(),
-    split: SplitKind = "grouped",
+    split: SplitKind = "auto",
     seed: int = 0,
     inner_val_frac: float = 0.2,
     workers: int = 1,
@@ -36,6 +40,8 @@ def cross_validate(
     Returns evaluate's keys for the pooled held-out predictions, plus ``folds`` (per-fold figures) and the setup.
     """
     data = Labelled.of(table, config.features)
+    choice = resolve_split(data.table, [1.0 / k] * k, split)
+    split = choice.kind
     folds = kfold(data.table, k, kind=split, seed=seed)
     preps: list[Prepared] = []
     jobs: list[Job] = []
@@ -64,8 +70,11 @@ def cross_validate(
         per_fold.append(metrics(pr))
         fits.append({n: fit_report(r) for n, r in best.items()})
     pooled = metrics(concat_predictions(preds))
+    pooled["warnings"] = part_warnings(pooled, "held-out", classes=tuple(int(c) for c in data.classes))
+    for w in pooled["warnings"]:
+        log.warning("%s", w)
     pooled.update({
-        "cv": {"k": k, "split": split, "seed": seed, "inner_val_frac": inner_val_frac,
+        "cv": {"k": k, "split": split, "split_reason": choice.reason, "seed": seed, "inner_val_frac": inner_val_frac,
                "groups": int(len(np.unique(data.table.link_ids()))), "target": config.target},
         "folds": per_fold,
         "fits": fits,
