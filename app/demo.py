@@ -135,7 +135,7 @@ def run_demo(
     done("label lab sessions from mocap")
 
     step("train cascade and stationary-ANN")
-    run_captured(["train", *lab_labels, "--out", models_dir / "oluc.json", "--split", "blocked", "--seed", seed])
+    run_captured(["train", *lab_labels, "--out", models_dir / "oluc.json", "--seed", seed])
     run_captured(["train", sim / "lab-stationary" / "labels.uwb.csv", "--out", models_dir / "stationary.json",
                   "--seed", seed])
     done("train cascade and stationary-ANN")

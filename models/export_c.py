@@ -19,6 +19,7 @@ from calib.errors import InputError, ModelError
 from models.cascade import CLASSES, CascadeModel
 from models.check import check_info
 from models.features import ALL_FEATURES
+from models.guard import MixtureGuard
 from models.infer import ACTIVATIONS, Mlp
 
 # What may stand inside a generated C comment: nothing that could end it (``*/``) or the line.
@@ -75,6 +76,22 @@ def _net_code(prefix: str, net: Mlp) -> tuple[str, str, int]:
     if net.n_out != 1:
         raise InputError("export-c supports networks with one output")
     return "".join(decl), fn, widest
+
+
+def _guard_c(guard: MixtureGuard | None) -> str:
+    """C statements setting ``m``, the p the mixture is taken at (:mod:`models.guard`): p itself without a guard,
+    else 1 - w(p) (1 - p) with w piecewise linear between the guard's knots."""
+    if guard is None:
+        return "    m = p;\n"
+    k = len(guard.knots_p)
+    knots = ", ".join(_f(v) for v in guard.knots_p)
+    weights = ", ".join(_f(v) for v in guard.weights)
+    return (f"    {{\n        static const float knots[{k}] = {{{knots}}};\n"
+            f"        static const float w[{k}] = {{{weights}}};\n"
+            "        int k = 0;\n"
+            f"        while (k < {k - 2} && p > knots[k + 1]) ++k;\n"
+            "        m = 1.0f - (w[k] + (w[k + 1] - w[k]) * (p - knots[k]) / (knots[k + 1] - knots[k])) * (1.0f - p);\n"
+            "    }\n")
 
 
 def generate_c(model: CascadeModel, name: str = "oluc_cascade") -> tuple[str, str]:
@@ -162,9 +179,9 @@ void {name}_measurement(float range_m, float rss_dbm, float fppl_dbm, {name}_res
         combine = (f"    if (p >= {_f(model.p_threshold)}) {{ out->range_m = r_l; out->sigma_m = s_l; }}\n"
                    f"    else {{ out->range_m = r_n; out->sigma_m = s_n; }}")
     else:
-        combine = ("    q = 1.0f - p;\n"
-                   "    out->range_m = p * r_l + q * r_n;\n"
-                   "    out->sigma_m = sqrtf(p * s_l * s_l + q * s_n * s_n + p * q * (r_l - r_n) * (r_l - r_n));")
+        combine = (_guard_c(model.guard) + "    q = 1.0f - m;\n"
+                   "    out->range_m = m * r_l + q * r_n;\n"
+                   "    out->sigma_m = sqrtf(m * s_l * s_l + q * s_n * s_n + m * q * (r_l - r_n) * (r_l - r_n));")
     sig_l = f"{mean_expr('los_sigma')} + {_f(los.log_sigma_offset)}"
     sig_n = f"{mean_expr('nlos_sigma')} + {_f(nlos.log_sigma_offset)}"
     picks = {"range_m": "range_m", "rss_dbm": "rss_dbm", "fppl_dbm": "fppl_dbm", "pm_db": "rss_dbm - fppl_dbm"}
@@ -210,7 +227,7 @@ void {name}(const float features[{name.upper()}_N_FEATURES], {name}_result *out)
     float z[{name.upper()}_N_FEATURES];
     float p, r_l, r_n, s_l, s_n;
     int i;
-{"    float q;" if model.combine == "mixture" else ""}
+{"    float q, m;" if model.combine == "mixture" else ""}
     for (i = 0; i < {name.upper()}_N_FEATURES; ++i) z[i] = (features[i] - oluc_mean[i]) / oluc_std[i];
     p = oluc_sigmoid(-({mean_expr("lanann")}));
 {regress("r_l", los, "los")}

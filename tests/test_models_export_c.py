@@ -43,9 +43,16 @@ def _samples(n: int) -> np.ndarray:
 
 
 @pytest.mark.skipif(shutil.which("gcc") is None, reason="gcc is not installed")
-@pytest.mark.parametrize("combine", ["routed", "mixture"])
+@pytest.mark.parametrize("combine", ["routed", "mixture", "guarded"])
 def test_exported_c_matches_python(tmp_path: Path, combine: str) -> None:
-    model = random_cascade(combine=combine, seed=6)
+    if combine == "guarded":
+        from dataclasses import replace
+
+        from models.guard import KNOTS_P, MixtureGuard
+
+        model = replace(random_cascade(combine="mixture", seed=6), guard=MixtureGuard(KNOTS_P, (0.0, 0.3, 0.6, 0.9, 1.0)))
+    else:
+        model = random_cascade(combine=combine, seed=6)
     export_c(model, tmp_path)
     (tmp_path / "main.c").write_text(HARNESS)
     exe = tmp_path / "cascade"

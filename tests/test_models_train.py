@@ -350,3 +350,25 @@ def test_jobs_of_one_partition_share_no_seed(table):
     used = [s for j in jobs for s in (j.seeds.order, j.seeds.sigma, *j.seeds.members)]
     assert {j.name for j in jobs} == {"lanann", "lbcann", "nbcann"}
     assert len(set(used)) == len(used)
+
+
+def test_training_calibrates_p_los_and_fits_the_guard_on_validation(trained) -> None:
+    from models.guard import MixtureGuard
+
+    cal = trained.model.info["calibration"]
+    assert cal["temperature"] > 0
+    assert trained.model.guard is not None and MixtureGuard.from_dict(cal["guard"]) == trained.model.guard
+
+
+def test_the_temperature_is_folded_into_lanann(table) -> None:
+    from models.synthetic import random_cascade
+    from models.training.calibrate import calibrate, nlos_logit
+    from models.training.data import Labelled
+
+    data = Labelled.of(table)
+    model = replace(random_cascade(features=data.features, seed=2), combine="mixture")
+    cal = calibrate(model, data, temperature=True, guard=False)
+    t = cal.info["calibration"]["temperature"]
+    assert t != pytest.approx(1.0) and cal.guard is None
+    np.testing.assert_allclose(nlos_logit(cal, data.x), nlos_logit(model, data.x) / t, rtol=1e-9, atol=1e-12)
+    assert calibrate(model, data, temperature=False, guard=False).lanann == model.lanann
