@@ -40,7 +40,13 @@ class MixtureGuard:
         return 1.0 - self.share(p_los) * (1.0 - p_los)
 
     def mixture_p_one(self, p_los: float) -> float:
-        return 1.0 - float(np.interp(p_los, self.knots_p, self.weights)) * (1.0 - p_los)
+        """:meth:`mixture_p` of one row, in plain Python (numpy's call overhead is most of the one-row budget)."""
+        k, w = self.knots_p, self.weights
+        i = 0
+        while i < len(k) - 2 and p_los > k[i + 1]:
+            i += 1
+        share = w[i] + (w[i + 1] - w[i]) * (p_los - k[i]) / (k[i + 1] - k[i])
+        return 1.0 - share * (1.0 - p_los)
 
     def as_dict(self) -> dict:
         return {"knots_p": list(self.knots_p), "weights": list(self.weights)}

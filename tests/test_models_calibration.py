@@ -139,3 +139,9 @@ def test_part_warnings() -> None:
     assert any("every range LoS" in w for w in part_warnings(_fig(64, 36, 0, 36), "test", classes=both))
     # 65 % right on a 64 %-LoS part: within 2 points of the majority share
     assert any("within 2 points" in w for w in part_warnings(_fig(64, 36, 5, 30), "test", classes=both))
+
+
+def test_guard_one_row_matches_the_array_form() -> None:
+    g = MixtureGuard(KNOTS_P, (0.0, 0.3, 0.6, 0.9, 1.0))
+    p = np.r_[0.0, 1.0, np.linspace(0.0, 1.0, 101)]
+    np.testing.assert_allclose([g.mixture_p_one(float(v)) for v in p], g.mixture_p(p), atol=1e-15)
