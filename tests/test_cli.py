@@ -130,3 +130,16 @@ def test_every_oluc_error_is_one_line_on_stderr_and_exit_2(monkeypatch, capsys):
         assert cli.main(["info", "x"]) == 2, cls
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("oluc info: error: ") and "bad" in err[0], (cls, err)
+
+
+def test_calib_labels_help_explains_the_nlos_choices(capsys):
+    import pytest
+
+    from app.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["calib", "labels", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for phrase in ("0 (default): every range LoS", "1: every range NLoS", "[obstacles]",
+                   "lab-nlos sessions are labelled with --nlos geometry"):
+        assert phrase in text
