@@ -50,7 +50,8 @@ def test_oluc_is_trained_by_the_products_one_class_path_on_a_blocked_split() -> 
     mod = _bench()
     model, fit = mod.train_oluc(_los_walk(0, ("s1", "s2")), mod.VARIANTS["small"], seed=0)
     assert "one_class" in model.info and "lanann" not in model.info["networks"]
-    assert model.info["split"] == {"kind": "blocked", "seed": 0, "fractions": [0.85, 0.15]}
+    assert model.info["split"] == {"kind": "blocked", "asked": "blocked", "reason": "as asked", "seed": 0,
+                                   "fractions": [0.85, 0.15]}
     assert model.features == ("range_m", "rss_dbm")
     assert model.info["networks"]["lbcann"]["config"]["units"] == 4
     # blocked: each of the six links (100 rows) gives its last 15 rows in time to validation; no test part
