@@ -1,4 +1,4 @@
-"""``oluc train DATA... --out MODEL [--split grouped|blocked|random] [--cv K] [--grid] [--seed N]
+"""``oluc train DATA... --out MODEL [--split auto|grouped|blocked|random] [--cv K] [--grid] [--seed N]
 [--scheme stacked|legacy] [--json]``"""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from dataclasses import replace
 from app.argtools import examples
 from app.commands._common import print_json
 from calib.atomic import check_output_file
-from calib.errors import ConfigError, InputError
+from calib.errors import ConfigError
 from calib.inputfile import read_regular
 from calib.measurement import UwbTable, concat
 from calib.uwbcsv import read_measurements
@@ -31,8 +31,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                        epilog=examples("oluc train run*/labels.uwb.csv --out oluc.json", "oluc train labels/*.uwb.csv --out oluc.json --cv 5 --json"))
     p.add_argument("data", nargs="+", metavar="DATA", help="labelled UWB CSV(s), recordings or run directories")
     p.add_argument("--out", required=True, metavar="MODEL", help="model file to write (JSON)")
-    p.add_argument("--split", choices=SPLITS, default="grouped",
-                   help="grouped by link/session (static data, default), blocked in time (walks), random (paper)")
+    p.add_argument("--split", choices=SPLITS, default="auto",
+                   help="auto (default): grouped where each class has enough links, else blocked, said in the "
+                        "output; grouped: whole links held out (static data); blocked: contiguous time blocks of "
+                        "every link (walks); random: rows (the paper's; flatters, rows of one link on both sides)")
     p.add_argument("--cv", type=int, metavar="K", help="K-fold cross-validated figures (the model is then trained "
                    "on all rows, with a validation part for early stopping)")
     p.add_argument("--grid", action="store_true", help="grid search of layers, units, activation and learning "
@@ -118,7 +120,8 @@ def _fmt(v: float | None, unit: str = " m") -> str:
 def format_figures(fig: dict, title: str) -> str:
     b = fig["baselines"]
     lines = [
-        f"{title}: n {fig['n']}, LaNANN accuracy {_fmt(fig['accuracy'], '')}",
+        f"{title}: n {fig['n']}, LaNANN accuracy {_fmt(fig['accuracy'], '')}, "
+        f"p(LoS) calibration error (ECE) {_fmt(fig.get('p_los_ece'), '')}",
         f"  {'range RMSE, m':28s}{'LoS':>10s}{'NLoS':>10s}{'all':>10s}",
     ]
 
@@ -149,7 +152,9 @@ def format_figures(fig: dict, title: str) -> str:
 
 def run(args: argparse.Namespace) -> int:
     # torch loads here, not when the CLI starts: the other commands never need it
-    from models.train import DEFAULT_GRID, TrainConfig, cross_validate, train_cascade
+    from models.train import train_cascade
+    from models.training.config import DEFAULT_GRID, TrainConfig
+    from models.training.cv import cross_validate
 
     check_output_file(args.out)  # before minutes of training, not after
     table = _read(args.data)
@@ -159,7 +164,7 @@ def run(args: argparse.Namespace) -> int:
     grid = _grid(args, dict(DEFAULT_GRID))
     progress = sys.stderr.isatty()
     if args.workers < 1:
-        raise InputError("--workers must be >= 1")
+        raise ConfigError("--workers must be >= 1")
     out: dict = {}
     if args.cv is not None:
         cv = cross_validate(table, k=args.cv, config=config, split=args.split, seed=args.seed,
@@ -169,6 +174,8 @@ def run(args: argparse.Namespace) -> int:
         summary = {k: v for k, v in cv.items() if k not in ("folds", "fits")}
         model = replace(res.model, info={**res.model.info, "cv": summary})
         out = dict(cv)
+        split = {"kind": cv["cv"]["split"], "reason": cv["cv"]["split_reason"]}
+        warnings = list(cv["warnings"])
     else:
         res = train_cascade(table, config=config, split=args.split, seed=args.seed, val_frac=args.val_frac,
                             test_frac=args.test_frac, workers=args.workers, grid=grid, progress=progress,
@@ -177,17 +184,23 @@ def run(args: argparse.Namespace) -> int:
         out = dict(res.figures["test"] or res.figures["validation"])
         out.update({"train": res.figures["train"], "validation": res.figures["validation"],
                     "test": res.figures["test"], "split": model.info["split"]})
+        split = model.info["split"]
+        warnings = list(res.warnings)
     save_model(model, args.out)
     out["model"] = str(args.out)
     out["networks"] = model.info["networks"]
+    out["warnings"] = warnings
     if args.json:
         print_json(out)
+        return 0
+    print(f"split: {split['kind']} ({'asked for' if args.split != 'auto' else 'auto: ' + split['reason']})")
+    if args.cv is not None:
+        print(format_figures(out, f"{args.cv}-fold {split['kind']} cross-validation, held-out rows"))
     else:
-        if args.cv is not None:
-            print(format_figures(out, f"{args.cv}-fold {args.split} cross-validation, held-out rows"))
-        else:
-            for part in ("train", "validation", "test"):
-                if res.figures[part] is not None:
-                    print(format_figures(res.figures[part], f"{part} ({args.split} split)"))
-        print(f"model written to {args.out}")
+        for part in ("train", "validation", "test"):
+            if res.figures[part] is not None:
+                print(format_figures(res.figures[part], f"{part} ({split['kind']} split)"))
+    for w in warnings:
+        print(f"WARNING: {w}")
+    print(f"model written to {args.out}")
     return 0
