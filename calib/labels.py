@@ -485,8 +485,8 @@ def label_measurements(
                 to_anchor /= np.maximum(np.linalg.norm(to_anchor, axis=1, keepdims=True), 1e-9)
                 p_out[m] = p
                 q = ant.track.interpolate(t_mocap_s[m]).q_xyzw
-                # the conjugate quaternion rotates site vectors into the tag's body frame
-                u_out[m] = rotate(q * np.array([-1.0, -1.0, -1.0, 1.0]), to_anchor)
+                # the inverse rotation takes site vectors into the tag's body frame
+                u_out[m] = rotate(q, to_anchor, inverse=True)
             return p_out, u_out
 
         spans = [(a.track.t_s[0], a.track.t_s[-1]) for a in rig.tags.values() if len(a.track)]

@@ -34,10 +34,12 @@ from typing import Literal, Mapping
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
 
+from calib.atomic import write_text_atomic
 from calib.csvtext import read_text
 from calib.errors import InputError
-from calib.pose import PoseTrack, read_pose_csv
+from calib.pose import PoseTrack, check_unit_quaternions, read_pose_csv
 
 log = logging.getLogger(__name__)
 
@@ -45,11 +47,12 @@ UpAxis = Literal["y", "z"]
 
 _LENGTH_SCALE_M = {"meters": 1.0, "meter": 1.0, "m": 1.0, "centimeters": 0.01, "cm": 0.01,
                    "millimeters": 0.001, "millimeter": 0.001, "mm": 0.001}
-# Rotation of +90 deg about X: Motive Y-up axes into ENU.
-_R_Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
-_Q_Y_UP = np.array([math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5)])
-# Motive writes 6 decimals: a quaternion further than this from unit norm is a corrupt or mis-ordered column.
-_UNIT_TOLERANCE = 1e-3
+# Site (ENU) into Motive's Y-up axes: (X, Y, Z) = (x, z, -y), a rotation of -90 deg about x. Reader and writer
+# both derive from this one matrix.
+SITE_TO_MOTIVE = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+MOTIVE_FORMAT_VERSION = "1.23"  # what write_motive_csv writes
+# The same mapping as a rotation (+90 deg about x, w > 0): composing with it keeps a track's quaternion signs.
+_MOTIVE_TO_SITE_Y_UP = Rotation.from_matrix(SITE_TO_MOTIVE.T)
 
 
 @dataclass(frozen=True, eq=False)
@@ -77,43 +80,37 @@ class MocapTake:
         return (float(min(starts)), float(max(ends)))
 
 
-def _quat_mul(a: NDArray, b: NDArray) -> NDArray:
-    """Hamilton product a * b of (..., 4) x, y, z, w quaternions."""
-    ax, ay, az, aw = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
-    bx, by, bz, bw = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
-    return np.stack([
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-        aw * bw - ax * bx - ay * by - az * bz,
-    ], axis=-1)
+def motive_axes(up_axis: UpAxis) -> NDArray[np.float64]:
+    """The matrix C with p_motive = C p_site (and R_motive = C R_site for a body's orientation)."""
+    if up_axis == "y":
+        return SITE_TO_MOTIVE
+    if up_axis == "z":
+        return np.eye(3)
+    raise ValueError(f"up_axis must be 'y' or 'z', got {up_axis!r}")
 
 
 def site_from_motive(
     p_motive: NDArray[np.float64], q_motive_xyzw: NDArray[np.float64], *, up_axis: UpAxis,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Positions (N, 3) in metres and body-to-Motive quaternions (N, 4) -> site (ENU) positions and quaternions."""
+    c = motive_axes(up_axis)
     p = np.asarray(p_motive, dtype=np.float64).reshape(-1, 3)
     q = np.asarray(q_motive_xyzw, dtype=np.float64).reshape(-1, 4)
     if up_axis == "z":
         return p.copy(), q.copy()
-    if up_axis != "y":
-        raise ValueError(f"up_axis must be 'y' or 'z', got {up_axis!r}")
-    return p @ _R_Y_UP.T, _quat_mul(_Q_Y_UP, q)
+    return p @ c, (_MOTIVE_TO_SITE_Y_UP * Rotation.from_quat(q)).as_quat()
 
 
 def motive_from_site(
     p_site: NDArray[np.float64], q_site_xyzw: NDArray[np.float64], *, up_axis: UpAxis,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """The inverse of :func:`site_from_motive`: what a Motive export holds for poses given in the site frame."""
+    c = motive_axes(up_axis)
     p = np.asarray(p_site, dtype=np.float64).reshape(-1, 3)
     q = np.asarray(q_site_xyzw, dtype=np.float64).reshape(-1, 4)
     if up_axis == "z":
         return p.copy(), q.copy()
-    if up_axis != "y":
-        raise ValueError(f"up_axis must be 'y' or 'z', got {up_axis!r}")
-    q_inv = _Q_Y_UP * np.array([-1.0, -1.0, -1.0, 1.0])
-    return p @ _R_Y_UP, _quat_mul(q_inv, q)
+    return p @ c.T, (_MOTIVE_TO_SITE_Y_UP.inv() * Rotation.from_quat(q)).as_quat()
 
 
 def is_motive_csv(path: str | Path) -> bool:
@@ -133,9 +130,7 @@ class _BodyColumns:
     pos: tuple[int, int, int]  # Position X, Y, Z
 
 
-def _float_columns(
-    rows: list[list[str]], col: int, *, path: str, first_line: int, column: str,
-) -> NDArray[np.float64]:
+def _float_columns(rows: list[list[str]], col: int, *, path: str, lines: NDArray, column: str) -> NDArray[np.float64]:
     """One column as float64, NaN for an empty cell; text or nan/inf in a cell is an InputError."""
     cells = [r[col].strip() if col < len(r) else "" for r in rows]
     try:
@@ -145,13 +140,170 @@ def _float_columns(
             try:
                 float(c or "nan")
             except ValueError:
-                raise InputError(f"'{c}' is not a number", path=path, line=first_line + i, column=column) from None
+                raise InputError(f"'{c}' is not a number", path=path, line=int(lines[i]), column=column) from None
         raise
     bad = ~np.isfinite(arr) & np.asarray([c != "" for c in cells])
     if np.any(bad):
         i = int(np.flatnonzero(bad)[0])
-        raise InputError(f"'{cells[i]}' is not a finite number", path=path, line=first_line + i, column=column)
+        raise InputError(f"'{cells[i]}' is not a finite number", path=path, line=int(lines[i]), column=column)
     return arr
+
+
+@dataclass(frozen=True)
+class _ExportInfo:
+    """What line 1 of a Motive export says: its key/value pairs, the length scale to metres, the up axis and the
+    frame rate (None where it does not say)."""
+
+    info: dict[str, str]
+    scale_m: float
+    up_axis: UpAxis
+    rate_hz: float | None
+
+
+def _export_info(first_row: list[str], *, path: str, up_axis: UpAxis | None) -> _ExportInfo:
+    first = [c.strip() for c in first_row]
+    info = {first[i]: first[i + 1] for i in range(0, len(first) - 1, 2) if first[i]}
+    version = info.get("Format Version", "")
+    if not version.startswith("1."):
+        raise InputError(f"format version {version!r} is not supported (1.2x expected)", path=path, line=1,
+                         column="Format Version")
+    if not version.startswith("1.2"):
+        log.warning("%s: Motive format version %s; this reader follows 1.2x", path, version)
+    rot_type = info.get("Rotation Type", "Quaternion")
+    if rot_type.lower() != "quaternion":
+        raise InputError(f"rotation type {rot_type!r}: export with Rotation Type Quaternion", path=path, line=1,
+                         column="Rotation Type")
+    units = info.get("Length Units", "Meters")
+    if units.lower() not in _LENGTH_SCALE_M:
+        raise InputError(f"unknown length units {units!r}", path=path, line=1, column="Length Units")
+    space = info.get("Coordinate Space", "Global")
+    if space.lower() != "global":
+        log.warning("%s: coordinate space %s; rigid-body poses are read as global", path, space)
+    if up_axis is None:
+        up = info.get("Up Axis", "Y").strip().lower()
+        if up not in ("y", "z"):
+            raise InputError(f"up axis {up!r} must be Y or Z", path=path, line=1, column="Up Axis")
+        up_axis = "y" if up == "y" else "z"
+    rate = None
+    for key in ("Export Frame Rate", "Capture Frame Rate"):
+        try:
+            value = float(info[key])
+        except (KeyError, ValueError):
+            continue
+        if math.isfinite(value) and value > 0:
+            rate = value
+            break
+    return _ExportInfo(info, _LENGTH_SCALE_M[units.lower()], up_axis, rate)
+
+
+def _header_rows(all_rows: list[list[str]], *, path: str) -> tuple[dict[str, list[str]], int]:
+    """The header rows between line 1 and the ``Frame,Time (Seconds),...`` row, by their second cell (the one with
+    two empty cells as ``Property``), and that row's index."""
+    header: dict[str, list[str]] = {}
+    for i in range(1, len(all_rows)):
+        cells = [c.strip() for c in all_rows[i]]
+        if not cells or all(c == "" for c in cells):
+            continue
+        if cells[0] == "Frame":
+            break
+        if cells[0] != "":
+            raise InputError(f"unexpected header row starting with {cells[0]!r}", path=path, line=i + 1)
+        header["Property" if cells[1] == "" else cells[1]] = cells
+    else:
+        raise InputError("no 'Frame,Time (Seconds),...' header row", path=path)
+    axes = [c.strip() for c in all_rows[i]]
+    if len(axes) < 2 or not axes[1].startswith("Time"):
+        raise InputError("second column must be 'Time (Seconds)'", path=path, line=i + 1, column="Time")
+    for needed in ("Type", "Name", "Property"):
+        if needed not in header:
+            what = "the row with two empty cells (Rotation/Position)" if needed == "Property" else f"',{needed},...'"
+            raise InputError(f"header row {what} is missing", path=path, line=i + 1)
+    return header, i
+
+
+def _body_columns(header: dict[str, list[str]], axes: list[str], *, path: str, line: int) -> list[_BodyColumns]:
+    """The seven pose columns of every rigid body, in the order the export names them (``line``: the Frame row)."""
+
+    def cell(row: str, j: int) -> str:
+        cells = header[row]
+        return cells[j] if j < len(cells) else ""
+
+    bodies: dict[str, dict[str, int]] = {}
+    for j in range(2, len(axes)):
+        if cell("Type", j) != "Rigid Body":
+            continue
+        name = cell("Name", j)
+        prop, axis = cell("Property", j), axes[j]
+        if prop not in ("Rotation", "Position"):
+            continue  # Mean Marker Error, Marker Quality: not poses
+        key = f"{prop[0]}{axis}"
+        cols = bodies.setdefault(name, {})
+        if key in cols:
+            raise InputError(f"rigid body {name!r} has two {prop} {axis} columns", path=path, line=line)
+        cols[key] = j
+    specs: list[_BodyColumns] = []
+    for name, cols in bodies.items():
+        for key in ("RX", "RY", "RZ", "RW", "PX", "PY", "PZ"):
+            if key not in cols:
+                prop = "Rotation" if key[0] == "R" else "Position"
+                raise InputError(f"rigid body {name!r} lacks its {prop} {key[1]} column", path=path, line=line)
+        specs.append(_BodyColumns(name, (cols["RX"], cols["RY"], cols["RZ"], cols["RW"]),
+                                  (cols["PX"], cols["PY"], cols["PZ"])))
+    if not specs:
+        raise InputError("no rigid body in the export (only markers?)", path=path, line=line)
+    return specs
+
+
+def _data_rows(all_rows: list[list[str]], start: int, ncol: int, *, path: str) -> tuple[list[list[str]], NDArray]:
+    """The frames from row index ``start`` on, blank lines left out, and the file line of each."""
+    data: list[list[str]] = []
+    lines: list[int] = []
+    for i in range(start, len(all_rows)):
+        cells = all_rows[i]
+        if not cells or all(c.strip() == "" for c in cells):
+            continue  # a trailing blank line
+        # Motive may drop trailing empty cells; more cells than the header is a ragged file.
+        if len(cells) > ncol and any(c.strip() for c in cells[ncol:]):
+            raise InputError(f"expected {ncol} fields, found {len(cells)}", path=path, line=i + 1)
+        data.append(cells)
+        lines.append(i + 1)
+    if not data:
+        raise InputError("the export holds no frames", path=path, line=start + 1)
+    return data, np.asarray(lines, dtype=np.int64)
+
+
+def _frame_times(data: list[list[str]], lines: NDArray, *, path: str) -> NDArray[np.float64]:
+    t = _float_columns(data, 1, path=path, lines=lines, column="Time (Seconds)")
+    if np.any(np.isnan(t)):
+        k = int(np.flatnonzero(np.isnan(t))[0])
+        raise InputError("frame without a time", path=path, line=int(lines[k]), column="Time (Seconds)")
+    back = np.flatnonzero(np.diff(t) < 0)
+    if len(back):
+        k = int(back[0]) + 1
+        raise InputError(f"time goes backwards ({t[k]!r} s after {t[k - 1]!r} s)", path=path, line=int(lines[k]),
+                         column="Time (Seconds)")
+    return t
+
+
+_POSE_CELLS = ("Rotation X", "Rotation Y", "Rotation Z", "Rotation W", "Position X", "Position Y", "Position Z")
+
+
+def _body_track(
+    spec: _BodyColumns, data: list[list[str]], lines: NDArray, t: NDArray[np.float64], export: _ExportInfo, *,
+    path: str,
+) -> tuple[PoseTrack, int]:
+    """One rigid body's tracked frames in the site frame, and how many frames it was lost in."""
+    vals = np.column_stack([
+        _float_columns(data, j, path=path, lines=lines, column=f"{spec.name} {n}")
+        for j, n in zip(spec.rot + spec.pos, _POSE_CELLS)
+    ])
+    # A frame is tracked only when all seven values are there; Motive leaves all of them empty when it loses a
+    # body, and a half-written row carries no usable pose either.
+    ok = np.all(np.isfinite(vals), axis=1)
+    q = vals[ok, :4]
+    norm = check_unit_quaternions(q, path=path, lines=lines[ok], column=f"{spec.name} Rotation W")
+    p_site, q_site = site_from_motive(vals[ok, 4:] * export.scale_m, q / norm[:, None], up_axis=export.up_axis)
+    return PoseTrack(t[ok].copy(), p_site, q_site), int(np.sum(~ok))
 
 
 def read_motive_csv(path: str | Path, *, up_axis: UpAxis | None = None) -> MocapTake:
@@ -163,159 +315,26 @@ def read_motive_csv(path: str | Path, *, up_axis: UpAxis | None = None) -> Mocap
     a time going backwards or a quaternion that is not unit.
     """
     path_s = str(path)
-    text = read_text(path)
-    reader = csv.reader(io.StringIO(text, newline=""))
+    reader = csv.reader(io.StringIO(read_text(path), newline=""))
     try:
         all_rows = list(reader)
     except csv.Error as exc:
         raise InputError(f"malformed CSV: {exc}", path=path_s, line=reader.line_num) from None
     if not all_rows or not all_rows[0] or all_rows[0][0].strip() != "Format Version":
         raise InputError("not a Motive CSV export: line 1 must start with 'Format Version'", path=path_s, line=1)
-    first = [c.strip() for c in all_rows[0]]
-    info = {first[i]: first[i + 1] for i in range(0, len(first) - 1, 2) if first[i]}
-    version = info.get("Format Version", "")
-    if not version.startswith("1."):
-        raise InputError(f"format version {version!r} is not supported (1.2x expected)", path=path_s, line=1,
-                         column="Format Version")
-    if not version.startswith("1.2"):
-        log.warning("%s: Motive format version %s; this reader follows 1.2x", path_s, version)
-    rot_type = info.get("Rotation Type", "Quaternion")
-    if rot_type.lower() != "quaternion":
-        raise InputError(f"rotation type {rot_type!r}: export with Rotation Type Quaternion", path=path_s, line=1,
-                         column="Rotation Type")
-    units = info.get("Length Units", "Meters")
-    if units.lower() not in _LENGTH_SCALE_M:
-        raise InputError(f"unknown length units {units!r}", path=path_s, line=1, column="Length Units")
-    scale = _LENGTH_SCALE_M[units.lower()]
-    space = info.get("Coordinate Space", "Global")
-    if space.lower() != "global":
-        log.warning("%s: coordinate space %s; rigid-body poses are read as global", path_s, space)
-    if up_axis is None:
-        up = info.get("Up Axis", "Y").strip().lower()
-        if up not in ("y", "z"):
-            raise InputError(f"up axis {up!r} must be Y or Z", path=path_s, line=1, column="Up Axis")
-        up_axis = "y" if up == "y" else "z"
-    rate = None
-    for key in ("Export Frame Rate", "Capture Frame Rate"):
-        try:
-            value = float(info[key])
-        except (KeyError, ValueError):
-            continue
-        if math.isfinite(value) and value > 0:
-            rate = value
-            break
-
-    # Header rows up to the one starting with "Frame".
-    header: dict[str, list[str]] = {}
-    frame_line = None
-    for i in range(1, len(all_rows)):
-        cells = [c.strip() for c in all_rows[i]]
-        if not cells or all(c == "" for c in cells):
-            continue
-        if cells[0] == "Frame":
-            frame_line = i
-            break
-        if cells[0] != "":
-            raise InputError(f"unexpected header row starting with {cells[0]!r}", path=path_s, line=i + 1)
-        header["Property" if cells[1] == "" else cells[1]] = cells
-    if frame_line is None:
-        raise InputError("no 'Frame,Time (Seconds),...' header row", path=path_s)
-    axes = [c.strip() for c in all_rows[frame_line]]
-    if len(axes) < 2 or not axes[1].startswith("Time"):
-        raise InputError("second column must be 'Time (Seconds)'", path=path_s, line=frame_line + 1, column="Time")
-    for needed in ("Type", "Name", "Property"):
-        if needed not in header:
-            what = "the row with two empty cells (Rotation/Position)" if needed == "Property" else f"',{needed},...'"
-            raise InputError(f"header row {what} is missing", path=path_s, line=frame_line + 1)
-    ncol = len(axes)
-
-    def cell(row: str, j: int) -> str:
-        cells = header[row]
-        return cells[j] if j < len(cells) else ""
-
-    bodies: dict[str, dict[str, int]] = {}
-    order: list[str] = []
-    for j in range(2, ncol):
-        if cell("Type", j) != "Rigid Body":
-            continue
-        name = cell("Name", j)
-        prop, axis = cell("Property", j), axes[j]
-        if prop not in ("Rotation", "Position"):
-            continue  # Mean Marker Error, Marker Quality: not poses
-        key = f"{prop[0]}{axis}"
-        cols = bodies.setdefault(name, {})
-        if name not in order:
-            order.append(name)
-        if key in cols:
-            raise InputError(f"rigid body {name!r} has two {prop} {axis} columns", path=path_s, line=frame_line + 1)
-        cols[key] = j
-    specs: list[_BodyColumns] = []
-    for name in order:
-        cols = bodies[name]
-        for key in ("RX", "RY", "RZ", "RW", "PX", "PY", "PZ"):
-            if key not in cols:
-                prop = "Rotation" if key[0] == "R" else "Position"
-                raise InputError(f"rigid body {name!r} lacks its {prop} {key[1]} column", path=path_s,
-                                 line=frame_line + 1)
-        specs.append(_BodyColumns(name, (cols["RX"], cols["RY"], cols["RZ"], cols["RW"]),
-                                  (cols["PX"], cols["PY"], cols["PZ"])))
-    if not specs:
-        raise InputError("no rigid body in the export (only markers?)", path=path_s, line=frame_line + 1)
-
-    data_start = frame_line + 1
-    data: list[list[str]] = []
-    lines: list[int] = []
-    for i in range(data_start, len(all_rows)):
-        cells = all_rows[i]
-        if not cells or all(c.strip() == "" for c in cells):
-            continue  # a trailing blank line
-        # Motive may drop trailing empty cells; more cells than the header is a ragged file.
-        if len(cells) > ncol and any(c.strip() for c in cells[ncol:]):
-            raise InputError(f"expected {ncol} fields, found {len(cells)}", path=path_s, line=i + 1)
-        data.append(cells)
-        lines.append(i + 1)
-    if not data:
-        raise InputError("the export holds no frames", path=path_s, line=data_start + 1)
-    first_line = lines[0]
-    contiguous = lines[-1] - lines[0] + 1 == len(lines)
-
-    def line_of(k: int) -> int:
-        return first_line + k if contiguous else lines[k]
-
-    t = _float_columns(data, 1, path=path_s, first_line=first_line, column="Time (Seconds)")
-    if np.any(np.isnan(t)):
-        k = int(np.flatnonzero(np.isnan(t))[0])
-        raise InputError("frame without a time", path=path_s, line=line_of(k), column="Time (Seconds)")
-    back = np.flatnonzero(np.diff(t) < 0)
-    if len(back):
-        k = int(back[0]) + 1
-        raise InputError(f"time goes backwards ({t[k]!r} s after {t[k - 1]!r} s)", path=path_s, line=line_of(k),
-                         column="Time (Seconds)")
-
+    export = _export_info(all_rows[0], path=path_s, up_axis=up_axis)
+    header, frame_row = _header_rows(all_rows, path=path_s)
+    axes = [c.strip() for c in all_rows[frame_row]]
+    specs = _body_columns(header, axes, path=path_s, line=frame_row + 1)
+    data, lines = _data_rows(all_rows, frame_row + 1, len(axes), path=path_s)
+    t = _frame_times(data, lines, path=path_s)
     tracks: dict[str, PoseTrack] = {}
     lost: dict[str, int] = {}
     for spec in specs:
-        names = ("Rotation X", "Rotation Y", "Rotation Z", "Rotation W", "Position X", "Position Y", "Position Z")
-        vals = np.column_stack([
-            _float_columns(data, j, path=path_s, first_line=first_line, column=f"{spec.name} {n}")
-            for j, n in zip(spec.rot + spec.pos, names)
-        ])
-        # A frame is tracked only when all seven values are there; Motive leaves all of them empty when it loses a
-        # body, and a half-written row carries no usable pose either.
-        ok = np.all(np.isfinite(vals), axis=1)
-        lost[spec.name] = int(np.sum(~ok))
-        q = vals[ok, :4]
-        norm = np.linalg.norm(q, axis=1)
-        off = np.abs(norm - 1.0) > _UNIT_TOLERANCE
-        if np.any(off):
-            k = int(np.flatnonzero(ok)[np.flatnonzero(off)[0]])
-            raise InputError(f"quaternion norm {norm[off][0]:.6g} is not 1", path=path_s, line=line_of(k),
-                             column=f"{spec.name} Rotation W")
-        p_site, q_site = site_from_motive(vals[ok, 4:] * scale, q / norm[:, None], up_axis=up_axis)
-        tracks[spec.name] = PoseTrack(t[ok].copy(), p_site, q_site)
+        tracks[spec.name], lost[spec.name] = _body_track(spec, data, lines, t, export, path=path_s)
         if lost[spec.name]:
             log.info("%s: rigid body %s lost in %d of %d frames", path_s, spec.name, lost[spec.name], len(t))
-    return MocapTake(tracks, rate, lost, info, path_s)
+    return MocapTake(tracks, export.rate_hz, lost, export.info, path_s)
 
 
 def read_mocap(path: str | Path, *, up_axis: UpAxis | None = None) -> MocapTake:
@@ -340,3 +359,76 @@ def read_mocap(path: str | Path, *, up_axis: UpAxis | None = None) -> MocapTake:
         raise InputError("no such file", path=p)
     name = p.name[: -len(".pose.csv")] if p.name.endswith(".pose.csv") else p.stem
     return MocapTake({name: read_pose_csv(p)}, None, {name: 0}, {}, str(p))
+
+
+@dataclass(frozen=True, eq=False)
+class RigidBodyTrack:
+    """One rigid body over F frames, for :func:`write_motive_csv`: p_site (F, 3) pivot, r_site (F, 3, 3)
+    body-to-site rotation, tracked (F,) bool, marker_error_m (F,) Motive's mean marker error."""
+
+    name: str
+    body_id: int
+    p_site: NDArray[np.float64]
+    r_site: NDArray[np.float64]
+    tracked: NDArray[np.bool_]
+    marker_error_m: NDArray[np.float64]
+
+
+def _body_cells(b: RigidBodyTrack, c: NDArray[np.float64], fmt: str) -> list[str]:
+    """The 8 cells of one body per frame, joined: qx, qy, qz, qw, x, y, z, mean marker error (empty when lost)."""
+    r_m = c[None] @ np.asarray(b.r_site)
+    p = np.asarray(b.p_site, dtype=np.float64) @ c.T
+    n = len(p)
+    # A static body (same pose in every frame) is formatted once.
+    static = bool(np.all(p == p[:1]) and np.all(r_m == r_m[:1]) and np.all(b.marker_error_m == b.marker_error_m[0]))
+    q = Rotation.from_matrix(r_m[:1] if static else r_m).as_quat(canonical=True)
+    if static:
+        block = [fmt % tuple(np.concatenate([q[0], p[0], b.marker_error_m[:1]]).tolist())] * n
+    else:
+        block = [fmt % tuple(v) for v in np.column_stack([q, p, b.marker_error_m]).tolist()]
+    for i in np.flatnonzero(~b.tracked).tolist():
+        block[i] = ",,,,,,,"
+    return block
+
+
+def write_motive_csv(
+    path: str | Path, bodies: list[RigidBodyTrack], *, rate_hz: float, take_name: str, capture_start: str,
+) -> None:
+    """Write a Y-up Motive export (format 1.23) that :func:`read_motive_csv` reads back, line by line:
+
+    1. key/value pairs (``Format Version,1.23,Take Name,...,Rotation Type,Quaternion,Length Units,Meters,...``);
+    2. blank; 3-6. ``,Type,Rigid Body,...``, ``,Name,...``, ``,ID,...``, ``,,Rotation,...,Mean Marker Error``
+    (8 cells per body); 7. ``Frame,Time (Seconds),X,Y,Z,W,X,Y,Z,,...``; then per frame its index, time and per body
+    qx, qy, qz, qw, x, y, z, mean marker error, 8 empty cells where the body was lost.
+
+    ``capture_start`` is Motive's ``Capture Start Time`` text, e.g. 2023-03-17 02.31.07.512 PM. Numbers carry 10
+    decimals (Motive writes 6) so that a noiseless run reproduces distances to 1e-9 m.
+    """
+    if not bodies:
+        raise ValueError("a Motive export needs at least one rigid body")
+    n = len(bodies[0].p_site)
+    if any(len(b.p_site) != n for b in bodies):
+        raise ValueError("every body needs the same number of frames")
+    head = [
+        "Format Version", MOTIVE_FORMAT_VERSION, "Take Name", take_name, "Take Notes", "",
+        "Capture Frame Rate", f"{rate_hz:.6f}", "Export Frame Rate", f"{rate_hz:.6f}",
+        "Capture Start Time", capture_start, "Capture Start Frame", "0",
+        "Total Frames in Take", str(n), "Total Exported Frames", str(n),
+        "Rotation Type", "Quaternion", "Length Units", "Meters", "Coordinate Space", "Global",
+    ]
+    comps = ["Rotation"] * 4 + ["Position"] * 3 + ["Mean Marker Error"]
+    axes = ["X", "Y", "Z", "W", "X", "Y", "Z", ""]
+    lines = [
+        ",".join(head),
+        "",
+        ",".join(["", "Type"] + ["Rigid Body"] * 8 * len(bodies)),
+        ",".join(["", "Name"] + [b.name for b in bodies for _ in range(8)]),
+        ",".join(["", "ID"] + [str(b.body_id) for b in bodies for _ in range(8)]),
+        ",".join(["", ""] + comps * len(bodies)),
+        ",".join(["Frame", "Time (Seconds)"] + axes * len(bodies)),
+    ]
+    fmt = ",".join(["%.10f"] * 7) + ",%.6f"
+    c = motive_axes("y")
+    blocks = [[f"{i},{i / rate_hz:.10f}" for i in range(n)]] + [_body_cells(b, c, fmt) for b in bodies]
+    lines += [",".join(row) for row in zip(*blocks)]
+    write_text_atomic(path, "\r\n".join(lines) + "\r\n")

@@ -10,9 +10,11 @@ import logging
 from dataclasses import dataclass
 from operator import itemgetter
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
 
 from calib.atomic import write_text_atomic
 from calib.csvtext import read_records
@@ -21,8 +23,8 @@ from calib.errors import InputError
 log = logging.getLogger(__name__)
 
 POSE_COLUMNS = ("t", "x", "y", "z", "qx", "qy", "qz", "qw")
-# A mocap quaternion is unit to float precision; a larger error means a corrupt or mis-ordered column.
-_UNIT_TOLERANCE = 1e-3
+# Mocap systems write 6 decimals: a quaternion further than this from unit norm is a corrupt or mis-ordered column.
+UNIT_TOLERANCE = 1e-3
 
 
 @dataclass(frozen=True, eq=False)
@@ -73,7 +75,11 @@ class PoseTrack:
         dt = self.t_s[hi] - self.t_s[lo]
         u = np.divide(t_q - self.t_s[lo], dt, out=np.zeros_like(t_q), where=dt > 0)
         p = self.p_site[lo] + u[:, None] * (self.p_site[hi] - self.p_site[lo])
-        return PoseTrack(t_q, p, _slerp(self.q_xyzw[lo], self.q_xyzw[hi], u))
+        # Slerp per bracketing pair, as scipy's Slerp does it (a pose CSV may repeat a time, which Slerp refuses):
+        # the relative rotation's vector is its shortest form, so q and -q interpolate alike.
+        r_lo = Rotation.from_quat(self.q_xyzw[lo])
+        step = (r_lo.inv() * Rotation.from_quat(self.q_xyzw[hi])).as_rotvec()
+        return PoseTrack(t_q, p, (r_lo * Rotation.from_rotvec(u[:, None] * step)).as_quat())
 
     def points_site(self, p_body: NDArray[np.float64]) -> NDArray[np.float64]:
         """(N, 3) site-frame positions of a point fixed in the body (e.g. an antenna lever arm), metres."""
@@ -81,28 +87,22 @@ class PoseTrack:
         return self.p_site + rotate(self.q_xyzw, lever)
 
 
-def _slerp(q0: NDArray, q1: NDArray, u: NDArray) -> NDArray:
-    dot = np.sum(q0 * q1, axis=1)
-    # q and -q are one rotation: take the short way round.
-    q1 = np.where(dot[:, None] < 0, -q1, q1)
-    dot = np.abs(dot)
-    theta = np.arccos(np.clip(dot, -1.0, 1.0))
-    sin_theta = np.sin(theta)
-    near = sin_theta < 1e-9
-    safe = np.where(near, 1.0, sin_theta)
-    w0 = np.where(near, 1.0 - u, np.sin((1.0 - u) * theta) / safe)
-    w1 = np.where(near, u, np.sin(u * theta) / safe)
-    q = w0[:, None] * q0 + w1[:, None] * q1
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
+def rotate(q_xyzw: NDArray, v: NDArray, *, inverse: bool = False) -> NDArray:
+    """Rotate v ((3,), or (N, 3): one per quaternion) by each quaternion (N, 4) x, y, z, w; with ``inverse``, by
+    its conjugate (site-frame vectors into the body frame)."""
+    return Rotation.from_quat(q_xyzw).apply(v, inverse=inverse)
 
 
-def rotate(q_xyzw: NDArray, v: NDArray) -> NDArray:
-    """Rotate v ((3,), or (N, 3): one per quaternion) by each quaternion (N, 4):
-    v' = v + 2 w (u x v) + 2 u x (u x v)."""
-    u = q_xyzw[:, :3]
-    w = q_xyzw[:, 3:4]
-    uv = np.cross(u, v)
-    return v + 2.0 * w * uv + 2.0 * np.cross(u, uv)
+def check_unit_quaternions(
+    q_xyzw: NDArray[np.float64], *, path: str | Path, lines: Sequence[int], column: str
+) -> NDArray[np.float64]:
+    """The norms (N,) of quaternions read from a file; InputError naming the line of the first that is not unit."""
+    norm = np.linalg.norm(np.asarray(q_xyzw, dtype=np.float64).reshape(-1, 4), axis=1)
+    off = np.flatnonzero(np.abs(norm - 1.0) > UNIT_TOLERANCE)
+    if len(off):
+        k = int(off[0])
+        raise InputError(f"quaternion norm {norm[k]:.6g} is not 1", path=str(path), line=int(lines[k]), column=column)
+    return norm
 
 
 def read_pose_csv(path: str | Path) -> PoseTrack:
@@ -121,11 +121,7 @@ def read_pose_csv(path: str | Path) -> PoseTrack:
         raise InputError(
             f"time goes backwards ({arr[k, 0]!r} s after {arr[k - 1, 0]!r} s)", path=path_s, line=lines[k], column="t"
         )
-    norm = np.linalg.norm(arr[:, 4:8], axis=1)
-    off = np.flatnonzero(np.abs(norm - 1.0) > _UNIT_TOLERANCE)
-    if len(off):
-        k = int(off[0])
-        raise InputError(f"quaternion norm {norm[k]:.6g} is not 1", path=path_s, line=lines[k], column="qw")
+    check_unit_quaternions(arr[:, 4:8], path=path_s, lines=lines, column="qw")
     return PoseTrack(arr[:, 0].copy(), arr[:, 1:4].copy(), arr[:, 4:8].copy())
 
 

@@ -11,7 +11,6 @@ from calib.sim.motion import (
     WalkStyle,
     lemniscate,
     path_length_m,
-    quat_xyzw_from_rotation,
     random_waypoints,
     rotation_zyx,
     rounded_polygon,
@@ -84,19 +83,22 @@ def test_the_tag_is_in_front_at_hand_height_and_waves():
     np.testing.assert_allclose(np.linalg.det(walk.r_tag_site), 1.0, atol=1e-12)
 
 
-def test_quaternions_round_trip_rotations():
+def test_rotation_zyx_is_yaw_after_pitch_after_roll():
     rng = np.random.default_rng(4)
-    r = rotation_zyx(*rng.uniform(-np.pi, np.pi, (3, 500)))
-    q = quat_xyzw_from_rotation(r)
-    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-12)
-    assert np.all(q[:, 3] >= 0)
-    x, y, z, w = q.T
-    back = np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
-    np.testing.assert_allclose(back, r, atol=1e-12)
+    yaw, pitch, roll = rng.uniform(-np.pi, np.pi, (3, 50))
+
+    def axis_rotation(axis: int, a: float) -> np.ndarray:
+        c, s = np.cos(a), np.sin(a)
+        i, j = [k for k in range(3) if k != axis]
+        m = np.eye(3)
+        m[i, i], m[i, j], m[j, i], m[j, j] = c, -s, s, c
+        return m if axis != 1 else m.T  # about y the sine's sign flips: z x = y
+
+    r = rotation_zyx(yaw, pitch, roll)
+    for k in range(50):
+        want = axis_rotation(2, yaw[k]) @ axis_rotation(1, pitch[k]) @ axis_rotation(0, roll[k])
+        np.testing.assert_allclose(r[k], want, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(r), 1.0, atol=1e-12)
 
 
 def test_rounded_polygon_closes_and_keeps_its_length():

@@ -47,7 +47,7 @@ def _clock(run: Path) -> Clock:
 
 
 def _plain_motive(path: Path) -> dict:
-    """The Motive export read with the csv module alone, following the layout in calib/sim/motive.py."""
+    """The Motive export read with the csv module alone, following the layout in calib/mocap.py write_motive_csv."""
     rows = list(csv.reader(io.StringIO(path.read_text(encoding="utf-8"), newline="")))
     info = dict(zip(rows[0][0::2], rows[0][1::2]))
     assert rows[1] == []

@@ -42,7 +42,7 @@ from calib.csvtext import read_records, read_text
 from calib.errors import InputError
 from calib.importers import ImportReport
 from calib.measurement import UwbTable
-from calib.pose import PoseTrack, float_block, read_pose_csv, write_pose_csv
+from calib.pose import PoseTrack, check_unit_quaternions, float_block, read_pose_csv, write_pose_csv
 from calib.site import Site, read_site, site_to_dict
 from calib.uwbcsv import read_uwb_csv, write_uwb_csv
 
@@ -337,11 +337,7 @@ def _import_run(
         np.column_stack([mc["pose.position.x"], mc["pose.position.y"], mc["pose.position.z"]]),
         np.column_stack([mc[f"pose.orientation.{c}"] for c in "xyzw"]),
     )
-    norms = np.linalg.norm(pose.q_xyzw, axis=1)
-    if len(norms) and np.max(np.abs(norms - 1.0)) > 1e-3:
-        k = int(np.argmax(np.abs(norms - 1.0)))
-        raise InputError(f"quaternion norm {norms[k]:.6g} is not 1", path=mocap_path, line=int(mocap_lines[k]),
-                         column="pose.orientation.w")
+    check_unit_quaternions(pose.q_xyzw, path=mocap_path, lines=mocap_lines, column="pose.orientation.w")
 
     # A robot carries up to two tags: "<body>/<tag>" names the mocap body (its pose file) and the tag (uwb.csv `tag`)
     site = Site(

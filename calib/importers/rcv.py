@@ -38,7 +38,7 @@ from calib.csvtext import read_records, read_text
 from calib.errors import InputError
 from calib.importers import ImportReport
 from calib.measurement import UwbTable
-from calib.pose import PoseTrack, float_block, read_pose_csv, write_pose_csv
+from calib.pose import PoseTrack, check_unit_quaternions, float_block, read_pose_csv, write_pose_csv
 from calib.site import Site, read_site, site_to_dict
 from calib.trajectory import Trajectory, read_trajectory, write_trajectory
 from calib.uwbcsv import read_uwb_csv, write_uwb_csv
@@ -204,11 +204,7 @@ def _import_sequence(seq_dir: Path, run_out: Path, report: ImportReport) -> NDAr
     )
     t_gt = _seconds(gt.times, t0)
     pose = PoseTrack(t_gt, gt.values[:, 0:3].copy(), gt.values[:, 3:7].copy())
-    norms = np.linalg.norm(pose.q_xyzw, axis=1)
-    if len(norms) and np.max(np.abs(norms - 1.0)) > 1e-3:
-        k = int(np.argmax(np.abs(norms - 1.0)))
-        raise InputError(f"quaternion norm {norms[k]:.6g} is not 1", path=seq_dir / "gt.csv", line=gt.lines[k],
-                         column="Orientation W")
+    check_unit_quaternions(pose.q_xyzw, path=seq_dir / "gt.csv", lines=gt.lines, column="Orientation W")
     anchor_ids = sorted((name[len("anchor"):] for name in anchors_yaml), key=lambda s: int(s) if s.isdigit() else s)
     site = Site(
         anchors={a: anchors_yaml[f"anchor{a}"]["position"] for a in anchor_ids},

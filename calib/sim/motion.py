@@ -15,6 +15,7 @@ from typing import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
 
 MIN_SPEED_MPS = 0.5
 MAX_SPEED_MPS = 1.5
@@ -303,29 +304,12 @@ def _waves(
     return np.sqrt(2.0 / k) * np.sin(2.0 * np.pi * f[None, :] * t[:, None] + ph[None, :]).sum(axis=1)
 
 
-def _rot_z(a: NDArray[np.float64]) -> NDArray[np.float64]:
-    c, s = np.cos(a), np.sin(a)
-    z, o = np.zeros_like(a), np.ones_like(a)
-    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
-
-
-def _rot_y(a: NDArray[np.float64]) -> NDArray[np.float64]:
-    c, s = np.cos(a), np.sin(a)
-    z, o = np.zeros_like(a), np.ones_like(a)
-    return np.stack([np.stack([c, z, s], -1), np.stack([z, o, z], -1), np.stack([-s, z, c], -1)], -2)
-
-
-def _rot_x(a: NDArray[np.float64]) -> NDArray[np.float64]:
-    c, s = np.cos(a), np.sin(a)
-    z, o = np.zeros_like(a), np.ones_like(a)
-    return np.stack([np.stack([o, z, z], -1), np.stack([z, c, -s], -1), np.stack([z, s, c], -1)], -2)
-
-
 def rotation_zyx(
     yaw: NDArray[np.float64], pitch: NDArray[np.float64], roll: NDArray[np.float64]
 ) -> NDArray[np.float64]:
-    """R = Rz(yaw) Ry(pitch) Rx(roll), (N, 3, 3)."""
-    return _rot_z(yaw) @ _rot_y(pitch) @ _rot_x(roll)
+    """R = Rz(yaw) Ry(pitch) Rx(roll), (N, 3, 3): intrinsic z-y-x Euler angles in radians."""
+    angles = np.column_stack([np.ravel(yaw), np.ravel(pitch), np.ravel(roll)])
+    return Rotation.from_euler("ZYX", angles).as_matrix().reshape(-1, 3, 3)
 
 
 def _with_tag(walk: Walk, s_t: NDArray[np.float64], style: WalkStyle, rng: np.random.Generator) -> Walk:
@@ -355,38 +339,3 @@ def stand_still(
     x = p_xy[0] + sway_m * _waves(rng, t, (0.05, 0.3))
     y = p_xy[1] + sway_m * _waves(rng, t, (0.05, 0.3))
     return Walk(t, np.column_stack([x, y, np.zeros(n)]), np.zeros(n))
-
-
-def quat_xyzw_from_rotation(r: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Unit quaternions (N, 4) x, y, z, w with w >= 0 from rotation matrices (N, 3, 3)."""
-    r = np.asarray(r, dtype=np.float64).reshape(-1, 3, 3)
-    m00, m11, m22 = r[:, 0, 0], r[:, 1, 1], r[:, 2, 2]
-    tr = m00 + m11 + m22
-    q = np.empty((len(r), 4))
-    # Shepperd: divide by the largest of the four candidates for accuracy.
-    cand = np.stack([tr, m00, m11, m22], axis=1)
-    k = np.argmax(cand, axis=1)
-    for case in range(4):
-        i = k == case
-        if not np.any(i):
-            continue
-        ri = r[i]
-        if case == 0:
-            sq = np.sqrt(1.0 + tr[i]) * 2.0
-            q[i] = np.column_stack([(ri[:, 2, 1] - ri[:, 1, 2]) / sq, (ri[:, 0, 2] - ri[:, 2, 0]) / sq,
-                                    (ri[:, 1, 0] - ri[:, 0, 1]) / sq, 0.25 * sq])
-        elif case == 1:
-            sq = np.sqrt(1.0 + m00[i] - m11[i] - m22[i]) * 2.0
-            q[i] = np.column_stack([0.25 * sq, (ri[:, 0, 1] + ri[:, 1, 0]) / sq,
-                                    (ri[:, 0, 2] + ri[:, 2, 0]) / sq, (ri[:, 2, 1] - ri[:, 1, 2]) / sq])
-        elif case == 2:
-            sq = np.sqrt(1.0 + m11[i] - m00[i] - m22[i]) * 2.0
-            q[i] = np.column_stack([(ri[:, 0, 1] + ri[:, 1, 0]) / sq, 0.25 * sq,
-                                    (ri[:, 1, 2] + ri[:, 2, 1]) / sq, (ri[:, 0, 2] - ri[:, 2, 0]) / sq])
-        else:
-            sq = np.sqrt(1.0 + m22[i] - m00[i] - m11[i]) * 2.0
-            q[i] = np.column_stack([(ri[:, 0, 2] + ri[:, 2, 0]) / sq, (ri[:, 1, 2] + ri[:, 2, 1]) / sq,
-                                    0.25 * sq, (ri[:, 1, 0] - ri[:, 0, 1]) / sq])
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    q[q[:, 3] < 0] *= -1.0
-    return q

@@ -29,6 +29,7 @@ from calib.atomic import atomic_dir, output_errors, write_text_atomic
 from calib.clock import ClockModel
 from calib.clockfile import write_clock
 from calib.measurement import UwbTable
+from calib.mocap import SITE_TO_MOTIVE, RigidBodyTrack, write_motive_csv
 from calib.protocol import with_checksum
 from calib.recording import RecordingWriter
 from calib.sim.fields import make_field
@@ -41,7 +42,6 @@ from calib.sim.motion import (
     stand_still,
     walk_path,
 )
-from calib.sim.motive import SITE_TO_MOTIVE, RigidBodyTrack, write_motive_csv
 from calib.sim.radio import DEFAULT_PROFILE, FieldValues, LinkGeometry, RadioProfile, measure
 from calib.sim.scenarios import STATIONARY_SETUP_S, STATIONARY_STEP_AWAY_S, Scenario, get_scenario
 from calib.site import Site, TagSpec, write_site
