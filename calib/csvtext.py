@@ -12,8 +12,9 @@ from calib.errors import InputError
 Records = list[tuple[int, list[str]]]  # (file line, cells) per data row
 
 
-def read_text(path: str | Path) -> str:
-    """The file as UTF-8 text (a BOM is dropped). NUL bytes, undecodable bytes and I/O errors are InputErrors."""
+def read_text(path: str | Path, *, kind: str = "CSV") -> str:
+    """The file as UTF-8 text (a BOM is dropped). NUL bytes, undecodable bytes and I/O errors are InputErrors;
+    ``kind`` names the format in the NUL message."""
     path_s = str(path)
     try:
         raw = Path(path).read_bytes()
@@ -24,17 +25,18 @@ def read_text(path: str | Path) -> str:
     except UnicodeDecodeError as exc:
         raise InputError("not UTF-8 text", path=path_s, line=raw[: exc.start].count(b"\n") + 1) from None
     if "\x00" in text:
-        raise InputError("NUL byte in a CSV file", path=path_s, line=text[: text.index("\x00")].count("\n") + 1)
+        raise InputError(f"NUL byte in a {kind} file", path=path_s, line=text[: text.index("\x00")].count("\n") + 1)
     return text
 
 
-def read_records(
+def read_rows(
     path: str | Path, required: Sequence[str], *, empty_message: str = "empty file: a header row is required"
-) -> tuple[list[str], Records]:
-    """Header (stripped names) and every data row with its file line. Every row must have the header's width;
-    every ``required`` column must be in the header."""
+) -> tuple[str, list[str], Records]:
+    """The text, the header (stripped names) and every row after it with its file line, as the csv module splits
+    them (rows of any width, blank ones as ``[]``); every ``required`` column must be in the header."""
     path_s = str(path)
-    reader = csv.reader(io.StringIO(read_text(path), newline=""))
+    text = read_text(path)
+    reader = csv.reader(io.StringIO(text, newline=""))
     try:
         header = [h.strip() for h in next(reader)]
     except StopIteration:
@@ -48,8 +50,17 @@ def read_records(
         records = [(reader.line_num, cells) for cells in reader]
     except csv.Error as exc:
         raise InputError(f"malformed CSV: {exc}", path=path_s, line=reader.line_num) from None
+    return text, header, records
+
+
+def read_records(
+    path: str | Path, required: Sequence[str], *, empty_message: str = "empty file: a header row is required"
+) -> tuple[list[str], Records]:
+    """Header (stripped names) and every data row with its file line. Every row must have the header's width;
+    every ``required`` column must be in the header."""
+    _, header, records = read_rows(path, required, empty_message=empty_message)
     for line, cells in records:
         if len(cells) != len(header):
             msg = "blank line inside the data" if not cells else f"expected {len(header)} fields, found {len(cells)}"
-            raise InputError(msg, path=path_s, line=line)
+            raise InputError(msg, path=str(path), line=line)
     return header, records

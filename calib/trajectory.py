@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 from calib.appender import Appender, AppendStatus
 from calib.atomic import atomic_file, make_dirs, output_error, output_errors
 from calib.csvblocks import cut_reason, warn_cut
+from calib.csvtext import read_rows
 from calib.errors import InputError
 
 _COV = ("cov_xx", "cov_yy", "cov_zz")
@@ -58,32 +59,13 @@ def read_trajectory(path: str | Path) -> Trajectory:
     """A trajectory CSV. Bad input is an InputError naming file, line and column; a last row cut short (no line
     end, see :mod:`calib.csvblocks`: e.g. a tracker stopped by a full disk mid-row) is dropped with a warning."""
     path_s = str(path)
-    try:
-        text = Path(path).read_text(encoding="utf-8-sig")
-    except OSError as exc:
-        raise InputError(f"cannot read: {exc.strerror}", path=path_s) from None
-    except UnicodeDecodeError:
-        raise InputError("not UTF-8 text", path=path_s) from None
-    rows = csv.reader(io.StringIO(text, newline=""))
-    try:
-        header = [h.strip() for h in next(rows)]
-    except StopIteration:
-        raise InputError("empty file: header 't,x,y,z' required", path=path_s, line=1) from None
-    for name in ("t", "x", "y", "z"):
-        if name not in header:
-            raise InputError("required column is missing from the header", path=path_s, line=1, column=name)
+    text, header, records = read_rows(path, ("t", "x", "y", "z"), empty_message="empty file: header 't,x,y,z' required")
     parser = _RowParser(path_s, header)
     unterminated = not text.endswith(("\n", "\r"))
-    pending: tuple[int, list[str]] | None = None
-    for cells in rows:
-        if pending is not None:
-            parser.add(*pending)
-        pending = (rows.line_num, cells)
-    if pending is not None:
-        if unterminated:
-            parser.add_last(*pending)
-        else:
-            parser.add(*pending)
+    for line, cells in records[:-1]:
+        parser.add(line, cells)
+    if records:
+        (parser.add_last if unterminated else parser.add)(*records[-1])
     return parser.trajectory()
 
 

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from test_mocap import motive_text
 
 from app.cli import main
@@ -477,20 +478,9 @@ def test_simulated_lab_los_over_seeds(tmp_path: Path) -> None:
 
 
 def _miluv_vectors(path: Path) -> dict[str, dict[str, np.ndarray]]:
-    """MILUV's two-level YAML of "[x, y, z]" strings, read without a YAML library."""
-    out: dict[str, dict[str, np.ndarray]] = {}
-    group = None
-    for line in path.read_text().splitlines():
-        if not line.strip() or line.lstrip().startswith("#"):
-            continue
-        key, _, value = line.strip().partition(":")
-        key = key.strip().strip('"')
-        if not line[0].isspace():
-            group = key
-            out[group] = {}
-        else:
-            out[group][key] = np.array([float(v) for v in value.strip().strip('"').strip("[]").split(",")])
-    return out
+    """MILUV's two-level YAML of "[x, y, z]" strings, read independently of the importer."""
+    data = yaml.safe_load(path.read_text())
+    return {g: {k: np.array(json.loads(v), dtype=float) for k, v in entries.items()} for g, entries in data.items()}
 
 
 @pytest.mark.data

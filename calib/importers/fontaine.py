@@ -15,7 +15,6 @@ features file's RXPACC, which equals the meta's ``rxpacc_nosat_tag``). The meta 
 
 from __future__ import annotations
 
-import csv
 import logging
 import math
 from dataclasses import dataclass
@@ -24,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from calib.atomic import make_dirs
+from calib.csvtext import read_records
 from calib.errors import InputError
 from calib.importers import ImportReport
 from calib.measurement import UwbTable
@@ -62,7 +62,8 @@ _POSITION_COLUMNS = ("x_tag", "y_tag", "z_tag", "x_anchor", "y_anchor", "z_ancho
 class _Csv:
     path: str
     header: list[str]
-    rows: list[list[str]]  # data rows; rows[i] is on line i + 2
+    rows: list[list[str]]  # data rows
+    lines: list[int]  # the file line of each
 
     def col(self, name: str) -> int:
         try:
@@ -82,24 +83,8 @@ class _Csv:
 
 
 def _read_csv(path: Path) -> _Csv:
-    path_s = str(path)
-    try:
-        with open(path, encoding="utf-8-sig", newline="") as fh:
-            rows = list(csv.reader(fh))
-    except OSError as exc:
-        raise InputError(f"cannot read: {exc.strerror}", path=path_s) from None
-    except UnicodeDecodeError:
-        raise InputError("not UTF-8 text", path=path_s) from None
-    except csv.Error as exc:
-        raise InputError(f"malformed CSV: {exc}", path=path_s) from None
-    if not rows:
-        raise InputError("empty file: a header row is required", path=path_s, line=1)
-    header = [h.strip() for h in rows[0]]
-    body = rows[1:]
-    for i, cells in enumerate(body):
-        if len(cells) != len(header):
-            raise InputError(f"expected {len(header)} fields, found {len(cells)}", path=path_s, line=i + 2)
-    return _Csv(path_s, header, body)
+    header, records = read_records(path, ())
+    return _Csv(str(path), header, [cells for _, cells in records], [line for line, _ in records])
 
 
 def _number(data: _Csv, i: int, j: int) -> float:
@@ -107,9 +92,9 @@ def _number(data: _Csv, i: int, j: int) -> float:
     try:
         v = float(cell)
     except ValueError:
-        raise InputError(f"'{cell}' is not a number", path=data.path, line=i + 2, column=data.header[j]) from None
+        raise InputError(f"'{cell}' is not a number", path=data.path, line=data.lines[i], column=data.header[j]) from None
     if not math.isfinite(v):
-        raise InputError(f"'{cell}' is not a finite number", path=data.path, line=i + 2, column=data.header[j])
+        raise InputError(f"'{cell}' is not a finite number", path=data.path, line=data.lines[i], column=data.header[j])
     return v
 
 
@@ -117,7 +102,7 @@ def _ident(data: _Csv, i: int, j: int) -> str:
     """An id cell as text: ``10.0`` and ``10`` name the same anchor."""
     cell = data.rows[i][j].strip()
     if cell == "":
-        raise InputError("id is empty", path=data.path, line=i + 2, column=data.header[j])
+        raise InputError("id is empty", path=data.path, line=data.lines[i], column=data.header[j])
     try:
         v = float(cell)
     except ValueError:
@@ -154,7 +139,7 @@ def read_fontaine_features(features_path: str | Path, meta_path: str | Path, *, 
     for i in range(n):
         cell = feat.rows[i][j_label].strip()
         if cell not in ("0", "1"):
-            raise InputError(f"'{cell}' is not 0 or 1", path=feat.path, line=i + 2, column="label")
+            raise InputError(f"'{cell}' is not 0 or 1", path=feat.path, line=feat.lines[i], column="label")
         nlos[i] = int(cell)
 
     anchor_col, j_anchor = meta.first_col(_META_ANCHOR)
@@ -166,15 +151,15 @@ def read_fontaine_features(features_path: str | Path, meta_path: str | Path, *, 
         # The files carry no row key: equal ranges and labels row by row are the evidence that they line up.
         if abs(_number(meta, i, j_range) - range_mm[i]) > 1e-6:
             raise InputError(
-                f"does not match features line {i + 2} estimated_range: the files do not line up",
-                path=meta.path, line=i + 2, column=range_col,
+                f"does not match features line {feat.lines[i]} estimated_range: the files do not line up",
+                path=meta.path, line=meta.lines[i], column=range_col,
             )
         cls = meta.rows[i][j_cls].strip().upper()
         if cls not in ("LOS", "NLOS"):
-            raise InputError(f"'{cls}' is neither LOS nor NLOS", path=meta.path, line=i + 2, column="NLOS")
+            raise InputError(f"'{cls}' is neither LOS nor NLOS", path=meta.path, line=meta.lines[i], column="NLOS")
         if (cls == "NLOS") != bool(nlos[i]):
             raise InputError(
-                f"disagrees with features line {i + 2} label {nlos[i]}", path=meta.path, line=i + 2, column="NLOS"
+                f"disagrees with features line {feat.lines[i]} label {nlos[i]}", path=meta.path, line=meta.lines[i], column="NLOS"
             )
         anchors.append(_ident(meta, i, j_anchor))
         locations.append(_ident(meta, i, j_loc))
@@ -216,11 +201,11 @@ def read_iiot19_site(meta_path: str | Path) -> Site:
         ):
             p = np.array([_number(meta, i, cols[f"{ax}_{prefix}"]) for ax in "xyz"]) / _MM_PER_M
             if key not in table:
-                table[key] = (p, i + 2)
+                table[key] = (p, meta.lines[i])
             elif not np.array_equal(table[key][0], p):
                 raise InputError(
                     f"{prefix} {key} moved: it was at {table[key][0].tolist()} m on line {table[key][1]}",
-                    path=meta.path, line=i + 2, column=f"x_{prefix}",
+                    path=meta.path, line=meta.lines[i], column=f"x_{prefix}",
                 )
     return Site(
         anchors={k: anchors[k][0] for k in sorted(anchors, key=_id_order)},

@@ -30,6 +30,7 @@ from typing import Literal
 import numpy as np
 
 from calib.atomic import make_dirs
+from calib.csvtext import read_records
 from calib.errors import InputError
 from calib.importers import ImportReport
 from calib.measurement import UwbTable, concat
@@ -333,7 +334,8 @@ def run_name(run_dir: str | Path) -> str:
 class _Table:
     path: str
     header: list[str]
-    rows: list[list[str]]  # rows[i] is on line i + 2
+    rows: list[list[str]]
+    lines: list[int]  # the file line of each row
 
     def col(self, name: str) -> int:
         if name not in self.header:
@@ -346,7 +348,7 @@ class _Table:
 
     def _fail(self, name: str, values: list[str], ok: np.ndarray, what: str) -> InputError:
         i = int(np.flatnonzero(~ok)[0])
-        return InputError(f"'{values[i]}' is not {what}", path=self.path, line=i + 2, column=name)
+        return InputError(f"'{values[i]}' is not {what}", path=self.path, line=self.lines[i], column=name)
 
     def numbers(self, name: str, *, neg_inf_missing: bool = False) -> np.ndarray:
         """A float column; with ``neg_inf_missing`` a ``-inf`` (a power the radio could not compute) becomes NaN."""
@@ -383,31 +385,15 @@ class _Table:
         d = np.diff(out)
         if np.any(d < 0):
             k = int(np.flatnonzero(d < 0)[0])
-            raise InputError("time goes backwards", path=self.path, line=k + 3, column=name)
+            raise InputError("time goes backwards", path=self.path, line=self.lines[k + 1], column=name)
         return out
 
 
 def _read_table(path: Path) -> _Table:
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except OSError as exc:
-        raise InputError(f"cannot read: {exc.strerror}", path=path) from None
-    except UnicodeDecodeError:
-        raise InputError("not UTF-8 text", path=path) from None
-    rows = list(csv.reader(io.StringIO(text, newline="")))
-    if not rows:
-        raise InputError("empty file: a header row is required", path=path, line=1)
-    header = [h.strip() for h in rows[0]]
-    body: list[list[str]] = []
-    for i, cells in enumerate(rows[1:]):
-        if not cells or all(c.strip() == "" for c in cells):
-            raise InputError("blank line inside the data", path=path, line=i + 2)
-        if len(cells) != len(header):
-            raise InputError(f"expected {len(header)} fields, found {len(cells)}", path=path, line=i + 2)
-        body.append(cells)
-    if not body:
+    header, records = read_records(path, ())
+    if not records:
         raise InputError("no data rows", path=path, line=2)
-    return _Table(str(path), header, body)
+    return _Table(str(path), header, [cells for _, cells in records], [line for line, _ in records])
 
 
 def evaluation_window_ns(
@@ -473,12 +459,12 @@ def _anchor_file(path: Path) -> tuple[str, np.ndarray, _Table]:
     if ids != {want}:
         bad = next(i for i, c in enumerate(tab.rows) if c[j_id].strip() != want)
         raise InputError(
-            f"'{tab.rows[bad][j_id]}' is not anchor {want} of the file name", path=path, line=bad + 2, column="field.id"
+            f"'{tab.rows[bad][j_id]}' is not anchor {want} of the file name", path=path, line=tab.lines[bad], column="field.id"
         )
     pos = np.column_stack([tab.numbers(f"field.{ax}") for ax in "xyz"])
     moved = np.flatnonzero(np.any(pos != pos[0], axis=1))
     if len(moved):
-        raise InputError(f"anchor {want} moves within the run", path=path, line=int(moved[0]) + 2, column="field.x")
+        raise InputError(f"anchor {want} moves within the run", path=path, line=tab.lines[int(moved[0])], column="field.x")
     return want, pos[0], tab
 
 

@@ -25,8 +25,6 @@ is not applied: ``t`` stays relative (small numbers, full float precision), and 
 
 from __future__ import annotations
 
-import csv
-import io
 import logging
 import math
 import re
@@ -38,13 +36,14 @@ import tomli_w
 from numpy.typing import NDArray
 
 from calib.atomic import make_dirs, write_text_atomic
-from calib.csvtext import read_records, read_text
+from calib.csvtext import read_records
 from calib.errors import InputError
 from calib.importers import ImportReport
 from calib.measurement import UwbTable
 from calib.pose import PoseTrack, check_unit_quaternions, float_block, read_pose_csv, write_pose_csv
 from calib.site import Site, read_site, site_to_dict
 from calib.uwbcsv import read_uwb_csv, write_uwb_csv
+from calib.yamlfile import YamlDoc, load_yaml
 
 log = logging.getLogger(__name__)
 
@@ -85,83 +84,78 @@ def _read_columns(path: Path, names: tuple[str, ...]) -> tuple[dict[str, NDArray
     return {n: arr[:, i] for i, n in enumerate(names)}, lines_arr
 
 
-_YAML_KEY = re.compile(r'^"?(?P<key>[^":#]+?)"?\s*:\s*$')
-_YAML_VECTOR = re.compile(r'^\s+"?(?P<key>[^":#]+?)"?\s*:\s*"?\[(?P<vec>[^\]]*)\]"?\s*$')
+def _vector(doc: YamlDoc, value: object, *key: str) -> NDArray[np.float64]:
+    """A 3-vector entry: MILUV writes ``"[x, y, z]"`` as a string; a YAML list of numbers is taken too."""
+    if isinstance(value, str):
+        inner = value.strip()
+        if not (inner.startswith("[") and inner.endswith("]")):
+            raise doc.error(f"'{value}' is not a list of numbers", *key)
+        inner = inner[1:-1]
+        parts = [p for p in re.split(r"[\s,]+", inner.strip()) if p]
+    elif isinstance(value, list):
+        inner, parts = ", ".join(map(str, value)), value
+    else:
+        raise doc.error(f"'{value}' is not a list of numbers", *key)
+    try:
+        vec = np.array([float(p) for p in parts], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise doc.error(f"'{inner}' is not a list of numbers", *key) from None
+    if vec.shape != (3,) or not np.all(np.isfinite(vec)):
+        raise doc.error(f"'{inner}' is not 3 finite numbers", *key)
+    return vec
 
 
 def _read_vector_map(path: Path) -> dict[str, dict[str, NDArray[np.float64]]]:
-    """MILUV's two-level YAML of 3-vectors (``anchors.yaml``, ``tags.yaml``): ``group: {id: "[x, y, z]"}``.
-
-    Only this shape is accepted (no YAML library is a dependency); anything else is an InputError naming the line.
-    """
+    """MILUV's two-level YAML of 3-vectors (``anchors.yaml``, ``tags.yaml``): ``group: {id: "[x, y, z]"}``."""
+    doc = load_yaml(path)
+    if not isinstance(doc.data, dict) or not doc.data:
+        raise doc.error("no entries" if doc.data is None else "expected top-level keys ('name:')")
     out: dict[str, dict[str, NDArray[np.float64]]] = {}
-    group: str | None = None
-    for lineno, raw in enumerate(read_text(path).splitlines(), start=1):
-        line = raw.rstrip()
-        if not line.strip() or line.lstrip().startswith("#"):
-            continue
-        if not line[0].isspace():
-            m = _YAML_KEY.match(line)
-            if m is None:
-                raise InputError("expected a top-level key ('name:')", path=path, line=lineno)
-            group = m["key"].strip()
-            out[group] = {}
-            continue
-        m = _YAML_VECTOR.match(line)
-        if m is None or group is None:
-            raise InputError("expected an indented 'id: \"[x, y, z]\"' under a key", path=path, line=lineno)
-        parts = [p for p in re.split(r"[\s,]+", m["vec"].strip()) if p]
-        try:
-            vec = np.array([float(p) for p in parts], dtype=np.float64)
-        except ValueError:
-            raise InputError(f"'{m['vec']}' is not a list of numbers", path=path, line=lineno) from None
-        if vec.shape != (3,) or not np.all(np.isfinite(vec)):
-            raise InputError(f"'{m['vec']}' is not 3 finite numbers", path=path, line=lineno)
-        out[group][m["key"].strip()] = vec
-    if not out:
-        raise InputError("no entries", path=path)
+    for group, entries in doc.data.items():
+        if entries is None:
+            entries = {}
+        if not isinstance(entries, dict):
+            raise doc.error("expected indented 'id: \"[x, y, z]\"' entries under a key", group)
+        out[str(group)] = {str(k): _vector(doc, v, group, k) for k, v in entries.items()}
     return out
 
 
 def _read_timeshift(path: Path) -> tuple[int, int]:
-    values: dict[str, int] = {}
-    for lineno, raw in enumerate(read_text(path).splitlines(), start=1):
-        if not raw.strip() or raw.lstrip().startswith("#"):
-            continue
-        m = re.match(r"^(timeshift_s|timeshift_ns)\s*:\s*(-?\d+)\s*$", raw.strip())
-        if m is None:
-            raise InputError("expected 'timeshift_s: <int>' or 'timeshift_ns: <int>'", path=path, line=lineno)
-        values[m[1]] = int(m[2])
+    doc = load_yaml(path)
+    expected = "expected 'timeshift_s: <int>' or 'timeshift_ns: <int>'"
+    if not isinstance(doc.data, dict):
+        raise doc.error(expected)
+    for key, value in doc.data.items():
+        if key not in ("timeshift_s", "timeshift_ns") or isinstance(value, bool) or not isinstance(value, int):
+            raise doc.error(expected, key)
     for key in ("timeshift_s", "timeshift_ns"):
-        if key not in values:
-            raise InputError("key is missing", path=path, column=key)
-    return values["timeshift_s"], values["timeshift_ns"]
+        if key not in doc.data:
+            raise doc.error("key is missing", column=key)
+    return doc.data["timeshift_s"], doc.data["timeshift_ns"]
 
 
 def _read_experiments(path: Path) -> dict[str, _Experiment]:
-    reader = csv.DictReader(io.StringIO(read_text(path), newline=""))
-    for name in ("experiment", "anchor_constellation"):
-        if name not in (reader.fieldnames or []):
-            raise InputError("required column is missing from the header", path=path, line=1, column=name)
+    header, records = read_records(path, ("experiment", "anchor_constellation"))
 
-    def as_int(row: dict, key: str, line: int) -> int | None:
-        cell = (row.get(key) or "").strip()
-        if cell == "":
+    def cell(cells: list[str], key: str) -> str:
+        return cells[header.index(key)].strip() if key in header else ""
+
+    def as_int(cells: list[str], key: str, line: int) -> int | None:
+        text = cell(cells, key)
+        if text == "":
             return None
         try:
-            return int(cell)
+            return int(text)
         except ValueError:
-            raise InputError(f"'{cell}' is not an integer", path=path, line=line, column=key) from None
+            raise InputError(f"'{text}' is not an integer", path=path, line=line, column=key) from None
 
-    out: dict[str, _Experiment] = {}
-    for row in reader:
-        line = reader.line_num
-        name = (row["experiment"] or "").strip()
-        out[name] = _Experiment(
-            name, (row["anchor_constellation"] or "").strip(),
-            as_int(row, "num_robots", line), as_int(row, "num_tags_per_robot", line),
+    return {
+        cell(cells, "experiment"): _Experiment(
+            cell(cells, "experiment"), cell(cells, "anchor_constellation"),
+            as_int(cells, "num_robots", line), as_int(cells, "num_tags_per_robot", line),
         )
-    return out
+        for line, cells in records
+    }
 
 
 def _id_key(s: str) -> tuple:

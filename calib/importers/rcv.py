@@ -34,7 +34,7 @@ import tomli_w
 from numpy.typing import NDArray
 
 from calib.atomic import make_dirs, write_text_atomic
-from calib.csvtext import read_records, read_text
+from calib.csvtext import read_records
 from calib.errors import InputError
 from calib.importers import ImportReport
 from calib.measurement import UwbTable
@@ -42,6 +42,7 @@ from calib.pose import PoseTrack, check_unit_quaternions, float_block, read_pose
 from calib.site import Site, read_site, site_to_dict
 from calib.trajectory import Trajectory, read_trajectory, write_trajectory
 from calib.uwbcsv import read_uwb_csv, write_uwb_csv
+from calib.yamlfile import YamlDoc, load_yaml
 
 log = logging.getLogger(__name__)
 
@@ -86,44 +87,46 @@ def _read_table(path: Path, numeric: tuple[str, ...], verbatim: tuple[str, ...] 
     return _Table(times, values, cells, [line for line, _ in records])
 
 
-_YAML_TOP = re.compile(r"^(?P<key>[A-Za-z_][\w-]*)\s*:\s*$")
-_YAML_ITEM = re.compile(r"^\s+-\s+(?P<key>[A-Za-z_]\w*)\s*:\s*$")
-_YAML_DATA = re.compile(r"^\s+data\s*:\s*\[(?P<vec>[^\]]*)\]\s*$")
+_ANCHOR_LAYOUT = "expected 'anchor<k>:' holding '- position:'/'- orientation:' items, each with 'data: [...]'"
+_VECTOR_LENGTH = {"position": 3, "orientation": 4}
+
+
+def _anchor_item(doc: YamlDoc, item: object, *key: object) -> tuple[str, NDArray[np.float64]]:
+    """One ``- position: {data: [x, y, z]}`` item of an anchor: its name and its vector."""
+    if not (isinstance(item, dict) and len(item) == 1):
+        raise doc.error(_ANCHOR_LAYOUT, *key)
+    ((name, body),) = item.items()
+    if not (isinstance(body, dict) and set(body) == {"data"} and isinstance(body["data"], list)):
+        raise doc.error(_ANCHOR_LAYOUT, *key, name)
+    data = body["data"]
+    text = ", ".join(map(str, data))
+    try:
+        vec = np.array([float(v) for v in data], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise doc.error(f"'{text}' is not a list of numbers", *key, name, "data") from None
+    want = _VECTOR_LENGTH.get(str(name))
+    if (want is not None and vec.shape != (want,)) or not np.all(np.isfinite(vec)):
+        raise doc.error(f"{name} needs {want} finite numbers, got '{text}'", *key, name, "data")
+    return str(name), vec
 
 
 def _read_anchor_yaml(path: Path) -> dict[str, dict[str, NDArray[np.float64]]]:
-    """RCV's anchor.yaml: ``anchor<k>: [- position: {data: [x, y, z]}, - orientation: {data: [qx, qy, qz, qw]}]``.
-
-    Only this shape is accepted (no YAML library is a dependency); anything else is an InputError naming the line.
-    """
+    """RCV's anchor.yaml: ``anchor<k>: [- position: {data: [x, y, z]}, - orientation: {data: [qx, qy, qz, qw]}]``."""
+    doc = load_yaml(path)
+    if doc.data is None:
+        raise doc.error("no anchors")
+    if not isinstance(doc.data, dict):
+        raise doc.error(_ANCHOR_LAYOUT)
     out: dict[str, dict[str, NDArray[np.float64]]] = {}
-    anchor: str | None = None
-    item: str | None = None
-    for lineno, raw in enumerate(read_text(path).splitlines(), start=1):
-        if not raw.strip() or raw.lstrip().startswith("#"):
-            continue
-        if (m := _YAML_TOP.match(raw)) is not None:
-            anchor, item = m["key"], None
-            out[anchor] = {}
-        elif (m := _YAML_ITEM.match(raw)) is not None and anchor is not None:
-            item = m["key"]
-        elif (m := _YAML_DATA.match(raw)) is not None and item is not None:
-            try:
-                vec = np.array([float(p) for p in m["vec"].split(",")], dtype=np.float64)
-            except ValueError:
-                raise InputError(f"'{m['vec']}' is not a list of numbers", path=path, line=lineno) from None
-            want = {"position": 3, "orientation": 4}.get(item)
-            if (want is not None and vec.shape != (want,)) or not np.all(np.isfinite(vec)):
-                raise InputError(f"{item} needs {want} finite numbers, got '{m['vec']}'", path=path, line=lineno)
-            out[anchor][item] = vec
-        else:
-            raise InputError("expected 'anchor<k>:', '- position:'/'- orientation:' or 'data: [...]'",
-                             path=path, line=lineno)
+    for anchor, items in doc.data.items():
+        if not isinstance(items, list):
+            raise doc.error(_ANCHOR_LAYOUT, anchor)
+        out[str(anchor)] = dict(_anchor_item(doc, item, anchor, i) for i, item in enumerate(items))
+    if not out:
+        raise doc.error("no anchors")
     for name, fields in out.items():
         if "position" not in fields:
             raise InputError("anchor has no position", path=path, column=name)
-    if not out:
-        raise InputError("no anchors", path=path)
     return out
 
 
