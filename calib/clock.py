@@ -1,44 +1,17 @@
 """Clock alignment between the mocap clock and the UWB host clock.
 
-Clock model (BRIEF sec. 2, ``clock.toml``)::
+Clock model (BRIEF sec. 2, ``clock.toml``): ``t_host = t_mocap + offset_s + drift_ppm * 1e-6 * (t_mocap - t0_s)``,
+``offset_s`` being the host-minus-mocap offset at the mocap instant ``t0_s``. No alignment can tell a constant
+serial/USB latency from a clock offset, so :func:`align_clocks` takes measurement instants (host stamp minus any
+known latency); the offset it returns then labels each range at the instant it was measured.
 
-    t_host = t_mocap + offset_s + drift_ppm * 1e-6 * (t_mocap - t0_s)
-
-``t0_s`` is a reference instant on the mocap clock; ``offset_s`` is the host-minus-mocap offset at that instant.
-The host stamps a range some serial and USB latency after the radio measured it. No alignment can tell a constant
-latency from a clock offset: the times given to :func:`align_clocks` should be the measurement instants on the host
-clock (host stamp minus the known latency, see :func:`calib.labels.label_measurements`); with none known, the
-estimated offset includes the latency, which is what labelling at the measurement instant needs anyway.
-
-Automatic alignment maximises the agreement between the raw ranges and the mocap distances of the same links:
-
-1. coarse: a masked, robustly normalised cross-correlation of range and mocap distance per link on a 0.1 s grid,
-   over every offset at which the two streams overlap long enough (the offset may be anything, e.g. a host clock in
-   Unix time against a take that starts at 0), ranked by its significance (correlation times the square root of
-   the overlap);
-2. fine: a truncated-quadratic agreement score on a 20 ms, then a 2 ms grid around the coarse peak;
-3. estimate: robust Gauss-Newton on offset and drift jointly with a model of each link's range bias, which is no
-   clock error. A clock error leaves the residual ``range rate x time error``, which flips sign with the direction
-   of motion and grows away from the reference instant; the bias does neither: it is a function of where the tag
-   is and how it is turned (multipath and shadowing fields of the position, the antenna pattern, the received
-   level). Per link the bias model has a constant (antenna delay, mean LoS bias), optional regressors (the DW1000's
-   bias follows the received power: RSS and FPPL, and their squares) and, given the tag's pose from mocap, cubic
-   B-splines in the tag's horizontal position, its height, and the anchor's direction in the tag's frame (the
-   spherical harmonics up to degree 2). The pose coefficients have a Gaussian prior whose variance is estimated
-   per link from the data (MacKay's evidence update), so a link whose bias does not follow the pose pays nothing
-   for the model; the links' blocks of the normal equations are eliminated one by one (Schur complement).
-   Given the first-path level too, ranges whose level lies far below their link's model of it at that pose are
-   left out: a blocked first path (above all the carrier's own body, which shadows the anchors the tag moves away
-   from) adds a late-detection excess that follows the direction of motion, as a clock offset does. A level gate
-   (Tukey weights of the residuals) takes the other NLoS stretches and gross outliers out; the rest are
-   prewhitened per link with their lag-1 autocorrelation (Prais-Winsten: what the model leaves wanders as the tag
-   moves) and weighted with Tukey biweights. The uncertainty comes from the whitened, weighted normal equations.
-
-What limits the drift on a 5-minute walk is noise the bias model cannot remove: the white range noise, and the
-noise of the reported levels, which the power regressors carry into the residuals (about 2.5 cm per dB of
-first-path-to-total ratio). On the simulator's frozen profile (``lab-los``) that is a drift sigma of about 5 ppm.
-
-The two streams must overlap and agree: otherwise :class:`~calib.errors.AlignmentError` says which.
+Automatic alignment maximises the agreement between raw ranges and the mocap distances of the same links: a coarse
+cross-correlation (the offset may be anything, e.g. Unix time against a take that starts at 0), a fine search, then
+robust Gauss-Newton on offset and drift jointly with a model of each link's range bias. The bias model is what
+keeps the drift honest: a clock error leaves ``range rate x time error``, which flips sign with the direction of
+motion and grows away from ``t0_s``, while the bias follows where the tag is and how it is turned (multipath,
+antenna pattern, received level) and does neither. Ranges whose first path was blocked (the carrier's own body
+above all) are left out, because their late-detection excess follows the direction of motion as a clock error does.
 """
 
 from __future__ import annotations
@@ -71,6 +44,14 @@ _MIN_POSE_SAMPLES = 100  # fewer samples on a link cannot carry its pose basis: 
 _BLOCKED_K_SIGMA = 3.0  # a first-path level this many noise sigmas below its link's model: blocked
 _LEVEL_PRIOR_DB = 5.0  # prior sd of the level model's pose coefficients
 _TAU_MIN_M, _TAU_MAX_M = 1e-4, 0.3  # bounds of the estimated prior sd of the bias model's pose coefficients
+# Fewer samples than this, in all or left after a gate, cannot carry an offset, a drift and the links' biases.
+_MIN_SAMPLES = 20
+_MIN_LINK_SAMPLES = 10  # fewer on one link (or at one candidate offset) give no usable median or correlation
+# DW1000 ranges are quantised at ~5 mm: a robust scale under 1 cm would make weights flip between iterations.
+_MIN_SCALE_M = 0.01
+_FINE_STEPS_S = (0.02, 0.002)  # the two fine passes' steps; the first spans +-3 coarse grid cells
+_FINE_HALF_WIDTH_S = 0.03  # the second pass's half width: +-1.5 steps of the first
+_NEGLIGIBLE_STEP_S = 1e-7  # an offset step this small ends the iterations whatever its sigma
 
 
 @dataclass(frozen=True)
@@ -164,11 +145,13 @@ def _bin_mean(t: NDArray[np.float64], v: NDArray[np.float64], t_start: float, dt
 
 
 def _coarse_offset(
-    t_host_s: NDArray[np.float64], link: NDArray[np.intp], range_m: NDArray[np.float64], n_links: int,
-    distance_fn: DistanceFn, mocap_span_s: tuple[float, float], *, grid_s: float, min_overlap_s: float,
-    min_overlap_samples: int,
-    offset_bounds_s: tuple[float, float] | None,
+    s: "_Samples", n_links: int, distance_fn: DistanceFn, mocap_span_s: tuple[float, float], config: "AlignConfig",
 ) -> tuple[float, float]:
+    """The offset at the peak of the masked, robustly normalised cross-correlation of range and mocap distance per
+    link on a ``config.grid_s`` grid, over every offset at which the streams overlap long enough, and its score."""
+    t_host_s, link, range_m, grid_s = s.t_host_s, s.link, s.range_m, config.grid_s
+    min_overlap_s, min_overlap_samples = config.min_overlap_s, config.min_overlap_samples
+    offset_bounds_s = config.offset_bounds_s
     h0, h1 = float(np.min(t_host_s)), float(np.max(t_host_s))
     m0, m1 = mocap_span_s
     na = int(math.floor((h1 - h0) / grid_s)) + 1
@@ -246,15 +229,18 @@ def _link_median(r: NDArray, link: NDArray, n_links: int) -> NDArray:
 
 
 def _fine_offset(
-    offset0: float, t_host_s: NDArray, link: NDArray, range_m: NDArray, n_links: int, distance_fn: DistanceFn,
-    *, half_width_s: float, step_s: float, tolerance_m: float,
+    offset0: float, s: "_Samples", n_links: int, distance_fn: DistanceFn, *, half_width_s: float, step_s: float,
+    tolerance_m: float,
 ) -> float:
+    """The offset within ``half_width_s`` of ``offset0``, in steps of ``step_s``, that minimises a truncated
+    quadratic of the residuals about each link's median."""
+    t_host_s, link, range_m = s.t_host_s, s.link, s.range_m
     cands = offset0 + np.arange(-half_width_s, half_width_s + step_s / 2, step_s)
     best, best_cost = offset0, math.inf
     for o in cands:
         r, _ = _residuals(ClockModel(float(o)), t_host_s, link, range_m, distance_fn)
         ok = np.isfinite(r)
-        if ok.sum() < 10:
+        if ok.sum() < _MIN_LINK_SAMPLES:
             continue
         r = r - _link_median(r, link, n_links)[link]
         # Truncated quadratic: every sample costs at most tolerance^2, so NLoS and outliers cannot pull the optimum;
@@ -270,7 +256,7 @@ def _tukey(r: NDArray[np.float64], ok: NDArray[np.bool_]) -> NDArray[np.float64]
     quantised at ~5 mm, and a tinier scale would make weights flip between iterations); 0 where not ok."""
     if not np.any(ok):
         return np.zeros(len(r))
-    scale = max(1.4826 * float(np.median(np.abs(r[ok]))), 0.01)
+    scale = max(1.4826 * float(np.median(np.abs(r[ok]))), _MIN_SCALE_M)
     u = np.where(ok, r, 0.0) / (_TUKEY_C * scale)
     return np.where(ok & (np.abs(u) < 1.0), (1.0 - u * u) ** 2, 0.0)
 
@@ -467,7 +453,7 @@ def _link_rho(res: NDArray, gate: NDArray, prev: NDArray, link: NDArray, n_links
     rho = np.zeros(n_links)
     for li in range(n_links):
         k = np.flatnonzero(pair & (link == li))
-        if len(k) < 10:
+        if len(k) < _MIN_LINK_SAMPLES:
             continue
         a, b = res[k], res[prev[k]]
         den = float(np.sum(b * b))
@@ -501,218 +487,324 @@ def _whiten_block(
     return np.where(gate[rows][:, None], xw, 0.0)
 
 
+@dataclass(frozen=True)
+class AlignConfig:
+    """How automatic alignment searches and what it accepts.
+
+    estimate_drift: fit the drift too (else offset only). offset_bounds_s: limits on the host-minus-mocap offset to
+    search, when known (default: any overlap). tolerance_m: a sample agrees when within this of the mocap distance
+    plus its link's bias model; min_inlier_fraction: the share that must agree. min_overlap_s, min_overlap_samples:
+    how long and on how many grid cells the streams must overlap at a candidate offset. grid_s: the coarse search's
+    grid. knot_spacing_m: the closest knots of the bias model's position splines. bias_prior_m: the starting prior sd
+    of the bias model's pose coefficients (then estimated from the data).
+    """
+
+    estimate_drift: bool = True
+    offset_bounds_s: tuple[float, float] | None = None
+    tolerance_m: float = 0.3
+    min_inlier_fraction: float = 0.5
+    min_overlap_s: float = 10.0
+    min_overlap_samples: int = 40
+    grid_s: float = 0.1
+    knot_spacing_m: float = 0.5
+    bias_prior_m: float = 0.1
+
+    def __post_init__(self) -> None:
+        if not (self.knot_spacing_m > 0 and self.bias_prior_m > 0):
+            raise ValueError("knot_spacing_m and bias_prior_m must be positive")
+
+
+@dataclass(frozen=True, eq=False)
+class LinkRanges:
+    """The N UWB samples to align, one per range.
+
+    t_host_s: host time (s); link: index into the ``link_names`` given to :func:`align_clocks`; range_m: raw range.
+    covariates: (N, C) per-sample nuisance regressors of the range bias, fitted per link (the DW1000's bias follows
+    the received power: RSS and FPPL, and their squares); NaN where not measured. first_path_dbm: (N,) the
+    first-path level (FPPL), NaN where not measured. exclude: (N,) samples to leave out, e.g. those known to be NLoS
+    (their excess delay is no clock signal).
+    """
+
+    t_host_s: NDArray[np.float64]
+    link: NDArray[np.intp]
+    range_m: NDArray[np.float64]
+    covariates: NDArray[np.float64] | None = None
+    first_path_dbm: NDArray[np.float64] | None = None
+    exclude: NDArray[np.bool_] | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class _Samples:
+    """The samples alignment uses: finite, not excluded, in time order (so that the serial correlation of residuals
+    is measured along each link's own sequence); covariates standardised."""
+
+    t_host_s: NDArray[np.float64]
+    link: NDArray[np.intp]
+    range_m: NDArray[np.float64]
+    cov_x: NDArray[np.float64]
+    first_path_dbm: NDArray[np.float64] | None
+
+    @classmethod
+    def of(cls, ranges: LinkRanges) -> "_Samples":
+        t_host_s = np.asarray(ranges.t_host_s, dtype=np.float64)
+        link = np.asarray(ranges.link, dtype=np.intp)
+        range_m = np.asarray(ranges.range_m, dtype=np.float64)
+        ok = np.isfinite(t_host_s) & np.isfinite(range_m)
+        if ranges.exclude is not None:
+            ok &= ~np.asarray(ranges.exclude, dtype=bool)
+        order = np.argsort(t_host_s[ok], kind="stable")
+        n = len(order)
+        cov = None if ranges.covariates is None else np.asarray(ranges.covariates)[ok][order]
+        fp = None if ranges.first_path_dbm is None else np.asarray(ranges.first_path_dbm, dtype=np.float64)[ok][order]
+        return cls(t_host_s[ok][order], link[ok][order], range_m[ok][order], _standardise(cov, n), fp)
+
+
+@dataclass(eq=False)
+class _BiasModel:
+    """Each link's nuisance range bias as it is being estimated: designs, coefficients and the prior variance of
+    the pose coefficients, re-estimated as the iterations go (MacKay's evidence update): a link whose bias does not
+    follow the pose ends with a tiny prior, and its pose columns cost no precision."""
+
+    designs: list[_LinkDesign]
+    coef: list[NDArray[np.float64]]
+    tau2: NDArray[np.float64]
+    pos: NDArray[np.intp]  # each sample's place within its link
+
+    def at(self, n: int) -> NDArray[np.float64]:
+        model = np.zeros(n)
+        for d, c in zip(self.designs, self.coef):
+            model[d.rows] = d.x @ c
+        return model
+
+
+@dataclass(frozen=True, eq=False)
+class _Step:
+    """One reweighted Gauss-Newton step on (offset, [drift]) with every link's nuisance eliminated."""
+
+    step: NDArray[np.float64]
+    schur: NDArray[np.float64]
+    solved: list[tuple[NDArray, NDArray, NDArray, NDArray] | None]
+    scale2: float
+    n_params: float
+    rw: NDArray[np.float64]  # whitened residuals
+    w: NDArray[np.float64]  # their Tukey weights
+
+
+def _initial_offset(
+    s: _Samples, n_links: int, distance_fn: DistanceFn, mocap_span_s: tuple[float, float], config: AlignConfig,
+) -> tuple[float, float, float]:
+    """(coarse offset, its score, fine offset): the cross-correlation peak, refined by the agreement score."""
+    coarse, cscore = _coarse_offset(s, n_links, distance_fn, mocap_span_s, config)
+    # Two passes (20 ms, then 2 ms steps) find the same optimum as one 2 ms pass at a tenth of the evaluations.
+    mid = _fine_offset(coarse, s, n_links, distance_fn, half_width_s=3 * config.grid_s, step_s=_FINE_STEPS_S[0],
+                       tolerance_m=config.tolerance_m)
+    fine = _fine_offset(mid, s, n_links, distance_fn, half_width_s=_FINE_HALF_WIDTH_S, step_s=_FINE_STEPS_S[1],
+                        tolerance_m=config.tolerance_m)
+    log.debug("coarse offset %.4f s (score %.3f), fine %.4f s", coarse, cscore, fine)
+    return coarse, cscore, fine
+
+
+def _bias_model(
+    s: _Samples, n_links: int, clock: ClockModel, distance_fn: DistanceFn, pose: tuple[NDArray, NDArray] | None,
+    config: AlignConfig,
+) -> _BiasModel:
+    designs = _link_designs(s.link, n_links, s.cov_x, pose, knot_spacing_m=config.knot_spacing_m)
+    pos = np.zeros(len(s.t_host_s), dtype=np.intp)
+    for d in designs:
+        pos[d.rows] = np.arange(len(d.rows))
+    res0, _ = _residuals(clock, s.t_host_s, s.link, s.range_m, distance_fn)
+    coef = [np.zeros(d.x.shape[1]) for d in designs]
+    for c, b in zip(coef, _link_median(res0, s.link, n_links)):
+        c[0] = b
+    return _BiasModel(designs, coef, np.full(n_links, config.bias_prior_m**2), pos)
+
+
+def _eliminate_links(
+    bias: _BiasModel, jw: NDArray, rw: NDArray, w: NDArray, gate: NDArray, prev: NDArray, rho: NDArray, scale2: float,
+) -> tuple[NDArray, NDArray, list[tuple[NDArray, NDArray, NDArray, NDArray] | None], float]:
+    """Normal equations of (clock, every link's nuisance): the links' blocks are independent of each other, so they
+    are eliminated link by link (Schur complement) instead of solving one large system. Priors enter times the
+    residual variance ``scale2``, as a Gaussian prior does. Returns the clock's Schur complement and gradient, each
+    link's solution (None for a link without a row: it keeps its bias) and the effective number of parameters."""
+    n_p = jw.shape[1]
+    use = w > 0
+    has_prev = gate & (prev >= 0)
+    has_prev[has_prev] &= gate[prev[has_prev]]
+    schur = (jw * w[:, None]).T @ jw
+    grad = (jw * w[:, None]).T @ rw
+    solved: list[tuple[NDArray, NDArray, NDArray, NDArray] | None] = []
+    n_params = float(n_p)
+    for li, d in enumerate(bias.designs):
+        if not np.any(use[d.rows]):
+            solved.append(None)
+            continue
+        xw = _whiten_block(d.x, d.rows, has_prev, prev, bias.pos, float(rho[li]), gate)
+        wl = w[d.rows]
+        xtw = (xw * wl[:, None]).T
+        prior = np.where(d.pose, 1.0 / bias.tau2[li], d.prior)
+        hess_l = xtw @ xw + scale2 * np.diag(prior)
+        cross = -(jw[d.rows] * wl[:, None]).T @ xw  # clock rows x nuisance columns (d res / d c = -x)
+        grad_l = -xtw @ rw[d.rows] + scale2 * prior * bias.coef[li]
+        inv_l = np.linalg.inv(hess_l)
+        sol = inv_l @ np.column_stack([cross.T, grad_l])
+        schur -= cross @ sol[:, :n_p]
+        grad -= cross @ sol[:, n_p]
+        solved.append((sol[:, :n_p], sol[:, n_p], inv_l, prior))
+        # Effective number of parameters: a coefficient the prior holds counts for less than one.
+        n_params += d.x.shape[1] - scale2 * float(np.sum(prior * np.diag(inv_l)))
+    return schur, grad, solved, n_params
+
+
+def _gauss_newton_step(
+    clock: ClockModel, s: _Samples, distance_fn: DistanceFn, bias: _BiasModel, screened: NDArray, prev: NDArray,
+    config: AlignConfig,
+) -> tuple[_Step, NDArray]:
+    """The next step from ``clock``, and the per-link lag-1 correlation of the residuals it whitened with."""
+    n_links = len(bias.designs)
+    res, jac, ok = _clock_rows(clock, s.t_host_s, s.link, s.range_m, distance_fn, t0=clock.t0_s,
+                               estimate_drift=config.estimate_drift)
+    if ok.sum() < _MIN_SAMPLES:
+        raise AlignmentError("too few UWB samples fall inside the mocap span at the estimated clock offset")
+    res = np.where(ok, res - bias.at(len(res)), 0.0)
+    # Level gate: NLoS stretches and gross outliers sit far from the mocap distance; they get no row at all.
+    gate = ok & ~screened
+    gate &= _tukey(res, gate) > 0
+    rho = _link_rho(res, gate, prev, s.link, n_links)
+    rw, jw = _whiten(res, jac, gate, prev, s.link, rho)
+    w = _tukey(rw, gate)
+    if (w > 0).sum() < _MIN_SAMPLES:
+        raise AlignmentError("the ranges do not agree with the mocap distances at any clock offset tried")
+    scale2 = max(1.4826 * float(np.median(np.abs(rw[gate]))), _MIN_SCALE_M) ** 2
+    try:
+        schur, grad, solved, n_params = _eliminate_links(bias, jw, rw, w, gate, prev, rho, scale2)
+        step = -np.linalg.solve(schur, grad)
+    except np.linalg.LinAlgError:
+        raise AlignmentError("clock offset is not observable from these data (singular normal equations)") from None
+    return _Step(step, schur, solved, scale2, n_params, rw, w), rho
+
+
+def _update_bias(bias: _BiasModel, st: _Step) -> None:
+    """The links' coefficients after the clock's step, and each link's pose prior from the evidence."""
+    for li, sol in enumerate(st.solved):
+        if sol is None:
+            continue
+        bias.coef[li] = bias.coef[li] - sol[1] - sol[0] @ st.step
+        pose_l = bias.designs[li].pose
+        if np.any(pose_l):
+            # gamma: how many pose coefficients the data determine; tau^2 = |c|^2 / gamma.
+            gamma = float(np.sum(1.0 - st.scale2 * sol[3][pose_l] * np.diag(sol[2])[pose_l]))
+            bias.tau2[li] = float(np.clip(np.sum(bias.coef[li][pose_l] ** 2) / max(gamma, 1e-3),
+                                          _TAU_MIN_M**2, _TAU_MAX_M**2))
+
+
+def _iterate(
+    clock: ClockModel, s: _Samples, distance_fn: DistanceFn, bias: _BiasModel, screened: NDArray, config: AlignConfig,
+) -> tuple[ClockModel, _Step]:
+    """Robust Gauss-Newton on the clock (and the links' bias models) until the step is lost in the noise."""
+    prev = _predecessors(s.t_host_s, s.link, len(bias.designs))
+    for it in range(_MAX_ITER):
+        st, rho = _gauss_newton_step(clock, s, distance_fn, bias, screened, prev, config)
+        _update_bias(bias, st)
+        drift_step = float(st.step[1]) if config.estimate_drift else 0.0
+        clock = ClockModel(clock.offset_s + float(st.step[0]), clock.drift_ppm + drift_step, clock.t0_s)
+        log.debug("it %d: offset %.6f s, drift %.3f ppm, rho %s, pose prior sd %s m, %d rows", it, clock.offset_s,
+                  clock.drift_ppm, np.round(rho, 2), np.round(np.sqrt(bias.tau2), 4), int((st.w > 0).sum()))
+        # Converged when the step is a small fraction of the estimate's own uncertainty: the redescending weights
+        # make the last digits wander by a few hundredths of a sigma, however long one iterates.
+        sigma = np.sqrt(np.maximum(np.diag(np.linalg.inv(st.schur)) * st.scale2, 0.0))
+        if np.all(np.abs(st.step) <= _CONVERGED_SIGMA * sigma) or abs(st.step[0]) < _NEGLIGIBLE_STEP_S:
+            break
+    return clock, st
+
+
+def _result(
+    clock: ClockModel, st: _Step, s: _Samples, distance_fn: DistanceFn, bias: _BiasModel, link_names: list[str],
+    coarse: tuple[float, float], config: AlignConfig,
+) -> AlignmentResult:
+    """Agreement and covariance at the converged estimate; AlignmentError when too few samples agree."""
+    res, _ = _residuals(clock, s.t_host_s, s.link, s.range_m, distance_fn)
+    for d, c in zip(bias.designs, bias.coef):
+        res[d.rows] -= d.x @ c
+    fin = np.isfinite(res)
+    n_used = int(fin.sum())
+    inl = fin & (np.abs(np.where(fin, res, 0.0)) <= config.tolerance_m)
+    n_inl = int(inl.sum())
+    frac = n_inl / n_used if n_used else 0.0
+    if frac < config.min_inlier_fraction:
+        raise AlignmentError(
+            f"the ranges do not agree with the mocap distances: at the best clock offset ({clock.offset_s:.3f} s) "
+            f"only {100 * frac:.0f} % of {n_used} samples lie within {config.tolerance_m:g} m "
+            f"(need {100 * config.min_inlier_fraction:.0f} %)"
+        )
+    # The whitened rows are (nearly) independent, so the weighted normal equations give the covariance directly;
+    # the Schur complement is the clock's block of their inverse.
+    rw, w = st.rw[st.w > 0], st.w[st.w > 0]
+    sigma2 = float(np.sum(w * rw * rw) / max(np.sum(w) - st.n_params, 1.0))
+    n_p = len(st.step)
+    try:
+        cov = np.linalg.inv(st.schur) * sigma2
+    except np.linalg.LinAlgError:
+        cov = np.full((n_p, n_p), np.nan)
+    drift = config.estimate_drift
+    so = math.sqrt(max(cov[0, 0], 0.0))
+    sd = math.sqrt(max(cov[1, 1], 0.0)) if drift else 0.0
+    corr = float(cov[0, 1] / (so * sd)) if drift and so > 0 and sd > 0 else 0.0
+    clock = ClockModel(clock.offset_s, clock.drift_ppm, clock.t0_s, so, sd if drift else None, corr)
+    rms = float(math.sqrt(np.mean(res[inl] ** 2))) if n_inl else math.nan
+    log.info(
+        "clock: offset %.4f +- %.4f s at mocap t0 %.3f s, drift %.2f +- %.2f ppm; %d/%d samples agree (RMS %.3f m)",
+        clock.offset_s, so, clock.t0_s, clock.drift_ppm, sd, n_inl, n_used, rms,
+    )
+    link_bias = {name: float(c[0]) for name, c in zip(link_names, bias.coef)}
+    return AlignmentResult(clock, n_used, n_inl, frac, rms, link_bias, coarse[0], coarse[1])
+
+
 def align_clocks(
-    t_host_s: NDArray[np.float64],
-    link: NDArray[np.intp],
-    range_m: NDArray[np.float64],
+    ranges: LinkRanges,
     distance_fn: DistanceFn,
     *,
     link_names: list[str],
     mocap_span_s: tuple[float, float],
-    estimate_drift: bool = True,
-    offset_bounds_s: tuple[float, float] | None = None,
-    tolerance_m: float = 0.3,
-    min_inlier_fraction: float = 0.5,
-    min_overlap_s: float = 10.0,
-    min_overlap_samples: int = 40,
-    grid_s: float = 0.1,
-    covariates: NDArray[np.float64] | None = None,
-    exclude: NDArray[np.bool_] | None = None,
     tag_pose_fn: TagPoseFn | None = None,
-    first_path_dbm: NDArray[np.float64] | None = None,
-    knot_spacing_m: float = 0.5,
-    bias_prior_m: float = 0.1,
+    config: AlignConfig = AlignConfig(),
 ) -> AlignmentResult:
     """Estimate the clock model from raw ranges and mocap distances.
 
-    t_host_s, link, range_m: (N,) per UWB sample: host time (s), link index into ``link_names``, raw range (m).
-    distance_fn: the true distance of a link at mocap times (see :data:`DistanceFn`).
-    mocap_span_s: first and last mocap time at which ``distance_fn`` can answer.
-    offset_bounds_s: limits on the host-minus-mocap offset to search, when known (default: any overlap).
-    tolerance_m: a sample agrees when within this of the mocap distance plus its link's bias model.
-    covariates: (N, C) per-sample nuisance regressors of the range bias, fitted per link (the DW1000's bias
-    follows the received power: RSS and FPPL, and their squares); NaN where not measured.
-    exclude: (N,) samples to leave out, e.g. those known to be NLoS (their excess delay is no clock signal).
+    ranges: the UWB samples (see :class:`LinkRanges`). distance_fn: the true distance of a link at mocap times
+    (see :data:`DistanceFn`). mocap_span_s: first and last mocap time at which ``distance_fn`` can answer.
     tag_pose_fn: the tag's pose at mocap times (see :data:`TagPoseFn`); with it, each link's bias is also modelled
-    as a smooth function of the tag's position (cubic B-splines at least ``knot_spacing_m`` apart) and of the
-    anchor's direction in the tag's frame, under a Gaussian prior whose sd starts at ``bias_prior_m`` and is then
-    estimated from the data.
-    first_path_dbm: (N,) the first-path level of each range (FPPL), NaN where not measured; with a pose, ranges
-    whose first path was blocked (level far below its link's model at that pose) are left out of the estimate.
+    as a smooth function of the tag's position (cubic B-splines) and of the anchor's direction in the tag's frame,
+    and, given ``ranges.first_path_dbm``, ranges whose first path was blocked (level far below its link's model at
+    that pose) are left out of the estimate.
     Raises AlignmentError when the streams do not overlap, the distance does not vary, or they do not agree
-    (inlier fraction under ``min_inlier_fraction``).
+    (inlier fraction under ``config.min_inlier_fraction``).
     """
-    if not (knot_spacing_m > 0 and bias_prior_m > 0):
-        raise ValueError("knot_spacing_m and bias_prior_m must be positive")
-    t_host_s = np.asarray(t_host_s, dtype=np.float64)
-    link = np.asarray(link, dtype=np.intp)
-    range_m = np.asarray(range_m, dtype=np.float64)
-    ok = np.isfinite(t_host_s) & np.isfinite(range_m)
-    if exclude is not None:
-        ok &= ~np.asarray(exclude, dtype=bool)
-    # Time order, so that the serial correlation of residuals is measured along each link's own sequence.
-    order = np.argsort(t_host_s[ok], kind="stable")
-    t_host_s, link, range_m = t_host_s[ok][order], link[ok][order], range_m[ok][order]
-    cov_x = _standardise(None if covariates is None else np.asarray(covariates)[ok][order], len(t_host_s))
-    fp_dbm = None if first_path_dbm is None else np.asarray(first_path_dbm, dtype=np.float64)[ok][order]
+    s = _Samples.of(ranges)
     n_links = len(link_names)
-    if len(t_host_s) < 20:
-        raise AlignmentError(f"only {len(t_host_s)} UWB sample(s) with a host time: too few to align clocks")
+    if len(s.t_host_s) < _MIN_SAMPLES:
+        raise AlignmentError(f"only {len(s.t_host_s)} UWB sample(s) with a host time: too few to align clocks")
     if not mocap_span_s[1] > mocap_span_s[0]:
         raise AlignmentError("the mocap stream has no time span to align to")
-
-    coarse, cscore = _coarse_offset(
-        t_host_s, link, range_m, n_links, distance_fn, mocap_span_s,
-        grid_s=grid_s, min_overlap_s=min_overlap_s, min_overlap_samples=min_overlap_samples,
-        offset_bounds_s=offset_bounds_s,
-    )
-    # Two passes (20 ms, then 2 ms steps) find the same optimum as one 2 ms pass at a tenth of the evaluations.
-    mid = _fine_offset(
-        coarse, t_host_s, link, range_m, n_links, distance_fn,
-        half_width_s=3 * grid_s, step_s=0.02, tolerance_m=tolerance_m,
-    )
-    fine = _fine_offset(
-        mid, t_host_s, link, range_m, n_links, distance_fn, half_width_s=0.03, step_s=0.002, tolerance_m=tolerance_m,
-    )
-    log.debug("coarse offset %.4f s (score %.3f), fine %.4f s", coarse, cscore, fine)
+    coarse, cscore, fine = _initial_offset(s, n_links, distance_fn, mocap_span_s, config)
 
     # Reference instant: the middle of the overlap on the mocap clock, where offset and drift are uncorrelated.
-    t_m = ClockModel(fine).mocap_from_host(t_host_s)
+    t_m = ClockModel(fine).mocap_from_host(s.t_host_s)
     inside = (t_m >= mocap_span_s[0]) & (t_m <= mocap_span_s[1])
-    if inside.sum() < 20:
+    if inside.sum() < _MIN_SAMPLES:
         raise AlignmentError("the UWB and mocap streams do not overlap at the best clock offset")
     t0 = float(0.5 * (t_m[inside].min() + t_m[inside].max()))
-
-    n_p = 2 if estimate_drift else 1
-    prev = _predecessors(t_host_s, link, n_links)
     clock = ClockModel(fine, 0.0, t0)  # without drift the offset is the same at every t0
+
     pose = None
     if tag_pose_fn is not None:
         # The pose at the fine offset: a millisecond later it differs by a millimetre, nothing to a smooth bias.
-        p_tag, u_tag = tag_pose_fn(t_m, link)
+        p_tag, u_tag = tag_pose_fn(t_m, s.link)
         pose = (np.asarray(p_tag, dtype=np.float64).reshape(-1, 3), np.asarray(u_tag, dtype=np.float64).reshape(-1, 3))
-    designs = _link_designs(link, n_links, cov_x, pose, knot_spacing_m=knot_spacing_m)
-    # Prior variance of each link's pose coefficients, re-estimated as the iterations go (MacKay's evidence update):
-    # a link whose bias does not follow the pose ends with a tiny prior, and its pose columns cost no precision.
-    tau2 = np.full(n_links, bias_prior_m**2)
-    screened = np.zeros(len(t_host_s), dtype=bool)
-    if pose is not None and fp_dbm is not None:
-        screened = _blocked_first_path(fp_dbm, distance_fn(t_m, link), link, n_links, pose,
-                                       knot_spacing_m=knot_spacing_m)
+    bias = _bias_model(s, n_links, clock, distance_fn, pose, config)
+    screened = np.zeros(len(s.t_host_s), dtype=bool)
+    if pose is not None and s.first_path_dbm is not None:
+        screened = _blocked_first_path(s.first_path_dbm, distance_fn(t_m, s.link), s.link, n_links, pose,
+                                       knot_spacing_m=config.knot_spacing_m)
         log.debug("first-path screen: %d of %d samples blocked", int(screened.sum()), len(screened))
-    pos = np.zeros(len(t_host_s), dtype=np.intp)  # each sample's place within its link
-    for d in designs:
-        pos[d.rows] = np.arange(len(d.rows))
-    res0, _ = _residuals(clock, t_host_s, link, range_m, distance_fn)
-    coef = [np.zeros(d.x.shape[1]) for d in designs]
-    for c, b in zip(coef, _link_median(res0, link, n_links)):
-        c[0] = b
-    rho = np.zeros(n_links)
-    schur = np.zeros((n_p, n_p))
-    rw = w = np.zeros(0)
-    n_params = n_p
-    for it in range(_MAX_ITER):
-        res, jac, ok = _clock_rows(clock, t_host_s, link, range_m, distance_fn, t0=t0, estimate_drift=estimate_drift)
-        if ok.sum() < 20:
-            raise AlignmentError("too few UWB samples fall inside the mocap span at the estimated clock offset")
-        model = np.zeros(len(res))
-        for d, c in zip(designs, coef):
-            model[d.rows] = d.x @ c
-        res = np.where(ok, res - model, 0.0)
-        # Level gate: NLoS stretches and gross outliers sit far from the mocap distance; they get no row at all.
-        gate = ok & ~screened
-        gate &= _tukey(res, gate) > 0
-        rho = _link_rho(res, gate, prev, link, n_links)
-        rw, jw = _whiten(res, jac, gate, prev, link, rho)
-        w = _tukey(rw, gate)
-        use = w > 0
-        if use.sum() < 20:
-            raise AlignmentError("the ranges do not agree with the mocap distances at any clock offset tried")
-        # Priors enter the normal equations times the residual variance, as a Gaussian prior does.
-        scale2 = max(1.4826 * float(np.median(np.abs(rw[gate]))), 0.01) ** 2
-        has_prev = gate & (prev >= 0)
-        has_prev[has_prev] &= gate[prev[has_prev]]
-        # Normal equations of (clock, every link's nuisance): the links' blocks are independent of each other, so
-        # they are eliminated link by link (Schur complement) instead of solving one large system.
-        schur = (jw * w[:, None]).T @ jw
-        grad = (jw * w[:, None]).T @ rw
-        solved: list[tuple[NDArray, NDArray, NDArray, NDArray] | None] = []
-        n_params = n_p
-        try:
-            for li, d in enumerate(designs):
-                if not np.any(use[d.rows]):
-                    solved.append(None)  # a link without a row keeps its bias
-                    continue
-                xw = _whiten_block(d.x, d.rows, has_prev, prev, pos, float(rho[li]), gate)
-                wl = w[d.rows]
-                xtw = (xw * wl[:, None]).T
-                prior = np.where(d.pose, 1.0 / tau2[li], d.prior)
-                hess_l = xtw @ xw + scale2 * np.diag(prior)
-                cross = -(jw[d.rows] * wl[:, None]).T @ xw  # clock rows x nuisance columns (d res / d c = -x)
-                grad_l = -xtw @ rw[d.rows] + scale2 * prior * coef[li]
-                inv_l = np.linalg.inv(hess_l)
-                sol = inv_l @ np.column_stack([cross.T, grad_l])
-                schur -= cross @ sol[:, :n_p]
-                grad -= cross @ sol[:, n_p]
-                solved.append((sol[:, :n_p], sol[:, n_p], inv_l, prior))
-                # Effective number of parameters: a coefficient the prior holds counts for less than one.
-                n_params += d.x.shape[1] - scale2 * float(np.sum(prior * np.diag(inv_l)))
-            step = -np.linalg.solve(schur, grad)
-        except np.linalg.LinAlgError:
-            raise AlignmentError("clock offset is not observable from these data (singular normal equations)") from None
-        for li, s in enumerate(solved):
-            if s is None:
-                continue
-            coef[li] = coef[li] - s[1] - s[0] @ step
-            pose_l = designs[li].pose
-            if np.any(pose_l):
-                # gamma: how many pose coefficients the data determine; tau^2 = |c|^2 / gamma.
-                gamma = float(np.sum(1.0 - scale2 * s[3][pose_l] * np.diag(s[2])[pose_l]))
-                tau2[li] = float(np.clip(np.sum(coef[li][pose_l] ** 2) / max(gamma, 1e-3),
-                                         _TAU_MIN_M**2, _TAU_MAX_M**2))
-        clock = ClockModel(
-            clock.offset_s + float(step[0]), clock.drift_ppm + (float(step[1]) if estimate_drift else 0.0), t0,
-        )
-        log.debug("it %d: offset %.6f s, drift %.3f ppm, rho %s, pose prior sd %s m, %d rows", it, clock.offset_s,
-                  clock.drift_ppm, np.round(rho, 2), np.round(np.sqrt(tau2), 4), int(use.sum()))
-        # Converged when the step is a small fraction of the estimate's own uncertainty: the redescending weights
-        # make the last digits wander by a few hundredths of a sigma, however long one iterates.
-        sigma = np.sqrt(np.maximum(np.diag(np.linalg.inv(schur)) * scale2, 0.0))
-        if np.all(np.abs(step) <= _CONVERGED_SIGMA * sigma) or abs(step[0]) < 1e-7:
-            break
-    rw, w = rw[w > 0], w[w > 0]
-
-    # Final residuals, agreement and covariance at the converged estimate.
-    res, _ = _residuals(clock, t_host_s, link, range_m, distance_fn)
-    for d, c in zip(designs, coef):
-        res[d.rows] -= d.x @ c
-    fin = np.isfinite(res)
-    n_used = int(fin.sum())
-    inl = fin & (np.abs(np.where(fin, res, 0.0)) <= tolerance_m)
-    n_inl = int(inl.sum())
-    frac = n_inl / n_used if n_used else 0.0
-    if frac < min_inlier_fraction:
-        raise AlignmentError(
-            f"the ranges do not agree with the mocap distances: at the best clock offset ({clock.offset_s:.3f} s) "
-            f"only {100 * frac:.0f} % of {n_used} samples lie within {tolerance_m:g} m "
-            f"(need {100 * min_inlier_fraction:.0f} %)"
-        )
-    # The whitened rows are (nearly) independent, so the weighted normal equations give the covariance directly;
-    # the Schur complement is the clock's block of their inverse.
-    sigma2 = float(np.sum(w * rw * rw) / max(np.sum(w) - n_params, 1.0))
-    try:
-        cov = np.linalg.inv(schur) * sigma2
-    except np.linalg.LinAlgError:
-        cov = np.full((n_p, n_p), np.nan)
-    so = math.sqrt(max(cov[0, 0], 0.0))
-    sd = math.sqrt(max(cov[1, 1], 0.0)) if estimate_drift else 0.0
-    corr = float(cov[0, 1] / (so * sd)) if estimate_drift and so > 0 and sd > 0 else 0.0
-    clock = ClockModel(clock.offset_s, clock.drift_ppm, t0, so, sd if estimate_drift else None, corr)
-    rms = float(math.sqrt(np.mean(res[inl] ** 2))) if n_inl else math.nan
-    log.info(
-        "clock: offset %.4f +- %.4f s at mocap t0 %.3f s, drift %.2f +- %.2f ppm; %d/%d samples agree (RMS %.3f m)",
-        clock.offset_s, so, t0, clock.drift_ppm, sd, n_inl, n_used, rms,
-    )
-    return AlignmentResult(
-        clock, n_used, n_inl, frac, rms, {name: float(c[0]) for name, c in zip(link_names, coef)}, coarse, cscore,
-    )
+    clock, st = _iterate(clock, s, distance_fn, bias, screened, config)
+    return _result(clock, st, s, distance_fn, bias, link_names, (coarse, cscore), config)

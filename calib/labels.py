@@ -32,7 +32,7 @@ from typing import Literal, Mapping
 import numpy as np
 from numpy.typing import NDArray
 
-from calib.clock import AlignmentResult, ClockModel, align_clocks
+from calib.clock import AlignmentResult, ClockModel, LinkRanges, align_clocks
 from calib.errors import AlignmentError, InputError
 from calib.measurement import UwbTable
 from calib.mocap import MocapTake
@@ -496,19 +496,14 @@ def label_measurements(
         names = [f"{t}|{a}" if t else a for t, a in link_names]
         covariates = _power_covariates(uwb)
         first_path = uwb.get("fppl_dbm") if uwb.has("fppl_dbm") else None
-        alignment = align_clocks(
-            t_measured, link, uwb.range_m, distance_fn, link_names=names, mocap_span_s=span, covariates=covariates,
-            tag_pose_fn=tag_pose_fn, first_path_dbm=first_path,
-        )
+        ranges = LinkRanges(t_measured, link, uwb.range_m, covariates=covariates, first_path_dbm=first_path)
+        alignment = align_clocks(ranges, distance_fn, link_names=names, mocap_span_s=span, tag_pose_fn=tag_pose_fn)
         if boxes:
             # Ranges through a known obstacle carry its excess delay, no clock signal: align again without them.
             blocked = _blocked(rig, boxes, uwb, alignment.clock.mocap_from_host(t_measured), max_gap_s=max_gap_s)
             if np.sum(~blocked) >= 0.2 * len(uwb):
-                alignment = align_clocks(
-                    t_measured, link, uwb.range_m, distance_fn, link_names=names, mocap_span_s=span,
-                    covariates=covariates, exclude=blocked, tag_pose_fn=tag_pose_fn,
-                    first_path_dbm=first_path,
-                )
+                alignment = align_clocks(replace(ranges, exclude=blocked), distance_fn, link_names=names,
+                                         mocap_span_s=span, tag_pose_fn=tag_pose_fn)
         clock = alignment.clock
     elif clock is None:
         if not math.isfinite(time_offset_s):

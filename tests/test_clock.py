@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from calib.clock import ClockModel, align_clocks
+from calib.clock import AlignConfig, ClockModel, LinkRanges, align_clocks
 from calib.errors import AlignmentError
 from calib.pose import PoseTrack
 
@@ -114,7 +114,7 @@ def test_known_offset_and_drift_are_recovered(offset_s: float, drift_ppm: float)
     truth = ClockModel(offset_s, drift_ppm, 100.0)
     t_host, link, rng_m = ranges(track, truth, seed=2, noise_m=0.01)
     res = align_clocks(
-        t_host, link, rng_m, distance_fn_for(track), link_names=["A0", "A1", "A2"],
+        LinkRanges(t_host, link, rng_m), distance_fn_for(track), link_names=["A0", "A1", "A2"],
         mocap_span_s=(track.t_s[0], track.t_s[-1]),
     )
     est = res.clock.rebased(100.0)
@@ -132,7 +132,7 @@ def test_robust_to_nlos_stretch_and_outliers() -> None:
     truth = ClockModel(0.45, -15.0, 120.0)
     t_host, link, rng_m = ranges(track, truth, seed=5, noise_m=0.02, outliers=0.05, nlos_stretch=True)
     res = align_clocks(
-        t_host, link, rng_m, distance_fn_for(track), link_names=["A0", "A1", "A2"],
+        LinkRanges(t_host, link, rng_m), distance_fn_for(track), link_names=["A0", "A1", "A2"],
         mocap_span_s=(track.t_s[0], track.t_s[-1]),
     )
     est = res.clock.rebased(120.0)
@@ -151,8 +151,8 @@ def test_uwb_longer_than_mocap_and_drift_off() -> None:
     link = np.concatenate([np.zeros(len(early), dtype=int), link])
     rng_m = np.concatenate([np.full(len(early), 4.2), rng_m])
     res = align_clocks(
-        t_host, link, rng_m, distance_fn_for(track), link_names=["A0", "A1", "A2"],
-        mocap_span_s=(track.t_s[0], track.t_s[-1]), estimate_drift=False,
+        LinkRanges(t_host, link, rng_m), distance_fn_for(track), link_names=["A0", "A1", "A2"],
+        mocap_span_s=(track.t_s[0], track.t_s[-1]), config=AlignConfig(estimate_drift=False),
     )
     assert abs(res.clock.offset_s + 2.0) < 0.002
     assert res.clock.drift_ppm == 0.0 and res.clock.drift_sigma_ppm is None
@@ -164,7 +164,7 @@ def test_error_when_nothing_matches() -> None:
     t_host, link, rng_m = ranges(other, ClockModel(0.3), seed=10)
     with pytest.raises(AlignmentError, match="do not agree"):
         align_clocks(
-            t_host, link, rng_m, distance_fn_for(track), link_names=["A0", "A1", "A2"],
+            LinkRanges(t_host, link, rng_m), distance_fn_for(track), link_names=["A0", "A1", "A2"],
             mocap_span_s=(track.t_s[0], track.t_s[-1]),
         )
 
@@ -174,12 +174,12 @@ def test_error_when_streams_do_not_overlap() -> None:
     t_host, link, rng_m = ranges(track, ClockModel(0.0), seed=12)
     with pytest.raises(AlignmentError, match="do not overlap"):
         align_clocks(
-            t_host, link, rng_m, distance_fn_for(track), link_names=["A0", "A1", "A2"],
-            mocap_span_s=(track.t_s[0], track.t_s[-1]), offset_bounds_s=(500.0, 600.0),
+            LinkRanges(t_host, link, rng_m), distance_fn_for(track), link_names=["A0", "A1", "A2"],
+            mocap_span_s=(track.t_s[0], track.t_s[-1]), config=AlignConfig(offset_bounds_s=(500.0, 600.0)),
         )
     with pytest.raises(AlignmentError, match="too few"):
         align_clocks(
-            t_host[:5], link[:5], rng_m[:5], distance_fn_for(track), link_names=["A0", "A1", "A2"],
+            LinkRanges(t_host[:5], link[:5], rng_m[:5]), distance_fn_for(track), link_names=["A0", "A1", "A2"],
             mocap_span_s=(track.t_s[0], track.t_s[-1]),
         )
 
@@ -189,7 +189,7 @@ def test_error_when_tag_stands_still() -> None:
     t_host, link, rng_m = ranges(track, ClockModel(0.2), seed=14)
     with pytest.raises(AlignmentError, match="not observable"):
         align_clocks(
-            t_host, link, rng_m, distance_fn_for(track), link_names=["A0", "A1", "A2"],
+            LinkRanges(t_host, link, rng_m), distance_fn_for(track), link_names=["A0", "A1", "A2"],
             mocap_span_s=(track.t_s[0], track.t_s[-1]),
         )
 
@@ -219,8 +219,8 @@ def test_a_pose_dependent_bias_is_modelled_not_taken_for_the_clock() -> None:
     truth = ClockModel(0.3, 20.0, 120.0)
     t_host, link, rng_m = pose_biased_ranges(track, truth, seed=11)
     kw = dict(link_names=["A0", "A1", "A2"], mocap_span_s=(track.t_s[0], track.t_s[-1]))
-    plain = align_clocks(t_host, link, rng_m, distance_fn_for(track), **kw).clock.rebased(120.0)
-    posed = align_clocks(t_host, link, rng_m, distance_fn_for(track), tag_pose_fn=pose_fn_for(track), **kw)
+    plain = align_clocks(LinkRanges(t_host, link, rng_m), distance_fn_for(track), **kw).clock.rebased(120.0)
+    posed = align_clocks(LinkRanges(t_host, link, rng_m), distance_fn_for(track), tag_pose_fn=pose_fn_for(track), **kw)
     est = posed.clock.rebased(120.0)
     # Left in the residuals the bias is noise three times the white noise; modelled, the drift is three times
     # better determined, and still within its own uncertainty.
@@ -235,8 +235,8 @@ def test_the_pose_model_costs_nothing_where_the_bias_does_not_follow_the_pose() 
     truth = ClockModel(0.32, 25.0, 100.0)
     t_host, link, rng_m = ranges(track, truth, seed=2, noise_m=0.01)
     kw = dict(link_names=["A0", "A1", "A2"], mocap_span_s=(track.t_s[0], track.t_s[-1]))
-    plain = align_clocks(t_host, link, rng_m, distance_fn_for(track), **kw).clock
-    posed = align_clocks(t_host, link, rng_m, distance_fn_for(track), tag_pose_fn=pose_fn_for(track), **kw).clock
+    plain = align_clocks(LinkRanges(t_host, link, rng_m), distance_fn_for(track), **kw).clock
+    posed = align_clocks(LinkRanges(t_host, link, rng_m), distance_fn_for(track), tag_pose_fn=pose_fn_for(track), **kw).clock
     # Its prior, estimated from the data, shrinks to nothing: the clock comes out as without it.
     assert posed.drift_sigma_ppm < 1.05 * plain.drift_sigma_ppm
     assert abs(posed.rebased(100.0).drift_ppm - plain.rebased(100.0).drift_ppm) < 0.2 * plain.drift_sigma_ppm
@@ -261,8 +261,15 @@ def test_ranges_with_a_blocked_first_path_are_left_out() -> None:
         levels.append(-75.0 - 20.0 * np.log10(d) + rng.normal(0.0, 0.7, len(d)) - np.where(away, 10.0, 0.0))
     t_host, link, rng_m, fppl = (np.concatenate(v) for v in (ts, links, rs, levels))
     kw = dict(link_names=["A0", "A1", "A2"], mocap_span_s=(track.t_s[0], track.t_s[-1]), tag_pose_fn=pose_fn_for(track))
-    fooled = align_clocks(t_host, link, rng_m, distance_fn_for(track), **kw).clock.rebased(120.0)
+    fooled = align_clocks(LinkRanges(t_host, link, rng_m), distance_fn_for(track), **kw).clock.rebased(120.0)
     assert abs(fooled.offset_s - 0.45) > 0.02
-    est = align_clocks(t_host, link, rng_m, distance_fn_for(track), first_path_dbm=fppl, **kw).clock.rebased(120.0)
+    est = align_clocks(LinkRanges(t_host, link, rng_m, first_path_dbm=fppl), distance_fn_for(track), **kw).clock.rebased(120.0)
     assert abs(est.offset_s - 0.45) < 0.002 and abs(est.offset_s - 0.45) < 4 * est.offset_sigma_s
     assert abs(est.drift_ppm + 15.0) < 3 * est.drift_sigma_ppm
+
+
+def test_config_refuses_a_non_positive_spline_spacing_or_prior() -> None:
+    with pytest.raises(ValueError, match="positive"):
+        AlignConfig(knot_spacing_m=0.0)
+    with pytest.raises(ValueError, match="positive"):
+        AlignConfig(bias_prior_m=-0.1)
