@@ -404,22 +404,86 @@ def _power_covariates(uwb: UwbTable) -> NDArray[np.float64] | None:
     return np.column_stack(cols + [c * c for c in centred])
 
 
-def label_measurements(
-    uwb: UwbTable,
-    take: MocapTake,
-    site: Site,
-    *,
-    time_offset_s: float | None = None,
-    nlos: NlosMode = 0,
-    session: str = "",
-    max_gap_s: float = 0.05,
-    bodies: Mapping[str, str] | None = None,
-    clock: ClockModel | None = None,
-    latency_s: float = 0.0,
-) -> tuple[UwbTable, LabelReport]:
-    """Label UWB ranges with mocap truth.
+def _auto_alignment(
+    uwb: UwbTable, rig: Rig, boxes: list[Box], t_measured: NDArray[np.float64], *, max_gap_s: float,
+) -> AlignmentResult:
+    """The clock from the data (:func:`calib.clock.align_clocks`), with the tag's pose for the bias model; ranges
+    through a known obstacle are left out of a second pass."""
+    link_names, link = _links(uwb)
+    tag_of_link = [k[0] for k in link_names]
+    p_anchor_link = np.array([rig.anchors_site[k[1]] for k in link_names], dtype=np.float64).reshape(-1, 3)
+    links_of_tag = {tag: np.flatnonzero([t == tag for t in tag_of_link]) for tag in rig.tags}
 
-    uwb: measurements with host times ``t``; take: rigid-body tracks (site frame, mocap clock).
+    def distance_fn(t_mocap_s: NDArray, li: NDArray) -> NDArray:
+        out = np.full(len(t_mocap_s), np.nan)
+        for tag, ant in rig.tags.items():
+            m = np.isin(li, links_of_tag[tag])
+            if np.any(m):
+                p, _ = ant.positions_at(t_mocap_s[m], max_gap_s=max_gap_s)
+                out[m] = np.linalg.norm(p - p_anchor_link[li[m]], axis=1)
+        return out
+
+    # The tag's pose, for the alignment's model of the range bias (calib.clock.TagPoseFn).
+    def tag_pose_fn(t_mocap_s: NDArray, li: NDArray) -> tuple[NDArray, NDArray]:
+        p_out = np.full((len(t_mocap_s), 3), np.nan)
+        u_out = np.full((len(t_mocap_s), 3), np.nan)
+        for tag, ant in rig.tags.items():
+            m = np.flatnonzero(np.isin(li, links_of_tag[tag]))
+            if len(m) == 0:
+                continue
+            p, ok = ant.positions_at(t_mocap_s[m], max_gap_s=max_gap_s)
+            m, p = m[ok], p[ok]
+            if len(m) == 0:
+                continue
+            to_anchor = p_anchor_link[li[m]] - p
+            to_anchor /= np.maximum(np.linalg.norm(to_anchor, axis=1, keepdims=True), 1e-9)
+            p_out[m] = p
+            q = ant.track.interpolate(t_mocap_s[m]).q_xyzw
+            # the inverse rotation takes site vectors into the tag's body frame
+            u_out[m] = rotate(q, to_anchor, inverse=True)
+        return p_out, u_out
+
+    spans = [(a.track.t_s[0], a.track.t_s[-1]) for a in rig.tags.values() if len(a.track)]
+    if not spans:
+        raise AlignmentError("the tag's rigid body is never tracked in the mocap take")
+    span = (float(min(s[0] for s in spans)), float(max(s[1] for s in spans)))
+    names = [f"{t}|{a}" if t else a for t, a in link_names]
+    covariates = _power_covariates(uwb)
+    first_path = uwb.get("fppl_dbm") if uwb.has("fppl_dbm") else None
+    ranges = LinkRanges(t_measured, link, uwb.range_m, covariates=covariates, first_path_dbm=first_path)
+    alignment = align_clocks(ranges, distance_fn, link_names=names, mocap_span_s=span, tag_pose_fn=tag_pose_fn)
+    if boxes:
+        # Ranges through a known obstacle carry its excess delay, no clock signal: align again without them.
+        blocked = _blocked(rig, boxes, uwb, alignment.clock.mocap_from_host(t_measured), max_gap_s=max_gap_s)
+        if np.sum(~blocked) >= 0.2 * len(uwb):
+            alignment = align_clocks(replace(ranges, exclude=blocked), distance_fn, link_names=names,
+                                     mocap_span_s=span, tag_pose_fn=tag_pose_fn)
+    return alignment
+
+
+def _outside_tracks(rig: Rig, tag: NDArray, t_mocap_s: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """Samples before the first or after the last frame of their tag's track: never extrapolated."""
+    outside = np.zeros(len(tag), dtype=bool)
+    for name, ant in rig.tags.items():
+        m = tag == name
+        if len(ant.track) == 0:
+            outside |= m
+            continue
+        outside |= m & ((t_mocap_s < ant.track.t_s[0]) | (t_mocap_s > ant.track.t_s[-1]))
+    return outside
+
+
+def _groups(table: UwbTable, session: str, several_tags: bool) -> list[str]:
+    """``<session>/<anchor>``, or ``<session>/<tag>/<anchor>`` with several tags."""
+    prefix = f"{session}/" if session else ""
+    pairs = zip(table.tag.tolist(), table.anchor.tolist())
+    return [f"{prefix}{t}/{a}" if several_tags else f"{prefix}{a}" for t, a in pairs]
+
+
+@dataclass(frozen=True)
+class LabelOptions:
+    """How :func:`label_measurements` labels.
+
     time_offset_s: host-minus-mocap clock offset (no drift); clock: a full clock model instead (offset and drift,
     e.g. a previous alignment's); neither aligns automatically (:func:`calib.clock.align_clocks`).
     latency_s: how long after the radio's measurement the host stamps it (serial and USB). Each range is labelled at
@@ -427,9 +491,40 @@ def label_measurements(
     the data whatever latency is given; the latency only splits it into the clock offset and itself.
     nlos: 0 or 1 for the whole session (the paper's protocol), or "geometry" from the site's obstacles.
     session: the ``group`` prefix; groups are ``<session>/<anchor>`` (``<session>/<tag>/<anchor>`` with several tags).
+    max_gap_s: ranges inside a mocap gap longer than this are dropped. bodies: UWB id -> mocap rigid body.
+    """
+
+    time_offset_s: float | None = None
+    nlos: NlosMode = 0
+    session: str = ""
+    max_gap_s: float = 0.05
+    bodies: Mapping[str, str] | None = None
+    clock: ClockModel | None = None
+    latency_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (self.max_gap_s > 0 and math.isfinite(self.max_gap_s)):
+            raise ValueError(f"max_gap_s must be a positive number, got {self.max_gap_s!r}")
+        if self.nlos not in (0, 1, "geometry"):
+            raise ValueError(f"nlos must be 0, 1 or 'geometry', got {self.nlos!r}")
+        if not math.isfinite(self.latency_s):
+            raise ValueError("latency_s must be finite")
+        if self.time_offset_s is not None and self.clock is not None:
+            raise ValueError("give time_offset_s or clock, not both")
+        if self.time_offset_s is not None and not math.isfinite(self.time_offset_s):
+            raise ValueError("time_offset_s must be finite")
+
+
+def label_measurements(
+    uwb: UwbTable, take: MocapTake, site: Site, options: LabelOptions = LabelOptions(),
+) -> tuple[UwbTable, LabelReport]:
+    """Label UWB ranges with mocap truth.
+
+    uwb: measurements with host times ``t``; take: rigid-body tracks (site frame, mocap clock).
     Returns the labelled rows (dropped ones counted in the report, never silently) and the report.
     Raises AlignmentError when the streams do not overlap or do not agree; InputError for unusable inputs.
     """
+    nlos, max_gap_s, latency_s = options.nlos, options.max_gap_s, options.latency_s
     if len(uwb) == 0:
         raise InputError("no UWB measurements to label", path=uwb.source)
     t_host = uwb.t_s
@@ -437,88 +532,25 @@ def label_measurements(
         k = int(np.flatnonzero(~np.isfinite(t_host))[0])
         raise InputError(f"row {k + 1}: labelling needs a host time for every measurement", path=uwb.source,
                          column="t")
-    if not (max_gap_s > 0 and math.isfinite(max_gap_s)):
-        raise ValueError(f"max_gap_s must be a positive number, got {max_gap_s!r}")
-    if nlos not in (0, 1, "geometry"):
-        raise ValueError(f"nlos must be 0, 1 or 'geometry', got {nlos!r}")
     if nlos == "geometry" and not site.obstacles:
         raise InputError("--nlos geometry needs an [obstacles] table in the site file", column="obstacles")
     boxes = obstacle_boxes(site.obstacles) if nlos == "geometry" else []  # bad geometry fails before any work
     tag_ids = sorted(set(uwb.tag.tolist()))
     anchor_ids = sorted(set(uwb.anchor.tolist()))
-    rig = resolve_rig(take, site, tag_ids=tag_ids, anchor_ids=anchor_ids, bodies=bodies)
+    rig = resolve_rig(take, site, tag_ids=tag_ids, anchor_ids=anchor_ids, bodies=options.bodies)
 
-    if not math.isfinite(latency_s):
-        raise ValueError("latency_s must be finite")
-    if time_offset_s is not None and clock is not None:
-        raise ValueError("give time_offset_s or clock, not both")
     t_measured = t_host - latency_s  # on the host clock
     alignment = None
-    if clock is None and time_offset_s is None:
-        link_names, link = _links(uwb)
-        tag_of_link = [k[0] for k in link_names]
-        p_anchor_link = np.array([rig.anchors_site[k[1]] for k in link_names], dtype=np.float64).reshape(-1, 3)
-        links_of_tag = {tag: np.flatnonzero([t == tag for t in tag_of_link]) for tag in rig.tags}
-
-        def distance_fn(t_mocap_s: NDArray, li: NDArray) -> NDArray:
-            out = np.full(len(t_mocap_s), np.nan)
-            for tag, ant in rig.tags.items():
-                m = np.isin(li, links_of_tag[tag])
-                if np.any(m):
-                    p, _ = ant.positions_at(t_mocap_s[m], max_gap_s=max_gap_s)
-                    out[m] = np.linalg.norm(p - p_anchor_link[li[m]], axis=1)
-            return out
-
-        # The tag's pose, for the alignment's model of the range bias (calib.clock.TagPoseFn).
-        def tag_pose_fn(t_mocap_s: NDArray, li: NDArray) -> tuple[NDArray, NDArray]:
-            p_out = np.full((len(t_mocap_s), 3), np.nan)
-            u_out = np.full((len(t_mocap_s), 3), np.nan)
-            for tag, ant in rig.tags.items():
-                m = np.flatnonzero(np.isin(li, links_of_tag[tag]))
-                if len(m) == 0:
-                    continue
-                p, ok = ant.positions_at(t_mocap_s[m], max_gap_s=max_gap_s)
-                m, p = m[ok], p[ok]
-                if len(m) == 0:
-                    continue
-                to_anchor = p_anchor_link[li[m]] - p
-                to_anchor /= np.maximum(np.linalg.norm(to_anchor, axis=1, keepdims=True), 1e-9)
-                p_out[m] = p
-                q = ant.track.interpolate(t_mocap_s[m]).q_xyzw
-                # the inverse rotation takes site vectors into the tag's body frame
-                u_out[m] = rotate(q, to_anchor, inverse=True)
-            return p_out, u_out
-
-        spans = [(a.track.t_s[0], a.track.t_s[-1]) for a in rig.tags.values() if len(a.track)]
-        if not spans:
-            raise AlignmentError("the tag's rigid body is never tracked in the mocap take")
-        span = (float(min(s[0] for s in spans)), float(max(s[1] for s in spans)))
-        names = [f"{t}|{a}" if t else a for t, a in link_names]
-        covariates = _power_covariates(uwb)
-        first_path = uwb.get("fppl_dbm") if uwb.has("fppl_dbm") else None
-        ranges = LinkRanges(t_measured, link, uwb.range_m, covariates=covariates, first_path_dbm=first_path)
-        alignment = align_clocks(ranges, distance_fn, link_names=names, mocap_span_s=span, tag_pose_fn=tag_pose_fn)
-        if boxes:
-            # Ranges through a known obstacle carry its excess delay, no clock signal: align again without them.
-            blocked = _blocked(rig, boxes, uwb, alignment.clock.mocap_from_host(t_measured), max_gap_s=max_gap_s)
-            if np.sum(~blocked) >= 0.2 * len(uwb):
-                alignment = align_clocks(replace(ranges, exclude=blocked), distance_fn, link_names=names,
-                                         mocap_span_s=span, tag_pose_fn=tag_pose_fn)
+    clock = options.clock
+    if clock is None and options.time_offset_s is None:
+        alignment = _auto_alignment(uwb, rig, boxes, t_measured, max_gap_s=max_gap_s)
         clock = alignment.clock
     elif clock is None:
-        if not math.isfinite(time_offset_s):
-            raise ValueError("time_offset_s must be finite")
-        clock = ClockModel(float(time_offset_s))
+        clock = ClockModel(float(options.time_offset_s))
 
     t_mocap = clock.mocap_from_host(t_measured)
     true_m, valid = true_ranges(rig, t_mocap, uwb.tag, uwb.anchor, max_gap_s=max_gap_s)
-    outside = np.zeros(len(uwb), dtype=bool)  # never extrapolated: before the first or after the last frame
-    for tag, ant in rig.tags.items():
-        m = uwb.tag == tag
-        if len(ant.track) == 0:
-            outside |= m
-            continue
-        outside |= m & ((t_mocap < ant.track.t_s[0]) | (t_mocap > ant.track.t_s[-1]))
+    outside = _outside_tracks(rig, uwb.tag, t_mocap)
     in_gap = ~valid & ~outside
     n_valid = int(valid.sum())
     if n_valid == 0:
@@ -532,11 +564,7 @@ def label_measurements(
         nlos_lab = _blocked(rig, boxes, out, t_mocap[valid], max_gap_s=max_gap_s).astype(np.int8)
     else:
         nlos_lab = np.full(len(out), int(nlos), dtype=np.int8)
-    several = len(tag_ids) > 1
-    prefix = f"{session}/" if session else ""
-    groups = [
-        f"{prefix}{t}/{a}" if several else f"{prefix}{a}" for t, a in zip(out.tag.tolist(), out.anchor.tolist())
-    ]
+    groups = _groups(out, options.session, len(tag_ids) > 1)
     out = out.with_columns(true_range_m=true_m[valid], nlos=nlos_lab, group=groups)
     agree = _agreement(out)
     if alignment is None and agree < 0.5:

@@ -236,7 +236,8 @@ def test_the_pose_model_costs_nothing_where_the_bias_does_not_follow_the_pose() 
     t_host, link, rng_m = ranges(track, truth, seed=2, noise_m=0.01)
     kw = dict(link_names=["A0", "A1", "A2"], mocap_span_s=(track.t_s[0], track.t_s[-1]))
     plain = align_clocks(LinkRanges(t_host, link, rng_m), distance_fn_for(track), **kw).clock
-    posed = align_clocks(LinkRanges(t_host, link, rng_m), distance_fn_for(track), tag_pose_fn=pose_fn_for(track), **kw).clock
+    posed = align_clocks(LinkRanges(t_host, link, rng_m), distance_fn_for(track), tag_pose_fn=pose_fn_for(track),
+                         **kw).clock
     # Its prior, estimated from the data, shrinks to nothing: the clock comes out as without it.
     assert posed.drift_sigma_ppm < 1.05 * plain.drift_sigma_ppm
     assert abs(posed.rebased(100.0).drift_ppm - plain.rebased(100.0).drift_ppm) < 0.2 * plain.drift_sigma_ppm
@@ -263,7 +264,8 @@ def test_ranges_with_a_blocked_first_path_are_left_out() -> None:
     kw = dict(link_names=["A0", "A1", "A2"], mocap_span_s=(track.t_s[0], track.t_s[-1]), tag_pose_fn=pose_fn_for(track))
     fooled = align_clocks(LinkRanges(t_host, link, rng_m), distance_fn_for(track), **kw).clock.rebased(120.0)
     assert abs(fooled.offset_s - 0.45) > 0.02
-    est = align_clocks(LinkRanges(t_host, link, rng_m, first_path_dbm=fppl), distance_fn_for(track), **kw).clock.rebased(120.0)
+    fp_ranges = LinkRanges(t_host, link, rng_m, first_path_dbm=fppl)
+    est = align_clocks(fp_ranges, distance_fn_for(track), **kw).clock.rebased(120.0)
     assert abs(est.offset_s - 0.45) < 0.002 and abs(est.offset_s - 0.45) < 4 * est.offset_sigma_s
     assert abs(est.drift_ppm + 15.0) < 3 * est.drift_sigma_ppm
 

@@ -19,6 +19,7 @@ from calib.clock import ClockModel
 from calib.errors import AlignmentError, InputError
 from calib.labels import (
     AntennaTrack,
+    LabelOptions,
     label_measurements,
     obstacle_boxes,
     resolve_rig,
@@ -98,7 +99,8 @@ def test_true_range_is_exact_and_nothing_is_extrapolated() -> None:
     t_out = np.array([-0.5, -0.01, 10.2, 12.0])  # before the take, after it
     t = np.sort(np.concatenate([t_in, t_out]))
     anchors = [str(1 + i % 3) for i in range(len(t))]
-    labelled, report = label_measurements(uwb_at(t, anchors, 0.25), take, site, time_offset_s=0.25, session="s1")
+    labelled, report = label_measurements(uwb_at(t, anchors, 0.25), take, site,
+        LabelOptions(time_offset_s=0.25, session="s1"))
     assert report.n_in == 304 and report.n_outside_mocap == 4 and report.n_in_gap == 0
     assert report.n_labelled == 300 == len(labelled)
     p_tag = exact_antenna(labelled.t_s - 0.25)
@@ -119,8 +121,7 @@ def test_samples_inside_long_mocap_gaps_are_dropped_and_counted() -> None:
     bodies["Tag"] = tag.select(~(long_gap | short_gap))
     t = np.array([1.0, 4.1, 4.2, 4.25, 6.015, 8.0])
     labelled, report = label_measurements(
-        uwb_at(t, ["1"] * 6, 0.0), MocapTake(bodies), site, time_offset_s=0.0, nlos=1,
-    )
+        uwb_at(t, ["1"] * 6, 0.0), MocapTake(bodies), site, LabelOptions(time_offset_s=0.0, nlos=1))
     assert report.n_in_gap == 3 and report.n_outside_mocap == 0
     np.testing.assert_allclose(labelled.t_s, [1.0, 6.015, 8.0])
     assert np.all(labelled.nlos == 1)
@@ -130,8 +131,7 @@ def test_samples_inside_long_mocap_gaps_are_dropped_and_counted() -> None:
         labelled.true_range_m, np.linalg.norm(exact_antenna(labelled.t_s) - p_anchor, axis=1), atol=1e-9
     )
     with_limit, rep2 = label_measurements(
-        uwb_at(t, ["1"] * 6, 0.0), MocapTake(bodies), site, time_offset_s=0.0, max_gap_s=0.5,
-    )
+        uwb_at(t, ["1"] * 6, 0.0), MocapTake(bodies), site, LabelOptions(time_offset_s=0.0, max_gap_s=0.5))
     assert rep2.n_in_gap == 0 and len(with_limit) == 6
 
 
@@ -145,7 +145,8 @@ def test_binding_by_body_slash_tag_keys_and_explicit_bodies() -> None:
     )
     t = np.array([1.0, 1.0, 2.0, 3.0])
     uwb = UwbTable.from_arrays(t=t, tag=["10", "11", "10", "11"], anchor=["0", "0", "9", "9"], range_m=np.ones(4))
-    labelled, report = label_measurements(uwb, take, site, time_offset_s=0.0, session="x", bodies={"9": "pillar"})
+    labelled, report = label_measurements(uwb, take, site,
+        LabelOptions(time_offset_s=0.0, session="x", bodies={"9": "pillar"}))
     assert {k: v.body for k, v in report.rig.tags.items()} == {"10": "ifo001", "11": "ifo001"}
     np.testing.assert_allclose(report.rig.tags["11"].lever_arm_m, [-0.17, 0.15, -0.05])
     at = robot.interpolate(t)
@@ -162,19 +163,19 @@ def test_unbound_radios_are_input_errors() -> None:
     take, site = uniform_take(3.0)
     uwb = uwb_at(np.array([1.0, 2.0]), ["1", "7"], 0.0)
     with pytest.raises(InputError, match="anchor '7'"):
-        label_measurements(uwb, take, site, time_offset_s=0.0)
+        label_measurements(uwb, take, site, LabelOptions(time_offset_s=0.0))
     only_anchors = MocapTake({k: v for k, v in take.bodies.items() if k != "Tag"} | {"Extra": take.bodies["Tag"],
                                                                                         "Other": take.bodies["Tag"]})
     with pytest.raises(InputError, match="no mocap body for the tag"):
-        label_measurements(uwb_at(np.array([1.0]), ["1"], 0.0), only_anchors, site, time_offset_s=0.0)
+        label_measurements(uwb_at(np.array([1.0]), ["1"], 0.0), only_anchors, site, LabelOptions(time_offset_s=0.0))
     with pytest.raises(InputError, match="host time"):
-        label_measurements(uwb_at(np.array([np.nan]), ["1"], 0.0), take, site, time_offset_s=0.0)
+        label_measurements(uwb_at(np.array([np.nan]), ["1"], 0.0), take, site, LabelOptions(time_offset_s=0.0))
 
 
 def test_given_offset_without_overlap_is_an_alignment_error() -> None:
     take, site = uniform_take(3.0)
     with pytest.raises(AlignmentError, match="do not overlap"):
-        label_measurements(uwb_at(np.array([1.0, 2.0]), ["1", "2"], 0.0), take, site, time_offset_s=100.0)
+        label_measurements(uwb_at(np.array([1.0, 2.0]), ["1", "2"], 0.0), take, site, LabelOptions(time_offset_s=100.0))
 
 
 def test_a_given_offset_that_disagrees_is_warned_about(caplog: pytest.LogCaptureFixture) -> None:
@@ -183,9 +184,10 @@ def test_a_given_offset_that_disagrees_is_warned_about(caplog: pytest.LogCapture
     # Ranges that are the true distances when the host clock runs 0.25 s ahead of mocap.
     d = np.linalg.norm(exact_antenna(t) - antenna_of_anchor("1"), axis=1)
     uwb = UwbTable.from_arrays(t=t + 0.25, anchor=["1"] * len(t), range_m=d + 0.1)
-    _, good = label_measurements(uwb, take, site, time_offset_s=0.25)
+    _, good = label_measurements(uwb, take, site, LabelOptions(time_offset_s=0.25))
     assert good.agreement_fraction == 1.0 and "is the offset right" not in caplog.text
-    _, bad = label_measurements(uwb, take, site, time_offset_s=-1.75)  # 2 s off: the tag is 1.7 m elsewhere
+    _, bad = label_measurements(uwb, take, site,
+        LabelOptions(time_offset_s=-1.75))  # 2 s off: the tag is 1.7 m elsewhere
     assert bad.agreement_fraction < 0.5 and "is the offset right" in caplog.text
 
 
@@ -230,11 +232,12 @@ def test_nlos_from_obstacle_geometry() -> None:
     site = Site(anchors=site.anchors, lever_arms_m=site.lever_arms_m,
                 obstacles={"wall": {"center": [1.0, 2.0, 1.5], "size": [0.1, 8.0, 3.0]}})
     t = np.array([1.0, 2.0, 5.0, 8.0])
-    labelled, _ = label_measurements(uwb_at(t, ["1"] * 4, 0.0), take, site, time_offset_s=0.0, nlos="geometry")
+    labelled, _ = label_measurements(uwb_at(t, ["1"] * 4, 0.0), take, site,
+        LabelOptions(time_offset_s=0.0, nlos="geometry"))
     np.testing.assert_array_equal(labelled.nlos, [1, 1, 0, 0])
     with pytest.raises(InputError, match="obstacles"):
-        label_measurements(uwb_at(t, ["1"] * 4, 0.0), take, Site(anchors=site.anchors), time_offset_s=0.0,
-                           nlos="geometry")
+        label_measurements(uwb_at(t, ["1"] * 4, 0.0), take, Site(anchors=site.anchors),
+            LabelOptions(time_offset_s=0.0, nlos="geometry"))
 
 
 def wander(duration_s: float, seed: int) -> PoseTrack:
@@ -275,7 +278,7 @@ def test_auto_alignment_and_geometry_labels_with_a_wall() -> None:
     t = np.concatenate(ts)
     order = np.argsort(t, kind="stable")
     uwb = UwbTable.from_arrays(t=t[order], anchor=np.asarray(an, dtype=object)[order], range_m=np.concatenate(rs)[order])
-    labelled, report = label_measurements(uwb, MocapTake(bodies), site, nlos="geometry", session="g")
+    labelled, report = label_measurements(uwb, MocapTake(bodies), site, LabelOptions(nlos="geometry", session="g"))
     est = report.clock
     assert abs(est.offset_s - offset_s) < 0.002 and abs(est.offset_s - offset_s) < 4 * est.offset_sigma_s
     assert 0.1 < labelled.nlos.mean() < 0.6  # some, not all, ranges are behind the wall
@@ -460,7 +463,7 @@ def test_simulated_lab_los_over_seeds(tmp_path: Path) -> None:
         simulate("lab-los", run, seed=seed)
         take = read_mocap(run / "mocap.csv", up_axis="y")  # the simulator's site says [mocap] up_axis = "Y"
         labelled, report = label_measurements(read_measurements(run / "uwb.log"), take, read_site(run / "site.toml"),
-                                              latency_s=latency_s)
+            LabelOptions(latency_s=latency_s))
         injected, est = _sim_clock(run), report.clock
         rms = float(np.sqrt(np.mean(_joined_diff(labelled, read_uwb_csv(run / "labels.uwb.csv")) ** 2)))
         rows.append((est.drift_ppm - injected.drift_ppm, est.drift_sigma_ppm,
@@ -501,7 +504,7 @@ def test_miluv_gt_range_is_reproduced(miluv_dir: Path) -> None:
             anchor=[r["to_id"] for r in rows], range_m=[float(r["range_raw"]) for r in rows],
         )
         gt = np.array([float(r["gt_range"]) for r in rows])
-        labelled, report = label_measurements(uwb, take, site, time_offset_s=0.0, max_gap_s=0.1)
+        labelled, report = label_measurements(uwb, take, site, LabelOptions(time_offset_s=0.0, max_gap_s=0.1))
         keep = np.isin(uwb.t_s, labelled.t_s)
         assert report.n_labelled >= 0.95 * report.n_in
         diffs.append(labelled.true_range_m - gt[keep])

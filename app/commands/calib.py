@@ -12,7 +12,7 @@ from app.commands.calib_site import register_site
 from calib.atomic import check_output_file
 from calib.clockfile import read_clock
 from calib.errors import InputError
-from calib.labels import LabelReport, label_measurements, site_with_survey
+from calib.labels import LabelOptions, LabelReport, label_measurements, site_with_survey
 from calib.mocap import read_mocap
 from calib.site import read_site, write_site
 from calib.uwbcsv import read_measurements, write_uwb_csv
@@ -189,8 +189,9 @@ def run(args: argparse.Namespace) -> int:
         if target is not None:
             check_output_file(target)
     labelled, report = label_measurements(
-        uwb, take, site, time_offset_s=args.time_offset, nlos=args.nlos, session=session,
-        max_gap_s=args.max_gap, bodies=bodies, clock=clock, latency_s=args.latency,
+        uwb, take, site,
+        LabelOptions(time_offset_s=args.time_offset, nlos=args.nlos, session=session, max_gap_s=args.max_gap,
+                     bodies=bodies, clock=clock, latency_s=args.latency),
     )
     write_uwb_csv(labelled, out)
     site_out = None

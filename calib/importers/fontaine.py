@@ -92,7 +92,8 @@ def _number(data: _Csv, i: int, j: int) -> float:
     try:
         v = float(cell)
     except ValueError:
-        raise InputError(f"'{cell}' is not a number", path=data.path, line=data.lines[i], column=data.header[j]) from None
+        raise InputError(f"'{cell}' is not a number", path=data.path, line=data.lines[i],
+                         column=data.header[j]) from None
     if not math.isfinite(v):
         raise InputError(f"'{cell}' is not a finite number", path=data.path, line=data.lines[i], column=data.header[j])
     return v
@@ -159,7 +160,8 @@ def read_fontaine_features(features_path: str | Path, meta_path: str | Path, *, 
             raise InputError(f"'{cls}' is neither LOS nor NLOS", path=meta.path, line=meta.lines[i], column="NLOS")
         if (cls == "NLOS") != bool(nlos[i]):
             raise InputError(
-                f"disagrees with features line {feat.lines[i]} label {nlos[i]}", path=meta.path, line=meta.lines[i], column="NLOS"
+                f"disagrees with features line {feat.lines[i]} label {nlos[i]}", path=meta.path, line=meta.lines[i],
+                column="NLOS",
             )
         anchors.append(_ident(meta, i, j_anchor))
         locations.append(_ident(meta, i, j_loc))

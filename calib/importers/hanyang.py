@@ -459,12 +459,14 @@ def _anchor_file(path: Path) -> tuple[str, np.ndarray, _Table]:
     if ids != {want}:
         bad = next(i for i, c in enumerate(tab.rows) if c[j_id].strip() != want)
         raise InputError(
-            f"'{tab.rows[bad][j_id]}' is not anchor {want} of the file name", path=path, line=tab.lines[bad], column="field.id"
+            f"'{tab.rows[bad][j_id]}' is not anchor {want} of the file name", path=path, line=tab.lines[bad],
+            column="field.id",
         )
     pos = np.column_stack([tab.numbers(f"field.{ax}") for ax in "xyz"])
     moved = np.flatnonzero(np.any(pos != pos[0], axis=1))
     if len(moved):
-        raise InputError(f"anchor {want} moves within the run", path=path, line=tab.lines[int(moved[0])], column="field.x")
+        raise InputError(f"anchor {want} moves within the run", path=path, line=tab.lines[int(moved[0])],
+                         column="field.x")
     return want, pos[0], tab
 
 
