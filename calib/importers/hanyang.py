@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
+from numpy.typing import NDArray
 
 from calib.atomic import make_dirs
 from calib.csvtext import read_records
@@ -147,6 +148,88 @@ def _clean_static_row(
     return None if drop else out
 
 
+_Plan = list[tuple[str, int, str, str]]  # (file column, index, destination, role)
+
+
+def _static_plan(header: list[str], path: str) -> _Plan:
+    """Which file column goes where, and in which role (the roles decide what a bad cell does, see StaticCleaning)."""
+    idx: dict[str, int] = {}
+    for name in (*_STATIC_REQUIRED, *_STATIC_REGISTERS, *_STATIC_EXTRAS, *_STATIC_CONSTANTS):
+        if name not in header:
+            raise InputError("required column is missing from the header", path=path, line=1, column=name)
+        idx[name] = header.index(name)
+    plan = [(name, idx[name], dst, "required") for name, dst in _STATIC_REQUIRED.items()]
+    plan += [(name, idx[name], dst, "register") for name, dst in _STATIC_REGISTERS.items()]
+    plan += [(name, idx[name], dst, "extra") for name, dst in _STATIC_EXTRAS.items()]
+    plan += [(name, idx[name], dst, "constant") for name, dst in _STATIC_CONSTANTS.items()]
+    return plan
+
+
+def _static_rows(
+    lines: list[str], plan: _Plan, n_fields: int, path: str, dropped: Counter, spliced: Counter,
+) -> tuple[NDArray[np.float64], list[int]]:
+    """The plan's columns of every usable data row (NUL lines, footers, blank rows and -inf rows dropped and
+    counted, other bad cells emptied where their role allows), and the file line of each."""
+    jidx = [j for _, j, _, _ in plan]
+    rows: list[list[float]] = []
+    kept_lines: list[int] = []
+    nan_row = [math.nan] * len(plan)
+    for lineno, raw_line in enumerate(lines[1:], start=2):
+        if "\x00" in raw_line:
+            dropped[NUL_LINE] += 1
+            continue
+        text = raw_line.rstrip("\r")
+        if text[:1].isalpha() and _FOOTER_RE.match(text):
+            dropped[FOOTER] += 1
+            continue
+        if not text.replace(",", "").strip():
+            dropped[BLANK] += 1
+            continue
+        cells = _split(text)
+        if len(cells) != n_fields:
+            raise InputError(f"expected {n_fields} fields, found {len(cells)}", path=path, line=lineno)
+        try:
+            rows.append([float(cells[j]) for j in jidx])
+        except ValueError:
+            rows.append(nan_row)  # cleaned below with the rows holding inf or nan
+        kept_lines.append(lineno)
+    arr = np.array(rows, dtype=np.float64).reshape(-1, len(plan))
+    keep = np.ones(len(arr), dtype=bool)
+    for i in np.flatnonzero(~np.all(np.isfinite(arr), axis=1)).tolist():
+        line = kept_lines[i]
+        cells = _split(lines[line - 1].rstrip("\r"))
+        cleaned = _clean_static_row([_float_cell(cells[j].strip()) for j in jidx], plan, cells, path, line, spliced)
+        if cleaned is None:
+            dropped[NEG_INF] += 1
+            keep[i] = False
+        else:
+            arr[i] = cleaned
+    return arr[keep], [ln for ln, k in zip(kept_lines, keep) if k]
+
+
+def _static_constants(cols: list[NDArray], plan: _Plan, kept_lines: list[int], path: str) -> dict[str, str]:
+    """The value of each column that must hold one value per file (anchor id, channel), as text; "" for no rows."""
+    n = len(kept_lines)
+    const: dict[str, str] = {}
+    for k, (name, _, _, role) in enumerate(plan):
+        if role != "constant":
+            continue
+        vals, first = np.unique(cols[k], return_index=True)
+        good = np.isfinite(vals)
+        order = np.argsort(first[good])
+        seen = {float(v): kept_lines[int(f)] for v, f in zip(vals[good][order], first[good][order])}
+        if len(seen) > 1:
+            (a, la), (b, lb) = list(seen.items())[:2]
+            raise InputError(
+                f"one static pair per file, but {_format_cell(b)} follows {_format_cell(a)} (line {la})",
+                path=path, line=lb, column=name,
+            )
+        if n and not seen:
+            raise InputError("no row gives a usable value", path=path, column=name)
+        const[name] = _format_cell(next(iter(seen))) if seen else ""
+    return const
+
+
 def read_hanyang_static(path: str | Path, *, group: str | None = None) -> tuple[UwbTable, StaticCleaning]:
     """One static file, cleaned: (table, what was dropped or emptied). The table may have 0 rows.
 
@@ -172,61 +255,9 @@ def read_hanyang_static(path: str | Path, *, group: str | None = None) -> tuple[
     dropped: Counter = Counter()
     spliced: Counter = Counter()
     header = [h.strip() for h in lines[0].rstrip("\r").split(",")]
-    idx: dict[str, int] = {}
-    for name in (*_STATIC_REQUIRED, *_STATIC_REGISTERS, *_STATIC_EXTRAS, *_STATIC_CONSTANTS):
-        if name not in header:
-            raise InputError("required column is missing from the header", path=path_s, line=1, column=name)
-        idx[name] = header.index(name)
-    # Column plan: (file column, index, destination, role). Roles decide what a bad cell does (see StaticCleaning).
-    plan = [(name, idx[name], dst, "required") for name, dst in _STATIC_REQUIRED.items()]
-    plan += [(name, idx[name], dst, "register") for name, dst in _STATIC_REGISTERS.items()]
-    plan += [(name, idx[name], dst, "extra") for name, dst in _STATIC_EXTRAS.items()]
-    plan += [(name, idx[name], dst, "constant") for name, dst in _STATIC_CONSTANTS.items()]
-    jidx = [j for _, j, _, _ in plan]
-    n_fields = len(header)
-    rows: list[list[float]] = []
-    kept_lines: list[int] = []
-    nan_row = [math.nan] * len(plan)
-    for lineno, raw_line in enumerate(lines[1:], start=2):
-        if "\x00" in raw_line:
-            dropped[NUL_LINE] += 1
-            continue
-        text = raw_line.rstrip("\r")
-        if text[:1].isalpha() and _FOOTER_RE.match(text):
-            dropped[FOOTER] += 1
-            continue
-        if not text.replace(",", "").strip():
-            dropped[BLANK] += 1
-            continue
-        cells = _split(text)
-        if len(cells) != n_fields:
-            raise InputError(f"expected {n_fields} fields, found {len(cells)}", path=path_s, line=lineno)
-        try:
-            rows.append([float(cells[j]) for j in jidx])
-        except ValueError:
-            rows.append(nan_row)  # cleaned below with the rows holding inf or nan
-        kept_lines.append(lineno)
-    arr = np.array(rows, dtype=np.float64).reshape(-1, len(plan))
-    keep = np.ones(len(arr), dtype=bool)
-    for i in np.flatnonzero(~np.all(np.isfinite(arr), axis=1)).tolist():
-        line = kept_lines[i]
-        cells = _split(lines[line - 1].rstrip("\r"))
-        cleaned = _clean_static_row([_float_cell(cells[j].strip()) for j in jidx], plan, cells, path_s, line, spliced)
-        if cleaned is None:
-            dropped[NEG_INF] += 1
-            keep[i] = False
-        else:
-            arr[i] = cleaned
-    arr = arr[keep]
-    kept_lines = [ln for ln, k in zip(kept_lines, keep) if k]
+    plan = _static_plan(header, path_s)
+    arr, kept_lines = _static_rows(lines, plan, len(header), path_s, dropped, spliced)
     cols = [arr[:, k] for k in range(len(plan))]
-    constants: dict[str, dict[float, int]] = {}  # file column -> {value: first line}
-    for k, (name, _, _, role) in enumerate(plan):
-        if role == "constant":
-            vals, first = np.unique(cols[k], return_index=True)
-            good = np.isfinite(vals)
-            order = np.argsort(first[good])
-            constants[name] = {float(v): kept_lines[int(f)] for v, f in zip(vals[good][order], first[good][order])}
     values = {dst: cols[k] for k, (_, _, dst, role) in enumerate(plan) if role in ("required", "register")}
     extras = {
         dst: ["" if not math.isfinite(v) else _format_cell(v) for v in cols[k].tolist()]
@@ -235,17 +266,7 @@ def read_hanyang_static(path: str | Path, *, group: str | None = None) -> tuple[
     n = len(values["range_m"])
     if len(lines) == 1:
         dropped[HEADER_ONLY] += 1
-    const: dict[str, str] = {}
-    for name, seen in constants.items():
-        if len(seen) > 1:
-            (a, la), (b, lb) = list(seen.items())[:2]
-            raise InputError(
-                f"one static pair per file, but {_format_cell(b)} follows {_format_cell(a)} (line {la})",
-                path=path_s, line=lb, column=name,
-            )
-        if n and not seen:
-            raise InputError("no row gives a usable value", path=path_s, column=name)
-        const[name] = _format_cell(next(iter(seen))) if seen else ""
+    const = _static_constants(cols, plan, kept_lines, path_s)
     t = np.asarray(values["t"])
     if n > 1 and np.any(np.diff(t) < 0):
         k = int(np.flatnonzero(np.diff(t) < 0)[0]) + 1

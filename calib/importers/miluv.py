@@ -254,24 +254,21 @@ def import_dataset(src: Path, out: Path) -> ImportReport:
     return report
 
 
-def _import_run(
-    exp: _Experiment,
-    robot_dir: Path,
-    run_out: Path,
-    *,
-    anchors: dict[str, NDArray[np.float64]],
-    tag_arms: dict[str, dict[str, NDArray[np.float64]]],
-    tag_owner: dict[str, str],
-    timeshift: tuple[int, int],
-    report: ImportReport,
-) -> tuple[NDArray, NDArray]:
-    robot = robot_dir.name
-    if robot not in tag_arms:
-        raise InputError(f"robot '{robot}' has no tags in config/tags.yaml", path=robot_dir)
-    uwb_path = robot_dir / "uwb_range.csv"
-    cols, lines = _read_columns(uwb_path, _UWB_COLUMNS)
-    from_ids = [_id_str(v) for v in cols["from_id"]]
-    to_ids = [_id_str(v) for v in cols["to_id"]]
+@dataclass(frozen=True, eq=False)
+class _RobotRanges:
+    """A robot's tag-to-anchor rows of uwb_range.csv: which rows, their tag and anchor, and what was set aside."""
+
+    keep: NDArray[np.bool_]
+    tags: list[str]
+    anchors: list[str]
+    n_tag_to_tag: int
+    n_tag_initiated: int
+
+
+def _robot_ranges(
+    exp: _Experiment, robot: str, from_ids: list[str], to_ids: list[str], lines: NDArray, *,
+    anchors: dict[str, NDArray[np.float64]], tag_owner: dict[str, str], path: Path,
+) -> _RobotRanges:
     keep = np.zeros(len(lines), dtype=bool)
     tags: list[str] = []
     anchor_ids: list[str] = []
@@ -288,51 +285,24 @@ def _import_run(
             bad = "from_id" if a not in tag_owner and a not in anchors else "to_id"
             raise InputError(
                 f"id '{a if bad == 'from_id' else b}' is neither a tag (tags.yaml) nor an anchor of set "
-                f"'{exp.constellation}'", path=uwb_path, line=int(lines[k]), column=bad,
+                f"'{exp.constellation}'", path=path, line=int(lines[k]), column=bad,
             )
         if tag_owner[tag] != robot:
             raise InputError(
-                f"tag {tag} belongs to {tag_owner[tag]}, not {robot}", path=uwb_path, line=int(lines[k]),
+                f"tag {tag} belongs to {tag_owner[tag]}, not {robot}", path=path, line=int(lines[k]),
                 column="from_id" if tag == a else "to_id",
             )
         keep[k] = True
         tags.append(tag)
         anchor_ids.append(anchor)
     n_tag_initiated = sum(1 for k in np.flatnonzero(keep) if from_ids[k] in tag_owner)
-    sel = {n: v[keep] for n, v in cols.items()}
-    n = int(keep.sum())
-    table = UwbTable.from_arrays(
-        t=sel["timestamp"],
-        tag=tags,
-        anchor=anchor_ids,
-        range_m=sel["range_raw"],
-        rss_dbm=np.full(n, np.nan),
-        fppl_dbm=sel["fpp1"],
-        true_range_m=sel["gt_range"],
-        nlos=np.full(n, -1, dtype=np.int8),
-        extra={
-            "range_miluv_m": _fmt(sel["range"]),
-            "range_std_miluv_m": _fmt(sel["std"]),
-            "fpp2_dbm": _fmt(sel["fpp2"]),
-        },
-        source=str(uwb_path),
-    )
-    used_tags = sorted(set(tags) | {t for t in from_ids + to_ids if tag_owner.get(t) == robot}, key=_id_key)
-    if exp.num_tags_per_robot is not None and exp.num_tags_per_robot != len(used_tags):
-        report.notes.append(
-            f"{exp.name}/{robot}: experiments.csv says {exp.num_tags_per_robot} tag(s) per robot, "
-            f"ranges come from {len(used_tags)}"
-        )
+    return _RobotRanges(keep, tags, anchor_ids, n_t2t, n_tag_initiated)
 
-    mocap_path = robot_dir / "mocap.csv"
-    mc, mocap_lines = _read_columns(mocap_path, _MOCAP_COLUMNS)
-    pose = PoseTrack(
-        mc["timestamp"],
-        np.column_stack([mc["pose.position.x"], mc["pose.position.y"], mc["pose.position.z"]]),
-        np.column_stack([mc[f"pose.orientation.{c}"] for c in "xyzw"]),
-    )
-    check_unit_quaternions(pose.q_xyzw, path=mocap_path, lines=mocap_lines, column="pose.orientation.w")
 
+def _robot_site_text(
+    exp: _Experiment, robot: str, used_tags: list[str], *, anchors: dict[str, NDArray[np.float64]],
+    tag_arms: dict[str, dict[str, NDArray[np.float64]]], timeshift: tuple[int, int],
+) -> str:
     # A robot carries up to two tags: "<body>/<tag>" names the mocap body (its pose file) and the tag (uwb.csv `tag`)
     site = Site(
         anchors={a: anchors[a] for a in sorted(anchors, key=_id_key)},
@@ -358,13 +328,73 @@ def _import_run(
         f"Obstacles: config/ does not say which anchors they shield (the devkit's example: {_DEVKIT_OBSTACLES});",
         "  uwb.csv leaves nlos empty.",
     ]
+    return _site_text(site, header)
+
+
+def _read_robot_pose(mocap_path: Path) -> PoseTrack:
+    mc, mocap_lines = _read_columns(mocap_path, _MOCAP_COLUMNS)
+    pose = PoseTrack(
+        mc["timestamp"],
+        np.column_stack([mc["pose.position.x"], mc["pose.position.y"], mc["pose.position.z"]]),
+        np.column_stack([mc[f"pose.orientation.{c}"] for c in "xyzw"]),
+    )
+    check_unit_quaternions(pose.q_xyzw, path=mocap_path, lines=mocap_lines, column="pose.orientation.w")
+    return pose
+
+
+def _import_run(
+    exp: _Experiment,
+    robot_dir: Path,
+    run_out: Path,
+    *,
+    anchors: dict[str, NDArray[np.float64]],
+    tag_arms: dict[str, dict[str, NDArray[np.float64]]],
+    tag_owner: dict[str, str],
+    timeshift: tuple[int, int],
+    report: ImportReport,
+) -> tuple[NDArray, NDArray]:
+    robot = robot_dir.name
+    if robot not in tag_arms:
+        raise InputError(f"robot '{robot}' has no tags in config/tags.yaml", path=robot_dir)
+    uwb_path = robot_dir / "uwb_range.csv"
+    cols, lines = _read_columns(uwb_path, _UWB_COLUMNS)
+    from_ids = [_id_str(v) for v in cols["from_id"]]
+    to_ids = [_id_str(v) for v in cols["to_id"]]
+    rr = _robot_ranges(exp, robot, from_ids, to_ids, lines, anchors=anchors, tag_owner=tag_owner, path=uwb_path)
+    sel = {n: v[rr.keep] for n, v in cols.items()}
+    n = int(rr.keep.sum())
+    table = UwbTable.from_arrays(
+        t=sel["timestamp"],
+        tag=rr.tags,
+        anchor=rr.anchors,
+        range_m=sel["range_raw"],
+        rss_dbm=np.full(n, np.nan),
+        fppl_dbm=sel["fpp1"],
+        true_range_m=sel["gt_range"],
+        nlos=np.full(n, -1, dtype=np.int8),
+        extra={
+            "range_miluv_m": _fmt(sel["range"]),
+            "range_std_miluv_m": _fmt(sel["std"]),
+            "fpp2_dbm": _fmt(sel["fpp2"]),
+        },
+        source=str(uwb_path),
+    )
+    used_tags = sorted(set(rr.tags) | {t for t in from_ids + to_ids if tag_owner.get(t) == robot}, key=_id_key)
+    if exp.num_tags_per_robot is not None and exp.num_tags_per_robot != len(used_tags):
+        report.notes.append(
+            f"{exp.name}/{robot}: experiments.csv says {exp.num_tags_per_robot} tag(s) per robot, "
+            f"ranges come from {len(used_tags)}"
+        )
+    pose = _read_robot_pose(robot_dir / "mocap.csv")
+
     make_dirs(run_out)
     uwb_out = run_out / "uwb.csv"
     pose_out = run_out / "mocap" / f"{robot}.pose.csv"
     site_out = run_out / "site.toml"
     write_uwb_csv(table, uwb_out)
     write_pose_csv(pose, pose_out)
-    write_text_atomic(site_out, _site_text(site, header))
+    write_text_atomic(site_out, _robot_site_text(exp, robot, used_tags, anchors=anchors, tag_arms=tag_arms,
+                                                 timeshift=timeshift))
 
     # Rows are measured on what the project's readers load back, not on what was meant to be written.
     back = read_uwb_csv(uwb_out)
@@ -374,17 +404,17 @@ def _import_run(
     report.written += [uwb_out, pose_out, site_out]
     report.rows[f"{rel}/uwb.csv"] = len(back)
     report.rows[f"{rel}/mocap/{robot}.pose.csv"] = len(back_pose)
-    report.dropped["tag-to-tag range (set aside)"] += n_t2t
+    report.dropped["tag-to-tag range (set aside)"] += rr.n_tag_to_tag
 
     bias = back.range_m - back.true_range_m
     bias_miluv = np.asarray([float(v) for v in back.extra["range_miluv_m"]]) - back.true_range_m
     mean, rmse = _stats(bias)
     check = _recompute_gt_range(back, back_pose, back_site, robot)
     report.notes.append(
-        f"{rel}: {len(back)} tag-to-anchor rows (tags {', '.join(used_tags)}; {n_tag_initiated} tag-initiated), "
-        f"{n_t2t} tag-to-tag set aside; raw bias mean {mean:.3f} m, RMSE {rmse:.3f} m; {check}"
+        f"{rel}: {len(back)} tag-to-anchor rows (tags {', '.join(used_tags)}; {rr.n_tag_initiated} tag-initiated), "
+        f"{rr.n_tag_to_tag} tag-to-tag set aside; raw bias mean {mean:.3f} m, RMSE {rmse:.3f} m; {check}"
     )
-    log.info("%s: %d rows, %d tag-to-tag set aside", rel, len(back), n_t2t)
+    log.info("%s: %d rows, %d tag-to-tag set aside", rel, len(back), rr.n_tag_to_tag)
     return bias, bias_miluv
 
 

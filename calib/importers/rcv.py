@@ -168,47 +168,47 @@ def import_dataset(src: Path, out: Path) -> ImportReport:
     return report
 
 
-def _import_sequence(seq_dir: Path, run_out: Path, report: ImportReport) -> NDArray:
-    anchors_yaml = _read_anchor_yaml(seq_dir / "anchor.yaml")
+def _read_ranges(seq_dir: Path, anchors_yaml: dict[str, dict[str, NDArray]]) -> list[tuple[str, _Table]]:
+    """Every ``anchor_<k>.csv`` of a sequence, in anchor order, as (k, table)."""
     anchor_files = sorted(
         (p for p in seq_dir.glob("anchor_*.csv") if re.fullmatch(r"anchor_\d+\.csv", p.name)),
         key=lambda p: int(p.stem.split("_")[1]),
     )
     if not anchor_files:
         raise InputError("no anchor_<k>.csv files", path=seq_dir)
-    gt = _read_table(seq_dir / "gt.csv", _POSE_COLUMNS)
-    if len(gt.times) < 2:
-        raise InputError("needs at least two poses", path=seq_dir / "gt.csv")
-    ranges: list[tuple[str, Path, _Table]] = []
+    ranges: list[tuple[str, _Table]] = []
     for path in anchor_files:
         anchor = path.stem.split("_")[1]
         if f"anchor{anchor}" not in anchors_yaml:
             raise InputError(f"anchor{anchor} is not in anchor.yaml", path=path)
-        ranges.append((anchor, path, _read_table(path, _RANGE_COLUMNS + _POSE_COLUMNS, ("Address",) + _POSE_COLUMNS)))
-    t0 = min([gt.times[0]] + [tab.times[0] for _, _, tab in ranges if tab.times])
+        ranges.append((anchor, _read_table(path, _RANGE_COLUMNS + _POSE_COLUMNS, ("Address",) + _POSE_COLUMNS)))
+    return ranges
 
-    anchor_col = np.concatenate([np.full(len(tab.lines), a, dtype=object) for a, _, tab in ranges])
-    t = np.concatenate([_seconds(tab.times, t0) for _, _, tab in ranges])
-    values = np.concatenate([tab.values for _, _, tab in ranges])
-    verbatim = {n: sum((tab.cells[n] for _, _, tab in ranges), []) for n in ("Address",) + _POSE_COLUMNS}
+
+def _merged_table(ranges: list[tuple[str, _Table]], t0: dt.datetime, source: Path) -> UwbTable:
+    """The anchors' ranges as one table in time order, t in s since ``t0``."""
+    anchor_col = np.concatenate([np.full(len(tab.lines), a, dtype=object) for a, tab in ranges])
+    t = np.concatenate([_seconds(tab.times, t0) for _, tab in ranges])
+    values = np.concatenate([tab.values for _, tab in ranges])
+    verbatim = {n: sum((tab.cells[n] for _, tab in ranges), []) for n in ("Address",) + _POSE_COLUMNS}
     # Stable: equal stamps keep anchor-file order, so the merge is deterministic.
     order = np.argsort(t, kind="stable")
     extra = {"address": [verbatim["Address"][k] for k in order]}
     extra.update({e: [verbatim[c][k] for k in order] for e, c in zip(_POSE_EXTRAS, _POSE_COLUMNS)})
-    n = len(t)
-    table = UwbTable.from_arrays(
+    return UwbTable.from_arrays(
         t=t[order],
         anchor=anchor_col[order],
         range_m=values[order, 0],
         rss_dbm=values[order, 1],
-        fppl_dbm=np.full(n, np.nan),
+        fppl_dbm=np.full(len(t), np.nan),
         extra=extra,
-        source=str(seq_dir),
+        source=str(source),
     )
-    t_gt = _seconds(gt.times, t0)
-    pose = PoseTrack(t_gt, gt.values[:, 0:3].copy(), gt.values[:, 3:7].copy())
-    check_unit_quaternions(pose.q_xyzw, path=seq_dir / "gt.csv", lines=gt.lines, column="Orientation W")
-    anchor_ids = sorted((name[len("anchor"):] for name in anchors_yaml), key=lambda s: int(s) if s.isdigit() else s)
+
+
+def _rcv_site(seq_dir: Path, anchors_yaml: dict[str, dict[str, NDArray]], anchor_ids: list[str],
+              t0: dt.datetime) -> str:
+    """site.toml's text: the anchors of anchor.yaml, their orientations and t0 under [rcv]."""
     site = Site(
         anchors={a: anchors_yaml[f"anchor{a}"]["position"] for a in anchor_ids},
         frame="ENU",
@@ -228,6 +228,43 @@ def _import_sequence(seq_dir: Path, run_out: Path, report: ImportReport) -> NDAr
         "[rcv] t0_wall_clock: the wall-clock stamp (no zone in the data) of t = 0 in uwb.csv, truth.csv, mocap/.",
         "[rcv.anchor_q_xyzw]: the anchors' mocap orientations, kept as published.",
     ]
+    return _site_text(site, header)
+
+
+def _bias_note(back: UwbTable, back_pose: PoseTrack, back_site: Site, anchor_ids: list[str],
+               rel: str) -> tuple[NDArray, str]:
+    """The raw bias against the tag pose of each row, and the report's line on it."""
+    p_tag = np.column_stack([np.asarray(back.extra[e], dtype=np.float64) for e in _POSE_EXTRAS[:3]])
+    truth_m = np.linalg.norm(p_tag - back_site.p_anchors_site(back.anchor.tolist()), axis=1)
+    bias = back.range_m - truth_m
+    gross = np.abs(bias) > GROSS_OUTLIER_M
+    per_anchor = ", ".join(
+        f"{a}: {int(np.sum(gross & (back.anchor == a)))}" for a in anchor_ids if np.any(back.anchor == a)
+    )
+    gaps = np.diff(back_pose.t_s)
+    note = (
+        f"{rel}: {len(back)} ranges ({', '.join(f'{a} {int(np.sum(back.anchor == a))}' for a in anchor_ids)}); "
+        f"raw bias mean {np.mean(bias):.3f} m, RMSE {math.sqrt(np.mean(bias ** 2)):.3f} m, "
+        f"median {np.median(bias):.3f} m; "
+        f"gross outliers (|bias| > {GROSS_OUTLIER_M:g} m) kept, per anchor {per_anchor}, "
+        f"{int(np.sum(back.range_m < 0))} negative; without them mean {np.mean(bias[~gross]):.3f} m, "
+        f"RMSE {math.sqrt(np.mean(bias[~gross] ** 2)):.3f} m; gt.csv longest gap {gaps.max() if len(gaps) else 0:.1f} s"
+    )
+    log.info("%s: %d ranges, %d gross outliers kept", rel, len(back), int(gross.sum()))
+    return bias, note
+
+
+def _import_sequence(seq_dir: Path, run_out: Path, report: ImportReport) -> NDArray:
+    anchors_yaml = _read_anchor_yaml(seq_dir / "anchor.yaml")
+    gt = _read_table(seq_dir / "gt.csv", _POSE_COLUMNS)
+    if len(gt.times) < 2:
+        raise InputError("needs at least two poses", path=seq_dir / "gt.csv")
+    ranges = _read_ranges(seq_dir, anchors_yaml)
+    t0 = min([gt.times[0]] + [tab.times[0] for _, tab in ranges if tab.times])
+    table = _merged_table(ranges, t0, seq_dir)
+    pose = PoseTrack(_seconds(gt.times, t0), gt.values[:, 0:3].copy(), gt.values[:, 3:7].copy())
+    check_unit_quaternions(pose.q_xyzw, path=seq_dir / "gt.csv", lines=gt.lines, column="Orientation W")
+    anchor_ids = sorted((name[len("anchor"):] for name in anchors_yaml), key=lambda s: int(s) if s.isdigit() else s)
     make_dirs(run_out)
     uwb_out, pose_out, truth_out, site_out = (
         run_out / "uwb.csv", run_out / "mocap" / "tag.pose.csv", run_out / "truth.csv", run_out / "site.toml"
@@ -235,7 +272,7 @@ def _import_sequence(seq_dir: Path, run_out: Path, report: ImportReport) -> NDAr
     write_uwb_csv(table, uwb_out)
     write_pose_csv(pose, pose_out)
     write_trajectory(Trajectory(pose.t_s, pose.p_site), truth_out)
-    write_text_atomic(site_out, _site_text(site, header))
+    write_text_atomic(site_out, _rcv_site(seq_dir, anchors_yaml, anchor_ids, t0))
 
     # Rows are measured on what the project's readers load back, not on what was meant to be written.
     back = read_uwb_csv(uwb_out)
@@ -247,22 +284,6 @@ def _import_sequence(seq_dir: Path, run_out: Path, report: ImportReport) -> NDAr
     report.rows[f"{rel}/uwb.csv"] = len(back)
     report.rows[f"{rel}/mocap/tag.pose.csv"] = len(back_pose)
     report.rows[f"{rel}/truth.csv"] = len(back_truth)
-
-    p_tag = np.column_stack([np.asarray(back.extra[e], dtype=np.float64) for e in _POSE_EXTRAS[:3]])
-    truth_m = np.linalg.norm(p_tag - back_site.p_anchors_site(back.anchor.tolist()), axis=1)
-    bias = back.range_m - truth_m
-    gross = np.abs(bias) > GROSS_OUTLIER_M
-    per_anchor = ", ".join(
-        f"{a}: {int(np.sum(gross & (back.anchor == a)))}" for a in anchor_ids if np.any(back.anchor == a)
-    )
-    gaps = np.diff(back_pose.t_s)
-    report.notes.append(
-        f"{rel}: {len(back)} ranges ({', '.join(f'{a} {int(np.sum(back.anchor == a))}' for a in anchor_ids)}); "
-        f"raw bias mean {np.mean(bias):.3f} m, RMSE {math.sqrt(np.mean(bias ** 2)):.3f} m, "
-        f"median {np.median(bias):.3f} m; "
-        f"gross outliers (|bias| > {GROSS_OUTLIER_M:g} m) kept, per anchor {per_anchor}, "
-        f"{int(np.sum(back.range_m < 0))} negative; without them mean {np.mean(bias[~gross]):.3f} m, "
-        f"RMSE {math.sqrt(np.mean(bias[~gross] ** 2)):.3f} m; gt.csv longest gap {gaps.max() if len(gaps) else 0:.1f} s"
-    )
-    log.info("%s: %d ranges, %d gross outliers kept", rel, len(back), int(gross.sum()))
+    bias, note = _bias_note(back, back_pose, back_site, anchor_ids, rel)
+    report.notes.append(note)
     return bias
