@@ -194,11 +194,6 @@ def _join(blocks: list[Block], tag: str) -> dict[str, np.ndarray]:
     return cols
 
 
-def read_recording(path: str | Path, *, tag: str = "") -> UwbTable:
-    """A recording as a UwbTable: ``t`` is the host time, ``t_dev_ms`` the tag's. Bad lines are counted and logged."""
-    return scan_recording(path, tag=tag)[0]
-
-
 class RecordingWriter:
     """Appends received lines to a recording: flushed per line, fsynced at least once a second.
 

@@ -7,7 +7,7 @@ import csv
 import io
 import logging
 import math
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -454,7 +454,3 @@ def scan_measurements(path: str | Path, **kwargs) -> tuple[UwbTable, dict[str, i
 def read_measurements(path: str | Path, **kwargs) -> UwbTable:
     """Read any measurement file: a UWB CSV, a recording (``*.log``), or a run directory."""
     return scan_measurements(path, **kwargs)[0]
-
-
-def read_many(paths: Iterable[str | Path]) -> list[UwbTable]:
-    return [read_measurements(p) for p in paths]

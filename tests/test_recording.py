@@ -5,7 +5,7 @@ import pytest
 
 from calib.errors import InputError
 from calib.protocol import with_checksum
-from calib.recording import RecordingWriter, iter_recording, read_recording
+from calib.recording import RecordingWriter, iter_recording, scan_recording
 from calib.uwbcsv import read_measurements
 
 LINES = [
@@ -55,5 +55,5 @@ def test_bad_time_prefix_names_the_line(tmp_path, data, line):
     path = tmp_path / "r.log"
     path.write_bytes(data)
     with pytest.raises(InputError) as exc:
-        read_recording(path)
+        scan_recording(path)
     assert exc.value.line == line and exc.value.column == "t"
