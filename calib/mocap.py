@@ -1,4 +1,4 @@
-"""Mocap readers: the OptiTrack Motive CSV export (format 1.2x) and the plain pose CSV (BRIEF sec. 2).
+"""Mocap files: the OptiTrack Motive CSV export (format 1.2x, read and written) and the plain pose CSV (BRIEF sec. 2).
 
 Every reader returns one :class:`~calib.pose.PoseTrack` per rigid body, in the site frame (ENU: x east, y north,
 z up, metres), on the mocap clock, with lost frames left out (the gaps are then visible in ``t_s``).
@@ -13,8 +13,8 @@ Axis mapping (Motive axes X, Y, Z -> site x, y, z):
 The rigid body's own frame is the one Motive defined for it (its pivot and local axes); it is not re-expressed, so a
 lever arm in ``[lever_arms_m]`` is in the body frame exactly as Motive's quaternion reports it. The export does not say
 which axis is up: the caller says (``up_axis``); a key ``Up Axis,Y|Z`` on line 1, which a writer may add, is honoured.
-:func:`site_from_motive` and :func:`motive_from_site` are the two directions of this one mapping, so a writer (the
-simulator) and this reader cannot disagree.
+The mapping is one matrix, :data:`SITE_TO_MOTIVE`: :func:`site_from_motive`, :func:`motive_from_site` and the
+writer :func:`write_motive_csv` (the simulator's) all derive from it, so writer and reader cannot disagree.
 
 Motive layout: line 1 key/value pairs (``Format Version,1.23,...,Rotation Type,Quaternion,Length Units,Meters,...``),
 a blank line, header rows whose first cell is empty (``,Type,...``, ``,Name,...``, ``,ID,...``, then the row with two
