@@ -4,12 +4,24 @@ from __future__ import annotations
 
 import csv
 import io
+import math
 from pathlib import Path
 from typing import Sequence
 
 from calib.errors import InputError
 
 Records = list[tuple[int, list[str]]]  # (file line, cells) per data row
+
+
+def finite_float(cell: str, *, path: str, line: int, column: str) -> float:
+    """A cell as a finite float; InputError naming the line and column when it is no number or not finite."""
+    try:
+        value = float(cell)
+    except ValueError:
+        raise InputError(f"'{cell}' is not a number", path=path, line=line, column=column) from None
+    if not math.isfinite(value):
+        raise InputError(f"'{cell}' is not a finite number", path=path, line=line, column=column)
+    return value
 
 
 def read_text(path: str | Path, *, kind: str = "CSV") -> str:

@@ -89,28 +89,30 @@ def motive_axes(up_axis: UpAxis) -> NDArray[np.float64]:
     raise ValueError(f"up_axis must be 'y' or 'z', got {up_axis!r}")
 
 
+def _mapped(
+    p: NDArray[np.float64], q_xyzw: NDArray[np.float64], up_axis: UpAxis, *, to_site: bool,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    c = motive_axes(up_axis)
+    p = np.asarray(p, dtype=np.float64).reshape(-1, 3)
+    q = np.asarray(q_xyzw, dtype=np.float64).reshape(-1, 4)
+    if up_axis == "z":
+        return p.copy(), q.copy()
+    r = _MOTIVE_TO_SITE_Y_UP if to_site else _MOTIVE_TO_SITE_Y_UP.inv()
+    return (p @ c if to_site else p @ c.T), (r * Rotation.from_quat(q)).as_quat()
+
+
 def site_from_motive(
     p_motive: NDArray[np.float64], q_motive_xyzw: NDArray[np.float64], *, up_axis: UpAxis,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Positions (N, 3) in metres and body-to-Motive quaternions (N, 4) -> site (ENU) positions and quaternions."""
-    c = motive_axes(up_axis)
-    p = np.asarray(p_motive, dtype=np.float64).reshape(-1, 3)
-    q = np.asarray(q_motive_xyzw, dtype=np.float64).reshape(-1, 4)
-    if up_axis == "z":
-        return p.copy(), q.copy()
-    return p @ c, (_MOTIVE_TO_SITE_Y_UP * Rotation.from_quat(q)).as_quat()
+    return _mapped(p_motive, q_motive_xyzw, up_axis, to_site=True)
 
 
 def motive_from_site(
     p_site: NDArray[np.float64], q_site_xyzw: NDArray[np.float64], *, up_axis: UpAxis,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """The inverse of :func:`site_from_motive`: what a Motive export holds for poses given in the site frame."""
-    c = motive_axes(up_axis)
-    p = np.asarray(p_site, dtype=np.float64).reshape(-1, 3)
-    q = np.asarray(q_site_xyzw, dtype=np.float64).reshape(-1, 4)
-    if up_axis == "z":
-        return p.copy(), q.copy()
-    return p @ c.T, (_MOTIVE_TO_SITE_Y_UP.inv() * Rotation.from_quat(q)).as_quat()
+    return _mapped(p_site, q_site_xyzw, up_axis, to_site=False)
 
 
 def is_motive_csv(path: str | Path) -> bool:

@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 from calib.appender import Appender, AppendStatus
 from calib.atomic import atomic_file, make_dirs, output_error, output_errors
 from calib.csvblocks import cut_reason, warn_cut
-from calib.csvtext import read_rows
+from calib.csvtext import finite_float, read_rows
 from calib.errors import InputError
 
 _COV = ("cov_xx", "cov_yy", "cov_zz")
@@ -110,13 +110,7 @@ class _RowParser:
             if cell == "" and name in _COV:
                 vals[name] = math.nan  # an estimator that gave no covariance for this sample
                 continue
-            try:
-                v = float(cell)
-            except ValueError:
-                raise InputError(f"'{cell}' is not a number", path=path_s, line=line, column=name) from None
-            if not math.isfinite(v):
-                raise InputError(f"'{cell}' is not a finite number", path=path_s, line=line, column=name)
-            vals[name] = v
+            vals[name] = finite_float(cell, path=path_s, line=line, column=name)
         tag = cells[self.idx["tag"]].strip() if self.has_tag else ""
         if tag in self.last_t and vals["t"] < self.last_t[tag]:
             raise InputError("time goes backwards", path=path_s, line=line, column="t")

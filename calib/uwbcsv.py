@@ -28,6 +28,7 @@ from calib.csvblocks import (
     text_blocks,
     warn_cut,
 )
+from calib.csvtext import finite_float
 from calib.errors import InputError
 from calib.measurement import COLUMNS, DERIVED_COLUMNS, ColumnSpec, UwbTable
 
@@ -45,12 +46,7 @@ LIMITS: dict[str, tuple[float, float, str]] = {
 
 
 def _parse_float(cell: str, *, path: str, line: int, column: str) -> float:
-    try:
-        value = float(cell)
-    except ValueError:
-        raise InputError(f"'{cell}' is not a number", path=path, line=line, column=column) from None
-    if not math.isfinite(value):
-        raise InputError(f"'{cell}' is not a finite number", path=path, line=line, column=column)
+    value = finite_float(cell, path=path, line=line, column=column)
     limits = LIMITS.get(column)
     if limits is not None and not limits[0] <= value <= limits[1]:
         lo, hi, unit = limits

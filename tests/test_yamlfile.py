@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from calib.errors import InputError
@@ -31,38 +30,37 @@ def test_text_that_is_not_yaml_is_refused_at_its_line(tmp_path: Path) -> None:
     assert info.value.path == str(path) and info.value.line is not None
 
 
-def test_miluv_timeshift_and_vectors(tmp_path: Path) -> None:
-    path = tmp_path / "timeshift.yaml"
-    path.write_text("timeshift_ns: 577362060\ntimeshift_s: 1706818860\n")
-    assert miluv._read_timeshift(path) == (1706818860, 577362060)
-    path.write_text("timeshift_ns: 5.5\ntimeshift_s: 1706818860\n")
-    with pytest.raises(InputError, match="timeshift_s: <int>") as info:
-        miluv._read_timeshift(path)
-    assert info.value.line == 1
-    path.write_text("timeshift_s: 1706818860\n")
-    with pytest.raises(InputError, match="key is missing") as info:
-        miluv._read_timeshift(path)
-    assert info.value.column == "timeshift_ns"
-
-    tags = tmp_path / "tags.yaml"
-    tags.write_text('ifo001:\n  "10": "[0.1, 0.2, 0.3]"\n  "11": [0.4, 0.5, 0.6]\n  "12": "[1, 2]"\n')
-    with pytest.raises(InputError, match="not 3 finite numbers") as info:
-        miluv._read_vector_map(tags)
-    assert info.value.line == 4
-    tags.write_text('ifo001:\n  "10": "[0.1, 0.2, 0.3]"\n  "11": [0.4, 0.5, 0.6]\n')
-    got = miluv._read_vector_map(tags)
-    np.testing.assert_array_equal(got["ifo001"]["11"], [0.4, 0.5, 0.6])
+_TIMESHIFT = "timeshift_ns: 577362060\ntimeshift_s: 1706818860\n"
+_TAGS = 'ifo001:\n  "10": "[0.1, 0.2, 0.3]"\n  "11": [0.4, 0.5, 0.6]\n'
+_ANCHOR = "anchor1:\n  - position:\n      data: [1, 2, 3]\n  - orientation:\n      data: [0, 0, 0, 1]\n"
 
 
-def test_rcv_anchor_yaml_layout_errors_name_the_line(tmp_path: Path) -> None:
-    path = tmp_path / "anchor.yaml"
-    path.write_text("anchor1:\n  - position:\n      data: [1, 2, 3]\n  - orientation: [0, 0, 0, 1]\n")
-    with pytest.raises(InputError, match="expected 'anchor<k>:'") as info:
-        rcv._read_anchor_yaml(path)
-    assert info.value.line == 4
-    path.write_text("anchor1:\n  - orientation:\n      data: [0, 0, 0, 1]\n")
-    with pytest.raises(InputError, match="anchor has no position"):
-        rcv._read_anchor_yaml(path)
-    path.write_text("")
-    with pytest.raises(InputError, match="no anchors"):
-        rcv._read_anchor_yaml(path)
+@pytest.mark.parametrize(("reader", "text", "want"), [
+    (miluv._read_timeshift, _TIMESHIFT, (1706818860, 577362060)),
+    (lambda p: miluv._read_vector_map(p)["ifo001"]["11"].tolist(), _TAGS, [0.4, 0.5, 0.6]),
+    (lambda p: rcv._read_anchor_yaml(p)["anchor1"]["orientation"].tolist(), _ANCHOR, [0.0, 0.0, 0.0, 1.0]),
+])
+def test_the_published_layouts_are_read(tmp_path: Path, reader, text: str, want) -> None:
+    path = tmp_path / "x.yaml"
+    path.write_text(text)
+    assert reader(path) == want
+
+
+@pytest.mark.parametrize(("reader", "text", "match", "line", "column"), [
+    (miluv._read_timeshift, "timeshift_ns: 5.5\ntimeshift_s: 1706818860\n", "timeshift_s: <int>", 1, None),
+    (miluv._read_timeshift, "timeshift_s: 1706818860\n", "key is missing", None, "timeshift_ns"),
+    (miluv._read_vector_map, _TAGS + '  "12": "[1, 2]"\n', "not 3 finite numbers", 4, None),
+    (miluv._read_vector_map, "- a\n- b\n", "top-level keys", None, None),
+    (rcv._read_anchor_yaml, _ANCHOR.replace("orientation:\n      data:", "orientation:"), "expected 'anchor<k>:'", 4,
+     None),
+    (rcv._read_anchor_yaml, _ANCHOR.replace("data: [1, 2, 3]", "data: [1, x, 3]"), "not a list of numbers", 3, None),
+    (rcv._read_anchor_yaml, "anchor1:\n  - orientation:\n      data: [0, 0, 0, 1]\n", "anchor has no position", None,
+     "anchor1"),
+    (rcv._read_anchor_yaml, "", "no anchors", None, None),
+])
+def test_a_bad_file_is_one_error_naming_its_line(tmp_path: Path, reader, text, match, line, column) -> None:
+    path = tmp_path / "x.yaml"
+    path.write_text(text)
+    with pytest.raises(InputError, match=match) as info:
+        reader(path)
+    assert (info.value.path, info.value.line, info.value.column) == (str(path), line, column)

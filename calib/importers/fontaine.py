@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from calib.atomic import make_dirs
-from calib.csvtext import read_records
+from calib.csvtext import finite_float, read_records
 from calib.errors import InputError
 from calib.importers import ImportReport
 from calib.measurement import UwbTable
@@ -88,15 +88,7 @@ def _read_csv(path: Path) -> _Csv:
 
 
 def _number(data: _Csv, i: int, j: int) -> float:
-    cell = data.rows[i][j].strip()
-    try:
-        v = float(cell)
-    except ValueError:
-        raise InputError(f"'{cell}' is not a number", path=data.path, line=data.lines[i],
-                         column=data.header[j]) from None
-    if not math.isfinite(v):
-        raise InputError(f"'{cell}' is not a finite number", path=data.path, line=data.lines[i], column=data.header[j])
-    return v
+    return finite_float(data.rows[i][j].strip(), path=data.path, line=data.lines[i], column=data.header[j])
 
 
 def _ident(data: _Csv, i: int, j: int) -> str:
