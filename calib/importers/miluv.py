@@ -25,8 +25,6 @@ is not applied: ``t`` stays relative (small numbers, full float precision), and 
 
 from __future__ import annotations
 
-import csv
-import io
 import logging
 import math
 import re
@@ -38,13 +36,14 @@ import tomli_w
 from numpy.typing import NDArray
 
 from calib.atomic import make_dirs, write_text_atomic
-from calib.csvtext import read_records, read_text
+from calib.csvtext import read_records
 from calib.errors import InputError
 from calib.importers import ImportReport
 from calib.measurement import UwbTable
-from calib.pose import PoseTrack, float_block, read_pose_csv, write_pose_csv
+from calib.pose import PoseTrack, check_unit_quaternions, float_block, read_pose_csv, write_pose_csv
 from calib.site import Site, read_site, site_to_dict
 from calib.uwbcsv import read_uwb_csv, write_uwb_csv
+from calib.yamlfile import YamlDoc, load_yaml
 
 log = logging.getLogger(__name__)
 
@@ -85,83 +84,78 @@ def _read_columns(path: Path, names: tuple[str, ...]) -> tuple[dict[str, NDArray
     return {n: arr[:, i] for i, n in enumerate(names)}, lines_arr
 
 
-_YAML_KEY = re.compile(r'^"?(?P<key>[^":#]+?)"?\s*:\s*$')
-_YAML_VECTOR = re.compile(r'^\s+"?(?P<key>[^":#]+?)"?\s*:\s*"?\[(?P<vec>[^\]]*)\]"?\s*$')
+def _vector(doc: YamlDoc, value: object, *key: str) -> NDArray[np.float64]:
+    """A 3-vector entry: MILUV writes ``"[x, y, z]"`` as a string; a YAML list of numbers is taken too."""
+    if isinstance(value, str):
+        inner = value.strip()
+        if not (inner.startswith("[") and inner.endswith("]")):
+            raise doc.error(f"'{value}' is not a list of numbers", *key)
+        inner = inner[1:-1]
+        parts = [p for p in re.split(r"[\s,]+", inner.strip()) if p]
+    elif isinstance(value, list):
+        inner, parts = ", ".join(map(str, value)), value
+    else:
+        raise doc.error(f"'{value}' is not a list of numbers", *key)
+    try:
+        vec = np.array([float(p) for p in parts], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise doc.error(f"'{inner}' is not a list of numbers", *key) from None
+    if vec.shape != (3,) or not np.all(np.isfinite(vec)):
+        raise doc.error(f"'{inner}' is not 3 finite numbers", *key)
+    return vec
 
 
 def _read_vector_map(path: Path) -> dict[str, dict[str, NDArray[np.float64]]]:
-    """MILUV's two-level YAML of 3-vectors (``anchors.yaml``, ``tags.yaml``): ``group: {id: "[x, y, z]"}``.
-
-    Only this shape is accepted (no YAML library is a dependency); anything else is an InputError naming the line.
-    """
+    """MILUV's two-level YAML of 3-vectors (``anchors.yaml``, ``tags.yaml``): ``group: {id: "[x, y, z]"}``."""
+    doc = load_yaml(path)
+    if not isinstance(doc.data, dict) or not doc.data:
+        raise doc.error("no entries" if doc.data is None else "expected top-level keys ('name:')")
     out: dict[str, dict[str, NDArray[np.float64]]] = {}
-    group: str | None = None
-    for lineno, raw in enumerate(read_text(path).splitlines(), start=1):
-        line = raw.rstrip()
-        if not line.strip() or line.lstrip().startswith("#"):
-            continue
-        if not line[0].isspace():
-            m = _YAML_KEY.match(line)
-            if m is None:
-                raise InputError("expected a top-level key ('name:')", path=path, line=lineno)
-            group = m["key"].strip()
-            out[group] = {}
-            continue
-        m = _YAML_VECTOR.match(line)
-        if m is None or group is None:
-            raise InputError("expected an indented 'id: \"[x, y, z]\"' under a key", path=path, line=lineno)
-        parts = [p for p in re.split(r"[\s,]+", m["vec"].strip()) if p]
-        try:
-            vec = np.array([float(p) for p in parts], dtype=np.float64)
-        except ValueError:
-            raise InputError(f"'{m['vec']}' is not a list of numbers", path=path, line=lineno) from None
-        if vec.shape != (3,) or not np.all(np.isfinite(vec)):
-            raise InputError(f"'{m['vec']}' is not 3 finite numbers", path=path, line=lineno)
-        out[group][m["key"].strip()] = vec
-    if not out:
-        raise InputError("no entries", path=path)
+    for group, entries in doc.data.items():
+        if entries is None:
+            entries = {}
+        if not isinstance(entries, dict):
+            raise doc.error("expected indented 'id: \"[x, y, z]\"' entries under a key", group)
+        out[str(group)] = {str(k): _vector(doc, v, group, k) for k, v in entries.items()}
     return out
 
 
 def _read_timeshift(path: Path) -> tuple[int, int]:
-    values: dict[str, int] = {}
-    for lineno, raw in enumerate(read_text(path).splitlines(), start=1):
-        if not raw.strip() or raw.lstrip().startswith("#"):
-            continue
-        m = re.match(r"^(timeshift_s|timeshift_ns)\s*:\s*(-?\d+)\s*$", raw.strip())
-        if m is None:
-            raise InputError("expected 'timeshift_s: <int>' or 'timeshift_ns: <int>'", path=path, line=lineno)
-        values[m[1]] = int(m[2])
+    doc = load_yaml(path)
+    expected = "expected 'timeshift_s: <int>' or 'timeshift_ns: <int>'"
+    if not isinstance(doc.data, dict):
+        raise doc.error(expected)
+    for key, value in doc.data.items():
+        if key not in ("timeshift_s", "timeshift_ns") or isinstance(value, bool) or not isinstance(value, int):
+            raise doc.error(expected, key)
     for key in ("timeshift_s", "timeshift_ns"):
-        if key not in values:
-            raise InputError("key is missing", path=path, column=key)
-    return values["timeshift_s"], values["timeshift_ns"]
+        if key not in doc.data:
+            raise doc.error("key is missing", column=key)
+    return doc.data["timeshift_s"], doc.data["timeshift_ns"]
 
 
 def _read_experiments(path: Path) -> dict[str, _Experiment]:
-    reader = csv.DictReader(io.StringIO(read_text(path), newline=""))
-    for name in ("experiment", "anchor_constellation"):
-        if name not in (reader.fieldnames or []):
-            raise InputError("required column is missing from the header", path=path, line=1, column=name)
+    header, records = read_records(path, ("experiment", "anchor_constellation"))
 
-    def as_int(row: dict, key: str, line: int) -> int | None:
-        cell = (row.get(key) or "").strip()
-        if cell == "":
+    def cell(cells: list[str], key: str) -> str:
+        return cells[header.index(key)].strip() if key in header else ""
+
+    def as_int(cells: list[str], key: str, line: int) -> int | None:
+        text = cell(cells, key)
+        if text == "":
             return None
         try:
-            return int(cell)
+            return int(text)
         except ValueError:
-            raise InputError(f"'{cell}' is not an integer", path=path, line=line, column=key) from None
+            raise InputError(f"'{text}' is not an integer", path=path, line=line, column=key) from None
 
-    out: dict[str, _Experiment] = {}
-    for row in reader:
-        line = reader.line_num
-        name = (row["experiment"] or "").strip()
-        out[name] = _Experiment(
-            name, (row["anchor_constellation"] or "").strip(),
-            as_int(row, "num_robots", line), as_int(row, "num_tags_per_robot", line),
+    return {
+        cell(cells, "experiment"): _Experiment(
+            cell(cells, "experiment"), cell(cells, "anchor_constellation"),
+            as_int(cells, "num_robots", line), as_int(cells, "num_tags_per_robot", line),
         )
-    return out
+        for line, cells in records
+    }
 
 
 def _id_key(s: str) -> tuple:
@@ -260,24 +254,21 @@ def import_dataset(src: Path, out: Path) -> ImportReport:
     return report
 
 
-def _import_run(
-    exp: _Experiment,
-    robot_dir: Path,
-    run_out: Path,
-    *,
-    anchors: dict[str, NDArray[np.float64]],
-    tag_arms: dict[str, dict[str, NDArray[np.float64]]],
-    tag_owner: dict[str, str],
-    timeshift: tuple[int, int],
-    report: ImportReport,
-) -> tuple[NDArray, NDArray]:
-    robot = robot_dir.name
-    if robot not in tag_arms:
-        raise InputError(f"robot '{robot}' has no tags in config/tags.yaml", path=robot_dir)
-    uwb_path = robot_dir / "uwb_range.csv"
-    cols, lines = _read_columns(uwb_path, _UWB_COLUMNS)
-    from_ids = [_id_str(v) for v in cols["from_id"]]
-    to_ids = [_id_str(v) for v in cols["to_id"]]
+@dataclass(frozen=True, eq=False)
+class _RobotRanges:
+    """A robot's tag-to-anchor rows of uwb_range.csv: which rows, their tag and anchor, and what was set aside."""
+
+    keep: NDArray[np.bool_]
+    tags: list[str]
+    anchors: list[str]
+    n_tag_to_tag: int
+    n_tag_initiated: int
+
+
+def _robot_ranges(
+    exp: _Experiment, robot: str, from_ids: list[str], to_ids: list[str], lines: NDArray, *,
+    anchors: dict[str, NDArray[np.float64]], tag_owner: dict[str, str], path: Path,
+) -> _RobotRanges:
     keep = np.zeros(len(lines), dtype=bool)
     tags: list[str] = []
     anchor_ids: list[str] = []
@@ -294,55 +285,24 @@ def _import_run(
             bad = "from_id" if a not in tag_owner and a not in anchors else "to_id"
             raise InputError(
                 f"id '{a if bad == 'from_id' else b}' is neither a tag (tags.yaml) nor an anchor of set "
-                f"'{exp.constellation}'", path=uwb_path, line=int(lines[k]), column=bad,
+                f"'{exp.constellation}'", path=path, line=int(lines[k]), column=bad,
             )
         if tag_owner[tag] != robot:
             raise InputError(
-                f"tag {tag} belongs to {tag_owner[tag]}, not {robot}", path=uwb_path, line=int(lines[k]),
+                f"tag {tag} belongs to {tag_owner[tag]}, not {robot}", path=path, line=int(lines[k]),
                 column="from_id" if tag == a else "to_id",
             )
         keep[k] = True
         tags.append(tag)
         anchor_ids.append(anchor)
     n_tag_initiated = sum(1 for k in np.flatnonzero(keep) if from_ids[k] in tag_owner)
-    sel = {n: v[keep] for n, v in cols.items()}
-    n = int(keep.sum())
-    table = UwbTable.from_arrays(
-        t=sel["timestamp"],
-        tag=tags,
-        anchor=anchor_ids,
-        range_m=sel["range_raw"],
-        rss_dbm=np.full(n, np.nan),
-        fppl_dbm=sel["fpp1"],
-        true_range_m=sel["gt_range"],
-        nlos=np.full(n, -1, dtype=np.int8),
-        extra={
-            "range_miluv_m": _fmt(sel["range"]),
-            "range_std_miluv_m": _fmt(sel["std"]),
-            "fpp2_dbm": _fmt(sel["fpp2"]),
-        },
-        source=str(uwb_path),
-    )
-    used_tags = sorted(set(tags) | {t for t in from_ids + to_ids if tag_owner.get(t) == robot}, key=_id_key)
-    if exp.num_tags_per_robot is not None and exp.num_tags_per_robot != len(used_tags):
-        report.notes.append(
-            f"{exp.name}/{robot}: experiments.csv says {exp.num_tags_per_robot} tag(s) per robot, "
-            f"ranges come from {len(used_tags)}"
-        )
+    return _RobotRanges(keep, tags, anchor_ids, n_t2t, n_tag_initiated)
 
-    mocap_path = robot_dir / "mocap.csv"
-    mc, mocap_lines = _read_columns(mocap_path, _MOCAP_COLUMNS)
-    pose = PoseTrack(
-        mc["timestamp"],
-        np.column_stack([mc["pose.position.x"], mc["pose.position.y"], mc["pose.position.z"]]),
-        np.column_stack([mc[f"pose.orientation.{c}"] for c in "xyzw"]),
-    )
-    norms = np.linalg.norm(pose.q_xyzw, axis=1)
-    if len(norms) and np.max(np.abs(norms - 1.0)) > 1e-3:
-        k = int(np.argmax(np.abs(norms - 1.0)))
-        raise InputError(f"quaternion norm {norms[k]:.6g} is not 1", path=mocap_path, line=int(mocap_lines[k]),
-                         column="pose.orientation.w")
 
+def _robot_site_text(
+    exp: _Experiment, robot: str, used_tags: list[str], *, anchors: dict[str, NDArray[np.float64]],
+    tag_arms: dict[str, dict[str, NDArray[np.float64]]], timeshift: tuple[int, int],
+) -> str:
     # A robot carries up to two tags: "<body>/<tag>" names the mocap body (its pose file) and the tag (uwb.csv `tag`)
     site = Site(
         anchors={a: anchors[a] for a in sorted(anchors, key=_id_key)},
@@ -368,13 +328,73 @@ def _import_run(
         f"Obstacles: config/ does not say which anchors they shield (the devkit's example: {_DEVKIT_OBSTACLES});",
         "  uwb.csv leaves nlos empty.",
     ]
+    return _site_text(site, header)
+
+
+def _read_robot_pose(mocap_path: Path) -> PoseTrack:
+    mc, mocap_lines = _read_columns(mocap_path, _MOCAP_COLUMNS)
+    pose = PoseTrack(
+        mc["timestamp"],
+        np.column_stack([mc["pose.position.x"], mc["pose.position.y"], mc["pose.position.z"]]),
+        np.column_stack([mc[f"pose.orientation.{c}"] for c in "xyzw"]),
+    )
+    check_unit_quaternions(pose.q_xyzw, path=mocap_path, lines=mocap_lines, column="pose.orientation.w")
+    return pose
+
+
+def _import_run(
+    exp: _Experiment,
+    robot_dir: Path,
+    run_out: Path,
+    *,
+    anchors: dict[str, NDArray[np.float64]],
+    tag_arms: dict[str, dict[str, NDArray[np.float64]]],
+    tag_owner: dict[str, str],
+    timeshift: tuple[int, int],
+    report: ImportReport,
+) -> tuple[NDArray, NDArray]:
+    robot = robot_dir.name
+    if robot not in tag_arms:
+        raise InputError(f"robot '{robot}' has no tags in config/tags.yaml", path=robot_dir)
+    uwb_path = robot_dir / "uwb_range.csv"
+    cols, lines = _read_columns(uwb_path, _UWB_COLUMNS)
+    from_ids = [_id_str(v) for v in cols["from_id"]]
+    to_ids = [_id_str(v) for v in cols["to_id"]]
+    rr = _robot_ranges(exp, robot, from_ids, to_ids, lines, anchors=anchors, tag_owner=tag_owner, path=uwb_path)
+    sel = {n: v[rr.keep] for n, v in cols.items()}
+    n = int(rr.keep.sum())
+    table = UwbTable.from_arrays(
+        t=sel["timestamp"],
+        tag=rr.tags,
+        anchor=rr.anchors,
+        range_m=sel["range_raw"],
+        rss_dbm=np.full(n, np.nan),
+        fppl_dbm=sel["fpp1"],
+        true_range_m=sel["gt_range"],
+        nlos=np.full(n, -1, dtype=np.int8),
+        extra={
+            "range_miluv_m": _fmt(sel["range"]),
+            "range_std_miluv_m": _fmt(sel["std"]),
+            "fpp2_dbm": _fmt(sel["fpp2"]),
+        },
+        source=str(uwb_path),
+    )
+    used_tags = sorted(set(rr.tags) | {t for t in from_ids + to_ids if tag_owner.get(t) == robot}, key=_id_key)
+    if exp.num_tags_per_robot is not None and exp.num_tags_per_robot != len(used_tags):
+        report.notes.append(
+            f"{exp.name}/{robot}: experiments.csv says {exp.num_tags_per_robot} tag(s) per robot, "
+            f"ranges come from {len(used_tags)}"
+        )
+    pose = _read_robot_pose(robot_dir / "mocap.csv")
+
     make_dirs(run_out)
     uwb_out = run_out / "uwb.csv"
     pose_out = run_out / "mocap" / f"{robot}.pose.csv"
     site_out = run_out / "site.toml"
     write_uwb_csv(table, uwb_out)
     write_pose_csv(pose, pose_out)
-    write_text_atomic(site_out, _site_text(site, header))
+    write_text_atomic(site_out, _robot_site_text(exp, robot, used_tags, anchors=anchors, tag_arms=tag_arms,
+                                                 timeshift=timeshift))
 
     # Rows are measured on what the project's readers load back, not on what was meant to be written.
     back = read_uwb_csv(uwb_out)
@@ -384,17 +404,17 @@ def _import_run(
     report.written += [uwb_out, pose_out, site_out]
     report.rows[f"{rel}/uwb.csv"] = len(back)
     report.rows[f"{rel}/mocap/{robot}.pose.csv"] = len(back_pose)
-    report.dropped["tag-to-tag range (set aside)"] += n_t2t
+    report.dropped["tag-to-tag range (set aside)"] += rr.n_tag_to_tag
 
     bias = back.range_m - back.true_range_m
     bias_miluv = np.asarray([float(v) for v in back.extra["range_miluv_m"]]) - back.true_range_m
     mean, rmse = _stats(bias)
     check = _recompute_gt_range(back, back_pose, back_site, robot)
     report.notes.append(
-        f"{rel}: {len(back)} tag-to-anchor rows (tags {', '.join(used_tags)}; {n_tag_initiated} tag-initiated), "
-        f"{n_t2t} tag-to-tag set aside; raw bias mean {mean:.3f} m, RMSE {rmse:.3f} m; {check}"
+        f"{rel}: {len(back)} tag-to-anchor rows (tags {', '.join(used_tags)}; {rr.n_tag_initiated} tag-initiated), "
+        f"{rr.n_tag_to_tag} tag-to-tag set aside; raw bias mean {mean:.3f} m, RMSE {rmse:.3f} m; {check}"
     )
-    log.info("%s: %d rows, %d tag-to-tag set aside", rel, len(back), n_t2t)
+    log.info("%s: %d rows, %d tag-to-tag set aside", rel, len(back), rr.n_tag_to_tag)
     return bias, bias_miluv
 
 
