@@ -45,6 +45,7 @@ class Block:
     registers: NDArray[np.float64] | None  # (N, 6)
     bad: Counter
     last_t_s: float  # host time of the block's last line, good or bad
+    tag: NDArray | None = None  # object, str: a gateway T line's tag, "" for other lines; None: no T line in the block
 
 
 class _Positions:
@@ -180,7 +181,7 @@ def scan_block(buf: bytes, prev_t_s: float = -math.inf) -> Block:
         _r_fields(pp, fs, fe, np.arange(n), out, numbers=whole[:, 1:])
     else:
         t = _prefix_times(pp, starts, sp, prev_t_s)
-        for letter, n_fields, parse in ((b"R", 6, _r_fields), (b"D", 10, _d_fields)):
+        for letter, n_fields, parse in ((b"R", 6, _r_fields), (b"D", 10, _d_fields), (b"T", 7, _t_fields)):
             idx = np.flatnonzero(plain & (kind == letter[0]) & (n_comma == n_fields - 1))
             if len(idx):
                 fs, fe = _fields(pp, body[idx], pay_end[idx], n_fields)
@@ -193,8 +194,9 @@ def scan_block(buf: bytes, prev_t_s: float = -math.inf) -> Block:
             bad[exc.reason] += 1
     good = out.good
     regs = out.registers[good] if out.any_registers else None
+    tags = out.tag[good] if out.any_tag else None
     return Block(t[good], out.t_dev_ms[good], out.anchor[good], out.range_m[good], out.rss_dbm[good],
-                 out.fppl_dbm[good], regs, bad, float(t[-1]))
+                 out.fppl_dbm[good], regs, bad, float(t[-1]), tags)
 
 
 class _Columns:
@@ -207,8 +209,10 @@ class _Columns:
         self.rss_dbm = np.full(n, np.nan)
         self.fppl_dbm = np.full(n, np.nan)
         self.registers = np.full((n, 6), np.nan)
+        self.tag = np.full(n, "", dtype=object)
         self.good = np.zeros(n, dtype=np.bool_)
         self.any_registers = False
+        self.any_tag = False
 
     def put(self, i: int, r) -> None:
         self.t_dev_ms[i], self.anchor[i], self.range_m[i] = r.t_dev_ms, r.anchor, r.range_m
@@ -216,6 +220,9 @@ class _Columns:
         if r.registers is not None:
             self.registers[i] = r.registers
             self.any_registers = True
+        if r.tag:
+            self.tag[i] = r.tag
+            self.any_tag = True
         self.good[i] = True
 
 
@@ -268,6 +275,24 @@ def _r_fields(pp: _Positions, fs, fe, idx: NDArray[np.intp], out: _Columns, *, n
     j = idx[ok]
     out.t_dev_ms[j], out.anchor[j], out.range_m[j] = t_ms[ok], names[ok], rng[ok]
     out.rss_dbm[j], out.fppl_dbm[j], out.good[j] = rss[ok], fppl[ok], True
+
+
+def _t_fields(pp: _Positions, fs, fe, idx: NDArray[np.intp], out: _Columns) -> None:
+    """Gateway T lines: an R line with the tag's id in field 2."""
+    grid = _loadtxt(pp.a, fs[:, 0], fe[:, -1], (1, 4, 5, 6))
+    if grid is not None:
+        v, ok = grid, np.all(np.isfinite(grid), axis=1)
+    else:
+        v, ok = _numbers(pp, fs, fe, (1, 4, 5, 6))
+    tags, ok_t = _anchors(pp.a, fs[:, 2], fe[:, 2])
+    names, ok_a = _anchors(pp.a, fs[:, 3], fe[:, 3])
+    t_ms, rng, rss, fppl = v.T
+    ok &= ok_t & ok_a & _check(rng, rss, fppl)
+    j = idx[ok]
+    out.t_dev_ms[j], out.anchor[j], out.range_m[j], out.tag[j] = t_ms[ok], names[ok], rng[ok], tags[ok]
+    out.rss_dbm[j], out.fppl_dbm[j], out.good[j] = rss[ok], fppl[ok], True
+    if len(j):
+        out.any_tag = True
 
 
 def _d_fields(pp: _Positions, fs, fe, idx: NDArray[np.intp], out: _Columns) -> None:

@@ -3,6 +3,7 @@
 Lines:
   ``R,<t_ms>,<anchor>,<range_m>,<rss_dbm>,<fppl_dbm>``                        processed powers
   ``D,<t_ms>,<anchor>,<range_m>,<fp_ampl1>,<fp_ampl2>,<fp_ampl3>,<cir_pwr>,<rxpacc>,<prf_mhz>``   registers
+  ``T,<t_ms>,<tag>,<anchor>,<range_m>,<rss_dbm>,<fppl_dbm>``                  a gateway's line: R with the tag's id
   optional ``*HH`` suffix: XOR of every byte before ``*``;
   arduino-dw1000 ``DW1000Ranging``: ``from: <addr>\\t Range: <m> m\\t RX power: <dBm> dBm[\\t FP power: <dBm> dBm]``.
 """
@@ -45,15 +46,17 @@ class BadLine(OlucError):
 
 @dataclass(frozen=True, slots=True)
 class Reading:
-    """One range from the tag. Powers in dBm, NaN when the line did not carry them."""
+    """One range from a tag. Powers in dBm, NaN when the line did not carry them. tag: the id a gateway's T line
+    names, "" for a line of the port's own tag."""
 
     t_dev_ms: float
     anchor: str
     range_m: float
     rss_dbm: float
     fppl_dbm: float
-    kind: Literal["R", "D", "arduino"]
+    kind: Literal["R", "D", "T", "arduino"]
     registers: tuple[float, float, float, float, float, float] | None = None  # fp_ampl1..3, cir_pwr, rxpacc, prf
+    tag: str = ""
 
     @property
     def pm_db(self) -> float:
@@ -141,6 +144,12 @@ def parse_line(raw: bytes) -> Reading:
         anchor = _anchor(fields[2])
         _check_values(rng, rss, fppl)
         return Reading(t_ms, anchor, rng, rss, fppl, "R")
+    if kind == b"T" and len(fields) == 7:
+        t_ms, rng, rss, fppl = (_num(fields[i], n) for i, n in ((1, "t_ms"), (4, "range"), (5, "rss"), (6, "fppl")))
+        tag = _id(fields[2], "tag")
+        anchor = _anchor(fields[3])
+        _check_values(rng, rss, fppl)
+        return Reading(t_ms, anchor, rng, rss, fppl, "T", tag=tag)
     if kind == b"D" and len(fields) == 10:
         t_ms = _num(fields[1], "t_ms")
         rng = _num(fields[3], "range")
@@ -153,12 +162,16 @@ def parse_line(raw: bytes) -> Reading:
 
 
 def _anchor(field: bytes) -> str:
+    return _id(field, "anchor")
+
+
+def _id(field: bytes, what: str) -> str:
     try:
         s = field.decode("ascii").strip()
     except UnicodeDecodeError:
-        raise BadLine("format", "anchor id is not ASCII") from None
+        raise BadLine("format", f"{what} id is not ASCII") from None
     if not s:
-        raise BadLine("format", "empty anchor id")
+        raise BadLine("format", f"empty {what} id")
     return s
 
 
@@ -171,6 +184,8 @@ def readings_to_columns(readings: list[Reading]) -> dict[str, np.ndarray]:
         "rss_dbm": np.array([r.rss_dbm for r in readings], dtype=np.float64),
         "fppl_dbm": np.array([r.fppl_dbm for r in readings], dtype=np.float64),
     }
+    if any(r.tag for r in readings):
+        cols["tag"] = np.array([r.tag for r in readings], dtype=object)
     if any(r.registers is not None for r in readings):
         regs = np.array([r.registers if r.registers is not None else (np.nan,) * 6 for r in readings])
         for i, name in enumerate(("fp_ampl1", "fp_ampl2", "fp_ampl3", "cir_pwr", "rxpacc", "prf_mhz")):

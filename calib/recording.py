@@ -189,7 +189,13 @@ def _join(blocks: list[Block], tag: str) -> dict[str, np.ndarray]:
                                for b, n in zip(blocks, lengths)])
         for i, name in enumerate(REGISTERS):
             cols[name] = np.ascontiguousarray(regs[:, i])
-    if tag:
+    if any(b.tag is not None for b in blocks):
+        # A gateway's T lines name their tag; the port's own lines (R, D, arduino) are the tag given, if any.
+        cols["tag"] = np.concatenate([b.tag if b.tag is not None else np.full(n, "", dtype=object)
+                                      for b, n in zip(blocks, lengths)])
+        if tag:
+            cols["tag"][cols["tag"] == ""] = tag
+    elif tag:
         cols["tag"] = np.full(len(cols["range_m"]), tag, dtype=object)
     return cols
 

@@ -159,16 +159,31 @@ def blockage(
             mat = profile.material(box.material)
             loss += mat.fp_loss_db_per_m * chords[:, j]
             excess += chords[:, j] * (np.sqrt(mat.eps_r) - 1.0)
+    reach_m = max(profile.torso_radius_m, profile.head_radius_m) * 1.001 + 1e-9
     for c_xy in people_xy:
         c = np.asarray(c_xy, dtype=float).reshape(n, 2)
+        # Only rays passing within a body's radius can cross it (the others add exactly nothing): with many people
+        # about, testing those alone keeps the cost near linear in the rays.
+        i = np.flatnonzero(segment_distance_xy(p_tag_site[:, :2], p_anchor_site[:, :2], c) <= reach_m)
+        if not len(i):
+            continue
+        p0, p1, ci = p_tag_site[i], p_anchor_site[i], c[i]
         torso, around_torso = cylinder_crossing(
-            p_tag_site, p_anchor_site, c, radius_m=profile.torso_radius_m, z_top_m=profile.torso_top_m
+            p0, p1, ci, radius_m=profile.torso_radius_m, z_top_m=profile.torso_top_m
         )
         head, around_head = cylinder_crossing(
-            p_tag_site, p_anchor_site, c, radius_m=profile.head_radius_m,
-            z_top_m=profile.head_top_m, z_bottom_m=profile.torso_top_m,
+            p0, p1, ci, radius_m=profile.head_radius_m, z_top_m=profile.head_top_m, z_bottom_m=profile.torso_top_m,
         )
-        loss += profile.body_fp_loss_db_per_m * (torso + head)
+        loss[i] += profile.body_fp_loss_db_per_m * (torso + head)
         # One way round the person serves both parts: the longer detour is the one the first path must take.
-        excess += np.maximum(around_torso, around_head)
+        excess[i] += np.maximum(around_torso, around_head)
     return Blockage(loss, excess, loss > 0.0)
+
+
+def segment_distance_xy(a_xy: NDArray[np.float64], b_xy: NDArray[np.float64], c_xy: NDArray[np.float64]
+                        ) -> NDArray[np.float64]:
+    """Horizontal distance from each point c_xy[i] to the segment a_xy[i] -> b_xy[i], (N,) m; inputs (N, 2)."""
+    d = b_xy - a_xy
+    dd = np.einsum("ij,ij->i", d, d)
+    t = np.clip(np.einsum("ij,ij->i", c_xy - a_xy, d) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
+    return np.linalg.norm(a_xy + t[:, None] * d - c_xy, axis=1)

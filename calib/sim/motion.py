@@ -185,6 +185,37 @@ def random_waypoints(
     return path[: int(np.searchsorted(walked, length_m)) + 1]
 
 
+def aisle_waypoints(
+    rng: np.random.Generator,
+    xs: Sequence[float],
+    ys: Sequence[float],
+    *,
+    length_m: float,
+    jitter_m: float = 0.4,
+) -> NDArray[np.float64]:
+    """An open path along a grid of aisles (centre lines x = xs[i] and y = ys[j]), at least ``length_m`` long: from
+    a random crossing to a random neighbouring one, never straight back unless cornered, each crossing passed
+    ``jitter_m`` off the centre lines at most (people do not walk on the line)."""
+    gx, gy = np.asarray(xs, dtype=float), np.asarray(ys, dtype=float)
+    if len(gx) < 2 or len(gy) < 2:
+        raise ValueError("an aisle grid needs two aisles each way")
+    node = (int(rng.integers(len(gx))), int(rng.integers(len(gy))))
+    prev = None
+    pts = [np.array([gx[node[0]], gy[node[1]]])]
+    legs = 0.0
+    while legs < length_m * 1.25 + 10.0:
+        nbrs = [(node[0] + dx, node[1] + dy) for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))
+                if 0 <= node[0] + dx < len(gx) and 0 <= node[1] + dy < len(gy)]
+        ahead = [b for b in nbrs if b != prev] or nbrs
+        prev, node = node, ahead[int(rng.integers(len(ahead)))]
+        q = np.array([gx[node[0]], gy[node[1]]]) + rng.uniform(-jitter_m, jitter_m, 2)
+        legs += float(np.linalg.norm(q - pts[-1]))
+        pts.append(q)
+    path = rounded_polygon(pts, radius_m=0.8, closed=False)
+    walked = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    return path[: int(np.searchsorted(walked, length_m)) + 1]
+
+
 def _smooth_noise(rng: np.random.Generator, n: int, corr_samples: float) -> NDArray[np.float64]:
     """Unit-variance noise correlated over ~corr_samples samples: white noise through a Gaussian filter (FFT)."""
     sigma = max(corr_samples, 1.0)

@@ -29,20 +29,27 @@ from calib.atomic import atomic_dir, output_errors, write_text_atomic
 from calib.clock import ClockModel
 from calib.clockfile import write_clock
 from calib.measurement import UwbTable
-from calib.protocol import with_checksum
-from calib.recording import RecordingWriter
 from calib.sim.fields import make_field
 from calib.sim.geometry import blockage
 from calib.sim.motion import (
     Walk,
     WalkStyle,
+    aisle_waypoints,
     random_waypoints,
     rotation_zyx,
     stand_still,
     walk_path,
 )
 from calib.sim.motive import SITE_TO_MOTIVE, RigidBodyTrack, write_motive_csv
-from calib.sim.radio import DEFAULT_PROFILE, FieldValues, LinkGeometry, RadioProfile, measure
+from calib.sim.radio import (
+    DEFAULT_PROFILE,
+    Blockage,
+    FieldValues,
+    LinkGeometry,
+    RadioOutput,
+    RadioProfile,
+    measure,
+)
 from calib.sim.scenarios import STATIONARY_SETUP_S, STATIONARY_STEP_AWAY_S, Scenario, get_scenario
 from calib.site import Site, TagSpec, write_site
 from calib.trajectory import Trajectory
@@ -112,6 +119,7 @@ class SimSummary:
     n_labelled: int
     nlos_fraction: float
     files: tuple[str, ...]
+    n_tags: int = 1
 
 
 def _seed(*parts: int | str) -> np.random.SeedSequence:
@@ -169,13 +177,20 @@ def _people(sc: Scenario, duration_s: float, rng: np.random.Generator, *, rate_h
     return out
 
 
-def _write_truth(traj: Trajectory, path: Path) -> None:
+def _write_truth(traj: Trajectory, path: Path, *, tags: tuple[list[Trajectory], list[str]] | None = None) -> None:
     """A trajectory CSV (``t,x,y,z``, what :func:`calib.trajectory.read_trajectory` reads) with 10 decimals: a
     fixed format costs a third of the shortest round-trip reprs ``write_trajectory`` writes, and a 5-minute walk
-    has 36,000 rows. 1e-10 s and 1e-10 m are far below anything the truth is used for."""
-    rows = np.column_stack([traj.t_s, traj.p_site]).tolist()
-    text = "t,x,y,z\n" + "".join("%.10f,%.10f,%.10f,%.10f\n" % tuple(r) for r in rows)
-    write_text_atomic(path, text)
+    has 36,000 rows. 1e-10 s and 1e-10 m are far below anything the truth is used for. ``tags``: one trajectory
+    per tag and their ids instead of ``traj``: ``t,x,y,z,tag``, tag after tag."""
+    if tags is None:
+        rows = np.column_stack([traj.t_s, traj.p_site]).tolist()
+        write_text_atomic(path, "t,x,y,z\n" + "".join("%.10f,%.10f,%.10f,%.10f\n" % tuple(r) for r in rows))
+        return
+    parts = ["t,x,y,z,tag\n"]
+    for tr, tag in zip(*tags):
+        fmt = "%.10f,%.10f,%.10f,%.10f," + tag.replace("%", "%%") + "\n"
+        parts.append("".join(fmt % tuple(r) for r in np.column_stack([tr.t_s, tr.p_site]).tolist()))
+    write_text_atomic(path, "".join(parts))
 
 
 def _capture_start(seed: int, name: str) -> str:
@@ -205,8 +220,11 @@ def simulate(
     minutes: float | None = None,
     profile: RadioProfile = DEFAULT_PROFILE,
     rig: RigProfile = DEFAULT_RIG,
+    tags: int = 1,
 ) -> SimSummary:
-    """Simulate ``scenario`` and write its run directory to ``out_dir``. Deterministic for a seed.
+    """Simulate ``scenario`` and write its run directory to ``out_dir``. Deterministic for a seed. ``tags``: how
+    many people carry a tag (scenarios with ``max_tags`` above 1); with more than one, a gateway forwards every
+    tag's ranges as T lines over one port, and truth.csv and labels.uwb.csv carry a ``tag`` column.
 
     The directory appears whole or not at all (:func:`calib.atomic.atomic_dir`): an existing one is replaced at the
     end only when it is empty or an earlier simulated run (:func:`is_simulated_run`), files added to it since
@@ -215,9 +233,12 @@ def simulate(
     duration_s = float((sc.minutes if minutes is None else minutes) * 60.0)
     if not duration_s >= sc.min_minutes * 60.0 - 1e-9:
         raise ValueError(f"{sc.name} needs at least {sc.min_minutes:g} minutes, got {duration_s / 60.0:g}")
+    if not 1 <= tags <= sc.max_tags:
+        raise ValueError(f"{sc.name} takes 1 to {sc.max_tags} tags, got {tags}")
     final = Path(out_dir)
     with atomic_dir(final, may_replace=is_simulated_run) as out:
-        return _simulate_into(sc, out, final, seed=seed, duration_s=duration_s, profile=profile, rig=rig)
+        return _simulate_into(sc, out, final, seed=seed, duration_s=duration_s, n_tags=tags, profile=profile,
+                              rig=rig)
 
 
 # What every simulated run directory holds (mocap.csv only where the scenario has mocap).
@@ -229,66 +250,148 @@ def is_simulated_run(path: Path) -> bool:
     return all((path / name).is_file() for name in SIM_FILES)
 
 
-def _simulate_into(sc: Scenario, out: Path, final: Path, *, seed: int, duration_s: float, profile: RadioProfile,
-                   rig: RigProfile) -> SimSummary:
-    """Simulate into the (new, empty) folder ``out``, which becomes ``final`` once the run is complete."""
-    env_ss, run_ss = _seed(seed, sc.venue), _seed(seed, sc.name)
-    rng_motion, rng_people, rng_radio, rng_rig, rng_clock = (np.random.default_rng(s) for s in run_ss.spawn(5))
-    rate = rig.mocap_rate_hz
+@dataclass(frozen=True)
+class _Clocks:
+    """The host's clock against the mocap's, and the crystal that paces the TDMA and stamps ``t_ms`` (the tag's;
+    the gateway's where one coordinator serves many tags)."""
 
-    # Clocks.
-    offset = float(rng_clock.uniform(*rig.host_offset_s) * rng_clock.choice([-1.0, 1.0]))
-    clock = Clock(offset, float(rng_clock.uniform(-rig.host_drift_ppm_max, rig.host_drift_ppm_max)), 0.0)
-    tag_ppm = float(rng_clock.uniform(-rig.tag_clock_ppm_max, rig.tag_clock_ppm_max))
-    boot_ms = float(rng_clock.uniform(5_000.0, 90_000.0))
+    host: Clock
+    tag_ppm: float
+    boot_ms: float
 
-    # Motion of the walker (the tag) and of everyone else.
+
+def _draw_clocks(rig: RigProfile, rng: np.random.Generator) -> _Clocks:
+    offset = float(rng.uniform(*rig.host_offset_s) * rng.choice([-1.0, 1.0]))
+    clock = Clock(offset, float(rng.uniform(-rig.host_drift_ppm_max, rig.host_drift_ppm_max)), 0.0)
+    tag_ppm = float(rng.uniform(-rig.tag_clock_ppm_max, rig.tag_clock_ppm_max))
+    return _Clocks(clock, tag_ppm, float(rng.uniform(5_000.0, 90_000.0)))
+
+
+@dataclass(frozen=True, eq=False)
+class _Motion:
+    """Who moves: ``walks`` one per tag (the tag carriers), ``others`` everyone else; the tripod placements (K, 3)
+    of a stationary set, and the windows the log runs in (mocap clock)."""
+
+    walks: list[Walk]
+    others: list[Walk]
+    placements: NDArray[np.float64] | None
+    windows: list[tuple[float, float]]
+
+
+def _tag_walk(sc: Scenario, duration_s: float, rate: float, rng: np.random.Generator) -> Walk:
+    """One tag carrier's walk of a moving scenario."""
+    if sc.walk == "random":
+        path = random_waypoints(rng, area_xy=sc.area_xy, length_m=duration_s * 1.6 + 20.0)
+        return walk_path(path, duration_s=duration_s, rate_hz=rate, style=sc.style, rng=rng, closed=False)
+    if sc.walk == "aisles":
+        # Each person at their own pace, starting after their own pause.
+        style = dataclasses.replace(sc.style, speed_mps=float(rng.uniform(0.85, 1.15)),
+                                    stand_s=float(rng.uniform(1.0, min(10.0, duration_s / 8.0))))
+        xs, ys = sc.aisles_xy
+        path = aisle_waypoints(rng, xs, ys, length_m=duration_s * 1.6 + 20.0)
+        return walk_path(path, duration_s=duration_s, rate_hz=rate, style=style, rng=rng, closed=False)
+    if sc.path_xy is not None:
+        return walk_path(sc.path_xy, duration_s=duration_s, rate_hz=rate, style=sc.style, rng=rng, closed=True)
+    raise ValueError(f"scenario {sc.name!r} walks a path but defines none")
+
+
+def _motion(sc: Scenario, duration_s: float, n_tags: int, rate: float, rng_motion: np.random.Generator,
+            rng_people: np.random.Generator) -> _Motion:
     placements = None
     # The log starts a second into the take, so host stamps stay positive whatever the clock offset's sign.
     windows = [(1.0, duration_s - 0.5)]
     if sc.walk == "stationary":
         walk, placements, windows = _stationary_walk(sc, duration_s, rate, rng_motion)
-    elif sc.walk == "random":
-        path = random_waypoints(rng_motion, area_xy=sc.area_xy, length_m=duration_s * 1.6 + 20.0)
-        walk = walk_path(path, duration_s=duration_s, rate_hz=rate, style=sc.style, rng=rng_motion, closed=False)
-    elif sc.path_xy is not None:
-        walk = walk_path(sc.path_xy, duration_s=duration_s, rate_hz=rate, style=sc.style, rng=rng_motion, closed=True)
+        walks = [walk]
     else:
-        raise ValueError(f"scenario {sc.name!r} walks a path but defines none")
+        walks = [_tag_walk(sc, duration_s, rate, rng_motion) for _ in range(n_tags)]
     others = _people(sc, duration_s, rng_people)
-    if walk.p_tag_site is None or walk.r_tag_site is None:
+    if any(w.p_tag_site is None or w.r_tag_site is None for w in walks):
         raise ValueError("the walker carries no tag")
+    return _Motion(walks, others, placements, windows)
 
-    # TDMA: the tag's crystal paces the slots; anchors in turn.
-    anchor_ids = list(sc.anchors_m)
-    n_anc = len(anchor_ids)
-    slot_s = 1.0 / (rig.ranging_rate_hz * n_anc) / (1.0 + tag_ppm * 1e-6)
-    t_first = 1.0 + float(rng_rig.uniform(0.0, slot_s))
+
+@dataclass(frozen=True, eq=False)
+class _Exchanges:
+    """The TDMA schedule's exchanges in the log windows, (N,) each: which tag and anchor, the serial latency, the
+    host stamp (s, host clock), the instant the stamp means on the mocap clock (tau) and the exchange's instant."""
+
+    tag_idx: NDArray[np.int64]
+    anchor_idx: NDArray[np.int64]
+    latency_s: NDArray[np.float64]
+    t_host_s: NDArray[np.float64]
+    tau_s: NDArray[np.float64]
+    t_range_s: NDArray[np.float64]
+
+    def __len__(self) -> int:
+        return len(self.tag_idx)
+
+
+def _schedule(duration_s: float, windows: list[tuple[float, float]], n_tags: int, n_anc: int, clocks: _Clocks,
+              rig: RigProfile, rng: np.random.Generator) -> _Exchanges:
+    """TDMA: one crystal paces a superframe of ``1 / ranging_rate_hz`` in which every tag in turn ranges with every
+    anchor in turn (slot = tag, then anchor), so each link is measured at the ranging rate whatever the number of
+    tags. One serial port carries every line, so the host stamps come in slot order."""
+    slot_s = 1.0 / (rig.ranging_rate_hz * n_anc * n_tags) / (1.0 + clocks.tag_ppm * 1e-6)
+    # The slot timer's jitter stays well inside a slot, or tags would collide on the air.
+    jitter_s = min(rig.tdma_jitter_s, 0.25 * slot_s)
+    t_first = 1.0 + float(rng.uniform(0.0, slot_s))
     k = np.arange(int((duration_s - 1.0) / slot_s))
-    t_nominal = t_first + k * slot_s + rig.tdma_jitter_s * rng_rig.standard_normal(len(k))
+    t_nominal = t_first + k * slot_s + jitter_s * rng.standard_normal(len(k))
     in_window = np.zeros(len(k), dtype=bool)
     for a, b in windows:
         in_window |= (t_nominal >= a) & (t_nominal <= b)
     k, t_nominal = k[in_window], t_nominal[in_window]
-    anchor_idx = k % n_anc
     n = len(k)
     # Arrival at the host, its stamp in microseconds, and the instant that stamp means on the mocap clock.
-    latency = rig.serial_latency_s + rng_rig.exponential(1.0, n) * rig.serial_latency_jitter_s
-    t_host = np.round(clock.to_host(t_nominal + latency), 6)
+    latency = rig.serial_latency_s + rng.exponential(1.0, n) * rig.serial_latency_jitter_s
+    t_host = np.round(clocks.host.to_host(t_nominal + latency), 6)
     t_host = np.maximum.accumulate(t_host)
-    tau = clock.to_mocap(t_host)
-    t_range = tau - latency  # when the exchange happened
+    tau = clocks.host.to_mocap(t_host)
+    return _Exchanges((k // n_anc) % n_tags, k % n_anc, latency, t_host, tau, tau - latency)
 
-    # Geometry at the exchange.
+
+def _per_tag_rows(ex: _Exchanges, walks: list[Walk], attr: str) -> NDArray[np.float64]:
+    """A walk's (F, 3) samples at each exchange's instant, linearly interpolated, from the walk of its tag."""
+    out = np.empty((len(ex), 3))
+    for k, w in enumerate(walks):
+        sel = ex.tag_idx == k
+        out[sel] = _interp_rows(ex.t_range_s[sel], w.t_s, getattr(w, attr))
+    return out
+
+
+def _tag_rotations(ex: _Exchanges, walks: list[Walk]) -> NDArray[np.float64]:
+    out = np.empty((len(ex), 3, 3))
+    for k, w in enumerate(walks):
+        sel = ex.tag_idx == k
+        out[sel] = w.r_tag_site[_nearest(ex.t_range_s[sel], w.t_s)]
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class _Links:
+    """What each exchange saw and measured. p_tag, p_anc: (N, 3) antenna positions, site frame."""
+
+    p_tag: NDArray[np.float64]
+    p_anc: NDArray[np.float64]
+    block: Blockage
+    radio: RadioOutput
+
+
+def _measure_links(sc: Scenario, mo: _Motion, ex: _Exchanges, env_ss: np.random.SeedSequence,
+                   profile: RadioProfile, rng_radio: np.random.Generator) -> _Links:
+    anchor_ids = list(sc.anchors_m)
+    n_anc, n = len(anchor_ids), len(ex)
     p_anchor_all = np.array([sc.anchors_m[a] for a in anchor_ids], dtype=np.float64)
     yaw_anchor = sc.anchor_yaw_rad()
     r_anchor_all = rotation_zyx(np.array([yaw_anchor[a] for a in anchor_ids]), np.zeros(n_anc), np.zeros(n_anc))
-    p_tag = _interp_rows(t_range, walk.t_s, walk.p_tag_site)
-    r_tag = walk.r_tag_site[_nearest(t_range, walk.t_s)]
-    p_anc = p_anchor_all[anchor_idx]
-    people_xy = [_interp_rows(t_range, w.t_s, w.p_body_site[:, :2]) for w in others]
+    p_tag = _per_tag_rows(ex, mo.walks, "p_tag_site")
+    r_tag = _tag_rotations(ex, mo.walks)
+    p_anc = p_anchor_all[ex.anchor_idx]
+    # Every body blocks every link, the tag carrier's own included (a tripod has no carrier).
+    people_xy = [_interp_rows(ex.t_range_s, w.t_s, w.p_body_site[:, :2]) for w in mo.others]
     if sc.walk != "stationary":
-        people_xy.insert(0, _interp_rows(t_range, walk.t_s, walk.p_body_site[:, :2]))
+        people_xy[:0] = [_interp_rows(ex.t_range_s, w.t_s, w.p_body_site[:, :2]) for w in mo.walks]
     block = blockage(profile, p_tag, p_anc, sc.boxes, people_xy)
     diff = p_anc - p_tag
     d = np.linalg.norm(diff, axis=1)
@@ -296,7 +399,7 @@ def _simulate_into(sc: Scenario, out: Path, final: Path, *, seed: int, duration_
     geom = LinkGeometry(
         range_m=d,
         u_tag_body=np.einsum("nji,nj->ni", r_tag, u),
-        u_anchor_body=np.einsum("nji,nj->ni", r_anchor_all[anchor_idx], -u),
+        u_anchor_body=np.einsum("nji,nj->ni", r_anchor_all[ex.anchor_idx], -u),
         h_tag_m=p_tag[:, 2],
         h_anchor_m=p_anc[:, 2],
         d_horizontal_m=np.linalg.norm(diff[:, :2], axis=1),
@@ -306,74 +409,123 @@ def _simulate_into(sc: Scenario, out: Path, final: Path, *, seed: int, duration_
     env_rngs = [np.random.default_rng(s) for s in env_ss.spawn(n_anc)]
     corr = (profile.shadowing_corr_m, profile.multipath_corr_m, profile.multipath_bias_corr_m, profile.late_corr_m)
     for j in range(n_anc):
-        sel = anchor_idx == j
+        sel = ex.anchor_idx == j
         for f, c in enumerate(corr):
             z[f, sel] = make_field(env_rngs[j], corr_length_m=c)(p_tag[sel])
     radio = measure(profile, geom, block, FieldValues(*z), rng_radio)
+    return _Links(p_tag, p_anc, block, radio)
 
+
+def _labelled_positions(mo: _Motion, ex: _Exchanges, duration_s: float, rig: RigProfile, rng: np.random.Generator
+                        ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | None]:
+    """(the tag antenna at each exchange, where its label puts it, the tape positions of a stationary set)."""
     # True range at the exchange, not at the stamp: the stamp lags by the serial latency (~3 ms), which at walking
     # speed is millimetres of label error the learner would otherwise be taught.
-    p_tag_true = _interp_rows(t_range, walk.t_s, walk.p_tag_site)
-    if placements is not None:
-        # Tape: what the operator measured, not where the tripod stood.
-        tape = placements + np.column_stack([
-            rng_rig.normal(0.0, rig.tape_error_m, (len(placements), 2)),
-            rng_rig.normal(0.0, rig.tape_height_error_m, len(placements)),
-        ])
-        which = np.minimum((tau / (duration_s / len(placements))).astype(int), len(placements) - 1)
-        p_tag_labelled = tape[which]
-    else:
-        tape = None
-        p_tag_labelled = p_tag_true
-    true_range = np.linalg.norm(p_anc - p_tag_labelled, axis=1)
+    p_true = _per_tag_rows(ex, mo.walks, "p_tag_site")
+    if mo.placements is None:
+        return p_true, p_true, None
+    # Tape: what the operator measured, not where the tripod stood.
+    k = len(mo.placements)
+    tape = mo.placements + np.column_stack([
+        rng.normal(0.0, rig.tape_error_m, (k, 2)),
+        rng.normal(0.0, rig.tape_height_error_m, k),
+    ])
+    which = np.minimum((ex.tau_s / (duration_s / k)).astype(int), k - 1)
+    return p_true, tape[which], tape
 
-    # The tag's serial lines.
+
+@dataclass(frozen=True, eq=False)
+class _Lines:
+    """The serial output: ``entries`` the recording's bytes; per exchange the text of the range and powers of
+    the lines written intact (the labels carry exactly what a reader parses), and which were written so."""
+
+    entries: bytes
+    written: NDArray[np.bool_]
+    range_txt: list[str]
+    rss_txt: list[str]
+    fppl_txt: list[str]
+
+
+def _payloads(sc: Scenario, ex: _Exchanges, radio: RadioOutput, t_dev_ms: NDArray[np.float64], rows: list[int],
+              tag_ids: list[str], prf_mhz: int) -> tuple[list[str], list[str], list[str], list[str]]:
+    """(payloads, range, rss, fppl texts) of the received exchanges ``rows``: R or D lines of one tag, T lines of a
+    gateway forwarding many."""
+    anchor_ids = list(sc.anchors_m)
+    ti, ai = ex.tag_idx.tolist(), ex.anchor_idx.tolist()
+    r_txt = [f"{radio.range_m[i]:.3f}" for i in rows]
+    if sc.serial == "D":
+        regs = np.column_stack([radio.fp_ampl1, radio.fp_ampl2, radio.fp_ampl3, radio.cir_pwr, radio.rxpacc])
+        pay = [f"D,{int(t_dev_ms[i])},{anchor_ids[ai[i]]},{r}," + ",".join(str(int(v)) for v in regs[i])
+               + f",{prf_mhz}" for i, r in zip(rows, r_txt)]
+        return pay, r_txt, [], []
+    s_txt = [f"{radio.rss_dbm[i]:.2f}" for i in rows]
+    f_txt = [f"{radio.fppl_dbm[i]:.2f}" for i in rows]
+    t_ms = [int(t_dev_ms[i]) for i in rows]
+    if len(tag_ids) > 1:
+        pay = [f"T,{t},{tag_ids[ti[i]]},{anchor_ids[ai[i]]},{r},{s},{f}"
+               for i, t, r, s, f in zip(rows, t_ms, r_txt, s_txt, f_txt)]
+    else:
+        pay = [f"R,{t},{anchor_ids[ai[i]]},{r},{s},{f}" for i, t, r, s, f in zip(rows, t_ms, r_txt, s_txt, f_txt)]
+    return pay, r_txt, s_txt, f_txt
+
+
+def _checksums(payloads: list[str]) -> list[str]:
+    """``payload*HH`` of every payload (:func:`calib.protocol.with_checksum`), XORed column-wise."""
+    if not payloads:
+        return []
+    buf = np.frombuffer("".join(payloads).encode("ascii"), dtype=np.uint8)
+    starts = np.cumsum([0] + [len(p) for p in payloads[:-1]])
+    xor = np.bitwise_xor.reduceat(buf, starts).tolist()
+    return [f"{p}*{x:02X}" for p, x in zip(payloads, xor)]
+
+
+def _serial_lines(sc: Scenario, ex: _Exchanges, radio: RadioOutput, t_dev_ms: NDArray[np.float64],
+                  tag_ids: list[str], rig: RigProfile, prf_mhz: int, rng: np.random.Generator) -> _Lines:
+    n = len(ex)
+    corrupt = rng.random(n) < rig.corrupt_line_prob
+    flip_at = rng.random(n)
     rec = radio.received
-    t_dev_ms = np.floor(boot_ms + t_range * 1000.0 * (1.0 + tag_ppm * 1e-6))
-    corrupt = rng_rig.random(n) < rig.corrupt_line_prob
-    flip_at = rng_rig.random(n)
-    written = rec & ~corrupt
-    lines: list[tuple[float, bytes]] = []
-    rng_txt, rss_txt, fp_txt = [], [], []
-    for i in np.flatnonzero(rec).tolist():
-        r_s = f"{radio.range_m[i]:.3f}"
-        if sc.serial == "D":
-            regs = (radio.fp_ampl1[i], radio.fp_ampl2[i], radio.fp_ampl3[i], radio.cir_pwr[i], radio.rxpacc[i])
-            payload = f"D,{int(t_dev_ms[i])},{anchor_ids[anchor_idx[i]]},{r_s}," + ",".join(str(int(v)) for v in regs)
-            payload += f",{profile.prf_mhz}"
-        else:
-            rs, fs = f"{radio.rss_dbm[i]:.2f}", f"{radio.fppl_dbm[i]:.2f}"
-            payload = f"R,{int(t_dev_ms[i])},{anchor_ids[anchor_idx[i]]},{r_s},{rs},{fs}"
-            if not corrupt[i]:
-                rss_txt.append(rs)
-                fp_txt.append(fs)
-        line = with_checksum(payload)
+    rows = np.flatnonzero(rec).tolist()
+    payloads, r_txt, s_txt, f_txt = _payloads(sc, ex, radio, t_dev_ms, rows, tag_ids, prf_mhz)
+    lines = _checksums(payloads)
+    for k, i in enumerate(rows):
         if corrupt[i]:
             # One byte of the payload garbled on the wire; the checksum no longer matches.
-            j = int(flip_at[i] * len(payload))
-            line = line[:j] + chr(ord(line[j]) ^ 0x04) + line[j + 1 :]
-        else:
-            rng_txt.append(r_s)
-        # Serial.println ends the line in CR LF; the recorder keeps everything before the LF.
-        lines.append((float(t_host[i]), line.encode("ascii") + b"\r"))
-    log_path = out / "uwb.log"
-    with output_errors(log_path), RecordingWriter(log_path) as writer:
-        # The firmware's greeting, as the port opens: not a reading, so every reader counts it as a bad line.
-        t_boot = round(float(t_host[0]) - 0.3, 6) if n else 0.0
-        writer.write(t_boot, b"OLUC DWM1000 tag fw 1.2 ready\r")
-        for t_line, raw in lines:
-            writer.write(t_line, raw)
+            j = int(flip_at[i] * len(payloads[k]))
+            lines[k] = lines[k][:j] + chr(ord(lines[k][j]) ^ 0x04) + lines[k][j + 1 :]
+    ok = [not corrupt[i] for i in rows]
+    keep = (lambda txt: [s for s, g in zip(txt, ok) if g])
+    # The firmware's greeting, as the port opens: not a reading, so every reader counts it as a bad line.
+    t_boot = round(float(ex.t_host_s[0]) - 0.3, 6) if n else 0.0
+    stamps = [f"{t_boot:.6f}"] + [f"{t:.6f}" for t in ex.t_host_s[rows].tolist()]
+    # Serial.println ends the line in CR LF; the recorder keeps everything before the LF.
+    body = ["OLUC DWM1000 tag fw 1.2 ready"] + lines
+    entries = "".join(f"{t} {b}\r\n" for t, b in zip(stamps, body)).encode("ascii")
+    return _Lines(entries, rec & ~corrupt, keep(r_txt), keep(s_txt), keep(f_txt))
 
-    # Labels: exactly what a reader parses from the log, plus the truth.
-    w = np.flatnonzero(written)
+
+def _write_log(path: Path, entries: bytes) -> None:
+    """The recording, what :class:`calib.recording.RecordingWriter` appends line by line, written at once."""
+    with output_errors(path), open(path, "wb") as fh:
+        fh.write(entries)
+
+
+def _labels(sc: Scenario, ex: _Exchanges, links: _Links, ln: _Lines, true_range: NDArray[np.float64],
+            t_dev_ms: NDArray[np.float64], tag_ids: list[str], profile: RadioProfile) -> dict[str, object]:
+    """Labels: exactly what a reader parses from the log, plus the truth."""
+    anchor_ids = list(sc.anchors_m)
+    w = np.flatnonzero(ln.written)
+    radio = links.radio
     cols: dict[str, object] = dict(
-        t=np.array([float(f"{v:.6f}") for v in t_host[w].tolist()]),
-        anchor=np.array([anchor_ids[j] for j in anchor_idx[w]], dtype=object),
-        range_m=np.array([float(s) for s in rng_txt]),
+        t=np.array([float(f"{v:.6f}") for v in ex.t_host_s[w].tolist()]),
+        anchor=np.array([anchor_ids[j] for j in ex.anchor_idx[w]], dtype=object),
+        range_m=np.array([float(s) for s in ln.range_txt]),
         t_dev_ms=t_dev_ms[w],
         true_range_m=true_range[w],
-        nlos=block.nlos[w].astype(np.int8),
+        nlos=links.block.nlos[w].astype(np.int8),
     )
+    if len(tag_ids) > 1:
+        cols["tag"] = np.array(tag_ids, dtype=object)[ex.tag_idx[w]]
     if sc.serial == "D":
         regs = {"fp_ampl1": radio.fp_ampl1[w], "fp_ampl2": radio.fp_ampl2[w], "fp_ampl3": radio.fp_ampl3[w],
                 "cir_pwr": radio.cir_pwr[w], "rxpacc": radio.rxpacc[w],
@@ -383,37 +535,55 @@ def _simulate_into(sc: Scenario, out: Path, final: Path, *, seed: int, duration_
         cols["fppl_dbm"] = dw1000.fppl_dbm(regs["fp_ampl1"], regs["fp_ampl2"], regs["fp_ampl3"], regs["rxpacc"],
                                            regs["prf_mhz"])
     else:
-        cols["rss_dbm"] = np.array([float(s) for s in rss_txt])
-        cols["fppl_dbm"] = np.array([float(s) for s in fp_txt])
-    if placements is not None:
-        which_w = np.minimum((tau[w] / (duration_s / len(placements))).astype(int), len(placements) - 1)
-        cols["group"] = np.array([f"P{p + 1}|{anchor_ids[j]}" for p, j in zip(which_w, anchor_idx[w])], dtype=object)
-        extra = {"exact_range_m": [repr(float(v)) for v in np.linalg.norm(p_anc[w] - p_tag_true[w], axis=1)]}
+        cols["rss_dbm"] = np.array([float(s) for s in ln.rss_txt])
+        cols["fppl_dbm"] = np.array([float(s) for s in ln.fppl_txt])
+    return cols
+
+
+def _write_labels(sc: Scenario, cols: dict[str, object], ex: _Exchanges, mo: _Motion, w: NDArray[np.intp],
+                  exact_range: NDArray[np.float64], duration_s: float, seed: int, out: Path, final: Path) -> None:
+    anchor_ids = list(sc.anchors_m)
+    if mo.placements is not None:
+        k = len(mo.placements)
+        which_w = np.minimum((ex.tau_s[w] / (duration_s / k)).astype(int), k - 1)
+        cols["group"] = np.array([f"P{p + 1}|{anchor_ids[j]}" for p, j in zip(which_w, ex.anchor_idx[w])],
+                                 dtype=object)
+        extra = {"exact_range_m": [repr(float(v)) for v in exact_range[w]]}
     else:
         cols["group"] = np.full(len(w), f"{sc.name}/seed{seed}", dtype=object)
         extra = {}
     labels = UwbTable.from_arrays(extra=extra, source=str(final / "labels.uwb.csv"), **cols)
     write_uwb_csv(labels, out / "labels.uwb.csv")
 
-    # Truth: the tag antenna at the frame times, on the host clock (the tape positions for the tripod set).
-    if tape is not None:
-        which_f = np.minimum((walk.t_s / (duration_s / len(tape))).astype(int), len(tape) - 1)
-        truth_p = tape[which_f]
-    else:
-        truth_p = walk.p_tag_site
-    _write_truth(Trajectory(clock.to_host(walk.t_s), truth_p), out / "truth.csv")
 
-    # Site.
+def _write_truth_of(mo: _Motion, tape: NDArray[np.float64] | None, clock: Clock, duration_s: float,
+                    tag_ids: list[str], path: Path) -> None:
+    """Truth: each tag antenna at the frame times, on the host clock (the tape positions for the tripod set)."""
+    if tape is not None:
+        walk = mo.walks[0]
+        which_f = np.minimum((walk.t_s / (duration_s / len(tape))).astype(int), len(tape) - 1)
+        _write_truth(Trajectory(clock.to_host(walk.t_s), tape[which_f]), path)
+        return
+    trajs = [Trajectory(clock.to_host(w.t_s), w.p_tag_site) for w in mo.walks]
+    _write_truth(trajs[0], path, tags=None if len(tag_ids) == 1 else (trajs, tag_ids))
+
+
+def _site(sc: Scenario, mo: _Motion, tape: NDArray[np.float64] | None, clock: Clock, duration_s: float,
+          tag_ids: list[str]) -> Site:
+    anchor_ids = list(sc.anchors_m)
+    n_anc = len(anchor_ids)
     lever = {TAG_BODY: np.zeros(3)} | {f"Anchor{i + 1}": np.zeros(3) for i in range(n_anc)} if sc.mocap else {}
     obstacles: dict[str, object] = {}
     if sc.boxes:
         obstacles["boxes"] = [b.to_toml() for b in sc.boxes]
-    if sc.bystanders or sc.standing_people_xy:
+    if sc.bystanders or sc.standing_people_xy or len(tag_ids) > 1:
         # People move: a geometry labeller reading the site cannot use them (calib.labels skips "people").
         obstacles["people"] = {
             "walking": sc.bystanders,
             "standing_xy": [[float(x), float(y)] for x, y in sc.standing_people_xy],
         }
+        if len(tag_ids) > 1:
+            obstacles["people"]["tag_carriers"] = len(tag_ids)
     extra_tables: dict[str, object] = {}
     if sc.mocap:
         extra_tables["mocap"] = {
@@ -423,41 +593,75 @@ def _simulate_into(sc: Scenario, out: Path, final: Path, *, seed: int, duration_
             "site_from_motive": [[float(v) for v in row] for row in SITE_TO_MOTIVE.T],
         }
     points = {f"P{i + 1}": tape[i] for i in range(len(tape))} if tape is not None else {}
-    height = float(np.median(walk.p_tag_site[:, 2]))
+    heights = {t: round(float(np.median(w.p_tag_site[:, 2])), 3) for t, w in zip(tag_ids, mo.walks)}
     window = (float(clock.to_host(np.array([1.0]))[0]), float(clock.to_host(np.array([duration_s - 1.0]))[0]))
-    site = Site(
-        anchors={a: p_anchor_all[i] for i, a in enumerate(anchor_ids)},
+    return Site(
+        anchors={a: np.array(sc.anchors_m[a], dtype=np.float64) for a in anchor_ids},
         lever_arms_m=lever,
-        tags={TAG_ID: TagSpec(round(height, 3))},
+        tags={t: TagSpec(h) for t, h in heights.items()},
         points=points,
         eval_window_s=None if tape is not None else window,
         obstacles=obstacles,
         extra=extra_tables,
     )
-    write_site(site, out / "site.toml")
-    write_clock(ClockModel(clock.offset_s, clock.drift_ppm, clock.t0_s), out / "clock.toml")
 
+
+def _write_mocap(sc: Scenario, walk: Walk, path: Path, *, seed: int, rig: RigProfile, rng: np.random.Generator
+                 ) -> None:
+    rate = rig.mocap_rate_hz
+    anchor_ids = list(sc.anchors_m)
+    n_anc = len(anchor_ids)
+    p_anchor_all = np.array([sc.anchors_m[a] for a in anchor_ids], dtype=np.float64)
+    yaw_anchor = sc.anchor_yaw_rad()
+    r_anchor_all = rotation_zyx(np.array([yaw_anchor[a] for a in anchor_ids]), np.zeros(n_anc), np.zeros(n_anc))
+    nf = len(walk.t_s)
+    lost = _lost_mask(nf, rate, rig, rng)
+    bodies = [RigidBodyTrack(
+        TAG_BODY, 1, walk.p_tag_site + rig.mocap_jitter_m * rng.standard_normal((nf, 3)), walk.r_tag_site,
+        ~lost, np.clip(rng.normal(0.00035, 0.00006, nf), 0.00005, None),
+    )]
+    for i, a in enumerate(anchor_ids):
+        # A tripod does not move: its solved pivot is the surveyed one in every frame (its ~10 um solver
+        # noise is far below anything downstream), which also lets the export format it once.
+        bodies.append(RigidBodyTrack(
+            f"Anchor{i + 1}", i + 2, np.broadcast_to(p_anchor_all[i], (nf, 3)),
+            np.broadcast_to(r_anchor_all[i], (nf, 3, 3)), np.ones(nf, dtype=bool),
+            np.full(nf, round(float(rng.uniform(0.00012, 0.00030)), 6)),
+        ))
+    write_motive_csv(path, bodies, rate_hz=rate, take_name=f"Take {_capture_start(seed, sc.name)[:-7]}",
+                     capture_start=_capture_start(seed, sc.name))
+
+
+def tag_ids_for(n_tags: int) -> list[str]:
+    """The tags' ids: T1 .. TN."""
+    return [TAG_ID] if n_tags == 1 else [f"T{k + 1}" for k in range(n_tags)]
+
+
+def _simulate_into(sc: Scenario, out: Path, final: Path, *, seed: int, duration_s: float, n_tags: int,
+                   profile: RadioProfile, rig: RigProfile) -> SimSummary:
+    """Simulate into the (new, empty) folder ``out``, which becomes ``final`` once the run is complete."""
+    env_ss, run_ss = _seed(seed, sc.venue), _seed(seed, sc.name)
+    rng_motion, rng_people, rng_radio, rng_rig, rng_clock = (np.random.default_rng(s) for s in run_ss.spawn(5))
+    tag_ids = tag_ids_for(n_tags)
+    clocks = _draw_clocks(rig, rng_clock)
+    mo = _motion(sc, duration_s, n_tags, rig.mocap_rate_hz, rng_motion, rng_people)
+    ex = _schedule(duration_s, mo.windows, n_tags, len(sc.anchors_m), clocks, rig, rng_rig)
+    links = _measure_links(sc, mo, ex, env_ss, profile, rng_radio)
+    p_true, p_labelled, tape = _labelled_positions(mo, ex, duration_s, rig, rng_rig)
+    true_range = np.linalg.norm(links.p_anc - p_labelled, axis=1)
+    t_dev_ms = np.floor(clocks.boot_ms + ex.t_range_s * 1000.0 * (1.0 + clocks.tag_ppm * 1e-6))
+    ln = _serial_lines(sc, ex, links.radio, t_dev_ms, tag_ids, rig, profile.prf_mhz, rng_rig)
+    _write_log(out / "uwb.log", ln.entries)
+    cols = _labels(sc, ex, links, ln, true_range, t_dev_ms, tag_ids, profile)
+    w = np.flatnonzero(ln.written)
+    _write_labels(sc, cols, ex, mo, w, np.linalg.norm(links.p_anc - p_true, axis=1), duration_s, seed, out, final)
+    _write_truth_of(mo, tape, clocks.host, duration_s, tag_ids, out / "truth.csv")
+    write_site(_site(sc, mo, tape, clocks.host, duration_s, tag_ids), out / "site.toml")
+    write_clock(ClockModel(clocks.host.offset_s, clocks.host.drift_ppm, clocks.host.t0_s), out / "clock.toml")
     files = ["uwb.log", "site.toml", "labels.uwb.csv", "truth.csv", "clock.toml"]
-    mocap_path = out / "mocap.csv"
     if sc.mocap:
-        nf = len(walk.t_s)
-        lost = _lost_mask(nf, rate, rig, rng_rig)
-        bodies = [RigidBodyTrack(
-            TAG_BODY, 1, walk.p_tag_site + rig.mocap_jitter_m * rng_rig.standard_normal((nf, 3)), walk.r_tag_site,
-            ~lost, np.clip(rng_rig.normal(0.00035, 0.00006, nf), 0.00005, None),
-        )]
-        for i, a in enumerate(anchor_ids):
-            # A tripod does not move: its solved pivot is the surveyed one in every frame (its ~10 um solver
-            # noise is far below anything downstream), which also lets the export format it once.
-            bodies.append(RigidBodyTrack(
-                f"Anchor{i + 1}", i + 2, np.broadcast_to(p_anchor_all[i], (nf, 3)),
-                np.broadcast_to(r_anchor_all[i], (nf, 3, 3)), np.ones(nf, dtype=bool),
-                np.full(nf, round(float(rng_rig.uniform(0.00012, 0.00030)), 6)),
-            ))
-        write_motive_csv(mocap_path, bodies, rate_hz=rate, take_name=f"Take {_capture_start(seed, sc.name)[:-7]}",
-                         capture_start=_capture_start(seed, sc.name))
+        _write_mocap(sc, mo.walks[0], out / "mocap.csv", seed=seed, rig=rig, rng=rng_rig)
         files.insert(1, "mocap.csv")
-
-    nl = block.nlos[w]
-    return SimSummary(sc.name, final, duration_s, n, int(rec.sum()), len(w), float(nl.mean()) if len(w) else 0.0,
-                      tuple(files))
+    nl = links.block.nlos[w]
+    return SimSummary(sc.name, final, duration_s, len(ex), int(links.radio.received.sum()), len(w),
+                      float(nl.mean()) if len(w) else 0.0, tuple(files), n_tags)

@@ -1,5 +1,6 @@
 """The simulator's scenarios, after the paper: the KCS lab under OptiTrack (training walks and the stationary
-set), the PSITC venue walks (line, rectangle, lemniscate; 3 repeats each) and the CALIT2 cubicle office loop.
+set), the PSITC venue walks (line, rectangle, lemniscate; 3 repeats each), the CALIT2 cubicle office loop, and a
+warehouse hall with 8 anchors where many people walk at once (``hall-8``).
 
 A scenario is built on request (:func:`get_scenario`), never at import. Repeats of a venue walk are separate
 scenario names (``venue-line-1`` .. ``venue-line-3``; ``venue-line`` is repeat 1): a repeat is the same walk
@@ -21,7 +22,7 @@ from numpy.typing import NDArray
 from calib.sim.geometry import Box, box_from_corners
 from calib.sim.motion import WalkStyle, lemniscate, rounded_polygon, stadium
 
-WalkKind = Literal["random", "path", "stationary"]
+WalkKind = Literal["random", "path", "stationary", "aisles"]
 SerialKind = Literal["R", "D"]
 
 # A session's shortest length: the log starts a second into the take and every exchange needs the walk around it.
@@ -53,6 +54,9 @@ class Scenario:
     minutes: float = 5.0  # default duration
     serial: SerialKind = "R"
     repeat: int = 1
+    # walk == "aisles": the aisles' centre lines, x of those along y and y of those along x; people walk the grid.
+    aisles_xy: tuple[tuple[float, ...], tuple[float, ...]] = ((), ())
+    max_tags: int = 1  # how many people may carry a tag at once (simulate --tags)
 
     @property
     def min_minutes(self) -> float:
@@ -152,6 +156,31 @@ def _calit2_boxes() -> tuple[Box, ...]:
     return tuple(boxes)
 
 
+# The hall: 30 x 20 m, 8 anchors high on the walls (corners and mid-walls, heights varied so that z stays
+# observable), four double rows of stocked shelving (2.2 m, 1 m deep) with a cross-aisle in the middle. A range
+# crossing a row near the tag is blocked; one along an aisle, or over a row near the anchor, is clear.
+HALL_SIZE_M = (30.0, 20.0)
+HALL_AREA = (1.5, 28.5, 1.5, 18.5)
+HALL_SHELF_ROWS_Y = (5.0, 8.5, 12.0, 15.5)
+HALL_SHELF_X = ((5.0, 13.5), (16.5, 25.0))
+HALL_AISLES_XY = ((3.0, 15.0, 27.0), (3.0, 6.75, 10.25, 13.75, 17.5))
+HALL_MAX_TAGS = 64
+
+
+def _hall_anchors() -> dict[str, tuple[float, float, float]]:
+    return {
+        "A1": (0.3, 0.3, 2.8), "A2": (15.0, 0.2, 2.5), "A3": (29.7, 0.3, 2.9), "A4": (29.8, 10.0, 2.6),
+        "A5": (29.7, 19.7, 2.8), "A6": (15.0, 19.8, 2.5), "A7": (0.3, 19.7, 2.9), "A8": (0.2, 10.0, 2.6),
+    }
+
+
+def _hall_shelving() -> tuple[Box, ...]:
+    return tuple(
+        box_from_corners(f"shelf{i + 1}{'ab'[j]}", "shelving", (x0, y), (x1, y), thickness_m=1.0, height_m=2.2)
+        for i, y in enumerate(HALL_SHELF_ROWS_Y) for j, (x0, x1) in enumerate(HALL_SHELF_X)
+    )
+
+
 _VENUE_WALKS = ("line", "rectangle", "lemniscate")
 
 
@@ -160,7 +189,7 @@ def scenario_names() -> list[str]:
     names = ["lab-los", "lab-nlos", "lab-stationary"]
     for w in _VENUE_WALKS:
         names += [f"venue-{w}"] + [f"venue-{w}-{r}" for r in (1, 2, 3)]
-    return names + ["office-loop"]
+    return names + ["office-loop", "hall-8"]
 
 
 def get_scenario(name: str) -> Scenario:
@@ -191,6 +220,13 @@ def get_scenario(name: str) -> Scenario:
             name, "calit2", "loop through the cubicle aisles, ending where it started; no mocap",
             _calit2_anchors(), CALIT2_AREA, "path", COURSE_STYLE, path_xy=loop, boxes=_calit2_boxes(),
             bystanders=2, mocap=False, minutes=3.0,
+        )
+    if name == "hall-8":
+        return Scenario(
+            name, "hall", "people walking the aisles of a 30 x 20 m warehouse hall among stocked shelving, each "
+            "with a tag (--tags N; a gateway forwards every tag's ranges); 8 anchors; no mocap",
+            _hall_anchors(), HALL_AREA, "aisles", COURSE_STYLE, boxes=_hall_shelving(), mocap=False,
+            aisles_xy=HALL_AISLES_XY, max_tags=HALL_MAX_TAGS,
         )
     for walk in _VENUE_WALKS:
         base = f"venue-{walk}"
