@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import asdict, dataclass
 
@@ -10,6 +11,8 @@ from numpy.typing import NDArray
 
 from calib.errors import InputError
 from calib.trajectory import Trajectory
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -79,14 +82,53 @@ def score(
     _, e2, e3 = position_errors(est, truth, window_s=window_s)
     if len(e2) == 0:
         raise InputError("no estimate falls inside the truth span and evaluation window")
-    return Score(
-        n=int(len(e2)),
-        rmse_2d_m=_rms(e2),
-        rmse_3d_m=_rms(e3),
-        mean_2d_m=float(np.mean(e2)),
-        p95_2d_m=float(np.percentile(e2, 95)),
-        loop_closure_m=lc,
-    )
+    return _from_errors(e2, e3, lc)
+
+
+def _tag_ids(traj: Trajectory) -> list[str]:
+    return [] if traj.tag is None else sorted(set(traj.tag.tolist()))
+
+
+def score_tags(
+    est: Trajectory,
+    truth: Trajectory,
+    *,
+    window_s: tuple[float, float] | None = None,
+    loop: bool = False,
+    loop_edge_s: float = 0.0,
+) -> tuple[Score, dict[str, Score]]:
+    """Score every tag of a truth with a ``tag`` column against the estimates of that tag: (all tags pooled, per
+    tag). Pooled: the errors of every tag together; its loop closure the mean of the tags'. A tag without
+    estimates in the window scores n = 0 and nulls; a tag estimated but absent from the truth is not scored."""
+    tags = _tag_ids(truth)
+    if not tags:
+        raise InputError("the truth has no tag column: score it with score()")
+    if est.tag is None and len(tags) > 1:
+        raise InputError(f"the truth has {len(tags)} tags but the trajectory no tag column: give --tag")
+    if missing := sorted(set(_tag_ids(est)) - set(tags)):
+        log.warning("estimates of tag(s) %s have no truth and are not scored", ", ".join(missing))
+    per: dict[str, Score] = {}
+    e2_all, e3_all, loops = [], [], []
+    for tag in tags:
+        e = est.for_tag(tag)
+        _, e2, e3 = position_errors(e, truth.for_tag(tag), window_s=window_s)
+        lc = loop_closure_m(e, edge_s=loop_edge_s) if loop else None
+        per[tag] = _from_errors(e2, e3, lc)
+        e2_all.append(e2)
+        e3_all.append(e3)
+        if lc is not None:
+            loops.append(lc)
+    e2, e3 = np.concatenate(e2_all), np.concatenate(e3_all)
+    if len(e2) == 0:
+        raise InputError("no estimate of any tag falls inside its truth span and the evaluation window")
+    return _from_errors(e2, e3, float(np.mean(loops)) if loops else None), per
+
+
+def _from_errors(e2: NDArray[np.float64], e3: NDArray[np.float64], lc: float | None) -> Score:
+    if len(e2) == 0:
+        return Score(0, None, None, None, None, lc)
+    return Score(n=int(len(e2)), rmse_2d_m=_rms(e2), rmse_3d_m=_rms(e3), mean_2d_m=float(np.mean(e2)),
+                 p95_2d_m=float(np.percentile(e2, 95)), loop_closure_m=lc)
 
 
 def bias_reduction_rate(mean_err_method_m: float, mean_err_raw_m: float) -> float:

@@ -44,6 +44,8 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
+SIGMA_COLUMN = "sigma_m"  # a UWB CSV's per-range 1-sigma of range_m, m
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("localize", help="trajectory from recorded ranges (RLS or GTSAM smoother)")
@@ -65,7 +67,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="2-D with the height taken, over time, from this trajectory's z (e.g. the truth where the "
                         "anchors are coplanar and z is unobservable: the result then uses truth z, say so)")
     g = p.add_argument_group("ranges")
-    g.add_argument("--sigma-m", type=float, default=DEFAULT_SIGMA_M, help="sigma of a range without its own, m")
+    g.add_argument("--sigma-m", type=float, default=DEFAULT_SIGMA_M,
+                   help=f"sigma of a range without its own, m (a '{SIGMA_COLUMN}' column, e.g. of the simulator's "
+                        "ceiling.uwb.csv, gives each raw range its own)")
     g.add_argument("--range-column", help="use this column as the range (a corrector's output)")
     g.add_argument("--sigma-column", help="per-range sigma column, m")
     g.add_argument("--p-los-column", help="per-range p(LoS) column")
@@ -140,6 +144,10 @@ def compute_trajectory(args: argparse.Namespace, *, model: CascadeModel | None =
     cols = {"range": args.range_column, "sigma": args.sigma_column, "p_los": args.p_los_column}
     if args.corrected or (given is not None and args.noise is None):
         cols = {k: v or CORRECTED_COLUMNS[k] for k, v in cols.items()}
+    elif cols["sigma"] is None and cols["range"] is None and args.noise is None and SIGMA_COLUMN in table.extra:
+        # A file that carries each range's sigma (ceiling.uwb.csv) is localized with it.
+        log.info("%s: each range's sigma from its '%s' column", args.uwb, SIGMA_COLUMN)
+        cols["sigma"] = SIGMA_COLUMN
     source = RangeSource(
         range_column=cols["range"], sigma_column=cols["sigma"], p_los_column=cols["p_los"],
         default_sigma_m=args.sigma_m, offset=offset, pm_threshold_db=args.pm_threshold_db, noise_rule=args.noise,

@@ -8,7 +8,7 @@ from app.commands._common import print_json
 from calib.errors import InputError
 from calib.site import read_site
 from calib.trajectory import read_trajectory
-from fusion.metrics import score
+from fusion.metrics import Score, score, score_tags
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -20,7 +20,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--window", nargs=2, type=float, metavar=("T0", "T1"), help="evaluation window, s, host clock")
     p.add_argument("--loop", action="store_true", help="loop-closure error (start = end walks)")
     p.add_argument("--loop-edge-s", type=float, default=0.0, help="average the first/last S seconds for the loop")
-    p.add_argument("--tag", help="score only this tag's estimates")
+    p.add_argument("--tag", help="score only this tag's estimates (against its truth where the truth has a tag "
+                                 "column); without it, a truth with a tag column scores every tag")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=run)
 
@@ -29,19 +30,37 @@ def run(args: argparse.Namespace) -> int:
     if args.truth is None and not args.loop:
         raise InputError("give --truth TRUTH or --loop")
     est = read_trajectory(args.traj)
+    truth = read_trajectory(args.truth) if args.truth else None
     if args.tag is not None:
         est = est.for_tag(args.tag)
-    truth = read_trajectory(args.truth) if args.truth else None
+        if truth is not None and truth.tag is not None:
+            truth = truth.for_tag(args.tag)
+            if len(truth) == 0:
+                raise InputError(f"the truth has no tag '{args.tag}'", path=args.truth, column="tag")
     window = tuple(args.window) if args.window else None
     if args.site:
         window = read_site(args.site).eval_window_s
-    s = score(est, truth, window_s=window, loop=args.loop, loop_edge_s=args.loop_edge_s)
-    if args.json:
-        print_json(s.as_dict())
+    kw = {"window_s": window, "loop": args.loop, "loop_edge_s": args.loop_edge_s}
+    per: dict[str, Score] | None = None
+    if truth is not None and truth.tag is not None and args.tag is None:
+        s, per = score_tags(est, truth, **kw)
     else:
-        def f(v: float | None) -> str:
-            return "n/a" if v is None else f"{v:.4f} m"
-
-        print(f"n {s.n}  RMSE 2-D {f(s.rmse_2d_m)}  3-D {f(s.rmse_3d_m)}  mean 2-D {f(s.mean_2d_m)}  "
-              f"p95 2-D {f(s.p95_2d_m)}  loop closure {f(s.loop_closure_m)}")
+        s = score(est, truth, **kw)
+    if args.json:
+        out = s.as_dict()
+        if per is not None:
+            out["tags"] = {t: v.as_dict() for t, v in per.items()}
+        print_json(out)
+    else:
+        print(_line(s))
+        for t, v in (per or {}).items():
+            print(f"  tag '{t}': {_line(v)}")
     return 0
+
+
+def _line(s: Score) -> str:
+    def f(v: float | None) -> str:
+        return "n/a" if v is None else f"{v:.4f} m"
+
+    return (f"n {s.n}  RMSE 2-D {f(s.rmse_2d_m)}  3-D {f(s.rmse_3d_m)}  mean 2-D {f(s.mean_2d_m)}  "
+            f"p95 2-D {f(s.p95_2d_m)}  loop closure {f(s.loop_closure_m)}")

@@ -1,4 +1,4 @@
-"""``oluc simulate SCENARIO --out DIR [--seed N] [--minutes M]``"""
+"""``oluc simulate SCENARIO --out DIR [--seed N] [--minutes M] [--tags N] [--ceiling]``"""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import logging
 import time
 
 from calib.errors import InputError
+from calib.sim.ceiling import CEILING_FILE, write_ceiling
 from calib.sim.run import simulate
 from calib.sim.scenarios import get_scenario, scenario_names
 
@@ -29,6 +30,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "empty or an earlier simulated run (whatever was added to it since goes too)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0); a seed fixes every byte written")
     p.add_argument("--minutes", type=float, default=None, metavar="M", help="duration (default: the scenario's)")
+    p.add_argument("--tags", type=int, default=1, metavar="N",
+                   help="people carrying a tag at once (hall-8; default 1): with more than one, a gateway forwards "
+                        "every tag's ranges as T lines in one uwb.log, and truth.csv has a tag column")
+    p.add_argument("--ceiling", action="store_true",
+                   help=f"also write {CEILING_FILE}: the ranges a perfect per-range corrector would output "
+                        "(t, tag, anchor, range_m, sigma_m), for oluc localize; simulates the run six more times")
     p.set_defaults(func=run)
 
 
@@ -49,11 +56,19 @@ def run(args: argparse.Namespace) -> int:
             why = f" ({sc.stationary_points} tripod placements of {dwell_s:g} s each, setting up included)"
         raise InputError(f"{sc.name} needs at least {sc.min_minutes:g} minutes{why}, got {args.minutes:g}",
                          column="--minutes")
+    if not 1 <= args.tags <= sc.max_tags:
+        only = f"{sc.name} has one tag" if sc.max_tags == 1 else f"{sc.name} takes 1 to {sc.max_tags} tags"
+        raise InputError(f"{only}, got {args.tags}", column="--tags")
     t0 = time.perf_counter()
-    s = simulate(args.scenario, args.out, seed=args.seed, minutes=args.minutes)
+    s = simulate(args.scenario, args.out, seed=args.seed, minutes=args.minutes, tags=args.tags)
+    files = list(s.files)
+    if args.ceiling:
+        write_ceiling(args.scenario, args.out, seed=args.seed, minutes=args.minutes, tags=args.tags)
+        files.append(CEILING_FILE)
+    tags = f", {s.n_tags} tags" if s.n_tags > 1 else ""
     print(
-        f"{s.scenario}: {s.duration_s / 60.0:g} min, {s.n_lines} ranges written of {s.n_ranges} attempted, "
+        f"{s.scenario}: {s.duration_s / 60.0:g} min{tags}, {s.n_lines} ranges written of {s.n_ranges} attempted, "
         f"{s.n_labelled} labelled, NLoS {100.0 * s.nlos_fraction:.1f} % -> {s.out_dir} "
-        f"({', '.join(s.files)}) in {time.perf_counter() - t0:.2f} s"
+        f"({', '.join(files)}) in {time.perf_counter() - t0:.2f} s"
     )
     return 0

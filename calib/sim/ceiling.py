@@ -30,10 +30,13 @@ from numpy.typing import NDArray
 from calib.errors import InputError
 from calib.measurement import UwbTable
 from calib.sim.radio import DEFAULT_PROFILE, RadioProfile
-from calib.sim.run import simulate
-from calib.uwbcsv import read_uwb_csv
+from calib.sim.run import TAG_ID, simulate
+from calib.uwbcsv import read_uwb_csv, write_uwb_csv
 
 log = logging.getLogger(__name__)
+
+# In a run directory, beside uwb.log: what ``oluc simulate --ceiling`` writes.
+CEILING_FILE = "ceiling.uwb.csv"
 
 
 @dataclass(frozen=True, eq=False)
@@ -51,18 +54,19 @@ class CeilingRanges:
 
 
 def _variant(scenario: str, work: Path, name: str, *, seed: int, minutes: float | None,
-             profile: RadioProfile) -> UwbTable:
+             profile: RadioProfile, tags: int) -> UwbTable:
     run = work / name
-    simulate(scenario, run, seed=seed, minutes=minutes, profile=profile)
+    simulate(scenario, run, seed=seed, minutes=minutes, profile=profile, tags=tags)
     return read_uwb_csv(run / "labels.uwb.csv")
 
 
 def per_range_ceiling(
     scenario: str, *, seed: int, minutes: float | None = None, profile: RadioProfile = DEFAULT_PROFILE,
-    work_dir: Path | None = None,
+    work_dir: Path | None = None, tags: int = 1,
 ) -> CeilingRanges:
-    """The ranges a perfect per-range corrector would give on ``scenario`` simulated with ``seed`` (the run
-    ``oluc simulate SCENARIO --seed SEED`` writes). Six simulations of the session; ``work_dir`` keeps them."""
+    """The ranges a perfect per-range corrector would give on ``scenario`` simulated with ``seed`` and ``tags``
+    (the run ``oluc simulate SCENARIO --seed SEED --tags N`` writes). Six simulations of the session; ``work_dir``
+    keeps them."""
     p = profile
     clean = dataclasses.replace(p, outlier_prob=0.0)  # the terms are differenced on runs without gross outliers
     variants = {
@@ -75,7 +79,8 @@ def per_range_ceiling(
     }
     with tempfile.TemporaryDirectory(prefix="oluc-ceiling-") as tmp:
         work = Path(work_dir) if work_dir is not None else Path(tmp)
-        runs = {k: _variant(scenario, work, k, seed=seed, minutes=minutes, profile=v) for k, v in variants.items()}
+        runs = {k: _variant(scenario, work, k, seed=seed, minutes=minutes, profile=v, tags=tags)
+                for k, v in variants.items()}
     full = runs["full"]
     if any(len(t) != len(full) or not np.array_equal(t.t_s, full.t_s) for t in runs.values()):
         # Dropouts depend on the first-path level only, so every variant keeps the same exchanges; if a profile
@@ -96,3 +101,22 @@ def per_range_ceiling(
     var_late = (late_median_m * spread) ** 2 * (math.exp(p.late_log_sd**2 + p.late_jitter_log_sd**2) - 1.0)
     sigma_m = np.sqrt(p.range_noise_m**2 + p.multipath_bias_std_m**2 + var_late)
     return CeilingRanges(full, range_mean_m, range_median_m, sigma_m)
+
+
+def ceiling_table(ceiling: CeilingRanges, *, source: str | None = None) -> UwbTable:
+    """The ceiling as a UWB CSV that ``oluc localize`` reads: ``t``, ``tag``, ``anchor``, ``range_m`` (the
+    conditional-mean correction) and ``sigma_m`` (its 1-sigma), one row per labelled exchange."""
+    lab = ceiling.labels
+    tag = lab.tag if lab.has("tag") else np.full(len(lab), TAG_ID, dtype=object)
+    return UwbTable.from_arrays(t=lab.t_s, tag=tag, anchor=lab.anchor, range_m=ceiling.range_mean_m,
+                                extra={"sigma_m": [repr(float(s)) for s in ceiling.sigma_m]}, source=source)
+
+
+def write_ceiling(scenario: str, run_dir: str | Path, *, seed: int, minutes: float | None = None,
+                  tags: int = 1, profile: RadioProfile = DEFAULT_PROFILE) -> Path:
+    """Write ``run_dir/ceiling.uwb.csv`` for the run ``simulate(scenario, run_dir, seed=..., minutes=...,
+    tags=...)`` wrote; its rows are those of the run's labels.uwb.csv."""
+    path = Path(run_dir) / CEILING_FILE
+    ceiling = per_range_ceiling(scenario, seed=seed, minutes=minutes, profile=profile, tags=tags)
+    write_uwb_csv(ceiling_table(ceiling, source=str(path)), path)
+    return path

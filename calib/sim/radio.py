@@ -71,7 +71,7 @@ def _default_materials() -> dict[str, Material]:
         "partition": Material(fp_loss_db_per_m=60.0, eps_r=1.6),  # cubicle panel: fabric, board, frame
         "plastic_barrier": Material(fp_loss_db_per_m=35.0, eps_r=3.0),  # part-filled plastic roadblock
         "metal": Material(fp_loss_db_per_m=2000.0, eps_r=1.0),  # blocks: the first path diffracts around it
-        "shelving": Material(fp_loss_db_per_m=14.0, eps_r=1.8),  # stocked racking: steel frame, cartons, air
+        "shelving": Material(fp_loss_db_per_m=8.0, eps_r=1.3),  # stocked racking: steel frame, cartons, air
     }
 
 

@@ -549,6 +549,10 @@ def _write_labels(sc: Scenario, cols: dict[str, object], ex: _Exchanges, mo: _Mo
         cols["group"] = np.array([f"P{p + 1}|{anchor_ids[j]}" for p, j in zip(which_w, ex.anchor_idx[w])],
                                  dtype=object)
         extra = {"exact_range_m": [repr(float(v)) for v in exact_range[w]]}
+    elif "tag" in cols:
+        # One session per tag carrier, for grouped splits.
+        cols["group"] = np.array([f"{sc.name}/seed{seed}/{t}" for t in cols["tag"]], dtype=object)
+        extra = {}
     else:
         cols["group"] = np.full(len(w), f"{sc.name}/seed{seed}", dtype=object)
         extra = {}
