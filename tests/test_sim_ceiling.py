@@ -18,7 +18,7 @@ def test_with_every_noise_off_the_ceiling_is_the_true_range(tmp_path) -> None:
 
 
 def test_the_ceiling_keeps_only_what_no_reading_reveals(tmp_path) -> None:
-    c = per_range_ceiling("lab-nlos", seed=3, minutes=0.5, work_dir=tmp_path / "w")
+    c = per_range_ceiling("lab-nlos", seed=3, minutes=0.5)
     lab = c.labels
     # The rows are those of the session the same seed simulates.
     simulate("lab-nlos", tmp_path / "run", seed=3, minutes=0.5)

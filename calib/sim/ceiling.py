@@ -9,7 +9,7 @@ A corrector sees one range and its levels. On the simulator the range is the tru
   spread of the late-detection excess about its expectation, ``late_log_sd`` in space and ``late_jitter_log_sd``
   per range, and the rare gross outlier, whose levels are those of a good exchange): they stay.
 
-:func:`per_range_ceiling` re-simulates the session with single terms switched off (a seed fixes every draw, and
+:func:`per_range_ceiling` re-measures the session with single terms switched off (a seed fixes every draw, and
 switching a term off leaves the other draws unchanged, see :func:`calib.sim.radio.measure`), so each term is the
 difference of two runs, and returns the ranges a perfect corrector would output. Localizing them measures how much
 of a position error any per-range correction, the paper's cascade included, can remove on that radio profile.
@@ -20,7 +20,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,8 +29,8 @@ from numpy.typing import NDArray
 from calib.errors import InputError
 from calib.measurement import UwbTable
 from calib.sim.radio import DEFAULT_PROFILE, RadioProfile
-from calib.sim.run import TAG_ID, simulate
-from calib.uwbcsv import read_uwb_csv, write_uwb_csv
+from calib.sim.run import TAG_ID, label_variants
+from calib.uwbcsv import write_uwb_csv
 
 log = logging.getLogger(__name__)
 
@@ -53,20 +52,13 @@ class CeilingRanges:
     sigma_m: NDArray[np.float64]
 
 
-def _variant(scenario: str, work: Path, name: str, *, seed: int, minutes: float | None,
-             profile: RadioProfile, tags: int) -> UwbTable:
-    run = work / name
-    simulate(scenario, run, seed=seed, minutes=minutes, profile=profile, tags=tags)
-    return read_uwb_csv(run / "labels.uwb.csv")
-
-
 def per_range_ceiling(
     scenario: str, *, seed: int, minutes: float | None = None, profile: RadioProfile = DEFAULT_PROFILE,
-    work_dir: Path | None = None, tags: int = 1,
+    tags: int = 1,
 ) -> CeilingRanges:
     """The ranges a perfect per-range corrector would give on ``scenario`` simulated with ``seed`` and ``tags``
-    (the run ``oluc simulate SCENARIO --seed SEED --tags N`` writes). Six simulations of the session; ``work_dir``
-    keeps them."""
+    (the run ``oluc simulate SCENARIO --seed SEED --tags N`` writes): the session's labels under six profiles
+    (:func:`calib.sim.run.label_variants`, the geometry computed once)."""
     p = profile
     clean = dataclasses.replace(p, outlier_prob=0.0)  # the terms are differenced on runs without gross outliers
     variants = {
@@ -77,10 +69,7 @@ def per_range_ceiling(
         "no_multipath_bias": dataclasses.replace(clean, multipath_bias_std_m=0.0),
         "no_range_noise": dataclasses.replace(clean, range_noise_m=0.0),
     }
-    with tempfile.TemporaryDirectory(prefix="oluc-ceiling-") as tmp:
-        work = Path(work_dir) if work_dir is not None else Path(tmp)
-        runs = {k: _variant(scenario, work, k, seed=seed, minutes=minutes, profile=v, tags=tags)
-                for k, v in variants.items()}
+    runs = label_variants(scenario, variants, seed=seed, minutes=minutes, tags=tags)
     full = runs["full"]
     if any(len(t) != len(full) or not np.array_equal(t.t_s, full.t_s) for t in runs.values()):
         # Dropouts depend on the first-path level only, so every variant keeps the same exchanges; if a profile

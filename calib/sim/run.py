@@ -14,12 +14,14 @@ that reads only the export sees the stamp, not the exchange: it recovers the lat
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import datetime as dt
 import logging
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Mapping
 
 import numpy as np
 from numpy.typing import NDArray
@@ -378,10 +380,20 @@ class _Links:
     radio: RadioOutput
 
 
-def _measure_links(sc: Scenario, mo: _Motion, ex: _Exchanges, env_ss: np.random.SeedSequence,
-                   profile: RadioProfile, rng_radio: np.random.Generator) -> _Links:
+@dataclass(frozen=True, eq=False)
+class _Geometry:
+    """Each exchange's geometry, whatever the radio: antenna positions (N, 3), the link as the radio model sees it,
+    and every body's position (N, 2) at each exchange."""
+
+    p_tag: NDArray[np.float64]
+    p_anc: NDArray[np.float64]
+    link: LinkGeometry
+    people_xy: list[NDArray[np.float64]]
+
+
+def _link_geometry(sc: Scenario, mo: _Motion, ex: _Exchanges) -> _Geometry:
     anchor_ids = list(sc.anchors_m)
-    n_anc, n = len(anchor_ids), len(ex)
+    n_anc = len(anchor_ids)
     p_anchor_all = np.array([sc.anchors_m[a] for a in anchor_ids], dtype=np.float64)
     yaw_anchor = sc.anchor_yaw_rad()
     r_anchor_all = rotation_zyx(np.array([yaw_anchor[a] for a in anchor_ids]), np.zeros(n_anc), np.zeros(n_anc))
@@ -392,11 +404,10 @@ def _measure_links(sc: Scenario, mo: _Motion, ex: _Exchanges, env_ss: np.random.
     people_xy = [_interp_rows(ex.t_range_s, w.t_s, w.p_body_site[:, :2]) for w in mo.others]
     if sc.walk != "stationary":
         people_xy[:0] = [_interp_rows(ex.t_range_s, w.t_s, w.p_body_site[:, :2]) for w in mo.walks]
-    block = blockage(profile, p_tag, p_anc, sc.boxes, people_xy)
     diff = p_anc - p_tag
     d = np.linalg.norm(diff, axis=1)
     u = diff / d[:, None]
-    geom = LinkGeometry(
+    link = LinkGeometry(
         range_m=d,
         u_tag_body=np.einsum("nji,nj->ni", r_tag, u),
         u_anchor_body=np.einsum("nji,nj->ni", r_anchor_all[ex.anchor_idx], -u),
@@ -404,16 +415,41 @@ def _measure_links(sc: Scenario, mo: _Motion, ex: _Exchanges, env_ss: np.random.
         h_anchor_m=p_anc[:, 2],
         d_horizontal_m=np.linalg.norm(diff[:, :2], axis=1),
     )
-    # The venue's smooth fields, one set per anchor, seen at the tag's position.
-    z = np.zeros((4, n))
-    env_rngs = [np.random.default_rng(s) for s in env_ss.spawn(n_anc)]
+    return _Geometry(p_tag, p_anc, link, people_xy)
+
+
+def _env_fields(geo: _Geometry, ex: _Exchanges, n_anc: int, env_ss: np.random.SeedSequence,
+                profile: RadioProfile) -> FieldValues:
+    """The venue's smooth fields, one set per anchor, seen at the tag's position."""
+    z = np.zeros((4, len(ex)))
+    # env_ss.spawn(n_anc)'s children, built so that calling this again gives the same ones.
+    env_rngs = [np.random.default_rng(np.random.SeedSequence(env_ss.entropy, spawn_key=env_ss.spawn_key + (j,),
+                                                             pool_size=env_ss.pool_size)) for j in range(n_anc)]
     corr = (profile.shadowing_corr_m, profile.multipath_corr_m, profile.multipath_bias_corr_m, profile.late_corr_m)
     for j in range(n_anc):
         sel = ex.anchor_idx == j
         for f, c in enumerate(corr):
-            z[f, sel] = make_field(env_rngs[j], corr_length_m=c)(p_tag[sel])
-    radio = measure(profile, geom, block, FieldValues(*z), rng_radio)
-    return _Links(p_tag, p_anc, block, radio)
+            z[f, sel] = make_field(env_rngs[j], corr_length_m=c)(geo.p_tag[sel])
+    return FieldValues(*z)
+
+
+def _measure_links(sc: Scenario, geo: _Geometry, ex: _Exchanges, env_ss: np.random.SeedSequence,
+                   profile: RadioProfile, rng_radio: np.random.Generator, cache: dict | None = None) -> _Links:
+    """The radio's output on every link. ``cache``: keeps the blockage and the fields between calls with profiles
+    that differ in nothing they depend on (the ceiling's variants)."""
+    cache = {} if cache is None else cache
+    body = (profile.torso_radius_m, profile.torso_top_m, profile.head_radius_m, profile.head_top_m,
+            profile.body_fp_loss_db_per_m)
+    key_b = ("block", tuple(sorted((k, dataclasses.astuple(v)) for k, v in profile.materials.items())), body)
+    if key_b not in cache:
+        cache[key_b] = blockage(profile, geo.p_tag, geo.p_anc, sc.boxes, geo.people_xy)
+    key_f = ("fields", profile.shadowing_corr_m, profile.multipath_corr_m, profile.multipath_bias_corr_m,
+             profile.late_corr_m)
+    if key_f not in cache:
+        cache[key_f] = _env_fields(geo, ex, len(sc.anchors_m), env_ss, profile)
+    block = cache[key_b]
+    radio = measure(profile, geo.link, block, cache[key_f], rng_radio)
+    return _Links(geo.p_tag, geo.p_anc, block, radio)
 
 
 def _labelled_positions(mo: _Motion, ex: _Exchanges, duration_s: float, rig: RigProfile, rng: np.random.Generator
@@ -480,21 +516,25 @@ def _checksums(payloads: list[str]) -> list[str]:
 
 
 def _serial_lines(sc: Scenario, ex: _Exchanges, radio: RadioOutput, t_dev_ms: NDArray[np.float64],
-                  tag_ids: list[str], rig: RigProfile, prf_mhz: int, rng: np.random.Generator) -> _Lines:
+                  tag_ids: list[str], rig: RigProfile, prf_mhz: int, rng: np.random.Generator, *,
+                  entries: bool = True) -> _Lines:
+    """The serial output; without ``entries`` only the texts the labels need (the recording's bytes are empty)."""
     n = len(ex)
     corrupt = rng.random(n) < rig.corrupt_line_prob
     flip_at = rng.random(n)
     rec = radio.received
     rows = np.flatnonzero(rec).tolist()
     payloads, r_txt, s_txt, f_txt = _payloads(sc, ex, radio, t_dev_ms, rows, tag_ids, prf_mhz)
+    ok = [not corrupt[i] for i in rows]
+    keep = (lambda txt: [s for s, g in zip(txt, ok) if g])
+    if not entries:
+        return _Lines(b"", rec & ~corrupt, keep(r_txt), keep(s_txt), keep(f_txt))
     lines = _checksums(payloads)
     for k, i in enumerate(rows):
         if corrupt[i]:
             # One byte of the payload garbled on the wire; the checksum no longer matches.
             j = int(flip_at[i] * len(payloads[k]))
             lines[k] = lines[k][:j] + chr(ord(lines[k][j]) ^ 0x04) + lines[k][j + 1 :]
-    ok = [not corrupt[i] for i in rows]
-    keep = (lambda txt: [s for s, g in zip(txt, ok) if g])
     # The firmware's greeting, as the port opens: not a reading, so every reader counts it as a bad line.
     t_boot = round(float(ex.t_host_s[0]) - 0.3, 6) if n else 0.0
     stamps = [f"{t_boot:.6f}"] + [f"{t:.6f}" for t in ex.t_host_s[rows].tolist()]
@@ -540,8 +580,8 @@ def _labels(sc: Scenario, ex: _Exchanges, links: _Links, ln: _Lines, true_range:
     return cols
 
 
-def _write_labels(sc: Scenario, cols: dict[str, object], ex: _Exchanges, mo: _Motion, w: NDArray[np.intp],
-                  exact_range: NDArray[np.float64], duration_s: float, seed: int, out: Path, final: Path) -> None:
+def _label_table(sc: Scenario, cols: dict[str, object], ex: _Exchanges, mo: _Motion, w: NDArray[np.intp],
+                 exact_range: NDArray[np.float64], duration_s: float, seed: int, source: str) -> UwbTable:
     anchor_ids = list(sc.anchors_m)
     if mo.placements is not None:
         k = len(mo.placements)
@@ -556,8 +596,7 @@ def _write_labels(sc: Scenario, cols: dict[str, object], ex: _Exchanges, mo: _Mo
     else:
         cols["group"] = np.full(len(w), f"{sc.name}/seed{seed}", dtype=object)
         extra = {}
-    labels = UwbTable.from_arrays(extra=extra, source=str(final / "labels.uwb.csv"), **cols)
-    write_uwb_csv(labels, out / "labels.uwb.csv")
+    return UwbTable.from_arrays(extra=extra, source=source, **cols)
 
 
 def _write_truth_of(mo: _Motion, tape: NDArray[np.float64] | None, clock: Clock, duration_s: float,
@@ -641,31 +680,94 @@ def tag_ids_for(n_tags: int) -> list[str]:
     return [TAG_ID] if n_tags == 1 else [f"T{k + 1}" for k in range(n_tags)]
 
 
+@dataclass(frozen=True, eq=False)
+class _Prepared:
+    """Everything of a run that does not depend on the radio profile, and the generators' states after it."""
+
+    sc: Scenario
+    seed: int
+    duration_s: float
+    tag_ids: list[str]
+    clocks: _Clocks
+    motion: _Motion
+    exchanges: _Exchanges
+    geometry: _Geometry
+    env_ss: np.random.SeedSequence
+    radio_ss: np.random.SeedSequence
+    rng_rig: np.random.Generator  # after the schedule: copy it before use
+
+    def rig_rng(self) -> np.random.Generator:
+        return copy.deepcopy(self.rng_rig)
+
+
+def _prepare(sc: Scenario, *, seed: int, duration_s: float, n_tags: int, rig: RigProfile) -> _Prepared:
+    env_ss, run_ss = _seed(seed, sc.venue), _seed(seed, sc.name)
+    motion_ss, people_ss, radio_ss, rig_ss, clock_ss = run_ss.spawn(5)
+    rng_rig = np.random.default_rng(rig_ss)
+    clocks = _draw_clocks(rig, np.random.default_rng(clock_ss))
+    mo = _motion(sc, duration_s, n_tags, rig.mocap_rate_hz, np.random.default_rng(motion_ss),
+                 np.random.default_rng(people_ss))
+    ex = _schedule(duration_s, mo.windows, n_tags, len(sc.anchors_m), clocks, rig, rng_rig)
+    return _Prepared(sc, seed, duration_s, tag_ids_for(n_tags), clocks, mo, ex, _link_geometry(sc, mo, ex), env_ss,
+                     radio_ss, rng_rig)
+
+
+@dataclass(frozen=True, eq=False)
+class _Measured:
+    links: _Links
+    lines: _Lines
+    labels: UwbTable
+    rows: NDArray[np.intp]  # the exchanges labelled
+    tape: NDArray[np.float64] | None
+    rng_rig: np.random.Generator  # where the serial lines left it
+
+
+def _measure_run(pr: _Prepared, profile: RadioProfile, rig: RigProfile, *, source: str, entries: bool = True,
+                 cache: dict | None = None) -> _Measured:
+    """The radio, the serial output and the labels of a prepared run under ``profile``."""
+    rng_rig = pr.rig_rng()
+    ex = pr.exchanges
+    links = _measure_links(pr.sc, pr.geometry, ex, pr.env_ss, profile, np.random.default_rng(pr.radio_ss), cache)
+    p_true, p_labelled, tape = _labelled_positions(pr.motion, ex, pr.duration_s, rig, rng_rig)
+    true_range = np.linalg.norm(links.p_anc - p_labelled, axis=1)
+    t_dev_ms = np.floor(pr.clocks.boot_ms + ex.t_range_s * 1000.0 * (1.0 + pr.clocks.tag_ppm * 1e-6))
+    ln = _serial_lines(pr.sc, ex, links.radio, t_dev_ms, pr.tag_ids, rig, profile.prf_mhz, rng_rig, entries=entries)
+    cols = _labels(pr.sc, ex, links, ln, true_range, t_dev_ms, pr.tag_ids, profile)
+    w = np.flatnonzero(ln.written)
+    labels = _label_table(pr.sc, cols, ex, pr.motion, w, np.linalg.norm(links.p_anc - p_true, axis=1),
+                          pr.duration_s, pr.seed, source)
+    return _Measured(links, ln, labels, w, tape, rng_rig)
+
+
+def label_variants(scenario: str, profiles: Mapping[str, RadioProfile], *, seed: int, minutes: float | None = None,
+                   tags: int = 1, rig: RigProfile = DEFAULT_RIG) -> dict[str, UwbTable]:
+    """The rows of labels.uwb.csv that ``simulate(scenario, ..., seed=seed, minutes=minutes, tags=tags,
+    profile=p)`` would write, for each profile p, without writing anything: the motion, the schedule and the
+    geometry are computed once, and the blockage and the fields once for profiles that share what they depend on."""
+    sc = get_scenario(scenario)
+    duration_s = float((sc.minutes if minutes is None else minutes) * 60.0)
+    pr = _prepare(sc, seed=seed, duration_s=duration_s, n_tags=tags, rig=rig)
+    cache: dict = {}
+    return {name: _measure_run(pr, p, rig, source=f"{scenario}/{name}", entries=False, cache=cache).labels
+            for name, p in profiles.items()}
+
+
 def _simulate_into(sc: Scenario, out: Path, final: Path, *, seed: int, duration_s: float, n_tags: int,
                    profile: RadioProfile, rig: RigProfile) -> SimSummary:
     """Simulate into the (new, empty) folder ``out``, which becomes ``final`` once the run is complete."""
-    env_ss, run_ss = _seed(seed, sc.venue), _seed(seed, sc.name)
-    rng_motion, rng_people, rng_radio, rng_rig, rng_clock = (np.random.default_rng(s) for s in run_ss.spawn(5))
-    tag_ids = tag_ids_for(n_tags)
-    clocks = _draw_clocks(rig, rng_clock)
-    mo = _motion(sc, duration_s, n_tags, rig.mocap_rate_hz, rng_motion, rng_people)
-    ex = _schedule(duration_s, mo.windows, n_tags, len(sc.anchors_m), clocks, rig, rng_rig)
-    links = _measure_links(sc, mo, ex, env_ss, profile, rng_radio)
-    p_true, p_labelled, tape = _labelled_positions(mo, ex, duration_s, rig, rng_rig)
-    true_range = np.linalg.norm(links.p_anc - p_labelled, axis=1)
-    t_dev_ms = np.floor(clocks.boot_ms + ex.t_range_s * 1000.0 * (1.0 + clocks.tag_ppm * 1e-6))
-    ln = _serial_lines(sc, ex, links.radio, t_dev_ms, tag_ids, rig, profile.prf_mhz, rng_rig)
-    _write_log(out / "uwb.log", ln.entries)
-    cols = _labels(sc, ex, links, ln, true_range, t_dev_ms, tag_ids, profile)
-    w = np.flatnonzero(ln.written)
-    _write_labels(sc, cols, ex, mo, w, np.linalg.norm(links.p_anc - p_true, axis=1), duration_s, seed, out, final)
-    _write_truth_of(mo, tape, clocks.host, duration_s, tag_ids, out / "truth.csv")
-    write_site(_site(sc, mo, tape, clocks.host, duration_s, tag_ids), out / "site.toml")
-    write_clock(ClockModel(clocks.host.offset_s, clocks.host.drift_ppm, clocks.host.t0_s), out / "clock.toml")
+    pr = _prepare(sc, seed=seed, duration_s=duration_s, n_tags=n_tags, rig=rig)
+    m = _measure_run(pr, profile, rig, source=str(final / "labels.uwb.csv"))
+    _write_log(out / "uwb.log", m.lines.entries)
+    write_uwb_csv(m.labels, out / "labels.uwb.csv")
+    host = pr.clocks.host
+    _write_truth_of(pr.motion, m.tape, host, duration_s, pr.tag_ids, out / "truth.csv")
+    write_site(_site(sc, pr.motion, m.tape, host, duration_s, pr.tag_ids), out / "site.toml")
+    write_clock(ClockModel(host.offset_s, host.drift_ppm, host.t0_s), out / "clock.toml")
     files = ["uwb.log", "site.toml", "labels.uwb.csv", "truth.csv", "clock.toml"]
     if sc.mocap:
-        _write_mocap(sc, mo.walks[0], out / "mocap.csv", seed=seed, rig=rig, rng=rng_rig)
+        # The rig's generator goes on from where the serial lines left it.
+        _write_mocap(sc, pr.motion.walks[0], out / "mocap.csv", seed=seed, rig=rig, rng=m.rng_rig)
         files.insert(1, "mocap.csv")
-    nl = links.block.nlos[w]
-    return SimSummary(sc.name, final, duration_s, len(ex), int(links.radio.received.sum()), len(w),
-                      float(nl.mean()) if len(w) else 0.0, tuple(files), n_tags)
+    nl = m.links.block.nlos[m.rows]
+    return SimSummary(sc.name, final, duration_s, len(pr.exchanges), int(m.links.radio.received.sum()),
+                      len(m.labels), float(nl.mean()) if len(nl) else 0.0, tuple(files), n_tags)
