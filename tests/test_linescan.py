@@ -47,6 +47,16 @@ TRICKY = [
     b"from: 1a2b\t Range: 3.45 m\t RX power: -80.12 dBm",
     b"from: 1a2b\t Range: 3.45 m\t RX power: -80.12 dBm\t FP power: -85.00 dBm\r",
     b"", b"\r", b"   ", b"garbage line", b"\x00\xff\xfe",
+    # A gateway's T lines: the tag's id after the time.
+    b"T,100,T7,A1,3.25,-80.50,-83.00",
+    with_checksum("T,100,T7,A1,3.25,-80.50,-83.00").encode() + b"\r",
+    b"T,100,T7,A1,3.25,-80.50,-83.00*00",        # bad checksum
+    b"T,100,,A1,3.25,-80.50,-83.00",             # empty tag id
+    b"T,100,T7,,3.25,-80.50,-83.00",             # empty anchor id
+    b"T,100,T7,A1,x,-80.50,-83.00",
+    b"T,100,forklift-12,A1,3.25,-80.50,-83.00",  # a long id: the exact rules take it
+    b"T,100,T7,A1,3.25,-80.50",
+    b"T,100,T7,A1,1e300,-80.50,-83.00",
 ]
 
 
@@ -77,7 +87,8 @@ def test_tricky_lines_read_as_the_exact_rules_read_them(tmp_path):
     _write(path, TRICKY * 3)
     table, stats = scan_recording(path)
     _same(table, stats, _exact(path))
-    assert stats.good > 0 and stats.bad["checksum"] == 9
+    assert stats.good > 0 and stats.bad["checksum"] == 12
+    assert set(table.tag.tolist()) == {"", "T7", "forklift-12"}
 
 
 @FUZZ
@@ -107,6 +118,20 @@ def test_plain_r_and_d_lines_take_the_columnar_path(monkeypatch):
     lines = [TRICKY[0], TRICKY[1], TRICKY[2], TRICKY[3], TRICKY[21], TRICKY[22], TRICKY[23], b"hello"]
     block = ls.scan_block(b"".join(f"{i}.0 ".encode() + r + b"\n" for i, r in enumerate(lines)))
     assert calls == [b"hello"] and len(block.range_m) == 7
+
+
+def test_plain_t_lines_take_the_columnar_path_with_their_tags(monkeypatch):
+    import calib.linescan as ls
+
+    calls: list[bytes] = []
+    exact = ls.parse_line
+    monkeypatch.setattr(ls, "parse_line", lambda raw: calls.append(raw) or exact(raw))
+    lines = [with_checksum(f"T,{i},T{i % 3},A{i % 8},{2 + i / 10:.3f},-80.00,-82.50").encode() + b"\r"
+             for i in range(12)] + [b"R,5,A1,1.000,-80.00,-81.00"]
+    block = ls.scan_block(b"".join(f"{i}.0 ".encode() + r + b"\n" for i, r in enumerate(lines)))
+    assert calls == []
+    assert block.tag.tolist() == [f"T{i % 3}" for i in range(12)] + [""]
+    assert block.anchor.tolist()[:3] == ["A0", "A1", "A2"]
 
 
 def test_block_boundaries_keep_every_line(tmp_path, monkeypatch):

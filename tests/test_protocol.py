@@ -95,3 +95,40 @@ def test_limits_are_inclusive_and_missing_fp_power_is_no_fault():
     assert math.isnan(parse_line(b"from: 1A2B\t Range: 3 m\t RX power: -80.12 dBm").fppl_dbm)
     # A zero CIR_PWR register means "not measured" (IIoT20 has such rows): NaN RSS, the line stays good.
     assert math.isnan(parse_line(b"D,1,A1,3.0,8000,9000,7000,0,1000,64").rss_dbm)
+
+
+def test_t_line_round_trip_with_checksum_and_crlf():
+    payload = "T,61908,T12,A3,18.293,-102.30,-114.03"
+    r = parse_line(with_checksum(payload).encode() + b"\r\n")
+    assert (r.t_dev_ms, r.tag, r.anchor, r.range_m, r.rss_dbm, r.fppl_dbm, r.kind) == (
+        61908.0, "T12", "A3", 18.293, -102.3, -114.03, "T")
+    assert parse_line(payload.encode()) == r
+    # The line the reading came from, rebuilt, is the line (what a gateway emulator would send).
+    again = f"T,{r.t_dev_ms:.0f},{r.tag},{r.anchor},{r.range_m:.3f},{r.rss_dbm:.2f},{r.fppl_dbm:.2f}"
+    assert again == payload
+    # A line of the port's own tag names none.
+    assert parse_line(b"R,1,A1,3.25,-80.50,-83.00").tag == ""
+
+
+def test_t_line_with_a_bad_checksum_is_dropped_as_checksum():
+    line = with_checksum("T,1,T2,A1,3.25,-80.50,-83.00")
+    with pytest.raises(BadLine) as exc:
+        parse_line((line[:-2] + ("00" if line[-2:] != "00" else "01")).encode())
+    assert exc.value.reason == "checksum"
+
+
+@pytest.mark.parametrize(("raw", "reason", "field"), [
+    (b"T,1,T2,A1,x.5,-80.50,-83.00", "number", "range"),
+    (b"T,1x,T2,A1,3.5,-80.50,-83.00", "number", "t_ms"),
+    (b"T,1,T2,A1,3.5,-80.50,inf", "number", "fppl"),
+    (b"T,1,,A1,3.5,-80.50,-83.00", "format", "tag"),
+    (b"T,1,T2, ,3.5,-80.50,-83.00", "format", "anchor"),
+    (b"T,1,\xffT,A1,3.5,-80.50,-83.00", "format", "tag"),
+    (b"T,1,T2,A1,3.5,-80.50", "format", "unknown line"),
+])
+def test_a_bad_t_line_is_one_line_naming_its_field(raw, reason, field):
+    with pytest.raises(BadLine) as exc:
+        parse_line(raw)
+    assert exc.value.reason == reason
+    msg = str(exc.value)
+    assert field in msg and "\n" not in msg

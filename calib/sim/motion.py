@@ -199,16 +199,25 @@ def aisle_waypoints(
     gx, gy = np.asarray(xs, dtype=float), np.asarray(ys, dtype=float)
     if len(gx) < 2 or len(gy) < 2:
         raise ValueError("an aisle grid needs two aisles each way")
-    node = (int(rng.integers(len(gx))), int(rng.integers(len(gy))))
-    prev = None
-    pts = [np.array([gx[node[0]], gy[node[1]]])]
-    legs = 0.0
-    while legs < length_m * 1.25 + 10.0:
-        nbrs = [(node[0] + dx, node[1] + dy) for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))
+    def neighbours(node: tuple[int, int]) -> list[tuple[int, int]]:
+        return [(node[0] + dx, node[1] + dy) for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))
                 if 0 <= node[0] + dx < len(gx) and 0 <= node[1] + dy < len(gy)]
+
+    def at(node: tuple[int, int]) -> NDArray[np.float64]:
+        return np.array([gx[node[0]], gy[node[1]]])
+
+    # Anywhere along an aisle, heading for one of its crossings.
+    prev = (int(rng.integers(len(gx))), int(rng.integers(len(gy))))
+    nbrs = neighbours(prev)
+    node = nbrs[int(rng.integers(len(nbrs)))]
+    pts = [at(prev) + rng.uniform(0.0, 1.0) * (at(node) - at(prev)) + rng.uniform(-jitter_m, jitter_m, 2)]
+    pts.append(at(node) + rng.uniform(-jitter_m, jitter_m, 2))
+    legs = float(np.linalg.norm(pts[1] - pts[0]))
+    while legs < length_m * 1.25 + 10.0:
+        nbrs = neighbours(node)
         ahead = [b for b in nbrs if b != prev] or nbrs
         prev, node = node, ahead[int(rng.integers(len(ahead)))]
-        q = np.array([gx[node[0]], gy[node[1]]]) + rng.uniform(-jitter_m, jitter_m, 2)
+        q = at(node) + rng.uniform(-jitter_m, jitter_m, 2)
         legs += float(np.linalg.norm(q - pts[-1]))
         pts.append(q)
     path = rounded_polygon(pts, radius_m=0.8, closed=False)

@@ -336,7 +336,7 @@ def _schedule(duration_s: float, windows: list[tuple[float, float]], n_tags: int
     tags. One serial port carries every line, so the host stamps come in slot order."""
     slot_s = 1.0 / (rig.ranging_rate_hz * n_anc * n_tags) / (1.0 + clocks.tag_ppm * 1e-6)
     # The slot timer's jitter stays well inside a slot, or tags would collide on the air.
-    jitter_s = min(rig.tdma_jitter_s, 0.25 * slot_s)
+    jitter_s = min(rig.tdma_jitter_s, slot_s / 8.0)
     t_first = 1.0 + float(rng.uniform(0.0, slot_s))
     k = np.arange(int((duration_s - 1.0) / slot_s))
     t_nominal = t_first + k * slot_s + jitter_s * rng.standard_normal(len(k))
@@ -347,9 +347,12 @@ def _schedule(duration_s: float, windows: list[tuple[float, float]], n_tags: int
     n = len(k)
     # Arrival at the host, its stamp in microseconds, and the instant that stamp means on the mocap clock.
     latency = rig.serial_latency_s + rng.exponential(1.0, n) * rig.serial_latency_jitter_s
-    t_host = np.round(clocks.host.to_host(t_nominal + latency), 6)
-    t_host = np.maximum.accumulate(t_host)
+    t_arrive = np.round(clocks.host.to_host(t_nominal + latency), 6)
+    t_host = np.maximum.accumulate(t_arrive)
     tau = clocks.host.to_mocap(t_host)
+    # A line queued behind the one before it on the port (slots closer than the latency's jitter) waited longer.
+    queued = t_host > t_arrive
+    latency = np.where(queued, tau - t_nominal, latency)
     return _Exchanges((k // n_anc) % n_tags, k % n_anc, latency, t_host, tau, tau - latency)
 
 
