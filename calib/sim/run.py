@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib import dw1000
-from calib.atomic import atomic_dir, output_errors, write_text_atomic
+from calib.atomic import atomic_dir, write_text_atomic
 from calib.clock import ClockModel
 from calib.clockfile import write_clock
 from calib.measurement import UwbTable
@@ -53,6 +53,7 @@ from calib.sim.radio import (
     measure,
 )
 from calib.sim.scenarios import STATIONARY_SETUP_S, STATIONARY_STEP_AWAY_S, Scenario, get_scenario
+from calib.sim.serial import LineFields, SerialLines, serial_lines, write_log
 from calib.site import Site, TagSpec, write_site
 from calib.trajectory import Trajectory
 from calib.uwbcsv import write_uwb_csv
@@ -473,87 +474,7 @@ def _labelled_positions(mo: _Motion, ex: _Exchanges, duration_s: float, rig: Rig
     return p_true, tape[which], tape
 
 
-@dataclass(frozen=True, eq=False)
-class _Lines:
-    """The serial output: ``entries`` the recording's bytes; per exchange the text of the range and powers of
-    the lines written intact (the labels carry exactly what a reader parses), and which were written so."""
-
-    entries: bytes
-    written: NDArray[np.bool_]
-    range_txt: list[str]
-    rss_txt: list[str]
-    fppl_txt: list[str]
-
-
-def _payloads(sc: Scenario, ex: _Exchanges, radio: RadioOutput, t_dev_ms: NDArray[np.float64], rows: list[int],
-              tag_ids: list[str], prf_mhz: int) -> tuple[list[str], list[str], list[str], list[str]]:
-    """(payloads, range, rss, fppl texts) of the received exchanges ``rows``: R or D lines of one tag, T lines of a
-    gateway forwarding many."""
-    anchor_ids = list(sc.anchors_m)
-    ti, ai = ex.tag_idx.tolist(), ex.anchor_idx.tolist()
-    r_txt = [f"{radio.range_m[i]:.3f}" for i in rows]
-    if sc.serial == "D":
-        regs = np.column_stack([radio.fp_ampl1, radio.fp_ampl2, radio.fp_ampl3, radio.cir_pwr, radio.rxpacc])
-        pay = [f"D,{int(t_dev_ms[i])},{anchor_ids[ai[i]]},{r}," + ",".join(str(int(v)) for v in regs[i])
-               + f",{prf_mhz}" for i, r in zip(rows, r_txt)]
-        return pay, r_txt, [], []
-    s_txt = [f"{radio.rss_dbm[i]:.2f}" for i in rows]
-    f_txt = [f"{radio.fppl_dbm[i]:.2f}" for i in rows]
-    t_ms = [int(t_dev_ms[i]) for i in rows]
-    if len(tag_ids) > 1:
-        pay = [f"T,{t},{tag_ids[ti[i]]},{anchor_ids[ai[i]]},{r},{s},{f}"
-               for i, t, r, s, f in zip(rows, t_ms, r_txt, s_txt, f_txt)]
-    else:
-        pay = [f"R,{t},{anchor_ids[ai[i]]},{r},{s},{f}" for i, t, r, s, f in zip(rows, t_ms, r_txt, s_txt, f_txt)]
-    return pay, r_txt, s_txt, f_txt
-
-
-def _checksums(payloads: list[str]) -> list[str]:
-    """``payload*HH`` of every payload (:func:`calib.protocol.with_checksum`), XORed column-wise."""
-    if not payloads:
-        return []
-    buf = np.frombuffer("".join(payloads).encode("ascii"), dtype=np.uint8)
-    starts = np.cumsum([0] + [len(p) for p in payloads[:-1]])
-    xor = np.bitwise_xor.reduceat(buf, starts).tolist()
-    return [f"{p}*{x:02X}" for p, x in zip(payloads, xor)]
-
-
-def _serial_lines(sc: Scenario, ex: _Exchanges, radio: RadioOutput, t_dev_ms: NDArray[np.float64],
-                  tag_ids: list[str], rig: RigProfile, prf_mhz: int, rng: np.random.Generator, *,
-                  entries: bool = True) -> _Lines:
-    """The serial output; without ``entries`` only the texts the labels need (the recording's bytes are empty)."""
-    n = len(ex)
-    corrupt = rng.random(n) < rig.corrupt_line_prob
-    flip_at = rng.random(n)
-    rec = radio.received
-    rows = np.flatnonzero(rec).tolist()
-    payloads, r_txt, s_txt, f_txt = _payloads(sc, ex, radio, t_dev_ms, rows, tag_ids, prf_mhz)
-    ok = [not corrupt[i] for i in rows]
-    keep = (lambda txt: [s for s, g in zip(txt, ok) if g])
-    if not entries:
-        return _Lines(b"", rec & ~corrupt, keep(r_txt), keep(s_txt), keep(f_txt))
-    lines = _checksums(payloads)
-    for k, i in enumerate(rows):
-        if corrupt[i]:
-            # One byte of the payload garbled on the wire; the checksum no longer matches.
-            j = int(flip_at[i] * len(payloads[k]))
-            lines[k] = lines[k][:j] + chr(ord(lines[k][j]) ^ 0x04) + lines[k][j + 1 :]
-    # The firmware's greeting, as the port opens: not a reading, so every reader counts it as a bad line.
-    t_boot = round(float(ex.t_host_s[0]) - 0.3, 6) if n else 0.0
-    stamps = [f"{t_boot:.6f}"] + [f"{t:.6f}" for t in ex.t_host_s[rows].tolist()]
-    # Serial.println ends the line in CR LF; the recorder keeps everything before the LF.
-    body = ["OLUC DWM1000 tag fw 1.2 ready"] + lines
-    entries = "".join(f"{t} {b}\r\n" for t, b in zip(stamps, body)).encode("ascii")
-    return _Lines(entries, rec & ~corrupt, keep(r_txt), keep(s_txt), keep(f_txt))
-
-
-def _write_log(path: Path, entries: bytes) -> None:
-    """The recording, what :class:`calib.recording.RecordingWriter` appends line by line, written at once."""
-    with output_errors(path), open(path, "wb") as fh:
-        fh.write(entries)
-
-
-def _labels(sc: Scenario, ex: _Exchanges, links: _Links, ln: _Lines, true_range: NDArray[np.float64],
+def _labels(sc: Scenario, ex: _Exchanges, links: _Links, ln: SerialLines, true_range: NDArray[np.float64],
             t_dev_ms: NDArray[np.float64], tag_ids: list[str], profile: RadioProfile) -> dict[str, object]:
     """Labels: exactly what a reader parses from the log, plus the truth."""
     anchor_ids = list(sc.anchors_m)
@@ -718,7 +639,7 @@ def _prepare(sc: Scenario, *, seed: int, duration_s: float, n_tags: int, rig: Ri
 @dataclass(frozen=True, eq=False)
 class _Measured:
     links: _Links
-    lines: _Lines
+    lines: SerialLines
     labels: UwbTable
     rows: NDArray[np.intp]  # the exchanges labelled
     tape: NDArray[np.float64] | None
@@ -734,7 +655,9 @@ def _measure_run(pr: _Prepared, profile: RadioProfile, rig: RigProfile, *, sourc
     p_true, p_labelled, tape = _labelled_positions(pr.motion, ex, pr.duration_s, rig, rng_rig)
     true_range = np.linalg.norm(links.p_anc - p_labelled, axis=1)
     t_dev_ms = np.floor(pr.clocks.boot_ms + ex.t_range_s * 1000.0 * (1.0 + pr.clocks.tag_ppm * 1e-6))
-    ln = _serial_lines(pr.sc, ex, links.radio, t_dev_ms, pr.tag_ids, rig, profile.prf_mhz, rng_rig, entries=entries)
+    fields = LineFields(pr.tag_ids, list(pr.sc.anchors_m), ex.tag_idx, ex.anchor_idx, ex.t_host_s, t_dev_ms)
+    ln = serial_lines(pr.sc.serial, fields, links.radio, corrupt_prob=rig.corrupt_line_prob, prf_mhz=profile.prf_mhz,
+                      rng=rng_rig, with_entries=entries)
     cols = _labels(pr.sc, ex, links, ln, true_range, t_dev_ms, pr.tag_ids, profile)
     w = np.flatnonzero(ln.written)
     labels = _label_table(pr.sc, cols, ex, pr.motion, w, np.linalg.norm(links.p_anc - p_true, axis=1),
@@ -760,7 +683,7 @@ def _simulate_into(sc: Scenario, out: Path, final: Path, *, seed: int, duration_
     """Simulate into the (new, empty) folder ``out``, which becomes ``final`` once the run is complete."""
     pr = _prepare(sc, seed=seed, duration_s=duration_s, n_tags=n_tags, rig=rig)
     m = _measure_run(pr, profile, rig, source=str(final / "labels.uwb.csv"))
-    _write_log(out / "uwb.log", m.lines.entries)
+    write_log(out / "uwb.log", m.lines.entries)
     write_uwb_csv(m.labels, out / "labels.uwb.csv")
     host = pr.clocks.host
     _write_truth_of(pr.motion, m.tape, host, duration_s, pr.tag_ids, out / "truth.csv")
