@@ -43,26 +43,29 @@ class LineFields:
     t_dev_ms: NDArray[np.float64]
 
 
-def _payloads(kind: str, f: LineFields, radio: RadioOutput, rows: list[int], prf_mhz: int
-              ) -> tuple[list[str], list[str], list[str], list[str]]:
-    """(payloads, range, rss, fppl texts) of the received exchanges ``rows``."""
-    ti, ai = f.tag_idx.tolist(), f.anchor_idx.tolist()
-    anchors, tags = f.anchor_ids, f.tag_ids
+def _texts(kind: str, radio: RadioOutput, rows: list[int]) -> tuple[list[str], list[str], list[str]]:
+    """The range, RSS and FPPL as the lines print them (a D line prints registers, not powers)."""
     r_txt = [f"{radio.range_m[i]:.3f}" for i in rows]
     if kind == "D":
-        regs = np.column_stack([radio.fp_ampl1, radio.fp_ampl2, radio.fp_ampl3, radio.cir_pwr, radio.rxpacc])
-        pay = [f"D,{int(f.t_dev_ms[i])},{anchors[ai[i]]},{r}," + ",".join(str(int(v)) for v in regs[i])
-               + f",{prf_mhz}" for i, r in zip(rows, r_txt)]
-        return pay, r_txt, [], []
-    s_txt = [f"{radio.rss_dbm[i]:.2f}" for i in rows]
-    f_txt = [f"{radio.fppl_dbm[i]:.2f}" for i in rows]
+        return r_txt, [], []
+    return r_txt, [f"{radio.rss_dbm[i]:.2f}" for i in rows], [f"{radio.fppl_dbm[i]:.2f}" for i in rows]
+
+
+def _payloads(kind: str, f: LineFields, radio: RadioOutput, rows: list[int], texts: tuple[list[str], ...],
+              prf_mhz: int) -> list[str]:
+    """The payload of each received exchange ``rows``."""
+    ti, ai = f.tag_idx.tolist(), f.anchor_idx.tolist()
+    anchors, tags = f.anchor_ids, f.tag_ids
+    r_txt, s_txt, f_txt = texts
     t_ms = [int(f.t_dev_ms[i]) for i in rows]
+    if kind == "D":
+        regs = np.column_stack([radio.fp_ampl1, radio.fp_ampl2, radio.fp_ampl3, radio.cir_pwr, radio.rxpacc])
+        return [f"D,{t},{anchors[ai[i]]},{r}," + ",".join(str(int(v)) for v in regs[i]) + f",{prf_mhz}"
+                for i, t, r in zip(rows, t_ms, r_txt)]
     if len(tags) > 1:
-        pay = [f"T,{t},{tags[ti[i]]},{anchors[ai[i]]},{r},{s},{p}"
-               for i, t, r, s, p in zip(rows, t_ms, r_txt, s_txt, f_txt)]
-    else:
-        pay = [f"R,{t},{anchors[ai[i]]},{r},{s},{p}" for i, t, r, s, p in zip(rows, t_ms, r_txt, s_txt, f_txt)]
-    return pay, r_txt, s_txt, f_txt
+        return [f"T,{t},{tags[ti[i]]},{anchors[ai[i]]},{r},{s},{p}"
+                for i, t, r, s, p in zip(rows, t_ms, r_txt, s_txt, f_txt)]
+    return [f"R,{t},{anchors[ai[i]]},{r},{s},{p}" for i, t, r, s, p in zip(rows, t_ms, r_txt, s_txt, f_txt)]
 
 
 def checksums(payloads: list[str]) -> list[str]:
@@ -84,14 +87,12 @@ def serial_lines(kind: str, fields: LineFields, radio: RadioOutput, *, corrupt_p
     flip_at = rng.random(n)
     rec = radio.received
     rows = np.flatnonzero(rec).tolist()
-    payloads, r_txt, s_txt, f_txt = _payloads(kind, fields, radio, rows, prf_mhz)
+    texts = _texts(kind, radio, rows)
     ok = [not corrupt[i] for i in rows]
-
-    def keep(txt: list[str]) -> list[str]:
-        return [s for s, g in zip(txt, ok) if g]
-
+    r_txt, s_txt, f_txt = ([s for s, g in zip(txt, ok) if g] for txt in texts)
     if not with_entries:
-        return SerialLines(b"", rec & ~corrupt, keep(r_txt), keep(s_txt), keep(f_txt))
+        return SerialLines(b"", rec & ~corrupt, r_txt, s_txt, f_txt)
+    payloads = _payloads(kind, fields, radio, rows, texts, prf_mhz)
     lines = checksums(payloads)
     for k, i in enumerate(rows):
         if corrupt[i]:
@@ -103,7 +104,7 @@ def serial_lines(kind: str, fields: LineFields, radio: RadioOutput, *, corrupt_p
     stamps = [f"{t_boot:.6f}"] + [f"{t:.6f}" for t in fields.t_host_s[rows].tolist()]
     # Serial.println ends the line in CR LF; the recorder keeps everything before the LF.
     entries = "".join(f"{t} {b}\r\n" for t, b in zip(stamps, [GREETING] + lines)).encode("ascii")
-    return SerialLines(entries, rec & ~corrupt, keep(r_txt), keep(s_txt), keep(f_txt))
+    return SerialLines(entries, rec & ~corrupt, r_txt, s_txt, f_txt)
 
 
 def write_log(path: Path, entries: bytes) -> None:
