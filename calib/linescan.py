@@ -46,6 +46,7 @@ class Block:
     bad: Counter
     last_t_s: float  # host time of the block's last line, good or bad
     tag: NDArray | None = None  # object, str: a gateway T line's tag, "" for other lines; None: no T line in the block
+    first_bad: tuple[int, str] | None = None  # the first bad line: its index in the block, and why
 
 
 class _Positions:
@@ -187,16 +188,18 @@ def scan_block(buf: bytes, prev_t_s: float = -math.inf) -> Block:
                 fs, fe = _fields(pp, body[idx], pay_end[idx], n_fields)
                 parse(pp, fs, fe, idx, out)
     bad: Counter = Counter()
+    first_bad = None
     for i in np.flatnonzero(~out.good).tolist():
         try:
             out.put(i, parse_line(buf[int(body[i]) : int(ends[i])]))
         except BadLine as exc:
             bad[exc.reason] += 1
+            first_bad = first_bad or (i, str(exc))
     good = out.good
     regs = out.registers[good] if out.any_registers else None
     tags = out.tag[good] if out.any_tag else None
     return Block(t[good], out.t_dev_ms[good], out.anchor[good], out.range_m[good], out.rss_dbm[good],
-                 out.fppl_dbm[good], regs, bad, float(t[-1]), tags)
+                 out.fppl_dbm[good], regs, bad, float(t[-1]), tags, first_bad)
 
 
 class _Columns:

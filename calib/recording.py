@@ -163,6 +163,10 @@ def scan_recording(path: str | Path, *, tag: str = "") -> tuple[UwbTable, ParseS
                 stats.bad[CUT_REASON] += 1
             break
         b = _block(data, path_s, first, prev_t_s)
+        if b.first_bad is not None and not stats.n_bad:
+            # The first bad line by its number and field, once: the rest are counted.
+            log.info("%s:%d: not a reading (%s); bad lines are counted and skipped", path_s,
+                        first + b.first_bad[0], b.first_bad[1])
         prev_t_s = b.last_t_s
         stats.good += len(b.range_m)
         stats.bad.update(b.bad)

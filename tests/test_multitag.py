@@ -4,6 +4,7 @@ simulator's ceiling file localized like any UWB CSV."""
 from __future__ import annotations
 
 import json
+import logging
 
 import numpy as np
 import pytest
@@ -29,7 +30,7 @@ def hall(tmp_path_factory):
     return run
 
 
-def test_a_recording_of_t_lines_keeps_every_byte_and_reads_with_its_tags(tmp_path):
+def test_a_recording_of_t_lines_keeps_every_byte_and_reads_with_its_tags(tmp_path, caplog):
     path = tmp_path / "g.uwb.log"
     raws = [with_checksum(f"T,{100 + i},T{i % 2 + 1},A{i % 4 + 1},{3 + i / 100:.3f},-80.00,-82.00").encode() + b"\r"
             for i in range(8)]
@@ -39,8 +40,13 @@ def test_a_recording_of_t_lines_keeps_every_byte_and_reads_with_its_tags(tmp_pat
             w.write(10.0 + 0.01 * i, raw)
     text = path.read_bytes()
     assert text.split(b"\n")[0] == b"10.000000 " + raws[0]
-    table, stats = scan_recording(path)
+    with caplog.at_level(logging.INFO, logger="calib.recording"):
+        table, stats = scan_recording(path)
     assert stats.good == 8 and stats.bad == {"number": 1}
+    # The bad line named once, in one line, by file, line and field.
+    said = [r.getMessage() for r in caplog.records if "not a reading" in r.getMessage()]
+    assert len(said) == 1 and said[0].startswith(f"{path}:4: ") and "range b'oops'" in said[0]
+    assert "\n" not in said[0]
     assert table.tag.tolist() == ["T1", "T2", "T1", "T2", "T1", "T2", "T1", "T2"]
     assert table.anchor.tolist()[:4] == ["A1", "A2", "A3", "A4"]
     np.testing.assert_array_equal(table.t_dev_ms, [100, 101, 102, 103, 104, 105, 106, 107])
