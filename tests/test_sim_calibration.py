@@ -95,6 +95,7 @@ FROZEN_RADIO = {
         "partition": {"fp_loss_db_per_m": 60.0, "eps_r": 1.6},
         "plastic_barrier": {"fp_loss_db_per_m": 35.0, "eps_r": 3.0},
         "metal": {"fp_loss_db_per_m": 2000.0, "eps_r": 1.0},
+        "shelving": {"fp_loss_db_per_m": 8.0, "eps_r": 1.3},  # hall-8 only: no earlier scenario uses it
     },
     "range_noise_m": 0.021, "noise_knee_fppl_dbm": -106.0, "outlier_prob": 0.0005, "outlier_min_m": 0.5,
     "outlier_max_m": 8.0, "dropout_prob": 0.01, "sensitivity_fppl_dbm": -115.0, "sensitivity_width_db": 1.5,
