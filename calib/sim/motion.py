@@ -186,6 +186,46 @@ def random_waypoints(
     return path[: int(np.searchsorted(walked, length_m)) + 1]
 
 
+def aisle_waypoints(
+    rng: np.random.Generator,
+    xs: Sequence[float],
+    ys: Sequence[float],
+    *,
+    length_m: float,
+    jitter_m: float = 0.4,
+) -> NDArray[np.float64]:
+    """An open path along a grid of aisles (centre lines x = xs[i] and y = ys[j]), at least ``length_m`` long: from
+    a random crossing to a random neighbouring one, never straight back unless cornered, each crossing passed
+    ``jitter_m`` off the centre lines at most (people do not walk on the line)."""
+    gx, gy = np.asarray(xs, dtype=float), np.asarray(ys, dtype=float)
+    if len(gx) < 2 or len(gy) < 2:
+        raise ValueError("an aisle grid needs two aisles each way")
+    def neighbours(node: tuple[int, int]) -> list[tuple[int, int]]:
+        return [(node[0] + dx, node[1] + dy) for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))
+                if 0 <= node[0] + dx < len(gx) and 0 <= node[1] + dy < len(gy)]
+
+    def at(node: tuple[int, int]) -> NDArray[np.float64]:
+        return np.array([gx[node[0]], gy[node[1]]])
+
+    # Anywhere along an aisle, heading for one of its crossings.
+    prev = (int(rng.integers(len(gx))), int(rng.integers(len(gy))))
+    nbrs = neighbours(prev)
+    node = nbrs[int(rng.integers(len(nbrs)))]
+    pts = [at(prev) + rng.uniform(0.0, 1.0) * (at(node) - at(prev)) + rng.uniform(-jitter_m, jitter_m, 2)]
+    pts.append(at(node) + rng.uniform(-jitter_m, jitter_m, 2))
+    legs = float(np.linalg.norm(pts[1] - pts[0]))
+    while legs < length_m * 1.25 + 10.0:
+        nbrs = neighbours(node)
+        ahead = [b for b in nbrs if b != prev] or nbrs
+        prev, node = node, ahead[int(rng.integers(len(ahead)))]
+        q = at(node) + rng.uniform(-jitter_m, jitter_m, 2)
+        legs += float(np.linalg.norm(q - pts[-1]))
+        pts.append(q)
+    path = rounded_polygon(pts, radius_m=0.8, closed=False)
+    walked = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    return path[: int(np.searchsorted(walked, length_m)) + 1]
+
+
 def _smooth_noise(rng: np.random.Generator, n: int, corr_samples: float) -> NDArray[np.float64]:
     """Unit-variance noise correlated over ~corr_samples samples: white noise through a Gaussian filter (FFT)."""
     sigma = max(corr_samples, 1.0)
