@@ -10,7 +10,7 @@ import difflib
 from pathlib import Path
 from typing import Any, Callable
 
-from calib.tomlfile import TomlDoc, load_toml
+from calib.io.tomlfile import TomlDoc, load_toml
 
 DEFAULT_NAME = "oluc.toml"
 

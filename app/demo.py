@@ -18,8 +18,8 @@ from typing import Iterator, Sequence
 import numpy as np
 
 from app.cli import run_captured
-from calib.atomic import make_dirs, write_text_atomic
-from calib.trajectory import Trajectory, read_trajectory, write_trajectory
+from calib.io.atomic import make_dirs, write_text_atomic
+from calib.io.trajectory import Trajectory, read_trajectory, write_trajectory
 from fusion.estimators import get_estimator
 
 log = logging.getLogger(__name__)

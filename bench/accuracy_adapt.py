@@ -39,9 +39,9 @@ if str(ROOT) not in sys.path:
 
 from app.cli import run_captured  # noqa: E402
 from app.demo import VENUES  # noqa: E402
-from calib.baselines import ConstantOffset  # noqa: E402
 from calib.importers.fontaine import load_subset, read_iiot19_site  # noqa: E402
-from calib.measurement import UwbTable  # noqa: E402
+from calib.labelling.baselines import ConstantOffset  # noqa: E402
+from calib.records.measurement import UwbTable  # noqa: E402
 from models.adapt import AdaptConfig, Labels, adapt_cascade  # noqa: E402
 from models.cascade import CascadeModel  # noqa: E402
 from models.evaluate import metrics, predictions  # noqa: E402

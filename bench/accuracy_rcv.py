@@ -59,7 +59,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 if TYPE_CHECKING:
-    from calib.measurement import UwbTable
+    from calib.records.measurement import UwbTable
     from models.cascade import CascadeModel
     from models.training.config import TrainConfig
 
@@ -212,9 +212,9 @@ def evaluate_held_out(
     """Every figure for held-out sequence ``s``, trained on the other labelled sequences. Each OLUC variant is
     trained once per seed (range RMSE of each); the first seed's model is localized."""
     from calib.importers.rcv import GROSS_OUTLIER_M
-    from calib.measurement import concat
-    from calib.site import read_site
-    from calib.uwbcsv import read_uwb_csv
+    from calib.io.site import read_site
+    from calib.io.uwbcsv import read_uwb_csv
+    from calib.records.measurement import concat
     from fusion.baselines import fit_constant_offset
     from models.artifact import load_model, save_model
 

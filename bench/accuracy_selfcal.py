@@ -64,7 +64,7 @@ def rcv_sequence(n: int, run: Path, labels: Path, work: Path) -> dict:
     """Figures of one RCV sequence (see the module doc)."""
     from app.cli import CommandError
     from calib.importers.rcv import GROSS_OUTLIER_M
-    from calib.uwbcsv import read_uwb_csv
+    from calib.io.uwbcsv import read_uwb_csv
     from fusion.baselines import fit_constant_offset
     from fusion.site_offsets import apply_range_offsets
 
@@ -106,7 +106,7 @@ def run_rcv(data: Path, work: Path, sequences: Sequence[int]) -> dict:
 
 
 def _site_anchors(run: Path) -> np.ndarray:
-    from calib.site import read_site
+    from calib.io.site import read_site
 
     site = read_site(run / "site.toml")
     return site.p_anchors_site(site.anchor_ids())

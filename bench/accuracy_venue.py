@@ -46,11 +46,11 @@ if str(ROOT) not in sys.path:
 
 from app.cli import run_captured  # noqa: E402
 from app.demo import LAB_SCENARIOS, VENUES  # noqa: E402
-from calib.correction import Correction  # noqa: E402
-from calib.measurement import UwbTable  # noqa: E402
+from calib.io.site import Site, read_site  # noqa: E402
+from calib.io.trajectory import Trajectory, read_trajectory  # noqa: E402
+from calib.records.correction import Correction  # noqa: E402
+from calib.records.measurement import UwbTable  # noqa: E402
 from calib.sim.ceiling import per_range_ceiling  # noqa: E402
-from calib.site import Site, read_site  # noqa: E402
-from calib.trajectory import Trajectory, read_trajectory  # noqa: E402
 from fusion.estimator import EstimatorOptions  # noqa: E402
 from fusion.estimators import localize  # noqa: E402
 from fusion.localize import DEFAULT_SIGMA_M, measurements_for_tags, site_anchors  # noqa: E402

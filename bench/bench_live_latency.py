@@ -63,9 +63,9 @@ from app.live.secondary import SecondaryBudget
 from app.live.serial_reader import SerialReader
 from app.live.session import build_session
 from app.live.wiring import estimator_factory, load_corrector, smoother_factory
-from calib.protocol import with_checksum
-from calib.recording import RecordingWriter, iter_recording
-from calib.site import Site, TagSpec
+from calib.io.protocol import with_checksum
+from calib.io.recording import RecordingWriter, iter_recording
+from calib.io.site import Site, TagSpec
 
 TAG = "T1"
 

@@ -9,7 +9,7 @@ the same rows as a UWB CSV (``t,tag,anchor,range_m,rss_dbm,fppl_dbm,t_dev_ms``).
 process: the time is the read alone (wall and CPU, median over repeats), the peak memory is the child's peak
 resident size (ru_maxrss) above what it held after its imports, as a multiple of the file's size. Readers:
 
-- ``oluc scan_recording`` (calib.recording, columnar) and ``oluc read_uwb_csv`` (calib.uwbcsv, columnar);
+- ``oluc scan_recording`` (calib.io.recording, columnar) and ``oluc read_uwb_csv`` (calib.io.uwbcsv, columnar);
 - ``oluc row rules``: the same files through OLUC's exact row-by-row rules (iter_recording + parse_line; the CSV
   reader with its columnar path off), which is how they were read before;
 - ``numpy.loadtxt`` of the CSV's numeric columns, and ``csv.reader`` (every row as a list of strings) of each file.
@@ -40,9 +40,9 @@ import json, resource, sys, time
 kind, path = sys.argv[1], sys.argv[2]
 import numpy as np, csv
 if kind.startswith("oluc"):
-    from calib.recording import iter_recording, parse_recorded, scan_recording
-    from calib.protocol import readings_to_columns
-    import calib.uwbcsv as uwbcsv
+    from calib.io.recording import iter_recording, parse_recorded, scan_recording
+    from calib.io.protocol import readings_to_columns
+    import calib.io.uwbcsv as uwbcsv
 def run():
     if kind == "oluc-recording":
         return len(scan_recording(path)[0])

@@ -35,7 +35,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _table(rows: int, seed: int):
-    from calib.measurement import UwbTable
+    from calib.records.measurement import UwbTable
     from models.synthetic import synthetic_links
 
     data = Path(os.environ.get("OLUC_DATA", REPO.parent / "shared" / "data")) / "fontaine-idlab"

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from calib.measurement import UwbTable
+from calib.records.measurement import UwbTable
 
 
 def _rms(x: np.ndarray) -> float | None:

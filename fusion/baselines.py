@@ -1,6 +1,6 @@
 """Range-level baselines that need no learned model (BRIEF sec. 4): a constant offset per anchor, PM exclusion.
 
-Both act on arrays before an estimator and rest on :mod:`calib.baselines` (the PM rule, the trimmed mean bias),
+Both act on arrays before an estimator and rest on :mod:`calib.labelling.baselines` (the PM rule, the trimmed mean bias),
 which models' baselines share; the learned baselines (the cascade, stationary-ANN) live in ``models``
 and ANN fusion (a position-level correction) in :mod:`models.ann_fusion`.
 """
@@ -12,9 +12,10 @@ import logging
 import numpy as np
 from numpy.typing import NDArray
 
-# the PM rule is shared with models' PM baseline; PM_RULE_DB is re-exported for fusion's callers
-from calib.baselines import PM_RULE_DB, ConstantOffset, PmThreshold, mean_bias
 from calib.errors import InputError
+
+# the PM rule is shared with models' PM baseline; PM_RULE_DB is re-exported for fusion's callers
+from calib.labelling.baselines import PM_RULE_DB, ConstantOffset, PmThreshold, mean_bias
 
 __all__ = ["PM_RULE_DB", "ConstantOffset", "fit_constant_offset", "pm_exclusion_mask", "tune_pm_threshold"]
 
@@ -54,5 +55,5 @@ def tune_pm_threshold(
     pm_db: NDArray[np.float64], nlos: NDArray, *, candidates_db: NDArray[np.float64] | None = None
 ) -> float:
     """The PM threshold that best separates labelled LoS (0) from NLoS (1) on training data (max accuracy): see
-    :meth:`calib.baselines.PmThreshold.tune`."""
+    :meth:`calib.labelling.baselines.PmThreshold.tune`."""
     return PmThreshold.tune(pm_db, nlos, candidates_db=candidates_db).threshold_db

@@ -1,8 +1,8 @@
 """From a measurement table to the estimators' input: one :class:`~fusion.types.RangeMeasurements` per tag.
 
 Which range the estimators use is decided here: the raw ``range_m`` (optionally less a constant offset, optionally
-with high-PM ranges excluded), or a :class:`~calib.correction.Correction` a corrector made (the cascade run by the
-app, or read back from a corrected file by :func:`calib.correction.read_correction`). The estimators themselves are
+with high-PM ranges excluded), or a :class:`~calib.records.correction.Correction` a corrector made (the cascade run by the
+app, or read back from a corrected file by :func:`calib.records.correction.read_correction`). The estimators themselves are
 in :mod:`fusion.estimators`.
 """
 
@@ -15,10 +15,10 @@ from typing import Mapping
 import numpy as np
 from numpy.typing import NDArray
 
-from calib.correction import Correction, NoiseRule
 from calib.errors import InputError
-from calib.measurement import UwbTable
-from calib.site import Site
+from calib.io.site import Site
+from calib.records.correction import Correction, NoiseRule
+from calib.records.measurement import UwbTable
 from fusion.baselines import ConstantOffset, pm_exclusion_mask
 from fusion.site_offsets import apply_range_offsets
 from fusion.types import Anchors, RangeMeasurements
@@ -40,7 +40,7 @@ class RangeSource:
     default_sigma_m: the sigma of a range without a correction. offset: a constant-offset baseline subtracted from
     the range. pm_threshold_db: exclude ranges whose PM exceeds it (the PM-threshold baseline). noise_rule: range and
     sigma formed anew from the correction's per-class outputs by the class or mixture rule
-    (:meth:`calib.correction.Correction.combined`). range_offsets_m: the site's ``[range_offsets_m]`` by anchor id,
+    (:meth:`calib.records.correction.Correction.combined`). range_offsets_m: the site's ``[range_offsets_m]`` by anchor id,
     subtracted from the range finally chosen (:func:`fusion.site_offsets.apply_range_offsets`).
     """
 

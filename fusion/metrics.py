@@ -10,7 +10,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib.errors import InputError
-from calib.trajectory import Trajectory
+from calib.io.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
 

@@ -34,7 +34,7 @@ from gtsam.symbol_shorthand import A, B
 from numpy.typing import NDArray
 
 from calib.errors import InputError
-from calib.site import Site
+from calib.io.site import Site
 from fusion.multilateration import Fix, initial_fix
 from fusion.smoother import (
     FactorBuilder,

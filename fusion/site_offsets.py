@@ -14,7 +14,7 @@ from typing import Mapping
 import numpy as np
 from numpy.typing import NDArray
 
-from calib.site import Site
+from calib.io.site import Site
 
 
 def apply_range_offsets(

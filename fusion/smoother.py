@@ -9,7 +9,7 @@ Graph (the same factors in both):
 - a range factor (gtsam.RangeFactor3) from X(k) to each anchor that answered in the epoch. The anchors are
   variables A(j) pinned by a tight prior at their surveyed positions;
 - per range a Gaussian noise of the measurement's sigma (the cascade's class sigma or mixture sigma, see
-  :mod:`calib.correction`), optionally wrapped in a Huber or Cauchy robust kernel;
+  :mod:`calib.records.correction`), optionally wrapped in a Huber or Cauchy robust kernel;
 - a weak prior on the first position from the range-only multilateration, so no truth enters.
 
 Why built-in factors and not a python CustomFactor: a python error function is called back through the interpreter

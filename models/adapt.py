@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib.errors import InputError
-from calib.measurement import UwbTable
+from calib.records.measurement import UwbTable
 from models.cascade import CLASSES, CascadeModel, Regressor
 from models.features import usable_rows
 from models.infer import Mlp, sigmoid

@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from calib.atomic import atomic_file
 from calib.errors import InputError, ModelError
+from calib.io.atomic import atomic_file
 
 log = logging.getLogger(__name__)
 

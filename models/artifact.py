@@ -26,9 +26,9 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from calib.atomic import write_text_atomic
 from calib.errors import ModelError
-from calib.inputfile import read_regular
+from calib.io.atomic import write_text_atomic
+from calib.io.inputfile import read_regular
 from models.cascade import CLASSES, CascadeModel, Regressor
 from models.check import check_model_body, check_model_outputs
 from models.features import ALL_FEATURES, Domain, Standardizer

@@ -17,7 +17,8 @@ from typing import Literal, Mapping, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from calib.correction import (
+from calib.errors import InputError
+from calib.records.correction import (
     CLASS_COLUMNS,
     P_LOS_COLUMN,
     RANGE_COLUMN,
@@ -27,9 +28,8 @@ from calib.correction import (
     mixture,
     route,
 )
-from calib.errors import InputError
-from calib.features import RowBuilder
-from calib.measurement import UwbTable
+from calib.records.features import RowBuilder
+from calib.records.measurement import UwbTable
 from models.classes import CLASS_KEYS as CLASSES
 from models.features import Domain, Standardizer, feature_matrix, usable_rows
 from models.guard import MixtureGuard
@@ -127,7 +127,7 @@ class CascadeOutput:
                                       self.sigma_nlos_m))
 
     def columns(self) -> dict[str, NDArray[np.float64]]:
-        """Named output columns, as ``oluc correct`` writes them (:mod:`calib.correction` reads them back)."""
+        """Named output columns, as ``oluc correct`` writes them (:mod:`calib.records.correction` reads them back)."""
         classes = dict(zip(CLASS_COLUMNS, (self.p_los, self.range_los_m, self.sigma_los_m, self.range_nlos_m,
                                            self.sigma_nlos_m)))
         return {
@@ -150,7 +150,7 @@ class CascadeModel:
     lanann: an ensemble of networks, standardised features -> logit of NLoS; the members' logits are averaged and
     p(LoS) = sigmoid(-logit). One logit is the paper's two-node softmax output in its equivalent form.
     regressors: ``"los"`` (LBCANN) and ``"nlos"`` (NBCANN).
-    baselines: parameters of the baselines fitted on the same training rows (see :mod:`calib.baselines`).
+    baselines: parameters of the baselines fitted on the same training rows (see :mod:`calib.labelling.baselines`).
     guard: the mixture guard (:mod:`models.guard`) the combined output is taken with; None: the plain mixture.
     info: training record (data hash, split, hyperparameters, metrics, versions); free-form, JSON-ready.
     """

@@ -19,9 +19,9 @@ from typing import Mapping, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from calib.baselines import ConstantOffset, PmThreshold
 from calib.errors import ModelError
-from calib.measurement import UwbTable
+from calib.labelling.baselines import ConstantOffset, PmThreshold
+from calib.records.measurement import UwbTable
 from models.calibration import expected_calibration_error
 from models.cascade import CascadeModel, CascadeOutput
 

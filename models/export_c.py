@@ -14,9 +14,9 @@ from typing import Sequence
 
 import numpy as np
 
-from calib.atomic import atomic_file, new_dirs
 from calib.errors import InputError, ModelError
-from calib.features import FEATURE_NAMES, FEATURES, MEASURED, feature
+from calib.io.atomic import atomic_file, new_dirs
+from calib.records.features import FEATURE_NAMES, FEATURES, MEASURED, feature
 from models.cascade import CLASSES, CascadeModel
 from models.check import check_info
 from models.guard import MixtureGuard
@@ -273,7 +273,7 @@ def generate_c(model: CascadeModel, name: str = "oluc_cascade") -> tuple[str, st
 
 
 def _measured_params() -> str:
-    """The C measurement function's parameters: the measured quantities (:data:`calib.features.MEASURED`)."""
+    """The C measurement function's parameters: the measured quantities (:data:`calib.records.features.MEASURED`)."""
     return ", ".join(f"float {m}" for m in MEASURED)
 
 

@@ -14,12 +14,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib.errors import InputError, ModelError
-from calib.features import FEATURE_NAMES
-from calib.measurement import UwbTable
+from calib.records.features import FEATURE_NAMES
+from calib.records.measurement import UwbTable
 
 log = logging.getLogger(__name__)
 
-ALL_FEATURES: tuple[str, ...] = FEATURE_NAMES  # declared in calib.features, in the paper's order
+ALL_FEATURES: tuple[str, ...] = FEATURE_NAMES  # declared in calib.records.features, in the paper's order
 
 
 def parse_feature_list(text: str) -> tuple[str, ...]:

@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib.errors import ConfigError, InputError
-from calib.measurement import UwbTable
+from calib.records.measurement import UwbTable
 
 SplitKind = Literal["auto", "grouped", "blocked", "random"]
 SPLITS: tuple[str, ...] = ("auto", "grouped", "blocked", "random")

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from calib.measurement import UwbTable
+from calib.records.measurement import UwbTable
 from models.cascade import CascadeModel, Regressor
 from models.features import Standardizer
 from models.infer import Mlp

@@ -42,7 +42,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from calib.errors import ConfigError
-from calib.measurement import UwbTable
+from calib.records.measurement import UwbTable
 from models.cascade import CascadeModel
 from models.evaluate import metrics
 from models.splits import SplitKind, assign_parts, resolve_split

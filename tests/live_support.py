@@ -16,8 +16,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.live.pipeline import PositionEstimate, RangeMeasurement
-from calib.protocol import with_checksum
-from calib.site import Site, TagSpec, write_site
+from calib.io.protocol import with_checksum
+from calib.io.site import Site, TagSpec, write_site
 
 ANCHORS_3 = {"A1": (0.0, 0.0, 2.0), "A2": (8.0, 0.0, 2.2), "A3": (4.0, 7.0, 2.1)}
 TAG_HEIGHT_M = 1.1

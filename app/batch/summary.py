@@ -15,7 +15,7 @@ import numpy as np
 
 from app.batch.task import SCORE_KEYS
 from app.commands._common import _clean
-from calib.atomic import atomic_file, write_text_atomic
+from calib.io.atomic import atomic_file, write_text_atomic
 
 ROW_KEYS = ("run", "method", "tag", *SCORE_KEYS)
 _DIGEST_META = "oluc-batch-digest"

@@ -24,10 +24,10 @@ import numpy as np
 
 from app.batch.plan import RECORD_FORMAT, TaskSpec, file_sha256, split_method
 from app.commands._common import _clean
-from calib.atomic import write_text_atomic
 from calib.errors import ModelError, OlucError
-from calib.site import read_site
-from calib.trajectory import Trajectory, read_trajectory, write_trajectory, write_tum
+from calib.io.atomic import write_text_atomic
+from calib.io.site import read_site
+from calib.io.trajectory import Trajectory, read_trajectory, write_trajectory, write_tum
 
 if TYPE_CHECKING:
     from models.cascade import CascadeModel

@@ -28,11 +28,11 @@ import numpy as np
 
 from app.argtools import examples
 from app.commands._common import print_json
-from calib.atomic import check_output_file
 from calib.errors import InputError
-from calib.measurement import UwbTable, concat
-from calib.site import read_site
-from calib.uwbcsv import read_measurements
+from calib.io.atomic import check_output_file
+from calib.io.site import read_site
+from calib.io.uwbcsv import read_measurements
+from calib.records.measurement import UwbTable, concat
 from fusion.localize import RangeSource, measurements_for_tags, site_anchors
 from fusion.multilateration import initial_fix
 from fusion.pseudolabels import PseudoLabelConfig, label_walks

@@ -13,14 +13,14 @@ import numpy as np
 from app.argtools import examples
 from app.commands._common import print_json
 from app.commands.calib_site import register_site
-from calib.atomic import check_output_file
-from calib.clockfile import read_clock
 from calib.errors import InputError
-from calib.labels import LabelOptions, LabelReport, label_measurements, site_with_survey
-from calib.mocap import MocapTake, is_motive_csv, read_mocap
-from calib.pose import POSE_COLUMNS
-from calib.site import read_site, write_site
-from calib.uwbcsv import read_measurements, write_uwb_csv
+from calib.io.atomic import check_output_file
+from calib.io.clockfile import read_clock
+from calib.io.mocap import MocapTake, is_motive_csv, read_mocap
+from calib.io.site import read_site, write_site
+from calib.io.uwbcsv import read_measurements, write_uwb_csv
+from calib.labelling.labels import LabelOptions, LabelReport, label_measurements, site_with_survey
+from calib.records.pose import POSE_COLUMNS
 
 log = logging.getLogger(__name__)
 

@@ -17,10 +17,10 @@ import numpy as np
 
 from app.argtools import add_field_option, examples
 from app.commands._common import print_json
-from calib.atomic import check_output_file
 from calib.errors import InputError
-from calib.site import Site, read_site, write_site
-from calib.uwbcsv import read_measurements
+from calib.io.atomic import check_output_file
+from calib.io.site import Site, read_site, write_site
+from calib.io.uwbcsv import read_measurements
 from fusion.estimator import choose_height
 from fusion.localize import RangeSource, measurements_for_tags, site_anchors
 from fusion.multilateration import initial_fix

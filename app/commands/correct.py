@@ -13,8 +13,8 @@ import logging
 import numpy as np
 
 from app.argtools import examples
-from calib.atomic import check_output_file
-from calib.uwbcsv import read_measurements, write_uwb_csv
+from calib.io.atomic import check_output_file
+from calib.io.uwbcsv import read_measurements, write_uwb_csv
 from models.artifact import load_model
 
 log = logging.getLogger(__name__)

@@ -8,8 +8,8 @@ from app.argtools import examples
 from app.commands._common import print_json
 from app.commands.train import format_figures
 from calib.errors import ModelError
-from calib.measurement import concat
-from calib.uwbcsv import read_measurements
+from calib.io.uwbcsv import read_measurements
+from calib.records.measurement import concat
 from models.artifact import load_model
 from models.evaluate import metrics, missing_baselines, predictions
 

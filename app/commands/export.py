@@ -9,9 +9,9 @@ import numpy as np
 from app.argtools import examples
 from app.commands._common import print_json
 from calib.errors import InputError
-from calib.mcapfile import ANCHOR_TOPIC, POSE_TYPE, pose_topic, write_trajectory_mcap
-from calib.site import read_site
-from calib.trajectory import read_trajectory
+from calib.io.mcapfile import ANCHOR_TOPIC, POSE_TYPE, pose_topic, write_trajectory_mcap
+from calib.io.site import read_site
+from calib.io.trajectory import read_trajectory
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from app.argtools import examples
-from calib.atomic import check_output_dir
+from calib.io.atomic import check_output_dir
 from models.artifact import load_model
 from models.export_c import export_c
 

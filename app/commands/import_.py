@@ -9,9 +9,9 @@ from pathlib import Path
 from app.argtools import examples
 from app.commands import import_rosbag
 from app.commands._common import print_json
-from calib.atomic import check_output_dir
 from calib.errors import InputError
 from calib.importers import NAMES
+from calib.io.atomic import check_output_dir
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -6,12 +6,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from calib.atomic import check_output_dir, make_dirs
 from calib.errors import InputError
 from calib.importers import ImportReport
-from calib.rosbag import COLUMNS, GENERIC_FIELDS, FieldMap, read_bag_ranges, read_mapping_file, with_overrides
-from calib.site import read_site, write_site
-from calib.uwbcsv import write_uwb_csv
+from calib.io.atomic import check_output_dir, make_dirs
+from calib.io.rosbag import COLUMNS, GENERIC_FIELDS, FieldMap, read_bag_ranges, read_mapping_file, with_overrides
+from calib.io.site import read_site, write_site
+from calib.io.uwbcsv import write_uwb_csv
 
 OPTIONS_HELP = (
     "rosbag: BAG is a ROS 1 *.bag, a ROS 2 bag folder (sqlite3 or MCAP storage) or an *.mcap file (ROS 2 CDR, "

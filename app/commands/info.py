@@ -7,7 +7,7 @@ import argparse
 from app.argtools import examples
 from app.commands._common import print_json
 from calib.info import format_summary, summarize
-from calib.uwbcsv import scan_measurements
+from calib.io.uwbcsv import scan_measurements
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -16,13 +16,13 @@ import numpy as np
 
 from app.argtools import add_field_option, config_from_args, examples, field_default
 from app.commands._common import print_json
-from calib.atomic import check_output_file
-from calib.correction import P_LOS_COLUMN, RANGE_COLUMN, SIGMA_COLUMN, Correction, read_correction
 from calib.errors import InputError
-from calib.measurement import UwbTable, concat
-from calib.site import Site, read_site
-from calib.trajectory import Trajectory, read_trajectory, write_trajectory, write_tum
-from calib.uwbcsv import read_measurements
+from calib.io.atomic import check_output_file
+from calib.io.site import Site, read_site
+from calib.io.trajectory import Trajectory, read_trajectory, write_trajectory, write_tum
+from calib.io.uwbcsv import read_measurements
+from calib.records.correction import P_LOS_COLUMN, RANGE_COLUMN, SIGMA_COLUMN, Correction, read_correction
+from calib.records.measurement import UwbTable, concat
 from fusion.baselines import ConstantOffset, fit_constant_offset
 from fusion.conditioning import ConditioningConfig
 from fusion.estimator import EstimatorOptions, Track, choose_height

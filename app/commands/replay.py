@@ -17,7 +17,7 @@ from app.live.replay import DirectSource, PtyReplaySource, check_speed, load_rec
 from app.live.session import build_session, format_summary, run_until, tag_names
 from app.live.wiring import estimator_factory, load_corrector, smoother_factory
 from calib.errors import OlucError
-from calib.site import read_site
+from calib.io.site import read_site
 
 
 def register(sub: argparse._SubParsersAction) -> None:

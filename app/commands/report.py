@@ -7,8 +7,8 @@ import shlex
 from pathlib import Path
 
 from app.argtools import examples
-from calib.atomic import check_output_file
 from calib.errors import InputError
+from calib.io.atomic import check_output_file
 
 
 def _layout() -> str:

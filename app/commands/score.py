@@ -7,8 +7,8 @@ import argparse
 from app.argtools import examples
 from app.commands._common import print_json
 from calib.errors import InputError
-from calib.site import read_site
-from calib.trajectory import read_trajectory, write_evo_pair
+from calib.io.site import read_site
+from calib.io.trajectory import read_trajectory, write_evo_pair
 from fusion.metrics import Score, score, score_tags, scored_pairs
 
 

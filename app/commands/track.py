@@ -11,7 +11,7 @@ What it promises (issue 12):
 - A full disk loses nothing it need not: the recording and the trajectory keep what they cannot write in memory,
   exactly, and retry it with every later line, so they catch up byte for byte once there is space; the full disk is
   logged once per file, tracking goes on, the final stats are printed, and the exit is 2 with one line saying what
-  each file lost (calib.appender).
+  each file lost (calib.io.appender).
 - Under overload the secondary estimators (raw-range RLS, smoother) shed their work, never the lines: every line
   gets its RLS estimate and is counted as processed, bad, dropped or unprocessed (app.live.secondary).
 """
@@ -32,9 +32,9 @@ from app.live.serial_reader import SerialReader
 from app.live.session import TrajectorySink, build_session, format_summary, run_until, tag_names
 from app.live.wiring import estimator_factory, load_corrector, smoother_factory
 from calib.errors import InputError
-from calib.mcapfile import McapTrajectoryWriter
-from calib.recording import RecordingWriter
-from calib.site import read_site
+from calib.io.mcapfile import McapTrajectoryWriter
+from calib.io.recording import RecordingWriter
+from calib.io.site import read_site
 
 
 def register(sub: argparse._SubParsersAction) -> None:

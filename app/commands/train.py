@@ -12,11 +12,11 @@ from dataclasses import replace
 
 from app.argtools import examples
 from app.commands._common import print_json
-from calib.atomic import check_output_file
 from calib.errors import ConfigError
-from calib.inputfile import read_regular
-from calib.measurement import UwbTable, concat
-from calib.uwbcsv import read_measurements
+from calib.io.atomic import check_output_file
+from calib.io.inputfile import read_regular
+from calib.io.uwbcsv import read_measurements
+from calib.records.measurement import UwbTable, concat
 from models.artifact import save_model
 from models.cascade import Combine, Target
 from models.features import parse_feature_list

@@ -35,9 +35,9 @@ from numpy.typing import NDArray
 from app.live._throttle import Throttle
 from app.live.secondary import SecondaryBudget, SecondaryWorker
 from app.live.serial_reader import ReceivedLine, SourceCounters
-from calib.correction import Correction
-from calib.protocol import BadLine, Banner, Reading, parse_line
-from calib.site import Site
+from calib.io.protocol import BadLine, Banner, Reading, parse_line
+from calib.io.site import Site
+from calib.records.correction import Correction
 
 log = logging.getLogger(__name__)
 
@@ -46,8 +46,8 @@ log = logging.getLogger(__name__)
 
 
 class Corrector(Protocol):
-    """Raw readings in, :class:`~calib.correction.Correction` (the type files and fusion use too) out. Inputs: (N,)
-    anchor ids, and (N,) arrays of the measured quantities by name (:data:`calib.features.MEASURED`; powers in dBm,
+    """Raw readings in, :class:`~calib.records.correction.Correction` (the type files and fusion use too) out. Inputs: (N,)
+    anchor ids, and (N,) arrays of the measured quantities by name (:data:`calib.records.features.MEASURED`; powers in dBm,
     NaN where not measured)."""
 
     @property

@@ -20,7 +20,7 @@ from typing import Callable, Iterator, Sequence
 
 from app.live.serial_reader import ReceivedLine, SerialReader, SourceCounters
 from calib.errors import InputError
-from calib.recording import RecordedLine, iter_recording
+from calib.io.recording import RecordedLine, iter_recording
 
 log = logging.getLogger(__name__)
 

@@ -19,7 +19,7 @@ from typing import Callable, Protocol
 import serial
 
 from app.live._throttle import Throttle
-from calib.recording import RecordingWriter
+from calib.io.recording import RecordingWriter
 
 log = logging.getLogger(__name__)
 

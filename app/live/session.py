@@ -24,10 +24,10 @@ from typing import TYPE_CHECKING, Callable, Protocol, Sequence
 from app.live.pipeline import Corrector, EstimatorFactory, Sink, SmootherFactory, TagPipeline, TagStats, TagUpdate
 from app.live.secondary import SecondaryBudget
 from app.live.serial_reader import ReceivedLine, SourceCounters
-from calib.appender import AppendStatus
 from calib.errors import OlucError
-from calib.site import Site
-from calib.trajectory import TrajectoryWriter
+from calib.io.appender import AppendStatus
+from calib.io.site import Site
+from calib.io.trajectory import TrajectoryWriter
 
 if TYPE_CHECKING:  # the viewer pulls in viser, which a run without one should not load
     from app.live.viewer import LiveViewer

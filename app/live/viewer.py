@@ -29,7 +29,7 @@ import viser
 from numpy.typing import NDArray
 
 from app.live.pipeline import TagStats, TagUpdate
-from calib.site import Site
+from calib.io.site import Site
 
 log = logging.getLogger(__name__)
 

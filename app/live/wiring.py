@@ -19,10 +19,10 @@ from app.live.pipeline import (
     RangeMeasurement,
     SmootherFactory,
 )
-from calib.correction import Correction
 from calib.errors import InputError
-from calib.features import MEASURED, feature_columns
-from calib.site import Site
+from calib.io.site import Site
+from calib.records.correction import Correction
+from calib.records.features import MEASURED, feature_columns
 from fusion.estimator import EstimatorOptions, StreamFix, StreamingEstimator, choose_height
 from fusion.estimators import LIVE_ESTIMATOR, LIVE_SMOOTHER, get_estimator
 from fusion.localize import site_anchors

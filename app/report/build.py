@@ -12,10 +12,10 @@ from app.report.inputs import LOOP_CLOSED_M, MethodResult, RunResult, input_kind
 from app.report.interactive import PLOTLY_CALL, error_figure, plotly_script, trajectory_figure
 from app.report.provenance import provenance_html
 from app.report.static import CSS, bias_figure
-from calib.atomic import write_text_atomic
-from calib.measurement import UwbTable
-from calib.trajectory import write_tum
-from calib.uwbcsv import read_measurements
+from calib.io.atomic import write_text_atomic
+from calib.io.trajectory import write_tum
+from calib.io.uwbcsv import read_measurements
+from calib.records.measurement import UwbTable
 
 REDUCTION_HEADER = "reduction of mean 2-D error vs raw ranges, same estimator"
 

@@ -9,7 +9,7 @@ import numpy as np
 
 from app.report.interactive import figure_html, make_subplots
 from app.report.static import fig_to_img, plt
-from calib.measurement import UwbTable
+from calib.records.measurement import UwbTable
 
 P_LOS_THRESHOLD = 0.5  # BRIEF sec. 4: classification accuracy at p = 0.5
 CALIBRATION_BINS = 10

@@ -10,7 +10,7 @@ import numpy as np
 from app.report.classes import class_section, rows_of_table
 from app.report.static import bias_figure, fig_to_img, plt
 from calib.errors import InputError
-from calib.measurement import UwbTable
+from calib.records.measurement import UwbTable
 
 PM_THRESHOLD_DB = 6.0
 MAX_SCATTER_POINTS = 20_000

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import InputError
-from calib.site import Site, read_site
-from calib.trajectory import Trajectory, read_trajectory
+from calib.io.site import Site, read_site
+from calib.io.trajectory import Trajectory, read_trajectory
 from fusion.metrics import bias_reduction_rate, interpolate_truth, position_errors, score
 
 # A walk "closes" when its truth at the estimate's first and last time is this close (2-D): only then is the

@@ -12,7 +12,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from calib.measurement import UwbTable  # noqa: E402
+from calib.records.measurement import UwbTable  # noqa: E402
 
 __all__ = ["CSS", "bias_figure", "fig_to_img", "plt"]
 

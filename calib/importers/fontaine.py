@@ -22,13 +22,13 @@ from pathlib import Path
 
 import numpy as np
 
-from calib.atomic import make_dirs
-from calib.csvtext import finite_float, read_records
 from calib.errors import InputError
 from calib.importers import ImportReport
-from calib.measurement import UwbTable
-from calib.site import Site, write_site
-from calib.uwbcsv import write_uwb_csv
+from calib.io.atomic import make_dirs
+from calib.io.csvtext import finite_float, read_records
+from calib.io.site import Site, write_site
+from calib.io.uwbcsv import write_uwb_csv
+from calib.records.measurement import UwbTable
 
 log = logging.getLogger(__name__)
 

@@ -30,14 +30,14 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from calib.atomic import make_dirs
-from calib.csvtext import read_records
 from calib.errors import InputError
 from calib.importers import ImportReport
-from calib.measurement import UwbTable, concat
-from calib.site import Site, TagSpec, write_site
-from calib.trajectory import Trajectory, write_trajectory
-from calib.uwbcsv import write_uwb_csv
+from calib.io.atomic import make_dirs
+from calib.io.csvtext import read_records
+from calib.io.site import Site, TagSpec, write_site
+from calib.io.trajectory import Trajectory, write_trajectory
+from calib.io.uwbcsv import write_uwb_csv
+from calib.records.measurement import UwbTable, concat
 
 log = logging.getLogger(__name__)
 

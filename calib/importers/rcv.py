@@ -33,16 +33,16 @@ import numpy as np
 import tomli_w
 from numpy.typing import NDArray
 
-from calib.atomic import make_dirs, write_text_atomic
-from calib.csvtext import read_records
 from calib.errors import InputError
 from calib.importers import ImportReport
-from calib.measurement import UwbTable
-from calib.pose import PoseTrack, check_unit_quaternions, float_block, read_pose_csv, write_pose_csv
-from calib.site import Site, read_site, site_to_dict
-from calib.trajectory import Trajectory, read_trajectory, write_trajectory
-from calib.uwbcsv import read_uwb_csv, write_uwb_csv
-from calib.yamlfile import YamlDoc, load_yaml
+from calib.io.atomic import make_dirs, write_text_atomic
+from calib.io.csvtext import read_records
+from calib.io.site import Site, read_site, site_to_dict
+from calib.io.trajectory import Trajectory, read_trajectory, write_trajectory
+from calib.io.uwbcsv import read_uwb_csv, write_uwb_csv
+from calib.io.yamlfile import YamlDoc, load_yaml
+from calib.records.measurement import UwbTable
+from calib.records.pose import PoseTrack, check_unit_quaternions, float_block, read_pose_csv, write_pose_csv
 
 log = logging.getLogger(__name__)
 

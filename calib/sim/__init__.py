@@ -6,6 +6,6 @@
 - :mod:`calib.sim.motion`: a pedestrian walking a path with the tag in hand.
 - :mod:`calib.sim.scenarios`: lab, venue and office sessions after the paper.
 - :mod:`calib.sim.run`: :func:`~calib.sim.run.simulate`, one run directory per call (``oluc simulate``); the Motive
-  export it writes is :func:`calib.mocap.write_motive_csv`, beside its reader.
+  export it writes is :func:`calib.io.mocap.write_motive_csv`, beside its reader.
 - :mod:`calib.sim.calibration`: the profile against Fontaine IIoT19 (``python -m calib.sim.calibration``).
 """

@@ -27,10 +27,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib.errors import InputError
-from calib.measurement import UwbTable
+from calib.io.uwbcsv import write_uwb_csv
+from calib.records.measurement import UwbTable
 from calib.sim.radio import DEFAULT_PROFILE, RadioProfile
 from calib.sim.run import TAG_ID, label_variants
-from calib.uwbcsv import write_uwb_csv
 
 log = logging.getLogger(__name__)
 

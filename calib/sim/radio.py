@@ -15,7 +15,7 @@ from :mod:`calib.sim.geometry`) and the environment's smooth random fields (:mod
   path) + white noise growing at low first-path power; rare gross outliers; quantised to the DW1000 time unit.
 - dropouts grow as the first path nears the receiver's sensitivity.
 - registers: RXPACC from the first-path level (as in IIoT19), then CIR_PWR and FP_AMPL1..3 from the reported
-  powers through :mod:`calib.dw1000`; the reported powers are recomputed from the integer registers, so a register
+  powers through :mod:`calib.records.dw1000`; the reported powers are recomputed from the integer registers, so a register
   line and a power line always agree.
 
 PROFILE.md beside this file lists every parameter and how the default was fitted to Fontaine IIoT19.
@@ -31,7 +31,7 @@ from typing import Mapping
 import numpy as np
 from numpy.typing import NDArray
 
-from calib import dw1000
+from calib.records import dw1000
 
 log = logging.getLogger(__name__)
 
@@ -263,7 +263,7 @@ def pattern_loss_db(u_body: NDArray[np.float64], *, axis_loss_db: float, back_lo
 
 def reported_level_dbm(true_dbm: NDArray[np.float64], prf_mhz: int) -> NDArray[np.float64]:
     """The chip's estimate of a received level: compressed above -88 dBm. Inverse of arduino-dw1000's
-    correction ``p += (p + 88) k`` that :func:`calib.dw1000.rss_dbm` applies on request."""
+    correction ``p += (p + 88) k`` that :func:`calib.records.dw1000.rss_dbm` applies on request."""
     k = dw1000.HIGH_POWER_K[prf_mhz]
     knee = dw1000.HIGH_POWER_KNEE_DBM
     return np.where(true_dbm > knee, knee + (true_dbm - knee) / (1.0 + k), true_dbm)

@@ -26,12 +26,15 @@ from typing import Mapping
 import numpy as np
 from numpy.typing import NDArray
 
-from calib import dw1000
-from calib.atomic import atomic_dir, write_text_atomic
-from calib.clock import ClockModel
-from calib.clockfile import write_clock
-from calib.measurement import UwbTable
-from calib.mocap import SITE_TO_MOTIVE, RigidBodyTrack, write_motive_csv
+from calib.io.atomic import atomic_dir, write_text_atomic
+from calib.io.clockfile import write_clock
+from calib.io.mocap import SITE_TO_MOTIVE, RigidBodyTrack, write_motive_csv
+from calib.io.site import Site, TagSpec, write_site
+from calib.io.trajectory import Trajectory
+from calib.io.uwbcsv import write_uwb_csv
+from calib.labelling.clock import ClockModel
+from calib.records import dw1000
+from calib.records.measurement import UwbTable
 from calib.sim.fields import make_field
 from calib.sim.geometry import blockage
 from calib.sim.motion import (
@@ -54,9 +57,6 @@ from calib.sim.radio import (
 )
 from calib.sim.scenarios import STATIONARY_SETUP_S, STATIONARY_STEP_AWAY_S, Scenario, get_scenario
 from calib.sim.serial import LineFields, SerialLines, serial_lines, write_log
-from calib.site import Site, TagSpec, write_site
-from calib.trajectory import Trajectory
-from calib.uwbcsv import write_uwb_csv
 
 log = logging.getLogger(__name__)
 
@@ -181,7 +181,7 @@ def _people(sc: Scenario, duration_s: float, rng: np.random.Generator, *, rate_h
 
 
 def _write_truth(traj: Trajectory, path: Path, *, tags: tuple[list[Trajectory], list[str]] | None = None) -> None:
-    """A trajectory CSV (``t,x,y,z``, what :func:`calib.trajectory.read_trajectory` reads) with 10 decimals: a
+    """A trajectory CSV (``t,x,y,z``, what :func:`calib.io.trajectory.read_trajectory` reads) with 10 decimals: a
     fixed format costs a third of the shortest round-trip reprs ``write_trajectory`` writes, and a 5-minute walk
     has 36,000 rows. 1e-10 s and 1e-10 m are far below anything the truth is used for. ``tags``: one trajectory
     per tag and their ids instead of ``traj``: ``t,x,y,z,tag``, tag after tag."""
@@ -229,7 +229,7 @@ def simulate(
     many people carry a tag (scenarios with ``max_tags`` above 1); with more than one, a gateway forwards every
     tag's ranges as T lines over one port, and truth.csv and labels.uwb.csv carry a ``tag`` column.
 
-    The directory appears whole or not at all (:func:`calib.atomic.atomic_dir`): an existing one is replaced at the
+    The directory appears whole or not at all (:func:`calib.io.atomic.atomic_dir`): an existing one is replaced at the
     end only when it is empty or an earlier simulated run (:func:`is_simulated_run`), files added to it since
     (labels, estimates of the old data) included; any other is refused before anything is simulated."""
     sc = get_scenario(scenario) if isinstance(scenario, str) else scenario
@@ -544,7 +544,7 @@ def _site(sc: Scenario, mo: _Motion, tape: NDArray[np.float64] | None, clock: Cl
     if sc.boxes:
         obstacles["boxes"] = [b.to_toml() for b in sc.boxes]
     if sc.bystanders or sc.standing_people_xy or len(tag_ids) > 1:
-        # People move: a geometry labeller reading the site cannot use them (calib.labels skips "people").
+        # People move: a geometry labeller reading the site cannot use them (calib.labelling.labels skips "people").
         obstacles["people"] = {
             "walking": sc.bystanders,
             "standing_xy": [[float(x), float(y)] for x, y in sc.standing_people_xy],

@@ -11,7 +11,7 @@ from typing import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from calib.atomic import output_errors
+from calib.io.atomic import output_errors
 from calib.sim.radio import RadioOutput
 
 GREETING = "OLUC DWM1000 tag fw 1.2 ready"
@@ -69,7 +69,7 @@ def _payloads(kind: str, f: LineFields, radio: RadioOutput, rows: list[int], tex
 
 
 def checksums(payloads: list[str]) -> list[str]:
-    """``payload*HH`` of every payload (:func:`calib.protocol.with_checksum`), XORed column-wise."""
+    """``payload*HH`` of every payload (:func:`calib.io.protocol.with_checksum`), XORed column-wise."""
     if not payloads:
         return []
     buf = np.frombuffer("".join(payloads).encode("ascii"), dtype=np.uint8)
@@ -108,6 +108,6 @@ def serial_lines(kind: str, fields: LineFields, radio: RadioOutput, *, corrupt_p
 
 
 def write_log(path: Path, entries: bytes) -> None:
-    """The recording, what :class:`calib.recording.RecordingWriter` appends line by line, written at once."""
+    """The recording, what :class:`calib.io.recording.RecordingWriter` appends line by line, written at once."""
     with output_errors(path), open(path, "wb") as fh:
         fh.write(entries)

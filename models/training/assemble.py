@@ -11,8 +11,8 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from calib.baselines import ConstantOffset, PmThreshold
 from calib.errors import InputError
+from calib.labelling.baselines import ConstantOffset, PmThreshold
 from models.cascade import CascadeModel, Regressor, Target
 from models.classes import CLASSES, LOS, REGRESSOR_OF, RangeClass
 from models.evaluate import Predictions, predictions_from_output

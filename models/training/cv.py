@@ -7,7 +7,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from calib.measurement import UwbTable
+from calib.records.measurement import UwbTable
 from models.evaluate import Predictions, concat_predictions, metrics
 from models.splits import SplitKind, assign_parts, kfold, resolve_split
 from models.training.assemble import Prepared, assemble, make_jobs, predict_rows, prepare

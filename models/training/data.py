@@ -12,7 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib.errors import InputError
-from calib.measurement import UwbTable
+from calib.records.measurement import UwbTable
 from models.classes import CLASSES, LOS, NLOS, RangeClass
 from models.features import choose_features, feature_matrix, usable_rows
 

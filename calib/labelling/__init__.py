@@ -1,0 +1,1 @@
+"""Ground-truth labels from motion capture: labels, clock alignment, the PM baselines."""

@@ -1,0 +1,48 @@
+"""The smoother benchmark runs end to end (tiny sizes: its figures are measured by running it, not here)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+BENCH = Path(__file__).resolve().parents[2] / "bench" / "bench_smoother.py"
+
+
+def test_bench_smoother_main_runs(capsys):
+    spec = importlib.util.spec_from_file_location("bench_smoother", BENCH)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--walk-min", "0.2", "--lengths", "0.1", "0.2", "--repeats", "2", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    b, f = out["batch"], out["fixed_lag"]
+    assert b["epochs"] == 120 and f["updates"] == 120
+    assert [s["minutes"] for s in out["scaling"]] == [0.1, 0.2]
+    assert b["rmse_m"] < 0.15 and f["p99_ms"] > 0 and 0 < f["cpu_p99_ms"]
+    # Medians over the repeats, each repeat listed; ratios to the RLS baseline timed in the same run.
+    assert len(b["batch_runs_s"]) == 2 and len(b["rls_runs_s"]) == 2 and len(f["p99_runs_ms"]) == 2
+    assert min(b["batch_runs_s"]) <= b["batch_s"] <= max(b["batch_runs_s"])
+    assert b["batch_over_rls"] == b["batch_s"] / b["rls_init_s"]
+    assert f["mean_over_rls"] == f["mean_ms"] / f["rls_per_epoch_ms"]
+    assert set(out["targets"]) == {"batch_within_1s", "fixed_lag_p99_le_5ms", "fixed_lag_cpu_p99_le_5ms",
+                                   "rls_le_0_1s", "rls_ge_10x_filterpy"}
+    r = out["rls"]  # the scalar RLS beside filterpy's on the same walk: same estimates, its speed-up
+    assert r["max_abs_diff_m"] < 1e-9 and r["same_rejections"] and len(r["filterpy_runs_s"]) == 2
+    assert r["speedup_vs_filterpy"] == r["filterpy_s"] / r["rls_s"]
+
+
+def test_bench_smoother_rls_only(capsys):
+    spec = importlib.util.spec_from_file_location("bench_smoother", BENCH)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--walk-min", "0.2", "--repeats", "1", "--only", "rls"]) == 0
+    assert "speed-up" in capsys.readouterr().out
+
+
+def test_bench_smoother_prints_the_figures(capsys):
+    spec = importlib.util.spec_from_file_location("bench_smoother", BENCH)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--walk-min", "0.1", "--lengths", "0.1", "--repeats", "1"]) == 0
+    text = capsys.readouterr().out
+    assert "batch / RLS" in text and "CPU p50" in text and "load average" in text

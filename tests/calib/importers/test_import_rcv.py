@@ -1,0 +1,176 @@
+from __future__ import annotations
+
+import csv
+import datetime as dt
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from calib.errors import InputError
+from calib.importers import rcv
+from calib.io.site import read_site
+from calib.io.trajectory import read_trajectory
+from calib.io.uwbcsv import read_uwb_csv
+from calib.records.pose import read_pose_csv
+
+# sequence4 (a hover) is the smallest sequence: the fast tests import it alone, through a folder of links.
+SEQ = "sequence4"
+
+
+def _source(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+@pytest.fixture(scope="module")
+def imported(rcv_dir: Path, tmp_path_factory) -> tuple[rcv.ImportReport, Path]:
+    src = tmp_path_factory.mktemp("rcv_src")
+    (src / SEQ).symlink_to(rcv_dir / SEQ, target_is_directory=True)
+    out = tmp_path_factory.mktemp("rcv_out")
+    return rcv.import_dataset(src, out), out / SEQ
+
+
+@pytest.fixture(scope="module")
+def merged_source(rcv_dir: Path) -> list[tuple[dt.datetime, str, dict[str, str]]]:
+    """The four anchor files merged by time, as the importer must merge them (stable: ties in file order)."""
+    rows = []
+    for k in (1, 2, 3, 4):
+        rows += [(dt.datetime.fromisoformat(r["Time"]), str(k), r) for r in _source(rcv_dir / SEQ / f"anchor_{k}.csv")]
+    return sorted(rows, key=lambda r: r[0])
+
+
+def test_rows_per_file_are_those_the_readers_load(imported, rcv_dir):
+    report, run = imported
+    n_ranges = sum(len(_source(rcv_dir / SEQ / f"anchor_{k}.csv")) for k in (1, 2, 3, 4))
+    n_gt = len(_source(rcv_dir / SEQ / "gt.csv"))
+    assert (n_ranges, n_gt) == (2123, 9126)
+    assert report.rows == {
+        f"{SEQ}/uwb.csv": n_ranges,
+        f"{SEQ}/mocap/tag.pose.csv": n_gt,
+        f"{SEQ}/truth.csv": n_gt,
+    }
+    assert len(read_uwb_csv(run / "uwb.csv")) == n_ranges
+    assert len(read_pose_csv(run / "mocap" / "tag.pose.csv")) == n_gt
+    assert len(read_trajectory(run / "truth.csv")) == n_gt
+    assert sorted(p.name for p in run.iterdir()) == ["mocap", "site.toml", "truth.csv", "uwb.csv"]
+
+
+def test_uwb_columns_units_and_values_follow_the_source(imported, merged_source):
+    _, run = imported
+    table = read_uwb_csv(run / "uwb.csv")
+    header = (run / "uwb.csv").read_text().splitlines()[0].split(",")
+    assert header == ["t", "anchor", "range_m", "rss_dbm", "fppl_dbm", "address",
+                      "tag_x_m", "tag_y_m", "tag_z_m", "tag_qx", "tag_qy", "tag_qz", "tag_qw"]
+    site = read_site(run / "site.toml")
+    t0 = dt.datetime.fromisoformat(site.extra["rcv"]["t0_wall_clock"])
+    assert t0 <= merged_source[0][0]
+    expected_t = [(when - t0).total_seconds() for when, _, _ in merged_source]
+    np.testing.assert_allclose(table.t_s, expected_t, rtol=0, atol=1e-9)
+    assert table.anchor.tolist() == [a for _, a, _ in merged_source]
+    np.testing.assert_array_equal(table.range_m, [float(r["Range"]) for _, _, r in merged_source])
+    np.testing.assert_array_equal(table.rss_dbm, [float(r["Rxpower"]) for _, _, r in merged_source])
+    assert table.extra["address"].tolist() == [r["Address"] for _, _, r in merged_source]
+    for col, src in zip(("tag_x_m", "tag_z_m", "tag_qw"), ("Position X", "Position Z", "Orientation W")):
+        assert table.extra[col].tolist() == [r[src] for _, _, r in merged_source]
+    # seconds, non-decreasing (the reader checks it too); dBm; no FPPL recorded, so no PM
+    assert np.all(np.diff(table.t_s) >= 0) and table.t_s[-1] - table.t_s[0] < 200.0
+    assert np.all((table.rss_dbm > -110.0) & (table.rss_dbm < -50.0))
+    assert not table.has("fppl_dbm") and not table.has("pm_db")
+
+
+def test_tag_pose_truth_and_site_come_from_gt_and_anchor_yaml(imported, rcv_dir):
+    _, run = imported
+    gt = _source(rcv_dir / SEQ / "gt.csv")
+    pose = read_pose_csv(run / "mocap" / "tag.pose.csv")
+    truth = read_trajectory(run / "truth.csv")
+    site = read_site(run / "site.toml")
+    t0 = dt.datetime.fromisoformat(site.extra["rcv"]["t0_wall_clock"])
+    t_gt = [(dt.datetime.fromisoformat(r["Time"]) - t0).total_seconds() for r in gt]
+    np.testing.assert_allclose(pose.t_s, t_gt, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(truth.t_s, pose.t_s)
+    np.testing.assert_array_equal(truth.p_site, pose.p_site)
+    np.testing.assert_array_equal(pose.p_site[:, 2], [float(r["Position Z"]) for r in gt])
+    np.testing.assert_array_equal(pose.q_xyzw[:, 3], [float(r["Orientation W"]) for r in gt])
+    assert site.anchor_ids() == ["1", "2", "3", "4"]
+    np.testing.assert_array_equal(site.anchors["3"], [1.110, -0.982, 0.749])
+    assert site.extra["rcv"]["anchor_q_xyzw"]["1"][3] == pytest.approx(0.7153472540798673)
+
+
+def test_gross_outliers_are_kept_and_reported(imported, rcv_dir):
+    report, run = imported
+    table = read_uwb_csv(run / "uwb.csv")
+    site = read_site(run / "site.toml")
+    p_tag = np.column_stack([np.asarray(table.extra[c], dtype=float) for c in ("tag_x_m", "tag_y_m", "tag_z_m")])
+    bias = table.range_m - np.linalg.norm(p_tag - site.p_anchors_site(table.anchor.tolist()), axis=1)
+    gross = np.abs(bias) > rcv.GROSS_OUTLIER_M
+    negative_in_source = sum(
+        float(r["Range"]) < 0 for k in (1, 2, 3, 4) for r in _source(rcv_dir / SEQ / f"anchor_{k}.csv")
+    )
+    assert int(np.sum(table.range_m < 0)) == negative_in_source == 6
+    assert int(gross.sum()) == 6
+    # A sane import: the clean ranges carry the usual DW1000 offset of a few decimetres.
+    assert 0.2 < np.mean(bias[~gross]) < 0.35
+    (note,) = [n for n in report.notes if n.startswith(f"{SEQ}:")]
+    assert "per anchor 1: 5, 2: 1, 3: 0, 4: 0" in note and "6 negative" in note
+
+
+@pytest.mark.slow
+def test_all_five_sequences_import_with_every_row(rcv_dir, tmp_path):
+    report = rcv.import_dataset(rcv_dir, tmp_path)
+    for n in (1, 2, 3, 4, 5):
+        seq = rcv_dir / f"sequence{n}"
+        n_ranges = sum(len(_source(seq / f"anchor_{k}.csv")) for k in (1, 2, 3, 4))
+        n_gt = len(_source(seq / "gt.csv"))
+        assert report.rows[f"sequence{n}/uwb.csv"] == n_ranges
+        assert report.rows[f"sequence{n}/mocap/tag.pose.csv"] == report.rows[f"sequence{n}/truth.csv"] == n_gt
+    assert sum(v for k, v in report.rows.items() if k.endswith("uwb.csv")) == 18844
+    assert not report.dropped
+
+
+def _copy_sequence(rcv_dir: Path, dst: Path) -> Path:
+    shutil.copytree(rcv_dir / SEQ, dst / SEQ)
+    for p in (dst / SEQ).iterdir():
+        p.chmod(0o644)  # the shared data is read-only; its copy must be writable to corrupt it
+    return dst / SEQ
+
+
+def _corrupt(path: Path, line: int, column: str, value: str) -> None:
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    rows[line - 1][rows[0].index(column)] = value
+    with open(path, "w", newline="") as fh:
+        csv.writer(fh, lineterminator="\n").writerows(rows)
+
+
+@pytest.mark.parametrize(
+    ("name", "line", "column", "value", "reason"),
+    [
+        ("anchor_2.csv", 40, "Range", "1.2m", "not a number"),
+        ("anchor_3.csv", 7, "Rxpower", "-inf", "finite"),
+        ("anchor_1.csv", 12, "Position Y", "", "empty"),
+        ("anchor_4.csv", 30, "Time", "2024-01-01 00:00:00.000000", "backwards"),
+        ("gt.csv", 500, "Time", "yesterday", "not a date"),
+        ("gt.csv", 42, "Orientation W", "3.0", "norm"),
+    ],
+)
+def test_a_corrupted_copy_is_refused_naming_file_line_and_column(rcv_dir, tmp_path, name, line, column, value, reason):
+    seq = _copy_sequence(rcv_dir, tmp_path / "src")
+    _corrupt(seq / name, line, column, value)
+    with pytest.raises(InputError, match=reason) as info:
+        rcv.import_dataset(tmp_path / "src", tmp_path / "out")
+    assert info.value.path == str(seq / name)
+    assert info.value.line == line
+    assert info.value.column == column
+
+
+def test_a_malformed_anchor_yaml_is_refused_at_its_line(rcv_dir, tmp_path):
+    seq = _copy_sequence(rcv_dir, tmp_path / "src")
+    lines = (seq / "anchor.yaml").read_text().splitlines(keepends=True)
+    k = next(i for i, s in enumerate(lines) if "data:" in s)
+    lines[k] = "      data: [-0.984, 0.955]\n"
+    (seq / "anchor.yaml").write_text("".join(lines))
+    with pytest.raises(InputError, match="position needs 3") as info:
+        rcv.import_dataset(tmp_path / "src", tmp_path / "out")
+    assert (info.value.path, info.value.line) == (str(seq / "anchor.yaml"), k + 1)

@@ -1,0 +1,94 @@
+"""Few-shot adaptation (models.adapt): never worse than the unadapted cascade on a seeded synthetic shift, no
+change where the labels hold nothing to learn, and the output-layer algebra it rests on."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from calib.records.measurement import UwbTable
+from models.adapt import AdaptConfig, Labels, adapt_cascade, design, fit_logistic, folds_for, with_delta
+from models.cascade import CascadeModel
+from models.evaluate import metrics, predictions
+from models.synthetic import random_cascade, synthetic_links
+from models.train import train_cascade
+
+
+@pytest.fixture(scope="module")
+def model() -> CascadeModel:
+    return train_cascade(synthetic_links(n_links=40, rows_per_link=12, seed=5), seed=0, test_frac=0.0).model
+
+
+def _shifted_site(delay_m: float, seed: int) -> UwbTable:
+    """Another site: the same radio physics, another antenna delay (every range longer by ``delay_m``)."""
+    t = synthetic_links(n_links=30, rows_per_link=20, seed=seed)
+    return t.with_columns(range_m=t.range_m + delay_m)
+
+
+def _split(table: UwbTable, n: int, seed: int) -> tuple[UwbTable, UwbTable]:
+    few = np.zeros(len(table), dtype=bool)
+    few[np.random.default_rng(seed).choice(len(table), n, replace=False)] = True
+    return table.select(few), table.select(~few)
+
+
+def test_design_and_delta_reproduce_and_move_the_ensemble_output() -> None:
+    m = random_cascade(nlos_members=3, seed=0)
+    nets = m.regressors["nlos"].nets
+    z = np.random.default_rng(1).normal(size=(20, 4))
+    x, theta = design(nets, z)
+    mean_out = np.mean([n.forward(z)[:, 0] for n in nets], axis=0)
+    np.testing.assert_allclose(x @ theta, mean_out, atol=1e-12)
+    delta = np.random.default_rng(2).normal(size=len(theta))
+    moved = np.mean([n.forward(z)[:, 0] for n in with_delta(nets, delta)], axis=0)
+    np.testing.assert_allclose(moved, x @ (theta + delta), atol=1e-10)
+
+
+def test_ridge_logistic_shrinks_toward_no_change() -> None:
+    rng = np.random.default_rng(0)
+    x = np.hstack([rng.normal(size=(50, 3)), np.ones((50, 1))])
+    y = (rng.random(50) < 0.8).astype(float)
+    weak, strong = (fit_logistic(x, np.zeros(50), y, "output", p) for p in (1e-3, 10.0))
+    assert np.linalg.norm(strong) < 0.1 * np.linalg.norm(weak)
+    only_bias = fit_logistic(x, np.zeros(50), y, "offset", 1e-3)
+    assert np.all(only_bias[:-1] == 0.0) and only_bias[-1] > 0  # mostly NLoS labels: the logit moves up
+
+
+def test_link_folds_hold_out_whole_links_and_fall_back_to_rows() -> None:
+    groups = np.repeat([f"L{i}" for i in range(7)], 5)
+    fold, kind = folds_for(groups, 5, 0, by="links")
+    assert kind == "links"
+    for g in np.unique(groups):
+        assert len(set(fold[groups == g])) == 1
+    assert folds_for(groups[:10], 5, 0, by="links")[1] == "rows"  # two links cannot make five folds
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_adaptation_to_a_shifted_site_helps_and_never_hurts(model: CascadeModel, seed: int) -> None:
+    site = _shifted_site(0.25, seed=20 + seed)
+    few, held = _split(site, 40, seed)
+    res = adapt_cascade(model, Labels.of(model, few), config=AdaptConfig(seed=seed))
+    before = metrics(predictions(model, held, warn=False))["rmse_all_m"]
+    after = metrics(predictions(res.model, held, warn=False))["rmse_all_m"]
+    assert res.changed and after < 0.6 * before
+    assert res.model.info["adaptations"][-1]["n_labels"] == 40
+
+
+def test_noise_labels_leave_the_model_unchanged(model: CascadeModel) -> None:
+    # labels drawn from the model itself (true range: its range plus zero-mean noise; class: a draw from its own
+    # p(LoS)): nothing to learn, cross-validation must say so
+    site = synthetic_links(n_links=30, rows_per_link=20, seed=31)
+    few, _ = _split(site, 40, 0)
+    out = model.predict_table(few, warn=False)
+    rng = np.random.default_rng(3)
+    labels = few.with_columns(true_range_m=out.range_m + rng.normal(0.0, 0.05, len(few)),
+                              nlos=(rng.random(len(few)) > out.p_los).astype(np.int8))
+    res = adapt_cascade(model, Labels.of(model, labels))
+    assert not res.changed, [c.chosen.label for c in res.choices]
+    x = model.table_features(site)
+    np.testing.assert_array_equal(res.model.predict(x, exact=True).range_m, model.predict(x, exact=True).range_m)
+
+
+def test_labels_without_truth_are_an_error(model: CascadeModel) -> None:
+    t = synthetic_links(n_links=3, rows_per_link=4, seed=1)
+    with pytest.raises(Exception, match="no labelled rows"):
+        Labels.of(model, t.with_columns(true_range_m=np.full(len(t), np.nan)))
