@@ -9,7 +9,7 @@ A corrector sees one range and its levels. On the simulator the range is the tru
   spread of the late-detection excess about its expectation, ``late_log_sd`` in space and ``late_jitter_log_sd``
   per range, and the rare gross outlier, whose levels are those of a good exchange): they stay.
 
-:func:`per_range_ceiling` re-simulates the session with single terms switched off (a seed fixes every draw, and
+:func:`per_range_ceiling` re-measures the session with single terms switched off (a seed fixes every draw, and
 switching a term off leaves the other draws unchanged, see :func:`calib.sim.radio.measure`), so each term is the
 difference of two runs, and returns the ranges a perfect corrector would output. Localizing them measures how much
 of a position error any per-range correction, the paper's cascade included, can remove on that radio profile.
@@ -20,7 +20,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,10 +29,13 @@ from numpy.typing import NDArray
 from calib.errors import InputError
 from calib.measurement import UwbTable
 from calib.sim.radio import DEFAULT_PROFILE, RadioProfile
-from calib.sim.run import simulate
-from calib.uwbcsv import read_uwb_csv
+from calib.sim.run import TAG_ID, label_variants
+from calib.uwbcsv import write_uwb_csv
 
 log = logging.getLogger(__name__)
+
+# In a run directory, beside uwb.log: what ``oluc simulate --ceiling`` writes.
+CEILING_FILE = "ceiling.uwb.csv"
 
 
 @dataclass(frozen=True, eq=False)
@@ -50,19 +52,13 @@ class CeilingRanges:
     sigma_m: NDArray[np.float64]
 
 
-def _variant(scenario: str, work: Path, name: str, *, seed: int, minutes: float | None,
-             profile: RadioProfile) -> UwbTable:
-    run = work / name
-    simulate(scenario, run, seed=seed, minutes=minutes, profile=profile)
-    return read_uwb_csv(run / "labels.uwb.csv")
-
-
 def per_range_ceiling(
     scenario: str, *, seed: int, minutes: float | None = None, profile: RadioProfile = DEFAULT_PROFILE,
-    work_dir: Path | None = None,
+    tags: int = 1,
 ) -> CeilingRanges:
-    """The ranges a perfect per-range corrector would give on ``scenario`` simulated with ``seed`` (the run
-    ``oluc simulate SCENARIO --seed SEED`` writes). Six simulations of the session; ``work_dir`` keeps them."""
+    """The ranges a perfect per-range corrector would give on ``scenario`` simulated with ``seed`` and ``tags``
+    (the run ``oluc simulate SCENARIO --seed SEED --tags N`` writes): the session's labels under six profiles
+    (:func:`calib.sim.run.label_variants`, the geometry computed once)."""
     p = profile
     clean = dataclasses.replace(p, outlier_prob=0.0)  # the terms are differenced on runs without gross outliers
     variants = {
@@ -73,9 +69,7 @@ def per_range_ceiling(
         "no_multipath_bias": dataclasses.replace(clean, multipath_bias_std_m=0.0),
         "no_range_noise": dataclasses.replace(clean, range_noise_m=0.0),
     }
-    with tempfile.TemporaryDirectory(prefix="oluc-ceiling-") as tmp:
-        work = Path(work_dir) if work_dir is not None else Path(tmp)
-        runs = {k: _variant(scenario, work, k, seed=seed, minutes=minutes, profile=v) for k, v in variants.items()}
+    runs = label_variants(scenario, variants, seed=seed, minutes=minutes, tags=tags)
     full = runs["full"]
     if any(len(t) != len(full) or not np.array_equal(t.t_s, full.t_s) for t in runs.values()):
         # Dropouts depend on the first-path level only, so every variant keeps the same exchanges; if a profile
@@ -96,3 +90,22 @@ def per_range_ceiling(
     var_late = (late_median_m * spread) ** 2 * (math.exp(p.late_log_sd**2 + p.late_jitter_log_sd**2) - 1.0)
     sigma_m = np.sqrt(p.range_noise_m**2 + p.multipath_bias_std_m**2 + var_late)
     return CeilingRanges(full, range_mean_m, range_median_m, sigma_m)
+
+
+def ceiling_table(ceiling: CeilingRanges, *, source: str | None = None) -> UwbTable:
+    """The ceiling as a UWB CSV that ``oluc localize`` reads: ``t``, ``tag``, ``anchor``, ``range_m`` (the
+    conditional-mean correction) and ``sigma_m`` (its 1-sigma), one row per labelled exchange."""
+    lab = ceiling.labels
+    tag = lab.tag if lab.has("tag") else np.full(len(lab), TAG_ID, dtype=object)
+    return UwbTable.from_arrays(t=lab.t_s, tag=tag, anchor=lab.anchor, range_m=ceiling.range_mean_m,
+                                extra={"sigma_m": [repr(float(s)) for s in ceiling.sigma_m]}, source=source)
+
+
+def write_ceiling(scenario: str, run_dir: str | Path, *, seed: int, minutes: float | None = None,
+                  tags: int = 1, profile: RadioProfile = DEFAULT_PROFILE) -> Path:
+    """Write ``run_dir/ceiling.uwb.csv`` for the run ``simulate(scenario, run_dir, seed=..., minutes=...,
+    tags=...)`` wrote; its rows are those of the run's labels.uwb.csv."""
+    path = Path(run_dir) / CEILING_FILE
+    ceiling = per_range_ceiling(scenario, seed=seed, minutes=minutes, profile=profile, tags=tags)
+    write_uwb_csv(ceiling_table(ceiling, source=str(path)), path)
+    return path
