@@ -13,8 +13,9 @@ excess path is a per-link, position-dependent bias, not the antenna's constant d
 would fold the NLoS bias into every LoS range of that anchor. The robust kernel still applies to every range.
 
 Observability is measured, not assumed: from the joint marginal covariance, an offset whose posterior sigma is not
-below ``resolved_ratio`` x its prior sigma (or an anchor whose largest posterior axis is not below that share of
-its prior sigma) is named unresolved and the graph is solved again with it held at its prior (collinear or
+below ``resolved_ratio`` x its prior sigma (or an anchor whose largest posterior axis, with the rigid motions no range
+sees projected out (:mod:`fusion.selfcal_observability`), is not below that share of its prior sigma) is named
+unresolved and the graph is solved again with it held at its prior (collinear or
 coplanar anchors, too little motion, an anchor that hardly answered).
 
 The range-with-offset factor is a python :class:`gtsam.CustomFactor` (its Jacobians are tested against finite
@@ -36,6 +37,7 @@ from numpy.typing import NDArray
 from calib.errors import InputError
 from calib.site import Site
 from fusion.multilateration import Fix, initial_fix
+from fusion.selfcal_observability import project_out_gauge
 from fusion.smoother import (
     FactorBuilder,
     SmootherConfig,
@@ -127,8 +129,10 @@ class Walk:
 class SelfCalResult:
     """tracks: one estimate per walk. offset_m / offset_sigma_m (A,): the estimated remaining offset b and its
     posterior sigma (an unresolved one: 0 and its prior sigma). p_anchors_site (A, 3): refined (or the surveyed)
-    positions; anchor_sigma_m (A,): largest posterior axis (or the prior sigma). n_informing (A,): ranges that
-    informed each offset. unresolved_*: anchor ids."""
+    positions; anchor_sigma_m (A,): largest posterior axis relative to the layout, gauge projected out (or the
+    prior sigma). n_informing (A,): ranges that
+    informed each offset. unresolved_*: anchor ids (unresolved_anchor_heights: anchors whose x, y were
+    refined while the height kept its prior)."""
 
     tracks: list[TrackEstimate]
     anchor_ids: tuple[str, ...]
@@ -143,6 +147,7 @@ class SelfCalResult:
     iterations: int
     site_offset_m: NDArray[np.float64]
     p_anchors_prior_site: NDArray[np.float64]
+    unresolved_anchor_heights: tuple[str, ...] = ()
 
     @property
     def total_offset_m(self) -> NDArray[np.float64]:
@@ -161,6 +166,7 @@ class SelfCalResult:
             "n_ranges_informing": {a: int(v) for a, v in zip(ids, self.n_informing)},
             "unresolved_offsets": list(self.unresolved_offsets),
             "unresolved_anchors": list(self.unresolved_anchors),
+            "unresolved_anchor_heights": list(self.unresolved_anchor_heights),
         }
 
 
@@ -315,11 +321,14 @@ class _Solved:
 
 def _solve(walks: list[_Prepared], anchors: Anchors, prior: SelfCalPrior, free_offset: NDArray[np.bool_],
            free_anchor: NDArray[np.bool_], cfg: SelfCalConfig, start: gtsam.Values | None) -> _Solved:
-    """One joint solve with the given offsets and anchors free (the others pinned at their priors)."""
+    """One joint solve with the given offsets and anchor axes (free_anchor (A, 3)) free, the others pinned at
+    their priors."""
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     n_inf = np.zeros(len(anchors), dtype=np.int64)
-    sig_a = np.where(free_anchor, prior.anchor_sigma_m, _PINNED_SIGMA_M)
-    FactorBuilder(anchors, walks[0].config).add_anchors(graph, values, sig_a)
+    sig_a = np.where(free_anchor, prior.anchor_sigma_m[:, None], _PINNED_SIGMA_M)
+    for j, p in enumerate(anchors.p_site):  # per axis: an unresolved height is held while x, y stay free
+        graph.add(gtsam.PriorFactorPoint3(A(j), gtsam.Point3(*p), gtsam.noiseModel.Diagonal.Sigmas(sig_a[j])))
+        values.insert(A(j), gtsam.Point3(*p))
     _add_offset_priors(graph, values, prior, free_offset, cfg)
     order: list[int] = []
     for w in walks:
@@ -345,21 +354,30 @@ def _solve(walks: list[_Prepared], anchors: Anchors, prior: SelfCalPrior, free_o
     return _Solved(result, marginals, n_inf, iterations)
 
 
-def _posterior_sigmas(s: _Solved, free_offset: NDArray[np.bool_], free_anchor: NDArray[np.bool_]
+def _posterior_sigmas(s: _Solved, free_offset: NDArray[np.bool_], free_anchor: NDArray[np.bool_], *, planar: bool
                       ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """(A,) posterior sigma of each free offset and largest posterior axis of each free anchor (inf where there
-    are no marginals; NaN where not free)."""
+    """(A,) posterior sigma of each free offset, and (A, 2) of each anchor with a free axis: the largest horizontal
+    axis and the height's sigma, with the gauge (the rigid motions no range sees) projected out while every axis
+    is free (inf where there are no marginals; NaN where not free)."""
     n = len(free_offset)
-    sig_b, sig_a = np.full(n, np.nan), np.full(n, np.nan)
-    for j in range(n):
-        if s.marginals is None:
-            sig_b[j] = sig_a[j] = math.inf
-            continue
-        if free_offset[j]:
-            sig_b[j] = math.sqrt(float(s.marginals.marginalCovariance(B(j))[0, 0]))
-        if free_anchor[j]:
-            sig_a[j] = math.sqrt(float(np.max(np.linalg.eigvalsh(s.marginals.marginalCovariance(A(j))))))
-    return sig_b, sig_a
+    sig_b, sig_a = np.full(n, np.nan), np.full((n, 2), np.nan)
+    if s.marginals is None:
+        return np.where(free_offset, math.inf, np.nan), np.where(free_anchor[:, [0, 2]], math.inf, np.nan)
+    for j in np.flatnonzero(free_offset).tolist():
+        sig_b[j] = math.sqrt(float(s.marginals.marginalCovariance(B(j))[0, 0]))
+    free = np.flatnonzero(free_anchor.any(axis=1)).tolist()
+    if not free:
+        return sig_b, sig_a
+    joint = s.marginals.jointMarginalCovariance(gtsam.KeyVector([A(j) for j in free])).fullMatrix()
+    if free_anchor.all():
+        p = np.array([s.values.atPoint3(A(j)) for j in free], dtype=np.float64).reshape(-1, 3)
+        joint = project_out_gauge(joint, p, planar=planar)
+    # else an axis held at its prior fixes the gauge: the raw marginals are the layout's
+    for i, j in enumerate(free):
+        block = joint[3 * i:3 * i + 3, 3 * i:3 * i + 3]
+        sig_a[j] = [math.sqrt(max(float(np.max(np.linalg.eigvalsh(block[:2, :2]))), 0.0)),
+                    math.sqrt(max(float(block[2, 2]), 0.0))]
+    return sig_b, np.where(free_anchor[:, [0, 2]], sig_a, np.nan)
 
 
 def _tracks(s: _Solved, walks: list[_Prepared]) -> list[TrackEstimate]:
@@ -380,40 +398,52 @@ def _tracks(s: _Solved, walks: list[_Prepared]) -> list[TrackEstimate]:
     return out
 
 
+def _weak(s: _Solved, prior: SelfCalPrior, free_b: NDArray[np.bool_], free_a: NDArray[np.bool_],
+          cfg: SelfCalConfig, *, planar: bool) -> tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.bool_]]:
+    """(A,) offsets, anchors (horizontally) and anchor heights the walks do not resolve."""
+    sig_b, sig_a = _posterior_sigmas(s, free_b, free_a, planar=planar)
+    limit_a = cfg.resolved_ratio * prior.anchor_sigma_m
+    weak_b = free_b & (~(sig_b < cfg.resolved_ratio * prior.offset_sigma_m) | (s.n_informing < cfg.min_informing))
+    weak_a = free_a[:, 0] & ~(sig_a[:, 0] < limit_a)
+    weak_h = free_a[:, 2] & ~weak_a & ~(sig_a[:, 1] < limit_a)
+    return weak_b, weak_a, weak_h
+
+
 def self_calibrate(
     walks: list[Walk], anchors: Anchors, prior: SelfCalPrior, *, config: SelfCalConfig = SelfCalConfig(),
 ) -> SelfCalResult:
     """Offsets (and with ``prior.refine_anchors`` anchor positions) jointly with the tracks of ``walks``.
 
     Solved once with everything free; what the marginals show unresolved is held at its prior and the graph is
-    solved again, warm-started. The figures reported for the resolved ones come from that second solve."""
+    solved again, warm-started: an offset, an anchor (all three axes) or only an anchor's height (a walk at one
+    height hardly sees the height of an anchor it never comes near). The figures reported for the resolved ones
+    come from that second solve."""
     if not walks:
         raise InputError("no walks to calibrate from")
     if len(prior.offset_sigma_m) != len(anchors):
         raise ValueError(f"the prior has {len(prior.offset_sigma_m)} anchors, the site {len(anchors)}")
     prepared = _prepare(walks, anchors)
-    free_b = np.ones(len(anchors), dtype=bool)
-    free_a = np.full(len(anchors), prior.refine_anchors)
+    planar = all(w.config.height_m is not None or w.config.height_profile is not None for w in prepared)
+    n = len(anchors)
+    free_b, free_a = np.ones(n, dtype=bool), np.full((n, 3), prior.refine_anchors)
     s = _solve(prepared, anchors, prior, free_b, free_a, config, None)
-    iterations = s.iterations
-    sig_b, sig_a = _posterior_sigmas(s, free_b, free_a)
-    weak_b = free_b & (~(sig_b < config.resolved_ratio * prior.offset_sigma_m)
-                       | (s.n_informing < config.min_informing))
-    weak_a = free_a & ~(sig_a < config.resolved_ratio * prior.anchor_sigma_m)
-    if np.any(weak_b) or np.any(weak_a):
-        log.info("self-calibration: held at their priors: offsets %s, anchors %s",
-                 [anchors.ids[j] for j in np.flatnonzero(weak_b)], [anchors.ids[j] for j in np.flatnonzero(weak_a)])
-        free_b, free_a = free_b & ~weak_b, free_a & ~weak_a
+    weak_b, weak_a, weak_h = _weak(s, prior, free_b, free_a, config, planar=planar)
+    if np.any(weak_b) or np.any(weak_a) or np.any(weak_h):
+        ids = np.array(anchors.ids)
+        log.info("self-calibration: held at their priors: offsets %s, anchors %s, heights %s",
+                 list(ids[weak_b]), list(ids[weak_a]), list(ids[weak_h]))
+        free_b, free_a = free_b & ~weak_b, free_a & ~weak_a[:, None]
+        free_a[:, 2] &= ~weak_h
         s2 = _solve(prepared, anchors, prior, free_b, free_a, config, s.values)
-        iterations += s2.iterations
-        s = _Solved(s2.values, s2.marginals, s.n_informing, iterations)
-        sig_b, sig_a = _posterior_sigmas(s, free_b, free_a)
-    offset = np.array([s.values.atVector(B(j))[0] if free_b[j] else 0.0 for j in range(len(anchors))])
-    p_a = np.array([s.values.atPoint3(A(j)) for j in range(len(anchors))], dtype=np.float64).reshape(-1, 3)
+        s = _Solved(s2.values, s2.marginals, s.n_informing, s.iterations + s2.iterations)
+    sig_b, sig_a = _posterior_sigmas(s, free_b, free_a, planar=planar)
+    offset = np.array([s.values.atVector(B(j))[0] if free_b[j] else 0.0 for j in range(n)])
+    p_a = np.array([s.values.atPoint3(A(j)) for j in range(n)], dtype=np.float64).reshape(-1, 3)
+    names = lambda mask: tuple(anchors.ids[j] for j in np.flatnonzero(mask))  # noqa: E731
     return SelfCalResult(
         _tracks(s, prepared), tuple(anchors.ids), offset, np.where(free_b, sig_b, prior.offset_sigma_m),
-        np.where(free_a[:, None], p_a, anchors.p_site), np.where(free_a, sig_a, prior.anchor_sigma_m),
-        s.n_informing, int(sum(len(w.meas) for w in prepared)),
-        tuple(anchors.ids[j] for j in np.flatnonzero(weak_b)), tuple(anchors.ids[j] for j in np.flatnonzero(weak_a)),
-        iterations, prior.site_offset_m, anchors.p_site.copy(),
+        np.where(free_a, p_a, anchors.p_site), np.where(free_a.any(axis=1), np.fmax(sig_a[:, 0], sig_a[:, 1]),
+                                                        prior.anchor_sigma_m),
+        s.n_informing, int(sum(len(w.meas) for w in prepared)), names(weak_b), names(weak_a),
+        s.iterations, prior.site_offset_m, anchors.p_site.copy(), names(weak_h),
     )

@@ -94,9 +94,10 @@ def run(args: argparse.Namespace) -> int:
                             config=SelfCalConfig(offset_spread_m=args.offset_spread_m))
     write_site(calibrated_site(site, result), args.out)
     summary = {**result.summary(), "out": str(args.out)}
-    if result.unresolved_offsets or result.unresolved_anchors:
-        log.warning("the walks do not resolve: offsets of %s, positions of %s: kept at their priors",
-                    ", ".join(result.unresolved_offsets) or "none", ", ".join(result.unresolved_anchors) or "none")
+    if result.unresolved_offsets or result.unresolved_anchors or result.unresolved_anchor_heights:
+        log.warning("the walks do not resolve: offsets of %s, positions of %s, heights of %s: kept at their priors",
+                    ", ".join(result.unresolved_offsets) or "none", ", ".join(result.unresolved_anchors) or "none",
+                    ", ".join(result.unresolved_anchor_heights) or "none")
     if args.json:
         print_json(summary)
     else:
