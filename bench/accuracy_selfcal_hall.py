@@ -1,0 +1,165 @@
+"""Anchor refinement and per-anchor offsets without truth on the simulated hall (issue 15): ``oluc calib site
+--refine-anchors`` on a 5-minute one-tag walk of ``hall-8``, scored against the simulator's layout and LoS bias.
+
+    python bench/accuracy_selfcal_hall.py [--work DIR] [--seed S] [--minutes M] [--model M] [--los-oracle] [--json]
+
+1. ``oluc simulate hall-8 --seed S --minutes 5``; the cascade trained on the simulated lab as
+   bench/accuracy_venue.py trains it (``train_on_lab``), unless ``--model`` gives one.
+2. The site file's anchors each moved 0.3 m in a seeded random direction, ``[anchors_sigma_m]`` 0.5 for all.
+3. ``oluc calib site RUN --site PERTURBED --out S2 --refine-anchors --model M --json`` (2-D: the site gives the tag's
+   height; the cascade's confident LoS ranges inform the offsets).
+4. Scored: the anchors' RMS distance to the true layout after the best rigid alignment (3-D, Kabsch), and the
+   horizontal RMS after the best alignment in the plane; each offset against the simulator's LoS bias of that
+   anchor: the mean of ``range_m - true_range_m`` over its LoS-labelled ranges of this walk (the radio has no
+   per-anchor delay: the LoS bias is the common antenna-delay offset, -0.011 m, plus the level, first-path-ratio,
+   ground-merge and multipath terms, so it differs between anchors through the distances and levels each saw).
+   Target: anchors <= 0.05 m RMS, every offset within 0.03 m.
+
+``--los-oracle`` (a diagnostic, not the method): the same solve on raw ranges, only those the simulator labels LoS
+(truth picks the rows), to separate what the classifier costs from what the walk cannot tell.
+
+Measured (seed 0, two shared cores, load ~8): in the README table and the report of this branch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from app.cli import run_captured  # noqa: E402
+from calib.site import read_site, write_site  # noqa: E402
+from calib.uwbcsv import read_uwb_csv  # noqa: E402
+from fusion.selfcal_observability import best_rigid_alignment  # noqa: E402
+
+PERTURB_M = 0.3
+PRIOR_SIGMA_M = 0.5
+TARGET_ANCHOR_RMS_M = 0.05
+TARGET_OFFSET_M = 0.03
+
+
+def perturbed_site(site_path: Path, out: Path, *, seed: int) -> np.ndarray:
+    """Write the site with every anchor moved PERTURB_M in a seeded random direction and [anchors_sigma_m]
+    PRIOR_SIGMA_M; returns the true layout (A, 3) in the site's anchor order."""
+    site = read_site(site_path)
+    ids = site.anchor_ids()
+    p_true = site.p_anchors_site(ids)
+    u = np.random.default_rng(seed).standard_normal(p_true.shape)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    moved = {a: p + PERTURB_M * d for a, p, d in zip(ids, p_true, u)}
+    write_site(dataclasses.replace(site, anchors=moved, anchors_sigma_m={a: PRIOR_SIGMA_M for a in ids}), out)
+    return p_true
+
+
+def los_bias_per_anchor(labels: Path) -> dict[str, float]:
+    """The simulator's LoS bias of each anchor on this walk: mean range error over its LoS-labelled ranges, m."""
+    lab = read_uwb_csv(labels)
+    los = np.asarray(lab.nlos) == 0
+    err = lab.range_m - lab.true_range_m
+    return {str(a): float(np.mean(err[los & (lab.anchor == a)])) for a in np.unique(lab.anchor[los])}
+
+
+def layout_errors(p_site: np.ndarray, p_true_site: np.ndarray) -> dict:
+    """RMS distance after the best rigid alignment (3-D) and horizontal RMS after the best one in the plane, m."""
+    e3 = best_rigid_alignment(p_site, p_true_site) - p_true_site
+    e2 = best_rigid_alignment(p_site, p_true_site, planar=True) - p_true_site
+    return {"rms_3d_m": float(np.sqrt(np.mean(np.sum(e3 ** 2, axis=1)))),
+            "rms_horizontal_m": float(np.sqrt(np.mean(np.sum(e2[:, :2] ** 2, axis=1)))),
+            "height_error_m": [round(float(v), 4) for v in e2[:, 2]]}
+
+
+def _los_only_walk(run: Path, out: Path) -> Path:
+    """The run's LoS-labelled raw ranges as a UWB CSV (the --los-oracle diagnostic)."""
+    lab = read_uwb_csv(run / "labels.uwb.csv")
+    keep = np.asarray(lab.nlos) == 0
+    rows = ["t,anchor,range_m"] + [f"{t:.6f},{a},{r:.4f}" for t, a, r in
+                                   zip(lab.t_s[keep], lab.anchor[keep], lab.range_m[keep])]
+    out.write_text("\n".join(rows) + "\n")
+    return out
+
+
+def run_bench(work: Path, *, seed: int = 0, minutes: float = 5.0, model: Path | None = None,
+              los_oracle: bool = False) -> dict:
+    run = work / "hall-8"
+    run_captured(["simulate", "hall-8", "--out", run, "--seed", seed, "--minutes", minutes])
+    site = work / "perturbed.site.toml"
+    p_true = perturbed_site(run / "site.toml", site, seed=seed)
+    ids = read_site(site).anchor_ids()
+    walk: Path = run
+    extra: list = []
+    if los_oracle:
+        walk = _los_only_walk(run, work / "los_only.uwb.csv")
+    else:
+        if model is None:
+            sys.path.insert(0, str(Path(__file__).resolve().parent))
+            import accuracy_venue
+
+            model = accuracy_venue.train_on_lab(work / "lab", seed=seed, minutes=None)
+        extra = ["--model", model]
+    out = work / "calibrated.site.toml"
+    t0 = time.perf_counter()
+    cal = json.loads(run_captured(["calib", "site", walk, "--site", site, "--out", out, "--refine-anchors",
+                                   "--json", *extra]).strip().splitlines()[-1])
+    seconds = time.perf_counter() - t0
+    p_est = read_site(out).p_anchors_site(ids)
+    bias = los_bias_per_anchor(run / "labels.uwb.csv")
+    off_err = {a: cal["offsets_m"][a] - bias[a] for a in ids}
+    res = {"variant": "los-oracle" if los_oracle else "cascade", "seconds": round(seconds, 1),
+           "prior": layout_errors(read_site(site).p_anchors_site(ids), p_true),
+           "refined": layout_errors(p_est, p_true),
+           "offsets_m": cal["offsets_m"], "los_bias_m": bias, "offset_error_m": off_err,
+           "max_offset_error_m": float(max(abs(v) for v in off_err.values())),
+           "unresolved_offsets": cal["unresolved_offsets"], "unresolved_anchors": cal["unresolved_anchors"],
+           "unresolved_anchor_heights": cal["unresolved_anchor_heights"]}
+    res["meets_target"] = bool(res["refined"]["rms_3d_m"] <= TARGET_ANCHOR_RMS_M
+                               and res["max_offset_error_m"] <= TARGET_OFFSET_M)
+    return res
+
+
+def format_table(res: dict) -> str:
+    p, r = res["prior"], res["refined"]
+    lines = [f"hall-8, {res['variant']}: anchors RMS after rigid alignment, m: prior {p['rms_3d_m']:.3f} -> refined "
+             f"{r['rms_3d_m']:.3f} (horizontal {p['rms_horizontal_m']:.3f} -> {r['rms_horizontal_m']:.3f}); target "
+             f"{TARGET_ANCHOR_RMS_M}",
+             f"offsets against the simulator's LoS bias: worst {res['max_offset_error_m']:.3f} m (target "
+             f"{TARGET_OFFSET_M}); target {'met' if res['meets_target'] else 'MISSED'}",
+             f"{'anchor':<8}{'offset':>8}{'LoS bias':>10}{'error':>8}"]
+    for a, v in res["offsets_m"].items():
+        lines.append(f"{a:<8}{v:8.3f}{res['los_bias_m'][a]:10.3f}{res['offset_error_m'][a]:8.3f}")
+    lines.append("unresolved: offsets " + (",".join(res["unresolved_offsets"]) or "-") + "; anchors "
+                 + (",".join(res["unresolved_anchors"]) or "-") + "; heights "
+                 + (",".join(res["unresolved_anchor_heights"]) or "-"))
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", type=Path, help="keep the run, the model and the site files here")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--minutes", type=float, default=5.0)
+    ap.add_argument("--model", type=Path, help="a cascade model (default: trained on the simulated lab)")
+    ap.add_argument("--los-oracle", action="store_true", help="diagnostic: the LoS-labelled raw ranges only")
+    ap.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    args = ap.parse_args(argv)
+    with contextlib.ExitStack() as stack:
+        work = args.work or Path(stack.enter_context(tempfile.TemporaryDirectory()))
+        work.mkdir(parents=True, exist_ok=True)
+        res = run_bench(work, seed=args.seed, minutes=args.minutes, model=args.model, los_oracle=args.los_oracle)
+    print(json.dumps(res, indent=2) if args.json else format_table(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
