@@ -37,6 +37,7 @@ from numpy.typing import NDArray
 from calib.errors import InputError
 from calib.site import Site
 from fusion.multilateration import Fix, initial_fix
+from fusion.selfcal_nlos import LinkBiasWalk, add_link_bias_walk
 from fusion.selfcal_observability import project_out_gauge
 from fusion.smoother import (
     FactorBuilder,
@@ -104,12 +105,15 @@ class SelfCalConfig:
     came out 0.93 / -0.01 / -0.50 / 0.31 m against 0.24 / 0.34 / 0.23 / 0.30 fitted with truth, each with a
     posterior sigma near 0.1 m: the ranges' errors are correlated in time, so the marginals overstate what a
     short walk resolves. min_informing: an offset informed by fewer ranges is unresolved whatever its marginal
-    says (through the common offset, an anchor never heard would otherwise borrow the others' precision)."""
+    says (through the common offset, an anchor never heard would otherwise borrow the others' precision).
+    nlos_walk: a slowly varying bias per link on the ranges the cascade calls NLoS (:mod:`fusion.selfcal_nlos`;
+    None: those ranges enter as they come, with their sigma)."""
 
     los_p_min: float = 0.9
     resolved_ratio: float = 0.7
     offset_spread_m: float | None = 0.03
     min_informing: int = 20
+    nlos_walk: LinkBiasWalk | None = None
 
     def __post_init__(self) -> None:
         if self.offset_spread_m is not None and not self.offset_spread_m > 0:
@@ -237,16 +241,26 @@ def _informs(meas: RangeMeasurements, free_offset: NDArray[np.bool_], cfg: SelfC
 
 
 def _add_walk(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, w: _Prepared, anchors: Anchors,
-              informs: NDArray[np.bool_]) -> None:
+              informs: NDArray[np.bool_], cfg: SelfCalConfig, key_base: int) -> list[int]:
+    """The walk's factors and start values; returns the keys of its per-link NLoS states (none without
+    ``cfg.nlos_walk``)."""
     fb = FactorBuilder(anchors, w.config)
     fb.add_first(graph, w.base, w.fix.p_site)
-    fb.add_walk(graph, w.epochs, w.meas, base=w.base, range_mask=~informs)
-    x_keys = _keys("x", len(w.epochs), w.base)
     m = w.meas
-    for i in np.flatnonzero(informs).tolist():
-        j = int(m.anchor_idx[i])
+    nlos = np.zeros(len(m), dtype=bool)
+    if cfg.nlos_walk is not None:
+        nlos = np.isfinite(m.p_los) & (m.p_los < cfg.los_p_min) & ~informs
+    fb.add_walk(graph, w.epochs, m, base=w.base, range_mask=~informs & ~nlos)
+    x_keys = _keys("x", len(w.epochs), w.base)
+    bias_key = np.array([B(int(j)) for j in m.anchor_idx.tolist()], dtype=np.int64)
+    made: list[int] = []
+    if np.any(nlos):
+        state, made = add_link_bias_walk(graph, values, cfg.nlos_walk, t_s=m.t_s[nlos], anchor_idx=m.anchor_idx[nlos],
+                                         key_base=key_base)
+        bias_key[nlos] = state
+    for i in np.flatnonzero(informs | nlos).tolist():
         graph.add(range_offset_factor(fb.range_noise(float(m.sigma_m[i])), x_keys[int(w.epochs.of_meas[i])],
-                                      A(j), B(j), float(m.range_m[i])))
+                                      A(int(m.anchor_idx[i])), int(bias_key[i]), float(m.range_m[i])))
     for key, p in zip(x_keys, w.init_p_site):
         values.insert(key, p)
     if fb.constant_velocity:
@@ -257,6 +271,7 @@ def _add_walk(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, w: _Prepa
             vel[0] = vel[1]
         for key, v0 in zip(_keys("v", len(t), w.base), vel):
             values.insert(key, v0)
+    return made
 
 
 def gauss_newton(
@@ -292,6 +307,7 @@ def gauss_newton(
 
 
 _COMMON_KEY = gtsam.symbol("c", 0)
+_VECTOR_KEYS = (ord("b"), ord("c"), ord("v"), ord("n"))
 
 
 def _add_offset_priors(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, prior: SelfCalPrior,
@@ -331,20 +347,23 @@ def _solve(walks: list[_Prepared], anchors: Anchors, prior: SelfCalPrior, free_o
         values.insert(A(j), gtsam.Point3(*p))
     _add_offset_priors(graph, values, prior, free_offset, cfg)
     order: list[int] = []
+    states: list[int] = []
     for w in walks:
         informs = _informs(w.meas, free_offset, cfg)
         n_inf += np.bincount(w.meas.anchor_idx[informs], minlength=len(anchors))
-        _add_walk(graph, values, w, anchors, informs)
+        states += _add_walk(graph, values, w, anchors, informs, cfg, len(states))
         order += chain_order_keys(len(w.epochs), velocity=w.config.motion == "constant_velocity", base=w.base)
     if start is not None:  # warm start from the previous solve (the same keys, fewer offsets)
         for key in values.keys():
             if start.exists(key):
-                values.update(key, start.atVector(key) if gtsam.Symbol(key).chr() in (ord("b"), ord("c"), ord("v"))
+                values.update(key, start.atVector(key) if gtsam.Symbol(key).chr() in _VECTOR_KEYS
                               else start.atPoint3(key))
     order += _keys("a", len(anchors)) + [B(j) for j in np.flatnonzero(free_offset).tolist()]
     if values.exists(_COMMON_KEY):
         order.append(_COMMON_KEY)
-    result, iterations, err0, err1 = gauss_newton(graph, values, gtsam.Ordering(order), walks[0].config)
+    # The link states tie each link's epochs together across the walk: COLAMD places them, the chain order cannot.
+    ordering = gtsam.Ordering.ColamdNonlinearFactorGraph(graph) if states else gtsam.Ordering(order)
+    result, iterations, err0, err1 = gauss_newton(graph, values, ordering, walks[0].config)
     log.info("self-calibration: %d factors, %d iterations, error %.1f -> %.1f", graph.size(), iterations, err0, err1)
     try:
         marginals = gtsam.Marginals(graph, result)
