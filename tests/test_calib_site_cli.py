@@ -99,3 +99,23 @@ def test_offset_baseline_replaces_the_sites_offsets_rather_than_adding_to_them(t
                       "--offset-from", str(labelled)])
         trajs.append(read_trajectory(out).p_site)
     np.testing.assert_allclose(trajs[0], trajs[1])
+
+
+def test_refined_anchors_report_the_heights_they_hold_and_a_bad_walk_setting_is_refused(tmp_path: Path,
+                                                                                          capsys) -> None:
+    uwb, site, _ = _walk(tmp_path)
+    site.write_text(site.read_text() + "\n[anchors_sigma_m]\n" + "".join(f"{a} = 0.3\n" for a in IDS))
+    out = tmp_path / "site2.toml"
+    assert main(["calib", "site", str(uwb), "--site", str(site), "--out", str(out), "--refine-anchors",
+                 "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    # One walk at one height over four anchors: the heights move every range by a hair and are held.
+    assert res["unresolved_anchor_heights"] and res["unresolved_anchors"] == []
+    held = res["unresolved_anchor_heights"]
+    p_out = read_site(out).p_anchors_site(list(IDS))
+    for a in held:
+        assert p_out[IDS.index(a), 2] == pytest.approx(P_ANCHORS[IDS.index(a), 2])
+    assert main(["calib", "site", str(uwb), "--site", str(site), "--out", str(tmp_path / "s3.toml"),
+                 "--nlos-bias-walk", "-1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "q_m_per_sqrt_s" in err[0]

@@ -1,10 +1,11 @@
-"""``oluc calib site WALK... --site S --out S2 [--model MODEL] [--refine-anchors] [--json]``
+"""``oluc calib site WALK... --site S --out S2 [--model MODEL] [--refine-anchors] [--nlos-bias-walk Q] [--json]``
 
 Per-anchor constant range offsets (and, with ``--refine-anchors``, anchor positions within ``[anchors_sigma_m]``)
 from ordinary walks, no truth: every walk's track and the shared offsets solved in one graph
 (:func:`fusion.selfcal.self_calibrate`). The site written holds ``[range_offsets_m]`` (the input site's plus what
-the walks add), ``[range_offsets_sigma_m]`` and, refined, ``[anchors]``; an offset or anchor the walks do not
-resolve keeps its prior value and is named.
+the walks add), ``[range_offsets_sigma_m]`` and, refined, ``[anchors]``; an offset, an anchor or an anchor's height
+the walks do not resolve keeps its prior value and is named. ``--nlos-bias-walk`` gives the ranges the cascade
+calls NLoS a slowly varying bias per link (:mod:`fusion.selfcal_nlos`).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from calib.uwbcsv import read_measurements
 from fusion.localize import CORRECTED_COLUMNS, DEFAULT_SIGMA_M, RangeSource, measurements_for_tags, site_anchors
 from fusion.multilateration import initial_fix
 from fusion.selfcal import SelfCalConfig, SelfCalResult, Walk, prior_from_site, self_calibrate
+from fusion.selfcal_nlos import LinkBiasWalk
 from fusion.site_offsets import site_range_offsets
 from fusion.smoother import SmootherConfig
 from fusion.types import Anchors
@@ -45,6 +47,11 @@ def register_site(csub: argparse._SubParsersAction) -> None:
     p.add_argument("--sigma-m", type=float, default=DEFAULT_SIGMA_M, help="sigma of a raw range, m")
     p.add_argument("--offset-spread-m", type=float, default=SelfCalConfig().offset_spread_m,
                    help="sigma of each anchor's offset about their common offset, m")
+    p.add_argument("--nlos-bias-walk", type=float, metavar="Q",
+                   help="with --model: a slowly varying bias per link on the ranges it calls NLoS, a random walk of "
+                        "Q m/sqrt(s) (e.g. 0.05); default: those ranges enter as corrected")
+    p.add_argument("--nlos-knot-s", type=float, default=LinkBiasWalk.knot_s,
+                   help="spacing of that bias's states, s")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=run)
 
@@ -90,8 +97,9 @@ def run(args: argparse.Namespace) -> int:
     site = read_site(args.site)
     anchors = site_anchors(site)
     prior = prior_from_site(site, anchors, refine_anchors=args.refine_anchors)
+    nlos = None if args.nlos_bias_walk is None else LinkBiasWalk(args.nlos_bias_walk, knot_s=args.nlos_knot_s)
     result = self_calibrate(_walks(args, site, anchors), anchors, prior,
-                            config=SelfCalConfig(offset_spread_m=args.offset_spread_m))
+                            config=SelfCalConfig(offset_spread_m=args.offset_spread_m, nlos_walk=nlos))
     write_site(calibrated_site(site, result), args.out)
     summary = {**result.summary(), "out": str(args.out)}
     if result.unresolved_offsets or result.unresolved_anchors or result.unresolved_anchor_heights:
