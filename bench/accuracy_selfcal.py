@@ -87,7 +87,7 @@ def rcv_sequence(n: int, run: Path, labels: Path, work: Path) -> dict:
     corrected = apply_range_offsets(lab.anchor, lab.range_m, cal["offsets_m"])
     fig.update({"selfcal_m": _rmse((corrected - lab.true_range_m)[clean]), "seconds": time.perf_counter() - t0,
                 "offsets_m": cal["offsets_m"], "offsets_sigma_m": cal["offsets_sigma_m"],
-                "unresolved_offsets": cal["unresolved_offsets"]})
+                "unresolved_offsets": cal["unresolved_offsets"], "ambiguities": cal["ambiguities"]})
     fig["ratio_to_truth_offset"] = fig["selfcal_m"] / fig["truth_offset_m"]
     fig["ratio_to_raw"] = fig["selfcal_m"] / fig["raw_m"]
     if n in TARGETS:
@@ -96,12 +96,49 @@ def rcv_sequence(n: int, run: Path, labels: Path, work: Path) -> dict:
     return fig
 
 
-def run_rcv(data: Path, work: Path, sequences: Sequence[int]) -> dict:
+def start_diagnosis(run: Path, labels: Path) -> dict:
+    """The same solve as ``calib site --dim 3`` from its own start (RLS) and from the truth (a diagnostic of which
+    minimum the data prefer: truth only picks the start): final graph error, offsets, mean tag height, and the
+    range RMSE each set of offsets gives."""
+    import argparse
+
+    from app.commands.calib_site import _walks
+    from calib.importers.rcv import GROSS_OUTLIER_M
+    from calib.site import read_site
+    from calib.trajectory import read_trajectory
+    from calib.uwbcsv import read_uwb_csv
+    from fusion.localize import DEFAULT_SIGMA_M, site_anchors
+    from fusion.selfcal import Walk, prior_from_site, self_calibrate
+    from fusion.site_offsets import apply_range_offsets
+    from fusion.types import TrackEstimate
+
+    site = read_site(run / "site.toml")
+    anchors = site_anchors(site)
+    ns = argparse.Namespace(model=None, sigma_m=DEFAULT_SIGMA_M, start_near=[0.0, 0.0, 0.0], walks=[run], dim="3",
+                            site=run / "site.toml")
+    walk = _walks(ns, site, anchors)[0]
+    truth = read_trajectory(run / "truth.csv")
+    lab = read_uwb_csv(labels)
+    clean = np.abs(lab.bias_m) <= GROSS_OUTLIER_M
+    out = {}
+    for name, start in (("rls_start", None), ("truth_start", TrackEstimate(truth.t_s, truth.p_site))):
+        res = self_calibrate([Walk(walk.meas, walk.config, walk.fix, start)], anchors, prior_from_site(site, anchors))
+        offsets = dict(zip(res.anchor_ids, res.total_offset_m.tolist()))
+        err = apply_range_offsets(lab.anchor, lab.range_m, offsets) - lab.true_range_m
+        out[name] = {"graph_error": res.graph_error, "offsets_m": offsets,
+                     "mean_z_m": float(np.mean(res.tracks[0].p_site[:, 2])), "range_rmse_m": _rmse(err[clean])}
+    out["truth_mean_z_m"] = float(np.mean(truth.p_site[:, 2]))
+    return out
+
+
+def run_rcv(data: Path, work: Path, sequences: Sequence[int], *, diagnose: bool = False) -> dict:
     runs, labels, _ = _rcv_bench().prepare(data, work)
     out = {}
     for n in sequences:
         geo = _rcv_bench().anchor_geometry(_site_anchors(runs[n]))
         out[f"sequence{n}"] = {"geometry": geo.kind, **rcv_sequence(n, runs[n], labels[n], work)}
+        if diagnose:
+            out[f"sequence{n}"]["start_diagnosis"] = start_diagnosis(runs[n], labels[n])
     return out
 
 
@@ -156,6 +193,16 @@ def format_table(res: dict) -> str:
         target = {True: "met", False: "MISSED"}.get(f.get("meets_target"), "none")
         lines.append(f"{s:<11}{f['geometry']:<11}{f['raw_m']:7.3f}{f['truth_offset_m']:10.3f}{cells}  {target:<7} "
                      f"{','.join(f.get('unresolved_offsets', [])) or '-'}")
+        lines += [f"{'':<11}{note}" for note in f.get("ambiguities", [])]
+    diag = {k: f["start_diagnosis"] for k, f in res.get("rcv", {}).items() if "start_diagnosis" in f}
+    if diag:
+        lines += ["", "Start diagnosis (3-D, raw): graph error / mean tag z, m / range RMSE, m, from the RLS start and "
+                  "from the truth"]
+        for k, d in diag.items():
+            r, t = d["rls_start"], d["truth_start"]
+            lines.append(f"{k:<11} rls {r['graph_error']:9.1f} {r['mean_z_m']:6.2f} {r['range_rmse_m']:6.3f}   truth "
+                         f"{t['graph_error']:9.1f} {t['mean_z_m']:6.2f} {t['range_rmse_m']:6.3f}   (truth z "
+                         f"{d['truth_mean_z_m']:.2f})")
     if "hanyang" in res:
         lines += ["", "Hanyang 2-D RMSE, m: OLUC+GTSAM without / with --self-calibrate",
                   f"{'walk':<28}{'without':>9}{'with':>9}  with<=without"]
@@ -170,11 +217,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--work", type=Path, help="keep the imported runs and site files here")
     ap.add_argument("--sequences", type=int, nargs="+", default=[1, 2, 3, 4, 5], choices=[1, 2, 3, 4, 5])
     ap.add_argument("--hanyang", action="store_true", help="also the six Hanyang walks (trains the cascade)")
+    ap.add_argument("--diagnose-start", action="store_true",
+                    help="also solve each RCV sequence from the truth (which minimum the ranges prefer)")
     ap.add_argument("--json", action="store_true", help="one JSON object on stdout")
     args = ap.parse_args(argv)
     with contextlib.ExitStack() as stack:
         work = args.work or Path(stack.enter_context(tempfile.TemporaryDirectory()))
-        res: dict = {"rcv": run_rcv(args.data, work, args.sequences)}
+        res: dict = {"rcv": run_rcv(args.data, work, args.sequences, diagnose=args.diagnose_start)}
         if args.hanyang:
             res["hanyang"] = run_hanyang(args.data, work)
     print(json.dumps(res, indent=2) if args.json else format_table(res))

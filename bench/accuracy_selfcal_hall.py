@@ -1,7 +1,8 @@
 """Anchor refinement and per-anchor offsets without truth on the simulated hall (issue 15): ``oluc calib site
 --refine-anchors`` on a 5-minute one-tag walk of ``hall-8``, scored against the simulator's layout and LoS bias.
 
-    python bench/accuracy_selfcal_hall.py [--work DIR] [--seed S] [--minutes M] [--model M] [--los-oracle] [--json]
+    python bench/accuracy_selfcal_hall.py [--work DIR] [--seed S] [--minutes M] [--model M] [--los-oracle]
+        [--nlos-bias-walk Q] [--json]
 
 1. ``oluc simulate hall-8 --seed S --minutes 5``; the cascade trained on the simulated lab as
    bench/accuracy_venue.py trains it (``train_on_lab``), unless ``--model`` gives one.
@@ -91,7 +92,7 @@ def _los_only_walk(run: Path, out: Path) -> Path:
 
 
 def run_bench(work: Path, *, seed: int = 0, minutes: float = 5.0, model: Path | None = None,
-              los_oracle: bool = False) -> dict:
+              los_oracle: bool = False, nlos_bias_walk: float | None = None) -> dict:
     run = work / "hall-8"
     run_captured(["simulate", "hall-8", "--out", run, "--seed", seed, "--minutes", minutes])
     site = work / "perturbed.site.toml"
@@ -108,6 +109,8 @@ def run_bench(work: Path, *, seed: int = 0, minutes: float = 5.0, model: Path | 
 
             model = accuracy_venue.train_on_lab(work / "lab", seed=seed, minutes=None)
         extra = ["--model", model]
+        if nlos_bias_walk is not None:
+            extra += ["--nlos-bias-walk", nlos_bias_walk]
     out = work / "calibrated.site.toml"
     t0 = time.perf_counter()
     cal = json.loads(run_captured(["calib", "site", walk, "--site", site, "--out", out, "--refine-anchors",
@@ -116,7 +119,9 @@ def run_bench(work: Path, *, seed: int = 0, minutes: float = 5.0, model: Path | 
     p_est = read_site(out).p_anchors_site(ids)
     bias = los_bias_per_anchor(run / "labels.uwb.csv")
     off_err = {a: cal["offsets_m"][a] - bias[a] for a in ids}
-    res = {"variant": "los-oracle" if los_oracle else "cascade", "seconds": round(seconds, 1),
+    variant = "los-oracle" if los_oracle else "cascade" + ("" if nlos_bias_walk is None else
+                                                          f" + NLoS bias walk {nlos_bias_walk} m/sqrt(s)")
+    res = {"variant": variant, "seconds": round(seconds, 1),
            "prior": layout_errors(read_site(site).p_anchors_site(ids), p_true),
            "refined": layout_errors(p_est, p_true),
            "offsets_m": cal["offsets_m"], "los_bias_m": bias, "offset_error_m": off_err,
@@ -151,12 +156,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--minutes", type=float, default=5.0)
     ap.add_argument("--model", type=Path, help="a cascade model (default: trained on the simulated lab)")
     ap.add_argument("--los-oracle", action="store_true", help="diagnostic: the LoS-labelled raw ranges only")
+    ap.add_argument("--nlos-bias-walk", type=float, metavar="Q", help="calib site --nlos-bias-walk Q")
     ap.add_argument("--json", action="store_true", help="one JSON object on stdout")
     args = ap.parse_args(argv)
     with contextlib.ExitStack() as stack:
         work = args.work or Path(stack.enter_context(tempfile.TemporaryDirectory()))
         work.mkdir(parents=True, exist_ok=True)
-        res = run_bench(work, seed=args.seed, minutes=args.minutes, model=args.model, los_oracle=args.los_oracle)
+        res = run_bench(work, seed=args.seed, minutes=args.minutes, model=args.model, los_oracle=args.los_oracle,
+                        nlos_bias_walk=args.nlos_bias_walk)
     print(json.dumps(res, indent=2) if args.json else format_table(res))
     return 0
 

@@ -38,7 +38,7 @@ from calib.errors import InputError
 from calib.site import Site
 from fusion.multilateration import Fix, initial_fix
 from fusion.selfcal_nlos import LinkBiasWalk, add_link_bias_walk
-from fusion.selfcal_observability import project_out_gauge
+from fusion.selfcal_observability import layout_ambiguities, project_out_gauge
 from fusion.smoother import (
     FactorBuilder,
     SmootherConfig,
@@ -122,11 +122,14 @@ class SelfCalConfig:
 
 @dataclass(frozen=True, eq=False)
 class Walk:
-    """One tag's ranges of one walk, and its smoother settings (height for 2-D mode, epochs, motion)."""
+    """One tag's ranges of one walk, and its smoother settings (height for 2-D mode, epochs, motion). start: a
+    track to start the solver from, interpolated at the epochs (default: RLS on the same ranges); a second start
+    shows whether the solve found the lowest minimum (see ``SelfCalResult.graph_error``)."""
 
     meas: RangeMeasurements
     config: SmootherConfig = SmootherConfig()
     fix: Fix | None = None
+    start: TrackEstimate | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -136,7 +139,9 @@ class SelfCalResult:
     positions; anchor_sigma_m (A,): largest posterior axis relative to the layout, gauge projected out (or the
     prior sigma). n_informing (A,): ranges that
     informed each offset. unresolved_*: anchor ids (unresolved_anchor_heights: anchors whose x, y were
-    refined while the height kept its prior)."""
+    refined while the height kept its prior). graph_error: the final solve's error (robust-weighted, half the
+    squared whitened residuals), to compare solves of the same walks from different starts. ambiguities: what
+    the anchors' shape leaves the tracks ambiguous in (:func:`fusion.selfcal_observability.layout_ambiguities`)."""
 
     tracks: list[TrackEstimate]
     anchor_ids: tuple[str, ...]
@@ -152,6 +157,8 @@ class SelfCalResult:
     site_offset_m: NDArray[np.float64]
     p_anchors_prior_site: NDArray[np.float64]
     unresolved_anchor_heights: tuple[str, ...] = ()
+    graph_error: float = math.nan
+    ambiguities: tuple[str, ...] = ()
 
     @property
     def total_offset_m(self) -> NDArray[np.float64]:
@@ -171,6 +178,7 @@ class SelfCalResult:
             "unresolved_offsets": list(self.unresolved_offsets),
             "unresolved_anchors": list(self.unresolved_anchors),
             "unresolved_anchor_heights": list(self.unresolved_anchor_heights),
+            "ambiguities": list(self.ambiguities),
         }
 
 
@@ -224,7 +232,10 @@ def _prepare(walks: list[Walk], anchors: Anchors) -> list[_Prepared]:
         fix = w.fix or initial_fix(w.meas, anchors, height_m=fb.height_at(float(w.meas.t_s[0])))
         meas = _from_fix(w.meas, fix)
         epochs = group_epochs(meas.t_s, meas.anchor_idx, epoch_s=w.config.epoch_s)
-        init = _initial_positions(meas, anchors, epochs, w.config, fix)
+        if w.start is None:
+            init = _initial_positions(meas, anchors, epochs, w.config, fix)
+        else:
+            init = np.column_stack([np.interp(epochs.t_s, w.start.t_s, w.start.p_site[:, i]) for i in range(3)])
         h = _heights(w.config, epochs.t_s)
         if h is not None:
             init[:, 2] = h
@@ -333,6 +344,7 @@ class _Solved:
     marginals: gtsam.Marginals | None
     n_informing: NDArray[np.int64]
     iterations: int
+    error: float
 
 
 def _solve(walks: list[_Prepared], anchors: Anchors, prior: SelfCalPrior, free_offset: NDArray[np.bool_],
@@ -370,7 +382,7 @@ def _solve(walks: list[_Prepared], anchors: Anchors, prior: SelfCalPrior, free_o
     except RuntimeError as exc:  # indeterminant: a variable the graph does not constrain
         log.warning("self-calibration: no marginals (%s)", str(exc).strip().splitlines()[0])
         marginals = None
-    return _Solved(result, marginals, n_inf, iterations)
+    return _Solved(result, marginals, n_inf, iterations, err1)
 
 
 def _posterior_sigmas(s: _Solved, free_offset: NDArray[np.bool_], free_anchor: NDArray[np.bool_], *, planar: bool
@@ -454,7 +466,7 @@ def self_calibrate(
         free_b, free_a = free_b & ~weak_b, free_a & ~weak_a[:, None]
         free_a[:, 2] &= ~weak_h
         s2 = _solve(prepared, anchors, prior, free_b, free_a, config, s.values)
-        s = _Solved(s2.values, s2.marginals, s.n_informing, s.iterations + s2.iterations)
+        s = _Solved(s2.values, s2.marginals, s.n_informing, s.iterations + s2.iterations, s2.error)
     sig_b, sig_a = _posterior_sigmas(s, free_b, free_a, planar=planar)
     offset = np.array([s.values.atVector(B(j))[0] if free_b[j] else 0.0 for j in range(n)])
     p_a = np.array([s.values.atPoint3(A(j)) for j in range(n)], dtype=np.float64).reshape(-1, 3)
@@ -464,5 +476,6 @@ def self_calibrate(
         np.where(free_a, p_a, anchors.p_site), np.where(free_a.any(axis=1), np.fmax(sig_a[:, 0], sig_a[:, 1]),
                                                         prior.anchor_sigma_m),
         s.n_informing, int(sum(len(w.meas) for w in prepared)), names(weak_b), names(weak_a),
-        s.iterations, prior.site_offset_m, anchors.p_site.copy(), names(weak_h),
+        s.iterations, prior.site_offset_m, anchors.p_site.copy(), names(weak_h), s.error,
+        layout_ambiguities(np.where(free_a, p_a, anchors.p_site), planar=planar),
     )

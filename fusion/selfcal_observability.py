@@ -63,3 +63,31 @@ def best_rigid_alignment(p_site: NDArray[np.float64], p_ref_site: NDArray[np.flo
     u, _, vt = np.linalg.svd((p - mp).T @ (q - mq))
     d = np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
     return ((vt.T @ d @ u.T) @ (p - mp).T).T + mq
+
+
+# An RMS extent of the anchors (m) along a principal axis below this: the ranges see no direction along it.
+FLAT_EXTENT_M = 0.05
+
+
+def layout_ambiguities(p_anchors_site: NDArray[np.float64], *, planar: bool,
+                       flat_m: float = FLAT_EXTENT_M) -> tuple[str, ...]:
+    """What the anchors' shape leaves the tag's track ambiguous in, whatever the walk (none: a volume, or a plane
+    with the height known). Collinear anchors in 3-D keep a rotation about their line, a direction the range
+    information lacks at every epoch (only the first fix's prior holds it); coplanar ones a mirror about their
+    plane, and collinear ones with the height known a mirror about their line (discrete: the start picks the
+    side)."""
+    p = np.asarray(p_anchors_site, dtype=np.float64).reshape(-1, 3)
+    if planar:
+        p = p[:, :2]
+    ext = np.zeros(p.shape[1])
+    s = np.linalg.svd(p - p.mean(axis=0), compute_uv=False) / np.sqrt(len(p))
+    ext[:len(s)] = s[:p.shape[1]]
+    if planar:
+        return ("collinear anchors: the tag's side of their line is a mirror (the start picks it)",) \
+            if ext[1] < flat_m else ()
+    if ext[1] < flat_m:
+        return ("collinear anchors: the tag's rotation about their line is not resolved (the first fix's prior "
+                "holds it)",)
+    if ext[2] < flat_m:
+        return ("coplanar anchors: the tag's side of their plane is a mirror (the start picks it)",)
+    return ()

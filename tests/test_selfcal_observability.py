@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from fusion.selfcal import SelfCalPrior, Walk, self_calibrate
-from fusion.selfcal_observability import best_rigid_alignment, gauge_basis, project_out_gauge
+from fusion.selfcal_observability import best_rigid_alignment, gauge_basis, layout_ambiguities, project_out_gauge
 from fusion.smoother import SmootherConfig
 from fusion.synthetic import synthetic_walk
 from fusion.types import Anchors, RangeMeasurements
@@ -76,3 +76,24 @@ def test_a_height_the_walk_cannot_see_keeps_its_prior_and_is_named() -> None:
     np.testing.assert_array_equal(res.p_anchors_site[held, 2], perturbed[held, 2])
     assert np.all(res.p_anchors_site[:, :2] != perturbed[:, :2])
     assert res.summary()["unresolved_anchor_heights"] == list(res.unresolved_anchor_heights)
+
+
+def test_layout_ambiguities_name_what_the_anchor_shape_leaves_open() -> None:
+    line = np.array([[1.0, 2.3, 1.09], [1.0, 1.0, 1.06], [1.07, -0.8, 1.1], [1.09, -2.5, 1.1]])  # RCV sequence 2
+    plane = SIX.copy()
+    plane[:, 2] = 2.5
+    assert "rotation about their line" in layout_ambiguities(line, planar=False)[0]
+    assert "mirror" in layout_ambiguities(line, planar=True)[0]
+    assert "plane" in layout_ambiguities(plane, planar=False)[0]
+    assert layout_ambiguities(plane, planar=True) == ()
+    assert layout_ambiguities(SIX, planar=False) == ()
+
+
+def test_the_result_of_collinear_anchors_names_the_rotation() -> None:
+    ids = ("A1", "A2", "A3")
+    line = Anchors(ids, np.array([[0.0, 0.0, 2.0], [6.0, 0.0, 2.0], [12.0, 0.0, 2.0]]))
+    w = synthetic_walk(shape="lemniscate", duration_s=20.0, anchors=line, noise_sigma_m=0.03, seed=2, height_m=1.2)
+    prior = SelfCalPrior(offset_sigma_m=np.full(3, 0.5), anchor_sigma_m=np.full(3, 0.02))
+    res = self_calibrate([Walk(w.meas, SmootherConfig(height_m=1.2, covariance=False))], line, prior)
+    assert res.summary()["ambiguities"] == list(layout_ambiguities(line.p_site, planar=True))
+    assert "mirror" in res.ambiguities[0]

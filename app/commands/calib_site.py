@@ -106,6 +106,8 @@ def run(args: argparse.Namespace) -> int:
         log.warning("the walks do not resolve: offsets of %s, positions of %s, heights of %s: kept at their priors",
                     ", ".join(result.unresolved_offsets) or "none", ", ".join(result.unresolved_anchors) or "none",
                     ", ".join(result.unresolved_anchor_heights) or "none")
+    for note in result.ambiguities:
+        log.warning("%s", note)
     if args.json:
         print_json(summary)
     else:
