@@ -1,6 +1,7 @@
 """Self-calibration without truth (issue 15): per-anchor range offsets from a walk's own ranges, scored against truth.
 
-    python bench/accuracy_selfcal.py [--data DIR] [--work DIR] [--sequences 1 2 3 4 5] [--hanyang] [--json]
+    python bench/accuracy_selfcal.py [--data DIR] [--work DIR] [--sequences 1 2 3 4 5] [--hanyang] [--diagnose-start]
+        [--json]
 
 RCV (per sequence N; the truth is used only to score):
 1. ``oluc import rcv`` and ``oluc calib labels`` as bench/accuracy_rcv.py does (``prepare``): the labels give the
@@ -22,7 +23,17 @@ Measured (``--work /tmp/selfcal/rcv --hanyang``, two shared cores): RCV range RM
 self-calibrated (ratio to truth-fitted): sequence 1 0.319 / 0.147 / 0.150 (1.02, met); 3 0.258 / 0.118 / 0.584
 (4.96, MISSED: in 3-D the solve settles at tag z = -0.9 m with offsets near -0.4 m, truth z = +1.0 m and +0.23 m:
 the anchors leave height and the common offset trading off, and the marginals, at sigma 0.08 m, do not show it);
-4 0.291 / 0.081 / 0.090 (1.12, met); collinear 2 0.224 / 0.064 / 0.082 and 5 0.233 / 0.057 / 0.065 (no target).
+4 0.291 / 0.081 / 0.090 (1.12, met); collinear 2 0.224 / 0.064 / 0.082 and 5 0.233 / 0.057 / 0.065 (no target;
+the observability check names the rotation about the anchors' line).
+
+Why sequence 3 misses (``--diagnose-start``: the same solve started from the truth, which only picks the start):
+from the RLS start the graph error ends at 3875.6 (mean tag z -0.90 m, range RMSE 0.584 m), from the truth at
+3918.3 (z 1.38 m, 0.154 m; truth z 0.95 m): the ranges prefer the wrong minimum. The four anchors lie within
+0.59-1.10 m of height over a 4 x 4 m square and the tag flies 0.1-0.4 m above them, so a range changes with the
+tag's height by a few per cent of what it changes with the common offset; height and offset trade off, the
+mirror below the anchors fits these ranges better, and even the minimum next to the truth gives 1.31 x the
+truth-fitted offset. It is information, not the solver: no start, kernel or gate recovers what the ranges do not
+hold (sequence 4's truth start also ends lower, 1124.3 against 1149.9, at an RMSE of 0.088 against 0.090).
 Hanyang 2-D RMSE, m, without / with: los_A_case1 0.6167 / 0.6166, los_A_case2 0.4957 / 0.4957 (+0.05 mm),
 los_B_case3 0.3076 / 0.3071, nlos_A_case1 0.6457 / 0.6456, nlos_A_case2 0.7937 / 0.7936, nlos_B_case3 0.3600 /
 0.3603: few ranges reach p(LoS) >= 0.9, so the offsets hardly move (several unresolved, named); with the LoS gate at

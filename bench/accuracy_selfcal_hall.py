@@ -19,7 +19,20 @@
 ``--los-oracle`` (a diagnostic, not the method): the same solve on raw ranges, only those the simulator labels LoS
 (truth picks the rows), to separate what the classifier costs from what the walk cannot tell.
 
-Measured (seed 0, two shared cores, load ~8): in the README table and the report of this branch.
+Measured (seed 0, 5 minutes, 14,580 ranges, 61 % NLoS; two shared cores, load 6-7), anchors RMS after the rigid
+alignment, m (horizontal after the planar one), prior 0.266 (0.257) ->
+- cascade (lab-trained, ``train_on_lab``): 0.203 (0.153), offsets worst 0.078 m off; the corner anchors' heights
+  (A1, A3, A5, A7) named and held: target MISSED (27 s).
+- ``--los-oracle``: 0.248 (0.098), offsets worst 0.047 m off (7 of 8 within 3 cm); only A7's height held, the others
+  end 0.03-0.45 m off (the prior's 0.01-0.29 m), their posterior sigmas 0.1-0.35 m (errors correlated in space
+  make the marginals overconfident). The LoS ranges' error grows 3.7 mm per
+  metre of range (APS011 level bias, ground merge): over the hall that is a layout scaled by 0.4 %, 5.5 cm at
+  15 m from the centre, which no rigid alignment removes.
+- cascade + ``--nlos-bias-walk 0.05``: 0.404 (0.294), offsets worst 0.195 m: with the NLoS ranges' bias free, the
+  few confident LoS ranges (46-280 per anchor) leave the common offset and the scale loose; worse here.
+Why the target is out of reach from one tag at one height for 5 minutes: an anchor's height moves a range by
+dz / r of its change, 0.4 at the closest aisle point of a corner anchor and under 0.15 beyond 10 m, so the heights
+are weakly held, and range errors that grow with the range or are correlated in space look like geometry.
 """
 
 from __future__ import annotations
@@ -70,6 +83,14 @@ def los_bias_per_anchor(labels: Path) -> dict[str, float]:
     los = np.asarray(lab.nlos) == 0
     err = lab.range_m - lab.true_range_m
     return {str(a): float(np.mean(err[los & (lab.anchor == a)])) for a in np.unique(lab.anchor[los])}
+
+
+def los_bias_slope_m_per_m(labels: Path) -> float:
+    """Slope of the LoS range error against the true range (least squares), m per m: a bias that grows with the
+    range scales the layout the ranges imply, which no rigid alignment takes out."""
+    lab = read_uwb_csv(labels)
+    los = np.asarray(lab.nlos) == 0
+    return float(np.polyfit(lab.true_range_m[los], (lab.range_m - lab.true_range_m)[los], 1)[0])
 
 
 def layout_errors(p_site: np.ndarray, p_true_site: np.ndarray) -> dict:
@@ -127,7 +148,8 @@ def run_bench(work: Path, *, seed: int = 0, minutes: float = 5.0, model: Path | 
            "offsets_m": cal["offsets_m"], "los_bias_m": bias, "offset_error_m": off_err,
            "max_offset_error_m": float(max(abs(v) for v in off_err.values())),
            "unresolved_offsets": cal["unresolved_offsets"], "unresolved_anchors": cal["unresolved_anchors"],
-           "unresolved_anchor_heights": cal["unresolved_anchor_heights"]}
+           "unresolved_anchor_heights": cal["unresolved_anchor_heights"],
+           "los_bias_slope_m_per_m": los_bias_slope_m_per_m(run / "labels.uwb.csv")}
     res["meets_target"] = bool(res["refined"]["rms_3d_m"] <= TARGET_ANCHOR_RMS_M
                                and res["max_offset_error_m"] <= TARGET_OFFSET_M)
     return res
@@ -146,6 +168,7 @@ def format_table(res: dict) -> str:
     lines.append("unresolved: offsets " + (",".join(res["unresolved_offsets"]) or "-") + "; anchors "
                  + (",".join(res["unresolved_anchors"]) or "-") + "; heights "
                  + (",".join(res["unresolved_anchor_heights"]) or "-"))
+    lines.append(f"the LoS ranges' error grows {1000 * res['los_bias_slope_m_per_m']:.1f} mm per metre of range")
     return "\n".join(lines)
 
 
