@@ -400,10 +400,10 @@ def _posterior_sigmas(s: _Solved, free_offset: NDArray[np.bool_], free_anchor: N
     if not free:
         return sig_b, sig_a
     joint = s.marginals.jointMarginalCovariance(gtsam.KeyVector([A(j) for j in free])).fullMatrix()
-    if free_anchor.all():
+    # A held axis the gauge moves (any but a height in 2-D) fixes the gauge: then the raw marginals are the layout's.
+    if free_anchor[:, :2].all() if planar else free_anchor.all():
         p = np.array([s.values.atPoint3(A(j)) for j in free], dtype=np.float64).reshape(-1, 3)
         joint = project_out_gauge(joint, p, planar=planar)
-    # else an axis held at its prior fixes the gauge: the raw marginals are the layout's
     for i, j in enumerate(free):
         block = joint[3 * i:3 * i + 3, 3 * i:3 * i + 3]
         sig_a[j] = [math.sqrt(max(float(np.max(np.linalg.eigvalsh(block[:2, :2]))), 0.0)),
