@@ -2,7 +2,7 @@
 --refine-anchors`` on a 5-minute one-tag walk of ``hall-8``, scored against the simulator's layout and LoS bias.
 
     python bench/accuracy_selfcal_hall.py [--work DIR] [--seed S] [--minutes M] [--model M] [--los-oracle]
-        [--nlos-bias-walk Q] [--json]
+        [--nlos-bias-walk Q] [--exact-ranges los|all] [--json]
 
 1. ``oluc simulate hall-8 --seed S --minutes 5``; the cascade trained on the simulated lab as
    bench/accuracy_venue.py trains it (``train_on_lab``), unless ``--model`` gives one.
@@ -17,7 +17,8 @@
    Target: anchors <= 0.05 m RMS, every offset within 0.03 m.
 
 ``--los-oracle`` (a diagnostic, not the method): the same solve on raw ranges, only those the simulator labels LoS
-(truth picks the rows), to separate what the classifier costs from what the walk cannot tell.
+(truth picks the rows), to separate what the classifier costs from what the walk cannot tell; ``--exact-ranges
+los|all``: the true ranges of those rows (or of every exchange), what the walk's geometry alone holds.
 
 Measured (seed 0, 5 minutes, 14,580 ranges, 61 % NLoS; two shared cores, load 6-7), anchors RMS after the rigid
 alignment, m (horizontal after the planar one), prior 0.266 (0.257) ->
@@ -30,9 +31,13 @@ alignment, m (horizontal after the planar one), prior 0.266 (0.257) ->
   15 m from the centre, which no rigid alignment removes.
 - cascade + ``--nlos-bias-walk 0.05``: 0.404 (0.294), offsets worst 0.195 m: with the NLoS ranges' bias free, the
   few confident LoS ranges (46-280 per anchor) leave the common offset and the scale loose; worse here.
-Why the target is out of reach from one tag at one height for 5 minutes: an anchor's height moves a range by
-dz / r of its change, 0.4 at the closest aisle point of a corner anchor and under 0.15 beyond 10 m, so the heights
-are weakly held, and range errors that grow with the range or are correlated in space look like geometry.
+- ``--exact-ranges los``: 0.163 (0.087); ``--exact-ranges all``: 0.043 (0.021). The walk's geometry holds the
+  layout to 5 cm only through every exchange: the 39 % the radio sees in LoS leave the heights loose (from the
+  truth as start the solve ends in the same minimum: it is the information, not the start).
+Why the target is out of reach here: an anchor's height moves a range by dz / r of its change, 0.4 at the closest
+aisle point of a corner anchor and under 0.15 beyond 10 m, so a walk at one height holds the heights only through
+many ranges; the LoS ones alone are too few, and the NLoS ones count only as far as the cascade corrects them
+(this lab-trained one sees 56 % of the hall's ranges beyond its training range, 12.7 m).
 """
 
 from __future__ import annotations
@@ -102,18 +107,20 @@ def layout_errors(p_site: np.ndarray, p_true_site: np.ndarray) -> dict:
             "height_error_m": [round(float(v), 4) for v in e2[:, 2]]}
 
 
-def _los_only_walk(run: Path, out: Path) -> Path:
-    """The run's LoS-labelled raw ranges as a UWB CSV (the --los-oracle diagnostic)."""
+def _oracle_walk(run: Path, out: Path, *, rows: str, exact: bool) -> Path:
+    """The run's raw ranges as a UWB CSV for the diagnostics: rows "los" (those labelled LoS) or "all"; exact: the
+    true ranges in their place (what the walk's geometry alone holds)."""
     lab = read_uwb_csv(run / "labels.uwb.csv")
-    keep = np.asarray(lab.nlos) == 0
-    rows = ["t,anchor,range_m"] + [f"{t:.6f},{a},{r:.4f}" for t, a, r in
-                                   zip(lab.t_s[keep], lab.anchor[keep], lab.range_m[keep])]
-    out.write_text("\n".join(rows) + "\n")
+    keep = (np.asarray(lab.nlos) == 0) if rows == "los" else np.ones(len(lab.range_m), dtype=bool)
+    r = lab.true_range_m if exact else lab.range_m
+    lines = ["t,anchor,range_m"] + [f"{t:.6f},{a},{v:.4f}" for t, a, v in
+                                    zip(lab.t_s[keep], lab.anchor[keep], r[keep])]
+    out.write_text("\n".join(lines) + "\n")
     return out
 
 
 def run_bench(work: Path, *, seed: int = 0, minutes: float = 5.0, model: Path | None = None,
-              los_oracle: bool = False, nlos_bias_walk: float | None = None) -> dict:
+              los_oracle: bool = False, nlos_bias_walk: float | None = None, exact: str | None = None) -> dict:
     run = work / "hall-8"
     run_captured(["simulate", "hall-8", "--out", run, "--seed", seed, "--minutes", minutes])
     site = work / "perturbed.site.toml"
@@ -121,8 +128,8 @@ def run_bench(work: Path, *, seed: int = 0, minutes: float = 5.0, model: Path | 
     ids = read_site(site).anchor_ids()
     walk: Path = run
     extra: list = []
-    if los_oracle:
-        walk = _los_only_walk(run, work / "los_only.uwb.csv")
+    if los_oracle or exact is not None:
+        walk = _oracle_walk(run, work / "oracle.uwb.csv", rows=exact or "los", exact=exact is not None)
     else:
         if model is None:
             sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -142,6 +149,8 @@ def run_bench(work: Path, *, seed: int = 0, minutes: float = 5.0, model: Path | 
     off_err = {a: cal["offsets_m"][a] - bias[a] for a in ids}
     variant = "los-oracle" if los_oracle else "cascade" + ("" if nlos_bias_walk is None else
                                                           f" + NLoS bias walk {nlos_bias_walk} m/sqrt(s)")
+    if exact is not None:
+        variant = f"exact ranges ({exact})"
     res = {"variant": variant, "seconds": round(seconds, 1),
            "prior": layout_errors(read_site(site).p_anchors_site(ids), p_true),
            "refined": layout_errors(p_est, p_true),
@@ -180,13 +189,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--model", type=Path, help="a cascade model (default: trained on the simulated lab)")
     ap.add_argument("--los-oracle", action="store_true", help="diagnostic: the LoS-labelled raw ranges only")
     ap.add_argument("--nlos-bias-walk", type=float, metavar="Q", help="calib site --nlos-bias-walk Q")
+    ap.add_argument("--exact-ranges", choices=("los", "all"),
+                    help="diagnostic: the true ranges of the LoS-labelled (or of all) exchanges, raw")
     ap.add_argument("--json", action="store_true", help="one JSON object on stdout")
     args = ap.parse_args(argv)
     with contextlib.ExitStack() as stack:
         work = args.work or Path(stack.enter_context(tempfile.TemporaryDirectory()))
         work.mkdir(parents=True, exist_ok=True)
         res = run_bench(work, seed=args.seed, minutes=args.minutes, model=args.model, los_oracle=args.los_oracle,
-                        nlos_bias_walk=args.nlos_bias_walk)
+                        nlos_bias_walk=args.nlos_bias_walk, exact=args.exact_ranges)
     print(json.dumps(res, indent=2) if args.json else format_table(res))
     return 0
 

@@ -28,7 +28,7 @@ def test_refinement_improves_the_horizontal_layout_and_names_unseen_heights(hall
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="anchor heights from one walk at one height, and the LoS ranges' range-"
-                   "dependent bias: 0.20 m RMS (0.15 m horizontal), offsets up to 0.08 m off")
+@pytest.mark.xfail(strict=True, reason="one walk at one height holds the anchor heights only through many ranges: "
+                   "0.20 m RMS (0.15 m horizontal), offsets up to 0.08 m off; exact LoS ranges alone 0.16 m")
 def test_refinement_meets_the_issue_target(hall: dict) -> None:
     assert hall["meets_target"] is True
