@@ -32,11 +32,13 @@ from the RLS start the graph error ends at 3875.6 (mean tag z -0.90 m, range RMS
 0.59-1.10 m of height over a 4 x 4 m square and the tag flies 0.1-0.4 m above them, so a range changes with the
 tag's height by a few per cent of what it changes with the common offset; height and offset trade off, the
 mirror below the anchors fits these ranges better, and even the minimum next to the truth gives 1.31 x the
-truth-fitted offset. It is information, not the solver: no start, kernel or gate recovers what the ranges do not
-hold (sequence 4's truth start also ends lower, 1124.3 against 1149.9, at an RMSE of 0.088 against 0.090).
-Hanyang 2-D RMSE, m, without / with: los_A_case1 0.6167 / 0.6166, los_A_case2 0.4957 / 0.4957 (+0.05 mm),
-los_B_case3 0.3076 / 0.3071, nlos_A_case1 0.6457 / 0.6456, nlos_A_case2 0.7937 / 0.7936, nlos_B_case3 0.3600 /
-0.3603: few ranges reach p(LoS) >= 0.9, so the offsets hardly move (several unresolved, named); with the LoS gate at
+truth-fitted offset. It is information, not the start: the minimum nearest the truth is neither the ranges'
+best fit nor good enough (sequence 4's truth start also ends lower, 1124.3 against 1149.9, at an RMSE of 0.088 against 0.090).
+Hanyang 2-D RMSE, m, without / with (``--sequences 1 --hanyang``, the cascade as trained
+on this branch): los_A_case1 0.6255 / 0.6254, los_A_case2 0.4757 / 0.4757 (+0.04 mm), los_B_case3 0.3027 /
+0.3021, nlos_A_case1 0.6528 / 0.6527, nlos_A_case2 0.7798 / 0.7797, nlos_B_case3 0.3590 / 0.3593 (+0.27 mm):
+few ranges reach p(LoS) >= 0.9, so the offsets hardly move (several unresolved, named); the two walks that lose,
+lose less than a millimetre, below what any rule without truth could tell from noise. With the LoS gate at
 0.5 they moved 2-5 cm and four walks got worse (nlos_A_case1 0.646 -> 0.758).
 """
 
