@@ -33,7 +33,8 @@ from the RLS start the graph error ends at 3875.6 (mean tag z -0.90 m, range RMS
 tag's height by a few per cent of what it changes with the common offset; height and offset trade off, the
 mirror below the anchors fits these ranges better, and even the minimum next to the truth gives 1.31 x the
 truth-fitted offset. It is information, not the start: the minimum nearest the truth is neither the ranges'
-best fit nor good enough (sequence 4's truth start also ends lower, 1124.3 against 1149.9, at an RMSE of 0.088 against 0.090).
+best fit nor good enough (sequence 4's truth start also ends lower, 1124.3 against 1149.9, at an RMSE of
+0.088 against 0.090).
 Hanyang 2-D RMSE, m, without / with (``--sequences 1 --hanyang``, the cascade as trained
 on this branch): los_A_case1 0.6255 / 0.6254, los_A_case2 0.4757 / 0.4757 (+0.04 mm), los_B_case3 0.3027 /
 0.3021, nlos_A_case1 0.6528 / 0.6527, nlos_A_case2 0.7798 / 0.7797, nlos_B_case3 0.3590 / 0.3593 (+0.27 mm):
