@@ -10,7 +10,7 @@ from fusion.selfcal import SelfCalPrior, Walk, self_calibrate
 from fusion.selfcal_observability import best_rigid_alignment, gauge_basis, layout_ambiguities, project_out_gauge
 from fusion.smoother import SmootherConfig
 from fusion.synthetic import synthetic_walk
-from fusion.types import Anchors, RangeMeasurements
+from fusion.types import Anchors, RangeMeasurements, TrackEstimate
 
 SIX = np.array([[0, 0, 2.5], [12, 0, 0.8], [12, 9, 2.8], [0, 9, 1.0], [6, -2, 3.0], [6, 11, 0.5]], dtype=float)
 
@@ -97,3 +97,24 @@ def test_the_result_of_collinear_anchors_names_the_rotation() -> None:
     res = self_calibrate([Walk(w.meas, SmootherConfig(height_m=1.2, covariance=False))], line, prior)
     assert res.summary()["ambiguities"] == list(layout_ambiguities(line.p_site, planar=True))
     assert "mirror" in res.ambiguities[0]
+
+
+def test_a_start_on_the_mirror_side_of_coplanar_anchors_fits_as_well() -> None:
+    """3-D, four anchors at one height: the track mirrored about their plane fits the ranges as well (equal graph
+    error), which is why the result names the mirror rather than trusting a marginal. (Offsets known to 2 cm: with
+    a 0.5 m prior the height and the common offset trade off as on RCV sequence 3, both starts ending at the plane
+    +- 2.5 m with offsets near -0.31 m.)"""
+    ids = ("A1", "A2", "A3", "A4")
+    flat = Anchors(ids, np.array([[0.0, 0.0, 2.5], [12.0, 0.0, 2.5], [12.0, 9.0, 2.5], [0.0, 9.0, 2.5]]))
+    w = synthetic_walk(shape="lemniscate", duration_s=20.0, anchors=flat, noise_sigma_m=0.03, seed=3, height_m=1.2)
+    prior = SelfCalPrior(offset_sigma_m=np.full(4, 0.02), anchor_sigma_m=np.full(4, 0.02))
+    cfg = SmootherConfig(covariance=False)
+    below, above = w.p_truth_site.copy(), w.p_truth_site.copy()
+    above[:, 2] = 2 * 2.5 - above[:, 2]
+    res = [self_calibrate([Walk(w.meas, cfg, start=TrackEstimate(w.t_truth_s, p))], flat, prior) for p in (below, above)]
+    z = [float(np.mean(r.tracks[0].p_site[:, 2])) for r in res]
+    assert z[0] == pytest.approx(1.2, abs=0.1) and z[1] == pytest.approx(3.8, abs=0.1)
+    assert np.isfinite(res[0].graph_error)
+    assert res[1].graph_error == pytest.approx(res[0].graph_error, rel=1e-3)
+    np.testing.assert_allclose(res[0].total_offset_m, res[1].total_offset_m, atol=1e-3)
+    assert "mirror" in res[0].ambiguities[0]
