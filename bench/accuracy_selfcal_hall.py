@@ -1,0 +1,206 @@
+"""Anchor refinement and per-anchor offsets without truth on the simulated hall (issue 15): ``oluc calib site
+--refine-anchors`` on a 5-minute one-tag walk of ``hall-8``, scored against the simulator's layout and LoS bias.
+
+    python bench/accuracy_selfcal_hall.py [--work DIR] [--seed S] [--minutes M] [--model M] [--los-oracle]
+        [--nlos-bias-walk Q] [--exact-ranges los|all] [--json]
+
+1. ``oluc simulate hall-8 --seed S --minutes 5``; the cascade trained on the simulated lab as
+   bench/accuracy_venue.py trains it (``train_on_lab``), unless ``--model`` gives one.
+2. The site file's anchors each moved 0.3 m in a seeded random direction, ``[anchors_sigma_m]`` 0.5 for all.
+3. ``oluc calib site RUN --site PERTURBED --out S2 --refine-anchors --model M --json`` (2-D: the site gives the tag's
+   height; the cascade's confident LoS ranges inform the offsets).
+4. Scored: the anchors' RMS distance to the true layout after the best rigid alignment (3-D, Kabsch), and the
+   horizontal RMS after the best alignment in the plane; each offset against the simulator's LoS bias of that
+   anchor: the mean of ``range_m - true_range_m`` over its LoS-labelled ranges of this walk (the radio has no
+   per-anchor delay: the LoS bias is the common antenna-delay offset, -0.011 m, plus the level, first-path-ratio,
+   ground-merge and multipath terms, so it differs between anchors through the distances and levels each saw).
+   Target: anchors <= 0.05 m RMS, every offset within 0.03 m.
+
+``--los-oracle`` (a diagnostic, not the method): the same solve on raw ranges, only those the simulator labels LoS
+(truth picks the rows), to separate what the classifier costs from what the walk cannot tell; ``--exact-ranges
+los|all``: the true ranges of those rows (or of every exchange), what the walk's geometry alone holds.
+
+Measured (seed 0, 5 minutes, 14,580 ranges, 61 % NLoS; two shared cores, load 6-7), anchors RMS after the rigid
+alignment, m (horizontal after the planar one), prior 0.266 (0.257) ->
+- cascade (lab-trained, ``train_on_lab``): 0.203 (0.153), offsets worst 0.078 m off; the corner anchors' heights
+  (A1, A3, A5, A7) named and held: target MISSED (27 s).
+- ``--los-oracle``: 0.248 (0.098), offsets worst 0.047 m off (7 of 8 within 3 cm); only A7's height held, the others
+  end 0.03-0.45 m off (the prior's 0.01-0.29 m), their posterior sigmas 0.1-0.35 m (errors correlated in space
+  make the marginals overconfident). The LoS ranges' error grows 3.7 mm per
+  metre of range (APS011 level bias, ground merge): over the hall that is a layout scaled by 0.4 %, 5.5 cm at
+  15 m from the centre, which no rigid alignment removes.
+- cascade + ``--nlos-bias-walk 0.05``: 0.404 (0.294), offsets worst 0.195 m: with the NLoS ranges' bias free, the
+  few confident LoS ranges (46-280 per anchor) leave the common offset and the scale loose; worse here.
+- ``--exact-ranges los``: 0.163 (0.087); ``--exact-ranges all``: 0.043 (0.021). The walk's geometry holds the
+  layout to 5 cm only through every exchange: the 39 % the radio sees in LoS leave the heights loose (from the
+  truth as start the solve ends in the same minimum: it is the information, not the start).
+Why the target is out of reach here: an anchor's height moves a range by dz / r of its change, 0.4 at the closest
+aisle point of a corner anchor and under 0.15 beyond 10 m, so a walk at one height holds the heights only through
+many ranges; the LoS ones alone are too few, and the NLoS ones count only as far as the cascade corrects them
+(this lab-trained one sees 56 % of the hall's ranges beyond its training range, 12.7 m).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from app.cli import run_captured  # noqa: E402
+from calib.io.site import read_site, write_site  # noqa: E402
+from calib.io.uwbcsv import read_uwb_csv  # noqa: E402
+from fusion.selfcal_observability import best_rigid_alignment  # noqa: E402
+
+PERTURB_M = 0.3
+PRIOR_SIGMA_M = 0.5
+TARGET_ANCHOR_RMS_M = 0.05
+TARGET_OFFSET_M = 0.03
+
+
+def perturbed_site(site_path: Path, out: Path, *, seed: int) -> np.ndarray:
+    """Write the site with every anchor moved PERTURB_M in a seeded random direction and [anchors_sigma_m]
+    PRIOR_SIGMA_M; returns the true layout (A, 3) in the site's anchor order."""
+    site = read_site(site_path)
+    ids = site.anchor_ids()
+    p_true = site.p_anchors_site(ids)
+    u = np.random.default_rng(seed).standard_normal(p_true.shape)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    moved = {a: p + PERTURB_M * d for a, p, d in zip(ids, p_true, u)}
+    write_site(dataclasses.replace(site, anchors=moved, anchors_sigma_m={a: PRIOR_SIGMA_M for a in ids}), out)
+    return p_true
+
+
+def los_bias_per_anchor(labels: Path) -> dict[str, float]:
+    """The simulator's LoS bias of each anchor on this walk: mean range error over its LoS-labelled ranges, m."""
+    lab = read_uwb_csv(labels)
+    los = np.asarray(lab.nlos) == 0
+    err = lab.range_m - lab.true_range_m
+    return {str(a): float(np.mean(err[los & (lab.anchor == a)])) for a in np.unique(lab.anchor[los])}
+
+
+def los_bias_slope_m_per_m(labels: Path) -> float:
+    """Slope of the LoS range error against the true range (least squares), m per m: a bias that grows with the
+    range scales the layout the ranges imply, which no rigid alignment takes out."""
+    lab = read_uwb_csv(labels)
+    los = np.asarray(lab.nlos) == 0
+    return float(np.polyfit(lab.true_range_m[los], (lab.range_m - lab.true_range_m)[los], 1)[0])
+
+
+def layout_errors(p_site: np.ndarray, p_true_site: np.ndarray) -> dict:
+    """RMS distance after the best rigid alignment (3-D) and horizontal RMS after the best one in the plane, m."""
+    e3 = best_rigid_alignment(p_site, p_true_site) - p_true_site
+    e2 = best_rigid_alignment(p_site, p_true_site, planar=True) - p_true_site
+    return {"rms_3d_m": float(np.sqrt(np.mean(np.sum(e3 ** 2, axis=1)))),
+            "rms_horizontal_m": float(np.sqrt(np.mean(np.sum(e2[:, :2] ** 2, axis=1)))),
+            "height_error_m": [round(float(v), 4) for v in e2[:, 2]]}
+
+
+def _oracle_walk(run: Path, out: Path, *, rows: str, exact: bool) -> Path:
+    """The run's raw ranges as a UWB CSV for the diagnostics: rows "los" (those labelled LoS) or "all"; exact: the
+    true ranges in their place (what the walk's geometry alone holds)."""
+    lab = read_uwb_csv(run / "labels.uwb.csv")
+    keep = (np.asarray(lab.nlos) == 0) if rows == "los" else np.ones(len(lab.range_m), dtype=bool)
+    r = lab.true_range_m if exact else lab.range_m
+    lines = ["t,anchor,range_m"] + [f"{t:.6f},{a},{v:.4f}" for t, a, v in
+                                    zip(lab.t_s[keep], lab.anchor[keep], r[keep])]
+    out.write_text("\n".join(lines) + "\n")
+    return out
+
+
+def run_bench(work: Path, *, seed: int = 0, minutes: float = 5.0, model: Path | None = None,
+              los_oracle: bool = False, nlos_bias_walk: float | None = None, exact: str | None = None) -> dict:
+    run = work / "hall-8"
+    run_captured(["simulate", "hall-8", "--out", run, "--seed", seed, "--minutes", minutes])
+    site = work / "perturbed.site.toml"
+    p_true = perturbed_site(run / "site.toml", site, seed=seed)
+    ids = read_site(site).anchor_ids()
+    walk: Path = run
+    extra: list = []
+    if los_oracle or exact is not None:
+        walk = _oracle_walk(run, work / "oracle.uwb.csv", rows=exact or "los", exact=exact is not None)
+    else:
+        if model is None:
+            sys.path.insert(0, str(Path(__file__).resolve().parent))
+            import accuracy_venue
+
+            model = accuracy_venue.train_on_lab(work / "lab", seed=seed, minutes=None)
+        extra = ["--model", model]
+        if nlos_bias_walk is not None:
+            extra += ["--nlos-bias-walk", nlos_bias_walk]
+    out = work / "calibrated.site.toml"
+    t0 = time.perf_counter()
+    cal = json.loads(run_captured(["calib", "site", walk, "--site", site, "--out", out, "--refine-anchors",
+                                   "--json", *extra]).strip().splitlines()[-1])
+    seconds = time.perf_counter() - t0
+    p_est = read_site(out).p_anchors_site(ids)
+    bias = los_bias_per_anchor(run / "labels.uwb.csv")
+    off_err = {a: cal["offsets_m"][a] - bias[a] for a in ids}
+    variant = "los-oracle" if los_oracle else "cascade" + ("" if nlos_bias_walk is None else
+                                                          f" + NLoS bias walk {nlos_bias_walk} m/sqrt(s)")
+    if exact is not None:
+        variant = f"exact ranges ({exact})"
+    res = {"variant": variant, "seconds": round(seconds, 1),
+           "prior": layout_errors(read_site(site).p_anchors_site(ids), p_true),
+           "refined": layout_errors(p_est, p_true),
+           "offsets_m": cal["offsets_m"], "los_bias_m": bias, "offset_error_m": off_err,
+           "max_offset_error_m": float(max(abs(v) for v in off_err.values())),
+           "unresolved_offsets": cal["unresolved_offsets"], "unresolved_anchors": cal["unresolved_anchors"],
+           "unresolved_anchor_heights": cal["unresolved_anchor_heights"],
+           "los_bias_slope_m_per_m": los_bias_slope_m_per_m(run / "labels.uwb.csv")}
+    res["meets_target"] = bool(res["refined"]["rms_3d_m"] <= TARGET_ANCHOR_RMS_M
+                               and res["max_offset_error_m"] <= TARGET_OFFSET_M)
+    return res
+
+
+def format_table(res: dict) -> str:
+    p, r = res["prior"], res["refined"]
+    lines = [f"hall-8, {res['variant']}: anchors RMS after rigid alignment, m: prior {p['rms_3d_m']:.3f} -> refined "
+             f"{r['rms_3d_m']:.3f} (horizontal {p['rms_horizontal_m']:.3f} -> {r['rms_horizontal_m']:.3f}); target "
+             f"{TARGET_ANCHOR_RMS_M}",
+             f"offsets against the simulator's LoS bias: worst {res['max_offset_error_m']:.3f} m (target "
+             f"{TARGET_OFFSET_M}); target {'met' if res['meets_target'] else 'MISSED'}",
+             f"{'anchor':<8}{'offset':>8}{'LoS bias':>10}{'error':>8}"]
+    for a, v in res["offsets_m"].items():
+        lines.append(f"{a:<8}{v:8.3f}{res['los_bias_m'][a]:10.3f}{res['offset_error_m'][a]:8.3f}")
+    lines.append("unresolved: offsets " + (",".join(res["unresolved_offsets"]) or "-") + "; anchors "
+                 + (",".join(res["unresolved_anchors"]) or "-") + "; heights "
+                 + (",".join(res["unresolved_anchor_heights"]) or "-"))
+    lines.append(f"the LoS ranges' error grows {1000 * res['los_bias_slope_m_per_m']:.1f} mm per metre of range")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", type=Path, help="keep the run, the model and the site files here")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--minutes", type=float, default=5.0)
+    ap.add_argument("--model", type=Path, help="a cascade model (default: trained on the simulated lab)")
+    ap.add_argument("--los-oracle", action="store_true", help="diagnostic: the LoS-labelled raw ranges only")
+    ap.add_argument("--nlos-bias-walk", type=float, metavar="Q", help="calib site --nlos-bias-walk Q")
+    ap.add_argument("--exact-ranges", choices=("los", "all"),
+                    help="diagnostic: the true ranges of the LoS-labelled (or of all) exchanges, raw")
+    ap.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    args = ap.parse_args(argv)
+    with contextlib.ExitStack() as stack:
+        work = args.work or Path(stack.enter_context(tempfile.TemporaryDirectory()))
+        work.mkdir(parents=True, exist_ok=True)
+        res = run_bench(work, seed=args.seed, minutes=args.minutes, model=args.model, los_oracle=args.los_oracle,
+                        nlos_bias_walk=args.nlos_bias_walk, exact=args.exact_ranges)
+    print(json.dumps(res, indent=2) if args.json else format_table(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
