@@ -111,7 +111,7 @@ def test_track_on_a_full_disk_keeps_tracking_retries_prints_its_stats_and_exits_
     assert final.startswith("oluc track: error: writing failed (No space left on device)") and "\n" not in final
     # The final stats came, and every line was tracked from memory, full disk or not.
     result = json.loads(stdout)
-    (stats,) = result["tags"]
+    (stats,) = result["tags"].values()
     assert stats["lines"] == stats["good"] == len(lines) and stats["drops"] == 0
     assert stats["estimates"] == len(lines) - 5
     recorded = [e.raw for e in iter_recording(out / "rec.uwb.log")]

@@ -60,7 +60,7 @@ def test_replay_direct_and_via_pty_make_the_same_estimates(tmp_path, capsys, tes
     out = capsys.readouterr().out
     assert out.count("\n") == 1  # one JSON object, nothing else on stdout
     via_pty = json.loads(out)
-    for s in (direct["tags"][0], via_pty["tags"][0]):
+    for s in (direct["tags"]["T1"], via_pty["tags"]["T1"]):
         assert (s["lines"], s["good"], s["bad"], s["drops"]) == (452, 450, {"format": 2}, 0)
     d, p = read_trajectory(tmp_path / "d.csv"), read_trajectory(tmp_path / "p.csv")
     assert len(d) == len(p) == 448
@@ -174,7 +174,7 @@ def test_track_two_tags_independently_then_ctrl_c(tmp_path, capsys, caplog, test
         os.close(slave)
     assert not failure, failure
     assert rc == 0
-    stats = {s["tag"]: s for s in json.loads(capsys.readouterr().out)["tags"]}
+    stats = {s["tag"]: s for s in json.loads(capsys.readouterr().out)["tags"].values()}
     assert stats["T1"]["good"] == len(walks["T1"].lines) and stats["T1"]["n_bad"] == 0
     assert stats["T2"]["good"] == len(walks["T2"].lines) and stats["T2"]["bad"] == {"format": 1}
     traj = read_trajectory(tmp_path / "walk.csv")
@@ -231,7 +231,7 @@ def test_replay_json_with_the_viewer_exits_when_the_replay_ends_and_keeps_stdout
     assert proc.returncode == 0, proc.stderr.decode(errors="replace")
     assert b"viewer at http://127.0.0.1:" in proc.stderr and b"stays up" not in proc.stderr
     doc = json.loads(proc.stdout)  # the viewer's banner went to stderr: stdout is the one JSON object
-    assert doc["interrupted"] is False and doc["tags"][0]["good"] == 180
+    assert doc["interrupted"] is False and doc["tags"]["T1"]["good"] == 180
 
 
 def test_a_session_freezes_the_start_up_objects_out_of_the_collector_while_it_runs():

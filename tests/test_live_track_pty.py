@@ -158,7 +158,7 @@ def test_track_through_a_pty_processes_every_good_line_and_records_every_line(tm
     t = np.array([e.t_host_s for e in entries])
     assert (np.diff(t) >= 0).all()
 
-    (stats,) = json.loads(stdout)["tags"]
+    (stats,) = json.loads(stdout)["tags"].values()
     assert stats["lines"] == len(sent) == 9000 + len(faults) + 1
     assert stats["good"] == 9000
     assert stats["bad"] == {"format": 3, "checksum": 1, "number": 1, "empty": 1}

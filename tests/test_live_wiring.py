@@ -196,7 +196,7 @@ def test_replay_with_a_model_file_corrects_every_range(tmp_path, capsys, caplog)
     assert main(["replay", str(tmp_path / "walk.uwb.log"), "--site", str(tmp_path / "site.toml"),
                  "--model", str(tmp_path / "model.json"), "--speed", "inf", "--no-viewer", "--json"]) == 0
     captured = capsys.readouterr()
-    s = json.loads(captured.out)["tags"][0]
+    s = json.loads(captured.out)["tags"]["T1"]
     assert s["good"] == len(walk.lines) + 1 and s["uncorrectable"] == 1
     assert s["estimates"] == len(walk.lines) - 5 and 0.0 <= s["nlos_share_total"] <= 1.0
     assert any("cannot correct" in r.getMessage() for r in caplog.records)  # said once, not per line
@@ -210,7 +210,7 @@ def test_replay_on_the_app_estimator_tracks_a_real_time_walk(tmp_path, capsys):
             w.write(500.0 + t, raw + b"\r")
     assert main(["replay", str(tmp_path / "walk.uwb.log"), "--site", str(tmp_path / "site.toml"), "--model", "raw",
                  "--speed", "inf", "--no-viewer", "--out", str(tmp_path / "walk.csv"), "--json"]) == 0
-    stats = json.loads(capsys.readouterr().out)["tags"][0]
+    stats = json.loads(capsys.readouterr().out)["tags"]["T1"]
     # Every range after the start (two rounds less one range) gives an RLS estimate; --out holds the smoother's, one
     # per round of ranges, every round.
     assert stats["good"] == 1800 and stats["estimates"] == 1800 - 5 and stats["smoothed"] == 600

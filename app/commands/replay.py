@@ -13,17 +13,20 @@ import sys
 
 from app.argtools import examples
 from app.commands._common import add_live_output_options, print_json
-from app.live.replay import DirectSource, PtyReplaySource, check_speed, load_recording
-from app.live.session import build_session, format_summary, run_until, tag_names
+from app.live.replay import DirectSource, PtyReplaySource, check_speed, load_recording, recording_anchor
+from app.live.session import PortSpec, build_routed_session, format_summary, run_until, tag_names
 from app.live.wiring import estimator_factory, load_corrector, smoother_factory
-from calib.errors import OlucError
+from calib.errors import InputError, OlucError
 from calib.site import read_site
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("replay", help="run the live path on a recording",
                        epilog=examples("oluc replay run/ --site run/site.toml --model oluc.json --speed 4", "oluc replay run/uwb.log --site run/site.toml --model raw --no-viewer --speed inf --json"))
-    p.add_argument("recording", metavar="RECORDING", help="*.uwb.log recording, or a run directory with uwb.log")
+    p.add_argument("recording", metavar="RECORDING", nargs="+",
+                   help="*.uwb.log recording, or a run directory with uwb.log; several (the ports of one `oluc "
+                        "track` run) are replayed together on one clock, a file named *.anchor-<A>.uwb.log as "
+                        "anchor A's port")
     p.add_argument("--site", required=True, metavar="S", help="site.toml with the anchors")
     p.add_argument("--model", required=True, metavar="MODEL",
                    help="trained model file, or 'raw' to track on uncorrected ranges")
@@ -39,37 +42,50 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     speed = check_speed(args.speed, via_pty=args.via_pty)
-    path, lines = load_recording(args.recording)
+    recordings = [load_recording(r) for r in args.recording]
+    t0_s = min(lines[0].t_host_s for _, lines in recordings)
     site = read_site(args.site)
     corrector = load_corrector(args.model)
     factory = estimator_factory(site)
-    (tag,) = tag_names(site, 1)
+    n_tag_ports = sum(1 for p, _ in recordings if not recording_anchor(p))
+    labels = iter(tag_names(site, max(n_tag_ports, 1)))
+    specs = []
+    for path, _ in recordings:
+        anchor = recording_anchor(path)
+        if anchor and anchor not in site.anchors:
+            raise InputError(f"recording of anchor {anchor}'s port, but the site has no anchor {anchor!r}",
+                             path=path)
+        specs.append(PortSpec(f"anchor-{anchor}", anchor=anchor) if anchor else PortSpec(next(labels)))
+    lines_of = {spec.label: lines for spec, (_, lines) in zip(specs, recordings)}
     viewer = None
     if not args.no_viewer:
         from app.live.viewer import LiveViewer  # viser starts threads; only load it when a viewer is wanted
 
-        viewer = LiveViewer(site, [tag], port=args.viewer_port)
+        viewer = LiveViewer(site, [s.label for s in specs if not s.anchor], port=args.viewer_port)
     sources: list[DirectSource | PtyReplaySource] = []
 
-    def make_source(t: str, q):  # type: ignore[no-untyped-def]
-        src = PtyReplaySource(lines, q, tag=t, speed=speed) if args.via_pty else DirectSource(lines, q, tag=t,
-                                                                                               speed=speed)
+    def make_source(spec: PortSpec, q):  # type: ignore[no-untyped-def]
+        kind = PtyReplaySource if args.via_pty else DirectSource
+        src = kind(lines_of[spec.label], q, tag=spec.label, speed=speed, anchor=spec.anchor, t0_s=t0_s)
         sources.append(src)
         return src
 
-    session = build_session([tag], site=site, corrector=corrector, estimator_factory=factory,
-                            smoother_factory=None if args.no_smoother else smoother_factory(site),
-                            make_source=make_source, out=args.out, viewer=viewer)
-    (source,) = sources
-    how = f"through {source.reader.port}" if isinstance(source, PtyReplaySource) else "directly"
-    print(f"oluc replay: {len(lines)} lines of {path} at {speed:g}x, {how}", file=sys.stderr)
+    session = build_routed_session(specs, site=site, corrector=corrector, estimator_factory=factory,
+                                   smoother_factory=None if args.no_smoother else smoother_factory(site),
+                                   make_source=make_source, out=args.out, viewer=viewer)
+    for (path, lines), source in zip(recordings, sources):
+        how = f"through {source.reader.port}" if isinstance(source, PtyReplaySource) else "directly"
+        print(f"oluc replay: {len(lines)} lines of {path} at {speed:g}x, {how}", file=sys.stderr)
     if viewer is not None:
         print(f"oluc replay: viewer at {viewer.url}", file=sys.stderr)
     said_done = False
 
+    def all_finished() -> bool:
+        return all(s.finished() for s in sources) and session.idle()
+
     def finished() -> bool:
         nonlocal said_done
-        if not (source.finished() and session.idle()):
+        if not all_finished():
             return False
         if viewer is None or args.json:
             return True
@@ -81,14 +97,15 @@ def run(args: argparse.Namespace) -> int:
     try:
         session.start()
         run_until(session, finished=finished)
-        interrupted = not said_done and not (source.finished() and session.idle())
+        interrupted = not said_done and not all_finished()
     finally:
         final = session.close()
-    error = getattr(source, "error", None)
-    if error is not None:
-        raise OlucError(error)
+    for source in sources:
+        error = getattr(source, "error", None)
+        if error is not None:
+            raise OlucError(error)
     if args.json:
-        print_json({"tags": [s.as_dict() for s in final], "interrupted": interrupted})
+        print_json({**session.summary_json(final), "interrupted": interrupted})
     else:
         print(format_summary(final))
     session.check_outputs()  # --out on a full disk: one line, exit 2, after the stats

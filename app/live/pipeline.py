@@ -173,6 +173,7 @@ class TagStats:
     # still had its RLS estimate
     unprocessed: int = 0  # lines still queued when the pipeline stopped (its worker stuck past its timeout)
     banners: int = 0  # the device's greetings and boot messages: neither readings nor bad lines
+    stale: bool = False  # no good line for ``stale_after_s``: kept, shown as such, never dropped
 
     @property
     def n_bad(self) -> int:
@@ -189,7 +190,7 @@ class TagStats:
             "reconnects": self.reconnects, "estimates": self.estimates, "smoothed": self.smoothed,
             "shed": self.shed, "unprocessed": self.unprocessed, "errors": self.errors, "banners": self.banners,
             "rate_hz": self.rate_hz, "latency_p50_ms": self.latency_p50_ms, "latency_p99_ms": self.latency_p99_ms,
-            "nlos_share": self.nlos_share, "nlos_share_total": self.nlos_share_total,
+            "nlos_share": self.nlos_share, "nlos_share_total": self.nlos_share_total, "stale": self.stale,
         }
 
 
@@ -247,11 +248,14 @@ class TagPipeline:
         raw_estimator: Estimator | None = None,
         smoother: Smoother | None = None,
         secondary_budget: SecondaryBudget | None = None,
+        secondary_submit: Callable[[_Secondary], None] | None = None,
+        range_offsets_m: Mapping[str, float] | None = None,
         sinks: Sequence[Sink] = (),
         source: Callable[[], SourceCounters] | None = None,
         raw_sigma_m: float = 0.10,
         stats_window_s: float = 5.0,
         latency_window: int = 2000,
+        stale_after_s: float = 10.0,
         clock: Callable[[], float] = time.perf_counter,
     ) -> None:
         if not raw_sigma_m > 0.0:
@@ -267,6 +271,7 @@ class TagPipeline:
         self._source = source
         self._raw_sigma_m = raw_sigma_m
         self._window_s = stats_window_s
+        self._stale_after_s = stale_after_s
         self._clock = clock
         self._lock = threading.Lock()
         self._counts = _Counts()
@@ -282,8 +287,13 @@ class TagPipeline:
         # the smoothed track) run on a thread of their own, off the line path: at 1000 lines/s the raw-range RLS
         # alone doubled a line's cost, and with the smoother the line thread no longer kept up.
         self._worker: SecondaryWorker[_Secondary] | None = None
-        if secondary_budget is not None and (smoother is not None or raw_estimator is not None):
-            self._worker = SecondaryWorker(tag, self._secondary, budget=secondary_budget, clock=clock)
+        self._submit: Callable[[_Secondary], None] | None = secondary_submit  # a worker shared by many tags
+        if secondary_submit is None and secondary_budget is not None and (
+                smoother is not None or raw_estimator is not None):
+            self._worker = SecondaryWorker(tag, self.secondary, budget=secondary_budget, clock=clock)
+            self._submit = self._worker.submit
+        self._offsets_m = dict(range_offsets_m or {})
+        self._t_last_line_s: float | None = None  # perf clock of the last good line, for staleness
 
     # -- synchronous path ------------------------------------------------------------------------------------------
 
@@ -291,8 +301,20 @@ class TagPipeline:
         """One line through parser, corrector and estimators; the update goes to every sink, then the smoother runs
         (here, or queued for its own thread) and its estimate, if any, follows to every sink. Returns the line's
         update (the first); None for a bad line."""
+        reading = self._parse(line)
+        if reading is None:
+            return None
+        p_anchor = self.anchor_position(reading)
+        if p_anchor is None:
+            return None
+        c = self._corrector.correct(anchor=np.array([reading.anchor], dtype=object),
+                                    measured={m: np.array([v]) for m, v in reading.measured().items()})
+        return self.process_corrected(line, reading, p_anchor, float(c.p_los[0]), float(c.range_m[0]),
+                                      float(c.sigma_m[0]))
+
+    def _parse(self, line: ReceivedLine) -> Reading | None:
         try:
-            reading = parse_line(line.raw)
+            return parse_line(line.raw)
         except Banner as exc:
             with self._lock:
                 self._counts.banners += 1
@@ -306,9 +328,14 @@ class TagPipeline:
                 log.warning("%s: bad line (%s) %r; %d bad lines so far%s", self.tag, exc, line.raw[:60], n_bad,
                             f", {n} not shown" if n else "")
             return None
+
+    def anchor_position(self, reading: Reading) -> NDArray[np.float64] | None:
+        """Counts a good line; its anchor's position (3,), m, site frame, or None (counted, warned once) for an
+        anchor the site does not have."""
         p_anchor = self._anchors.get(reading.anchor)
         with self._lock:
             self._counts.good += 1
+            self._t_last_line_s = self._clock()
             if p_anchor is None:
                 first = reading.anchor not in self._counts.unknown_anchor
                 self._counts.unknown_anchor[reading.anchor] += 1
@@ -316,10 +343,13 @@ class TagPipeline:
             if first:
                 log.warning("%s: anchor %r is not in the site file; its ranges are ignored", self.tag, reading.anchor)
             return None
+        return p_anchor
 
-        c = self._corrector.correct(anchor=np.array([reading.anchor], dtype=object),
-                                    measured={m: np.array([v]) for m, v in reading.measured().items()})
-        p_los, range_m, sigma_m = float(c.p_los[0]), float(c.range_m[0]), float(c.sigma_m[0])
+    def process_corrected(self, line: ReceivedLine, reading: Reading, p_anchor: NDArray[np.float64], p_los: float,
+                          range_m: float, sigma_m: float) -> TagUpdate:
+        """A good line (counted by :meth:`anchor_position`) and its correction through the estimators; the site's
+        range offset of its anchor is subtracted from the corrected range here."""
+        range_m -= self._offsets_m.get(reading.anchor, 0.0)
         estimate = None
         usable = math.isfinite(range_m) and math.isfinite(sigma_m) and sigma_m > 0.0 and math.isfinite(p_los)
         corrected = RangeMeasurement(line.t_host_s, reading.anchor, p_anchor, range_m, sigma_m, p_los)
@@ -331,7 +361,7 @@ class TagPipeline:
                         "such ranges feed only the raw estimate", self.tag, self._corrector.name, reading.kind)
         raw = RangeMeasurement(line.t_host_s, reading.anchor, p_anchor, reading.range_m, self._raw_sigma_m, 1.0)
         raw_estimate = None
-        if self._raw_estimator is not None and self._worker is None:
+        if self._raw_estimator is not None and self._submit is None:
             raw_estimate = self._raw_estimator.update(raw)
         t_done_s = self._clock()
         latency_s = t_done_s - line.t_rx_perf_s
@@ -352,8 +382,8 @@ class TagPipeline:
             self._trim(t_done_s)
         update = TagUpdate(self.tag, line, reading, p_los, range_m, sigma_m, estimate, raw_estimate, latency_s)
         self._emit(update)
-        if self._worker is not None:
-            self._worker.submit(_Secondary(corrected if usable else None, estimate, raw, update))
+        if self._submit is not None:
+            self._submit(_Secondary(corrected if usable else None, estimate, raw, update))
         elif usable and self._smoother is not None:
             self._run_secondary(_Secondary(corrected, estimate, raw, update), raw_estimator=None)
         return update
@@ -371,7 +401,7 @@ class TagPipeline:
             self._emit(dataclasses.replace(item.update, estimate=None, raw_estimate=raw_estimate, smoothed=smoothed,
                                            latency_s=self._clock() - item.update.line.t_rx_perf_s, follow_up=True))
 
-    def _secondary(self, item: _Secondary) -> None:
+    def secondary(self, item: _Secondary) -> None:
         """The secondary thread's step: a failure is counted and logged, and the thread goes on."""
         try:
             self._run_secondary(item, raw_estimator=self._raw_estimator)
@@ -456,6 +486,7 @@ class TagPipeline:
             cnt = self._counts
             recent = list(self._recent)
             lat_ms = np.asarray(self._latency_s, dtype=np.float64) * 1e3
+            t_last = self._t_last_line_s
             counts = (cnt.good, dict(cnt.bad), sum(cnt.unknown_anchor.values()), cnt.uncorrectable, cnt.estimates,
                       cnt.errors, cnt.n_nlos, cnt.n_classified, cnt.smoothed, cnt.unprocessed, cnt.banners)
         good, bad, unknown, uncorrectable, estimates, errors, n_nlos, n_classified, n_smoothed, unprocessed, banners = (
@@ -477,4 +508,5 @@ class TagPipeline:
             shed=0 if self._worker is None else self._worker.shed,
             unprocessed=unprocessed,
             banners=banners,
+            stale=t_last is not None and now_s - t_last > self._stale_after_s,
         )

@@ -12,6 +12,7 @@ import logging
 import math
 import os
 import queue
+import re
 import threading
 import time
 import tty
@@ -36,6 +37,16 @@ def load_recording(path: str | Path) -> tuple[Path, list[RecordedLine]]:
     if not lines:
         raise InputError("recording holds no lines", path=p)
     return p, lines
+
+
+ANCHOR_RECORDING = re.compile(r"\.anchor-([^./]+)\.uwb\.log$")  # <stem>.anchor-A1.uwb.log: anchor A1's port
+
+
+def recording_anchor(path: str | Path) -> str:
+    """The anchor whose port a recording is (``oluc track --anchor-port`` names the file ``<stem>.anchor-<A>.uwb.log``),
+    "" for a tag's or a gateway's recording."""
+    m = ANCHOR_RECORDING.search(Path(path).name)
+    return "" if m is None else m.group(1)
 
 
 def check_speed(speed: float, *, via_pty: bool) -> float:
@@ -68,10 +79,11 @@ class ReplayClock:
 class _Paced:
     """The wall-clock schedule of a recording at ``speed``: due time of each line after ``start``."""
 
-    def __init__(self, lines: Sequence[RecordedLine], speed: float) -> None:
+    def __init__(self, lines: Sequence[RecordedLine], speed: float, t0_s: float | None = None) -> None:
         self.lines = lines
         self.speed = speed
-        self.t0_s = lines[0].t_host_s if lines else 0.0
+        # t0_s: the time of the replay's start, shared by the recordings of several ports replayed together
+        self.t0_s = t0_s if t0_s is not None else (lines[0].t_host_s if lines else 0.0)
 
     def batches(self, stop: threading.Event) -> Iterator[Sequence[RecordedLine]]:
         """Yield runs of lines that are due, sleeping (interruptibly) until each run is."""
@@ -97,9 +109,10 @@ class DirectFeeder:
     """Puts recorded lines into ``out`` (blocking when it is full: a file can wait, a port cannot)."""
 
     def __init__(self, lines: Sequence[RecordedLine], out: "queue.Queue[ReceivedLine]", *, tag: str,
-                 speed: float = 1.0) -> None:
+                 speed: float = 1.0, anchor: str = "", t0_s: float | None = None) -> None:
         self.tag = tag
-        self._paced = _Paced(lines, speed)
+        self.anchor = anchor
+        self._paced = _Paced(lines, speed, t0_s)
         self._out = out
         self._stop = threading.Event()
         self.done = threading.Event()
@@ -123,7 +136,8 @@ class DirectFeeder:
                 for rl in batch:
                     while not self._stop.is_set():
                         try:
-                            self._out.put(ReceivedLine(self.tag, rl.t_host_s, time.perf_counter(), rl.raw),
+                            self._out.put(ReceivedLine(self.tag, rl.t_host_s, time.perf_counter(), rl.raw,
+                                                        self.anchor),
                                           timeout=0.1)
                             break
                         except queue.Full:
@@ -144,8 +158,9 @@ class PtyFeeder:
     """
 
     def __init__(self, lines: Sequence[RecordedLine], *, speed: float, clock: ReplayClock | None = None,
-                 ready: Callable[[float], bool] | None = None, ready_timeout_s: float = 10.0) -> None:
-        self._paced = _Paced(lines, speed)
+                 ready: Callable[[float], bool] | None = None, ready_timeout_s: float = 10.0,
+                 t0_s: float | None = None) -> None:
+        self._paced = _Paced(lines, speed, t0_s)
         self._clock = clock
         self._ready = ready
         self._ready_timeout_s = ready_timeout_s
@@ -199,8 +214,8 @@ class DirectSource:
     """A recording fed straight into a pipeline queue (``LineSource``)."""
 
     def __init__(self, lines: Sequence[RecordedLine], out: "queue.Queue[ReceivedLine]", *, tag: str,
-                 speed: float) -> None:
-        self._feeder = DirectFeeder(lines, out, tag=tag, speed=speed)
+                 speed: float, anchor: str = "", t0_s: float | None = None) -> None:
+        self._feeder = DirectFeeder(lines, out, tag=tag, speed=speed, anchor=anchor, t0_s=t0_s)
         self.n_lines = len(lines)
 
     def start(self) -> None:
@@ -220,10 +235,12 @@ class PtyReplaySource:
     """A recording written into a pty and read back by a real :class:`SerialReader` (``LineSource``)."""
 
     def __init__(self, lines: Sequence[RecordedLine], out: "queue.Queue[ReceivedLine]", *, tag: str,
-                 speed: float) -> None:
-        self.clock = ReplayClock(lines[0].t_host_s, speed)
-        self._feeder = PtyFeeder(lines, speed=speed, clock=self.clock, ready=self._reader_ready)
-        self.reader = SerialReader(self._feeder.slave_path, out, tag=tag, clock=self.clock, read_timeout_s=0.05)
+                 speed: float, anchor: str = "", t0_s: float | None = None) -> None:
+        t0 = lines[0].t_host_s if t0_s is None else t0_s
+        self.clock = ReplayClock(t0, speed)
+        self._feeder = PtyFeeder(lines, speed=speed, clock=self.clock, ready=self._reader_ready, t0_s=t0)
+        self.reader = SerialReader(self._feeder.slave_path, out, tag=tag, anchor=anchor, clock=self.clock,
+                                   read_timeout_s=0.05)
         self.n_lines = len(lines)
 
     def _reader_ready(self, timeout_s: float) -> bool:

@@ -31,12 +31,15 @@ class ReceivedLine:
     raw: the bytes before the terminating LF (a CR before it is kept), or a fragment cut off by a disconnect.
     t_host_s: host receive time, s (the time the recording stores; non-decreasing per port).
     t_rx_perf_s: ``time.perf_counter()`` at receipt, s, for latency.
+    anchor: for an anchor-side port (``--anchor-port A1=DEV``), the anchor whose device the port is; "" for a tag's
+    or a gateway's port. ``tag`` is then the port's label, not a tag.
     """
 
     tag: str
     t_host_s: float
     t_rx_perf_s: float
     raw: bytes
+    anchor: str = ""
 
 
 @dataclass(frozen=True, slots=True)
@@ -89,6 +92,7 @@ class SerialReader:
         out: "queue.Queue[ReceivedLine]",
         *,
         tag: str,
+        anchor: str = "",
         baud: int = 115200,
         recorder: RecordingWriter | None = None,
         clock: Callable[[], float] = time.time,
@@ -107,6 +111,7 @@ class SerialReader:
             raise ValueError("sync_poll_s must be > 0")
         self.port = port
         self.tag = tag
+        self.anchor = anchor
         self.baud = baud
         self._out = out
         self._recorder = recorder
@@ -257,7 +262,7 @@ class SerialReader:
                               self.tag, self._recorder.path, exc, n)
         self._lines += 1
         try:
-            self._out.put_nowait(ReceivedLine(self.tag, t_host_s, t_perf_s, raw))
+            self._out.put_nowait(ReceivedLine(self.tag, t_host_s, t_perf_s, raw, self.anchor))
         except queue.Full:
             self._drops += 1
             if self._drop_log.tick() is not None:

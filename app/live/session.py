@@ -12,17 +12,29 @@ a long run would stall the lines that long; frozen, a collection scans only what
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import logging
 import math
 import queue
 import signal
 import threading
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, Protocol, Sequence
+from typing import TYPE_CHECKING, Callable, Mapping, Protocol, Sequence
 
-from app.live.pipeline import Corrector, EstimatorFactory, Sink, SmootherFactory, TagPipeline, TagStats, TagUpdate
-from app.live.secondary import SecondaryBudget
+from app.live.pipeline import (
+    Corrector,
+    EstimatorFactory,
+    Sink,
+    SmootherFactory,
+    TagPipeline,
+    TagStats,
+    TagUpdate,
+    _Secondary,
+)
+from app.live.router import RoutedSecondary, TagRouter
+from app.live.secondary import SecondaryBudget, SecondaryWorker
 from app.live.serial_reader import ReceivedLine, SourceCounters
 from calib.appender import AppendStatus
 from calib.errors import OlucError
@@ -84,13 +96,19 @@ class LiveSession:
     def __init__(
         self,
         *,
-        pipelines: Sequence[TagPipeline],
+        pipelines: Sequence[TagPipeline] = (),
         sources: Sequence[LineSource],
         viewer: LiveViewer | None = None,
         closers: Sequence[Callable[[], None]] = (),
         statuses: Sequence[StatusFn] = (),
+        router: TagRouter | None = None,
+        secondary: SecondaryWorker | None = None,
+        port_sources: Mapping[str, LineSource] | None = None,
     ) -> None:
-        self.pipelines = tuple(pipelines)
+        self._port_sources = dict(port_sources or {})  # a port's own tag (its label) -> its source
+        self._pipelines = tuple(pipelines)
+        self.router = router
+        self._secondary = secondary
         self.sources = tuple(sources)
         self.viewer = viewer
         self._closers = tuple(closers)
@@ -103,20 +121,72 @@ class LiveSession:
         gc.freeze()
         self._frozen = True
         # Workers first, so that nothing a source delivers waits for one.
-        for p in self.pipelines:
+        for p in self._pipelines:
             p.start()
+        if self._secondary is not None:
+            self._secondary.start()
+        if self.router is not None:
+            self.router.start()
         for s in self.sources:
             s.start()
 
+    @property
+    def pipelines(self) -> tuple[TagPipeline, ...]:
+        """Every tag's pipeline; with a router, those of the tags seen so far."""
+        if self.router is None:
+            return self._pipelines
+        return tuple(self.router.pipelines())
+
     def stats(self) -> list[TagStats]:
-        return [p.stats() for p in self.pipelines]
+        """Each tag's stats. With a router, a tag that is also a port's own tag (a tag's port, not a gateway's or
+        an anchor's) carries that port's counters: every line it received, its bad lines, drops and connects, as a
+        port of one tag always did; another tag's ``lines`` counts its good lines."""
+        stats = [p.stats() for p in self.pipelines]
+        if self.router is None:
+            return stats
+        out = []
+        for st in stats:
+            src = self._port_sources.get(st.tag)
+            if src is not None:
+                c = src.counters()
+                bad, banners = self.router.port_counts(st.tag)
+                st = dataclasses.replace(st, lines=c.lines, drops=c.drops, connects=c.connects,
+                                         connected=c.connected, bad=bad, banners=banners)
+            out.append(st)
+        return out
+
+    def totals(self) -> dict[str, int]:
+        """Over all ports: ``lines`` received, ``bad_lines`` (not readings; banners apart), ``dropped_lines``
+        (dropped by a reader whose queue was full, or left unprocessed at shutdown)."""
+        stats = [p.stats() for p in self.pipelines]
+        counters = [s.counters() for s in self.sources]
+        bad = sum(st.n_bad for st in stats) + (0 if self.router is None else self.router.n_bad)
+        dropped = sum(c.drops for c in counters) + sum(st.unprocessed for st in stats)
+        if self.router is not None:
+            dropped += self.router.unprocessed
+        return {"lines": sum(c.lines for c in counters), "bad_lines": bad, "dropped_lines": dropped}
+
+    def summary_json(self, stats: Sequence[TagStats]) -> dict[str, object]:
+        """``track --json``'s object (BRIEF sec. 6): the totals and, per tag, ``lines``, ``estimates``,
+        ``latency_p50_ms``, ``latency_p99_ms`` (NaN as null), with the tag's other counters beside them."""
+        def num(v: float) -> float | None:
+            return v if math.isfinite(v) else None
+
+        tags = {}
+        for st in stats:
+            d = st.as_dict()
+            d.update(latency_p50_ms=num(st.latency_p50_ms), latency_p99_ms=num(st.latency_p99_ms),
+                     nlos_share=num(st.nlos_share), nlos_share_total=num(st.nlos_share_total))
+            tags[st.tag] = d
+        return {**self.totals(), "tags": tags}
 
     def render(self) -> None:
         if self.viewer is not None:
             self.viewer.render(self.stats())
 
     def idle(self) -> bool:
-        return all(p.idle() for p in self.pipelines)
+        return ((self.router is None or self.router.idle()) and all(p.idle() for p in self.pipelines)
+                and (self._secondary is None or self._secondary.idle()))
 
     def close(self) -> list[TagStats]:
         """Stop everything in order; returns the final stats. Safe to call twice."""
@@ -125,8 +195,12 @@ class LiveSession:
         self._closed = True
         for s in self.sources:
             s.stop()
+        if self.router is not None:
+            self.router.stop()
         for p in self.pipelines:
             p.stop()
+        if self._secondary is not None:
+            self._secondary.stop()
         final = self.stats()
         if self.viewer is not None:
             try:
@@ -165,6 +239,27 @@ class LiveSession:
         raise OutputError(f"writing failed ({bad[0].error}): " + "; ".join(parts))
 
 
+def _outputs(out: str | Path | None, smoothed: bool, viewer: LiveViewer | None, sinks: Sequence[Sink],
+             closers: Sequence[Callable[[], None]], statuses: Sequence[StatusFn],
+             ) -> tuple[list[Sink], list[Callable[[], None]], list[StatusFn]]:
+    """The trajectory file and the viewer first, then ``sinks``; their closers and statuses."""
+    all_sinks: list[Sink] = []
+    all_closers: list[Callable[[], None]] = []
+    all_statuses: list[StatusFn] = []
+    if out is not None:
+        # retry: a full disk holds the rows in memory and retries them, never a traceback or half a row
+        writer = TrajectoryWriter(out, with_cov=True, with_tag=True, retry=True)
+        all_sinks.append(TrajectorySink(writer, smoothed=smoothed))
+        all_closers.append(writer.close)
+        all_statuses.append(writer.status)
+    if viewer is not None:
+        all_sinks.append(viewer.sink)
+    all_sinks.extend(sinks)
+    all_closers.extend(closers)
+    all_statuses.extend(statuses)
+    return all_sinks, all_closers, all_statuses
+
+
 def build_session(
     tags: Sequence[str],
     *,
@@ -187,20 +282,8 @@ def build_session(
     estimator and the smoother run on a thread of their own, shedding their work under overload, else on the line's
     thread, seeing every range (replay). ``out`` gets the smoother's estimates where there is one, else the OLUC ones; ``viewer`` shows them all. ``sinks`` run after those outputs, so a sink that times an
     update sees it when the file and the viewer have it."""
-    all_sinks: list[Sink] = []
-    all_closers: list[Callable[[], None]] = []
-    all_statuses: list[StatusFn] = []
-    if out is not None:
-        # retry: a full disk holds the rows in memory and retries them, never a traceback or half a row
-        writer = TrajectoryWriter(out, with_cov=True, with_tag=True, retry=True)
-        all_sinks.append(TrajectorySink(writer, smoothed=smoother_factory is not None))
-        all_closers.append(writer.close)
-        all_statuses.append(writer.status)
-    if viewer is not None:
-        all_sinks.append(viewer.sink)
-    all_sinks.extend(sinks)
-    all_closers.extend(closers)
-    all_statuses.extend(statuses)
+    all_sinks, all_closers, all_statuses = _outputs(out, smoother_factory is not None, viewer, sinks, closers,
+                                                    statuses)
     pipelines, sources = [], []
     for tag in tags:
         q: queue.Queue[ReceivedLine] = queue.Queue(maxsize=queue_size)
@@ -214,6 +297,74 @@ def build_session(
         sources.append(source)
     return LiveSession(pipelines=pipelines, sources=sources, viewer=viewer, closers=all_closers,
                        statuses=all_statuses)
+
+
+@dataclass(frozen=True)
+class PortSpec:
+    """One port of a routed session. label: the port's own tag (its lines without a tag id are that tag's) and its
+    name in logs; anchor: the anchor whose device it is (``--anchor-port``), "" for a tag's or a gateway's port."""
+
+    label: str
+    anchor: str = ""
+
+
+PortSourceFactory = Callable[[PortSpec, "queue.Queue[ReceivedLine]"], LineSource]
+
+
+def build_routed_session(
+    ports: Sequence[PortSpec],
+    *,
+    site: Site,
+    corrector: Corrector,
+    estimator_factory: EstimatorFactory,
+    smoother_factory: SmootherFactory | None = None,
+    secondary_budget: SecondaryBudget | None = None,
+    make_source: PortSourceFactory,
+    out: str | Path | None = None,
+    viewer: LiveViewer | None = None,
+    sinks: Sequence[Sink] = (),
+    closers: Sequence[Callable[[], None]] = (),
+    statuses: Sequence[StatusFn] = (),
+    queue_size: int = 65536,
+    raw_sigma_m: float = 0.10,
+    stale_after_s: float = 10.0,
+) -> LiveSession:
+    """Every port into one queue, one :class:`~app.live.router.TagRouter`, a pipeline per tag as it appears (its
+    own estimators and smoother), the site's ``[range_offsets_m]`` applied. With ``secondary_budget`` the secondary
+    estimators of all tags share one worker within it; without (replay) they run on the router's thread. Outputs
+    as :func:`build_session`."""
+    all_sinks, all_closers, all_statuses = _outputs(out, smoother_factory is not None, viewer, sinks, closers,
+                                                    statuses)
+    q: queue.Queue[ReceivedLine] = queue.Queue(maxsize=queue_size)
+    sources = [make_source(port, q) for port in ports]
+    own = {port.label: src for port, src in zip(ports, sources) if not port.anchor}
+    offsets = {str(a): float(v) for a, v in site.range_offsets_m.items()}
+    worker: SecondaryWorker[RoutedSecondary] | None = None
+    if secondary_budget is not None:
+        worker = SecondaryWorker("tags", lambda r: r.pipeline.secondary(r.item), budget=secondary_budget)
+    router: TagRouter
+
+    def make_pipeline(tag: str) -> TagPipeline:
+        pipeline: TagPipeline
+        submit = None
+        if worker is not None:
+            shared = worker
+
+            def submit(item: _Secondary) -> None:
+                shared.submit(RoutedSecondary(item, pipeline))
+
+        pipeline = TagPipeline(
+            tag, queue.Queue(), site=site, corrector=corrector, estimator=estimator_factory(tag),
+            raw_estimator=estimator_factory(tag),
+            smoother=None if smoother_factory is None else smoother_factory(tag),
+            secondary_submit=submit, range_offsets_m=offsets, sinks=all_sinks,
+            source=lambda: SourceCounters(lines=router.lines_of(tag), connects=1, connected=True),
+            raw_sigma_m=raw_sigma_m, stale_after_s=stale_after_s)
+        return pipeline
+
+    router = TagRouter(q, corrector=corrector, make_pipeline=make_pipeline)
+    return LiveSession(sources=sources, viewer=viewer, closers=all_closers, statuses=all_statuses, router=router,
+                       secondary=worker, port_sources=own)
 
 
 def run_until(session: LiveSession, *, finished: Callable[[], bool] | None = None,

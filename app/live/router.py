@@ -1,0 +1,237 @@
+"""Many tags on a few ports: every port's lines go into one queue, are parsed in batches on one thread, corrected
+in one call per batch and routed to their tag's pipeline, which is made on the tag's first line.
+
+Which tag a line belongs to: a gateway's ``T`` line names it; on an anchor-side port (``--anchor-port A1=DEV``,
+:attr:`ReceivedLine.anchor` set) the line's peer (``from: <addr>`` of arduino-dw1000's ``DW1000Ranging``, or the
+``<anchor>`` field of an ``R`` line) is the tag and the port's anchor is the anchor; any other line is the port's
+own tag (the reader's label).
+
+One receive clock: every reader stamps its lines with the same host clock when their bytes are read, so the ranges
+of one tag from several anchor ports are combined on that clock as they come. How late a stamp can be, and so how
+far two ports' lines can be out of order: a reader blocks for the first byte and then takes whatever has arrived,
+handing a line on as soon as its LF is in, so a stamp is late by the port's transfer time plus its thread's
+scheduling delay (milliseconds; the pty and USB-CDC ports here deliver within a few ms), never by a fixed-size
+read filling up. Per tag the router keeps the times non-decreasing (a line stamped before the tag's last line is
+taken at the last line's time): the error that adds is bounded by the same delay, millimetres at walking speed.
+
+Lines are processed on this one thread for all tags (a thread per tag cost a context switch per line and made the
+tags contend for the GIL); the secondary estimators (raw-range RLS, smoother) of every tag share one
+:class:`~app.live.secondary.SecondaryWorker`, so their share of the time is bounded for all tags together, and under
+overload it is their work that is shed, never a line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import queue
+import threading
+from collections import Counter
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from app.live._throttle import Throttle
+from app.live.pipeline import Corrector, TagPipeline, _Secondary
+from app.live.serial_reader import ReceivedLine
+from calib.protocol import BadLine, Banner, Reading, parse_line
+
+log = logging.getLogger(__name__)
+
+PipelineFactory = Callable[[str], TagPipeline]  # tag id -> its pipeline (no thread of its own, not started)
+
+
+@dataclass(frozen=True, slots=True)
+class RoutedSecondary:
+    """One tag's secondary work in the worker all tags share: the anchor key is (tag, anchor), so that the worker
+    thins and coalesces each tag's anchors on their own."""
+
+    item: _Secondary
+    pipeline: TagPipeline
+
+    @property
+    def anchor(self) -> str:
+        return f"{self.pipeline.tag}\x1f{self.item.anchor}"
+
+    @property
+    def t_host_s(self) -> float:
+        return self.item.t_host_s
+
+    @property
+    def t_rx_perf_s(self) -> float:
+        return self.item.t_rx_perf_s
+
+
+def route(line: ReceivedLine, reading: Reading) -> tuple[str, Reading]:
+    """The tag a parsed line belongs to, and the reading with the anchor it was ranged to (see the module)."""
+    if line.anchor:
+        return reading.anchor, dataclasses.replace(reading, anchor=line.anchor, tag=reading.anchor)
+    if reading.tag:
+        return reading.tag, reading
+    return line.tag, reading
+
+
+class TagRouter:
+    """Takes lines from ``lines`` on its own thread (``start``/``stop``) or synchronously (:meth:`process_batch`).
+    ``make_pipeline`` makes a tag's pipeline on its first good line."""
+
+    def __init__(self, lines: "queue.Queue[ReceivedLine]", *, corrector: Corrector, make_pipeline: PipelineFactory,
+                 max_batch: int = 512) -> None:
+        if max_batch < 1:
+            raise ValueError(f"max_batch must be >= 1, got {max_batch}")
+        self.lines = lines
+        self._corrector = corrector
+        self._make = make_pipeline
+        self._max_batch = max_batch
+        self._lock = threading.Lock()
+        self._pipelines: dict[str, TagPipeline] = {}
+        self._routed: Counter[str] = Counter()  # good lines per tag
+        self._t_last_s: dict[str, float] = {}
+        self.bad: dict[str, Counter[str]] = {}  # per port label: bad lines by reason
+        self.banners: Counter[str] = Counter()  # per port label
+        self.errors = 0
+        self.unprocessed = 0
+        self._bad_log = Throttle(1.0)
+        self._error_log = Throttle(1.0)
+        self._stopping = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="tag-router", daemon=True)
+
+    # -- what it holds ---------------------------------------------------------------------------------------------
+
+    def pipelines(self) -> list[TagPipeline]:
+        with self._lock:
+            return list(self._pipelines.values())
+
+    def lines_of(self, tag: str) -> int:
+        with self._lock:
+            return self._routed[tag]
+
+    @property
+    def n_bad(self) -> int:
+        with self._lock:
+            return sum(sum(c.values()) for c in self.bad.values())
+
+    def port_counts(self, label: str) -> tuple[dict[str, int], int]:
+        """A port's bad lines by reason and its banners."""
+        with self._lock:
+            return dict(self.bad.get(label, {})), self.banners[label]
+
+    def _pipeline(self, tag: str) -> TagPipeline:
+        p = self._pipelines.get(tag)
+        if p is None:
+            p = self._make(tag)
+            with self._lock:
+                self._pipelines[tag] = p
+            log.info("tag %s: first line", tag)
+        return p
+
+    # -- processing ------------------------------------------------------------------------------------------------
+
+    def _parse(self, line: ReceivedLine) -> Reading | None:
+        try:
+            return parse_line(line.raw)
+        except Banner as exc:
+            with self._lock:
+                self.banners[line.tag] += 1
+            log.info("%s: device banner %s", line.tag, exc.text[:60])
+        except BadLine as exc:
+            with self._lock:
+                self.bad.setdefault(line.tag, Counter())[exc.reason] += 1
+                n_bad = sum(sum(c.values()) for c in self.bad.values())
+            if (n := self._bad_log.tick()) is not None:
+                log.warning("%s: bad line (%s) %r; %d bad lines so far%s", line.tag, exc, line.raw[:60], n_bad,
+                            f", {n} not shown" if n else "")
+        return None
+
+    def process_batch(self, batch: list[ReceivedLine]) -> None:
+        """Parse and route every line, correct the good ones in one call, then run each tag's estimators in the
+        lines' order."""
+        todo: list[tuple[TagPipeline, ReceivedLine, Reading, np.ndarray]] = []
+        for line in batch:
+            reading = self._parse(line)
+            if reading is None:
+                continue
+            tag, reading = route(line, reading)
+            t_last = self._t_last_s.get(tag, -float("inf"))
+            if line.t_host_s < t_last:
+                line = dataclasses.replace(line, t_host_s=t_last)
+            self._t_last_s[tag] = line.t_host_s
+            pipeline = self._pipeline(tag)
+            with self._lock:
+                self._routed[tag] += 1
+            p_anchor = pipeline.anchor_position(reading)
+            if p_anchor is not None:
+                todo.append((pipeline, line, reading, p_anchor))
+        if not todo:
+            return
+        measured = [r.measured() for _, _, r, _ in todo]
+        c = self._corrector.correct(
+            anchor=np.array([r.anchor for _, _, r, _ in todo], dtype=object),
+            measured={m: np.array([d[m] for d in measured], dtype=np.float64) for m in measured[0]})
+        p_los, range_m, sigma_m = (np.asarray(a, dtype=np.float64).tolist() for a in (c.p_los, c.range_m, c.sigma_m))
+        for i, (pipeline, line, reading, p_anchor) in enumerate(todo):
+            try:
+                pipeline.process_corrected(line, reading, p_anchor, p_los[i], range_m[i], sigma_m[i])
+            except Exception:  # a bug in an estimator must not end tracking, nor the other tags'
+                with self._lock:
+                    self.errors += 1
+                if self._error_log.tick() is not None:
+                    log.exception("%s: processing a line failed", pipeline.tag)
+
+    # -- thread ----------------------------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def idle(self) -> bool:
+        return self.lines.unfinished_tasks == 0
+
+    def stop(self, *, timeout_s: float = 10.0) -> None:
+        """Process what is queued, then end; lines left queued past ``timeout_s`` are counted as unprocessed. Stop
+        the sources first."""
+        self._stopping.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout_s)
+        n_left = 0
+        while True:
+            try:
+                self.lines.get_nowait()
+            except queue.Empty:
+                break
+            self.lines.task_done()
+            n_left += 1
+        if n_left:
+            with self._lock:
+                self.unprocessed += n_left
+            log.error("%d lines were still queued at shutdown (recorded, not processed)", n_left)
+
+    def _take(self) -> list[ReceivedLine]:
+        try:
+            batch = [self.lines.get(timeout=0.05)]
+        except queue.Empty:
+            return []
+        while len(batch) < self._max_batch:
+            try:
+                batch.append(self.lines.get_nowait())
+            except queue.Empty:
+                break
+        return batch
+
+    def _run(self) -> None:
+        while True:
+            batch = self._take()
+            if not batch:
+                if self._stopping.is_set():
+                    return
+                continue
+            try:
+                self.process_batch(batch)
+            except Exception:
+                with self._lock:
+                    self.errors += 1
+                if self._error_log.tick() is not None:
+                    log.exception("processing a batch of %d lines failed", len(batch))
+            finally:
+                for _ in batch:
+                    self.lines.task_done()
