@@ -13,7 +13,15 @@ import sys
 
 from app.argtools import examples
 from app.commands._common import add_live_output_options, print_json
-from app.live.replay import DirectSource, PtyReplaySource, check_speed, load_recording, recording_anchor
+from app.live.replay import (
+    DirectFeeder,
+    DirectSource,
+    PtyReplaySource,
+    check_speed,
+    load_recording,
+    merge_recordings,
+    recording_anchor,
+)
 from app.live.session import PortSpec, build_routed_session, format_summary, run_until, tag_names
 from app.live.wiring import estimator_factory, load_corrector, smoother_factory
 from calib.errors import InputError, OlucError
@@ -63,10 +71,17 @@ def run(args: argparse.Namespace) -> int:
 
         viewer = LiveViewer(site, [s.label for s in specs if not s.anchor], port=args.viewer_port)
     sources: list[DirectSource | PtyReplaySource] = []
+    feeder: list[DirectFeeder] = []  # direct: one feeder for every port, their lines merged on the host clock
 
     def make_source(spec: PortSpec, q):  # type: ignore[no-untyped-def]
-        kind = PtyReplaySource if args.via_pty else DirectSource
-        src = kind(lines_of[spec.label], q, tag=spec.label, speed=speed, anchor=spec.anchor, t0_s=t0_s)
+        if args.via_pty:  # a pty per port, as the ports were
+            src: DirectSource | PtyReplaySource = PtyReplaySource(lines_of[spec.label], q, tag=spec.label,
+                                                                  speed=speed, anchor=spec.anchor, t0_s=t0_s)
+        else:
+            if not feeder:
+                merged, ports = merge_recordings([((s.label, s.anchor), lines_of[s.label]) for s in specs])
+                feeder.append(DirectFeeder(merged, q, tag="replay", speed=speed, t0_s=t0_s, ports=ports))
+            src = DirectSource(lines_of[spec.label], q, tag=spec.label, speed=speed, feeder=feeder[0])
         sources.append(src)
         return src
 

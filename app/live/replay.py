@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import heapq
 import logging
 import math
 import os
@@ -16,6 +17,7 @@ import re
 import threading
 import time
 import tty
+from collections import Counter
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
 
@@ -106,38 +108,50 @@ class _Paced:
 
 
 class DirectFeeder:
-    """Puts recorded lines into ``out`` (blocking when it is full: a file can wait, a port cannot)."""
+    """Puts recorded lines into ``out`` (blocking when it is full: a file can wait, a port cannot). ``ports``, when
+    given, is each line's port (label, anchor), for the lines of several recordings merged on their host times."""
 
     def __init__(self, lines: Sequence[RecordedLine], out: "queue.Queue[ReceivedLine]", *, tag: str,
-                 speed: float = 1.0, anchor: str = "", t0_s: float | None = None) -> None:
+                 speed: float = 1.0, anchor: str = "", t0_s: float | None = None,
+                 ports: Sequence[tuple[str, str]] | None = None) -> None:
+        if ports is not None and len(ports) != len(lines):
+            raise ValueError(f"ports: {len(ports)} for {len(lines)} lines")
         self.tag = tag
         self.anchor = anchor
+        self._ports = ports
         self._paced = _Paced(lines, speed, t0_s)
         self._out = out
         self._stop = threading.Event()
         self.done = threading.Event()
         self._lines = self._bytes = 0
+        self._lines_of: Counter[str] = Counter()
+        self._started = False
         self._thread = threading.Thread(target=self._run, name=f"replay-{tag}", daemon=True)
 
     def start(self) -> None:
-        self._thread.start()
+        if not self._started:  # the ports of a merged replay share one feeder: each starts it
+            self._started = True
+            self._thread.start()
 
     def stop(self, *, timeout_s: float = 5.0) -> None:
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout_s)
 
-    def counters(self) -> SourceCounters:
-        return SourceCounters(lines=self._lines, bytes=self._bytes, connects=1, connected=not self.done.is_set())
+    def counters(self, label: str | None = None) -> SourceCounters:
+        n = self._lines if label is None else self._lines_of[label]
+        return SourceCounters(lines=n, bytes=self._bytes, connects=1, connected=not self.done.is_set())
 
     def _run(self) -> None:
         try:
+            i = 0
             for batch in self._paced.batches(self._stop):
                 for rl in batch:
+                    tag, anchor = (self.tag, self.anchor) if self._ports is None else self._ports[i]
+                    i += 1
                     while not self._stop.is_set():
                         try:
-                            self._out.put(ReceivedLine(self.tag, rl.t_host_s, time.perf_counter(), rl.raw,
-                                                        self.anchor),
+                            self._out.put(ReceivedLine(tag, rl.t_host_s, time.perf_counter(), rl.raw, anchor),
                                           timeout=0.1)
                             break
                         except queue.Full:
@@ -145,9 +159,23 @@ class DirectFeeder:
                     else:
                         return
                     self._lines += 1
+                    self._lines_of[tag] += 1
                     self._bytes += len(rl.raw) + 1
         finally:
             self.done.set()
+
+
+def merge_recordings(recordings: Sequence[tuple[tuple[str, str], Sequence[RecordedLine]]],
+                     ) -> tuple[list[RecordedLine], list[tuple[str, str]]]:
+    """The lines of several ports' recordings in host-time order (stable: a port's own order kept), with each
+    line's port (label, anchor)."""
+    tagged = heapq.merge(*([(rl.t_host_s, k, i, rl) for i, rl in enumerate(lines)]
+                           for k, (_, lines) in enumerate(recordings)))
+    lines, ports = [], []
+    for _, k, _, rl in tagged:
+        lines.append(rl)
+        ports.append(recordings[k][0])
+    return lines, ports
 
 
 class PtyFeeder:
@@ -211,11 +239,14 @@ class PtyFeeder:
 
 
 class DirectSource:
-    """A recording fed straight into a pipeline queue (``LineSource``)."""
+    """A recording fed straight into a pipeline queue (``LineSource``). ``feeder`` and ``label``: one port's view
+    of a feeder that several ports' recordings share, merged on their host times (see :func:`merge_recordings`)."""
 
     def __init__(self, lines: Sequence[RecordedLine], out: "queue.Queue[ReceivedLine]", *, tag: str,
-                 speed: float, anchor: str = "", t0_s: float | None = None) -> None:
-        self._feeder = DirectFeeder(lines, out, tag=tag, speed=speed, anchor=anchor, t0_s=t0_s)
+                 speed: float, anchor: str = "", t0_s: float | None = None,
+                 feeder: DirectFeeder | None = None) -> None:
+        self._feeder = feeder or DirectFeeder(lines, out, tag=tag, speed=speed, anchor=anchor, t0_s=t0_s)
+        self._label = None if feeder is None else tag
         self.n_lines = len(lines)
 
     def start(self) -> None:
@@ -225,7 +256,7 @@ class DirectSource:
         self._feeder.stop(timeout_s=timeout_s)
 
     def counters(self) -> SourceCounters:
-        return self._feeder.counters()
+        return self._feeder.counters(self._label)
 
     def finished(self) -> bool:
         return self._feeder.done.is_set()

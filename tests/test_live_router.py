@@ -1,0 +1,204 @@
+"""Many tags on few ports: the router (gateway T lines, anchor-side ports), a pipeline per tag made on its first
+line, stale tags, the site's range offsets, the shared secondary worker, and `oluc track --anchor-port` through
+ptys with its recordings replayed."""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+from live_support import ANCHORS_3, make_site, open_raw_pty, synthetic_walk, write_all
+
+from app.cli import main
+from app.live.pipeline import PassThroughCorrector, TagUpdate
+from app.live.replay import recording_anchor
+from app.live.router import RoutedSecondary, route
+from app.live.secondary import SecondaryBudget
+from app.live.serial_reader import ReceivedLine
+from app.live.session import PortSpec, build_routed_session
+from app.live.wiring import estimator_factory
+from calib.protocol import parse_line, with_checksum
+from calib.recording import iter_recording
+from calib.site import Site
+from calib.trajectory import read_trajectory
+
+
+class _NoSource:
+    def __init__(self) -> None:
+        from app.live.serial_reader import SourceCounters
+
+        self._c = SourceCounters(lines=0, connects=1, connected=True)
+
+    def start(self) -> None: ...
+
+    def stop(self, *, timeout_s: float = 5.0) -> None: ...
+
+    def counters(self):  # type: ignore[no-untyped-def]
+        return self._c
+
+
+def _site(offsets: dict[str, float] | None = None) -> Site:
+    return Site({a: np.array(p) for a, p in ANCHORS_3.items()}, range_offsets_m=offsets or {})
+
+
+def _session(site: Site, ports: list[PortSpec], sink, **kw):  # type: ignore[no-untyped-def]
+    queues: list[queue.Queue] = []
+
+    def make_source(spec: PortSpec, q: queue.Queue) -> _NoSource:
+        queues.append(q)
+        return _NoSource()
+
+    s = build_routed_session(ports, site=site, corrector=PassThroughCorrector(), estimator_factory=estimator_factory(site),
+                             make_source=make_source, sinks=[sink], **kw)
+    return s, queues[0]
+
+
+def _line(raw: bytes, t: float, port: str = "G", anchor: str = "") -> ReceivedLine:
+    return ReceivedLine(port, t, time.perf_counter(), raw, anchor)
+
+
+def test_route_names_the_tag_of_each_kind_of_line():
+    t_line = parse_line(with_checksum("T,5,P7,A2,3.10,-80.00,-82.00").encode())
+    assert route(_line(b"", 0.0), t_line)[0] == "P7"
+    r_line = parse_line(b"R,5,A2,3.10,-80.00,-82.00")
+    assert route(_line(b"", 0.0, port="T1"), r_line)[0] == "T1"  # a tag's own port
+    # An anchor's port: the peer is the tag, the port's anchor the anchor.
+    tag, reading = route(_line(b"", 0.0, anchor="A3"), parse_line(b"from: 1a2b\t Range: 3.45 m\t RX power: -80.10 dBm"))
+    assert (tag, reading.anchor, reading.tag, reading.range_m) == ("1A2B", "A3", "1A2B", 3.45)
+    tag, reading = route(_line(b"", 0.0, anchor="A3"), r_line)
+    assert (tag, reading.anchor) == ("A2", "A3")
+
+
+def test_gateway_lines_make_a_pipeline_per_tag_on_its_first_line_with_its_own_estimates():
+    updates: list[TagUpdate] = []
+    session, q = _session(_site(), [PortSpec("G")], updates.append)
+    walks = {"P1": synthetic_walk(minutes=0.1, seed=1), "P2": synthetic_walk(minutes=0.1, seed=2)}
+    lines = []
+    for tag, w in walks.items():
+        for raw, t in zip(w.lines, w.line_t_s):
+            fields = raw.split(b"*")[0].decode().split(",")
+            lines.append((t + (0.001 if tag == "P2" else 0.0), with_checksum(
+                ",".join(["T", fields[1], tag] + fields[2:])).encode() + b"\r"))
+    lines.sort()
+    batch = [_line(raw, 100.0 + t) for t, raw in lines]
+    batch.insert(7, _line(b"T,1,P1,A1,oops,-80,-82", 100.0))
+    router = session.router
+    router.process_batch(batch[:3])
+    assert [p.tag for p in session.pipelines] == ["P1", "P2"]  # each there from its first line
+    router.process_batch(batch[3:])
+    stats = {s.tag: s for s in session.stats()}
+    n = len(walks["P1"].lines)
+    for tag in walks:
+        assert stats[tag].good == n and stats[tag].lines == n and stats[tag].estimates == n - 5
+    doc = session.summary_json(session.stats())
+    assert doc["bad_lines"] == 1 and doc["dropped_lines"] == 0 and set(doc["tags"]) == {"P1", "P2"}
+    assert set(doc["tags"]["P1"]) >= {"lines", "estimates", "latency_p50_ms", "latency_p99_ms"}
+    # The two tags' estimators are apart: each tag's estimates follow its own walk.
+    for tag, w in walks.items():
+        est = np.array([u.estimate.p_tag_site for u in updates if u.tag == tag and u.estimate is not None])
+        assert np.abs(est[-1, :2] - w.p_site[-1, :2]).max() < 0.3
+
+
+def test_host_times_of_one_tag_from_two_ports_are_made_non_decreasing():
+    updates: list[TagUpdate] = []
+    session, _ = _session(_site(), [PortSpec("anchor-A1", "A1"), PortSpec("anchor-A2", "A2")], updates.append)
+    session.router.process_batch([
+        _line(b"from: 7D\t Range: 3.00 m\t RX power: -80.00 dBm", 10.000, "anchor-A1", "A1"),
+        _line(b"from: 7D\t Range: 4.00 m\t RX power: -80.00 dBm", 9.998, "anchor-A2", "A2"),  # read 2 ms earlier
+    ])
+    assert [(u.tag, u.reading.anchor, u.line.t_host_s) for u in updates] == [("7D", "A1", 10.0), ("7D", "A2", 10.0)]
+
+
+def test_the_site_range_offsets_are_subtracted_from_the_corrected_range():
+    updates: list[TagUpdate] = []
+    session, _ = _session(_site({"A2": 0.25}), [PortSpec("T1")], updates.append)
+    session.router.process_batch([_line(b"R,1,A1,3.00,-80.00,-82.00", 1.0, "T1"),
+                                  _line(b"R,2,A2,4.00,-80.00,-82.00", 1.1, "T1")])
+    assert [u.range_m for u in updates] == [3.0, pytest.approx(3.75)]
+    assert [u.reading.range_m for u in updates] == [3.0, 4.0]  # the raw reading is kept as received
+
+
+def test_a_silent_tag_is_marked_stale_and_kept():
+    session, _ = _session(_site(), [PortSpec("G")], lambda u: None, stale_after_s=0.05)
+    session.router.process_batch([_line(with_checksum("T,1,P1,A1,3.00,-80.00,-82.00").encode(), 1.0)])
+    assert [s.stale for s in session.stats()] == [False]
+    time.sleep(0.1)
+    (st,) = session.stats()
+    assert st.tag == "P1" and st.stale and st.as_dict()["stale"] is True
+
+
+def test_the_shared_secondary_worker_keys_each_tags_anchors_apart():
+    session, _ = _session(_site(), [PortSpec("G")], lambda u: None, secondary_budget=SecondaryBudget())
+    items: list[RoutedSecondary] = []
+    session._secondary.submit = items.append  # what the pipelines hand over, without the thread
+    session.router.process_batch([_line(with_checksum(f"T,1,{t},A1,3.00,-80.00,-82.00").encode(), 1.0)
+                                  for t in ("P1", "P2")])
+    assert [i.anchor for i in items] == ["P1\x1fA1", "P2\x1fA1"] and items[0].pipeline.tag == "P1"
+
+
+def test_recording_anchor_reads_the_port_back_from_the_file_name():
+    assert recording_anchor("x/walk.anchor-A1.uwb.log") == "A1"
+    assert recording_anchor("x/walk.T1.uwb.log") == "" and recording_anchor("x/uwb.log") == ""
+
+
+TRACK = [sys.executable, "-m", "app.cli", "-v", "track"]
+
+
+def _arduino(tag: str, range_m: float, rss: float) -> bytes:
+    return f"from: {tag}\t Range: {range_m:.2f} m\t RX power: {rss:.2f} dBm\t FP power: {rss - 2:.2f} dBm\r\n".encode()
+
+
+def test_track_anchor_ports_tracks_every_tag_and_replay_reads_the_recordings_back(tmp_path, capsys):
+    make_site(tmp_path / "site.toml")
+    tags = {"1A": synthetic_walk(minutes=0.1, seed=3), "2B": synthetic_walk(minutes=0.1, seed=4)}
+    anchors = list(ANCHORS_3)
+    ptys = {a: open_raw_pty() for a in anchors}
+    rec = tmp_path / "run.uwb.log"
+    cmd = TRACK + [arg for a in anchors for arg in ("--anchor-port", f"{a}={ptys[a][2]}")]
+    cmd += ["--site", str(tmp_path / "site.toml"), "--model", "raw", "--record", str(rec), "--no-viewer",
+            "--no-smoother", "--json"]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    err: list[bytes] = []
+    pump = threading.Thread(target=lambda: err.extend(proc.stderr), daemon=True)
+    pump.start()
+    deadline = time.monotonic() + 30
+    while sum(b"connected to" in ln for ln in err) < len(anchors) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    sent = {a: 0 for a in anchors}
+    for k in range(len(tags["1A"].lines)):  # lines of both tags, each on the port of the anchor it ranged
+        for tag, w in tags.items():
+            fields = w.lines[k].split(b"*")[0].decode().split(",")
+            write_all(ptys[fields[2]][0], _arduino(tag, float(fields[3]), float(fields[4])))
+            sent[fields[2]] += 1
+        time.sleep(0.002)
+    time.sleep(1.0)
+    proc.send_signal(2)
+    out, _ = proc.communicate(timeout=30)
+    for master, slave, _ in ptys.values():
+        os.close(master)
+        os.close(slave)
+    assert proc.returncode == 0, b"".join(err[-20:]).decode(errors="replace")
+    doc = json.loads(out)
+    n = len(tags["1A"].lines)
+    assert doc["lines"] == 2 * n and doc["bad_lines"] == 0 and doc["dropped_lines"] == 0
+    assert set(doc["tags"]) == {"1A", "2B"}
+    for t in tags:
+        # Each tag's first rounds start its RLS (a few ranges); the three ports' lines of one round can arrive in
+        # any order, which may take a range more.
+        assert doc["tags"][t]["lines"] == n and n - 8 <= doc["tags"][t]["estimates"] <= n - 5
+        assert doc["tags"][t]["latency_p99_ms"] is not None
+    recs = {a: tmp_path / f"run.anchor-{a}.uwb.log" for a in anchors}
+    assert {a: len(iter_recording(p)) for a, p in recs.items()} == sent
+    # Replayed together, each file as its anchor's port: the same tags, the same estimates.
+    assert main(["replay", *map(str, recs.values()), "--site", str(tmp_path / "site.toml"), "--model", "raw",
+                 "--speed", "inf", "--no-viewer", "--no-smoother", "--out", str(tmp_path / "r.csv"), "--json"]) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert {t: s["estimates"] for t, s in again["tags"].items()} == {t: n - 5 for t in tags}
+    assert set(read_trajectory(tmp_path / "r.csv").tag) == {"1A", "2B"}
