@@ -53,6 +53,7 @@ import tempfile
 import threading
 import time
 import tty
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -61,7 +62,7 @@ from numpy.typing import NDArray
 from app.live.pipeline import TagUpdate
 from app.live.secondary import SecondaryBudget
 from app.live.serial_reader import SerialReader
-from app.live.session import build_session
+from app.live.session import PortSpec, build_routed_session, build_session
 from app.live.wiring import estimator_factory, load_corrector, smoother_factory
 from calib.protocol import with_checksum
 from calib.recording import RecordingWriter, iter_recording
@@ -70,12 +71,48 @@ from calib.site import Site, TagSpec
 TAG = "T1"
 
 
-def bench_site(n_anchors: int) -> Site:
-    """Anchors on the walls of a 10 m x 8 m room, 2.0-2.6 m high; the tag at 1.1 m."""
+def bench_site(n_anchors: int, n_tags: int = 1) -> Site:
+    """Anchors on the walls of a 10 m x 8 m room, 2.0-2.6 m high; the tags at 1.1 m (T1, or P1..PN for many)."""
     phi = 2.0 * math.pi * np.arange(n_anchors) / n_anchors
     anchors = {f"A{i + 1}": np.array([5.0 + 5.0 * math.cos(p), 4.0 + 4.0 * math.sin(p), 2.0 + 0.2 * (i % 4)])
                for i, p in enumerate(phi)}
-    return Site(anchors, tags={TAG: TagSpec(1.1)})
+    tags = [TAG] if n_tags == 1 else multi_tag_ids(n_tags)
+    return Site(anchors, tags={t: TagSpec(1.1) for t in tags})
+
+
+def multi_tag_ids(n_tags: int) -> list[str]:
+    return [f"P{i + 1}" for i in range(n_tags)]
+
+
+def gateway_lines(site: Site, seconds: float, rate_hz: float, seed: int, n_tags: int, *,
+                  arduino: bool = False) -> list[tuple[float, int, str, bytes]]:
+    """(due time s, sequence number, tag, line with CRLF) of ``n_tags`` tags walking ellipses (each its own phase),
+    every tag ranging every anchor once per epoch, the tags' slots interleaved. Gateway ``T`` lines (t_ms carries
+    the sequence number), or with ``arduino`` the anchor device's ``from: <tag>`` lines (the sequence number in no
+    field: a line is matched to its estimate by its bytes, in order)."""
+    rng = np.random.default_rng(seed)
+    ids = site.anchor_ids()
+    pa = site.p_anchors_site(ids)
+    tags = multi_tag_ids(n_tags)
+    slot_s = 1.0 / (rate_hz * len(ids))
+    out = []
+    seq = 0
+    for k in range(int(seconds * rate_hz)):
+        for j, a in enumerate(ids):
+            for i, tag in enumerate(tags):
+                t = k / rate_hz + j * slot_s + i * slot_s / n_tags
+                ph = 2.0 * math.pi * (t / 30.0 + i / n_tags)
+                p = np.array([5.0 + 3.0 * math.cos(ph), 4.0 + 2.5 * math.sin(ph), 1.1])
+                d = float(np.linalg.norm(pa[j] - p)) + rng.normal(0.0, 0.05)
+                rss = -78.0 - 0.8 * d
+                if arduino:
+                    line = (f"from: {tag}\t Range: {d:.2f} m\t RX power: {rss:.2f} dBm\t FP power: {rss - 2.5:.2f} "
+                            f"dBm").encode() + b"\r\n"
+                else:
+                    line = with_checksum(f"T,{seq},{tag},{a},{d:.2f},{rss:.2f},{rss - 2.5:.2f}").encode() + b"\r\n"
+                out.append((t, seq, tag, line))
+                seq += 1
+    return out
 
 
 def tag_lines(site: Site, seconds: float, rate_hz: float, seed: int) -> list[tuple[float, int, bytes]]:
@@ -229,6 +266,136 @@ def run_once(*, seconds: float, n_anchors: int, rate_hz: float, model: str, smoo
     }
 
 
+def _open_pty() -> tuple[int, int, str]:
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    return master, slave, os.ttyname(slave)
+
+
+def run_multi_once(*, seconds: float, n_tags: int, n_anchors: int, rate_hz: float, model: str, smoother: bool,
+                   seed: int, anchor_ports: int = 0, warmup_s: float = 2.0) -> dict:
+    """``n_tags`` tags through one gateway pty (T lines), or with ``anchor_ports`` through that many anchor-side
+    ptys (arduino-dw1000 lines of anchors A1..An; the other anchors' lines are not sent), as ``oluc track`` runs
+    them: the routed session, one shared secondary worker."""
+    site = bench_site(n_anchors, n_tags)
+    lines = gateway_lines(site, seconds, rate_hz, seed, n_tags, arduino=anchor_ports > 0)
+    ids = site.anchor_ids()
+    per_line_anchor = [ids[(seq // n_tags) % len(ids)] for _, seq, _, _ in lines]
+    if anchor_ports:
+        keep = [k for k, a in enumerate(per_line_anchor) if a in ids[:anchor_ports]]
+        lines = [lines[k] for k in keep]
+        per_line_anchor = [per_line_anchor[k] for k in keep]
+    labels = [f"anchor-{a}" for a in ids[:anchor_ports]] if anchor_ports else ["G"]
+    ptys = {lab: _open_pty() for lab in labels}
+    port_of_line = [f"anchor-{a}" if anchor_ports else "G" for a in per_line_anchor]
+    # Each line is matched to its estimate by its port and bytes, in order (an arduino line carries no number).
+    pending: dict[tuple[str, bytes], deque] = {}
+    for k, (_, _, _, raw) in enumerate(lines):
+        pending.setdefault((port_of_line[k], raw[:-2]), deque()).append(k)
+    t_due = [0.0] * len(lines)
+    est: list[tuple[int, float, float]] = []  # (line, due -> estimate at the outputs, receipt -> estimate)
+    smooth: list[tuple[int, float]] = []
+    first_of_tag: dict[str, int] = {}
+    lock = threading.Lock()
+    matched: dict[int, int] = {}  # id of a ReceivedLine -> line number
+
+    def measure(u: TagUpdate) -> None:
+        now = time.perf_counter()
+        with lock:
+            k = matched.get(id(u.line))
+            if k is None:
+                k = pending[(u.line.tag, u.line.raw.rstrip(b"\r"))].popleft()
+                matched[id(u.line)] = k
+        if u.estimate is not None:
+            est.append((k, now - t_due[k], u.latency_s))
+            first_of_tag.setdefault(u.tag, k)
+        if u.smoothed is not None:
+            smooth.append((k, now - t_due[k]))
+
+    with tempfile.TemporaryDirectory() as tmp:
+        recs = {lab: RecordingWriter(Path(tmp) / f"bench.{lab}.uwb.log") for lab in labels}
+        readers: list[SerialReader] = []
+
+        def make_source(spec: PortSpec, q: queue.Queue) -> SerialReader:
+            r = SerialReader(ptys[spec.label][2], q, tag=spec.label, anchor=spec.anchor, recorder=recs[spec.label])
+            readers.append(r)
+            return r
+
+        specs = [PortSpec(lab, lab.removeprefix("anchor-") if anchor_ports else "") for lab in labels]
+        session = build_routed_session(specs, site=site, corrector=load_corrector(model),
+                                       estimator_factory=estimator_factory(site),
+                                       smoother_factory=smoother_factory(site) if smoother else None,
+                                       secondary_budget=SecondaryBudget(), make_source=make_source,
+                                       out=Path(tmp) / "bench.csv", sinks=[measure],
+                                       closers=[r.close for r in recs.values()])
+        session.start()
+        for r in readers:
+            if not r.wait_connected(timeout_s=10.0):
+                raise RuntimeError(f"reader did not open {r.port}")
+        stop = threading.Event()
+
+        def writer(lab: str) -> None:
+            mine = [k for k in range(len(lines)) if port_of_line[k] == lab]
+            t0 = time_zero[0]
+            i = 0
+            while i < len(mine):
+                now = time.perf_counter() - t0
+                j = i
+                while j < len(mine) and lines[mine[j]][0] <= now:
+                    j += 1
+                if j == i:
+                    stop.wait(min(0.001, lines[mine[i]][0] - now))
+                    continue
+                for k in mine[i:j]:
+                    t_due[k] = t0 + lines[k][0]
+                os.write(ptys[lab][0], b"".join(lines[k][3] for k in mine[i:j]))
+                i = j
+
+        time_zero = [time.perf_counter() + 0.05]
+        threads = [threading.Thread(target=writer, args=(lab,), name=f"bench-{lab}") for lab in labels]
+        names = {th for lab in labels for th in (f"serial-{lab}", f"record-sync-{lab}")} | {"tag-router",
+                                                                                          "smoother-tags"}
+        cpu0, th0, wall0 = time.process_time(), _thread_cpu_s(names), time.perf_counter()
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join()
+        deadline = time.monotonic() + 20.0
+        while (sum(r.counters().lines for r in readers) < len(lines) or not session.idle()) and \
+                time.monotonic() < deadline:
+            time.sleep(0.005)
+        cpu1, th1, wall1 = time.process_time(), _thread_cpu_s(names), time.perf_counter()
+        final = session.close()
+        totals = session.totals()
+        recorded = {lab: [e.raw for e in iter_recording(rec.path)] for lab, rec in recs.items()}
+    for master, slave, _ in ptys.values():
+        os.close(master)
+        os.close(slave)
+    exact = all(recorded[lab] == [lines[k][3][:-1] for k in range(len(lines)) if port_of_line[k] == lab]
+                for lab in labels)
+    ks = np.array([e[0] for e in est], dtype=np.int64)
+    lat_ms = np.array([e[1] for e in est]) * 1e3
+    pipe_ms = np.array([e[2] for e in est]) * 1e3
+    sm_ms = np.array([e[1] for e in smooth]) * 1e3
+    steady = np.array([lines[k][0] >= warmup_s for k in ks], dtype=bool)
+    # Per tag, the lines before its first estimate are its RLS start; every other line has an estimate, or was
+    # dropped, or left unprocessed.
+    n_start = sum(sum(1 for k in range(first) if lines[k][2] == tag) for tag, first in first_of_tag.items())
+    n_start += sum(1 for _, _, tag, _ in lines if tag not in first_of_tag)
+    unaccounted = len(lines) - len(lat_ms) - n_start - totals["dropped_lines"] - totals["bad_lines"]
+    wall = wall1 - wall0
+    return {
+        "lines": len(lines), "tags": n_tags, "tags_tracked": sum(1 for s in final if s.estimates > 0),
+        "recorded_exact": exact, "unaccounted": unaccounted, "rls_start_lines": n_start,
+        "drops": totals["dropped_lines"], "bad": totals["bad_lines"], "estimates": sum(s.estimates for s in final),
+        "smoothed": sum(s.smoothed for s in final), "shed": session.secondary_shed(),
+        "errors": sum(s.errors for s in final),
+        **_figures("all", lat_ms), **_figures("warm", lat_ms[steady]), **_figures("smoothed_all", sm_ms),
+        "pipeline_p50_ms": _pct(pipe_ms, 50), "pipeline_p99_ms": _pct(pipe_ms, 99),
+        "cpu_process_pct": 100.0 * (cpu1 - cpu0) / wall, "cpu_live_threads_pct": 100.0 * (th1 - th0) / wall,
+    }
+
+
 def _nan_to_null(v: object) -> object:
     """A figure that cannot be computed (no smoother, no line after the warm-up) is null in JSON, not NaN."""
     if isinstance(v, dict):
@@ -254,10 +421,16 @@ def main(argv: list[str] | None = None) -> int:
                     help="the 'after warm-up' figures leave out the lines of the first S seconds (default 2); the "
                          "headline figures count every line")
     ap.add_argument("--target-p99-ms", type=float, default=10.0)
+    ap.add_argument("--tags", type=int, default=1,
+                    help="tags at once through one gateway pty (T lines), e.g. 50 for 4,000 lines/s (default 1)")
+    ap.add_argument("--anchor-ports", type=int, default=0, metavar="K",
+                    help="with --tags: K anchor-side ptys (arduino-dw1000 lines of anchors A1..AK) instead")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     if args.lines_per_s is not None:
         args.rate_hz = args.lines_per_s / args.anchors
+    if args.tags > 1 or args.anchor_ports:
+        return _main_multi(args)
     runs = []
     load_before = os.getloadavg()[0]
     for i in range(args.repeats):
@@ -317,6 +490,38 @@ def main(argv: list[str] | None = None) -> int:
               f"{args.target_p99_ms:g} ms: {'met' if result['meets_target_from_write'] else 'NOT met'}); every "
               f"recording byte for byte: {'yes' if result['all_recorded_exact'] else 'NO'}; lines dropped "
               f"{result['drops']}, unaccounted {result['unaccounted']} over {args.repeats} runs")
+    return 0
+
+
+def _main_multi(args: argparse.Namespace) -> int:
+    load_before = os.getloadavg()[0]
+    runs = [run_multi_once(seconds=args.seconds, n_tags=args.tags, n_anchors=args.anchors, rate_hz=args.rate_hz,
+                           model=args.model, smoother=not args.no_smoother, seed=i, anchor_ports=args.anchor_ports,
+                           warmup_s=args.warmup_s) for i in range(args.repeats)]
+    keys = [k for k, v in runs[0].items() if k.endswith(("_ms", "_pct"))]
+    med = {k: float(np.median([r[k] for r in runs])) for k in keys}
+    load_after = os.getloadavg()[0]
+    result = {"tags": args.tags, "anchor_ports": args.anchor_ports, "anchors": args.anchors, "rate_hz": args.rate_hz,
+              "lines_per_s": runs[0]["lines"] / args.seconds, "smoother": not args.no_smoother,
+              "repeats": args.repeats, "seconds": args.seconds, "median": med, "runs": runs,
+              "load_avg_1min": [load_before, load_after], "cpu_count": os.cpu_count(),
+              "all_recorded_exact": all(r["recorded_exact"] for r in runs),
+              "every_tag_tracked": all(r["tags_tracked"] == args.tags for r in runs),
+              "unaccounted": sum(r["unaccounted"] for r in runs), "drops": sum(r["drops"] for r in runs)}
+    if args.json:
+        print(json.dumps(_nan_to_null(result)))
+        return 0
+    how = f"{args.anchor_ports} anchor ports (arduino lines)" if args.anchor_ports else "one gateway pty (T lines)"
+    print(f"{args.tags} tags x {args.anchors} anchors x {args.rate_hz:g} Hz through {how}, "
+          f"{result['lines_per_s']:.0f} lines/s, smoother {'off' if args.no_smoother else 'on'}, median of "
+          f"{args.repeats} x {args.seconds:g} s: due -> RLS estimate p50 {med['all_p50_ms']:.2f} p99 "
+          f"{med['all_p99_ms']:.2f} ms (after warm-up p99 {med['warm_p99_ms']:.2f}); receipt -> estimate p99 "
+          f"{med['pipeline_p99_ms']:.2f} ms; smoothed p50 {med['smoothed_all_p50_ms']:.2f} p99 "
+          f"{med['smoothed_all_p99_ms']:.2f} ms; CPU {med['cpu_process_pct']:.0f} % of a core (live threads "
+          f"{med['cpu_live_threads_pct']:.0f} %); tags tracked {[r['tags_tracked'] for r in runs]}; smoothed "
+          f"{[r['smoothed'] for r in runs]}, shed {[r['shed'] for r in runs]}; recording byte for byte: "
+          f"{'yes' if result['all_recorded_exact'] else 'NO'}; dropped {result['drops']}, unaccounted "
+          f"{result['unaccounted']}; host load {load_before:.1f} -> {load_after:.1f} on {os.cpu_count()} CPUs")
     return 0
 
 

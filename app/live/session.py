@@ -166,6 +166,10 @@ class LiveSession:
             dropped += self.router.unprocessed
         return {"lines": sum(c.lines for c in counters), "bad_lines": bad, "dropped_lines": dropped}
 
+    def secondary_shed(self) -> int:
+        """Ranges the shared secondary worker left out under overload (0 without one)."""
+        return 0 if self._secondary is None else self._secondary.shed
+
     def summary_json(self, stats: Sequence[TagStats]) -> dict[str, object]:
         """``track --json``'s object (BRIEF sec. 6): the totals and, per tag, ``lines``, ``estimates``,
         ``latency_p50_ms``, ``latency_p99_ms`` (NaN as null), with the tag's other counters beside them."""
