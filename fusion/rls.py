@@ -240,6 +240,51 @@ class Rls:
         return table[:, :3].copy(), cov
 
 
+class RlsTracker:
+    """One tag's RLS in flight, one range at a time, for the live path: the filter stays in Python floats between
+    ranges, so a range costs the sweep of eqs. 3-5 and no state object (:meth:`Rls.update` builds an
+    :class:`RlsState` and its arrays per range: two thirds of a live range's RLS time). The same arithmetic as
+    :meth:`Rls.update`, range for range; :meth:`state` gives the state it has reached."""
+
+    def __init__(self, rls: Rls, state: RlsState) -> None:
+        self._rls = rls
+        self._flt = _Filter.from_state(rls, state)
+        self._cond = state.conditioning
+        self._planar = rls.dim == 2
+
+    @property
+    def t_s(self) -> float:
+        return self._flt.t_s
+
+    def update(self, t_s: float, anchor_idx: int, range_m: float, sigma_m: float) -> None:
+        """Predict to ``t_s`` and take one range to anchor ``anchor_idx`` (sigma_m > 0), as :meth:`Rls.update`."""
+        rls, flt = self._rls, self._flt
+        t = float(t_s)
+        self._cond, cond = rls._conditioner.step(self._cond, t, int(anchor_idx), float(range_m))
+        if cond.range_m is not None and not sigma_m > 0:
+            raise InputError(f"sigma_m must be positive, got {sigma_m}")
+        tag_z = rls.height_at(max(t, flt.t_s))
+        flt.sweep([t], rls._anchor_xyz[anchor_idx], [cond.range_m], [float(sigma_m) ** 2],
+                  [0.0 if tag_z is None else tag_z], [int(anchor_idx)], [False])
+
+    def position(self) -> NDArray[np.float64]:
+        """(3,) m, site frame (z the known height in 2-D mode)."""
+        x0, x1, x2 = self._flt.x
+        if self._planar:
+            z = self._rls.height_at(self._flt.t_s)
+            return np.array([x0, x1, 0.0 if z is None else z])
+        return np.array([x0, x1, x2])
+
+    def cov_site(self) -> NDArray[np.float64]:
+        """(3, 3) m^2, zero z row and column in 2-D mode."""
+        a, b, c, d, e, f = self._flt.p
+        return np.array([[a, b, c], [b, d, e], [c, e, f]])
+
+    def state(self) -> RlsState:
+        flt = self._flt
+        return RlsState(flt.t_s, flt.x_array(), flt.cov_array(), self._cond, tuple(flt.counts))
+
+
 class _Filter:
     """One tag's RLS state in Python floats: position x, covariance P as its upper triangle (xx, xy, xz, yy, yz,
     zz), time and the per-anchor gate counts. In 2-D mode the z entries stay 0 and the Jacobian's z part is 0, so

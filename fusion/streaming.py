@@ -16,7 +16,7 @@ import numpy as np
 
 from fusion.estimator import StreamFix
 from fusion.multilateration import Fix, initial_fix
-from fusion.rls import Rls, RlsState
+from fusion.rls import Rls, RlsTracker
 from fusion.smoother import FixedLagSmoother, SmootherConfig
 from fusion.types import MIN_EPOCH_STEP_S, Anchors, Height, RangeMeasurements, epoch_span_s
 
@@ -109,22 +109,22 @@ class RlsStream:
     def __init__(self, rls: Rls) -> None:
         self._rls = rls
         self._start = StartBuffer(rls.anchors, height=rls.height, max_window_s=rls.config.init_window_s)
-        self._state: RlsState | None = None
+        self._tracker: RlsTracker | None = None
 
     def update(self, t_s: float, anchor_idx: int, range_m: float, sigma_m: float,
                prior: StreamFix | None = None) -> StreamFix | None:
-        if self._state is None:
+        tracker = self._tracker
+        if tracker is None:
             fix = self._start.add(t_s, anchor_idx, range_m, sigma_m)
             if fix is None:
                 return None
-            state = self._rls.initial_state(self._start.items[0][0], fix)
+            tracker = self._tracker = RlsTracker(self._rls, self._rls.initial_state(self._start.items[0][0], fix))
             for t, i, r, s in self._start.items:
-                state, _ = self._rls.update(state, t, i, r, s)
+                tracker.update(t, i, r, s)
             self._start.items.clear()
         else:
-            state, _ = self._rls.update(self._state, t_s, anchor_idx, range_m, sigma_m)
-        self._state = state
-        return StreamFix(state.t_s, self._rls.position(state), self._rls.cov_site(state))
+            tracker.update(t_s, anchor_idx, range_m, sigma_m)
+        return StreamFix(tracker.t_s, tracker.position(), tracker.cov_site())
 
 
 class FixedLagStream:

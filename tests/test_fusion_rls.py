@@ -279,6 +279,32 @@ def test_update_matches_filterpy_step_by_step(cfg):
     assert {None, REJECT_GATE, REJECT_RATE} <= kinds
 
 
+@pytest.mark.parametrize("cfg", [_CONFIGS[2], _CONFIGS[3]], ids=["2d", "3d"])
+def test_the_tracker_gives_update_s_states_range_for_range(cfg):
+    """RlsTracker (the live path's filter kept in floats) against Rls.update: the same state after every range,
+    gate counts, conditioning and the 2-D height included."""
+    from fusion.rls import RlsTracker
+
+    walk = synthetic_walk(shape="rectangle", duration_s=12.0, anchors=ANCHORS, noise_sigma_m=0.1, seed=8)
+    meas = _spiky(walk, frac=0.1, jump_at=6.0)
+    rls = Rls(ANCHORS, config=cfg)
+    fix = multilaterate(ANCHORS.p_site, np.linalg.norm(ANCHORS.p_site - walk.p_truth_site[0], axis=1),
+                        height_m=cfg.height_m)
+    state = rls.initial_state(0.0, fix)
+    tracker = RlsTracker(rls, state)
+    for k in range(len(meas)):
+        args = (float(meas.t_s[k]), int(meas.anchor_idx[k]), float(meas.range_m[k]), float(meas.sigma_m[k]))
+        state, _ = rls.update(state, *args)
+        tracker.update(*args)
+        np.testing.assert_array_equal(tracker.position(), rls.position(state))
+        np.testing.assert_array_equal(tracker.cov_site(), rls.cov_site(state))
+        got = tracker.state()
+        assert got.t_s == state.t_s and got.gate_rejects == state.gate_rejects
+        assert got.conditioning == state.conditioning
+    with pytest.raises(InputError, match="sigma_m"):
+        tracker.update(float(meas.t_s[-1]) + 0.01, int(meas.anchor_idx[-1]), float(meas.range_m[-1]), 0.0)
+
+
 def test_condition_arrays_matches_the_stepwise_conditioner():
     from fusion.conditioning import REASONS, condition_arrays
 
