@@ -1,0 +1,163 @@
+"""The RLS of many tags at once: every tag's state in arrays, one range of each of several tags per step, eqs. 3-5
+in numpy over the tags (:mod:`fusion.rls` has the scalar filter and the equations).
+
+A live gateway carries tens of tags; their ranges come interleaved, so a batch of lines holds about one range of
+each. :class:`RlsBank` takes such a round in one call: the predict, the linearised range, the innovation gate (with
+its per-anchor reject counts and the widening on a lost track) and the update, each one array operation over the
+tags of the round. The range conditioning in front (:mod:`fusion.conditioning`: a few tuple operations per range) stays
+per tag. The arithmetic is the scalar filter's, operation for operation: the tests hold the two to the same states.
+
+All tags of a bank share the anchors and the options of one :class:`~fusion.rls.RlsConfig` but for the height:
+each slot is 3-D or 2-D at its own constant known height (a height profile is for recorded walks and takes the
+scalar filter).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fusion.rls import Rls, RlsState
+from fusion.types import Anchors
+
+_MIN_DISTANCE_M = 1e-9  # as fusion.rls: below it the range's direction is undefined
+
+
+class RlsBank:
+    """Slots of RLS states (``add``), updated a round at a time (``update``). Shapes: x (K, 3) m, site frame (z 0 in
+    2-D mode); p (K, 6) m^2, the covariance's upper triangle (xx, xy, xz, yy, yz, zz); t (K,) s."""
+
+    def __init__(self, rls: Rls, *, capacity: int = 16) -> None:
+        self._rls = rls
+        self._config = dataclasses.replace(rls.config, height_m=None, height_profile=None)
+        self.anchors: Anchors = rls.anchors
+        self._a_xyz = np.asarray(rls.anchors.p_site, dtype=np.float64)
+        self._conditioner = rls._conditioner
+        self._n = 0
+        self._cond: list = []
+        self._grow(max(capacity, 1))
+
+    def _grow(self, capacity: int) -> None:
+        def more(a: NDArray | None, shape: tuple[int, ...], dtype: type) -> NDArray:
+            out = np.zeros((capacity, *shape), dtype=dtype)
+            if a is not None:
+                out[: self._n] = a[: self._n]
+            return out
+
+        old = getattr(self, "x", None) is not None
+        self.x = more(self.x if old else None, (3,), np.float64)
+        self.p = more(self.p if old else None, (6,), np.float64)
+        self.t = more(self.t if old else None, (), np.float64)
+        self.z_m = more(self.z_m if old else None, (), np.float64)
+        self.planar = more(self.planar if old else None, (), np.bool_)
+        self.counts = more(self.counts if old else None, (len(self.anchors),), np.int64)
+
+    def __len__(self) -> int:
+        return self._n
+
+    def add(self, rls: Rls, state: RlsState) -> int:
+        """A tag's slot, starting from ``state`` of ``rls`` (same anchors and options as the bank's but for a
+        constant height). ValueError for another configuration or a height profile."""
+        if rls.anchors.ids != self.anchors.ids or not np.array_equal(rls.anchors.p_site, self._a_xyz):
+            raise ValueError("a tag of an RlsBank must have the bank's anchors")
+        if rls.config.height_profile is not None:
+            raise ValueError("an RlsBank slot has a constant height; a height profile takes the scalar RLS")
+        if dataclasses.replace(rls.config, height_m=None) != self._config:
+            raise ValueError("a tag of an RlsBank must have the bank's RLS options (its height apart)")
+        if self._n == len(self.t):
+            self._grow(2 * len(self.t))
+        k = self._n
+        c = 0.5 * (state.cov + state.cov.T)
+        planar = rls.dim == 2
+        self.planar[k] = planar
+        self.z_m[k] = (rls.config.height_m or 0.0) if planar else 0.0
+        if planar:
+            self.x[k] = (state.x[0], state.x[1], 0.0)
+            self.p[k] = (c[0, 0], c[0, 1], 0.0, c[1, 1], 0.0, 0.0)
+        else:
+            self.x[k] = state.x
+            self.p[k] = (c[0, 0], c[0, 1], c[0, 2], c[1, 1], c[1, 2], c[2, 2])
+        self.t[k] = state.t_s
+        self.counts[k] = list(state.gate_rejects) or 0
+        self._cond.append(state.conditioning)
+        self._n += 1
+        return k
+
+    def update(self, slots: NDArray[np.int64], t_s: NDArray[np.float64], anchor_idx: NDArray[np.int64],
+               range_m: NDArray[np.float64], sigma_m: NDArray[np.float64]) -> None:
+        """One range for each of ``slots`` (distinct), all (M,): predict each to its ``t_s``, then take the range
+        as the scalar filter does. ValueError for repeated slots or a sigma that is not > 0 on a range taken."""
+        s = np.asarray(slots, dtype=np.int64)
+        if len(np.unique(s)) != len(s):
+            raise ValueError("RlsBank.update takes one range per slot")
+        t = np.asarray(t_s, dtype=np.float64)
+        idx = np.asarray(anchor_idx, dtype=np.int64)
+        z = np.empty(len(s))
+        for j, (k, tj, i, r) in enumerate(zip(s.tolist(), t.tolist(), idx.tolist(), np.asarray(range_m).tolist())):
+            self._cond[k], cond = self._conditioner.step(self._cond[k], tj, i, r)
+            z[j] = np.nan if cond.range_m is None else cond.range_m
+        var = np.asarray(sigma_m, dtype=np.float64) ** 2
+        ok = ~np.isnan(z)
+        if np.any(ok & ~(var > 0)):
+            raise ValueError("sigma_m must be positive")
+        self._sweep(s, t, idx, z, var, ok)
+
+    def _sweep(self, s: NDArray[np.int64], t: NDArray[np.float64], idx: NDArray[np.int64], z: NDArray[np.float64],
+               var: NDArray[np.float64], ok: NDArray[np.bool_]) -> None:
+        cfg = self._config
+        planar, zt = self.planar[s], self.z_m[s]
+        x0, x1, x2 = (self.x[s, j] for j in range(3))
+        a, b, c, d, e, f = (self.p[s, j] for j in range(6))
+        t_prev = self.t[s]
+        q = np.where(t > t_prev, cfg.process_psd_m2_s * (t - t_prev), 0.0)
+        a, d = a + q, d + q
+        f = np.where(planar, f, f + q)
+        t_prev = np.maximum(t, t_prev)
+        ax, ay, az = (self._a_xyz[idx, j] for j in range(3))
+        dx, dy, dz = x0 - ax, x1 - ay, np.where(planar, zt, x2) - az
+        dist = np.sqrt(dx * dx + dy * dy + dz * dz)
+        small = dist < _MIN_DISTANCE_M
+        safe = np.where(small, 1.0, dist)
+        h0 = np.where(small, 1.0, dx / safe)
+        h1 = np.where(small, 0.0, dy / safe)
+        h2 = np.where(small | planar, 0.0, dz / safe)
+        innov = np.where(ok, z - dist, 0.0)
+        u0, u1, u2 = a * h0 + b * h1 + c * h2, b * h0 + d * h1 + e * h2, c * h0 + e * h1 + f * h2
+        sv = h0 * u0 + h1 * u1 + h2 * u2 + var
+        count = self.counts[s, idx]
+        gated = np.zeros(len(s), dtype=bool)
+        if cfg.gate_sigma is not None:
+            miss = ok & (np.abs(innov) > cfg.gate_sigma * np.sqrt(sv))
+            gated = miss & (count + 1 < cfg.max_gate_rejects)
+            widen = miss & ~gated  # lost track: widen by the miss (see fusion.rls)
+            if widen.any():
+                w = np.where(widen, np.maximum(cfg.init_sigma_m**2, innov * innov), 0.0)
+                a, d = np.where(widen, a + w, a), np.where(widen, d + w, d)
+                f = np.where(widen & ~planar, f + w, f)
+                u0, u1, u2 = a * h0 + b * h1 + c * h2, b * h0 + d * h1 + e * h2, c * h0 + e * h1 + f * h2
+                sv = h0 * u0 + h1 * u1 + h2 * u2 + var
+        take = ok & ~gated
+        k0, k1, k2 = (np.where(take, u / sv, 0.0) for u in (u0, u1, u2))
+        self.x[s, 0], self.x[s, 1], self.x[s, 2] = x0 + k0 * innov, x1 + k1 * innov, x2 + k2 * innov
+        new_p = (a - k0 * u0, b - k0 * u1, c - k0 * u2, d - k1 * u1, e - k1 * u2, f - k2 * u2)
+        for j, v in enumerate(new_p):
+            self.p[s, j] = v
+        self.t[s] = t_prev
+        self.counts[s, idx] = np.where(gated, count + 1, np.where(take, 0, count))
+
+    def positions(self, slots: NDArray[np.int64]) -> NDArray[np.float64]:
+        """(M, 3) m, site frame (z the known height in 2-D mode)."""
+        s = np.asarray(slots, dtype=np.int64)
+        p = self.x[s].copy()
+        p[:, 2] = np.where(self.planar[s], self.z_m[s], p[:, 2])
+        return p
+
+    def cov_diag(self, slots: NDArray[np.int64]) -> NDArray[np.float64]:
+        """(M, 3) the covariance's diagonal, m^2 (z 0 in 2-D mode)."""
+        return self.p[np.asarray(slots, dtype=np.int64)][:, [0, 3, 5]].copy()
+
+    def cov_site(self, slot: int) -> NDArray[np.float64]:
+        a, b, c, d, e, f = self.p[slot].tolist()
+        return np.array([[a, b, c], [b, d, e], [c, e, f]])
