@@ -63,7 +63,7 @@ from app.live.pipeline import TagUpdate
 from app.live.secondary import SecondaryBudget
 from app.live.serial_reader import SerialReader
 from app.live.session import PortSpec, build_routed_session, build_session
-from app.live.wiring import estimator_factory, load_corrector, smoother_factory
+from app.live.wiring import banked_estimator_factory, estimator_factory, load_corrector, smoother_factory
 from calib.protocol import with_checksum
 from calib.recording import RecordingWriter, iter_recording
 from calib.site import Site, TagSpec
@@ -323,7 +323,8 @@ def run_multi_once(*, seconds: float, n_tags: int, n_anchors: int, rate_hz: floa
 
         specs = [PortSpec(lab, lab.removeprefix("anchor-") if anchor_ports else "") for lab in labels]
         session = build_routed_session(specs, site=site, corrector=load_corrector(model),
-                                       estimator_factory=estimator_factory(site),
+                                       estimator_factory=banked_estimator_factory(site),
+                                       raw_estimator_factory=estimator_factory(site),
                                        smoother_factory=smoother_factory(site) if smoother else None,
                                        secondary_budget=SecondaryBudget(), make_source=make_source,
                                        out=Path(tmp) / "bench.csv", sinks=[measure],

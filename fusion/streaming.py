@@ -11,12 +11,14 @@ import logging
 import math
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Sequence
 
 import numpy as np
 
 from fusion.estimator import StreamFix
 from fusion.multilateration import Fix, initial_fix
-from fusion.rls import Rls, RlsTracker
+from fusion.rls import Rls, RlsState, RlsTracker
+from fusion.rls_bank import RlsBank
 from fusion.smoother import FixedLagSmoother, SmootherConfig
 from fusion.types import MIN_EPOCH_STEP_S, Anchors, Height, RangeMeasurements, epoch_span_s
 
@@ -125,6 +127,51 @@ class RlsStream:
         else:
             tracker.update(t_s, anchor_idx, range_m, sigma_m)
         return StreamFix(tracker.t_s, tracker.position(), tracker.cov_site())
+
+    def state(self) -> RlsState | None:
+        """The filter's state once started, else None."""
+        return None if self._tracker is None else self._tracker.state()
+
+
+class BankedRlsStream:
+    """:class:`RlsStream` for one of many tags: the start is its own (the same buffer and fix), then the state lives
+    in a slot of an :class:`~fusion.rls_bank.RlsBank` the tags share, so that :meth:`update_many` takes one range
+    of each of several tags in one numpy step. The estimates are RlsStream's, range for range."""
+
+    def __init__(self, rls: Rls, bank: RlsBank) -> None:
+        self._rls = rls
+        self._bank = bank
+        self._start: RlsStream | None = RlsStream(rls)
+        self._slot: int | None = None
+
+    def update(self, t_s: float, anchor_idx: int, range_m: float, sigma_m: float,
+               prior: StreamFix | None = None) -> StreamFix | None:
+        return self.update_many([self], [t_s], [anchor_idx], [range_m], [sigma_m])[0]
+
+    @staticmethod
+    def update_many(streams: Sequence["BankedRlsStream"], t_s: Sequence[float], anchor_idx: Sequence[int],
+                    range_m: Sequence[float], sigma_m: Sequence[float]) -> list[StreamFix | None]:
+        """One range for each of ``streams`` (distinct tags), in one step per bank for the tags started."""
+        out: list[StreamFix | None] = [None] * len(streams)
+        rows: dict[int, list[int]] = {}  # id of a bank -> rows of its started tags
+        for j, st in enumerate(streams):
+            if st._start is not None:
+                out[j] = st._start.update(t_s[j], anchor_idx[j], range_m[j], sigma_m[j])
+                state = st._start.state()
+                if state is not None:  # started: from now on in the bank
+                    st._slot = st._bank.add(st._rls, state)
+                    st._start = None
+            else:
+                rows.setdefault(id(st._bank), []).append(j)
+        for js in rows.values():
+            bank = streams[js[0]]._bank
+            slots = np.array([streams[j]._slot for j in js], dtype=np.int64)
+            bank.update(slots, np.array([t_s[j] for j in js]), np.array([anchor_idx[j] for j in js]),
+                        np.array([range_m[j] for j in js]), np.array([sigma_m[j] for j in js]))
+            pos = bank.positions(slots)
+            for row, (j, k) in enumerate(zip(js, slots.tolist())):
+                out[j] = StreamFix(float(bank.t[k]), pos[row], bank.cov_site(k))
+        return out
 
 
 class FixedLagStream:

@@ -23,10 +23,10 @@ from app.live.router import RoutedSecondary, route
 from app.live.secondary import SecondaryBudget
 from app.live.serial_reader import ReceivedLine
 from app.live.session import PortSpec, build_routed_session
-from app.live.wiring import estimator_factory
+from app.live.wiring import banked_estimator_factory, estimator_factory
 from calib.protocol import parse_line, with_checksum
 from calib.recording import iter_recording
-from calib.site import Site
+from calib.site import Site, TagSpec
 from calib.trajectory import read_trajectory
 
 
@@ -48,14 +48,14 @@ def _site(offsets: dict[str, float] | None = None) -> Site:
     return Site({a: np.array(p) for a, p in ANCHORS_3.items()}, range_offsets_m=offsets or {})
 
 
-def _session(site: Site, ports: list[PortSpec], sink, **kw):  # type: ignore[no-untyped-def]
+def _session(site: Site, ports: list[PortSpec], sink, factory=estimator_factory, **kw):  # type: ignore[no-untyped-def]
     queues: list[queue.Queue] = []
 
     def make_source(spec: PortSpec, q: queue.Queue) -> _NoSource:
         queues.append(q)
         return _NoSource()
 
-    s = build_routed_session(ports, site=site, corrector=PassThroughCorrector(), estimator_factory=estimator_factory(site),
+    s = build_routed_session(ports, site=site, corrector=PassThroughCorrector(), estimator_factory=factory(site),
                              make_source=make_source, sinks=[sink], **kw)
     return s, queues[0]
 
@@ -104,6 +104,29 @@ def test_gateway_lines_make_a_pipeline_per_tag_on_its_first_line_with_its_own_es
     for tag, w in walks.items():
         est = np.array([u.estimate.p_tag_site for u in updates if u.tag == tag and u.estimate is not None])
         assert np.abs(est[-1, :2] - w.p_site[-1, :2]).max() < 0.3
+
+
+def test_the_banked_rls_gives_every_tag_the_scalar_estimates_a_round_at_a_time():
+    site = Site({a: np.array(p) for a, p in ANCHORS_3.items()}, tags={"P1": TagSpec(1.1), "P3": TagSpec(1.3)})
+    walks = [synthetic_walk(minutes=0.1, seed=k) for k in range(4)]
+    batch = []
+    for j in range(len(walks[0].lines)):
+        for k, w in enumerate(walks):
+            fields = w.lines[j].split(b"*")[0].decode().split(",")
+            batch.append(_line(with_checksum(",".join(["T", fields[1], f"P{k + 1}"] + fields[2:])).encode(),
+                               100.0 + w.line_t_s[j] + 1e-4 * k))
+    got = {}
+    for factory in (estimator_factory, banked_estimator_factory):
+        updates: list[TagUpdate] = []
+        session, _ = _session(site, [PortSpec("G")], updates.append, factory=factory)
+        for i in range(0, len(batch), 37):  # batches holding several rounds, cut anywhere
+            session.router.process_batch(batch[i:i + 37])
+        got[factory] = {(u.tag, u.reading.t_dev_ms): (u.estimate.t_host_s, *u.estimate.p_tag_site, *u.estimate.cov_site)
+                        for u in updates if u.estimate is not None}
+    assert len(got[estimator_factory]) == 4 * (len(walks[0].lines) - 5)
+    assert got[banked_estimator_factory].keys() == got[estimator_factory].keys()
+    for key, want in got[estimator_factory].items():
+        np.testing.assert_allclose(got[banked_estimator_factory][key], want, rtol=0, atol=1e-12)
 
 
 def test_host_times_of_one_tag_from_two_ports_are_made_non_decreasing():

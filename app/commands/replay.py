@@ -23,7 +23,7 @@ from app.live.replay import (
     recording_anchor,
 )
 from app.live.session import PortSpec, build_routed_session, format_summary, run_until, tag_names
-from app.live.wiring import estimator_factory, load_corrector, smoother_factory
+from app.live.wiring import banked_estimator_factory, estimator_factory, load_corrector, smoother_factory
 from calib.errors import InputError, OlucError
 from calib.site import read_site
 
@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     t0_s = min(lines[0].t_host_s for _, lines in recordings)
     site = read_site(args.site)
     corrector = load_corrector(args.model)
-    factory = estimator_factory(site)
+    factory = banked_estimator_factory(site)  # the tags' RLS a round at a time (fusion.rls_bank)
     n_tag_ports = sum(1 for p, _ in recordings if not recording_anchor(p))
     labels = iter(tag_names(site, max(n_tag_ports, 1)))
     specs = []
@@ -87,7 +87,8 @@ def run(args: argparse.Namespace) -> int:
 
     session = build_routed_session(specs, site=site, corrector=corrector, estimator_factory=factory,
                                    smoother_factory=None if args.no_smoother else smoother_factory(site),
-                                   make_source=make_source, out=args.out, viewer=viewer)
+                                   make_source=make_source, raw_estimator_factory=estimator_factory(site),
+                                   out=args.out, viewer=viewer)
     for (path, lines), source in zip(recordings, sources):
         how = f"through {source.reader.port}" if isinstance(source, PtyReplaySource) else "directly"
         print(f"oluc replay: {len(lines)} lines of {path} at {speed:g}x, {how}", file=sys.stderr)

@@ -42,7 +42,7 @@ from app.live.session import (
     run_until,
     tag_names,
 )
-from app.live.wiring import estimator_factory, load_corrector, smoother_factory
+from app.live.wiring import banked_estimator_factory, estimator_factory, load_corrector, smoother_factory
 from calib.errors import InputError
 from calib.mcapfile import McapTrajectoryWriter
 from calib.recording import RecordingWriter
@@ -125,7 +125,7 @@ def _track(args: argparse.Namespace, ports: list[str]) -> int:
         if anchor not in site.anchors:
             raise InputError(f"--anchor-port {anchor}: the site has no anchor {anchor!r}", path=args.site)
     corrector = load_corrector(args.model)
-    factory = estimator_factory(site)
+    factory = banked_estimator_factory(site)  # the tags' RLS a round at a time (fusion.rls_bank)
     specs = [PortSpec(t) for t in tag_names(site, len(args.port))]
     specs += [PortSpec(f"{ANCHOR_LABEL}{a}", anchor=a) for a, _ in args.anchor_port]
     port_of = dict(zip((s.label for s in specs), ports))
@@ -152,7 +152,7 @@ def _track(args: argparse.Namespace, ports: list[str]) -> int:
     session = build_routed_session(
         specs, site=site, corrector=corrector, estimator_factory=factory,
         smoother_factory=None if args.no_smoother else smoother_factory(site), secondary_budget=SecondaryBudget(),
-        make_source=make_source, out=args.out,
+        make_source=make_source, raw_estimator_factory=estimator_factory(site), out=args.out,
         viewer=viewer, sinks=sinks, closers=closers, statuses=statuses,
     )
     for spec in specs:

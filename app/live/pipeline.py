@@ -233,6 +233,17 @@ class _Secondary:
         return self.update.line.t_rx_perf_s
 
 
+@dataclass(frozen=True, slots=True)
+class Prepared:
+    """A line between :meth:`TagPipeline.prepare` and :meth:`TagPipeline.finish`: its corrected range (the site's
+    offset subtracted) and whether the estimators can take it."""
+
+    line: ReceivedLine
+    reading: Reading
+    corrected: RangeMeasurement
+    usable: bool
+
+
 class TagPipeline:
     """Processes one tag's lines from ``lines`` on a worker thread (``start``/``stop``), or synchronously
     (``process``). ``source`` reports the line source's counters (lines received, drops, connects) for the stats."""
@@ -349,13 +360,30 @@ class TagPipeline:
                           range_m: float, sigma_m: float) -> TagUpdate:
         """A good line (counted by :meth:`anchor_position`) and its correction through the estimators; the site's
         range offset of its anchor is subtracted from the corrected range here."""
+        prep = self.prepare(line, reading, p_anchor, p_los, range_m, sigma_m)
+        return self.finish(prep, self._estimator.update(prep.corrected) if prep.usable else None)
+
+    @property
+    def estimator(self) -> Estimator:
+        """The estimator on corrected ranges (the OLUC estimate)."""
+        return self._estimator
+
+    def prepare(self, line: ReceivedLine, reading: Reading, p_anchor: NDArray[np.float64], p_los: float,
+                range_m: float, sigma_m: float) -> Prepared:
+        """A corrected line before its estimate: the site's range offset subtracted, whether it is usable. Then
+        :meth:`finish` with the estimate of ``estimator`` on ``corrected`` (None where not usable), which a caller
+        holding many tags may compute for several at once."""
         range_m -= self._offsets_m.get(reading.anchor, 0.0)
-        estimate = None
         usable = math.isfinite(range_m) and math.isfinite(sigma_m) and sigma_m > 0.0 and math.isfinite(p_los)
         corrected = RangeMeasurement(line.t_host_s, reading.anchor, p_anchor, range_m, sigma_m, p_los)
-        if usable:
-            estimate = self._estimator.update(corrected)
-        elif not self._uncorrectable_warned:
+        return Prepared(line, reading, corrected, usable)
+
+    def finish(self, prep: Prepared, estimate: PositionEstimate | None) -> TagUpdate:
+        """The rest of a line's work once its estimate is made: the raw-range estimate, the counts, the outputs,
+        then the secondary estimators."""
+        line, reading, corrected, usable = prep.line, prep.reading, prep.corrected, prep.usable
+        p_anchor, p_los, range_m, sigma_m = corrected.p_anchor_site, corrected.p_los, corrected.range_m, corrected.sigma_m
+        if not usable and not self._uncorrectable_warned:
             self._uncorrectable_warned = True
             log.warning("%s: model %s cannot correct a %s line (a feature it needs is missing, e.g. FP power); "
                         "such ranges feed only the raw estimate", self.tag, self._corrector.name, reading.kind)

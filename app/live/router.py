@@ -33,7 +33,7 @@ from typing import Callable
 import numpy as np
 
 from app.live._throttle import Throttle
-from app.live.pipeline import Corrector, TagPipeline, _Secondary
+from app.live.pipeline import Corrector, PositionEstimate, Prepared, TagPipeline, _Secondary
 from app.live.serial_reader import ReceivedLine
 from calib.protocol import BadLine, Banner, Reading, parse_line
 
@@ -170,14 +170,45 @@ class TagRouter:
             anchor=np.array([r.anchor for _, _, r, _ in todo], dtype=object),
             measured={m: np.array([d[m] for d in measured], dtype=np.float64) for m in measured[0]})
         p_los, range_m, sigma_m = (np.asarray(a, dtype=np.float64).tolist() for a in (c.p_los, c.range_m, c.sigma_m))
-        for i, (pipeline, line, reading, p_anchor) in enumerate(todo):
+        preps = [(pipeline, pipeline.prepare(line, reading, p_anchor, p_los[i], range_m[i], sigma_m[i]))
+                 for i, (pipeline, line, reading, p_anchor) in enumerate(todo)]
+        # Rounds: the k-th line of each tag in the batch. A round's tags are distinct, so their estimators that can
+        # (the banked RLS) take it in one step; each tag's lines stay in their order.
+        seen: Counter[str] = Counter()
+        rounds: dict[int, list[int]] = {}
+        for i, (pipeline, _) in enumerate(preps):
+            rounds.setdefault(seen[pipeline.tag], []).append(i)
+            seen[pipeline.tag] += 1
+        for items in rounds.values():
+            self._run_round([preps[i] for i in items])
+
+    def _run_round(self, preps: list[tuple[TagPipeline, Prepared]]) -> None:
+        estimates: dict[int, PositionEstimate | None] = {}
+        together = [j for j, (p, prep) in enumerate(preps) if prep.usable and getattr(p.estimator, "batched",
+                                                                                       lambda: False)()]
+        if together:
+            ests = [preps[j][0].estimator for j in together]
             try:
-                pipeline.process_corrected(line, reading, p_anchor, p_los[i], range_m[i], sigma_m[i])
+                made = type(ests[0]).update_many(ests, [preps[j][1].corrected for j in together])  # type: ignore
+                estimates.update(zip(together, made))
+            except Exception:  # counted; the round's lines still reach the outputs, without an estimate
+                self._failed(preps[together[0]][0].tag, len(together))
+                estimates.update((j, None) for j in together)
+        for j, (pipeline, prep) in enumerate(preps):
+            try:
+                if j in estimates:
+                    est = estimates[j]
+                else:
+                    est = pipeline.estimator.update(prep.corrected) if prep.usable else None
+                pipeline.finish(prep, est)
             except Exception:  # a bug in an estimator must not end tracking, nor the other tags'
-                with self._lock:
-                    self.errors += 1
-                if self._error_log.tick() is not None:
-                    log.exception("%s: processing a line failed", pipeline.tag)
+                self._failed(pipeline.tag, 1)
+
+    def _failed(self, tag: str, n: int) -> None:
+        with self._lock:
+            self.errors += n
+        if self._error_log.tick() is not None:
+            log.exception("%s: processing a line failed", tag)
 
     # -- thread ----------------------------------------------------------------------------------------------------
 

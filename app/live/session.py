@@ -324,6 +324,7 @@ def build_routed_session(
     smoother_factory: SmootherFactory | None = None,
     secondary_budget: SecondaryBudget | None = None,
     make_source: PortSourceFactory,
+    raw_estimator_factory: EstimatorFactory | None = None,
     out: str | Path | None = None,
     viewer: LiveViewer | None = None,
     sinks: Sequence[Sink] = (),
@@ -334,7 +335,8 @@ def build_routed_session(
     stale_after_s: float = 10.0,
 ) -> LiveSession:
     """Every port into one queue, one :class:`~app.live.router.TagRouter`, a pipeline per tag as it appears (its
-    own estimators and smoother), the site's ``[range_offsets_m]`` applied. With ``secondary_budget`` the secondary
+    own estimators and smoother), the site's ``[range_offsets_m]`` applied. ``raw_estimator_factory`` (default
+    ``estimator_factory``) makes the raw-range estimators. With ``secondary_budget`` the secondary
     estimators of all tags share one worker within it; without (replay) they run on the router's thread. Outputs
     as :func:`build_session`."""
     all_sinks, all_closers, all_statuses = _outputs(out, smoother_factory is not None, viewer, sinks, closers,
@@ -359,7 +361,7 @@ def build_routed_session(
 
         pipeline = TagPipeline(
             tag, queue.Queue(), site=site, corrector=corrector, estimator=estimator_factory(tag),
-            raw_estimator=estimator_factory(tag),
+            raw_estimator=(raw_estimator_factory or estimator_factory)(tag),
             smoother=None if smoother_factory is None else smoother_factory(tag),
             secondary_submit=submit, range_offsets_m=offsets, sinks=all_sinks,
             source=lambda: SourceCounters(lines=router.lines_of(tag), connects=1, connected=True),

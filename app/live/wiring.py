@@ -6,7 +6,7 @@ from __future__ import annotations
 import logging
 import threading
 from pathlib import Path
-from typing import Callable, Mapping
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -26,6 +26,9 @@ from calib.site import Site
 from fusion.estimator import EstimatorOptions, StreamFix, StreamingEstimator, choose_height
 from fusion.estimators import LIVE_ESTIMATOR, LIVE_SMOOTHER, get_estimator
 from fusion.localize import site_anchors
+from fusion.rls import Rls
+from fusion.rls_bank import RlsBank
+from fusion.streaming import BankedRlsStream
 from fusion.types import Anchors
 from models.artifact import load_model
 from models.cascade import CascadeModel
@@ -81,6 +84,21 @@ class LiveEstimator:
         self.stream = stream
         self._index = {a: i for i, a in enumerate(anchors.ids)}
 
+    def batched(self) -> bool:
+        """Whether :meth:`update_many` takes this tag's ranges together with other tags' in one step."""
+        return isinstance(self.stream, BankedRlsStream)
+
+    @staticmethod
+    def update_many(estimators: Sequence["LiveEstimator"], ms: Sequence[RangeMeasurement],
+                    ) -> list[PositionEstimate | None]:
+        """One measurement for each of ``estimators`` (distinct tags, all :meth:`batched`), in one step."""
+        fixes = BankedRlsStream.update_many(
+            [e.stream for e in estimators],  # type: ignore[misc]
+            [m.t_host_s for m in ms], [e._index[m.anchor] for e, m in zip(estimators, ms)],
+            [m.range_m for m in ms], [m.sigma_m for m in ms])
+        return [None if f is None else PositionEstimate(f.t_s, f.p_tag_site, np.diag(f.cov_site).copy())
+                for f in fixes]
+
     def update(self, m: RangeMeasurement, prior: PositionEstimate | None = None) -> PositionEstimate | None:
         start = None
         if prior is not None:
@@ -107,6 +125,22 @@ def estimator_factory(site: Site, method: str = LIVE_ESTIMATOR) -> EstimatorFact
     """Per tag, a fresh streaming estimator on ``site`` (the RLS; 2-D at the tag's height where the site gives
     one)."""
     return _factory(site, method)
+
+
+def banked_estimator_factory(site: Site) -> EstimatorFactory:
+    """Per tag, the live RLS with its state in one :class:`~fusion.rls_bank.RlsBank` all tags share, so that the
+    router takes a round of many tags' ranges in one numpy step (:meth:`LiveEstimator.update_many`); the estimates
+    are :func:`estimator_factory`'s."""
+    anchors = site_anchors(site)
+    banks: dict[str, RlsBank] = {}  # one bank for every tag (2-D tags at their own heights, 3-D ones apart)
+
+    def make(tag: str) -> LiveEstimator:
+        options = EstimatorOptions(height=choose_height(site_height_m=site.tag_height_m(tag), tag=tag))
+        rls = Rls(anchors, config=options.rls_config())
+        bank = banks.setdefault(f"{rls.dim}", RlsBank(rls))
+        return LiveEstimator(BankedRlsStream(rls, bank), anchors)
+
+    return make
 
 
 def smoother_factory(site: Site, method: str = LIVE_SMOOTHER) -> SmootherFactory:
