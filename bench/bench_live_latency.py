@@ -61,7 +61,7 @@ from numpy.typing import NDArray
 
 from app.live.pipeline import TagUpdate
 from app.live.secondary import SecondaryBudget
-from app.live.serial_reader import SerialReader
+from app.live.serial_reader import ReceivedLine, SerialReader
 from app.live.session import PortSpec, build_routed_session, build_session
 from app.live.wiring import banked_estimator_factory, estimator_factory, load_corrector, smoother_factory
 from calib.protocol import with_checksum
@@ -71,17 +71,19 @@ from calib.site import Site, TagSpec
 TAG = "T1"
 
 
-def bench_site(n_anchors: int, n_tags: int = 1) -> Site:
-    """Anchors on the walls of a 10 m x 8 m room, 2.0-2.6 m high; the tags at 1.1 m (T1, or P1..PN for many)."""
+def bench_site(n_anchors: int, n_tags: int = 1, *, multi: bool = False) -> Site:
+    """Anchors on the walls of a 10 m x 8 m room, 2.0-2.6 m high; the tags at 1.1 m (T1, or P1..PN for many or
+    ``multi``)."""
     phi = 2.0 * math.pi * np.arange(n_anchors) / n_anchors
     anchors = {f"A{i + 1}": np.array([5.0 + 5.0 * math.cos(p), 4.0 + 4.0 * math.sin(p), 2.0 + 0.2 * (i % 4)])
                for i, p in enumerate(phi)}
-    tags = [TAG] if n_tags == 1 else multi_tag_ids(n_tags)
+    tags = [TAG] if n_tags == 1 and not multi else multi_tag_ids(n_tags)
     return Site(anchors, tags={t: TagSpec(1.1) for t in tags})
 
 
 def multi_tag_ids(n_tags: int) -> list[str]:
-    return [f"P{i + 1}" for i in range(n_tags)]
+    """B000, B001, ...: hex short addresses, as arduino-dw1000 prints a peer's, apart from the anchors' ids."""
+    return [f"{0xB000 + i:X}" for i in range(n_tags)]
 
 
 def gateway_lines(site: Site, seconds: float, rate_hz: float, seed: int, n_tags: int, *,
@@ -277,7 +279,7 @@ def run_multi_once(*, seconds: float, n_tags: int, n_anchors: int, rate_hz: floa
     """``n_tags`` tags through one gateway pty (T lines), or with ``anchor_ports`` through that many anchor-side
     ptys (arduino-dw1000 lines of anchors A1..An; the other anchors' lines are not sent), as ``oluc track`` runs
     them: the routed session, one shared secondary worker."""
-    site = bench_site(n_anchors, n_tags)
+    site = bench_site(n_anchors, n_tags, multi=True)
     lines = gateway_lines(site, seconds, rate_hz, seed, n_tags, arduino=anchor_ports > 0)
     ids = site.anchor_ids()
     per_line_anchor = [ids[(seq // n_tags) % len(ids)] for _, seq, _, _ in lines]
@@ -297,15 +299,18 @@ def run_multi_once(*, seconds: float, n_tags: int, n_anchors: int, rate_hz: floa
     smooth: list[tuple[int, float]] = []
     first_of_tag: dict[str, int] = {}
     lock = threading.Lock()
-    matched: dict[int, int] = {}  # id of a ReceivedLine -> line number
+    # id of a ReceivedLine -> (line number, the line): the line is kept, so that its id is not reused
+    matched: dict[int, tuple[int, ReceivedLine]] = {}
 
     def measure(u: TagUpdate) -> None:
         now = time.perf_counter()
         with lock:
-            k = matched.get(id(u.line))
-            if k is None:
+            hit = matched.get(id(u.line))
+            if hit is not None and hit[1] is u.line:
+                k = hit[0]
+            else:
                 k = pending[(u.line.tag, u.line.raw.rstrip(b"\r"))].popleft()
-                matched[id(u.line)] = k
+                matched[id(u.line)] = (k, u.line)
         if u.estimate is not None:
             est.append((k, now - t_due[k], u.latency_s))
             first_of_tag.setdefault(u.tag, k)
@@ -424,13 +429,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--target-p99-ms", type=float, default=10.0)
     ap.add_argument("--tags", type=int, default=1,
                     help="tags at once through one gateway pty (T lines), e.g. 50 for 4,000 lines/s (default 1)")
+    ap.add_argument("--gateway", action="store_true",
+                    help="even for one tag, T lines through the routed session (oluc track's path) rather than one "
+                         "tag's R lines through a pipeline of its own")
     ap.add_argument("--anchor-ports", type=int, default=0, metavar="K",
                     help="with --tags: K anchor-side ptys (arduino-dw1000 lines of anchors A1..AK) instead")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     if args.lines_per_s is not None:
         args.rate_hz = args.lines_per_s / args.anchors
-    if args.tags > 1 or args.anchor_ports:
+    if args.tags > 1 or args.anchor_ports or args.gateway:
         return _main_multi(args)
     runs = []
     load_before = os.getloadavg()[0]

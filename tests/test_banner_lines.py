@@ -52,7 +52,7 @@ def test_the_recording_readers_count_the_simulators_banner_apart(run):
 def test_replay_counts_the_banner_apart_from_bad_lines(run, capsys):
     assert main(["replay", str(run), "--site", str(run / "site.toml"), "--model", "raw", "--no-viewer",
                  "--speed", "inf", "--no-smoother", "--json"]) == 0
-    (tag,) = json.loads(capsys.readouterr().out)["tags"]
+    (tag,) = json.loads(capsys.readouterr().out)["tags"].values()
     assert tag["banners"] == 1 and "format" not in tag["bad"]
     assert tag["lines"] == tag["good"] + tag["n_bad"] + tag["banners"]
     assert main(["replay", str(run), "--site", str(run / "site.toml"), "--model", "raw", "--no-viewer",
