@@ -27,8 +27,9 @@ from calib.trajectory import read_trajectory
 def test_estimator(monkeypatch):
     """Both commands on the small test estimator, so these tests pin the live path and not fusion's numbers."""
     factory = lambda site: (lambda tag: LatestRangesLS())  # noqa: E731
-    monkeypatch.setattr(replay_cmd, "estimator_factory", factory)
-    monkeypatch.setattr(track_cmd, "estimator_factory", factory)
+    for cmd in (replay_cmd, track_cmd):  # the tags' estimators and their raw-range ones
+        monkeypatch.setattr(cmd, "estimator_factory", factory)
+        monkeypatch.setattr(cmd, "banked_estimator_factory", factory)
     # No smoother: --out then holds the per-range estimates, one per good line.
     monkeypatch.setattr(replay_cmd, "smoother_factory", lambda site: None)
     monkeypatch.setattr(track_cmd, "smoother_factory", lambda site: None)
