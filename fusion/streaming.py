@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import math
 from collections import deque
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from typing import Sequence
 
 import numpy as np
@@ -41,7 +41,11 @@ class StartBuffer:
     ranges alone, never on the thread's timing, so a run gives the same estimates however fast it is fed.
     """
 
-    def __init__(self, anchors: Anchors, *, height: Height, max_window_s: float, max_buffer_s: float = 10.0) -> None:
+    def __init__(self, anchors: Anchors, *, height: Height, max_window_s: float, max_buffer_s: float = 10.0,
+                 executor: Executor | None = None) -> None:
+        # executor: where the fix runs; None, a thread of its own (starting one costs the caller tens of ms on a
+        # loaded host, so many tags share one pool)
+        self._executor = executor
         self._anchors = anchors
         self._height = height
         self._max_window_s = max_window_s
@@ -83,9 +87,12 @@ class StartBuffer:
         if len({b[1] for b in self.items}) < self._need:
             return None  # the anchors that made up the number answered before the window
         snapshot = list(self.items)
-        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="live-start-fix")
-        self._job = pool.submit(self._fix, snapshot)
-        pool.shutdown(wait=False)  # the thread ends with the job
+        if self._executor is not None:
+            self._job = self._executor.submit(self._fix, snapshot)
+        else:
+            pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="live-start-fix")
+            self._job = pool.submit(self._fix, snapshot)
+            pool.shutdown(wait=False)  # the thread ends with the job
         self._job_items = len(snapshot)
         self._job_wait = len({b[1] for b in snapshot})
         self._since_job = 0
@@ -108,9 +115,10 @@ class RlsStream:
     by the filter's own rules.
     """
 
-    def __init__(self, rls: Rls) -> None:
+    def __init__(self, rls: Rls, *, executor: Executor | None = None) -> None:
         self._rls = rls
-        self._start = StartBuffer(rls.anchors, height=rls.height, max_window_s=rls.config.init_window_s)
+        self._start = StartBuffer(rls.anchors, height=rls.height, max_window_s=rls.config.init_window_s,
+                                  executor=executor)
         self._tracker: RlsTracker | None = None
 
     def update(self, t_s: float, anchor_idx: int, range_m: float, sigma_m: float,
@@ -138,10 +146,10 @@ class BankedRlsStream:
     in a slot of an :class:`~fusion.rls_bank.RlsBank` the tags share, so that :meth:`update_many` takes one range
     of each of several tags in one numpy step. The estimates are RlsStream's, range for range."""
 
-    def __init__(self, rls: Rls, bank: RlsBank) -> None:
+    def __init__(self, rls: Rls, bank: RlsBank, *, executor: Executor | None = None) -> None:
         self._rls = rls
         self._bank = bank
-        self._start: RlsStream | None = RlsStream(rls)
+        self._start: RlsStream | None = RlsStream(rls, executor=executor)
         self._slot: int | None = None
 
     def update(self, t_s: float, anchor_idx: int, range_m: float, sigma_m: float,

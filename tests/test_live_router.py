@@ -129,6 +129,21 @@ def test_the_banked_rls_gives_every_tag_the_scalar_estimates_a_round_at_a_time()
         np.testing.assert_allclose(got[banked_estimator_factory][key], want, rtol=0, atol=1e-12)
 
 
+def test_the_banked_tags_start_on_a_shared_pool_not_a_thread_each(monkeypatch):
+    started: list[str] = []
+    start = threading.Thread.start
+    monkeypatch.setattr(threading.Thread, "start", lambda self: (started.append(self.name), start(self))[1])
+    session, _ = _session(_site(), [PortSpec("G")], lambda u: None, factory=banked_estimator_factory)
+    walk = synthetic_walk(minutes=0.02, seed=1)
+    batch = [_line(with_checksum(",".join(["T", raw.split(b",")[1].decode(), f"P{k}"]
+                                          + raw.split(b"*")[0].decode().split(",")[2:])).encode(), 5.0 + t + 1e-3 * k)
+             for raw, t in zip(walk.lines, walk.line_t_s) for k in range(6)]
+    session.router.process_batch(batch)
+    assert sum(s.estimates > 0 for s in session.stats()) == 6  # every tag started
+    fix_threads = [n for n in started if n.startswith("live-start-fix")]
+    assert 1 <= len(fix_threads) <= 2, started
+
+
 def test_host_times_of_one_tag_from_two_ports_are_made_non_decreasing():
     updates: list[TagUpdate] = []
     session, _ = _session(_site(), [PortSpec("anchor-A1", "A1"), PortSpec("anchor-A2", "A2")], updates.append)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
@@ -35,7 +36,8 @@ from models.cascade import CascadeModel
 
 log = logging.getLogger(__name__)
 
-RAW_MODEL = "raw"  # ``--model raw``: no correction, every range taken as LoS
+RAW_MODEL = "raw"
+START_FIX_WORKERS = 2  # threads for the tags' start fixes (banked_estimator_factory)  # ``--model raw``: no correction, every range taken as LoS
 
 
 class CascadeCorrector:
@@ -132,13 +134,18 @@ def banked_estimator_factory(site: Site) -> EstimatorFactory:
     router takes a round of many tags' ranges in one numpy step (:meth:`LiveEstimator.update_many`); the estimates
     are :func:`estimator_factory`'s."""
     anchors = site_anchors(site)
-    banks: dict[str, RlsBank] = {}  # one bank for every tag (2-D tags at their own heights, 3-D ones apart)
+    banks: dict[int, RlsBank] = {}  # one bank for every tag (2-D tags at their own heights, 3-D ones apart)
+    # The tags' start fixes on one small pool: a thread started per tag held the router up to 30 ms each on a
+    # loaded host, with every line behind it.
+    pool = ThreadPoolExecutor(max_workers=START_FIX_WORKERS, thread_name_prefix="live-start-fix")
 
     def make(tag: str) -> LiveEstimator:
         options = EstimatorOptions(height=choose_height(site_height_m=site.tag_height_m(tag), tag=tag))
         rls = Rls(anchors, config=options.rls_config())
-        bank = banks.setdefault(f"{rls.dim}", RlsBank(rls))
-        return LiveEstimator(BankedRlsStream(rls, bank), anchors)
+        bank = banks.get(rls.dim)
+        if bank is None:
+            bank = banks[rls.dim] = RlsBank(rls)
+        return LiveEstimator(BankedRlsStream(rls, bank, executor=pool), anchors)
 
     return make
 
