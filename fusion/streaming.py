@@ -10,13 +10,15 @@ from __future__ import annotations
 import logging
 import math
 from collections import deque
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ThreadPoolExecutor
+from typing import Sequence
 
 import numpy as np
 
 from fusion.estimator import StreamFix
 from fusion.multilateration import Fix, initial_fix
-from fusion.rls import Rls, RlsState
+from fusion.rls import Rls, RlsState, RlsTracker
+from fusion.rls_bank import RlsBank
 from fusion.smoother import FixedLagSmoother, SmootherConfig
 from fusion.types import MIN_EPOCH_STEP_S, Anchors, Height, RangeMeasurements, epoch_span_s
 
@@ -39,7 +41,11 @@ class StartBuffer:
     ranges alone, never on the thread's timing, so a run gives the same estimates however fast it is fed.
     """
 
-    def __init__(self, anchors: Anchors, *, height: Height, max_window_s: float, max_buffer_s: float = 10.0) -> None:
+    def __init__(self, anchors: Anchors, *, height: Height, max_window_s: float, max_buffer_s: float = 10.0,
+                 executor: Executor | None = None) -> None:
+        # executor: where the fix runs; None, a thread of its own (starting one costs the caller tens of ms on a
+        # loaded host, so many tags share one pool)
+        self._executor = executor
         self._anchors = anchors
         self._height = height
         self._max_window_s = max_window_s
@@ -81,9 +87,12 @@ class StartBuffer:
         if len({b[1] for b in self.items}) < self._need:
             return None  # the anchors that made up the number answered before the window
         snapshot = list(self.items)
-        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="live-start-fix")
-        self._job = pool.submit(self._fix, snapshot)
-        pool.shutdown(wait=False)  # the thread ends with the job
+        if self._executor is not None:
+            self._job = self._executor.submit(self._fix, snapshot)
+        else:
+            pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="live-start-fix")
+            self._job = pool.submit(self._fix, snapshot)
+            pool.shutdown(wait=False)  # the thread ends with the job
         self._job_items = len(snapshot)
         self._job_wait = len({b[1] for b in snapshot})
         self._since_job = 0
@@ -106,25 +115,71 @@ class RlsStream:
     by the filter's own rules.
     """
 
-    def __init__(self, rls: Rls) -> None:
+    def __init__(self, rls: Rls, *, executor: Executor | None = None) -> None:
         self._rls = rls
-        self._start = StartBuffer(rls.anchors, height=rls.height, max_window_s=rls.config.init_window_s)
-        self._state: RlsState | None = None
+        self._start = StartBuffer(rls.anchors, height=rls.height, max_window_s=rls.config.init_window_s,
+                                  executor=executor)
+        self._tracker: RlsTracker | None = None
 
     def update(self, t_s: float, anchor_idx: int, range_m: float, sigma_m: float,
                prior: StreamFix | None = None) -> StreamFix | None:
-        if self._state is None:
+        tracker = self._tracker
+        if tracker is None:
             fix = self._start.add(t_s, anchor_idx, range_m, sigma_m)
             if fix is None:
                 return None
-            state = self._rls.initial_state(self._start.items[0][0], fix)
+            tracker = self._tracker = RlsTracker(self._rls, self._rls.initial_state(self._start.items[0][0], fix))
             for t, i, r, s in self._start.items:
-                state, _ = self._rls.update(state, t, i, r, s)
+                tracker.update(t, i, r, s)
             self._start.items.clear()
         else:
-            state, _ = self._rls.update(self._state, t_s, anchor_idx, range_m, sigma_m)
-        self._state = state
-        return StreamFix(state.t_s, self._rls.position(state), self._rls.cov_site(state))
+            tracker.update(t_s, anchor_idx, range_m, sigma_m)
+        return StreamFix(tracker.t_s, tracker.position(), tracker.cov_site())
+
+    def state(self) -> RlsState | None:
+        """The filter's state once started, else None."""
+        return None if self._tracker is None else self._tracker.state()
+
+
+class BankedRlsStream:
+    """:class:`RlsStream` for one of many tags: the start is its own (the same buffer and fix), then the state lives
+    in a slot of an :class:`~fusion.rls_bank.RlsBank` the tags share, so that :meth:`update_many` takes one range
+    of each of several tags in one numpy step. The estimates are RlsStream's, range for range."""
+
+    def __init__(self, rls: Rls, bank: RlsBank, *, executor: Executor | None = None) -> None:
+        self._rls = rls
+        self._bank = bank
+        self._start: RlsStream | None = RlsStream(rls, executor=executor)
+        self._slot: int | None = None
+
+    def update(self, t_s: float, anchor_idx: int, range_m: float, sigma_m: float,
+               prior: StreamFix | None = None) -> StreamFix | None:
+        return self.update_many([self], [t_s], [anchor_idx], [range_m], [sigma_m])[0]
+
+    @staticmethod
+    def update_many(streams: Sequence["BankedRlsStream"], t_s: Sequence[float], anchor_idx: Sequence[int],
+                    range_m: Sequence[float], sigma_m: Sequence[float]) -> list[StreamFix | None]:
+        """One range for each of ``streams`` (distinct tags), in one step per bank for the tags started."""
+        out: list[StreamFix | None] = [None] * len(streams)
+        rows: dict[int, list[int]] = {}  # id of a bank -> rows of its started tags
+        for j, st in enumerate(streams):
+            if st._start is not None:
+                out[j] = st._start.update(t_s[j], anchor_idx[j], range_m[j], sigma_m[j])
+                state = st._start.state()
+                if state is not None:  # started: from now on in the bank
+                    st._slot = st._bank.add(st._rls, state)
+                    st._start = None
+            else:
+                rows.setdefault(id(st._bank), []).append(j)
+        for js in rows.values():
+            bank = streams[js[0]]._bank
+            slots = np.array([streams[j]._slot for j in js], dtype=np.int64)
+            bank.update(slots, np.array([t_s[j] for j in js]), np.array([anchor_idx[j] for j in js]),
+                        np.array([range_m[j] for j in js]), np.array([sigma_m[j] for j in js]))
+            pos = bank.positions(slots)
+            for row, (j, k) in enumerate(zip(js, slots.tolist())):
+                out[j] = StreamFix(float(bank.t[k]), pos[row], bank.cov_site(k))
+        return out
 
 
 class FixedLagStream:

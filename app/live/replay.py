@@ -8,13 +8,16 @@
 
 from __future__ import annotations
 
+import heapq
 import logging
 import math
 import os
 import queue
+import re
 import threading
 import time
 import tty
+from collections import Counter
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
 
@@ -36,6 +39,16 @@ def load_recording(path: str | Path) -> tuple[Path, list[RecordedLine]]:
     if not lines:
         raise InputError("recording holds no lines", path=p)
     return p, lines
+
+
+ANCHOR_RECORDING = re.compile(r"\.anchor-([^./]+)\.uwb\.log$")  # <stem>.anchor-A1.uwb.log: anchor A1's port
+
+
+def recording_anchor(path: str | Path) -> str:
+    """The anchor whose port a recording is (``oluc track --anchor-port`` names the file ``<stem>.anchor-<A>.uwb.log``),
+    "" for a tag's or a gateway's recording."""
+    m = ANCHOR_RECORDING.search(Path(path).name)
+    return "" if m is None else m.group(1)
 
 
 def check_speed(speed: float, *, via_pty: bool) -> float:
@@ -68,10 +81,11 @@ class ReplayClock:
 class _Paced:
     """The wall-clock schedule of a recording at ``speed``: due time of each line after ``start``."""
 
-    def __init__(self, lines: Sequence[RecordedLine], speed: float) -> None:
+    def __init__(self, lines: Sequence[RecordedLine], speed: float, t0_s: float | None = None) -> None:
         self.lines = lines
         self.speed = speed
-        self.t0_s = lines[0].t_host_s if lines else 0.0
+        # t0_s: the time of the replay's start, shared by the recordings of several ports replayed together
+        self.t0_s = t0_s if t0_s is not None else (lines[0].t_host_s if lines else 0.0)
 
     def batches(self, stop: threading.Event) -> Iterator[Sequence[RecordedLine]]:
         """Yield runs of lines that are due, sleeping (interruptibly) until each run is."""
@@ -94,36 +108,50 @@ class _Paced:
 
 
 class DirectFeeder:
-    """Puts recorded lines into ``out`` (blocking when it is full: a file can wait, a port cannot)."""
+    """Puts recorded lines into ``out`` (blocking when it is full: a file can wait, a port cannot). ``ports``, when
+    given, is each line's port (label, anchor), for the lines of several recordings merged on their host times."""
 
     def __init__(self, lines: Sequence[RecordedLine], out: "queue.Queue[ReceivedLine]", *, tag: str,
-                 speed: float = 1.0) -> None:
+                 speed: float = 1.0, anchor: str = "", t0_s: float | None = None,
+                 ports: Sequence[tuple[str, str]] | None = None) -> None:
+        if ports is not None and len(ports) != len(lines):
+            raise ValueError(f"ports: {len(ports)} for {len(lines)} lines")
         self.tag = tag
-        self._paced = _Paced(lines, speed)
+        self.anchor = anchor
+        self._ports = ports
+        self._paced = _Paced(lines, speed, t0_s)
         self._out = out
         self._stop = threading.Event()
         self.done = threading.Event()
         self._lines = self._bytes = 0
+        self._lines_of: Counter[str] = Counter()
+        self._started = False
         self._thread = threading.Thread(target=self._run, name=f"replay-{tag}", daemon=True)
 
     def start(self) -> None:
-        self._thread.start()
+        if not self._started:  # the ports of a merged replay share one feeder: each starts it
+            self._started = True
+            self._thread.start()
 
     def stop(self, *, timeout_s: float = 5.0) -> None:
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout_s)
 
-    def counters(self) -> SourceCounters:
-        return SourceCounters(lines=self._lines, bytes=self._bytes, connects=1, connected=not self.done.is_set())
+    def counters(self, label: str | None = None) -> SourceCounters:
+        n = self._lines if label is None else self._lines_of[label]
+        return SourceCounters(lines=n, bytes=self._bytes, connects=1, connected=not self.done.is_set())
 
     def _run(self) -> None:
         try:
+            i = 0
             for batch in self._paced.batches(self._stop):
                 for rl in batch:
+                    tag, anchor = (self.tag, self.anchor) if self._ports is None else self._ports[i]
+                    i += 1
                     while not self._stop.is_set():
                         try:
-                            self._out.put(ReceivedLine(self.tag, rl.t_host_s, time.perf_counter(), rl.raw),
+                            self._out.put(ReceivedLine(tag, rl.t_host_s, time.perf_counter(), rl.raw, anchor),
                                           timeout=0.1)
                             break
                         except queue.Full:
@@ -131,9 +159,23 @@ class DirectFeeder:
                     else:
                         return
                     self._lines += 1
+                    self._lines_of[tag] += 1
                     self._bytes += len(rl.raw) + 1
         finally:
             self.done.set()
+
+
+def merge_recordings(recordings: Sequence[tuple[tuple[str, str], Sequence[RecordedLine]]],
+                     ) -> tuple[list[RecordedLine], list[tuple[str, str]]]:
+    """The lines of several ports' recordings in host-time order (stable: a port's own order kept), with each
+    line's port (label, anchor)."""
+    tagged = heapq.merge(*([(rl.t_host_s, k, i, rl) for i, rl in enumerate(lines)]
+                           for k, (_, lines) in enumerate(recordings)))
+    lines, ports = [], []
+    for _, k, _, rl in tagged:
+        lines.append(rl)
+        ports.append(recordings[k][0])
+    return lines, ports
 
 
 class PtyFeeder:
@@ -144,8 +186,9 @@ class PtyFeeder:
     """
 
     def __init__(self, lines: Sequence[RecordedLine], *, speed: float, clock: ReplayClock | None = None,
-                 ready: Callable[[float], bool] | None = None, ready_timeout_s: float = 10.0) -> None:
-        self._paced = _Paced(lines, speed)
+                 ready: Callable[[float], bool] | None = None, ready_timeout_s: float = 10.0,
+                 t0_s: float | None = None) -> None:
+        self._paced = _Paced(lines, speed, t0_s)
         self._clock = clock
         self._ready = ready
         self._ready_timeout_s = ready_timeout_s
@@ -196,11 +239,14 @@ class PtyFeeder:
 
 
 class DirectSource:
-    """A recording fed straight into a pipeline queue (``LineSource``)."""
+    """A recording fed straight into a pipeline queue (``LineSource``). ``feeder`` and ``label``: one port's view
+    of a feeder that several ports' recordings share, merged on their host times (see :func:`merge_recordings`)."""
 
     def __init__(self, lines: Sequence[RecordedLine], out: "queue.Queue[ReceivedLine]", *, tag: str,
-                 speed: float) -> None:
-        self._feeder = DirectFeeder(lines, out, tag=tag, speed=speed)
+                 speed: float, anchor: str = "", t0_s: float | None = None,
+                 feeder: DirectFeeder | None = None) -> None:
+        self._feeder = feeder or DirectFeeder(lines, out, tag=tag, speed=speed, anchor=anchor, t0_s=t0_s)
+        self._label = None if feeder is None else tag
         self.n_lines = len(lines)
 
     def start(self) -> None:
@@ -210,7 +256,7 @@ class DirectSource:
         self._feeder.stop(timeout_s=timeout_s)
 
     def counters(self) -> SourceCounters:
-        return self._feeder.counters()
+        return self._feeder.counters(self._label)
 
     def finished(self) -> bool:
         return self._feeder.done.is_set()
@@ -220,10 +266,12 @@ class PtyReplaySource:
     """A recording written into a pty and read back by a real :class:`SerialReader` (``LineSource``)."""
 
     def __init__(self, lines: Sequence[RecordedLine], out: "queue.Queue[ReceivedLine]", *, tag: str,
-                 speed: float) -> None:
-        self.clock = ReplayClock(lines[0].t_host_s, speed)
-        self._feeder = PtyFeeder(lines, speed=speed, clock=self.clock, ready=self._reader_ready)
-        self.reader = SerialReader(self._feeder.slave_path, out, tag=tag, clock=self.clock, read_timeout_s=0.05)
+                 speed: float, anchor: str = "", t0_s: float | None = None) -> None:
+        t0 = lines[0].t_host_s if t0_s is None else t0_s
+        self.clock = ReplayClock(t0, speed)
+        self._feeder = PtyFeeder(lines, speed=speed, clock=self.clock, ready=self._reader_ready, t0_s=t0)
+        self.reader = SerialReader(self._feeder.slave_path, out, tag=tag, anchor=anchor, clock=self.clock,
+                                   read_timeout_s=0.05)
         self.n_lines = len(lines)
 
     def _reader_ready(self, timeout_s: float) -> bool:
