@@ -126,18 +126,21 @@ def part_c(work: Path, *, seed: int = 0, minutes: float | None = None) -> dict:
         run = work / "sim" / walk
         run_captured(["simulate", walk, "--out", run, "--seed", seed + 100 + k, *dur])
         runs.append(run)
-    adapted = work / "adapted.json"
+    adapted, again = work / "adapted.json", work / "adapted-again.json"
+    argv = ["adapt", "--model", lab_model, *[r / "uwb.log" for r in runs], "--site", runs[0] / "site.toml",
+            "--seed", seed, "--json"]
     t0 = time.perf_counter()
-    summary = json.loads(run_captured(["adapt", "--model", lab_model, *[r / "uwb.log" for r in runs],
-                                       "--site", runs[0] / "site.toml", "--out", adapted, "--seed", seed, "--json"]))
+    summary = json.loads(run_captured([*argv, "--out", adapted]))
     adapt_s = time.perf_counter() - t0
+    load = os.getloadavg()[0]
+    run_captured([*argv, "--out", again])
     walks = {}
     for run in runs:
         walks[run.name] = {"lab": _score(run, lab_model, run / "lab+gtsam.csv"),
                            "adapted": _score(run, adapted, run / "adapted+gtsam.csv")}
     better = sum(w["adapted"] < w["lab"] for w in walks.values())
-    return {"adapt": summary, "adapt_s": adapt_s, "walks_rmse_2d_m": walks, "better": int(better),
-            "of": len(walks)}
+    return {"adapt": summary, "adapt_s": adapt_s, "load_average_1min": load, "walks_rmse_2d_m": walks,
+            "better": int(better), "of": len(walks), "reproducible": adapted.read_bytes() == again.read_bytes()}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

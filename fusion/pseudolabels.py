@@ -43,11 +43,14 @@ class PseudoLabelConfig:
 @dataclass(frozen=True, eq=False)
 class PseudoLabels:
     """Per measurement (N,): true_range_m (m, NaN where not labelled), nlos (0/1, -1 where not labelled),
-    position_sigma_m (m, the track's largest posterior axis at the measurement, inf off the track)."""
+    position_sigma_m (m, the track's largest posterior axis at the measurement, inf off the track), track_range_m
+    (m, the distance to the track wherever it is certain enough, whatever the class; NaN elsewhere: what a
+    calibration of the sigma the estimators see needs, where a class label would leave the ambiguous ranges out)."""
 
     true_range_m: NDArray[np.float64]
     nlos: NDArray[np.int8]
     position_sigma_m: NDArray[np.float64]
+    track_range_m: NDArray[np.float64]
 
     @property
     def labelled(self) -> NDArray[np.bool_]:
@@ -100,7 +103,7 @@ def pseudo_labels(
     nlos[good & said_nlos & (e >= -config.los_excess_m)] = 1
     nlos[good & (e > config.nlos_excess_m)] = 1
     true = np.where(nlos >= 0, dist, np.nan)
-    return PseudoLabels(true, nlos, sig)
+    return PseudoLabels(true, nlos, sig, np.where(good, dist, np.nan))
 
 
 def label_walks(

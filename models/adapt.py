@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 
 from calib.errors import InputError
 from calib.measurement import UwbTable
+from models.adapt_sigma import SigmaRows, fit_shift, nll, rows_for, usable
 from models.cascade import CLASSES, CascadeModel, Regressor
 from models.features import usable_rows
 from models.infer import Mlp, sigmoid
@@ -269,7 +270,7 @@ class _Problem:
 GuardLoss = Callable[[NDArray[np.bool_], NDArray[np.float64]], NDArray[np.float64]]
 
 
-def choose_and_fit(prob: _Problem, groups: NDArray, config: AdaptConfig, *, guard: GuardLoss | None = None
+def choose_and_fit(prob: "_Problem | _SigmaProblem", groups: NDArray, config: AdaptConfig, *, guard: GuardLoss | None = None
                    ) -> tuple[NDArray[np.float64], HeadChoice]:
     """Cross-validate every candidate on the problem's rows, refit the chosen one on all of them. ``guard(rows,
     out)``: a second per-row loss of the network's output on those rows that no candidate may worsen."""
@@ -350,6 +351,53 @@ def _range_guard(model: CascadeModel, labels: Labels) -> GuardLoss:
         return (r - true_m[rows]) ** 2
 
     return loss
+
+
+@dataclass(frozen=True, eq=False)
+class _SigmaProblem:
+    """The combined sigma's calibration (:mod:`models.adapt_sigma`) in the cross-validation's terms: two parameters,
+    the shifts of the two sigma heads' log outputs."""
+
+    rows: SigmaRows
+    combine: str
+    p_threshold: float
+    name: str = "sigma"
+
+    @property
+    def y(self) -> NDArray[np.float64]:
+        return self.rows.true_range_m
+
+    @property
+    def x(self) -> NDArray[np.float64]:
+        return np.zeros((len(self.rows), 2))
+
+    def delta(self, rows: NDArray, c: Candidate) -> NDArray[np.float64]:
+        if c.family == "none":
+            return np.zeros(2)
+        return fit_shift(self.rows.select(rows), c.penalty, combine=self.combine, p_threshold=self.p_threshold)
+
+    def loss(self, rows: NDArray, delta: NDArray) -> NDArray[np.float64]:
+        return nll(self.rows.select(rows), delta, combine=self.combine, p_threshold=self.p_threshold)
+
+
+def calibrate_sigma(model: CascadeModel, x: NDArray[np.float64], true_range_m: NDArray[np.float64], groups: NDArray,
+                    blocks: NDArray[np.int64], config: AdaptConfig = AdaptConfig()) -> tuple[CascadeModel, HeadChoice]:
+    """``model`` with its sigma heads shifted so that the combined sigma fits the block-mean residuals
+    (:mod:`models.adapt_sigma`) of rows ``x`` (raw features) against ``true_range_m`` (any class), chosen by the
+    same cross-validation over ``groups`` (no shift a candidate, the one-standard-error rule; a fold holds out whole
+    groups, so give blocks that do not straddle them); unchanged where no shift wins."""
+    rows = rows_for(model, x, true_range_m, blocks)
+    keep = usable(rows, combine=model.combine, p_threshold=model.p_threshold)
+    prob = _SigmaProblem(rows.select(keep), model.combine, model.p_threshold)
+    delta, ch = choose_and_fit(prob, np.asarray(groups)[keep], replace(config, families=("offset",)))
+    if ch.chosen.family == "none":
+        return model, ch
+    regs = dict(model.regressors)
+    for cls, d in zip(CLASSES, delta.tolist()):
+        reg = regs[cls]
+        regs[cls] = replace(reg, log_sigma_offset=reg.log_sigma_offset + d, sigma_m=reg.sigma_m * math.exp(d))
+    log.info("adapt sigma: %d rows, log-sigma shifts los %+.3f nlos %+.3f", len(prob.rows), *delta.tolist())
+    return replace(model, regressors=regs), ch
 
 
 def adapt_cascade(model: CascadeModel, labels: Labels, *, config: AdaptConfig = AdaptConfig()) -> AdaptResult:

@@ -97,7 +97,11 @@ def test_self_supervised_from_a_walk_without_truth(files: dict[str, Path], capsy
     assert s["n_labels"] == 0 and s["n_pseudo_labels"] > 100 and s["walks"] == 1
     assert s["pseudo_agreement_m"]["unadapted"] > 0
     info = load_model(out).info
-    if s.get("rejected"):  # the re-smoothing check refused the change: the model is written as it was
-        assert s["changed"] is False and "adaptations" not in info
-    else:
+    assert "sigma" in s["networks"] and "rejected" not in s  # the re-smoothing check runs only with --check
+    if s["changed"]:
         assert info["adaptations"][-1]["n_labels"] == s["n_pseudo_labels"]
+    again = files["dir"] / "walk2.json"
+    assert main(["adapt", "--model", str(files["model"]), str(run / "uwb.log"), "--site", str(run / "site.toml"),
+                 "--out", str(again), "--json"]) == 0
+    _json(capsys)
+    assert again.read_bytes() == out.read_bytes()  # reproducible: the same walks give the same model file

@@ -51,3 +51,18 @@ def test_labels_follow_geometry_and_posterior() -> None:
     assert np.all(lab.nlos[ok & wrong & nlos_true] == 1) and (ok & wrong & nlos_true).any()
     # a LoS range the corrector called NLoS: no residual tells it from a small NLoS excess, the call stands
     assert np.all(lab.nlos[ok & wrong & ~nlos_true] == 1)
+
+
+def test_track_range_covers_every_certain_row_whatever_its_class() -> None:
+    track, anchors = _scene()
+    t = np.linspace(0.0, 9.9, 200)
+    a = np.arange(200) % 2
+    p_true, sig = track_at(track, t)
+    dist = np.linalg.norm(p_true - anchors.p_site[a], axis=1)
+    # every other range carries an excess between the class thresholds: called LoS, it gets no class label
+    raw = dist + np.where(np.arange(200) % 4 < 2, 0.0, 0.22)
+    lab = pseudo_labels(track, anchors, t_s=t, anchor_idx=a, raw_range_m=raw, p_los=np.full(200, 0.95))
+    sure = sig < PseudoLabelConfig().max_position_sigma_m
+    np.testing.assert_allclose(lab.track_range_m[sure], dist[sure], atol=1e-9)
+    assert np.isnan(lab.track_range_m[~sure]).all() and (~sure).any()
+    assert (sure & ~lab.labelled).any()  # certain but unlabelled rows still carry the track's range

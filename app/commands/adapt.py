@@ -13,9 +13,16 @@ Guarding the self-supervised path against confirming its own errors:
   the track's errors across walks, which a richer fit learns as signal;
 - cross-validation holds out whole walks: a change is accepted only if it improves the labels of walks it was not
   fitted on, with "no change" a candidate and the one-standard-error rule favouring it;
-- the walks are then smoothed again with the adapted model and its labels recomputed; the adapted model is kept
-  only if its corrected ranges agree better with those new labels than the unadapted model's do with its own
-  (``--no-check`` skips this).
+- the sigma heads are calibrated to the residuals of every range where the track is certain (not only the class-
+  labelled ones), averaged over one-second blocks of a link (:mod:`models.adapt_sigma`): a range the track follows
+  closely shows a small residual whatever its error, but an excess path that persists over a block does not
+  average out, and that is what the smoother needs its sigma to say;
+- ``--check``: the walks are then smoothed again with the adapted model and its labels recomputed; the adapted model
+  is kept only if its corrected ranges agree better with those new labels than the unadapted model's do with its
+  own. Off by default: it costs a second joint solve and judges the ranges only, not the sigmas.
+
+Reproducible: float64 inference for the labels, the walks in the order given, fixed fold seeds; the joint solve
+stops at :data:`LABEL_SOLVE_TOL`.
 """
 
 from __future__ import annotations
@@ -38,11 +45,17 @@ from fusion.pseudolabels import PseudoLabelConfig, label_walks
 from fusion.selfcal import Walk, prior_from_site
 from fusion.site_offsets import site_range_offsets
 from fusion.smoother import SmootherConfig
-from models.adapt import AdaptConfig, AdaptResult, Labels, adapt_cascade
+from models.adapt import AdaptConfig, AdaptResult, Labels, adapt_cascade, calibrate_sigma
+from models.adapt_sigma import time_blocks
 from models.artifact import load_model, save_model
 from models.cascade import CascadeModel
+from models.features import usable_rows
 
 log = logging.getLogger(__name__)
+
+# The joint solve stops once a Gauss-Newton step gains less than this share of the error: on the nine simulated
+# venue walks 7 iterations instead of 22 at 1e-5, the offsets within 0.3 mm of the tighter solve's.
+LABEL_SOLVE_TOL = 1e-3
 
 # From pseudo-labels only the output biases move: fitted to them, whole output layers passed the walk-held-out
 # cross-validation on the simulated venue walks and still lost against truth on 7 of 9.
@@ -60,7 +73,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--folds", type=int, default=5, help="K of the cross-validation (default 5)")
     p.add_argument("--folds-by", choices=("rows", "links"), default="rows",
                    help="few-shot: hold out single rows (default) or whole links in the cross-validation")
-    p.add_argument("--no-check", action="store_true", help="self-supervised: skip the re-smoothing check")
+    p.add_argument("--check", action="store_true",
+                   help="self-supervised: smooth the walks again with the adapted model and keep it only if its "
+                        "ranges agree better with the new labels (a second joint solve)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=run)
 
@@ -69,6 +84,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 class _Pseudo:
     table: UwbTable          # labelled rows, group = the walk (and tag) they came from
     agreement_m: float       # RMS of corrected range - pseudo true range over the labelled rows
+    tracked: UwbTable        # every row where the track is certain, true_range_m = the distance to it, any class
 
 
 def pseudo_label_table(model: CascadeModel, paths: list[str], site_path: str, *,
@@ -81,28 +97,32 @@ def pseudo_label_table(model: CascadeModel, paths: list[str], site_path: str, *,
     walks, raws, parts = [], [], []
     for path in paths:
         table = read_measurements(path)
-        given = model.predict_table(table, warn=False).columns()
+        # float64 inference: the labels, and so the adapted model, do not depend on the float32 kernel's rounding
+        given = model.predict(model.table_features(table), exact=True).columns()
         for inp in measurements_for_tags(table, anchors, source=source, columns=given):
             if len(inp.meas) < 10 or inp.rows is None:
                 log.warning("%s: tag '%s' has too few usable ranges to label", path, inp.tag)
                 continue
             height = site.tag_height_m(inp.tag)
             fix = initial_fix(inp.meas, anchors, height_m=height)
-            walks.append(Walk(inp.meas, SmootherConfig(height_m=height, covariance=True), fix))
+            walks.append(Walk(inp.meas, SmootherConfig(height_m=height, covariance=True, relative_error_tol=LABEL_SOLVE_TOL), fix))
             raws.append(table.range_m[inp.rows])
             parts.append((path, inp, table, given["range_corrected_m"][inp.rows]))
     if not walks:
         raise InputError("no walk with usable ranges to label")
     labels, _ = label_walks(walks, anchors, prior_from_site(site, anchors), raw_range_m=raws, config=config)
-    tables, err = [], []
+    tables, tracked, err = [], [], []
     for (path, inp, table, corrected), lab in zip(parts, labels):
         keep = lab.labelled
         rows = inp.rows[keep]
         tables.append(table.select(rows).with_columns(
             true_range_m=lab.true_range_m[keep], nlos=lab.nlos[keep], group=[f"{path}:{inp.tag}"] * len(rows)))
+        near = np.isfinite(lab.track_range_m)
+        tracked.append(table.select(inp.rows[near]).with_columns(
+            true_range_m=lab.track_range_m[near], group=[f"{path}:{inp.tag}"] * int(near.sum())))
         err.append(corrected[keep] - lab.true_range_m[keep])
     e = np.concatenate(err)
-    return _Pseudo(concat(tables), float(np.sqrt(np.mean(e * e))) if len(e) else float("nan"))
+    return _Pseudo(concat(tables), float(np.sqrt(np.mean(e * e))) if len(e) else float("nan"), concat(tracked))
 
 
 def _few_shot(model: CascadeModel, args: argparse.Namespace) -> tuple[AdaptResult, dict]:
@@ -120,9 +140,16 @@ def _self_supervised(model: CascadeModel, args: argparse.Namespace) -> tuple[Ada
     folds = max(2, min(args.folds, n_walks))
     cfg = AdaptConfig(folds=folds, folds_by="links", seed=args.seed, families=SELF_SUPERVISED_FAMILIES)
     res = adapt_cascade(model, Labels.of(model, pseudo.table), config=cfg)
+    tr = pseudo.tracked
+    x = res.model.table_features(tr)
+    ok = usable_rows(x)
+    walk = tr.link_ids()[ok]
+    calibrated, sig = calibrate_sigma(res.model, x[ok], tr.true_range_m[ok], walk,
+                                      time_blocks(walk, tr.anchor[ok], tr.t_s[ok]), cfg)
+    res = AdaptResult(calibrated, (*res.choices, sig), res.n_labels)
     extra = {"n_labels": 0, "n_pseudo_labels": len(pseudo.table), "walks": n_walks,
              "pseudo_agreement_m": {"unadapted": pseudo.agreement_m}}
-    if res.changed and not args.no_check:
+    if res.changed and args.check:
         again = pseudo_label_table(res.model, args.walks, args.site)
         extra["pseudo_agreement_m"]["adapted"] = again.agreement_m
         if not again.agreement_m < pseudo.agreement_m:
