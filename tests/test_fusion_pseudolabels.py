@@ -59,8 +59,8 @@ def test_track_range_covers_every_certain_row_whatever_its_class() -> None:
     a = np.arange(200) % 2
     p_true, sig = track_at(track, t)
     dist = np.linalg.norm(p_true - anchors.p_site[a], axis=1)
-    # one range in four carries an excess between the class thresholds: called LoS, it gets no class label
-    raw = dist + np.where(np.arange(200) % 4 == 3, 0.22, 0.0)
+    # one range in four of A2 carries an excess between the class thresholds: called LoS, it gets no class label
+    raw = dist + np.where(np.arange(200) % 8 == 7, 0.22, 0.0)
     lab = pseudo_labels(track, anchors, t_s=t, anchor_idx=a, raw_range_m=raw, p_los=np.full(200, 0.95))
     sure = sig < PseudoLabelConfig().max_position_sigma_m
     np.testing.assert_allclose(lab.track_range_m[sure], dist[sure], atol=1e-9)
