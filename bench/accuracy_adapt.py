@@ -1,6 +1,6 @@
 """Adapting a trained cascade to a new site (``oluc adapt``): the three acceptance figures of the adaptation work.
 
-    python bench/accuracy_adapt.py [--parts a b c] [--work DIR] [--minutes M] [--json]
+    python bench/accuracy_adapt.py [--parts a b c] [--work DIR] [--minutes M] [--seed S] [--json]
 
 a) Fontaine IIoT19 -> IIoT20: the cascade trained on all of IIoT19 (``train_cascade``, seed 0, no test part),
    adapted with 50 labelled IIoT20 rows (five draws, seeds 0-4); RMSE on the other 3,875 rows against raw, the
@@ -148,6 +148,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--parts", nargs="+", default=["a", "b", "c"], choices=("a", "b", "c"))
     ap.add_argument("--work", type=Path, help="where part c's runs go (default: a temporary directory)")
     ap.add_argument("--minutes", type=float, help="part c: every session's length (default: the scenarios' own)")
+    ap.add_argument("--seed", type=int, default=0, help="part c: seed of the lab sessions and walks (default 0)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
@@ -160,7 +161,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             res["b_region_out"] = part_b()
         if "c" in args.parts:
             with tempfile.TemporaryDirectory(prefix="oluc-adapt-") as tmp:
-                res["c_venue_self_supervised"] = part_c(args.work or Path(tmp), minutes=args.minutes)
+                res["c_venue_self_supervised"] = part_c(args.work or Path(tmp), seed=args.seed,
+                                                             minutes=args.minutes)
     print(json.dumps(res, indent=1 if not args.json else None))
     return 0
 

@@ -19,6 +19,10 @@ single rows by default (the labels stand for the site's ranges as they come), or
 at least K of them (``folds_by="links"``: the adapted model must carry to links no label covers). Of the candidates whose
 out-of-fold loss is within one standard error of the best, the most regularised wins (the one-standard-error rule),
 so noise in the labels leaves the model unchanged and a change must show itself on held-out labels first.
+
+:func:`calibrate_sigma` moves the sigma heads instead (the shift of each one's log output), fitted to block means of
+the residuals (:mod:`models.adapt_sigma`) and chosen by the same cross-validation; the self-supervised path of
+``oluc adapt`` uses it, where the smoother needs its sigmas to say which ranges carry a persistent excess.
 """
 
 from __future__ import annotations

@@ -105,3 +105,10 @@ def test_self_supervised_from_a_walk_without_truth(files: dict[str, Path], capsy
                  "--out", str(again), "--json"]) == 0
     _json(capsys)
     assert again.read_bytes() == out.read_bytes()  # reproducible: the same walks give the same model file
+    checked = files["dir"] / "walk3.json"
+    assert main(["adapt", "--model", str(files["model"]), str(run / "uwb.log"), "--site", str(run / "site.toml"),
+                 "--out", str(checked), "--check", "--json"]) == 0
+    c = _json(capsys)
+    if c["networks"] != {k: v for k, v in c["networks"].items() if v["chosen"] == "none"}:
+        assert "adapted" in c["pseudo_agreement_m"]  # a change was judged on the walks smoothed again
+        assert c["changed"] is not c.get("rejected", False)

@@ -133,7 +133,9 @@ def _few_shot(model: CascadeModel, args: argparse.Namespace) -> tuple[AdaptResul
 
 
 def _self_supervised(model: CascadeModel, args: argparse.Namespace) -> tuple[AdaptResult, dict]:
-    pseudo = pseudo_label_table(model, args.walks, args.site)
+    # sorted: the joint solve, and so the labels, do not depend on the order the walks were named in
+    walks = sorted(args.walks)
+    pseudo = pseudo_label_table(model, walks, args.site)
     if len(pseudo.table) == 0:
         raise InputError("the walks gave no pseudo-labels (the track is nowhere certain enough)")
     n_walks = len(np.unique(pseudo.table.link_ids()))
@@ -150,7 +152,7 @@ def _self_supervised(model: CascadeModel, args: argparse.Namespace) -> tuple[Ada
     extra = {"n_labels": 0, "n_pseudo_labels": len(pseudo.table), "walks": n_walks,
              "pseudo_agreement_m": {"unadapted": pseudo.agreement_m}}
     if res.changed and args.check:
-        again = pseudo_label_table(res.model, args.walks, args.site)
+        again = pseudo_label_table(res.model, walks, args.site)
         extra["pseudo_agreement_m"]["adapted"] = again.agreement_m
         if not again.agreement_m < pseudo.agreement_m:
             log.warning("the adapted model agrees no better with the re-smoothed walks (%.3f m against %.3f m): "
