@@ -9,8 +9,8 @@ Guarding the self-supervised path against confirming its own errors:
   kept only where the track's marginal covariance is small; a class is the cascade's own call only where the
   residual against geometry does not contradict it (a large excess makes a range NLoS whatever the cascade said;
   a LoS call with an excess is left unlabelled);
-- only the output biases may move (class offsets, LaNANN's decision bias), not whole output layers: the labels share
-  the track's errors across walks, which a richer fit learns as signal;
+- no range output moves (class offsets, LaNANN's decision, output layers): the labels' true ranges share the
+  track's errors across walks, which a fit learns as signal (:data:`SELF_SUPERVISED_FAMILIES`);
 - cross-validation holds out whole walks: a change is accepted only if it improves the labels of walks it was not
   fitted on, with "no change" a candidate and the one-standard-error rule favouring it;
 - the sigma heads are calibrated to the residuals of every range where the track is certain (not only the class-
@@ -45,7 +45,7 @@ from fusion.pseudolabels import PseudoLabelConfig, label_walks
 from fusion.selfcal import Walk, prior_from_site
 from fusion.site_offsets import site_range_offsets
 from fusion.smoother import SmootherConfig
-from models.adapt import AdaptConfig, AdaptResult, Labels, adapt_cascade, calibrate_sigma
+from models.adapt import AdaptConfig, AdaptResult, Family, Labels, adapt_cascade, calibrate_sigma
 from models.adapt_sigma import time_blocks
 from models.artifact import load_model, save_model
 from models.cascade import CascadeModel
@@ -57,9 +57,12 @@ log = logging.getLogger(__name__)
 # venue walks 7 iterations instead of 22 at 1e-5, the offsets within 0.3 mm of the tighter solve's.
 LABEL_SOLVE_TOL = 1e-3
 
-# From pseudo-labels only the output biases move: fitted to them, whole output layers passed the walk-held-out
-# cross-validation on the simulated venue walks and still lost against truth on 7 of 9.
-SELF_SUPERVISED_FAMILIES = ("offset",)
+# From pseudo-labels no range output moves, only the sigmas (:func:`calibrate_sigma`). The labels' true ranges share
+# the track's errors across walks, which walk-held-out cross-validation cannot see: fitted to them, whole output
+# layers passed it on the simulated venue walks and lost against truth on 7 of 9; the output biases alone moved
+# LBCANN's LoS ranges 3 cm shorter where truth had them 2 cm short already (seed 0), and with the sigma calibration
+# on top the localization gained on 6 of 9 walks of seed 1, against 7 of 9 with the sigmas alone.
+SELF_SUPERVISED_FAMILIES: tuple[Family, ...] = ()
 
 
 def register(sub: argparse._SubParsersAction) -> None:
