@@ -19,7 +19,8 @@ pseudo-labels only the sigmas moved (LoS x1.34, NLoS x2.51): OLUC+GTSAM rmse_2d 
 0.343 -> 0.349 and rectangle-2 0.189 -> 0.194 worse; rectangle-3 0.145 -> 0.109, lemniscate-3 0.112 -> 0.097);
 ``--seed 1``: 7 of 9 (line-1 0.301 -> 0.325, lemniscate-1 0.177 -> 0.179 worse). The adapted model file is the same
 byte for byte when adapt runs twice ("reproducible"). adapt_s is wall time and follows the machine's load
-("load_average_1min"): 34-74 s at a load of 4-7 on two cores, 404 s at 19.
+("load_average_1min"): 404 s at a load of 19 on two cores; the same labelling solve took 34-74 s at a load of 4-7
+(before the single joint solve's tolerance was loosened, 536 s at a load of 9).
 """
 
 from __future__ import annotations
