@@ -100,6 +100,7 @@ def test_self_supervised_from_a_walk_without_truth(files: dict[str, Path], capsy
     assert "sigma" in s["networks"] and "rejected" not in s  # the re-smoothing check runs only with --check
     if s["changed"]:
         assert info["adaptations"][-1]["n_labels"] == s["n_pseudo_labels"]
+        assert info["adaptations"][-1]["networks"]["sigma"]["chosen"] == s["networks"]["sigma"]["chosen"]
     again = files["dir"] / "walk2.json"
     assert main(["adapt", "--model", str(files["model"]), str(run / "uwb.log"), "--site", str(run / "site.toml"),
                  "--out", str(again), "--json"]) == 0

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import argparse
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -151,6 +151,10 @@ def _self_supervised(model: CascadeModel, args: argparse.Namespace) -> tuple[Ada
     walk = tr.link_ids()[ok]
     calibrated, sig = calibrate_sigma(res.model, x[ok], tr.true_range_m[ok], walk,
                                       time_blocks(walk, tr.anchor[ok], tr.t_s[ok]), cfg)
+    records = [dict(r) for r in calibrated.info.get("adaptations", [])]
+    if records:  # the sigma choice is part of this adaptation's record
+        records[-1]["networks"] = {**records[-1]["networks"], sig.network: sig.as_dict()}
+    calibrated = replace(calibrated, info={**calibrated.info, "adaptations": records})
     res = AdaptResult(calibrated, (*res.choices, sig), res.n_labels)
     extra = {"n_labels": 0, "n_pseudo_labels": len(pseudo.table), "walks": n_walks,
              "pseudo_agreement_m": {"unadapted": pseudo.agreement_m}}
