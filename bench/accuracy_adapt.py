@@ -1,6 +1,6 @@
 """Adapting a trained cascade to a new site (``oluc adapt``): the three acceptance figures of the adaptation work.
 
-    python bench/accuracy_adapt.py [--parts a b c] [--work DIR] [--minutes M] [--json]
+    python bench/accuracy_adapt.py [--parts a b c] [--work DIR] [--minutes M] [--seed S] [--json]
 
 a) Fontaine IIoT19 -> IIoT20: the cascade trained on all of IIoT19 (``train_cascade``, seed 0, no test part),
    adapted with 50 labelled IIoT20 rows (five draws, seeds 0-4); RMSE on the other 3,875 rows against raw, the
@@ -14,8 +14,13 @@ c) The demo's chain (lab sessions -> calib labels -> train, as bench/accuracy_ve
 
 Measured (seed 0, scenarios' own 5-minute walks for c): a) adapted RMSE 0.098-0.103 m in all five draws against
 raw 0.140, unadapted 0.129 and the 50-row per-anchor offset 0.127-0.132; b) x-split: accuracy 0.82 -> 0.83-0.87
-and NLoS RMSE 0.433 -> 0.317-0.420 in 5 of 5 draws; y-split: no gain (mostly no change chosen); c) the adapted
-model lost the re-smoothing check and was written unchanged (0 of 9 walks better; with ``--no-check`` 3 of 9).
+and NLoS RMSE 0.433 -> 0.317-0.420 in 5 of 5 draws; y-split: no gain (mostly no change chosen); c) from 66,914
+pseudo-labels only the sigmas moved (LoS x1.34, NLoS x2.51): OLUC+GTSAM rmse_2d better on 7 of 9 walks (line-2
+0.343 -> 0.349 and rectangle-2 0.189 -> 0.194 worse; rectangle-3 0.145 -> 0.109, lemniscate-3 0.112 -> 0.097);
+``--seed 1``: 7 of 9 (line-1 0.301 -> 0.325, lemniscate-1 0.177 -> 0.179 worse). The adapted model file is the same
+byte for byte when adapt runs twice ("reproducible"). adapt_s is wall time and follows the machine's load
+("load_average_1min"): 404 s at a load of 19 on two cores; the same labelling solve took 34-74 s at a load of 4-7
+(before the single joint solve's tolerance was loosened, 536 s at a load of 9).
 """
 
 from __future__ import annotations
@@ -126,18 +131,21 @@ def part_c(work: Path, *, seed: int = 0, minutes: float | None = None) -> dict:
         run = work / "sim" / walk
         run_captured(["simulate", walk, "--out", run, "--seed", seed + 100 + k, *dur])
         runs.append(run)
-    adapted = work / "adapted.json"
+    adapted, again = work / "adapted.json", work / "adapted-again.json"
+    argv = ["adapt", "--model", lab_model, *[r / "uwb.log" for r in runs], "--site", runs[0] / "site.toml",
+            "--seed", seed, "--json"]
     t0 = time.perf_counter()
-    summary = json.loads(run_captured(["adapt", "--model", lab_model, *[r / "uwb.log" for r in runs],
-                                       "--site", runs[0] / "site.toml", "--out", adapted, "--seed", seed, "--json"]))
+    summary = json.loads(run_captured([*argv, "--out", adapted]))
     adapt_s = time.perf_counter() - t0
+    load = os.getloadavg()[0]
+    run_captured([*argv, "--out", again])
     walks = {}
     for run in runs:
         walks[run.name] = {"lab": _score(run, lab_model, run / "lab+gtsam.csv"),
                            "adapted": _score(run, adapted, run / "adapted+gtsam.csv")}
     better = sum(w["adapted"] < w["lab"] for w in walks.values())
-    return {"adapt": summary, "adapt_s": adapt_s, "walks_rmse_2d_m": walks, "better": int(better),
-            "of": len(walks)}
+    return {"adapt": summary, "adapt_s": adapt_s, "load_average_1min": load, "walks_rmse_2d_m": walks,
+            "better": int(better), "of": len(walks), "reproducible": adapted.read_bytes() == again.read_bytes()}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -145,6 +153,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--parts", nargs="+", default=["a", "b", "c"], choices=("a", "b", "c"))
     ap.add_argument("--work", type=Path, help="where part c's runs go (default: a temporary directory)")
     ap.add_argument("--minutes", type=float, help="part c: every session's length (default: the scenarios' own)")
+    ap.add_argument("--seed", type=int, default=0, help="part c: seed of the lab sessions and walks (default 0)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
@@ -157,7 +166,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             res["b_region_out"] = part_b()
         if "c" in args.parts:
             with tempfile.TemporaryDirectory(prefix="oluc-adapt-") as tmp:
-                res["c_venue_self_supervised"] = part_c(args.work or Path(tmp), minutes=args.minutes)
+                res["c_venue_self_supervised"] = part_c(args.work or Path(tmp), seed=args.seed,
+                                                             minutes=args.minutes)
     print(json.dumps(res, indent=1 if not args.json else None))
     return 0
 
