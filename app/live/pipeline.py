@@ -166,6 +166,7 @@ class TagUpdate:
 
 
 Sink = Callable[[TagUpdate], None]
+BadLineSink = Callable[[ReceivedLine, BadLine], None]  # a line the parser refused, and why (banners are not told)
 
 
 @dataclass(frozen=True)
@@ -270,6 +271,7 @@ class TagPipeline:
         smoother: Smoother | None = None,
         secondary_budget: SecondaryBudget | None = None,
         sinks: Sequence[Sink] = (),
+        bad_line_sinks: Sequence[BadLineSink] = (),
         source: Callable[[], SourceCounters] | None = None,
         raw_sigma_m: float = 0.10,
         stats_window_s: float = 5.0,
@@ -286,6 +288,7 @@ class TagPipeline:
         self._raw_estimator = raw_estimator
         self._smoother = smoother
         self._sinks = tuple(sinks)
+        self._bad_line_sinks = tuple(bad_line_sinks)
         self._source = source
         self._raw_sigma_m = raw_sigma_m
         self._window_s = stats_window_s
@@ -327,6 +330,8 @@ class TagPipeline:
             if (n := self._bad_log.tick()) is not None:
                 log.warning("%s: bad line (%s) %r; %d bad lines so far%s", self.tag, exc, line.raw[:60], n_bad,
                             f", {n} not shown" if n else "")
+            for bad_sink in self._bad_line_sinks:
+                bad_sink(line, exc)
             return None
         p_anchor = self._anchors.get(reading.anchor)
         with self._lock:
