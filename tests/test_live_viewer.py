@@ -1,4 +1,5 @@
-"""The viser viewer: scene nodes and controls on the server side, and a real page in headless Chromium."""
+"""The viser viewer: scene nodes, GUI text and controls on the server side (from snapshots), and a real page in
+headless Chromium."""
 
 from __future__ import annotations
 
@@ -14,7 +15,8 @@ from PIL import Image
 
 from app.live.pipeline import Correction, TagPipeline
 from app.live.serial_reader import ReceivedLine
-from app.live.viewer import LiveViewer, los_colour, ring_segments
+from app.live.snapshot import SnapshotCollector
+from app.live.viewer import STALE_COLOUR, LiveViewer, los_colour, ring_segments
 from calib.site import Site
 
 SITE = Site({"A1": np.array([0.0, 0.0, 2.0]), "A2": np.array([8.0, 0.0, 2.2]), "A3": np.array([4.0, 7.0, 2.1])})
@@ -33,22 +35,33 @@ class NlosA2:
 
 @pytest.fixture
 def viewer():
-    v = LiveViewer(SITE, ["T1"], port=0)
+    v = LiveViewer(SITE, ["T1"], port=0, trail_interval_s=0.0, tables_interval_s=0.0)
     yield v
     v.close()
 
 
-def feed(viewer: LiveViewer, minutes: float = 0.05) -> TagPipeline:
+@pytest.fixture
+def collector():
+    return SnapshotCollector(SITE.anchors)
+
+
+def feed(collector: SnapshotCollector, minutes: float = 0.05) -> TagPipeline:
     p = TagPipeline("T1", queue.Queue(), site=SITE, corrector=NlosA2(), estimator=LatestRangesLS(),
-                    raw_estimator=LatestRangesLS(), sinks=[viewer.sink])
+                    raw_estimator=LatestRangesLS(), sinks=[collector.sink])
     walk = synthetic_walk(minutes=minutes)
     for raw, t in zip(walk.lines, walk.line_t_s):
         p.process(ReceivedLine("T1", float(t), time.perf_counter(), raw))
     return p
 
 
+def show(viewer: LiveViewer, collector: SnapshotCollector, p: TagPipeline):
+    snap = collector.build([p.stats()], now_perf_s=time.perf_counter())
+    viewer.show(snap)
+    return snap
+
+
 def _rings_by_anchor(rings) -> dict[str, tuple[np.ndarray, tuple[int, int, int], float]]:
-    """Split a tag's ring node into rings (64 segments each): anchor nearest the centre -> (centre, colour, radius)."""
+    """Split the ring node into rings (64 segments each): anchor nearest the centre -> (centre, colour, radius)."""
     pts = np.asarray(rings.points, dtype=np.float64).reshape(-1, 64, 2, 3)
     cols = np.asarray(rings.colors).reshape(-1, 64, 2, 3)
     out = {}
@@ -71,66 +84,76 @@ def test_ring_is_the_horizontal_cut_of_the_range_sphere():
     assert los_colour(1.0)[1] > los_colour(1.0)[0] and los_colour(0.0)[0] > los_colour(0.0)[1]
 
 
-def test_scene_has_anchors_tag_raw_estimate_trail_and_rings(viewer):
+def test_scene_has_anchors_tag_raw_estimate_trail_and_rings(viewer, collector):
     scene = viewer.server.scene
     for a in SITE.anchors:
         np.testing.assert_allclose(scene.get_handle_by_name(f"/anchors/{a}").position, SITE.anchors[a])
+    viewer.show(collector.build(now_perf_s=time.perf_counter()))
+    assert scene.get_handle_by_name("/tags/T1/oluc") is None  # no tag before its first line
+    p = feed(collector)
+    snap = show(viewer, collector, p)
     tag = scene.get_handle_by_name("/tags/T1/oluc")
-    assert tag is not None and not tag.visible  # nothing to show yet
-    p = feed(viewer)
-    viewer.render([p.stats()])
     assert tag.visible and scene.get_handle_by_name("/tags/T1/raw").visible
+    assert scene.get_handle_by_name("/tags/T1/oluc/label").text == "T1"
+    np.testing.assert_allclose(tag.position, snap.tags[0].p_tag_site)
     trail = scene.get_handle_by_name("/tags/T1/trail")
-    assert trail.points.shape == (p.stats().estimates, 3)
-    rings = scene.get_handle_by_name("/tags/T1/rings")
+    assert 10 < trail.points.shape[0] == snap.tags[0].trail_total <= p.stats().estimates
+    assert viewer.rings_tag == "T1"  # the only tag: its rings are shown
+    rings = scene.get_handle_by_name("/rings")
     assert rings.visible and rings.points.shape == (3 * 64, 2, 3)  # one ring per anchor heard
     per_anchor = _rings_by_anchor(rings)
     assert per_anchor["A2"][1] == los_colour(0.1) and per_anchor["A1"][1] == los_colour(0.95)
     # Each ring is centred on its anchor, in the plane of the tag estimate.
-    z = scene.get_handle_by_name("/tags/T1/oluc").position[2]
+    z = tag.position[2]
     for a, (centre, _, _) in per_anchor.items():
         np.testing.assert_allclose(centre, [*SITE.anchors[a][:2], z], atol=1e-5)
-    assert "| T1 |" in viewer._stats_md.content and "n/a" not in viewer._stats_md.content.split("\n")[-1][:40]
+    assert ">T1</td><td style='padding-right:0.5em'>live<" in viewer._tags_html.content
+    assert ">A2</td><td style='padding-right:0.5em'>" in viewer._anchors_html.content
 
 
-def test_pause_reset_and_raw_corrected_toggle(viewer):
+def test_pause_reset_and_raw_corrected_toggle(viewer, collector):
     scene = viewer.server.scene
-    p = feed(viewer)
-    viewer.render([p.stats()])
+    p = feed(collector)
+    show(viewer, collector, p)
     tag = scene.get_handle_by_name("/tags/T1/oluc")
     trail = scene.get_handle_by_name("/tags/T1/trail")
-    rings = scene.get_handle_by_name("/tags/T1/rings")
+    rings = scene.get_handle_by_name("/rings")
 
     viewer.set_paused(True)
     before = np.array(tag.position)
-    feed(viewer, minutes=0.02)
-    viewer.render([p.stats()])
+    feed(collector, minutes=0.02)
+    show(viewer, collector, p)
     np.testing.assert_array_equal(tag.position, before)  # frozen while paused
-    assert viewer._pause_button.label == "Resume"
+    assert viewer._pause_button.label == "Resume" and "<b>paused</b>" in viewer._tags_html.content
     viewer.set_paused(False)
-    viewer.render([p.stats()])
+    show(viewer, collector, p)
+    assert not np.array_equal(tag.position, before)
 
     viewer.reset_trail()
-    viewer.render([p.stats()])
+    show(viewer, collector, p)
     assert trail.points.shape == (0, 3)
+    feed(collector, minutes=0.02)
+    show(viewer, collector, p)
+    assert 0 < trail.points.shape[0] < 20  # only the points since the reset
 
     dz = SITE.anchors["A2"][2] - tag.position[2]
     _, _, corrected_radius = _rings_by_anchor(rings)["A2"]
     viewer.set_show_corrected(False)
-    viewer.render([p.stats()])
+    show(viewer, collector, p)
     _, colour, raw_radius = _rings_by_anchor(rings)["A2"]
     # The corrector took 0.3 m off every A2 range: the rings' slant ranges differ by that.
     assert np.hypot(raw_radius, dz) - np.hypot(corrected_radius, dz) == pytest.approx(0.3, abs=1e-4)
     assert colour == (130, 130, 130)
     assert viewer._corrected_box.value is False
+    assert STALE_COLOUR != tuple(scene.get_handle_by_name("/tags/T1/oluc").color)
 
 
 @pytest.mark.slow
-def test_viewer_page_connects_and_renders_in_headless_chromium(viewer, tmp_path):
+def test_viewer_page_connects_and_renders_in_headless_chromium(viewer, collector, tmp_path):
     connected: list[int] = []
     viewer.server.on_client_connect(lambda client: connected.append(client.client_id))
-    p = feed(viewer)
-    viewer.render([p.stats()])
+    p = feed(collector)
+    show(viewer, collector, p)
     shot = tmp_path / "viewer.png"
     cmd = chromium_cmd(
         tmp_path / "profile", f"--screenshot={shot}", "--window-size=1000,700",
@@ -143,9 +166,10 @@ def test_viewer_page_connects_and_renders_in_headless_chromium(viewer, tmp_path)
     img = np.asarray(Image.open(shot).convert("RGB"), dtype=np.float64)
     assert img.shape[:2] == (700, 1000)
     assert img.std() > 5.0, "blank screenshot"
-    # The tag is drawn red (220, 40, 40), shaded darker or lighter; no ring colour has so little green.
-    red = (img[..., 0] > 120) & (img[..., 1] < 60) & (img[..., 2] < 60)
-    assert red.sum() > 20, "the tag is not on the page"
+    # The first tag is drawn blue (31, 119, 180), shaded darker or lighter; nothing else in the scene is blue.
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    blue = (b > 100) & (b > r + 60) & (b > g + 25)
+    assert blue.sum() > 20, "the tag is not on the page"
     tag = viewer.server.scene.get_handle_by_name("/tags/T1/oluc")
     assert tag is not None and tag.visible
     assert 0.0 < tag.position[0] < 8.0 and 0.0 < tag.position[1] < 7.0

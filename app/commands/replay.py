@@ -10,14 +10,17 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from app.argtools import examples
 from app.commands._common import add_live_output_options, print_json
 from app.live.replay import DirectSource, PtyReplaySource, check_speed, load_recording
 from app.live.session import build_session, format_summary, run_until, tag_names
+from app.live.snapshot import ReplayProgress
 from app.live.wiring import estimator_factory, load_corrector, smoother_factory
 from calib.errors import OlucError
 from calib.site import read_site
+from calib.trajectory import Trajectory, read_trajectory
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -30,6 +33,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--speed", type=float, default=1.0, metavar="X",
                    help="times real time (default 1; 'inf' as fast as possible, not with --via-pty)")
     p.add_argument("--via-pty", action="store_true", help="through a pseudo-terminal and the real serial reader")
+    p.add_argument("--truth", metavar="TRUTH",
+                   help="true trajectory (t,x,y,z[,tag]) shown in the viewer beside the estimates (default: the "
+                        "run directory's truth.csv where it has one)")
     add_live_output_options(p)
     p.add_argument("--json", action="store_true",
                    help="at the end, the final stats as one JSON object on stdout; the command then exits when the "
@@ -44,11 +50,13 @@ def run(args: argparse.Namespace) -> int:
     corrector = load_corrector(args.model)
     factory = estimator_factory(site)
     (tag,) = tag_names(site, 1)
+    truth = _truth(args)
     viewer = None
     if not args.no_viewer:
-        from app.live.viewer import LiveViewer  # viser starts threads; only load it when a viewer is wanted
+        from app.live.viewer import LiveViewer, truth_tracks  # viser starts threads: only for a viewer
 
-        viewer = LiveViewer(site, [tag], port=args.viewer_port)
+        tracks = truth_tracks(truth, default_tag=tag) if truth is not None else None
+        viewer = LiveViewer(site, [tag], port=args.viewer_port, truth=tracks)
     sources: list[DirectSource | PtyReplaySource] = []
 
     def make_source(t: str, q):  # type: ignore[no-untyped-def]
@@ -57,9 +65,13 @@ def run(args: argparse.Namespace) -> int:
         sources.append(src)
         return src
 
+    def progress() -> ReplayProgress:
+        src = sources[0]
+        return ReplayProgress(src.counters().lines, src.n_lines, src.finished() and session.idle())
+
     session = build_session([tag], site=site, corrector=corrector, estimator_factory=factory,
                             smoother_factory=None if args.no_smoother else smoother_factory(site),
-                            make_source=make_source, out=args.out, viewer=viewer)
+                            make_source=make_source, out=args.out, viewer=viewer, progress=progress)
     (source,) = sources
     how = f"through {source.reader.port}" if isinstance(source, PtyReplaySource) else "directly"
     print(f"oluc replay: {len(lines)} lines of {path} at {speed:g}x, {how}", file=sys.stderr)
@@ -93,3 +105,17 @@ def run(args: argparse.Namespace) -> int:
         print(format_summary(final))
     session.check_outputs()  # --out on a full disk: one line, exit 2, after the stats
     return 130 if interrupted else 0
+
+
+def _truth(args: argparse.Namespace) -> Trajectory | None:
+    """``--truth``, else the run directory's truth.csv; read (and so checked) even without a viewer."""
+    path = args.truth
+    if path is None:
+        run_truth = Path(args.recording) / "truth.csv"
+        if args.no_viewer or not run_truth.is_file():
+            return None
+        path = run_truth
+        print(f"oluc replay: truth from {path}", file=sys.stderr)
+    elif args.no_viewer:
+        print("oluc replay: --truth is shown in the viewer; with --no-viewer it is only checked", file=sys.stderr)
+    return read_trajectory(path)

@@ -18,12 +18,14 @@ import math
 import queue
 import signal
 import threading
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Protocol, Sequence
 
 from app.live.pipeline import Corrector, EstimatorFactory, Sink, SmootherFactory, TagPipeline, TagStats, TagUpdate
 from app.live.secondary import SecondaryBudget
 from app.live.serial_reader import ReceivedLine, SourceCounters
+from app.live.snapshot import ReplayProgress, SnapshotCollector, ViewSnapshot
 from calib.appender import AppendStatus
 from calib.errors import OlucError
 from calib.site import Site
@@ -78,8 +80,12 @@ class TrajectorySink:
             self._writer.write(est.t_host_s, est.p_tag_site, est.cov_site, tag=update.tag)
 
 
+ProgressFn = Callable[[], ReplayProgress]
+
+
 class LiveSession:
-    """Sources, pipelines, viewer and files of one live run."""
+    """Sources, pipelines, viewer and files of one live run. ``collector`` gathers what the viewer shows
+    (:meth:`snapshot`); ``progress``, a replay's progress."""
 
     def __init__(
         self,
@@ -89,8 +95,12 @@ class LiveSession:
         viewer: LiveViewer | None = None,
         closers: Sequence[Callable[[], None]] = (),
         statuses: Sequence[StatusFn] = (),
+        collector: SnapshotCollector | None = None,
+        progress: ProgressFn | None = None,
     ) -> None:
         self.pipelines = tuple(pipelines)
+        self.collector = collector
+        self.progress = progress
         self.sources = tuple(sources)
         self.viewer = viewer
         self._closers = tuple(closers)
@@ -111,9 +121,17 @@ class LiveSession:
     def stats(self) -> list[TagStats]:
         return [p.stats() for p in self.pipelines]
 
+    def snapshot(self, stats: Sequence[TagStats] | None = None) -> ViewSnapshot:
+        """What the viewer shows now (an empty one without a collector)."""
+        replay = self.progress() if self.progress is not None else None
+        if self.collector is None:
+            return ViewSnapshot((), (), replay)
+        return self.collector.build(self.stats() if stats is None else stats, now_perf_s=time.perf_counter(),
+                                    replay=replay)
+
     def render(self) -> None:
         if self.viewer is not None:
-            self.viewer.render(self.stats())
+            self.viewer.show(self.snapshot())
 
     def idle(self) -> bool:
         return all(p.idle() for p in self.pipelines)
@@ -130,7 +148,7 @@ class LiveSession:
         final = self.stats()
         if self.viewer is not None:
             try:
-                self.viewer.render(final)
+                self.viewer.show(self.snapshot(final))
             finally:
                 self.viewer.close()
         try:
@@ -181,12 +199,13 @@ def build_session(
     statuses: Sequence[StatusFn] = (),
     queue_size: int = 2048,
     raw_sigma_m: float = 0.10,
+    progress: ProgressFn | None = None,
 ) -> LiveSession:
     """One bounded queue, source and pipeline per tag. Per tag: ``estimator_factory`` makes the OLUC and the raw
     estimators, ``smoother_factory`` (optional) the smoother. With ``secondary_budget`` (live) the raw-range
     estimator and the smoother run on a thread of their own, shedding their work under overload, else on the line's
     thread, seeing every range (replay). ``out`` gets the smoother's estimates where there is one, else the OLUC ones; ``viewer`` shows them all. ``sinks`` run after those outputs, so a sink that times an
-    update sees it when the file and the viewer have it."""
+    update sees it when the file and the viewer have it. ``progress``: a replay's, for the viewer."""
     all_sinks: list[Sink] = []
     all_closers: list[Callable[[], None]] = []
     all_statuses: list[StatusFn] = []
@@ -196,8 +215,10 @@ def build_session(
         all_sinks.append(TrajectorySink(writer, smoothed=smoother_factory is not None))
         all_closers.append(writer.close)
         all_statuses.append(writer.status)
+    collector = None
     if viewer is not None:
-        all_sinks.append(viewer.sink)
+        collector = SnapshotCollector(site.anchors)
+        all_sinks.append(collector.sink)
     all_sinks.extend(sinks)
     all_closers.extend(closers)
     all_statuses.extend(statuses)
@@ -209,11 +230,12 @@ def build_session(
             tag, q, site=site, corrector=corrector, estimator=estimator_factory(tag),
             raw_estimator=estimator_factory(tag),
             smoother=None if smoother_factory is None else smoother_factory(tag), secondary_budget=secondary_budget,
-            sinks=all_sinks, source=source.counters, raw_sigma_m=raw_sigma_m,
+            sinks=all_sinks, bad_line_sinks=() if collector is None else (collector.bad_line,),
+            source=source.counters, raw_sigma_m=raw_sigma_m,
         ))
         sources.append(source)
     return LiveSession(pipelines=pipelines, sources=sources, viewer=viewer, closers=all_closers,
-                       statuses=all_statuses)
+                       statuses=all_statuses, collector=collector, progress=progress)
 
 
 def run_until(session: LiveSession, *, finished: Callable[[], bool] | None = None,

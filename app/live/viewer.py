@@ -1,48 +1,67 @@
-"""The browser view of a live session (viser): anchors, each tag's OLUC estimate with the raw-range estimate beside it,
-a trail, per-anchor range rings coloured by p(LoS), GUI controls and a stats panel.
+"""The browser view of a live session (viser), drawn from :class:`~app.live.snapshot.ViewSnapshot` alone.
 
-The viewer is passive. ``sink`` (called on the pipeline threads) only stores the newest state under a lock, so the
-estimate latency never includes drawing; ``render`` (called by the session at a fixed rate) pushes that state to viser.
-Every property set is a message that viser's own thread handles, taking the GIL from the pipeline threads, so a
-render sends few: each tag's rings are one node, the stats panel is refreshed twice a second and only when it changed.
+Scene: anchors, a metre grid with its scale written along two edges, each tag's OLUC estimate (a sphere in the tag's
+colour, its name beside it), its trail and its raw-range estimate (small, grey), the range rings of one chosen tag
+(coloured by p(LoS)), and where a truth trajectory is given each tag's true path and true position now. Stale tags
+(silent for 10 s) turn grey and say so. GUI: replay progress, a legend, the table of tags and the anchors' health.
 
-Scene node names, for anyone looking for them: ``/anchors/<id>``, ``/tags/<tag>/oluc``, ``/tags/<tag>/raw``,
-``/tags/<tag>/trail``, ``/tags/<tag>/rings`` (the rings of all anchors heard within ``ring_stale_s``). The tag marker shows the per-range OLUC estimate (the
-freshest); the trail the smoother's estimates where a smoother runs.
+Cost: every property set is a message that viser's thread handles, taking the GIL from the pipeline threads, so
+:meth:`LiveViewer.show` sends few, in one ``atomic`` batch: a marker moves only when it moved a millimetre, a trail
+is sent at most every ``trail_interval_s`` per tag, colours and label text only when a tag turns stale or back, and
+the tables every ``tables_interval_s`` when their text changed.
+
+Scene node names: ``/anchors/<id>``, ``/tags/<tag>/oluc`` (with ``/label``), ``/tags/<tag>/raw``,
+``/tags/<tag>/trail``, ``/truth/<tag>/path``, ``/truth/<tag>/now``, ``/rings``, ``/floor``, ``/scale/<axis>/<m>``.
 """
 
 from __future__ import annotations
 
+import colorsys
 import contextlib
 import functools
+import html
 import logging
 import math
 import sys
-import threading
 import time
-from collections import deque
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 import viser
 from numpy.typing import NDArray
 
-from app.live.pipeline import TagStats, TagUpdate
+from app.live.snapshot import AnchorSnapshot, ReplayProgress, TagSnapshot, ViewSnapshot
 from calib.site import Site
+from calib.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
 
-_TAG_COLOURS = ((220, 40, 40), (40, 90, 220), (230, 150, 20), (150, 50, 200), (20, 160, 140))
-_RAW_COLOUR = (130, 130, 130)
+# matplotlib's tab20 without its two greys (grey means stale here); further tags get golden-angle hues.
+_PALETTE = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
+            (227, 119, 194), (188, 189, 34), (23, 190, 207), (174, 199, 232), (255, 187, 120), (152, 223, 138),
+            (255, 152, 150), (197, 176, 213), (196, 156, 148), (247, 182, 210), (219, 219, 141), (158, 218, 229))
+RAW_COLOUR = (130, 130, 130)
+STALE_COLOUR = (175, 175, 175)
 _ANCHOR_COLOUR = (40, 40, 40)
 _RING_SEGMENTS = 64
+_MOVE_M = 1e-3  # a marker that moved less is not sent again
+_TRUTH_POINTS = 2000  # a truth path is drawn through at most this many points
+
+
+def tag_colour(index: int) -> tuple[int, int, int]:
+    """The colour of the ``index``-th tag (in order of appearance)."""
+    if index < len(_PALETTE):
+        return _PALETTE[index]
+    h = (index * 0.618033988749895) % 1.0
+    r, g, b = colorsys.hsv_to_rgb(h, 0.75, 0.85)
+    return (int(r * 255), int(g * 255), int(b * 255))
 
 
 def los_colour(p_los: float) -> tuple[int, int, int]:
     """Red for NLoS (p = 0) through amber to green for LoS (p = 1); grey when unknown."""
     if not math.isfinite(p_los):
-        return _RAW_COLOUR
+        return RAW_COLOUR
     p = min(max(p_los, 0.0), 1.0)
     return (int(round(230 * (1.0 - p))), int(round(60 + 140 * p)), 40)
 
@@ -69,59 +88,96 @@ def ring_segments(p_anchor_site: NDArray[np.float64], range_m: float, z_m: float
     return np.stack([pts[:-1], pts[1:]], axis=1).astype(np.float32)
 
 
-@dataclass(frozen=True, slots=True)
-class _AnchorRange:
-    t_perf_s: float
-    raw_range_m: float
-    range_m: float
-    p_los: float
+def grid_steps(size_m: float) -> tuple[float, float]:
+    """(cell, section) sizes, m, for a floor ``size_m`` across: about 5-15 labelled sections."""
+    for cell, section in ((0.5, 1.0), (1.0, 2.0), (1.0, 5.0), (2.0, 10.0), (5.0, 25.0)):
+        if size_m / section <= 15:
+            return cell, section
+    return 10.0, 50.0
 
 
-class _TagState:
-    def __init__(self, trail_points: int) -> None:
-        self.estimate: NDArray[np.float64] | None = None
-        self.raw_estimate: NDArray[np.float64] | None = None
-        self.trail: deque[NDArray[np.float64]] = deque(maxlen=trail_points)
-        self.smoothed_trail: deque[NDArray[np.float64]] = deque(maxlen=trail_points)
-        self.raw_trail: deque[NDArray[np.float64]] = deque(maxlen=trail_points)
-        self.ranges: dict[str, _AnchorRange] = {}
-        self.dirty = False
+@dataclass(frozen=True)
+class TruthTrack:
+    """A tag's true trajectory: t_s (N,) host clock, s, increasing; p_site (N, 3), m, site frame."""
+
+    t_s: NDArray[np.float64]
+    p_site: NDArray[np.float64]
+
+    def at(self, t_s: float) -> NDArray[np.float64] | None:
+        """The true position at ``t_s`` (linear between samples), None outside the track."""
+        if not math.isfinite(t_s) or len(self.t_s) == 0 or not self.t_s[0] <= t_s <= self.t_s[-1]:
+            return None
+        return np.array([np.interp(t_s, self.t_s, self.p_site[:, k]) for k in range(3)])
 
 
-@dataclass
+def truth_tracks(traj: Trajectory, *, default_tag: str) -> dict[str, TruthTrack]:
+    """Per tag, from a truth trajectory: one track per ``tag`` value, or all of it as ``default_tag``'s where the
+    file has no tag column. Samples at one time are kept once (np.interp wants increasing times)."""
+    names = [default_tag] if traj.tag is None else list(dict.fromkeys(str(t) for t in traj.tag))
+    out = {}
+    for name in names:
+        part = traj if traj.tag is None else traj.for_tag(name)
+        t, first = np.unique(part.t_s, return_index=True)
+        out[name] = TruthTrack(t, part.p_site[first])
+    return out
+
+
 class _TagNodes:
-    oluc: viser.IcosphereHandle
-    raw: viser.IcosphereHandle
-    label: viser.LabelHandle
-    trail: viser.PointCloudHandle
-    rings: viser.LineSegmentsHandle
+    def __init__(self, scene: viser.SceneApi, tag: str, colour: tuple[int, int, int]) -> None:
+        base = f"/tags/{tag}"
+        self.colour = colour
+        self.oluc = scene.add_icosphere(f"{base}/oluc", radius=0.2, color=colour, subdivisions=2, visible=False)
+        self.label = scene.add_label(f"{base}/oluc/label", tag, position=(0.0, 0.0, 0.3), anchor="bottom-center")
+        self.raw = scene.add_icosphere(f"{base}/raw", radius=0.1, color=RAW_COLOUR, subdivisions=1, visible=False)
+        self.trail = scene.add_point_cloud(f"{base}/trail", points=np.zeros((0, 3), np.float32), colors=colour,
+                                           point_size=0.05, point_shape="circle")
+        self.p_sent: NDArray[np.float64] | None = None
+        self.raw_sent: NDArray[np.float64] | None = None
+        self.truth_sent: NDArray[np.float64] | None = None
+        self.truth_now: viser.IcosphereHandle | None = None
+        self.trail_sent = -1  # trail_total last sent (-1: never)
+        self.trail_raw = False  # the trail sent was the raw one
+        self.trail_t_s = -math.inf
+        self.stale = False
+
+
+def _moved(p: NDArray[np.float64] | None, sent: NDArray[np.float64] | None) -> bool:
+    return p is not None and (sent is None or float(np.max(np.abs(p - sent))) >= _MOVE_M)
 
 
 class LiveViewer:
-    """A viser server showing ``tags`` on ``site``. Bound to ``host``:``port`` (0 picks a free port)."""
+    """A viser server showing a site and the tags of each :meth:`show`n snapshot. Bound to ``host``:``port`` (0
+    picks a free port). ``tags``: the tags expected, in the order their colours go (others get theirs as they
+    appear). ``truth``: true tracks by tag, drawn as each tag's path and true position at its newest estimate."""
 
     def __init__(
         self,
         site: Site,
-        tags: Sequence[str],
+        tags: Sequence[str] = (),
         *,
         host: str = "127.0.0.1",
         port: int = 8080,
-        trail_points: int = 3000,
-        ring_stale_s: float = 3.0,
-        stats_interval_s: float = 0.5,
+        truth: Mapping[str, TruthTrack] | None = None,
+        trail_interval_s: float = 0.5,
+        tables_interval_s: float = 0.5,
+        clock=time.perf_counter,
     ) -> None:
         self.site = site
-        self.tags = tuple(tags)
         self._anchors = {a: np.asarray(p, dtype=np.float64) for a, p in site.anchors.items()}
-        self._ring_stale_s = ring_stale_s
-        self._lock = threading.Lock()
-        self._state = {t: _TagState(trail_points) for t in self.tags}
+        self._truth = dict(truth or {})
+        self._trail_interval_s = trail_interval_s
+        self._tables_interval_s = tables_interval_s
+        self._clock = clock
+        self._tables_t_s = -math.inf
         self._paused = False
         self._show_corrected = True
-        self._stats_interval_s = stats_interval_s
-        self._stats_t_s = -math.inf
-        self._trail_reset = False
+        self._show_raw = True
+        self._trail_reset: dict[str, tuple[int, int]] = {}  # tag -> (trail_total, raw_trail_total) at the reset
+        self._colour_of: dict[str, tuple[int, int, int]] = {}
+        for t in [*tags, *self._truth]:
+            self.colour_of(t)
+        self._nodes: dict[str, _TagNodes] = {}
+        self._last: ViewSnapshot | None = None
         # viser prints a banner on stdout, and stdout may be carrying a --json answer.
         with contextlib.redirect_stdout(sys.stderr):
             self.server = viser.ViserServer(host=host, port=port, verbose=False)
@@ -137,49 +193,79 @@ class LiveViewer:
     def url(self) -> str:
         return f"http://{self.server.get_host()}:{self.port}/"
 
+    def colour_of(self, tag: str) -> tuple[int, int, int]:
+        c = self._colour_of.get(tag)
+        if c is None:
+            c = self._colour_of[tag] = tag_colour(len(self._colour_of))
+        return c
+
     # -- scene -----------------------------------------------------------------------------------------------------
 
     def _build_scene(self) -> None:
         scene = self.server.scene
         p = np.array(list(self._anchors.values()), dtype=np.float64).reshape(-1, 3)
+        if self._truth:
+            p = np.vstack([p, *(tr.p_site for tr in self._truth.values())])
         lo, hi = p.min(axis=0), p.max(axis=0)
         centre = 0.5 * (lo + hi)
         size = float(max(hi[0] - lo[0], hi[1] - lo[1], 2.0))
         scene.set_up_direction("+z")
-        scene.add_grid("/floor", width=size + 4.0, height=size + 4.0, cell_size=0.5, section_size=1.0,
-                       position=(float(centre[0]), float(centre[1]), 0.0))
+        self.cell_m, self.section_m = grid_steps(size + 4.0)
+        self._build_grid(lo, hi)
         for a, pa in self._anchors.items():
             scene.add_icosphere(f"/anchors/{a}", radius=0.1, color=_ANCHOR_COLOUR, position=tuple(pa))
             scene.add_label(f"/anchors/{a}/label", a, position=(0.0, 0.0, 0.15))
+        for tag, tr in self._truth.items():
+            step = max(1, len(tr.t_s) // _TRUTH_POINTS)
+            pts = tr.p_site[::step].astype(np.float32)
+            if len(pts) >= 2:
+                scene.add_line_segments(f"/truth/{tag}/path", points=np.stack([pts[:-1], pts[1:]], axis=1),
+                                        colors=self.colour_of(tag), thickness=1.5,
+                                        thickness_units="screen")
         self.server.initial_camera.look_at = (float(centre[0]), float(centre[1]), 1.0)
         self.server.initial_camera.position = (float(centre[0]) - 0.45 * size, float(centre[1]) - 0.75 * size,
                                                float(centre[2]) + 0.7 * size)
-        self._nodes: dict[str, _TagNodes] = {}
-        for i, tag in enumerate(self.tags):
-            colour = _TAG_COLOURS[i % len(_TAG_COLOURS)]
-            base = f"/tags/{tag}"
-            oluc = scene.add_icosphere(f"{base}/oluc", radius=0.2, color=colour, visible=False)
-            raw = scene.add_icosphere(f"{base}/raw", radius=0.12, color=_RAW_COLOUR, visible=False)
-            label = scene.add_label(f"{base}/oluc/label", tag, position=(0.0, 0.0, 0.25))
-            trail = scene.add_point_cloud(f"{base}/trail", points=np.zeros((0, 3), np.float32), colors=colour,
-                                          point_size=0.04, point_shape="circle")
-            rings = scene.add_line_segments(f"{base}/rings", points=ring_segments(np.zeros(3), 1.0, 0.0),
-                                            colors=_RAW_COLOUR, thickness=3.0, thickness_units="screen",
-                                            visible=False)
-            self._nodes[tag] = _TagNodes(oluc, raw, label, trail, rings)
+        self._rings = scene.add_line_segments("/rings", points=ring_segments(np.zeros(3), 1.0, 0.0),
+                                              colors=RAW_COLOUR, thickness=3.0, thickness_units="screen",
+                                              visible=False)
+
+    def _build_grid(self, lo: NDArray[np.float64], hi: NDArray[np.float64]) -> None:
+        """A grid on z = 0 over the site, its sections on whole multiples of ``section_m``, labelled in metres
+        along its south and west edges."""
+        s = self.section_m
+        x0, x1 = math.floor((lo[0] - 1.0) / s) * s, math.ceil((hi[0] + 1.0) / s) * s
+        y0, y1 = math.floor((lo[1] - 1.0) / s) * s, math.ceil((hi[1] + 1.0) / s) * s
+        scene = self.server.scene
+        scene.add_grid("/floor", width=x1 - x0, height=y1 - y0, cell_size=self.cell_m, section_size=s,
+                       position=(0.5 * (x0 + x1), 0.5 * (y0 + y1), 0.0))
+        for x in np.arange(x0, x1 + 0.5 * s, s):
+            scene.add_label(f"/scale/x/{x:g}", f"{x:g} m", position=(float(x), y0 - 0.3, 0.0), anchor="top-center")
+        for y in np.arange(y0 + s, y1 + 0.5 * s, s):
+            scene.add_label(f"/scale/y/{y:g}", f"{y:g} m", position=(x0 - 0.3, float(y), 0.0), anchor="center-right")
 
     def _build_gui(self) -> None:
         gui = self.server.gui
-        with gui.add_folder("Controls"):
+        with gui.add_folder("Replay", visible=False) as self._replay_folder:
+            self._replay_bar = gui.add_progress_bar(0.0)
+            self._replay_md = gui.add_markdown("replay starting")
+        with gui.add_folder("Legend"):
+            self._legend = gui.add_html(legend_html([], cell_m=self.cell_m, section_m=self.section_m,
+                                                    truth=bool(self._truth)))
+        with gui.add_folder("Tags"):
+            self._tags_html = gui.add_html("waiting for data")
+        with gui.add_folder("Anchors"):
+            self._anchors_html = gui.add_html("waiting for data")
+        with gui.add_folder("Controls", expand_by_default=False):
             self._pause_button = gui.add_button("Pause", hint="freeze the view; tracking goes on")
             self._reset_button = gui.add_button("Reset trail")
             self._corrected_box = gui.add_checkbox(
-                "Corrected ranges", True, hint="rings and trail from OLUC-corrected ranges, else raw ranges")
-        with gui.add_folder("Stats"):
-            self._stats_md = gui.add_markdown("waiting for data")
+                "Corrected ranges", True, hint="rings and trails from OLUC-corrected ranges, else raw ranges")
+            self._raw_box = gui.add_checkbox("Raw-range estimates", True, hint="grey: the same estimator on raw ranges")
+            self._rings_dropdown = gui.add_dropdown("Rings of", ("none",), initial_value="none")
         self._pause_button.on_click(lambda _event: self.set_paused(not self._paused))
         self._reset_button.on_click(lambda _event: self.reset_trail())
         self._corrected_box.on_update(lambda _event: self.set_show_corrected(self._corrected_box.value))
+        self._raw_box.on_update(lambda _event: self._set_show_raw(self._raw_box.value))
 
     # -- controls (the GUI calls these; so can code) ---------------------------------------------------------------
 
@@ -191,122 +277,235 @@ class LiveViewer:
     def show_corrected(self) -> bool:
         return self._show_corrected
 
+    @property
+    def rings_tag(self) -> str | None:
+        v = self._rings_dropdown.value
+        return None if v == "none" else v
+
+    def set_rings_tag(self, tag: str | None) -> None:
+        self._rings_dropdown.value = "none" if tag is None else tag
+
     def set_paused(self, paused: bool) -> None:
-        with self._lock:
-            self._paused = paused
-            for st in self._state.values():
-                st.dirty = True
+        self._paused = paused
         self._pause_button.label = "Resume" if paused else "Pause"
 
     def reset_trail(self) -> None:
-        with self._lock:
-            for st in self._state.values():
-                st.trail.clear()
-                st.smoothed_trail.clear()
-                st.raw_trail.clear()
-                st.dirty = True
+        """Trails start afresh from the next snapshot's points."""
+        snap = self._last
+        for t in snap.tags if snap is not None else ():
+            self._trail_reset[t.name] = (t.trail_total, t.raw_trail_total)
+        for nodes in self._nodes.values():
+            nodes.trail_sent = -1
+            nodes.trail_t_s = -math.inf
 
     def set_show_corrected(self, show: bool) -> None:
-        with self._lock:
-            self._show_corrected = show
-            for st in self._state.values():
-                st.dirty = True
+        self._show_corrected = show
+        for nodes in self._nodes.values():
+            nodes.trail_sent = -1
+            nodes.trail_t_s = -math.inf
         if self._corrected_box.value != show:
             self._corrected_box.value = show
 
-    # -- data in ---------------------------------------------------------------------------------------------------
-
-    def sink(self, update: TagUpdate) -> None:
-        """Store one update (pipeline thread). Cheap: no drawing here."""
-        st = self._state.get(update.tag)
-        if st is None:
-            return
-        with self._lock:
-            if not update.follow_up:  # a follow-up comes later, and may be older than the anchor's newest range
-                st.ranges[update.reading.anchor] = _AnchorRange(
-                    time.perf_counter(), update.reading.range_m, update.range_m, update.p_los)
-            if update.estimate is not None:
-                st.estimate = update.estimate.p_tag_site
-                st.trail.append(update.estimate.p_tag_site)
-            if update.smoothed is not None:
-                st.smoothed_trail.append(update.smoothed.p_tag_site)
-            if update.raw_estimate is not None:
-                st.raw_estimate = update.raw_estimate.p_tag_site
-                st.raw_trail.append(update.raw_estimate.p_tag_site)
-            st.dirty = True
+    def _set_show_raw(self, show: bool) -> None:
+        self._show_raw = show
+        with self.server.atomic():
+            for nodes in self._nodes.values():
+                nodes.raw.visible = show and nodes.raw_sent is not None
 
     # -- drawing ---------------------------------------------------------------------------------------------------
 
-    def render(self, stats: Sequence[TagStats] = ()) -> None:
-        """Push the newest state to the browser (session thread, a few times a second)."""
-        now_s = time.perf_counter()
-        if now_s - self._stats_t_s >= self._stats_interval_s:
-            self._stats_t_s = now_s
-            text = format_stats_markdown(stats, paused=self._paused)
-            if text != self._stats_md.content:
-                self._stats_md.content = text
-        with self._lock:
+    def show(self, snap: ViewSnapshot) -> None:
+        """Bring the browser up to ``snap`` (the session's thread, about 10 times a second)."""
+        self._last = snap
+        now_s = self._clock()
+        with self.server.atomic():
+            for tag in snap.tags:
+                if tag.name not in self._nodes:
+                    self._add_tag(tag.name)
+            if now_s - self._tables_t_s >= self._tables_interval_s:
+                self._tables_t_s = now_s
+                self._draw_tables(snap)
             if self._paused:
                 return
-            frames = []
-            for tag, st in self._state.items():
-                if not st.dirty:
-                    continue
-                st.dirty = False
-                # The smoother's track where it runs: steadier than the per-range one the tag marker shows.
-                trail = (st.smoothed_trail or st.trail) if self._show_corrected else st.raw_trail
-                frames.append((tag, st.estimate, st.raw_estimate,
-                               np.array(trail, dtype=np.float32).reshape(-1, 3), dict(st.ranges)))
-            show_corrected = self._show_corrected
-        with self.server.atomic():
-            for tag, est, raw_est, trail, ranges in frames:
-                self._draw_tag(tag, est, raw_est, trail, ranges, show_corrected, now_s)
+            for tag in snap.tags:
+                self._draw_tag(tag, self._nodes[tag.name], now_s)
+            self._draw_rings(snap)
 
-    def _draw_tag(self, tag: str, est: NDArray | None, raw_est: NDArray | None, trail: NDArray[np.float32],
-                  ranges: dict[str, _AnchorRange], show_corrected: bool, now_s: float) -> None:
-        nodes = self._nodes[tag]
-        if est is not None:
-            nodes.oluc.position = tuple(float(v) for v in est)
+    def _add_tag(self, tag: str) -> None:
+        self._nodes[tag] = _TagNodes(self.server.scene, tag, self.colour_of(tag))
+        if tag in self._truth:
+            self._nodes[tag].truth_now = self.server.scene.add_icosphere(
+                f"/truth/{tag}/now", radius=0.12, color=self.colour_of(tag), opacity=0.5, subdivisions=1,
+                visible=False)
+        options = tuple(self._nodes)
+        current = self._rings_dropdown.value
+        self._rings_dropdown.options = ("none", *options)
+        # Rings of one tag: one tag's rings read well, fifty tags' do not.
+        self._rings_dropdown.value = options[0] if current == "none" and len(options) == 1 else current
+
+    def _draw_tag(self, tag: TagSnapshot, nodes: _TagNodes, now_s: float) -> None:
+        if tag.stale != nodes.stale:
+            nodes.stale = tag.stale
+            colour = STALE_COLOUR if tag.stale else nodes.colour
+            nodes.oluc.color = colour
+            nodes.trail.colors = np.array(colour, np.uint8)
+            nodes.label.text = f"{tag.name} (stale)" if tag.stale else tag.name
+        if _moved(tag.p_tag_site, nodes.p_sent):
+            nodes.p_sent = tag.p_tag_site
+            nodes.oluc.position = tuple(float(v) for v in tag.p_tag_site)  # type: ignore[union-attr]
             if not nodes.oluc.visible:
                 nodes.oluc.visible = True
-        if raw_est is not None:
-            nodes.raw.position = tuple(float(v) for v in raw_est)
+        if self._show_raw and _moved(tag.p_raw_site, nodes.raw_sent):
+            nodes.raw_sent = tag.p_raw_site
+            nodes.raw.position = tuple(float(v) for v in tag.p_raw_site)  # type: ignore[union-attr]
             if not nodes.raw.visible:
                 nodes.raw.visible = True
-        nodes.trail.points = trail
-        ref = est if show_corrected and est is not None else raw_est if raw_est is not None else est
-        z_m = float(ref[2]) if ref is not None else 1.0
+        truth = self._truth.get(tag.name)
+        if truth is not None and nodes.truth_now is not None:
+            p_true = truth.at(tag.t_host_s)
+            if _moved(p_true, nodes.truth_sent):
+                nodes.truth_sent = p_true
+                nodes.truth_now.position = tuple(float(v) for v in p_true)  # type: ignore[union-attr]
+                nodes.truth_now.visible = True
+        self._draw_trail(tag, nodes, now_s)
+
+    def _draw_trail(self, tag: TagSnapshot, nodes: _TagNodes, now_s: float) -> None:
+        raw = not self._show_corrected
+        total = tag.raw_trail_total if raw else tag.trail_total
+        if total == nodes.trail_sent and raw == nodes.trail_raw:
+            return
+        if now_s - nodes.trail_t_s < self._trail_interval_s:
+            return
+        points = tag.raw_trail_site if raw else tag.trail_site
+        reset = self._trail_reset.get(tag.name)
+        if reset is not None:
+            keep = total - reset[1 if raw else 0]
+            points = points[len(points) - min(max(keep, 0), len(points)):]
+        nodes.trail.points = points
+        nodes.trail_sent, nodes.trail_raw, nodes.trail_t_s = total, raw, now_s
+
+    def _draw_rings(self, snap: ViewSnapshot) -> None:
+        name = self.rings_tag
+        tag = next((t for t in snap.tags if t.name == name), None)
         segments, colours = [], []
-        for a, ar in ranges.items():
-            if now_s - ar.t_perf_s > self._ring_stale_s:
-                continue  # an anchor not heard from lately: no ring
-            r = ar.range_m if show_corrected and math.isfinite(ar.range_m) else ar.raw_range_m
-            segments.append(ring_segments(self._anchors[a], r, z_m))
-            colours.append(los_colour(ar.p_los) if show_corrected else _RAW_COLOUR)
+        if tag is not None and tag.ranges:
+            ref = tag.p_tag_site if self._show_corrected or tag.p_raw_site is None else tag.p_raw_site
+            z_m = float(ref[2]) if ref is not None else 1.0
+            for r in tag.ranges:
+                pa = self._anchors.get(r.anchor)
+                if pa is None:
+                    continue
+                rng = r.range_m if self._show_corrected and math.isfinite(r.range_m) else r.raw_range_m
+                segments.append(ring_segments(pa, rng, z_m))
+                colours.append(los_colour(r.p_los) if self._show_corrected else RAW_COLOUR)
         if segments:
-            nodes.rings.points = np.concatenate(segments)
-            nodes.rings.colors = np.repeat(np.array(colours, dtype=np.uint8), 2 * _RING_SEGMENTS,
+            self._rings.points = np.concatenate(segments)
+            self._rings.colors = np.repeat(np.array(colours, dtype=np.uint8), 2 * _RING_SEGMENTS,
                                            axis=0).reshape(-1, 2, 3)
-        if nodes.rings.visible != bool(segments):
-            nodes.rings.visible = bool(segments)
+        if self._rings.visible != bool(segments):
+            self._rings.visible = bool(segments)
+
+    def _draw_tables(self, snap: ViewSnapshot) -> None:
+        entries = [(t.name, STALE_COLOUR if t.stale else self.colour_of(t.name), t.stale) for t in snap.tags]
+        legend = legend_html(entries, cell_m=self.cell_m, section_m=self.section_m, truth=bool(self._truth))
+        errors = {t.name: _truth_error(self._truth.get(t.name), t) for t in snap.tags}
+        tags = tags_table_html(snap.tags, colours={t.name: self.colour_of(t.name) for t in snap.tags},
+                               errors_m=errors, replay=snap.replay, paused=self._paused)
+        anchors = anchors_table_html(snap.anchors)
+        for handle, text in ((self._legend, legend), (self._tags_html, tags), (self._anchors_html, anchors)):
+            if handle.content != text:
+                handle.content = text
+        if snap.replay is not None:
+            if not self._replay_folder.visible:
+                self._replay_folder.visible = True
+            value = round(100.0 * snap.replay.fraction, 1)
+            if self._replay_bar.value != value:
+                self._replay_bar.value = value
+            text = replay_text(snap.replay)
+            if self._replay_md.content != text:
+                self._replay_md.content = text
 
     def close(self) -> None:
         with contextlib.redirect_stdout(sys.stderr):
             self.server.stop()
 
 
-def format_stats_markdown(stats: Sequence[TagStats], *, paused: bool = False) -> str:
-    if not stats:
+def _truth_error(truth: TruthTrack | None, tag: TagSnapshot) -> float:
+    """2-D distance, m, of the tag's newest estimate from the truth at its time; NaN where either is missing."""
+    if truth is None or tag.p_tag_site is None:
+        return math.nan
+    p = truth.at(tag.t_host_s)
+    return math.nan if p is None else float(np.hypot(*(tag.p_tag_site[:2] - p[:2])))
+
+
+# -- the GUI's text (plain functions: tested without a server) ----------------------------------------------------
+
+
+def _swatch(colour: tuple[int, int, int]) -> str:
+    r, g, b = colour
+    return (f'<span style="display:inline-block;width:0.8em;height:0.8em;border-radius:50%;'
+            f'background:rgb({r},{g},{b});margin-right:0.3em"></span>')
+
+
+def _f(v: float, fmt: str, unit: str = "") -> str:
+    return "n/a" if not math.isfinite(v) else format(v, fmt) + unit
+
+
+def legend_html(entries: Sequence[tuple[str, tuple[int, int, int], bool]], *, cell_m: float, section_m: float,
+                truth: bool) -> str:
+    """One line per tag (colour, name, "stale"), then the symbols and the grid's scale."""
+    rows = [f"<div>{_swatch(c)}{html.escape(name)}{' (stale)' if stale else ''}</div>" for name, c, stale in entries]
+    rows.append(f"<div>{_swatch(RAW_COLOUR)}raw-range estimate</div>")
+    rows.append(f"<div>{_swatch(STALE_COLOUR)}stale: silent for 10 s</div>")
+    if truth:
+        rows.append("<div>thin line, faint sphere: truth in the tag's colour</div>")
+    rows.append(f"<div>grid: cells {cell_m:g} m, sections {section_m:g} m</div>")
+    return '<div class="oluc-legend" style="font-size:0.85em">' + "".join(rows) + "</div>"
+
+
+def _table(head: Sequence[str], rows: Sequence[Sequence[str]], css_class: str) -> str:
+    th = "".join(f"<th style='text-align:left;padding-right:0.5em'>{h}</th>" for h in head)
+    body = "".join("<tr>" + "".join(f"<td style='padding-right:0.5em'>{c}</td>" for c in r) + "</tr>" for r in rows)
+    return f'<table class="{css_class}" style="font-size:0.8em"><tr>{th}</tr>{body}</table>'
+
+
+def _tag_state(t: TagSnapshot, replay: ReplayProgress | None) -> str:
+    if t.port_lost:
+        return "port lost"
+    if t.stale:
+        return f"stale ({t.silent_s:.0f} s)"
+    if replay is not None and replay.finished:
+        return "replay finished"
+    return "waiting" if t.p_tag_site is None else "live"
+
+
+def tags_table_html(tags: Sequence[TagSnapshot], *, colours: Mapping[str, tuple[int, int, int]],
+                    errors_m: Mapping[str, float], replay: ReplayProgress | None, paused: bool = False) -> str:
+    """The table of tags: state, position, its 1-sigma, error against truth, rate, NLoS share, bad lines, drops,
+    p99 latency."""
+    if not tags:
         return "waiting for data"
+    rows = []
+    for t in tags:
+        pos = "n/a" if t.p_tag_site is None else f"{t.p_tag_site[0]:.2f}, {t.p_tag_site[1]:.2f}"
+        sigma = math.nan if t.cov_site is None else math.sqrt(max(float(t.cov_site[0] + t.cov_site[1]), 0.0))
+        colour = STALE_COLOUR if t.stale else colours.get(t.name, RAW_COLOUR)
+        rows.append([_swatch(colour) + html.escape(t.name), _tag_state(t, replay), pos, _f(sigma, ".2f"),
+                     _f(errors_m.get(t.name, math.nan), ".2f"), _f(t.rate_hz, ".1f"),
+                     _f(100.0 * t.nlos_share, ".0f", " %"), str(t.bad_lines), str(t.drops),
+                     _f(t.latency_p99_ms, ".1f")])
+    head = ["tag", "state", "x, y m", "σ m", "err m", "Hz", "NLoS", "bad", "drops", "p99 ms"]
+    return ("<b>paused</b>" if paused else "") + _table(head, rows, "oluc-tags")
 
-    def f(v: float, fmt: str) -> str:
-        return "n/a" if not math.isfinite(v) else format(v, fmt)
 
-    rows = ["| tag | rate | latency p50 / p99 | NLoS | bad lines | drops |", "|---|---|---|---|---|---|"]
-    for s in stats:
-        link = "" if s.connected or s.connects == 0 else " (port lost)"
-        rows.append(
-            f"| {s.tag}{link} | {f(s.rate_hz, '.1f')} Hz | {f(s.latency_p50_ms, '.2f')} / {f(s.latency_p99_ms, '.2f')} ms "
-            f"| {f(100.0 * s.nlos_share, '.0f')} % | {s.n_bad} | {s.drops} |"
-        )
-    return ("**paused**\n\n" if paused else "") + "\n".join(rows)
+def anchors_table_html(anchors: Sequence[AnchorSnapshot]) -> str:
+    """Each anchor's health: good lines/s (all tags), bad lines, NLoS share."""
+    rows = [[html.escape(a.name), _f(a.rate_hz, ".1f"), str(a.bad_lines), _f(100.0 * a.nlos_share, ".0f", " %")]
+            for a in anchors]
+    return _table(["anchor", "Hz", "bad lines", "NLoS"], rows, "oluc-anchors")
+
+
+def replay_text(p: ReplayProgress) -> str:
+    if p.finished:
+        return f"**replay finished**: {p.lines_done} of {p.lines_total} lines"
+    return f"replay {100.0 * p.fraction:.0f} %: {p.lines_done} of {p.lines_total} lines"
