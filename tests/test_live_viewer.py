@@ -93,7 +93,8 @@ def test_scene_has_anchors_tag_raw_estimate_trail_and_rings(viewer, collector):
     p = feed(collector)
     snap = show(viewer, collector, p)
     tag = scene.get_handle_by_name("/tags/T1/oluc")
-    assert tag.visible and scene.get_handle_by_name("/tags/T1/raw").visible
+    assert tag.visible and viewer.raw_tags == ("T1",)
+    np.testing.assert_allclose(scene.get_handle_by_name("/raw").points, [snap.tags[0].p_raw_site], atol=1e-5)
     assert scene.get_handle_by_name("/tags/T1/oluc/label").text == "T1"
     np.testing.assert_allclose(tag.position, snap.tags[0].p_tag_site)
     trail = scene.get_handle_by_name("/tags/T1/trail")

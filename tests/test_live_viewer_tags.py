@@ -57,6 +57,10 @@ def test_twenty_tags_have_named_nodes_distinct_colours_a_legend_and_tables(viewe
     snap = c.build(now_perf_s=1.0)
     viewer.show(snap)
     scene = viewer.server.scene
+    # A fifth of the trails per refresh (at least 4), so that they are not all sent at once.
+    assert sum(len(scene.get_handle_by_name(f"/tags/T{i + 1}/trail").points) > 0 for i in range(N_TAGS)) == 4
+    for _ in range(4):
+        viewer.show(snap)
     colours = set()
     for i in range(N_TAGS):
         name = f"T{i + 1}"
@@ -154,15 +158,18 @@ def test_truth_is_drawn_per_tag_with_its_position_now_and_the_error(viewer):
         c = SnapshotCollector(ANCHORS)
         c.sink(_update("T1", 4.25, [4.25, 0.3, 1.1]))  # estimate time 4.25 s: truth (4.25, 0, 1.1)
         v.show(c.build(now_perf_s=4.3))
-        np.testing.assert_allclose(scene.get_handle_by_name("/truth/T1/now").position, [4.25, 0.0, 1.1])
-        assert scene.get_handle_by_name("/truth/T2/now") is None  # T2 has not been heard yet: its path only
+        assert v.truth_tags == ("T1",)  # T2 has not been heard yet: its path only
+        now = scene.get_handle_by_name("/truth/now")
+        np.testing.assert_allclose(now.points, [[4.25, 0.0, 1.1]], atol=1e-6)
+        assert tuple(np.asarray(now.colors).reshape(-1, 3)[0]) == tag_colour(0)
         assert ">0.30</td>" in v._tags_html.content  # the error column: 0.3 m off the truth
         assert "truth in the tag's colour" in v._legend.content
         assert tuple(np.asarray(path.colors).reshape(-1, 3)[0]) == v.colour_of("T2") == tag_colour(1)  # truth's tags take the colours
     finally:
         v.close()
     single = truth_tracks(Trajectory(np.array([0.0, 1.0, 1.0]), np.zeros((3, 3))), default_tag="T1")
-    assert list(single) == ["T1"] and TruthTrack(single["T1"].t_s, single["T1"].p_site).at(2.0) is None
+    assert list(single) == ["T1"] and TruthTrack(single["T1"].t_s, single["T1"].p_site).at(1.6) is None
+    assert single["T1"].at(1.4) is not None and len(single["T1"].t_s) == 2  # an end holds; one time kept once
 
 
 def test_trails_are_sent_at_most_every_interval_and_still_markers_are_not_resent():
@@ -221,3 +228,69 @@ def test_page_shows_twenty_tags_the_legend_and_the_anchor_table_in_headless_chro
     assert 'class="oluc-anchors"' in page and all(f"A{k}" in text for k in range(1, 9))
     assert "bad lines" in text and "NLoS" in text
     assert page.count("<tr>") >= 1 + N_TAGS + 1 + 8 or page.count("<tr") >= 1 + N_TAGS + 1 + 8
+
+
+def test_oluc_replay_truth_reaches_the_viewer_and_its_end_reads_replay_finished(tmp_path, monkeypatch, capsys):
+    import json
+
+    import app.commands.replay as replay_cmd
+    from app.cli import main
+    from calib.recording import RecordingWriter
+    from calib.trajectory import write_trajectory
+
+    monkeypatch.setattr(replay_cmd, "estimator_factory", lambda site: (lambda tag: LatestRangesLS()))
+    monkeypatch.setattr(replay_cmd, "smoother_factory", lambda site: None)
+    make_site(tmp_path / "site.toml")
+    walk = synthetic_walk(minutes=0.1)
+    with RecordingWriter(tmp_path / "uwb.log") as w:
+        for t, raw in zip(walk.line_t_s, walk.lines):
+            w.write(float(t), raw)
+    write_trajectory(Trajectory(walk.t_s, walk.p_site), tmp_path / "truth.csv")
+    seen: dict[str, object] = {}
+
+    def close(self):
+        seen.update(replay=self._replay_md.content, tags=self._tags_html.content, truth=self.truth_tags,
+                    path=self.server.scene.get_handle_by_name("/truth/T1/path") is not None)
+        original_close(self)
+
+    original_close = LiveViewer.close
+
+    monkeypatch.setattr(LiveViewer, "close", close)
+    # The run directory's truth.csv is taken without --truth; --truth names one explicitly.
+    for extra in ([], ["--truth", str(tmp_path / "truth.csv")]):
+        seen.clear()
+        assert main(["replay", str(tmp_path), "--site", str(tmp_path / "site.toml"), "--model", "raw", "--speed",
+                     "inf", "--viewer-port", "0", "--json", *extra]) == 0
+        assert json.loads(capsys.readouterr().out)["tags"][0]["good"] == len(walk.lines)
+        assert seen["replay"] == f"**replay finished**: {len(walk.lines)} of {len(walk.lines)} lines"
+        assert "port lost" not in seen["tags"] and ">replay finished<" in seen["tags"]
+        assert seen["truth"] == ("T1",) and seen["path"] is True
+        err = re.search(r">live<|>replay finished</td><td[^>]*>[^<]*</td><td[^>]*>[^<]*</td><td[^>]*>([\d.]+)<",
+                        seen["tags"])
+        assert err is not None and float(err.group(1)) < 0.5  # the error column against the truth
+
+
+def test_bench_viewer_runs_and_reports_the_cost_per_update():
+    from bench.bench_viewer import run
+
+    r = run(n_tags=5, n_anchors=3, n_updates=5)
+    assert r["tags"] == 5 and r["updates"] == 5
+    assert 0.0 < r["build_ms_median"] and 0.0 < r["show_ms_median"] <= r["show_ms_p95"]
+    assert 0.0 < r["sink_us_per_line_median"]
+
+
+def test_flush_sends_the_tables_and_every_trail_whatever_the_throttles():
+    v = LiveViewer(SITE, port=0, trail_interval_s=100.0, tables_interval_s=100.0)
+    try:
+        c = SnapshotCollector(ANCHORS, trail_spacing_m=0.0)
+        walk_tags(c, 1, 0.0, steps=2)
+        v.show(c.build(now_perf_s=0.2))
+        walk_tags(c, 12, 0.2, steps=2)
+        v.show(c.build(now_perf_s=0.4))
+        assert v._tags_html.content.count("<tr>") == 2  # the tables wait for their interval
+        v.show(c.build(now_perf_s=0.4, replay=ReplayProgress(5, 5, True)), flush=True)
+        assert v._tags_html.content.count("<tr>") == 13 and v._replay_md.content.startswith("**replay finished**")
+        trails = [len(v.server.scene.get_handle_by_name(f"/tags/T{i + 1}/trail").points) for i in range(12)]
+        assert trails == [4] + [2] * 11
+    finally:
+        v.close()

@@ -148,7 +148,7 @@ class LiveSession:
         final = self.stats()
         if self.viewer is not None:
             try:
-                self.viewer.show(self.snapshot(final))
+                self.viewer.show(self.snapshot(final), flush=True)
             finally:
                 self.viewer.close()
         try:

@@ -102,21 +102,22 @@ class ViewSnapshot:
 # -- building one from the live path ------------------------------------------------------------------------------
 
 class _Trail:
-    """The newest ``capacity`` points at least ``spacing_m`` apart, in a ring buffer: a copy is one array."""
+    """The newest ``capacity`` points at least ``spacing_m`` apart, in a ring buffer: a copy is one array. ``add``
+    runs once per line on the pipeline threads, so it compares in plain floats, not numpy."""
 
     def __init__(self, capacity: int, spacing_m: float) -> None:
         self._buf = np.zeros((capacity, 3), np.float32)
         self._spacing2 = spacing_m * spacing_m
+        self._last = (math.inf, math.inf, math.inf)
         self.total = 0
 
     def add(self, p: NDArray[np.float64]) -> None:
-        cap = len(self._buf)
-        if self.total:
-            last = self._buf[(self.total - 1) % cap]
-            d = p - last
-            if float(d @ d) < self._spacing2:
-                return  # a tag standing still must not fill its trail with one spot
-        self._buf[self.total % cap] = p
+        x, y, z = float(p[0]), float(p[1]), float(p[2])
+        lx, ly, lz = self._last
+        if (x - lx) ** 2 + (y - ly) ** 2 + (z - lz) ** 2 < self._spacing2:
+            return  # a tag standing still must not fill its trail with one spot
+        self._last = (x, y, z)
+        self._buf[self.total % len(self._buf)] = self._last
         self.total += 1
 
     def points(self) -> NDArray[np.float32]:
@@ -136,15 +137,35 @@ class _TagState:
         self.trail = _Trail(trail_points, spacing_m)
         self.smoothed_trail = _Trail(trail_points, spacing_m)
         self.raw_trail = _Trail(trail_points, spacing_m)
-        self.ranges: dict[str, tuple[float, RangeSnapshot]] = {}  # anchor -> (t_rx_perf_s, range)
+        # anchor -> (t_rx_perf_s, raw_range_m, range_m, p_los): tuples, the sink runs once per line
+        self.ranges: dict[str, tuple[float, float, float, float]] = {}
         self.last_perf_s = -math.inf
 
 
 @dataclass
 class _AnchorState:
-    recent: deque[tuple[float, bool | None]] = field(default_factory=deque)  # (t_rx_perf_s, nlos or None)
+    """Running counts over ``recent`` (kept as lines come and go, not recounted per snapshot)."""
+
+    recent: deque[tuple[float, int]] = field(default_factory=deque)  # (t_rx_perf_s, 1 NLoS, 0 LoS, -1 unclassified)
+    n_classified: int = 0
+    n_nlos: int = 0
     bad: int = 0
     first_perf_s: float = math.inf
+
+    def add(self, t_perf_s: float, p_los: float) -> None:
+        c = (1 if p_los < 0.5 else 0) if math.isfinite(p_los) else -1
+        self.first_perf_s = min(self.first_perf_s, t_perf_s)
+        self.recent.append((t_perf_s, c))
+        if c >= 0:
+            self.n_classified += 1
+            self.n_nlos += c
+
+    def trim(self, t_min_s: float) -> None:
+        while self.recent and self.recent[0][0] < t_min_s:
+            _, c = self.recent.popleft()
+            if c >= 0:
+                self.n_classified -= 1
+                self.n_nlos -= c
 
 
 _FIELD_ANCHOR = {b"R": (6, 2), b"D": (10, 2), b"T": (7, 3)}  # kind -> (fields, index of the anchor id)
@@ -209,12 +230,10 @@ class SnapshotCollector:
             st = self._tag(update.tag)
             if not update.follow_up:  # a follow-up repeats its line, which may be older than the anchor's newest
                 st.last_perf_s = max(st.last_perf_s, t_perf_s)
-                st.ranges[anchor] = (t_perf_s, RangeSnapshot(anchor, update.reading.range_m, update.range_m,
-                                                             update.p_los))
+                st.ranges[anchor] = (t_perf_s, update.reading.range_m, update.range_m, update.p_los)
                 an = self._anchors.get(anchor)
                 if an is not None:
-                    an.first_perf_s = min(an.first_perf_s, t_perf_s)
-                    an.recent.append((t_perf_s, (update.p_los < 0.5) if math.isfinite(update.p_los) else None))
+                    an.add(t_perf_s, update.p_los)
             if update.estimate is not None:
                 st.estimate, st.cov = update.estimate.p_tag_site, update.estimate.cov_site
                 st.t_host_s = update.estimate.t_host_s
@@ -249,7 +268,8 @@ class SnapshotCollector:
         silent_s = now_perf_s - st.last_perf_s
         # The smoother's track where one runs: steadier than the per-range one the marker shows.
         trail = st.smoothed_trail if st.smoothed_trail.total else st.trail
-        ranges = tuple(r for t, r in st.ranges.values() if now_perf_s - t <= self._ring_stale_s)
+        ranges = tuple(RangeSnapshot(a, raw, rng, p) for a, (t, raw, rng, p) in st.ranges.items()
+                       if now_perf_s - t <= self._ring_stale_s)
         # A replay's source ends with its recording: that is not a lost port.
         port_lost = s is not None and replay is None and not s.connected and s.connects > 0
         return TagSnapshot(
@@ -266,12 +286,10 @@ class SnapshotCollector:
 
     def _anchor_snapshot(self, name: str, now_perf_s: float) -> AnchorSnapshot:
         an = self._anchors[name]
-        while an.recent and an.recent[0][0] < now_perf_s - self._window_s:
-            an.recent.popleft()
+        an.trim(now_perf_s - self._window_s)
         # Until a whole window has passed since its first range, divide by the time that has.
         span_s = min(self._window_s, now_perf_s - an.first_perf_s)
         rate_hz = len(an.recent) / span_s if span_s > 0.0 else 0.0
-        classified = [n for _, n in an.recent if n is not None]
-        nlos = float(np.mean(classified)) if classified else math.nan
+        nlos = an.n_nlos / an.n_classified if an.n_classified else math.nan
         return AnchorSnapshot(name, self._anchor_pos[name], float(rate_hz), an.bad, nlos)
 

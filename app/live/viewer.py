@@ -1,17 +1,21 @@
 """The browser view of a live session (viser), drawn from :class:`~app.live.snapshot.ViewSnapshot` alone.
 
 Scene: anchors, a metre grid with its scale written along two edges, each tag's OLUC estimate (a sphere in the tag's
-colour, its name beside it), its trail and its raw-range estimate (small, grey), the range rings of one chosen tag
-(coloured by p(LoS)), and where a truth trajectory is given each tag's true path and true position now. Stale tags
+colour, its name beside it), its trail and its raw-range estimate (a grey dot), the range rings of one chosen tag
+(coloured by p(LoS)), and where a truth trajectory is given each tag's true path and true position now (a diamond in
+the tag's colour). Stale tags
 (silent for 10 s) turn grey and say so. GUI: replay progress, a legend, the table of tags and the anchors' health.
 
 Cost: every property set is a message that viser's thread handles, taking the GIL from the pipeline threads, so
-:meth:`LiveViewer.show` sends few, in one ``atomic`` batch: a marker moves only when it moved a millimetre, a trail
+:meth:`LiveViewer.show` sends few, in one ``atomic`` batch: one position per tag (its name is a child of its marker),
+one point cloud for all raw-range estimates and one for all true positions; a marker moves only when it moved a
+millimetre, a trail
 is sent at most every ``trail_interval_s`` per tag, colours and label text only when a tag turns stale or back, and
 the tables every ``tables_interval_s`` when their text changed.
 
-Scene node names: ``/anchors/<id>``, ``/tags/<tag>/oluc`` (with ``/label``), ``/tags/<tag>/raw``,
-``/tags/<tag>/trail``, ``/truth/<tag>/path``, ``/truth/<tag>/now``, ``/rings``, ``/floor``, ``/scale/<axis>/<m>``.
+Scene node names: ``/anchors/<id>``, ``/tags/<tag>/oluc`` (with ``/label``), ``/tags/<tag>/trail``,
+``/truth/<tag>/path``, ``/raw`` and ``/truth/now`` (a point per tag, in the order of ``raw_tags`` and ``truth_tags``),
+``/rings``, ``/floor``, ``/scale/<axis>/<m>``.
 """
 
 from __future__ import annotations
@@ -102,10 +106,12 @@ class TruthTrack:
 
     t_s: NDArray[np.float64]
     p_site: NDArray[np.float64]
+    edge_s: float = 0.5  # within this of either end, the end's position (the last range comes after the last pose)
 
     def at(self, t_s: float) -> NDArray[np.float64] | None:
         """The true position at ``t_s`` (linear between samples), None outside the track."""
-        if not math.isfinite(t_s) or len(self.t_s) == 0 or not self.t_s[0] <= t_s <= self.t_s[-1]:
+        if (not math.isfinite(t_s) or len(self.t_s) == 0
+                or not self.t_s[0] - self.edge_s <= t_s <= self.t_s[-1] + self.edge_s):
             return None
         return np.array([np.interp(t_s, self.t_s, self.p_site[:, k]) for k in range(3)])
 
@@ -128,13 +134,11 @@ class _TagNodes:
         self.colour = colour
         self.oluc = scene.add_icosphere(f"{base}/oluc", radius=0.2, color=colour, subdivisions=2, visible=False)
         self.label = scene.add_label(f"{base}/oluc/label", tag, position=(0.0, 0.0, 0.3), anchor="bottom-center")
-        self.raw = scene.add_icosphere(f"{base}/raw", radius=0.1, color=RAW_COLOUR, subdivisions=1, visible=False)
+        # float16 (viser's default): 1.6 cm steps at 16-32 m from the origin, finer than a trail's 5 cm dots, and
+        # half the bytes of float32.
         self.trail = scene.add_point_cloud(f"{base}/trail", points=np.zeros((0, 3), np.float32), colors=colour,
                                            point_size=0.05, point_shape="circle")
         self.p_sent: NDArray[np.float64] | None = None
-        self.raw_sent: NDArray[np.float64] | None = None
-        self.truth_sent: NDArray[np.float64] | None = None
-        self.truth_now: viser.IcosphereHandle | None = None
         self.trail_sent = -1  # trail_total last sent (-1: never)
         self.trail_raw = False  # the trail sent was the raw one
         self.trail_t_s = -math.inf
@@ -143,6 +147,10 @@ class _TagNodes:
 
 def _moved(p: NDArray[np.float64] | None, sent: NDArray[np.float64] | None) -> bool:
     return p is not None and (sent is None or float(np.max(np.abs(p - sent))) >= _MOVE_M)
+
+
+def _cloud_moved(points: NDArray[np.float64], sent: NDArray[np.float64]) -> bool:
+    return points.shape != sent.shape or (len(points) > 0 and float(np.max(np.abs(points - sent))) >= _MOVE_M)
 
 
 class LiveViewer:
@@ -178,6 +186,10 @@ class LiveViewer:
             self.colour_of(t)
         self._nodes: dict[str, _TagNodes] = {}
         self._last: ViewSnapshot | None = None
+        self.raw_tags: tuple[str, ...] = ()  # whose raw-range estimate each point of /raw is
+        self.truth_tags: tuple[str, ...] = ()  # whose true position each point of /truth/now is
+        self._raw_sent = np.zeros((0, 3))
+        self._truth_sent = np.zeros((0, 3))
         # viser prints a banner on stdout, and stdout may be carrying a --json answer.
         with contextlib.redirect_stdout(sys.stderr):
             self.server = viser.ViserServer(host=host, port=port, verbose=False)
@@ -225,6 +237,11 @@ class LiveViewer:
         self.server.initial_camera.look_at = (float(centre[0]), float(centre[1]), 1.0)
         self.server.initial_camera.position = (float(centre[0]) - 0.45 * size, float(centre[1]) - 0.75 * size,
                                                float(centre[2]) + 0.7 * size)
+        self._raw_cloud = scene.add_point_cloud("/raw", points=np.zeros((0, 3), np.float32), colors=RAW_COLOUR,
+                                                point_size=0.15, point_shape="circle", precision="float32")
+        self._truth_cloud = scene.add_point_cloud("/truth/now", points=np.zeros((0, 3), np.float32),
+                                                  colors=RAW_COLOUR, point_size=0.3, point_shape="diamond",
+                                                  precision="float32")
         self._rings = scene.add_line_segments("/rings", points=ring_segments(np.zeros(3), 1.0, 0.0),
                                               colors=RAW_COLOUR, thickness=3.0, thickness_units="screen",
                                               visible=False)
@@ -308,42 +325,42 @@ class LiveViewer:
 
     def _set_show_raw(self, show: bool) -> None:
         self._show_raw = show
-        with self.server.atomic():
-            for nodes in self._nodes.values():
-                nodes.raw.visible = show and nodes.raw_sent is not None
+        self._raw_cloud.visible = show
 
     # -- drawing ---------------------------------------------------------------------------------------------------
 
-    def show(self, snap: ViewSnapshot) -> None:
-        """Bring the browser up to ``snap`` (the session's thread, about 10 times a second)."""
+    def show(self, snap: ViewSnapshot, *, flush: bool = False) -> None:
+        """Bring the browser up to ``snap`` (the session's thread, about 10 times a second). ``flush``: every
+        table and trail now, whatever their throttles (the last snapshot of a run)."""
         self._last = snap
         now_s = self._clock()
         with self.server.atomic():
             for tag in snap.tags:
                 if tag.name not in self._nodes:
                     self._add_tag(tag.name)
-            if now_s - self._tables_t_s >= self._tables_interval_s:
+            if flush or now_s - self._tables_t_s >= self._tables_interval_s:
                 self._tables_t_s = now_s
                 self._draw_tables(snap)
             if self._paused:
                 return
             for tag in snap.tags:
-                self._draw_tag(tag, self._nodes[tag.name], now_s)
+                self._draw_tag(tag, self._nodes[tag.name])
+            self._draw_trails(snap, now_s, flush=flush)
+            if self._show_raw:
+                self._draw_raw(snap)
+            if self._truth:
+                self._draw_truth_now(snap)
             self._draw_rings(snap)
 
     def _add_tag(self, tag: str) -> None:
         self._nodes[tag] = _TagNodes(self.server.scene, tag, self.colour_of(tag))
-        if tag in self._truth:
-            self._nodes[tag].truth_now = self.server.scene.add_icosphere(
-                f"/truth/{tag}/now", radius=0.12, color=self.colour_of(tag), opacity=0.5, subdivisions=1,
-                visible=False)
         options = tuple(self._nodes)
         current = self._rings_dropdown.value
         self._rings_dropdown.options = ("none", *options)
         # Rings of one tag: one tag's rings read well, fifty tags' do not.
         self._rings_dropdown.value = options[0] if current == "none" and len(options) == 1 else current
 
-    def _draw_tag(self, tag: TagSnapshot, nodes: _TagNodes, now_s: float) -> None:
+    def _draw_tag(self, tag: TagSnapshot, nodes: _TagNodes) -> None:
         if tag.stale != nodes.stale:
             nodes.stale = tag.stale
             colour = STALE_COLOUR if tag.stale else nodes.colour
@@ -355,27 +372,45 @@ class LiveViewer:
             nodes.oluc.position = tuple(float(v) for v in tag.p_tag_site)  # type: ignore[union-attr]
             if not nodes.oluc.visible:
                 nodes.oluc.visible = True
-        if self._show_raw and _moved(tag.p_raw_site, nodes.raw_sent):
-            nodes.raw_sent = tag.p_raw_site
-            nodes.raw.position = tuple(float(v) for v in tag.p_raw_site)  # type: ignore[union-attr]
-            if not nodes.raw.visible:
-                nodes.raw.visible = True
-        truth = self._truth.get(tag.name)
-        if truth is not None and nodes.truth_now is not None:
-            p_true = truth.at(tag.t_host_s)
-            if _moved(p_true, nodes.truth_sent):
-                nodes.truth_sent = p_true
-                nodes.truth_now.position = tuple(float(v) for v in p_true)  # type: ignore[union-attr]
-                nodes.truth_now.visible = True
-        self._draw_trail(tag, nodes, now_s)
 
-    def _draw_trail(self, tag: TagSnapshot, nodes: _TagNodes, now_s: float) -> None:
+    def _draw_trails(self, snap: ViewSnapshot, now_s: float, *, flush: bool = False) -> None:
+        """The trails that changed and waited ``trail_interval_s``, longest-waiting first, a fifth of the tags (at
+        least 4) per call: so that fifty trails are not all sent in the same refresh. ``flush``: every changed one."""
+        due = [(self._nodes[t.name].trail_t_s, i) for i, t in enumerate(snap.tags)
+               if self._trail_due(t, now_s, flush=flush)]
+        budget = len(due) if flush else max(4, math.ceil(len(snap.tags) / 5))
+        for _, i in sorted(due)[:budget]:
+            self._send_trail(snap.tags[i], self._nodes[snap.tags[i].name], now_s)
+
+    def _trail_due(self, tag: TagSnapshot, now_s: float, *, flush: bool) -> bool:
+        nodes = self._nodes[tag.name]
         raw = not self._show_corrected
         total = tag.raw_trail_total if raw else tag.trail_total
         if total == nodes.trail_sent and raw == nodes.trail_raw:
-            return
-        if now_s - nodes.trail_t_s < self._trail_interval_s:
-            return
+            return False
+        return flush or now_s - nodes.trail_t_s >= self._trail_interval_s
+
+    def _draw_raw(self, snap: ViewSnapshot) -> None:
+        tags = tuple(t for t in snap.tags if t.p_raw_site is not None)
+        points = np.array([t.p_raw_site for t in tags], dtype=np.float64).reshape(-1, 3)
+        if _cloud_moved(points, self._raw_sent):
+            self._raw_sent = points
+            self.raw_tags = tuple(t.name for t in tags)
+            self._raw_cloud.points = points.astype(np.float32)
+
+    def _draw_truth_now(self, snap: ViewSnapshot) -> None:
+        found = [(t.name, p) for t in snap.tags if t.name in self._truth
+                 if (p := self._truth[t.name].at(t.t_host_s)) is not None]
+        points = np.array([p for _, p in found], dtype=np.float64).reshape(-1, 3)
+        if _cloud_moved(points, self._truth_sent):
+            self._truth_sent = points
+            self.truth_tags = tuple(name for name, _ in found)
+            self._truth_cloud.points = points.astype(np.float32)
+            self._truth_cloud.colors = np.array([self.colour_of(n) for n in self.truth_tags], np.uint8).reshape(-1, 3)
+
+    def _send_trail(self, tag: TagSnapshot, nodes: _TagNodes, now_s: float) -> None:
+        raw = not self._show_corrected
+        total = tag.raw_trail_total if raw else tag.trail_total
         points = tag.raw_trail_site if raw else tag.trail_site
         reset = self._trail_reset.get(tag.name)
         if reset is not None:
@@ -458,7 +493,7 @@ def legend_html(entries: Sequence[tuple[str, tuple[int, int, int], bool]], *, ce
     rows.append(f"<div>{_swatch(RAW_COLOUR)}raw-range estimate</div>")
     rows.append(f"<div>{_swatch(STALE_COLOUR)}stale: silent for 10 s</div>")
     if truth:
-        rows.append("<div>thin line, faint sphere: truth in the tag's colour</div>")
+        rows.append("<div>thin line, diamond: truth in the tag's colour</div>")
     rows.append(f"<div>grid: cells {cell_m:g} m, sections {section_m:g} m</div>")
     return '<div class="oluc-legend" style="font-size:0.85em">' + "".join(rows) + "</div>"
 
