@@ -3,8 +3,9 @@
 Each update is one 0.1 s refresh of a 50-tag x 8-anchor x 10 Hz session (4,000 lines/s): first every tag's 8 lines
 go into the :class:`~app.live.snapshot.SnapshotCollector` (the pipelines' sink, timed per line), then the session's
 thread builds the snapshot and the viewer sends it (:meth:`LiveViewer.show`, every tag moved, trails at their
-0.5 s throttle, the tables at theirs). Times are CPU-bound Python on this host: the load average is printed beside.
-No browser is connected (one would add viser's websocket sends, on its own thread).
+0.5 s throttle, the tables at theirs). Wall times count the neighbours on a shared host (the load average is
+printed beside); the thread's CPU time (``time.thread_time``) for the same work counts this code alone. No browser is
+connected (one would add viser's websocket sends, on its own thread).
 """
 
 from __future__ import annotations
@@ -52,7 +53,7 @@ def run(n_tags: int = 50, n_anchors: int = 8, n_updates: int = 200) -> dict[str,
     site = _site(n_anchors)
     viewer = LiveViewer(site, port=0)
     collector = SnapshotCollector(site.anchors)
-    sink_s, build_s, show_s = [], [], []
+    sink_s, build_s, show_s, cpu_s = [], [], [], []
     try:
         for step in range(n_updates):
             now = time.perf_counter()
@@ -60,11 +61,12 @@ def run(n_tags: int = 50, n_anchors: int = 8, n_updates: int = 200) -> dict[str,
             t0 = time.perf_counter()
             for u in batch:
                 collector.sink(u)
-            t1 = time.perf_counter()
+            t1, c1 = time.perf_counter(), time.thread_time()
             snap = collector.build(now_perf_s=now + REFRESH_S)
             t2 = time.perf_counter()
             viewer.show(snap)
-            t3 = time.perf_counter()
+            t3, c3 = time.perf_counter(), time.thread_time()
+            cpu_s.append(c3 - c1)
             sink_s.append((t1 - t0) / len(batch))
             build_s.append(t2 - t1)
             show_s.append(t3 - t2)
@@ -77,8 +79,9 @@ def run(n_tags: int = 50, n_anchors: int = 8, n_updates: int = 200) -> dict[str,
         "build_ms_median": 1e3 * float(np.median(build_s)),
         "show_ms_median": 1e3 * float(np.median(show_s)), "show_ms_p95": 1e3 * float(np.percentile(show_s, 95)),
         "update_ms_median": 1e3 * float(np.median(total)), "update_ms_p95": 1e3 * float(np.percentile(total, 95)),
+        "update_cpu_ms_median": 1e3 * float(np.median(cpu_s)), "update_cpu_ms_mean": 1e3 * float(np.mean(cpu_s)),
         # The share of one core the session's thread spends on the viewer at 10 refreshes a second.
-        "core_share_at_10_hz": float(np.median(total)) / REFRESH_S,
+        "core_share_at_10_hz": float(np.mean(cpu_s)) / REFRESH_S,
         "load_1min": os.getloadavg()[0],
     }
 
@@ -96,7 +99,8 @@ def main(argv: list[str] | None = None) -> int:
     else:
         print(f"viewer, {r['tags']} tags x {r['anchors']} anchors, {r['updates']} updates (load {r['load_1min']:.1f}): "
               f"update median {r['update_ms_median']:.2f} ms, p95 {r['update_ms_p95']:.2f} ms "
-              f"(snapshot {r['build_ms_median']:.2f} ms, show {r['show_ms_median']:.2f} ms); "
+              f"(snapshot {r['build_ms_median']:.2f} ms, show {r['show_ms_median']:.2f} ms), CPU median "
+              f"{r['update_cpu_ms_median']:.2f} ms mean {r['update_cpu_ms_mean']:.2f} ms; "
               f"sink {r['sink_us_per_line_median']:.1f} us/line; {100 * r['core_share_at_10_hz']:.1f} % of a core "
               f"at 10 Hz", file=sys.stderr if args.json else sys.stdout)
     return 0

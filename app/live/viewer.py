@@ -29,7 +29,7 @@ import math
 import sys
 import time
 from dataclasses import dataclass
-from typing import Mapping, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 import viser
@@ -168,7 +168,7 @@ class LiveViewer:
         truth: Mapping[str, TruthTrack] | None = None,
         trail_interval_s: float = 0.5,
         tables_interval_s: float = 0.5,
-        clock=time.perf_counter,
+        clock: Callable[[], float] = time.perf_counter,
     ) -> None:
         self.site = site
         self._anchors = {a: np.asarray(p, dtype=np.float64) for a, p in site.anchors.items()}
