@@ -1,9 +1,10 @@
-"""``oluc replay RECORDING --site S --model MODEL [--speed X] [--via-pty] [--out TRAJ]
+"""``oluc replay RECORDING --site S --model MODEL [--speed X] [--via-pty] [--truth TRUTH] [--out TRAJ]
 [--viewer-port 8080 | --no-viewer]``
 
 The live path fed from a recording (a ``*.uwb.log`` file or a run directory with ``uwb.log``) at ``--speed`` times
 real time; ``--via-pty`` sends it through a pseudo-terminal read by the real serial reader. With the viewer on, the
-view stays up after the end until Ctrl-C, except with ``--json``: a script waits for its object.
+view stays up after the end until Ctrl-C, except with ``--json``: a script waits for its object. The viewer shows
+the replay's progress and ``--truth`` (or the run directory's truth.csv) beside the estimates.
 """
 
 from __future__ import annotations
