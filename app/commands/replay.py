@@ -1,15 +1,17 @@
-"""``oluc replay RECORDING --site S --model MODEL [--speed X] [--via-pty] [--out TRAJ]
+"""``oluc replay RECORDING --site S --model MODEL [--speed X] [--via-pty] [--truth TRUTH] [--out TRAJ]
 [--viewer-port 8080 | --no-viewer]``
 
 The live path fed from a recording (a ``*.uwb.log`` file or a run directory with ``uwb.log``) at ``--speed`` times
 real time; ``--via-pty`` sends it through a pseudo-terminal read by the real serial reader. With the viewer on, the
-view stays up after the end until Ctrl-C, except with ``--json``: a script waits for its object.
+view stays up after the end until Ctrl-C, except with ``--json``: a script waits for its object. The viewer shows
+the replay's progress and ``--truth`` (or the run directory's truth.csv) beside the estimates.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from app.argtools import examples
 from app.commands._common import add_live_output_options, print_json
@@ -23,9 +25,11 @@ from app.live.replay import (
     recording_anchor,
 )
 from app.live.session import PortSpec, build_routed_session, format_summary, run_until, tag_names
+from app.live.snapshot import ReplayProgress
 from app.live.wiring import banked_estimator_factory, estimator_factory, load_corrector, smoother_factory
 from calib.errors import InputError, OlucError
 from calib.io.site import read_site
+from calib.io.trajectory import Trajectory, read_trajectory
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -41,6 +45,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--speed", type=float, default=1.0, metavar="X",
                    help="times real time (default 1; 'inf' as fast as possible, not with --via-pty)")
     p.add_argument("--via-pty", action="store_true", help="through a pseudo-terminal and the real serial reader")
+    p.add_argument("--truth", metavar="TRUTH",
+                   help="true trajectory (t,x,y,z[,tag]) shown in the viewer beside the estimates (default: the "
+                        "run directory's truth.csv where it has one)")
     add_live_output_options(p)
     p.add_argument("--json", action="store_true",
                    help="at the end, the final stats as one JSON object on stdout; the command then exits when the "
@@ -65,11 +72,14 @@ def run(args: argparse.Namespace) -> int:
                              path=path)
         specs.append(PortSpec(f"anchor-{anchor}", anchor=anchor) if anchor else PortSpec(next(labels)))
     lines_of = {spec.label: lines for spec, (_, lines) in zip(specs, recordings)}
+    truth = _truth(args)
+    default_tag = next((s.label for s in specs if not s.anchor), "")
     viewer = None
     if not args.no_viewer:
-        from app.live.viewer import LiveViewer  # viser starts threads; only load it when a viewer is wanted
+        from app.live.viewer import LiveViewer, truth_tracks  # viser starts threads: only for a viewer
 
-        viewer = LiveViewer(site, [s.label for s in specs if not s.anchor], port=args.viewer_port)
+        tracks = truth_tracks(truth, default_tag=default_tag) if truth is not None else None
+        viewer = LiveViewer(site, [s.label for s in specs if not s.anchor], port=args.viewer_port, truth=tracks)
     sources: list[DirectSource | PtyReplaySource] = []
     feeder: list[DirectFeeder] = []  # direct: one feeder for every port, their lines merged on the host clock
 
@@ -85,10 +95,15 @@ def run(args: argparse.Namespace) -> int:
         sources.append(src)
         return src
 
+    def progress() -> ReplayProgress:
+        done = sum(s.counters().lines for s in sources)
+        total = sum(len(lines) for _, lines in recordings)
+        return ReplayProgress(done, total, all(s.finished() for s in sources) and session.idle())
+
     session = build_routed_session(specs, site=site, corrector=corrector, estimator_factory=factory,
                                    smoother_factory=None if args.no_smoother else smoother_factory(site),
                                    make_source=make_source, raw_estimator_factory=estimator_factory(site),
-                                   out=args.out, viewer=viewer)
+                                   out=args.out, viewer=viewer, progress=progress)
     for (path, lines), source in zip(recordings, sources):
         how = f"through {source.reader.port}" if isinstance(source, PtyReplaySource) else "directly"
         print(f"oluc replay: {len(lines)} lines of {path} at {speed:g}x, {how}", file=sys.stderr)
@@ -126,3 +141,17 @@ def run(args: argparse.Namespace) -> int:
         print(format_summary(final))
     session.check_outputs()  # --out on a full disk: one line, exit 2, after the stats
     return 130 if interrupted else 0
+
+
+def _truth(args: argparse.Namespace) -> Trajectory | None:
+    """``--truth``, else the run directory's truth.csv; read (and so checked) even without a viewer."""
+    path = args.truth
+    if path is None:
+        run_truth = Path(args.recording[0]) / "truth.csv"
+        if args.no_viewer or not run_truth.is_file():
+            return None
+        path = run_truth
+        print(f"oluc replay: truth from {path}", file=sys.stderr)
+    elif args.no_viewer:
+        print("oluc replay: --truth is shown in the viewer; with --no-viewer it is only checked", file=sys.stderr)
+    return read_trajectory(path)

@@ -144,6 +144,7 @@ class TagUpdate:
 
 
 Sink = Callable[[TagUpdate], None]
+BadLineSink = Callable[[ReceivedLine, BadLine], None]  # a line the parser refused, and why (banners are not told)
 
 
 @dataclass(frozen=True)
@@ -262,6 +263,7 @@ class TagPipeline:
         secondary_submit: Callable[[_Secondary], None] | None = None,
         range_offsets_m: Mapping[str, float] | None = None,
         sinks: Sequence[Sink] = (),
+        bad_line_sinks: Sequence[BadLineSink] = (),
         source: Callable[[], SourceCounters] | None = None,
         raw_sigma_m: float = 0.10,
         stats_window_s: float = 5.0,
@@ -279,6 +281,7 @@ class TagPipeline:
         self._raw_estimator = raw_estimator
         self._smoother = smoother
         self._sinks = tuple(sinks)
+        self._bad_line_sinks = tuple(bad_line_sinks)
         self._source = source
         self._raw_sigma_m = raw_sigma_m
         self._window_s = stats_window_s
@@ -338,6 +341,8 @@ class TagPipeline:
             if (n := self._bad_log.tick()) is not None:
                 log.warning("%s: bad line (%s) %r; %d bad lines so far%s", self.tag, exc, line.raw[:60], n_bad,
                             f", {n} not shown" if n else "")
+            for bad_sink in self._bad_line_sinks:
+                bad_sink(line, exc)
             return None
 
     def anchor_position(self, reading: Reading) -> NDArray[np.float64] | None:

@@ -19,6 +19,7 @@ import math
 import queue
 import signal
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Mapping, Protocol, Sequence
@@ -36,6 +37,7 @@ from app.live.pipeline import (
 from app.live.router import RoutedSecondary, TagRouter
 from app.live.secondary import SecondaryBudget, SecondaryWorker
 from app.live.serial_reader import ReceivedLine, SourceCounters
+from app.live.snapshot import ReplayProgress, SnapshotCollector, ViewSnapshot
 from calib.errors import OlucError
 from calib.io.appender import AppendStatus
 from calib.io.site import Site
@@ -90,8 +92,12 @@ class TrajectorySink:
             self._writer.write(est.t_host_s, est.p_tag_site, est.cov_site, tag=update.tag)
 
 
+ProgressFn = Callable[[], ReplayProgress]
+
+
 class LiveSession:
-    """Sources, pipelines, viewer and files of one live run."""
+    """Sources, pipelines, viewer and files of one live run. ``collector`` gathers what the viewer shows
+    (:meth:`snapshot`); ``progress``, a replay's progress."""
 
     def __init__(
         self,
@@ -104,7 +110,11 @@ class LiveSession:
         router: TagRouter | None = None,
         secondary: SecondaryWorker | None = None,
         port_sources: Mapping[str, LineSource] | None = None,
+        collector: SnapshotCollector | None = None,
+        progress: ProgressFn | None = None,
     ) -> None:
+        self.collector = collector
+        self.progress = progress
         self._port_sources = dict(port_sources or {})  # a port's own tag (its label) -> its source
         self._pipelines = tuple(pipelines)
         self.router = router
@@ -184,9 +194,17 @@ class LiveSession:
             tags[st.tag] = d
         return {**self.totals(), "tags": tags}
 
+    def snapshot(self, stats: Sequence[TagStats] | None = None) -> ViewSnapshot:
+        """What the viewer shows now (an empty one without a collector)."""
+        replay = self.progress() if self.progress is not None else None
+        if self.collector is None:
+            return ViewSnapshot((), (), replay)
+        return self.collector.build(self.stats() if stats is None else stats, now_perf_s=time.perf_counter(),
+                                    replay=replay)
+
     def render(self) -> None:
         if self.viewer is not None:
-            self.viewer.render(self.stats())
+            self.viewer.show(self.snapshot())
 
     def idle(self) -> bool:
         return ((self.router is None or self.router.idle()) and all(p.idle() for p in self.pipelines)
@@ -208,7 +226,7 @@ class LiveSession:
         final = self.stats()
         if self.viewer is not None:
             try:
-                self.viewer.render(final)
+                self.viewer.show(self.snapshot(final), flush=True)
             finally:
                 self.viewer.close()
         try:
@@ -243,10 +261,10 @@ class LiveSession:
         raise OutputError(f"writing failed ({bad[0].error}): " + "; ".join(parts))
 
 
-def _outputs(out: str | Path | None, smoothed: bool, viewer: LiveViewer | None, sinks: Sequence[Sink],
+def _outputs(out: str | Path | None, smoothed: bool, viewer: LiveViewer | None, site: Site, sinks: Sequence[Sink],
              closers: Sequence[Callable[[], None]], statuses: Sequence[StatusFn],
-             ) -> tuple[list[Sink], list[Callable[[], None]], list[StatusFn]]:
-    """The trajectory file and the viewer first, then ``sinks``; their closers and statuses."""
+             ) -> tuple[list[Sink], list[Callable[[], None]], list[StatusFn], SnapshotCollector | None]:
+    """The trajectory file and the viewer's collector first, then ``sinks``; their closers and statuses."""
     all_sinks: list[Sink] = []
     all_closers: list[Callable[[], None]] = []
     all_statuses: list[StatusFn] = []
@@ -256,12 +274,14 @@ def _outputs(out: str | Path | None, smoothed: bool, viewer: LiveViewer | None, 
         all_sinks.append(TrajectorySink(writer, smoothed=smoothed))
         all_closers.append(writer.close)
         all_statuses.append(writer.status)
+    collector = None
     if viewer is not None:
-        all_sinks.append(viewer.sink)
+        collector = SnapshotCollector(site.anchors)
+        all_sinks.append(collector.sink)
     all_sinks.extend(sinks)
     all_closers.extend(closers)
     all_statuses.extend(statuses)
-    return all_sinks, all_closers, all_statuses
+    return all_sinks, all_closers, all_statuses, collector
 
 
 def build_session(
@@ -280,14 +300,15 @@ def build_session(
     statuses: Sequence[StatusFn] = (),
     queue_size: int = 2048,
     raw_sigma_m: float = 0.10,
+    progress: ProgressFn | None = None,
 ) -> LiveSession:
     """One bounded queue, source and pipeline per tag. Per tag: ``estimator_factory`` makes the OLUC and the raw
     estimators, ``smoother_factory`` (optional) the smoother. With ``secondary_budget`` (live) the raw-range
     estimator and the smoother run on a thread of their own, shedding their work under overload, else on the line's
     thread, seeing every range (replay). ``out`` gets the smoother's estimates where there is one, else the OLUC ones; ``viewer`` shows them all. ``sinks`` run after those outputs, so a sink that times an
-    update sees it when the file and the viewer have it."""
-    all_sinks, all_closers, all_statuses = _outputs(out, smoother_factory is not None, viewer, sinks, closers,
-                                                    statuses)
+    update sees it when the file and the viewer have it. ``progress``: a replay's, for the viewer."""
+    all_sinks, all_closers, all_statuses, collector = _outputs(out, smoother_factory is not None, viewer, site,
+                                                               sinks, closers, statuses)
     pipelines, sources = [], []
     for tag in tags:
         q: queue.Queue[ReceivedLine] = queue.Queue(maxsize=queue_size)
@@ -296,11 +317,12 @@ def build_session(
             tag, q, site=site, corrector=corrector, estimator=estimator_factory(tag),
             raw_estimator=estimator_factory(tag),
             smoother=None if smoother_factory is None else smoother_factory(tag), secondary_budget=secondary_budget,
-            sinks=all_sinks, source=source.counters, raw_sigma_m=raw_sigma_m,
+            sinks=all_sinks, bad_line_sinks=() if collector is None else (collector.bad_line,),
+            source=source.counters, raw_sigma_m=raw_sigma_m,
         ))
         sources.append(source)
     return LiveSession(pipelines=pipelines, sources=sources, viewer=viewer, closers=all_closers,
-                       statuses=all_statuses)
+                       statuses=all_statuses, collector=collector, progress=progress)
 
 
 @dataclass(frozen=True)
@@ -333,14 +355,15 @@ def build_routed_session(
     queue_size: int = 65536,
     raw_sigma_m: float = 0.10,
     stale_after_s: float = 10.0,
+    progress: ProgressFn | None = None,
 ) -> LiveSession:
     """Every port into one queue, one :class:`~app.live.router.TagRouter`, a pipeline per tag as it appears (its
     own estimators and smoother), the site's ``[range_offsets_m]`` applied. ``raw_estimator_factory`` (default
     ``estimator_factory``) makes the raw-range estimators. With ``secondary_budget`` the secondary
     estimators of all tags share one worker within it; without (replay) they run on the router's thread. Outputs
     as :func:`build_session`."""
-    all_sinks, all_closers, all_statuses = _outputs(out, smoother_factory is not None, viewer, sinks, closers,
-                                                    statuses)
+    all_sinks, all_closers, all_statuses, collector = _outputs(out, smoother_factory is not None, viewer, site,
+                                                               sinks, closers, statuses)
     q: queue.Queue[ReceivedLine] = queue.Queue(maxsize=queue_size)
     sources = [make_source(port, q) for port in ports]
     own = {port.label: src for port, src in zip(ports, sources) if not port.anchor}
@@ -370,7 +393,7 @@ def build_routed_session(
 
     router = TagRouter(q, corrector=corrector, make_pipeline=make_pipeline)
     return LiveSession(sources=sources, viewer=viewer, closers=all_closers, statuses=all_statuses, router=router,
-                       secondary=worker, port_sources=own)
+                       secondary=worker, port_sources=own, collector=collector, progress=progress)
 
 
 def run_until(session: LiveSession, *, finished: Callable[[], bool] | None = None,
