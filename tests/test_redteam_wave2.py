@@ -1,0 +1,199 @@
+"""Found by trying the newer commands (report, adapt, calib labels' hints) as a hostile user would: each test failed
+before its fix.
+
+- ``oluc report`` given a named pipe (as an input, ``--model`` or ``--commands``) blocked for ever; a ``--commands``
+  file that is not UTF-8 or a directory, or a ``--model`` that is a directory, was a traceback;
+- ``oluc report`` of a header-only trajectory without truth was an IndexError traceback; its errors about a truth
+  with fewer than two rows or an estimate outside the truth's span named no file;
+- ``oluc adapt --folds 1`` (or 0, or negative) was a traceback;
+- ``oluc calib labels --site-out`` naming the ``--site`` input (given, or by default ``OUT.site.toml``) replaced it;
+- a UWB CSV given as a named pipe (``localize <(cat x.uwb.csv)``, or a FIFO no one writes) was a traceback or
+  blocked for ever.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from app.cli import main
+from calib.sim.run import simulate
+from calib.uwbcsv import write_uwb_csv
+from models.artifact import save_model
+from models.synthetic import random_cascade, synthetic_links
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    d = tmp_path_factory.mktemp("rt2") / "run"
+    simulate("lab-los", d, seed=3, minutes=0.5)
+    (d / "estimates").mkdir()
+    assert main(["localize", str(d), "--site", str(d / "site.toml"), "--out",
+                 str(d / "estimates" / "raw+rls.csv")], read_config=False) == 0
+    return d
+
+
+def _digest(p: Path) -> str:
+    return hashlib.sha256(p.read_bytes()).hexdigest()
+
+
+def _one_error_line(capsys: pytest.CaptureFixture, command: str) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert err[0].startswith(f"oluc {command}: error: ") and "Traceback" not in err[0], err
+    return err[0]
+
+
+def _run_bounded(argv: list[str], timeout_s: float = 30.0) -> tuple[int, list[str]]:
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    p = subprocess.Popen([sys.executable, "-m", "app.cli", *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         env=env, cwd=REPO)
+    try:
+        _, err = p.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.communicate()
+        pytest.fail(f"oluc {' '.join(argv)} still blocked after {timeout_s} s")
+    return p.returncode, err.decode().strip().splitlines()
+
+
+# -- oluc report ------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("where", ["input", "--model", "--commands", "--truth"])
+def test_report_given_a_fifo_is_one_line(run_dir: Path, tmp_path: Path, where: str) -> None:
+    fifo = tmp_path / "x.csv"
+    os.mkfifo(fifo)
+    argv = ["report", str(fifo) if where == "input" else str(run_dir / "estimates" / "raw+rls.csv"),
+            "--out", str(tmp_path / "r.html")]
+    if where != "input":
+        argv += [where, str(fifo)]
+    rc, err = _run_bounded(argv)
+    assert rc == 2 and len(err) == 1, err
+    assert str(fifo) in err[0] and "not a regular file" in err[0]
+    assert not (tmp_path / "r.html").exists()
+
+
+@pytest.mark.parametrize("case", ["commands-not-utf8", "commands-directory", "model-directory"])
+def test_report_bad_commands_or_model_file_is_one_line(run_dir: Path, tmp_path: Path, case: str,
+                                                       capsys: pytest.CaptureFixture) -> None:
+    bad = tmp_path / "bad"
+    if case == "commands-not-utf8":
+        bad.write_bytes(b"oluc simulate lab-los\noluc localize \xff\n")
+    else:
+        bad.mkdir()
+    opt = "--model" if case.startswith("model") else "--commands"
+    out = tmp_path / "r.html"
+    assert main(["report", str(run_dir), "--out", str(out), opt, str(bad)], read_config=False) == 2
+    err = _one_error_line(capsys, "report")
+    assert str(bad) in err
+    if case == "commands-not-utf8":
+        assert ":2" in err and "UTF-8" in err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("with_truth", [False, True])
+def test_report_header_only_trajectory_is_one_line_naming_it(run_dir: Path, tmp_path: Path, with_truth: bool,
+                                                             capsys: pytest.CaptureFixture) -> None:
+    empty = tmp_path / "empty.csv"
+    empty.write_text("t,x,y,z\n")
+    argv = ["report", str(empty), "--out", str(tmp_path / "r.html")]
+    if with_truth:
+        argv += ["--truth", str(run_dir / "truth.csv")]
+    assert main(argv, read_config=False) == 2
+    err = _one_error_line(capsys, "report")
+    assert str(empty) in err and "no estimates" in err
+
+
+def test_report_estimate_outside_the_truth_names_the_estimate(run_dir: Path, tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture) -> None:
+    late = tmp_path / "late.csv"
+    late.write_text("t,x,y,z\n1000,2,3,1\n1001,2,3,1\n")
+    assert main(["report", str(late), "--truth", str(run_dir / "truth.csv"), "--out", str(tmp_path / "r.html")],
+                read_config=False) == 2
+    err = _one_error_line(capsys, "report")
+    assert str(late) in err and "truth" in err
+
+
+def test_report_truth_of_one_row_names_the_truth(run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    truth = tmp_path / "truth1.csv"
+    truth.write_text("t,x,y,z\n1,2,3,1\n")
+    assert main(["report", str(run_dir / "estimates" / "raw+rls.csv"), "--truth", str(truth),
+                 "--out", str(tmp_path / "r.html")], read_config=False) == 2
+    err = _one_error_line(capsys, "report")
+    assert str(truth) in err and "two" in err
+
+
+# -- oluc adapt -------------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def adapt_files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    d = tmp_path_factory.mktemp("rt2adapt")
+    save_model(random_cascade(seed=2), d / "model.json")
+    write_uwb_csv(synthetic_links(n_links=10, rows_per_link=6, seed=5), d / "few.uwb.csv")
+    return {"model": d / "model.json", "few": d / "few.uwb.csv", "dir": d}
+
+
+@pytest.mark.parametrize("folds", ["1", "0", "-3"])
+def test_adapt_folds_below_two_is_a_usage_error(adapt_files: dict[str, Path], folds: str,
+                                                capsys: pytest.CaptureFixture) -> None:
+    out = adapt_files["dir"] / f"a{folds}.json"
+    with pytest.raises(SystemExit) as exc:
+        main(["adapt", "--model", str(adapt_files["model"]), "--labels", str(adapt_files["few"]), "--out", str(out),
+              "--folds", folds], read_config=False)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "--folds" in err and "at least 2" in err
+    assert not out.exists()
+
+
+# -- oluc calib labels ------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("given", [True, False])
+def test_calib_labels_site_out_onto_the_site_input_is_refused(run_dir: Path, tmp_path: Path, given: bool,
+                                                              capsys: pytest.CaptureFixture) -> None:
+    # Without --site-out the surveyed site goes to OUT.site.toml: here that is the --site file itself.
+    site = tmp_path / "lab.site.toml"
+    site.write_bytes((run_dir / "site.toml").read_bytes())
+    before = _digest(site)
+    argv = ["calib", "labels", "--mocap", str(run_dir / "mocap.csv"), "--uwb", str(run_dir / "uwb.log"),
+            "--site", str(site), "--out", str(tmp_path / "lab.csv")]
+    if given:
+        argv += ["--site-out", str(site)]
+    assert main(argv, read_config=False) == 2
+    err = _one_error_line(capsys, "calib")
+    assert str(site) in err and "input" in err
+    assert _digest(site) == before
+    assert not (tmp_path / "lab.csv").exists()
+
+
+# -- CSV inputs that are pipes ----------------------------------------------------------------------------------------
+
+
+def test_uwb_csv_that_is_a_fifo_nobody_writes_is_one_line(run_dir: Path, tmp_path: Path) -> None:
+    fifo = tmp_path / "in.uwb.csv"
+    os.mkfifo(fifo)
+    rc, err = _run_bounded(["localize", str(fifo), "--site", str(run_dir / "site.toml"),
+                            "--out", str(tmp_path / "t.csv")])
+    assert rc == 2 and len(err) == 1, err
+    assert str(fifo) in err[0] and "not a regular file" in err[0]
+
+
+def test_uwb_csv_from_a_pipe_is_one_line(run_dir: Path, tmp_path: Path) -> None:
+    labels = run_dir / "labels.uwb.csv"
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    p = subprocess.run(["bash", "-c", f'"{sys.executable}" -m app.cli localize <(cat "{labels}") --site '
+                                      f'"{run_dir / "site.toml"}" --out "{tmp_path / "t.csv"}"'],
+                       capture_output=True, text=True, env=env, cwd=REPO, timeout=60)
+    err = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(err) == 1, err
+    assert "Traceback" not in p.stderr and "not a regular file" in err[0]
