@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 
 from calib.decimals import loadtxt_rows, parse_floats
 from calib.errors import InputError
+from calib.inputfile import open_regular
 
 log = logging.getLogger(__name__)
 
@@ -52,7 +53,7 @@ def warn_cut(path: str, line: int, why: str) -> None:
 
 def open_bytes(path: str | Path) -> BinaryIO:
     try:
-        return open(path, "rb")
+        return open_regular(path)
     except OSError as exc:
         raise InputError(f"cannot read: {exc.strerror}", path=str(path)) from None
 

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Sequence
 
 from calib.errors import InputError
+from calib.inputfile import open_regular
 
 Records = list[tuple[int, list[str]]]  # (file line, cells) per data row
 
@@ -16,7 +17,8 @@ def read_text(path: str | Path) -> str:
     """The file as UTF-8 text (a BOM is dropped). NUL bytes, undecodable bytes and I/O errors are InputErrors."""
     path_s = str(path)
     try:
-        raw = Path(path).read_bytes()
+        with open_regular(path) as fh:
+            raw = fh.read()
     except OSError as exc:
         raise InputError(f"cannot read: {exc.strerror}", path=path_s) from None
     try:

@@ -37,6 +37,7 @@ from numpy.typing import NDArray
 
 from calib.csvtext import read_text
 from calib.errors import InputError
+from calib.inputfile import open_regular
 from calib.pose import PoseTrack, read_pose_csv
 
 log = logging.getLogger(__name__)
@@ -119,7 +120,7 @@ def motive_from_site(
 def is_motive_csv(path: str | Path) -> bool:
     """True when the file starts like a Motive export (``Format Version,...``)."""
     try:
-        with open(path, "rb") as fh:
+        with open_regular(path) as fh:
             head = fh.read(64)
     except OSError:
         return False

@@ -17,6 +17,7 @@ from calib.appender import Appender, AppendStatus
 from calib.atomic import atomic_file, make_dirs, output_error, output_errors
 from calib.csvblocks import cut_reason, warn_cut
 from calib.errors import InputError
+from calib.inputfile import open_regular
 
 _COV = ("cov_xx", "cov_yy", "cov_zz")
 
@@ -59,7 +60,8 @@ def read_trajectory(path: str | Path) -> Trajectory:
     end, see :mod:`calib.csvblocks`: e.g. a tracker stopped by a full disk mid-row) is dropped with a warning."""
     path_s = str(path)
     try:
-        text = Path(path).read_text(encoding="utf-8-sig")
+        with open_regular(path) as fh:
+            text = fh.read().decode("utf-8-sig")
     except OSError as exc:
         raise InputError(f"cannot read: {exc.strerror}", path=path_s) from None
     except UnicodeDecodeError:
