@@ -9,6 +9,7 @@ from pathlib import Path
 from app.argtools import examples
 from calib.atomic import check_output_file
 from calib.errors import InputError
+from calib.inputfile import open_regular, read_regular
 
 
 def _layout() -> str:
@@ -61,6 +62,28 @@ def _command_line(args: argparse.Namespace) -> str:
     return shlex.join(argv)
 
 
+# A list of command lines; a larger file is something else.
+_MAX_COMMANDS_BYTES = 1 << 20
+
+
+def _check_readable(path: Path) -> None:
+    """A file the report reads or hashes: a regular file (not a directory, not a named pipe no one writes)."""
+    try:
+        open_regular(path).close()
+    except OSError as exc:
+        raise InputError(f"cannot read: {exc.strerror or exc}", path=path) from None
+
+
+def _read_commands(path: Path) -> list[str]:
+    raw = read_regular(path, _MAX_COMMANDS_BYTES)
+    if len(raw) > _MAX_COMMANDS_BYTES:
+        raise InputError(f"larger than {_MAX_COMMANDS_BYTES >> 20} MiB: not a list of commands", path=path)
+    try:
+        return raw.decode("utf-8-sig").splitlines()
+    except UnicodeDecodeError as exc:
+        raise InputError("not UTF-8 text", path=path, line=raw[: exc.start].count(b"\n") + 1) from None
+
+
 def run(args: argparse.Namespace) -> int:
     from app.report import build_report, tum_dir_of  # matplotlib and plotly only when a report is made
 
@@ -69,7 +92,9 @@ def run(args: argparse.Namespace) -> int:
     for p in paths + extra:
         if not p.exists():
             raise InputError("no such file or directory", path=p)
-    commands = Path(args.commands).read_text(encoding="utf-8").splitlines() if args.commands else []
+    for p in extra:
+        _check_readable(p)
+    commands = _read_commands(Path(args.commands)) if args.commands else []
     out = Path(args.out)
     check_output_file(out)
     runs = build_report(paths, out, title=args.title, loop=args.loop,

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import InputError
+from calib.inputfile import open_regular
 from calib.site import Site, read_site
 from calib.trajectory import Trajectory, read_trajectory
 from fusion.metrics import bias_reduction_rate, interpolate_truth, position_errors, score
@@ -65,8 +66,11 @@ def input_kind(path: Path) -> str:
         return "run"
     if path.suffix == ".log":
         return "measurements"
-    with open(path, encoding="latin-1") as fh:
-        header = {c.strip() for c in fh.readline().split(",")}
+    try:
+        with open_regular(path) as fh:
+            header = {c.strip() for c in fh.readline().decode("latin-1").split(",")}
+    except OSError as exc:
+        raise InputError(f"cannot read: {exc.strerror or exc}", path=path) from None
     if "anchor" in header:
         return "measurements"
     if {"t", "x", "y", "z"} <= header:

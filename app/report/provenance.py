@@ -10,13 +10,14 @@ from pathlib import Path
 from typing import Sequence
 
 from app import installed_version
+from calib.inputfile import open_regular
 
 _CHUNK = 1 << 20
 
 
 def sha256_of(path: Path) -> str:
     h = hashlib.sha256()
-    with open(path, "rb") as fh:
+    with open_regular(path) as fh:
         while chunk := fh.read(_CHUNK):
             h.update(chunk)
     return h.hexdigest()
