@@ -85,6 +85,17 @@ def truth_gap_m(truth: Trajectory, t_start_s: float, t_end_s: float) -> float:
 
 
 def _score_one(name: str, traj: Trajectory, run: RunResult, path: Path | None) -> MethodResult:
+    if len(traj) == 0:
+        raise InputError("holds no estimates (a header only): nothing to report", path=path)
+    try:
+        return _scored(name, traj, run, path)
+    except InputError as exc:
+        if exc.path is not None:
+            raise
+        raise InputError(exc.reason, path=path) from None
+
+
+def _scored(name: str, traj: Trajectory, run: RunResult, path: Path | None) -> MethodResult:
     truth, window = run.truth, (run.site.eval_window_s if run.site is not None else None)
     gap = truth_gap_m(truth, traj.t_s[0], traj.t_s[-1]) if truth is not None and len(traj) else None
     loop = run.loop_forced or (gap is not None and gap <= LOOP_CLOSED_M)
@@ -118,9 +129,17 @@ def _method_name(f: Path) -> str:
     return f"authors {f.stem}" if f.parent.name == "baselines" else f.stem
 
 
+def read_truth(path: Path) -> Trajectory:
+    """A truth trajectory: at least two rows, since the estimates are scored against it interpolated."""
+    truth = read_trajectory(path)
+    if len(truth) < 2:
+        raise InputError(f"truth needs at least two rows to interpolate, has {len(truth)}", path=path)
+    return truth
+
+
 def _read_optional(run_dir: Path) -> tuple[Site | None, Trajectory | None]:
     site = read_site(run_dir / "site.toml") if (run_dir / "site.toml").exists() else None
-    truth = read_trajectory(run_dir / "truth.csv") if (run_dir / "truth.csv").exists() else None
+    truth = read_truth(run_dir / "truth.csv") if (run_dir / "truth.csv").exists() else None
     return site, truth
 
 
@@ -155,7 +174,7 @@ def load_trajectories(files: list[Path], *, truth_file: Path | None = None, site
     for ctx, members in groups.items():
         site, truth = _read_optional(ctx) if ctx is not None else (None, None)
         if truth_file is not None:
-            truth = read_trajectory(truth_file)
+            truth = read_truth(truth_file)
         if site_file is not None:
             site = read_site(site_file)
         name = ctx.name if ctx is not None else (truth_file.stem if truth_file is not None else "trajectories")
