@@ -50,6 +50,17 @@ log = logging.getLogger(__name__)
 SELF_SUPERVISED_FAMILIES = ("offset",)
 
 
+def _folds(text: str) -> int:
+    """K of a cross-validation: an integer of at least 2 (one fold leaves nothing to fit on)."""
+    try:
+        k = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if k < 2:
+        raise argparse.ArgumentTypeError(f"cross-validation needs at least 2 folds, got {k}")
+    return k
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "adapt", help="fit a trained cascade to a new site (few labels, or walks without truth)",
@@ -62,7 +73,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--site", help="site.toml of the walks (self-supervised mode)")
     p.add_argument("--out", required=True, metavar="MODEL2", help="adapted model file to write")
     p.add_argument("--seed", type=int, default=0, help="seed of the cross-validation folds")
-    p.add_argument("--folds", type=int, default=5, help="K of the cross-validation (default 5)")
+    p.add_argument("--folds", type=_folds, default=5, help="K of the cross-validation (default 5)")
     p.add_argument("--folds-by", choices=("rows", "links"), default="rows",
                    help="few-shot: hold out single rows (default) or whole links in the cross-validation")
     p.add_argument("--no-check", action="store_true", help="self-supervised: skip the re-smoothing check")
