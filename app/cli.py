@@ -108,7 +108,7 @@ def one_line(exc: OlucError) -> str:
 
 
 # The arguments that name files a command writes; every other string argument may name something it reads.
-_OUTPUT_DESTS = ("out", "tum", "record")
+_OUTPUT_DESTS = ("out", "tum", "record", "site_out")
 # What a command reads from a run directory given as input (the files ``simulate`` and ``import`` write).
 _RUN_DIR_INPUTS = ("uwb.log", "uwb.csv", "labels.uwb.csv", "mocap.csv", "site.toml", "clock.toml", "truth.csv")
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import re
 from pathlib import Path
 
@@ -15,7 +16,7 @@ from app.commands._common import print_json
 from app.commands.calib_site import register_site
 from calib.atomic import check_output_file
 from calib.clockfile import read_clock
-from calib.errors import InputError
+from calib.errors import InputError, OutputError
 from calib.labels import LabelReport, label_measurements, site_with_survey
 from calib.mocap import MocapTake, is_motive_csv, read_mocap
 from calib.pose import POSE_COLUMNS
@@ -237,6 +238,18 @@ def check_up_axis(args: argparse.Namespace, take: MocapTake, up: str | None) -> 
                      f"floor{hint}", path=args.mocap)
 
 
+def _refuse_onto_input(site_out: Path, args: argparse.Namespace) -> None:
+    """The surveyed site (by default OUT.site.toml, which may well be the --site given) never replaces an input."""
+    for given in (args.site, args.mocap, args.uwb, args.clock):
+        try:
+            same = given is not None and site_out.is_file() and os.path.samefile(site_out, given)
+        except OSError:
+            same = False
+        if same:
+            raise OutputError(f"is also an input of this command ({given}); give --site-out another path",
+                              path=site_out)
+
+
 def run(args: argparse.Namespace) -> int:
     uwb_path, out = Path(args.uwb), Path(args.out)
     check_not_swapped(Path(args.mocap), uwb_path)
@@ -261,10 +274,12 @@ def run(args: argparse.Namespace) -> int:
         uwb, take, site, time_offset_s=args.time_offset, nlos=args.nlos, session=session,
         max_gap_s=args.max_gap, bodies=bodies, clock=clock, latency_s=args.latency,
     )
-    write_uwb_csv(labelled, out)
     site_out = None
     if report.rig.survey:
         site_out = Path(args.site_out) if args.site_out else _default_site_out(out)
+        _refuse_onto_input(site_out, args)
+    write_uwb_csv(labelled, out)
+    if site_out is not None:
         write_site(site_with_survey(site, report.rig), site_out)
     if args.json:
         print_json(_summary(report, out, site_out))
