@@ -39,6 +39,7 @@ COMMAND_MODULES = (
     "app.commands.evaluate",
     "app.commands.correct",
     "app.commands.export_c",
+    "app.commands.export",
     "app.commands.demo",
 )
 
@@ -108,7 +109,7 @@ def one_line(exc: OlucError) -> str:
 
 
 # The arguments that name files a command writes; every other string argument may name something it reads.
-_OUTPUT_DESTS = ("out", "tum", "record", "site_out")
+_OUTPUT_DESTS = ("out", "tum", "record", "mcap", "evo", "site_out")
 # What a command reads from a run directory given as input (the files ``simulate`` and ``import`` write).
 _RUN_DIR_INPUTS = ("uwb.log", "uwb.csv", "labels.uwb.csv", "mocap.csv", "site.toml", "clock.toml", "truth.csv")
 

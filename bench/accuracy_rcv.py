@@ -61,7 +61,7 @@ from numpy.typing import NDArray
 if TYPE_CHECKING:
     from calib.measurement import UwbTable
     from models.cascade import CascadeModel
-    from models.train import TrainConfig
+    from models.training.config import TrainConfig
 
 REPO = Path(__file__).resolve().parents[1]
 SEQUENCES = (1, 2, 3, 4, 5)
@@ -87,7 +87,7 @@ class Variant:
     def config(self) -> TrainConfig:
         """The training settings: Table I's LBCANN with this size and the bench's short early stopping (RCV has
         no NLoS rows, so LaNANN and NBCANN are not trained and their settings do not matter)."""
-        from models.train import LBCANN_DEFAULT, SIGMA_DEFAULT, TrainConfig
+        from models.training.config import LBCANN_DEFAULT, SIGMA_DEFAULT, TrainConfig
 
         stop = {"max_epochs": MAX_EPOCHS, "patience": PATIENCE}
         return TrainConfig(lbcann=replace(LBCANN_DEFAULT, layers=self.layers, units=self.units, **stop),
@@ -262,7 +262,7 @@ def evaluate_held_out(
         "trained_on": [f"sequence{n}" for n in train_ids],
         "geometry": {"extent_m": list(geo.extent_m), "kind": geo.kind, "observability": geo.observability(),
                      "modes": list(geo.modes)},
-        "offset_m": {"per_anchor": dict(offset.per_anchor_m), "pooled": offset.global_m},
+        "offset_m": {"per_anchor": dict(offset.anchor_m), "pooled": offset.global_m},
         "range": ranges,
         "fits": fits,
         "position": position,

@@ -16,8 +16,8 @@ from numpy.typing import NDArray
 from calib.appender import Appender, AppendStatus
 from calib.atomic import atomic_file, make_dirs, output_error, output_errors
 from calib.csvblocks import cut_reason, warn_cut
+from calib.csvtext import finite_float, read_rows
 from calib.errors import InputError
-from calib.inputfile import open_regular
 
 _COV = ("cov_xx", "cov_yy", "cov_zz")
 
@@ -59,33 +59,13 @@ def read_trajectory(path: str | Path) -> Trajectory:
     """A trajectory CSV. Bad input is an InputError naming file, line and column; a last row cut short (no line
     end, see :mod:`calib.csvblocks`: e.g. a tracker stopped by a full disk mid-row) is dropped with a warning."""
     path_s = str(path)
-    try:
-        with open_regular(path) as fh:
-            text = fh.read().decode("utf-8-sig")
-    except OSError as exc:
-        raise InputError(f"cannot read: {exc.strerror}", path=path_s) from None
-    except UnicodeDecodeError:
-        raise InputError("not UTF-8 text", path=path_s) from None
-    rows = csv.reader(io.StringIO(text, newline=""))
-    try:
-        header = [h.strip() for h in next(rows)]
-    except StopIteration:
-        raise InputError("empty file: header 't,x,y,z' required", path=path_s, line=1) from None
-    for name in ("t", "x", "y", "z"):
-        if name not in header:
-            raise InputError("required column is missing from the header", path=path_s, line=1, column=name)
+    text, header, records = read_rows(path, ("t", "x", "y", "z"), empty_message="empty file: header 't,x,y,z' required")
     parser = _RowParser(path_s, header)
     unterminated = not text.endswith(("\n", "\r"))
-    pending: tuple[int, list[str]] | None = None
-    for cells in rows:
-        if pending is not None:
-            parser.add(*pending)
-        pending = (rows.line_num, cells)
-    if pending is not None:
-        if unterminated:
-            parser.add_last(*pending)
-        else:
-            parser.add(*pending)
+    for line, cells in records[:-1]:
+        parser.add(line, cells)
+    if records:
+        (parser.add_last if unterminated else parser.add)(*records[-1])
     return parser.trajectory()
 
 
@@ -130,13 +110,7 @@ class _RowParser:
             if cell == "" and name in _COV:
                 vals[name] = math.nan  # an estimator that gave no covariance for this sample
                 continue
-            try:
-                v = float(cell)
-            except ValueError:
-                raise InputError(f"'{cell}' is not a number", path=path_s, line=line, column=name) from None
-            if not math.isfinite(v):
-                raise InputError(f"'{cell}' is not a finite number", path=path_s, line=line, column=name)
-            vals[name] = v
+            vals[name] = finite_float(cell, path=path_s, line=line, column=name)
         tag = cells[self.idx["tag"]].strip() if self.has_tag else ""
         if tag in self.last_t and vals["t"] < self.last_t[tag]:
             raise InputError("time goes backwards", path=path_s, line=line, column="t")
@@ -181,11 +155,34 @@ def write_trajectory(traj: Trajectory, path: str | Path) -> None:
             ))
 
 
+def _tum_lines(t_s: NDArray, p_site: NDArray) -> list[str]:
+    return [f"{t:.6f} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f} 0 0 0 1\n" for t, p in zip(t_s.tolist(), p_site.tolist())]
+
+
 def write_tum(traj: Trajectory, path: str | Path) -> None:
     """TUM format ``t tx ty tz qx qy qz qw`` (identity orientation: UWB gives no attitude)."""
     with atomic_file(path, "w", newline="") as fh:
-        for t, p in zip(traj.t_s.tolist(), traj.p_site.tolist()):
-            fh.write(f"{t:.6f} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f} 0 0 0 1\n")
+        fh.writelines(_tum_lines(traj.t_s, traj.p_site))
+
+
+def write_evo_pair(out_dir: str | Path, t_s: NDArray, p_est_site: NDArray, p_ref_site: NDArray, *,
+                   source: str | Path | None = None) -> tuple[Path, Path]:
+    """``out_dir/estimate.tum`` and ``out_dir/reference.tum``: the scored estimates and the truth at their times,
+    row for row, so that ``evo_ape tum reference.tum estimate.tum`` (no alignment) pairs each estimate with its own
+    truth and its RMSE is the 3-D RMSE. evo pairs poses by nearest time stamp: two estimates whose stamps are equal
+    as written (1 us) would pair with one truth, so they are an error naming ``source`` (the estimate file)."""
+    times = [f"{t:.6f}" for t in t_s.tolist()]
+    for i in range(1, len(times)):
+        if times[i] == times[i - 1]:
+            raise InputError(f"two scored estimates share the time stamp {times[i]} s; evo pairs poses by time and "
+                             "cannot tell them apart (score one tag with --tag)", path=source, column="t")
+    out = Path(out_dir)
+    make_dirs(out, shown=out)
+    est_path, ref_path = out / "estimate.tum", out / "reference.tum"
+    for path, p in ((est_path, p_est_site), (ref_path, p_ref_site)):
+        with atomic_file(path, "w", newline="") as fh:
+            fh.writelines(_tum_lines(t_s, p))
+    return est_path, ref_path
 
 
 class TrajectoryWriter:

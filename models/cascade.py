@@ -10,24 +10,39 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from typing import Literal, Mapping, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
+from calib.correction import (
+    CLASS_COLUMNS,
+    P_LOS_COLUMN,
+    RANGE_COLUMN,
+    SIGMA_COLUMN,
+    ClassRanges,
+    Correction,
+    mixture,
+    route,
+)
 from calib.errors import InputError
+from calib.features import RowBuilder
 from calib.measurement import UwbTable
+from models.classes import CLASS_KEYS as CLASSES
 from models.features import Domain, Standardizer, feature_matrix, usable_rows
-from models.infer import FusedStack, Head, MemberStack, Mlp, item_picker
+from models.guard import MixtureGuard
+from models.infer import FusedStack, Head, MemberStack, Mlp
 from models.native import NativeCascade, load_library
 
 log = logging.getLogger(__name__)
 
+__all__ = ["CLASSES", "CascadeModel", "CascadeOutput", "Combine", "Corrected", "Regressor", "Target", "mixture",
+           "route"]
+
 Combine = Literal["routed", "mixture"]
 Target = Literal["bias", "range"]
-CLASSES = ("los", "nlos")
 
 
 @dataclass(frozen=True)
@@ -105,54 +120,26 @@ class CascadeOutput:
     def sigma_m(self) -> NDArray[np.float64]:
         return self.sigma_routed_m if self.combine == "routed" else self.sigma_mix_m
 
+    def correction(self) -> Correction:
+        """The correction the estimators take: p(LoS), the range and sigma under ``combine``, and each class's."""
+        return Correction(self.p_los, self.range_m, self.sigma_m,
+                          ClassRanges(self.p_los, self.range_los_m, self.sigma_los_m, self.range_nlos_m,
+                                      self.sigma_nlos_m))
+
     def columns(self) -> dict[str, NDArray[np.float64]]:
-        """Named output columns, as ``oluc correct`` writes them."""
+        """Named output columns, as ``oluc correct`` writes them (:mod:`calib.correction` reads them back)."""
+        classes = dict(zip(CLASS_COLUMNS, (self.p_los, self.range_los_m, self.sigma_los_m, self.range_nlos_m,
+                                           self.sigma_nlos_m)))
         return {
-            "p_los": self.p_los,
-            "range_corrected_m": self.range_m,
-            "sigma_corrected_m": self.sigma_m,
-            "range_los_m": self.range_los_m,
-            "sigma_los_m": self.sigma_los_m,
-            "range_nlos_m": self.range_nlos_m,
-            "sigma_nlos_m": self.sigma_nlos_m,
+            P_LOS_COLUMN: self.p_los,
+            RANGE_COLUMN: self.range_m,
+            SIGMA_COLUMN: self.sigma_m,
+            **classes,
             "range_routed_m": self.range_routed_m,
             "sigma_routed_m": self.sigma_routed_m,
             "range_mix_m": self.range_mix_m,
             "sigma_mix_m": self.sigma_mix_m,
         }
-
-
-def route(
-    p_los: NDArray, range_los_m: NDArray, sigma_los_m: NDArray, range_nlos_m: NDArray, sigma_nlos_m: NDArray,
-    *, p_threshold: float = 0.5,
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Eq. (8): the LoS regressor's range and sigma where p(LoS) >= threshold, else the NLoS one's."""
-    los = p_los >= p_threshold
-    return np.where(los, range_los_m, range_nlos_m), np.where(los, sigma_los_m, sigma_nlos_m)
-
-
-def mixture(
-    p_los: NDArray, range_los_m: NDArray, sigma_los_m: NDArray, range_nlos_m: NDArray, sigma_nlos_m: NDArray,
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Mean and standard deviation of the two-component Gaussian mixture weighted by p(LoS).
-
-    var = p s_L^2 + (1 - p) s_N^2 + p (1 - p) (r_L - r_N)^2: disagreement between the classes widens sigma.
-    """
-    # in place where possible: on a million rows the temporaries cost more than the arithmetic
-    q = 1.0 - p_los
-    d = range_los_m - range_nlos_m
-    mean = p_los * d
-    mean += range_nlos_m
-    d *= d
-    d *= p_los
-    d *= q
-    t = sigma_los_m * sigma_los_m
-    t *= p_los
-    d += t
-    np.multiply(sigma_nlos_m, sigma_nlos_m, out=t)
-    t *= q
-    d += t
-    return mean, np.sqrt(d, out=d)
 
 
 @dataclass(frozen=True, eq=False)
@@ -163,7 +150,8 @@ class CascadeModel:
     lanann: an ensemble of networks, standardised features -> logit of NLoS; the members' logits are averaged and
     p(LoS) = sigmoid(-logit). One logit is the paper's two-node softmax output in its equivalent form.
     regressors: ``"los"`` (LBCANN) and ``"nlos"`` (NBCANN).
-    baselines: parameters of the baselines fitted on the same training rows (see :mod:`models.baselines`).
+    baselines: parameters of the baselines fitted on the same training rows (see :mod:`calib.baselines`).
+    guard: the mixture guard (:mod:`models.guard`) the combined output is taken with; None: the plain mixture.
     info: training record (data hash, split, hyperparameters, metrics, versions); free-form, JSON-ready.
     """
 
@@ -176,6 +164,7 @@ class CascadeModel:
     domain: Domain | None = None
     baselines: Mapping = field(default_factory=dict)
     info: Mapping = field(default_factory=dict)
+    guard: MixtureGuard | None = None
 
     def __post_init__(self) -> None:
         if "range_m" not in self.features:
@@ -248,8 +237,7 @@ class CascadeModel:
 
     @cached_property
     def _one_row(self):
-        idx = [("range_m", "rss_dbm", "fppl_dbm", "pm_db").index(f) for f in self.features]
-        pick = item_picker(idx)
+        pick = RowBuilder(self.features)  # the measured values -> this model's features
         bias = tuple(self.regressors[c].target == "bias" for c in CLASSES)
         return pick, bias
 
@@ -265,10 +253,16 @@ class CascadeModel:
             raise InputError(f"expected an (N, {len(self.features)}) feature matrix, got shape {x.shape}")
         if not exact and self.native is not None:
             o = self.native.forward(x)
-            return CascadeOutput(p_los=o[0], range_los_m=o[1], sigma_los_m=o[2], range_nlos_m=o[3],
-                                 sigma_nlos_m=o[4], range_routed_m=o[5], sigma_routed_m=o[6], range_mix_m=o[7],
-                                 sigma_mix_m=o[8], combine=self.combine, p_threshold=self.p_threshold)
-        return self._predict_numpy(x, exact=exact)
+            out = CascadeOutput(p_los=o[0], range_los_m=o[1], sigma_los_m=o[2], range_nlos_m=o[3],
+                                sigma_nlos_m=o[4], range_routed_m=o[5], sigma_routed_m=o[6], range_mix_m=o[7],
+                                sigma_mix_m=o[8], combine=self.combine, p_threshold=self.p_threshold)
+        else:
+            out = self._predict_numpy(x, exact=exact)
+        if self.guard is None:
+            return out
+        r_mix, s_mix = mixture(self.guard.mixture_p(out.p_los), out.range_los_m, out.sigma_los_m,
+                               out.range_nlos_m, out.sigma_nlos_m)
+        return replace(out, range_mix_m=r_mix, sigma_mix_m=s_mix)
 
     def _predict_numpy(self, x: NDArray[np.float64], *, exact: bool) -> CascadeOutput:
         n = x.shape[0]
@@ -304,9 +298,14 @@ class CascadeModel:
         """One measurement (the real-time path): float32 networks, outputs within about 1e-6 of :meth:`predict`.
         Not thread-safe: it reuses preallocated buffers."""
         one = self._one_native
-        if one is not None:
-            return one(range_m, rss_dbm, fppl_dbm)
-        return self._predict_one_numpy(range_m, rss_dbm, fppl_dbm)
+        c = one(range_m, rss_dbm, fppl_dbm) if one is not None else self._predict_one_numpy(range_m, rss_dbm, fppl_dbm)
+        if self.guard is None or self.combine != "mixture":
+            return c
+        p = self.guard.mixture_p_one(c.p_los)
+        q = 1.0 - p
+        r = p * c.range_los_m + q * c.range_nlos_m
+        s = math.sqrt(p * c.sigma_los_m ** 2 + q * c.sigma_nlos_m ** 2 + p * q * (c.range_los_m - c.range_nlos_m) ** 2)
+        return c._replace(range_m=r, sigma_m=s)
 
     @cached_property
     def _one_native(self) -> Callable[[float, float, float], Corrected] | None:
@@ -315,7 +314,7 @@ class CascadeModel:
 
     def _predict_one_numpy(self, range_m: float, rss_dbm: float = math.nan, fppl_dbm: float = math.nan) -> Corrected:
         pick, (bias_l, bias_n) = self._one_row
-        a, b, c, s_l, s_n = self.fused.forward_one(pick((range_m, rss_dbm, fppl_dbm, rss_dbm - fppl_dbm)))
+        a, b, c, s_l, s_n = self.fused.forward_one(pick((range_m, rss_dbm, fppl_dbm)))
         # p(LoS) = sigmoid(-a), in the form that cannot overflow
         if a <= 0.0:
             p = 1.0 / (1.0 + math.exp(a))
@@ -329,9 +328,7 @@ class CascadeModel:
         if self.combine == "routed":
             r, s = (r_l, sig_l) if p >= self.p_threshold else (r_n, sig_n)
         else:
-            q = 1.0 - p
-            r = p * r_l + q * r_n
-            s = math.sqrt(p * sig_l * sig_l + q * sig_n * sig_n + p * q * (r_l - r_n) ** 2)
+            r, s = mixture(p, r_l, sig_l, r_n, sig_n)
         return Corrected(p, r, s, r_l, sig_l, r_n, sig_n)
 
     def table_features(self, table: UwbTable) -> NDArray[np.float64]:

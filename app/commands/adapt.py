@@ -33,7 +33,7 @@ from calib.errors import InputError
 from calib.measurement import UwbTable, concat
 from calib.site import read_site
 from calib.uwbcsv import read_measurements
-from fusion.localize import CORRECTED_COLUMNS, RangeSource, measurements_for_tags, site_anchors
+from fusion.localize import RangeSource, measurements_for_tags, site_anchors
 from fusion.multilateration import initial_fix
 from fusion.pseudolabels import PseudoLabelConfig, label_walks
 from fusion.selfcal import Walk, prior_from_site
@@ -92,13 +92,12 @@ def pseudo_label_table(model: CascadeModel, paths: list[str], site_path: str, *,
     """The walks' ranges labelled by the self-calibrated smoother run on ``model``'s corrections."""
     site = read_site(site_path)
     anchors = site_anchors(site)
-    source = RangeSource(range_column=CORRECTED_COLUMNS["range"], sigma_column=CORRECTED_COLUMNS["sigma"],
-                         p_los_column=CORRECTED_COLUMNS["p_los"], range_offsets_m=site_range_offsets(site))
+    source = RangeSource(range_offsets_m=site_range_offsets(site))
     walks, raws, parts = [], [], []
     for path in paths:
         table = read_measurements(path)
-        given = model.predict_table(table, warn=False).columns()
-        for inp in measurements_for_tags(table, anchors, source=source, columns=given):
+        correction = model.predict_table(table, warn=False).correction()
+        for inp in measurements_for_tags(table, anchors, source=source, correction=correction):
             if len(inp.meas) < 10 or inp.rows is None:
                 log.warning("%s: tag '%s' has too few usable ranges to label", path, inp.tag)
                 continue
@@ -106,7 +105,7 @@ def pseudo_label_table(model: CascadeModel, paths: list[str], site_path: str, *,
             fix = initial_fix(inp.meas, anchors, height_m=height)
             walks.append(Walk(inp.meas, SmootherConfig(height_m=height, covariance=True), fix))
             raws.append(table.range_m[inp.rows])
-            parts.append((path, inp, table, given["range_corrected_m"][inp.rows]))
+            parts.append((path, inp, table, correction.range_m[inp.rows]))
     if not walks:
         raise InputError("no walk with usable ranges to label")
     labels, _ = label_walks(walks, anchors, prior_from_site(site, anchors), raw_range_m=raws, config=config)

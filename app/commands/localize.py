@@ -17,6 +17,7 @@ import numpy as np
 from app.argtools import add_field_option, config_from_args, examples, field_default
 from app.commands._common import print_json
 from calib.atomic import check_output_file
+from calib.correction import P_LOS_COLUMN, RANGE_COLUMN, SIGMA_COLUMN, Correction, read_correction
 from calib.errors import InputError
 from calib.measurement import UwbTable, concat
 from calib.site import Site, read_site
@@ -24,16 +25,11 @@ from calib.trajectory import Trajectory, read_trajectory, write_trajectory, writ
 from calib.uwbcsv import read_measurements
 from fusion.baselines import ConstantOffset, fit_constant_offset
 from fusion.conditioning import ConditioningConfig
-from fusion.localize import (
-    CORRECTED_COLUMNS,
-    METHODS,
-    RangeSource,
-    localize,
-    measurements_for_tags,
-    site_anchors,
-)
+from fusion.estimator import EstimatorOptions, Track, choose_height
+from fusion.estimators import METHODS, localize
+from fusion.localize import RangeSource, measurements_for_tags, site_anchors
 from fusion.rls import RlsConfig
-from fusion.selfcal import prior_from_site
+from fusion.selfcal import SelfCalPrior, prior_from_site
 from fusion.site_offsets import site_range_offsets
 from fusion.smoother import SmootherConfig
 from fusion.types import HeightProfile
@@ -46,7 +42,7 @@ log = logging.getLogger(__name__)
 
 
 # The options that fill each config field by field (dest = the field's name; default and choices from the class).
-_RANGE_FIELDS = ("range_column", "sigma_column", "p_los_column", "default_sigma_m", "pm_threshold_db", "noise_rule")
+_RANGE_FIELDS = ("default_sigma_m", "pm_threshold_db", "noise_rule")
 _CONDITIONING_FIELDS = ("smoothing_window", "max_rate_mps", "max_range_m", "min_range_m")
 _RLS_FIELDS = ("process_psd_m2_s",)
 _SMOOTHER_FIELDS = ("epoch_s", "motion", "robust", "robust_k", "lag_s", "accel_psd_m2_s3", "covariance")
@@ -59,14 +55,13 @@ def _add_range_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("ranges")
     add_field_option(g, "--sigma-m", RangeSource, "default_sigma_m", metavar="M",
                      help="sigma of a range without its own, m")
-    add_field_option(g, "--range-column", RangeSource, "range_column", metavar="COL",
-                     help="use this column as the range, a corrector's output (default: range_m)")
-    add_field_option(g, "--sigma-column", RangeSource, "sigma_column", metavar="COL",
-                     help="per-range sigma column, m (default: --sigma-m for every range)")
-    add_field_option(g, "--p-los-column", RangeSource, "p_los_column", metavar="COL",
-                     help="per-range p(LoS) column (default: p(LoS) unknown)")
+    g.add_argument("--range-column", metavar="COL",
+                   help="use this column as the range, a corrector's output (default: range_m)")
+    g.add_argument("--sigma-column", metavar="COL",
+                   help="per-range sigma column, m (default: --sigma-m for every range)")
+    g.add_argument("--p-los-column", metavar="COL", help="per-range p(LoS) column (default: p(LoS) unknown)")
     g.add_argument("--corrected", action="store_true",
-                   help="take the corrector's columns: " + ", ".join(CORRECTED_COLUMNS.values()))
+                   help="take the corrector's columns: " + ", ".join((RANGE_COLUMN, SIGMA_COLUMN, P_LOS_COLUMN)))
     add_field_option(g, "--noise", RangeSource, "noise_rule",
                      help="range and sigma from the corrector's per-class columns by this rule (default: its "
                           "range_corrected_m and sigma_corrected_m)")
@@ -152,10 +147,28 @@ def _fit_offset(paths: list[str]) -> ConstantOffset:
     return fit_constant_offset(lab.anchor, lab.range_m, lab.true_range_m)
 
 
-def _model_columns(model_path: str, table: UwbTable, model: CascadeModel | None = None) -> dict[str, np.ndarray]:
-    """The cascade's outputs for every row (numpy inference), by the column names ``oluc correct`` writes."""
-    model = load_model(model_path) if model is None else model
-    return model.predict_table(table).columns()
+def _correction(args: argparse.Namespace, table: UwbTable, model: CascadeModel | None) -> Correction | None:
+    """The correction the estimators take: the cascade's (``--model``), one a corrector wrote into the file's
+    columns (``--corrected``, ``--range-column`` ..., ``--noise``), or None for the raw ranges."""
+    names = (args.range_column, args.sigma_column, args.p_los_column)
+    if args.model:
+        model = load_model(args.model) if model is None else model
+        out = model.predict_table(table)
+        if names == (None, None, None):
+            return out.correction()
+        cols = out.columns()  # a column of the cascade's other than the combined one, by name
+        pick = [n or d for n, d in zip(names, (RANGE_COLUMN, SIGMA_COLUMN, P_LOS_COLUMN))]
+        unknown = [n for n in pick if n not in cols]
+        if unknown:
+            raise InputError(f"the cascade has no output {unknown[0]} (it has {', '.join(cols)})")
+        return Correction(cols[pick[2]], cols[pick[0]], cols[pick[1]], out.correction().classes)
+    if args.corrected:
+        names = (args.range_column or RANGE_COLUMN, args.sigma_column or SIGMA_COLUMN,
+                 args.p_los_column or P_LOS_COLUMN)
+    if names == (None, None, None) and args.noise_rule is None:
+        return None
+    return read_correction(table, range_column=names[0], sigma_column=names[1], p_los_column=names[2],
+                           classes=args.noise_rule is not None, default_sigma_m=args.default_sigma_m)
 
 
 def _site_offsets(site: Site, *, baseline: bool) -> dict[str, float]:
@@ -175,64 +188,66 @@ def _say_unresolved(tag: str, summary: dict | None) -> None:
                     f"tag '{tag}': " if tag else "", ", ".join(summary["unresolved_offsets"]))
 
 
+def _options(args: argparse.Namespace, site: Site, tag: str, profile: HeightProfile | None,
+             selfcal: SelfCalPrior | None) -> EstimatorOptions:
+    """The estimator options ``args`` give for one tag."""
+    height = choose_height(args.dim, site_height_m=site.tag_height_m(tag), height_m=args.height_m, profile=profile,
+                           tag=tag, site_path=args.site)
+    cond = config_from_args(ConditioningConfig, args, _CONDITIONING_FIELDS)
+    rls = config_from_args(RlsConfig, args, _RLS_FIELDS, gate_sigma=args.gate_sigma if args.gate_sigma > 0 else None,
+                           conditioning=cond, output_epoch_s=args.epoch_s)
+    smoother = config_from_args(SmootherConfig, args, _SMOOTHER_FIELDS)
+    near = None if args.start_near is None else np.array(args.start_near)
+    return EstimatorOptions(height=height, rls=rls, smoother=smoother, near_site=near, self_calibration=selfcal)
+
+
+def _height_profile(args: argparse.Namespace) -> HeightProfile | None:
+    if not args.height_from:
+        return None
+    ref = read_trajectory(args.height_from)
+    if len(ref) == 0:
+        raise InputError("no samples to take the height from", path=args.height_from)
+    return HeightProfile(ref.t_s, ref.p_site[:, 2])
+
+
 def compute_trajectory(args: argparse.Namespace, *, model: CascadeModel | None = None) -> tuple[Trajectory, dict]:
     """What ``oluc localize`` computes from its parsed ``args``, without writing it. ``model``: the cascade
     already loaded from ``args.model`` (``oluc batch`` loads it once per worker, not once per run)."""
     site = read_site(args.site)
     anchors = site_anchors(site)
     table = read_measurements(args.uwb)
-    given = _model_columns(args.model, table, model) if args.model else None
+    correction = _correction(args, table, model)
     offset = _fit_offset(args.offset_from) if args.offset_from else None
-    columns = {"range_column": args.range_column, "sigma_column": args.sigma_column,
-               "p_los_column": args.p_los_column}
-    if args.corrected or (given is not None and args.noise_rule is None):
-        columns = {k: v or CORRECTED_COLUMNS[k.removesuffix("_column")] for k, v in columns.items()}
-    source = config_from_args(RangeSource, args, [f for f in _RANGE_FIELDS if f not in columns], **columns,
-                              offset=offset, range_offsets_m=_site_offsets(site, baseline=offset is not None))
+    source = config_from_args(RangeSource, args, _RANGE_FIELDS, offset=offset,
+                              range_offsets_m=_site_offsets(site, baseline=offset is not None))
     selfcal = prior_from_site(site, anchors) if args.self_calibrate else None
-    inputs = measurements_for_tags(table, anchors, source=source, columns=given)
+    inputs = measurements_for_tags(table, anchors, source=source, correction=correction)
     if args.tag is not None:
         inputs = [i for i in inputs if i.tag == args.tag]
         if not inputs:
             raise InputError(f"no measurements of tag '{args.tag}'", path=args.uwb)
-    t_all, p_all, c_all, tag_all = [], [], [], []
-    summary: dict = {"method": args.method, "tags": {}}
-    profile = None
-    if args.height_from:
-        ref = read_trajectory(args.height_from)
-        if len(ref) == 0:
-            raise InputError("no samples to take the height from", path=args.height_from)
-        profile = HeightProfile(ref.t_s, ref.p_site[:, 2])
+    profile = _height_profile(args)
+    tracks, summary = [], {"method": args.method, "tags": {}}
     for inp in inputs:
-        height = args.height_m if args.height_m is not None else site.tag_height_m(inp.tag)
-        if args.dim == "3":
-            height = None
-            profile = None
-        elif args.dim == "2" and height is None:
-            raise InputError(f"--dim 2 needs the tag's height: give --height-m or [tags.{inp.tag or 'T'}] height_m",
-                             path=args.site)
-        cond = config_from_args(ConditioningConfig, args, _CONDITIONING_FIELDS)
-        rls_cfg = config_from_args(RlsConfig, args, _RLS_FIELDS, height_m=height, height_profile=profile,
-                                   gate_sigma=args.gate_sigma if args.gate_sigma > 0 else None, conditioning=cond,
-                                   output_epoch_s=args.epoch_s)
-        sm_cfg = config_from_args(SmootherConfig, args, _SMOOTHER_FIELDS, height_m=height, height_profile=profile)
-        near = None if args.start_near is None else np.array(args.start_near)
-        est, info = localize(inp.meas, anchors, method=args.method, rls_config=rls_cfg, smoother_config=sm_cfg,
-                             near_site=near, self_calibration=selfcal)
-        _say_unresolved(inp.tag, info.get("self_calibration"))
-        t_all.append(est.t_s)
-        p_all.append(est.p_site)
-        cd = est.cov_diag()
-        c_all.append(cd if cd is not None else np.full((len(est), 3), np.nan))
-        tag_all.append(np.full(len(est), inp.tag, dtype=object))
-        planar = height is not None or profile is not None
-        summary["tags"][inp.tag] = {"n_ranges": len(inp.meas), "n_estimates": len(est), "dim": 2 if planar else 3,
-                                    "height_from": args.height_from if profile is not None else None,
-                                    "dropped": inp.dropped, **info}
-    multi = len(inputs) > 1
-    traj = Trajectory(np.concatenate(t_all), np.concatenate(p_all), np.concatenate(c_all),
-                      np.concatenate(tag_all) if multi else None)
-    return traj, summary
+        options = _options(args, site, inp.tag, profile, selfcal)
+        track = localize(inp.meas, anchors, method=args.method, options=options)
+        _say_unresolved(inp.tag, track.info.get("self_calibration"))  # type: ignore[arg-type]
+        tracks.append((inp.tag, track))
+        summary["tags"][inp.tag] = {
+            "n_ranges": len(inp.meas), "n_estimates": len(track), "dim": options.height.dim,
+            "height_from": args.height_from if options.height.profile is not None else None,
+            "dropped": inp.dropped, **track.info}
+    return _trajectory(tracks), summary
+
+
+def _trajectory(tracks: list[tuple[str, Track]]) -> Trajectory:
+    """Every tag's track in one trajectory (tagged where there are several)."""
+    cov = [t.cov_diag() for _, t in tracks]
+    return Trajectory(np.concatenate([t.t_s for _, t in tracks]), np.concatenate([t.p_tag_site for _, t in tracks]),
+                      np.concatenate([c if c is not None else np.full((len(t), 3), np.nan)
+                                      for c, (_, t) in zip(cov, tracks)]),
+                      np.concatenate([np.full(len(t), tag, dtype=object) for tag, t in tracks])
+                      if len(tracks) > 1 else None)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -34,14 +34,15 @@ import tomli_w
 from numpy.typing import NDArray
 
 from calib.atomic import make_dirs, write_text_atomic
-from calib.csvtext import read_records, read_text
+from calib.csvtext import read_records
 from calib.errors import InputError
 from calib.importers import ImportReport
 from calib.measurement import UwbTable
-from calib.pose import PoseTrack, float_block, read_pose_csv, write_pose_csv
+from calib.pose import PoseTrack, check_unit_quaternions, float_block, read_pose_csv, write_pose_csv
 from calib.site import Site, read_site, site_to_dict
 from calib.trajectory import Trajectory, read_trajectory, write_trajectory
 from calib.uwbcsv import read_uwb_csv, write_uwb_csv
+from calib.yamlfile import YamlDoc, load_yaml
 
 log = logging.getLogger(__name__)
 
@@ -86,44 +87,46 @@ def _read_table(path: Path, numeric: tuple[str, ...], verbatim: tuple[str, ...] 
     return _Table(times, values, cells, [line for line, _ in records])
 
 
-_YAML_TOP = re.compile(r"^(?P<key>[A-Za-z_][\w-]*)\s*:\s*$")
-_YAML_ITEM = re.compile(r"^\s+-\s+(?P<key>[A-Za-z_]\w*)\s*:\s*$")
-_YAML_DATA = re.compile(r"^\s+data\s*:\s*\[(?P<vec>[^\]]*)\]\s*$")
+_ANCHOR_LAYOUT = "expected 'anchor<k>:' holding '- position:'/'- orientation:' items, each with 'data: [...]'"
+_VECTOR_LENGTH = {"position": 3, "orientation": 4}
+
+
+def _anchor_item(doc: YamlDoc, item: object, *key: object) -> tuple[str, NDArray[np.float64]]:
+    """One ``- position: {data: [x, y, z]}`` item of an anchor: its name and its vector."""
+    if not (isinstance(item, dict) and len(item) == 1):
+        raise doc.error(_ANCHOR_LAYOUT, *key)
+    ((name, body),) = item.items()
+    if not (isinstance(body, dict) and set(body) == {"data"} and isinstance(body["data"], list)):
+        raise doc.error(_ANCHOR_LAYOUT, *key, name)
+    data = body["data"]
+    text = ", ".join(map(str, data))
+    try:
+        vec = np.array([float(v) for v in data], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise doc.error(f"'{text}' is not a list of numbers", *key, name, "data") from None
+    want = _VECTOR_LENGTH.get(str(name))
+    if (want is not None and vec.shape != (want,)) or not np.all(np.isfinite(vec)):
+        raise doc.error(f"{name} needs {want} finite numbers, got '{text}'", *key, name, "data")
+    return str(name), vec
 
 
 def _read_anchor_yaml(path: Path) -> dict[str, dict[str, NDArray[np.float64]]]:
-    """RCV's anchor.yaml: ``anchor<k>: [- position: {data: [x, y, z]}, - orientation: {data: [qx, qy, qz, qw]}]``.
-
-    Only this shape is accepted (no YAML library is a dependency); anything else is an InputError naming the line.
-    """
+    """RCV's anchor.yaml: ``anchor<k>: [- position: {data: [x, y, z]}, - orientation: {data: [qx, qy, qz, qw]}]``."""
+    doc = load_yaml(path)
+    if doc.data is None:
+        raise doc.error("no anchors")
+    if not isinstance(doc.data, dict):
+        raise doc.error(_ANCHOR_LAYOUT)
     out: dict[str, dict[str, NDArray[np.float64]]] = {}
-    anchor: str | None = None
-    item: str | None = None
-    for lineno, raw in enumerate(read_text(path).splitlines(), start=1):
-        if not raw.strip() or raw.lstrip().startswith("#"):
-            continue
-        if (m := _YAML_TOP.match(raw)) is not None:
-            anchor, item = m["key"], None
-            out[anchor] = {}
-        elif (m := _YAML_ITEM.match(raw)) is not None and anchor is not None:
-            item = m["key"]
-        elif (m := _YAML_DATA.match(raw)) is not None and item is not None:
-            try:
-                vec = np.array([float(p) for p in m["vec"].split(",")], dtype=np.float64)
-            except ValueError:
-                raise InputError(f"'{m['vec']}' is not a list of numbers", path=path, line=lineno) from None
-            want = {"position": 3, "orientation": 4}.get(item)
-            if (want is not None and vec.shape != (want,)) or not np.all(np.isfinite(vec)):
-                raise InputError(f"{item} needs {want} finite numbers, got '{m['vec']}'", path=path, line=lineno)
-            out[anchor][item] = vec
-        else:
-            raise InputError("expected 'anchor<k>:', '- position:'/'- orientation:' or 'data: [...]'",
-                             path=path, line=lineno)
+    for anchor, items in doc.data.items():
+        if not isinstance(items, list):
+            raise doc.error(_ANCHOR_LAYOUT, anchor)
+        out[str(anchor)] = dict(_anchor_item(doc, item, anchor, i) for i, item in enumerate(items))
+    if not out:
+        raise doc.error("no anchors")
     for name, fields in out.items():
         if "position" not in fields:
             raise InputError("anchor has no position", path=path, column=name)
-    if not out:
-        raise InputError("no anchors", path=path)
     return out
 
 
@@ -165,51 +168,47 @@ def import_dataset(src: Path, out: Path) -> ImportReport:
     return report
 
 
-def _import_sequence(seq_dir: Path, run_out: Path, report: ImportReport) -> NDArray:
-    anchors_yaml = _read_anchor_yaml(seq_dir / "anchor.yaml")
+def _read_ranges(seq_dir: Path, anchors_yaml: dict[str, dict[str, NDArray]]) -> list[tuple[str, _Table]]:
+    """Every ``anchor_<k>.csv`` of a sequence, in anchor order, as (k, table)."""
     anchor_files = sorted(
         (p for p in seq_dir.glob("anchor_*.csv") if re.fullmatch(r"anchor_\d+\.csv", p.name)),
         key=lambda p: int(p.stem.split("_")[1]),
     )
     if not anchor_files:
         raise InputError("no anchor_<k>.csv files", path=seq_dir)
-    gt = _read_table(seq_dir / "gt.csv", _POSE_COLUMNS)
-    if len(gt.times) < 2:
-        raise InputError("needs at least two poses", path=seq_dir / "gt.csv")
-    ranges: list[tuple[str, Path, _Table]] = []
+    ranges: list[tuple[str, _Table]] = []
     for path in anchor_files:
         anchor = path.stem.split("_")[1]
         if f"anchor{anchor}" not in anchors_yaml:
             raise InputError(f"anchor{anchor} is not in anchor.yaml", path=path)
-        ranges.append((anchor, path, _read_table(path, _RANGE_COLUMNS + _POSE_COLUMNS, ("Address",) + _POSE_COLUMNS)))
-    t0 = min([gt.times[0]] + [tab.times[0] for _, _, tab in ranges if tab.times])
+        ranges.append((anchor, _read_table(path, _RANGE_COLUMNS + _POSE_COLUMNS, ("Address",) + _POSE_COLUMNS)))
+    return ranges
 
-    anchor_col = np.concatenate([np.full(len(tab.lines), a, dtype=object) for a, _, tab in ranges])
-    t = np.concatenate([_seconds(tab.times, t0) for _, _, tab in ranges])
-    values = np.concatenate([tab.values for _, _, tab in ranges])
-    verbatim = {n: sum((tab.cells[n] for _, _, tab in ranges), []) for n in ("Address",) + _POSE_COLUMNS}
+
+def _merged_table(ranges: list[tuple[str, _Table]], t0: dt.datetime, source: Path) -> UwbTable:
+    """The anchors' ranges as one table in time order, t in s since ``t0``."""
+    anchor_col = np.concatenate([np.full(len(tab.lines), a, dtype=object) for a, tab in ranges])
+    t = np.concatenate([_seconds(tab.times, t0) for _, tab in ranges])
+    values = np.concatenate([tab.values for _, tab in ranges])
+    verbatim = {n: sum((tab.cells[n] for _, tab in ranges), []) for n in ("Address",) + _POSE_COLUMNS}
     # Stable: equal stamps keep anchor-file order, so the merge is deterministic.
     order = np.argsort(t, kind="stable")
     extra = {"address": [verbatim["Address"][k] for k in order]}
     extra.update({e: [verbatim[c][k] for k in order] for e, c in zip(_POSE_EXTRAS, _POSE_COLUMNS)})
-    n = len(t)
-    table = UwbTable.from_arrays(
+    return UwbTable.from_arrays(
         t=t[order],
         anchor=anchor_col[order],
         range_m=values[order, 0],
         rss_dbm=values[order, 1],
-        fppl_dbm=np.full(n, np.nan),
+        fppl_dbm=np.full(len(t), np.nan),
         extra=extra,
-        source=str(seq_dir),
+        source=str(source),
     )
-    t_gt = _seconds(gt.times, t0)
-    pose = PoseTrack(t_gt, gt.values[:, 0:3].copy(), gt.values[:, 3:7].copy())
-    norms = np.linalg.norm(pose.q_xyzw, axis=1)
-    if len(norms) and np.max(np.abs(norms - 1.0)) > 1e-3:
-        k = int(np.argmax(np.abs(norms - 1.0)))
-        raise InputError(f"quaternion norm {norms[k]:.6g} is not 1", path=seq_dir / "gt.csv", line=gt.lines[k],
-                         column="Orientation W")
-    anchor_ids = sorted((name[len("anchor"):] for name in anchors_yaml), key=lambda s: int(s) if s.isdigit() else s)
+
+
+def _rcv_site(seq_dir: Path, anchors_yaml: dict[str, dict[str, NDArray]], anchor_ids: list[str],
+              t0: dt.datetime) -> str:
+    """site.toml's text: the anchors of anchor.yaml, their orientations and t0 under [rcv]."""
     site = Site(
         anchors={a: anchors_yaml[f"anchor{a}"]["position"] for a in anchor_ids},
         frame="ENU",
@@ -229,6 +228,43 @@ def _import_sequence(seq_dir: Path, run_out: Path, report: ImportReport) -> NDAr
         "[rcv] t0_wall_clock: the wall-clock stamp (no zone in the data) of t = 0 in uwb.csv, truth.csv, mocap/.",
         "[rcv.anchor_q_xyzw]: the anchors' mocap orientations, kept as published.",
     ]
+    return _site_text(site, header)
+
+
+def _bias_note(back: UwbTable, back_pose: PoseTrack, back_site: Site, anchor_ids: list[str],
+               rel: str) -> tuple[NDArray, str]:
+    """The raw bias against the tag pose of each row, and the report's line on it."""
+    p_tag = np.column_stack([np.asarray(back.extra[e], dtype=np.float64) for e in _POSE_EXTRAS[:3]])
+    truth_m = np.linalg.norm(p_tag - back_site.p_anchors_site(back.anchor.tolist()), axis=1)
+    bias = back.range_m - truth_m
+    gross = np.abs(bias) > GROSS_OUTLIER_M
+    per_anchor = ", ".join(
+        f"{a}: {int(np.sum(gross & (back.anchor == a)))}" for a in anchor_ids if np.any(back.anchor == a)
+    )
+    gaps = np.diff(back_pose.t_s)
+    note = (
+        f"{rel}: {len(back)} ranges ({', '.join(f'{a} {int(np.sum(back.anchor == a))}' for a in anchor_ids)}); "
+        f"raw bias mean {np.mean(bias):.3f} m, RMSE {math.sqrt(np.mean(bias ** 2)):.3f} m, "
+        f"median {np.median(bias):.3f} m; "
+        f"gross outliers (|bias| > {GROSS_OUTLIER_M:g} m) kept, per anchor {per_anchor}, "
+        f"{int(np.sum(back.range_m < 0))} negative; without them mean {np.mean(bias[~gross]):.3f} m, "
+        f"RMSE {math.sqrt(np.mean(bias[~gross] ** 2)):.3f} m; gt.csv longest gap {gaps.max() if len(gaps) else 0:.1f} s"
+    )
+    log.info("%s: %d ranges, %d gross outliers kept", rel, len(back), int(gross.sum()))
+    return bias, note
+
+
+def _import_sequence(seq_dir: Path, run_out: Path, report: ImportReport) -> NDArray:
+    anchors_yaml = _read_anchor_yaml(seq_dir / "anchor.yaml")
+    gt = _read_table(seq_dir / "gt.csv", _POSE_COLUMNS)
+    if len(gt.times) < 2:
+        raise InputError("needs at least two poses", path=seq_dir / "gt.csv")
+    ranges = _read_ranges(seq_dir, anchors_yaml)
+    t0 = min([gt.times[0]] + [tab.times[0] for _, tab in ranges if tab.times])
+    table = _merged_table(ranges, t0, seq_dir)
+    pose = PoseTrack(_seconds(gt.times, t0), gt.values[:, 0:3].copy(), gt.values[:, 3:7].copy())
+    check_unit_quaternions(pose.q_xyzw, path=seq_dir / "gt.csv", lines=gt.lines, column="Orientation W")
+    anchor_ids = sorted((name[len("anchor"):] for name in anchors_yaml), key=lambda s: int(s) if s.isdigit() else s)
     make_dirs(run_out)
     uwb_out, pose_out, truth_out, site_out = (
         run_out / "uwb.csv", run_out / "mocap" / "tag.pose.csv", run_out / "truth.csv", run_out / "site.toml"
@@ -236,7 +272,7 @@ def _import_sequence(seq_dir: Path, run_out: Path, report: ImportReport) -> NDAr
     write_uwb_csv(table, uwb_out)
     write_pose_csv(pose, pose_out)
     write_trajectory(Trajectory(pose.t_s, pose.p_site), truth_out)
-    write_text_atomic(site_out, _site_text(site, header))
+    write_text_atomic(site_out, _rcv_site(seq_dir, anchors_yaml, anchor_ids, t0))
 
     # Rows are measured on what the project's readers load back, not on what was meant to be written.
     back = read_uwb_csv(uwb_out)
@@ -248,22 +284,6 @@ def _import_sequence(seq_dir: Path, run_out: Path, report: ImportReport) -> NDAr
     report.rows[f"{rel}/uwb.csv"] = len(back)
     report.rows[f"{rel}/mocap/tag.pose.csv"] = len(back_pose)
     report.rows[f"{rel}/truth.csv"] = len(back_truth)
-
-    p_tag = np.column_stack([np.asarray(back.extra[e], dtype=np.float64) for e in _POSE_EXTRAS[:3]])
-    truth_m = np.linalg.norm(p_tag - back_site.p_anchors_site(back.anchor.tolist()), axis=1)
-    bias = back.range_m - truth_m
-    gross = np.abs(bias) > GROSS_OUTLIER_M
-    per_anchor = ", ".join(
-        f"{a}: {int(np.sum(gross & (back.anchor == a)))}" for a in anchor_ids if np.any(back.anchor == a)
-    )
-    gaps = np.diff(back_pose.t_s)
-    report.notes.append(
-        f"{rel}: {len(back)} ranges ({', '.join(f'{a} {int(np.sum(back.anchor == a))}' for a in anchor_ids)}); "
-        f"raw bias mean {np.mean(bias):.3f} m, RMSE {math.sqrt(np.mean(bias ** 2)):.3f} m, "
-        f"median {np.median(bias):.3f} m; "
-        f"gross outliers (|bias| > {GROSS_OUTLIER_M:g} m) kept, per anchor {per_anchor}, "
-        f"{int(np.sum(back.range_m < 0))} negative; without them mean {np.mean(bias[~gross]):.3f} m, "
-        f"RMSE {math.sqrt(np.mean(bias[~gross] ** 2)):.3f} m; gt.csv longest gap {gaps.max() if len(gaps) else 0:.1f} s"
-    )
-    log.info("%s: %d ranges, %d gross outliers kept", rel, len(back), int(gross.sum()))
+    bias, note = _bias_note(back, back_pose, back_site, anchor_ids, rel)
+    report.notes.append(note)
     return bias
