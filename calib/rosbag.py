@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import re
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
@@ -27,6 +28,7 @@ import numpy as np
 
 from calib.errors import InputError
 from calib.measurement import UwbTable
+from calib.uwbcsv import LIMITS
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +44,8 @@ GENERIC_FIELDS: dict[str, tuple[str, ...]] = {
 RANGE_TYPE_FIELDS: dict[str, str] = {"anchor": "header.frame_id", "range_m": "range"}
 LOG_TIME = "log_time"  # a ``t`` path: the time the bag logged the message
 _REQUIRED = ("anchor", "range_m")
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+_CONTROL = re.compile(r"[\x00-\x1f\x7f]")
 
 
 @dataclass(frozen=True)
@@ -145,18 +149,24 @@ def _number(value: Any, where: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
         raise ValueError(f"{where} is not a number ({type(value).__name__})")
     v = float(value)
+    if not abs(v) <= _FLOAT32_MAX:  # beyond float32 (or not finite): no float32 field, and numpy would warn
+        return v
     f32 = np.float32(v)
-    if math.isfinite(v) and float(f32) == v:  # a float32 field: its shortest decimal, as the radio reported it
+    if float(f32) == v:  # a float32 field: its shortest decimal, as the radio reported it
         v = float(np.format_float_positional(f32, unique=True, trim="-"))
     return v
 
 
 def _ident(value: Any, where: str) -> str:
+    """An anchor or tag id as the UWB CSV holds it: a non-empty string or integer without control characters."""
     if isinstance(value, (bytes, bytearray)):
-        return value.decode("utf-8", "replace")
-    if isinstance(value, float):
-        raise ValueError(f"{where} is a float, not an id")
-    return str(value)
+        value = value.decode("utf-8", "replace")
+    if isinstance(value, bool) or not isinstance(value, (str, int, np.integer)):
+        raise ValueError(f"{where} is {'a float' if isinstance(value, float) else type(value).__name__}, not an id")
+    text = str(value)
+    if _CONTROL.search(text):
+        raise ValueError(f"{where}: id {text[:40]!r} holds a control character")
+    return text
 
 
 class _Columns:
@@ -186,6 +196,14 @@ class _Columns:
             if col in row and not math.isfinite(row[col]):
                 raise InputError(f"topic {m.topic} message {index} field '{paths[col]}': {row[col]} is not a "
                                  "finite number", path=self.path, column=col)
+            # What the UWB CSV reader refuses is refused here, so that the import writes a file OLUC can read.
+            lo, hi, unit = LIMITS.get(col, (-math.inf, math.inf, ""))
+            if col in row and not lo <= row[col] <= hi:
+                raise InputError(f"topic {m.topic} message {index} field '{paths[col]}': {row[col]:g} is out of "
+                                 f"[{lo:g}, {hi:g}] {unit}: not a value a DW1000 reports", path=self.path, column=col)
+        if "anchor" in row and not row["anchor"]:
+            raise InputError(f"topic {m.topic} message {index} field '{paths['anchor']}': the anchor id is empty",
+                             path=self.path, column="anchor")
         if not row.get("tag"):
             row["tag"] = self.mapping.tag
         for col in COLUMNS:

@@ -197,3 +197,48 @@ def test_uwb_csv_from_a_pipe_is_one_line(run_dir: Path, tmp_path: Path) -> None:
     err = p.stderr.strip().splitlines()
     assert p.returncode == 2 and len(err) == 1, err
     assert "Traceback" not in p.stderr and "not a regular file" in err[0]
+
+
+# -- oluc import rosbag -----------------------------------------------------------------------------------------------
+
+
+def _json_mcap(path: Path, messages: list[dict]) -> Path:
+    """An MCAP of JSON range messages on /dw, 10 ms apart (t from the log time)."""
+    import json
+
+    from mcap.writer import Writer as McapWriter
+
+    with open(path, "wb") as fh:
+        w = McapWriter(fh)
+        w.start()
+        ch = w.register_channel("/dw", "json", w.register_schema("r", "jsonschema", b'{"type": "object"}'))
+        for i, m in enumerate(messages):
+            ns = 1_000_000_000 + i * 10_000_000
+            w.add_message(ch, log_time=ns, publish_time=ns, data=json.dumps(m).encode())
+        w.finish()
+    return path
+
+
+@pytest.mark.parametrize("case,message,column", [
+    ("empty-anchor", {"anchor": "", "range": 3.0}, "anchor"),
+    ("newline-anchor", {"anchor": "A\n1", "range": 3.0}, "anchor"),
+    ("list-anchor", {"anchor": ["A1"], "range": 3.0}, "anchor"),
+    ("range-1e300", {"anchor": "A1", "range": 1e300}, "range_m"),
+    ("rss-positive", {"anchor": "A1", "range": 3.0, "rss": 40.0}, "rss_dbm"),
+])
+def test_import_rosbag_refuses_what_its_own_csv_reader_would(tmp_path: Path, case: str, message: dict, column: str,
+                                                             capsys: pytest.CaptureFixture) -> None:
+    first = {"anchor": "A2", "range": 2.0, **({"rss": -80.0} if "rss" in message else {})}
+    bag = _json_mcap(tmp_path / f"{case}.mcap", [first, message])
+    out = tmp_path / "out"
+    assert main(["import", "rosbag", str(bag), "--out", str(out), "--field", "t=log_time"], read_config=False) == 2
+    err = _one_error_line(capsys, "import")
+    assert str(bag) in err and f"column '{column}'" in err and "message 2" in err
+    assert not out.exists()
+
+
+def test_import_rosbag_range_scale_inf_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    bag = _json_mcap(tmp_path / "ok.mcap", [{"anchor": "A1", "range": 3.0}])
+    assert main(["import", "rosbag", str(bag), "--out", str(tmp_path / "o"), "--field", "t=log_time",
+                 "--range-scale", "inf"], read_config=False) == 2
+    assert "--range-scale" in _one_error_line(capsys, "import")
