@@ -4,6 +4,7 @@ directory (``uwb.csv``, and ``site.toml`` where ``--site`` gives one)."""
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 from calib.atomic import check_output_dir, make_dirs
@@ -53,7 +54,7 @@ def _fields(items: list[str]) -> dict[str, str]:
 
 def mapping_from_args(args: argparse.Namespace) -> FieldMap:
     base = read_mapping_file(args.mapping) if args.mapping else FieldMap()
-    if args.range_scale is not None and not args.range_scale > 0:
+    if args.range_scale is not None and not (math.isfinite(args.range_scale) and args.range_scale > 0):
         raise InputError(f"--range-scale must be positive, got {args.range_scale}")
     return with_overrides(base, topics=tuple(args.topic), fields=_fields(args.field), range_scale=args.range_scale,
                           tag=args.tag)
