@@ -30,8 +30,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.set_defaults(func=run)
 
 
+def check_topics(traj_path: str, tags: list[str]) -> None:
+    """Two tags whose topics would be one (``a/b`` and ``a b``) name the trajectory's row where the second one
+    first appears (one row a line after the header)."""
+    first: dict[str, str] = {}
+    for i, tag in enumerate(tags):
+        other = first.setdefault(pose_topic(tag), tag)
+        if other != tag:
+            raise InputError(f"tags '{other}' and '{tag}' would share the topic {pose_topic(tag)}: rename one",
+                             path=traj_path, line=i + 2, column="tag")
+
+
 def run(args: argparse.Namespace) -> int:
     traj = read_trajectory(args.traj)
+    if traj.tag is not None:
+        check_topics(args.traj, traj.tag.tolist())
     if len(traj) and float(np.min(traj.t_s)) < 0:
         raise InputError("a negative time cannot be an MCAP log time", path=args.traj, column="t")
     anchors = read_site(args.site).anchors if args.site else None
