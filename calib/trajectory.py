@@ -130,6 +130,14 @@ class _RowParser:
         )
 
 
+
+def read_truth(path: str | Path) -> Trajectory:
+    """A truth trajectory: at least two rows, since estimates are scored against it interpolated."""
+    truth = read_trajectory(path)
+    if len(truth) < 2:
+        raise InputError(f"truth needs at least two rows to interpolate, has {len(truth)}", path=str(path))
+    return truth
+
 def _header(traj_has_cov: bool, traj_has_tag: bool) -> list[str]:
     return ["t", "x", "y", "z"] + (list(_COV) if traj_has_cov else []) + (["tag"] if traj_has_tag else [])
 

@@ -242,3 +242,29 @@ def test_import_rosbag_range_scale_inf_is_one_line(tmp_path: Path, capsys: pytes
     assert main(["import", "rosbag", str(bag), "--out", str(tmp_path / "o"), "--field", "t=log_time",
                  "--range-scale", "inf"], read_config=False) == 2
     assert "--range-scale" in _one_error_line(capsys, "import")
+
+
+# -- oluc export mcap, oluc score -------------------------------------------------------------------------------------
+
+
+def test_export_mcap_tags_sharing_a_topic_name_the_trajectory_and_line(tmp_path: Path,
+                                                                       capsys: pytest.CaptureFixture) -> None:
+    traj = tmp_path / "tagged.csv"
+    traj.write_text("t,x,y,z,tag\n1,1,2,3,a/b\n2,1,2,3,a/b\n3,1,2,3,a b\n")
+    out = tmp_path / "e.mcap"
+    assert main(["export", "mcap", str(traj), "--out", str(out)], read_config=False) == 2
+    err = _one_error_line(capsys, "export")
+    assert f"{traj}:4 column 'tag'" in err and "'a b'" in err
+    assert not out.exists()
+
+
+def test_score_errors_name_the_file(run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    late = tmp_path / "late.csv"
+    late.write_text("t,x,y,z\n1000,2,3,1\n1001,2,3,1\n")
+    assert main(["score", str(late), "--truth", str(run_dir / "truth.csv")], read_config=False) == 2
+    assert str(late) in _one_error_line(capsys, "score")
+    truth = tmp_path / "truth1.csv"
+    truth.write_text("t,x,y,z\n1,2,3,1\n")
+    assert main(["score", str(run_dir / "estimates" / "raw+rls.csv"), "--truth", str(truth)],
+                read_config=False) == 2
+    assert str(truth) in _one_error_line(capsys, "score")

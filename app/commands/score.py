@@ -8,7 +8,7 @@ from app.argtools import examples
 from app.commands._common import print_json
 from calib.errors import InputError
 from calib.site import read_site
-from calib.trajectory import read_trajectory, write_evo_pair
+from calib.trajectory import read_trajectory, read_truth, write_evo_pair
 from fusion.metrics import score, scored_pairs
 
 
@@ -37,11 +37,16 @@ def run(args: argparse.Namespace) -> int:
     est = read_trajectory(args.traj)
     if args.tag is not None:
         est = est.for_tag(args.tag)
-    truth = read_trajectory(args.truth) if args.truth else None
+    truth = read_truth(args.truth) if args.truth else None
     window = tuple(args.window) if args.window else None
     if args.site:
         window = read_site(args.site).eval_window_s
-    s = score(est, truth, window_s=window, loop=args.loop, loop_edge_s=args.loop_edge_s)
+    try:
+        s = score(est, truth, window_s=window, loop=args.loop, loop_edge_s=args.loop_edge_s)
+    except InputError as exc:
+        if exc.path is not None:
+            raise
+        raise InputError(exc.reason, path=args.traj) from None
     if args.evo is not None:
         if truth is None:
             raise InputError("--evo needs --truth: evo compares against a reference trajectory")

@@ -11,7 +11,7 @@ import numpy as np
 from calib.errors import InputError
 from calib.inputfile import open_regular
 from calib.site import Site, read_site
-from calib.trajectory import Trajectory, read_trajectory
+from calib.trajectory import Trajectory, read_trajectory, read_truth
 from fusion.metrics import bias_reduction_rate, interpolate_truth, position_errors, score
 
 # A walk "closes" when its truth at the estimate's first and last time is this close (2-D): only then is the
@@ -127,14 +127,6 @@ def score_methods(run: RunResult, named: list[tuple[str, Trajectory, Path | None
 
 def _method_name(f: Path) -> str:
     return f"authors {f.stem}" if f.parent.name == "baselines" else f.stem
-
-
-def read_truth(path: Path) -> Trajectory:
-    """A truth trajectory: at least two rows, since the estimates are scored against it interpolated."""
-    truth = read_trajectory(path)
-    if len(truth) < 2:
-        raise InputError(f"truth needs at least two rows to interpolate, has {len(truth)}", path=path)
-    return truth
 
 
 def _read_optional(run_dir: Path) -> tuple[Site | None, Trajectory | None]:
