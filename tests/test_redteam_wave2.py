@@ -268,3 +268,32 @@ def test_score_errors_name_the_file(run_dir: Path, tmp_path: Path, capsys: pytes
     assert main(["score", str(run_dir / "estimates" / "raw+rls.csv"), "--truth", str(truth)],
                 read_config=False) == 2
     assert str(truth) in _one_error_line(capsys, "score")
+
+
+def test_import_rosbag_writes_its_run_directory_whole_or_not_at_all(run_dir: Path, tmp_path: Path,
+                                                                     monkeypatch: pytest.MonkeyPatch,
+                                                                     capsys: pytest.CaptureFixture) -> None:
+    import app.commands.import_rosbag as import_rosbag
+    from calib.errors import OutputError
+
+    first = _json_mcap(tmp_path / "first.mcap", [{"anchor": "A1", "range": 3.0}] * 3)
+    second = _json_mcap(tmp_path / "second.mcap", [{"anchor": "A2", "range": 4.0}] * 5)
+    out = tmp_path / "walk"
+    base = ["--field", "t=log_time"]
+    assert main(["import", "rosbag", str(first), "--out", str(out), "--site", str(run_dir / "site.toml"), *base],
+                read_config=False) == 0
+    before = _digest(out / "uwb.csv")
+
+    def full_disk(*_a: object, **_k: object) -> None:
+        raise OutputError("cannot write: No space left on device", path=out / "site.toml")
+
+    monkeypatch.setattr(import_rosbag, "write_site", full_disk)
+    assert main(["import", "rosbag", str(second), "--out", str(out), "--site", str(run_dir / "site.toml"), *base],
+                read_config=False) == 2
+    _one_error_line(capsys, "import")
+    assert _digest(out / "uwb.csv") == before and (out / "site.toml").exists()
+    assert not list(tmp_path.glob("*.partial"))
+    monkeypatch.undo()
+    # A new import without --site: the first bag's site.toml is not left beside the second bag's ranges.
+    assert main(["import", "rosbag", str(second), "--out", str(out), *base], read_config=False) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["uwb.csv"]

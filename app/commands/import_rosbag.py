@@ -7,7 +7,7 @@ import argparse
 import math
 from pathlib import Path
 
-from calib.atomic import check_output_dir, make_dirs
+from calib.atomic import atomic_dir, check_output_dir
 from calib.errors import InputError
 from calib.importers import ImportReport
 from calib.rosbag import COLUMNS, GENERIC_FIELDS, FieldMap, read_bag_ranges, read_mapping_file, with_overrides
@@ -66,12 +66,22 @@ def import_bag(args: argparse.Namespace) -> ImportReport:
     out = Path(args.out)
     check_output_dir(out)
     table = read_bag_ranges(args.src, mapping)
-    make_dirs(out)
     report = ImportReport("rosbag")
-    write_uwb_csv(table, out / "uwb.csv")
+    # Whole or not at all, and an earlier import replaced as a whole: no site.toml of another bag left beside it.
+    with atomic_dir(out, may_replace=_is_bag_import) as d:
+        write_uwb_csv(table, d / "uwb.csv")
+        if site is not None:
+            write_site(site, d / "site.toml")
     report.written.append(out / "uwb.csv")
     report.rows["uwb.csv"] = len(table)
     if site is not None:
-        write_site(site, out / "site.toml")
         report.written.append(out / "site.toml")
     return report
+
+
+def _is_bag_import(path: Path) -> bool:
+    """A directory holding only what :func:`import_bag` writes."""
+    return all(p.name in _WRITTEN and p.is_file() for p in path.iterdir())
+
+
+_WRITTEN = ("uwb.csv", "site.toml")
