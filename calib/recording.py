@@ -167,6 +167,10 @@ def scan_recording(path: str | Path, *, tag: str = "") -> tuple[UwbTable, ParseS
                 stats.bad[CUT_REASON] += 1
             break
         b = _block(data, path_s, first, prev_t_s)
+        if b.first_bad is not None and not stats.n_bad:
+            # The first bad line by its number and field, once: the rest are counted.
+            log.info("%s:%d: not a reading (%s); bad lines are counted and skipped", path_s,
+                        first + b.first_bad[0], b.first_bad[1])
         prev_t_s = b.last_t_s
         stats.good += len(b.range_m)
         stats.bad.update(b.bad)
@@ -194,7 +198,13 @@ def _join(blocks: list[Block], tag: str) -> dict[str, np.ndarray]:
                                for b, n in zip(blocks, lengths)])
         for i, name in enumerate(REGISTERS):
             cols[name] = np.ascontiguousarray(regs[:, i])
-    if tag:
+    if any(b.tag is not None for b in blocks):
+        # A gateway's T lines name their tag; the port's own lines (R, D, arduino) are the tag given, if any.
+        cols["tag"] = np.concatenate([b.tag if b.tag is not None else np.full(n, "", dtype=object)
+                                      for b, n in zip(blocks, lengths)])
+        if tag:
+            cols["tag"][cols["tag"] == ""] = tag
+    elif tag:
         cols["tag"] = np.full(len(cols["range_m"]), tag, dtype=object)
     return cols
 

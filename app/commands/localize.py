@@ -40,6 +40,8 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
+RAW_SIGMA_COLUMN = "sigma_m"  # a UWB CSV's per-range 1-sigma of the raw range_m, m (the simulator's ceiling file)
+
 
 # The options that fill each config field by field (dest = the field's name; default and choices from the class).
 _RANGE_FIELDS = ("default_sigma_m", "pm_threshold_db", "noise_rule")
@@ -54,7 +56,8 @@ _METHOD_HELP = ("rls: recursive least squares, one estimate per --epoch-s (fast,
 def _add_range_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("ranges")
     add_field_option(g, "--sigma-m", RangeSource, "default_sigma_m", metavar="M",
-                     help="sigma of a range without its own, m")
+                     help=f"sigma of a range without its own, m (a '{RAW_SIGMA_COLUMN}' column, e.g. of the "
+                          "simulator's ceiling.uwb.csv, gives each raw range its own)")
     g.add_argument("--range-column", metavar="COL",
                    help="use this column as the range, a corrector's output (default: range_m)")
     g.add_argument("--sigma-column", metavar="COL",
@@ -166,7 +169,10 @@ def _correction(args: argparse.Namespace, table: UwbTable, model: CascadeModel |
         names = (args.range_column or RANGE_COLUMN, args.sigma_column or SIGMA_COLUMN,
                  args.p_los_column or P_LOS_COLUMN)
     if names == (None, None, None) and args.noise_rule is None:
-        return None
+        if RAW_SIGMA_COLUMN not in table.extra:
+            return None
+        log.info("%s: each range's sigma from its '%s' column", args.uwb, RAW_SIGMA_COLUMN)
+        names = (None, RAW_SIGMA_COLUMN, None)
     return read_correction(table, range_column=names[0], sigma_column=names[1], p_los_column=names[2],
                            classes=args.noise_rule is not None, default_sigma_m=args.default_sigma_m)
 
