@@ -297,3 +297,32 @@ def test_import_rosbag_writes_its_run_directory_whole_or_not_at_all(run_dir: Pat
     # A new import without --site: the first bag's site.toml is not left beside the second bag's ranges.
     assert main(["import", "rosbag", str(second), "--out", str(out), *base], read_config=False) == 0
     assert sorted(p.name for p in out.iterdir()) == ["uwb.csv"]
+
+
+# -- replay of a gateway recording --------------------------------------------------------------------------------------
+
+
+def test_replay_of_a_gateway_recording_does_not_fuse_two_tags_into_one_track(tmp_path: Path,
+                                                                             capsys: pytest.CaptureFixture) -> None:
+    # The live path tracks one tag per port: the lines of a second tag on that port would pull its track between
+    # two people. They are counted apart as bad lines of another tag, never fused.
+    import json
+
+    run = tmp_path / "hall"
+    simulate("hall-8", run, seed=1, minutes=0.5, tags=2)
+    save_model(random_cascade(seed=2), tmp_path / "model.json")
+    from calib.protocol import BadLine, parse_line
+
+    tags = []
+    for line in (run / "uwb.log").read_bytes().splitlines():
+        try:
+            tags.append(parse_line(line.split(b" ", 1)[1]).tag)
+        except BadLine:
+            pass
+    assert tags.count("T2") > 100
+    assert main(["replay", str(run / "uwb.log"), "--site", str(run / "site.toml"), "--model",
+                 str(tmp_path / "model.json"), "--speed", "10000", "--no-viewer", "--no-smoother", "--json"],
+                read_config=False) == 0
+    (tag,) = json.loads(capsys.readouterr().out)["tags"]
+    assert tag["bad"].get("another tag (T2)") == tags.count("T2")
+    assert tag["good"] == tags.count("T1") and tag["estimates"] > 0

@@ -276,6 +276,8 @@ class TagPipeline:
         self._bad_log = Throttle(1.0)
         self._error_log = Throttle(1.0)
         self._uncorrectable_warned = False
+        # A gateway's T lines name their tag: this pipeline tracks the first one it sees.
+        self._gateway_tag: str | None = None
         self._stopping = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"pipeline-{tag}", daemon=True)
         # With a budget, the raw-range estimator and the smoother (the secondary estimates, for comparison and
@@ -306,6 +308,12 @@ class TagPipeline:
                 log.warning("%s: bad line (%s) %r; %d bad lines so far%s", self.tag, exc, line.raw[:60], n_bad,
                             f", {n} not shown" if n else "")
             return None
+        if reading.tag and reading.tag != self._gateway_tag:
+            if self._gateway_tag is None:
+                self._gateway_tag = reading.tag
+            else:
+                self._other_tag(reading.tag, line)
+                return None
         p_anchor = self._anchors.get(reading.anchor)
         with self._lock:
             self._counts.good += 1
@@ -380,6 +388,17 @@ class TagPipeline:
                 self._counts.errors += 1
             if self._error_log.tick() is not None:
                 log.exception("%s: a secondary estimator failed", self.tag)
+
+    def _other_tag(self, tag: str, line: ReceivedLine) -> None:
+        """A T line of a tag other than the one this pipeline tracks: fused, it would pull the track between two
+        people, so it is counted as a bad line naming that tag (control characters escaped)."""
+        reason = f"another tag ({tag[:40].encode('unicode_escape').decode('ascii')})"
+        with self._lock:
+            first = reason not in self._counts.bad
+            self._counts.bad[reason] += 1
+        if first:
+            log.warning("%s: a gateway line of %s %r: one tag is tracked per port (%r), its lines are counted as "
+                        "bad", self.tag, reason, line.raw[:60], self._gateway_tag)
 
     def _emit(self, update: TagUpdate) -> None:
         for sink in self._sinks:
