@@ -326,3 +326,53 @@ def test_replay_of_a_gateway_recording_does_not_fuse_two_tags_into_one_track(tmp
     (tag,) = json.loads(capsys.readouterr().out)["tags"]
     assert tag["bad"].get("another tag (T2)") == tags.count("T2")
     assert tag["good"] == tags.count("T1") and tag["estimates"] > 0
+
+
+# -- oluc score of several tags -----------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def hall(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    run = tmp_path_factory.mktemp("rt2hall") / "hall"
+    simulate("hall-8", run, seed=1, minutes=0.5, tags=2)
+    assert main(["localize", str(run), "--site", str(run / "site.toml"), "--out", str(run / "est.csv")],
+                read_config=False) == 0
+    return run
+
+
+def test_score_evo_of_several_tags_is_refused_without_tag(hall: Path, tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture) -> None:
+    # evo compares one trajectory with one reference: the tags pooled made a reference of one tag's truth
+    # interpolated at another's times (9 m against the 0.8 m scored).
+    evo = tmp_path / "evo"
+    assert main(["score", str(hall / "est.csv"), "--truth", str(hall / "truth.csv"), "--evo", str(evo)],
+                read_config=False) == 2
+    assert "--tag" in _one_error_line(capsys, "score")
+    assert not evo.exists()
+    assert main(["score", str(hall / "est.csv"), "--truth", str(hall / "truth.csv"), "--evo", str(evo),
+                 "--tag", "T2", "--json"], read_config=False) == 0
+    import json
+
+    import numpy as np
+
+    s = json.loads(capsys.readouterr().out)
+    e, r = np.loadtxt(evo / "estimate.tum"), np.loadtxt(evo / "reference.tum")
+    assert np.sqrt(np.mean(np.sum((e[:, 1:4] - r[:, 1:4]) ** 2, axis=1))) == pytest.approx(s["rmse_3d_m"], abs=1e-5)
+
+
+def test_score_of_several_tags_against_one_truth_is_refused(hall: Path, run_dir: Path,
+                                                            capsys: pytest.CaptureFixture) -> None:
+    assert main(["score", str(hall / "est.csv"), "--truth", str(run_dir / "truth.csv")], read_config=False) == 2
+    err = _one_error_line(capsys, "score")
+    assert str(hall / "est.csv") in err and "--tag" in err
+
+
+def test_score_truth_tag_of_one_row_names_the_truth_and_tag(hall: Path, tmp_path: Path,
+                                                            capsys: pytest.CaptureFixture) -> None:
+    lines = (hall / "truth.csv").read_text().splitlines()
+    truth = tmp_path / "truth.csv"
+    truth.write_text("\n".join([lines[0], *[x for x in lines if x.endswith(",T1")],
+                                next(x for x in lines if x.endswith(",T2"))]) + "\n")
+    assert main(["score", str(hall / "est.csv"), "--truth", str(truth)], read_config=False) == 2
+    err = _one_error_line(capsys, "score")
+    assert str(truth) in err and "T2" in err

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import argparse
 
+import numpy as np
+
 from app.argtools import examples
 from app.commands._common import print_json
 from calib.errors import InputError
 from calib.site import read_site
-from calib.trajectory import read_trajectory, read_truth, write_evo_pair
+from calib.trajectory import Trajectory, read_trajectory, read_truth, write_evo_pair
 from fusion.metrics import Score, score, score_tags, scored_pairs
 
 
@@ -32,6 +34,26 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _tag_ids(traj: Trajectory) -> list[str]:
+    return [] if traj.tag is None else sorted({t for t in traj.tag.tolist() if t})
+
+
+def _check_tags(args: argparse.Namespace, est: Trajectory, truth: Trajectory) -> None:
+    """What several tags cannot be scored as: against one untagged truth (one walker's), a truth tag of under two
+    rows, or pooled into one evo pair (evo pairs one trajectory with one reference)."""
+    est_tags, truth_tags = _tag_ids(est), _tag_ids(truth)
+    if truth.tag is None and len(est_tags) > 1:
+        raise InputError(f"holds {len(est_tags)} tags and the truth no tag column: score one with --tag",
+                         path=args.traj, column="tag")
+    for tag in truth_tags:
+        if (n := int(np.sum(truth.tag == tag))) < 2:
+            raise InputError(f"tag '{tag}' has {n} row: truth needs at least two rows to interpolate",
+                             path=args.truth, column="tag")
+    if args.evo is not None and len(truth_tags) > 1:
+        raise InputError(f"the truth has {len(truth_tags)} tags; evo compares one trajectory: give --tag with "
+                         "--evo", path=args.truth, column="tag")
+
+
 def run(args: argparse.Namespace) -> int:
     if args.truth is None and not args.loop:
         raise InputError("give --truth TRUTH or --loop")
@@ -43,6 +65,8 @@ def run(args: argparse.Namespace) -> int:
             truth = truth.for_tag(args.tag)
             if len(truth) == 0:
                 raise InputError(f"the truth has no tag '{args.tag}'", path=args.truth, column="tag")
+    if truth is not None and args.tag is None:
+        _check_tags(args, est, truth)
     window = tuple(args.window) if args.window else None
     if args.site:
         window = read_site(args.site).eval_window_s
