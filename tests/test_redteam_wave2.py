@@ -376,3 +376,15 @@ def test_score_truth_tag_of_one_row_names_the_truth_and_tag(hall: Path, tmp_path
     assert main(["score", str(hall / "est.csv"), "--truth", str(truth)], read_config=False) == 2
     err = _one_error_line(capsys, "score")
     assert str(truth) in err and "T2" in err
+
+
+def test_report_of_two_runs_of_one_name_keeps_both(run_dir: Path, tmp_path: Path) -> None:
+    import shutil
+
+    other = tmp_path / "elsewhere" / run_dir.name
+    shutil.copytree(run_dir, other)
+    out = tmp_path / "r.html"
+    assert main(["report", str(run_dir), str(other), "--out", str(out)], read_config=False) == 0
+    assert len(list((tmp_path / "r_tum").iterdir())) == 2  # one TUM copy per reported trajectory, none replaced
+    page = out.read_text()
+    assert f"Run elsewhere/{run_dir.name}" in page

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import html
+from collections import Counter
 from pathlib import Path
 from typing import Sequence
 
@@ -126,7 +127,21 @@ def _load(inputs: Sequence[Path], *, truth: Path | None, site: Path | None, loop
             items.append(p)
     if traj_files:
         items += load_trajectories(traj_files, truth_file=truth, site_file=site, loop=loop)
+    _unique_names([i for i in items if isinstance(i, RunResult)])
     return items
+
+
+def _unique_names(runs: list[RunResult]) -> None:
+    """Runs of one name (``a/walk1`` and ``b/walk1``) are told apart by their folder: each keeps its own section,
+    summary row and TUM copies."""
+    counts = Counter(r.name for r in runs)
+    for r in runs:
+        if counts[r.name] > 1 and r.path is not None:
+            r.name = f"{r.path.resolve().parent.name}/{r.name}"
+
+
+def _tum_name(run: RunResult, m: MethodResult) -> str:
+    return f"{run.name}__{m.name}".replace(" ", "_").replace("/", "_") + ".tum"
 
 
 def build_report(
@@ -143,7 +158,7 @@ def build_report(
             runs.append(item)
             sections += _run_section(item)
             for m in item.methods:
-                write_tum(m.traj, tum_dir_of(out) / f"{item.name}__{m.name.replace(' ', '_').replace('/', '_')}.tum")
+                write_tum(m.traj, tum_dir_of(out) / _tum_name(item, m))
         else:
             sections.append(dataset_section(item, read_measurements(item)))
     if len(runs) > 1:
