@@ -388,3 +388,15 @@ def test_report_of_two_runs_of_one_name_keeps_both(run_dir: Path, tmp_path: Path
     assert len(list((tmp_path / "r_tum").iterdir())) == 2  # one TUM copy per reported trajectory, none replaced
     page = out.read_text()
     assert f"Run elsewhere/{run_dir.name}" in page
+
+
+def test_adapt_header_only_labels_say_so(adapt_files: dict[str, Path], capsys: pytest.CaptureFixture) -> None:
+    # Was "the model needs feature(s) ['range_m', ...], which the data does not have" of a file that has them all.
+    empty = adapt_files["dir"] / "empty.uwb.csv"
+    empty.write_text(adapt_files["few"].read_text().splitlines()[0] + "\n")
+    out = adapt_files["dir"] / "e.json"
+    assert main(["adapt", "--model", str(adapt_files["model"]), "--labels", str(empty), "--out", str(out)],
+                read_config=False) == 2
+    err = _one_error_line(capsys, "adapt")
+    assert str(empty) in err and "no rows" in err and "needs feature" not in err
+    assert not out.exists()

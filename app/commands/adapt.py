@@ -96,6 +96,8 @@ def pseudo_label_table(model: CascadeModel, paths: list[str], site_path: str, *,
     walks, raws, parts = [], [], []
     for path in paths:
         table = read_measurements(path)
+        if len(table) == 0:
+            raise InputError("no rows: the file holds a header only, no walk to label", path=path)
         correction = model.predict_table(table, warn=False).correction()
         for inp in measurements_for_tags(table, anchors, source=source, correction=correction):
             if len(inp.meas) < 10 or inp.rows is None:
@@ -122,6 +124,8 @@ def pseudo_label_table(model: CascadeModel, paths: list[str], site_path: str, *,
 
 def _few_shot(model: CascadeModel, args: argparse.Namespace) -> tuple[AdaptResult, dict]:
     table = read_measurements(args.labels)
+    if len(table) == 0:
+        raise InputError("no rows: the file holds a header only, nothing to adapt to", path=args.labels)
     cfg = AdaptConfig(folds=args.folds, folds_by=args.folds_by, seed=args.seed)
     res = adapt_cascade(model, Labels.of(model, table), config=cfg)
     return res, {"n_labels": res.n_labels, "n_pseudo_labels": 0}
