@@ -8,7 +8,16 @@ before its fix.
 - ``oluc adapt --folds 1`` (or 0, or negative) was a traceback;
 - ``oluc calib labels --site-out`` naming the ``--site`` input (given, or by default ``OUT.site.toml``) replaced it;
 - a UWB CSV given as a named pipe (``localize <(cat x.uwb.csv)``, or a FIFO no one writes) was a traceback or
-  blocked for ever.
+  blocked for ever;
+- ``oluc import rosbag`` wrote a uwb.csv its own reader refuses (an empty anchor id, a range of 1e300 m), took ids
+  with a newline or a list for an id, and ``--range-scale inf`` was a traceback; a failed write left half a run
+  directory, and an earlier import's site.toml stayed beside a new bag's ranges;
+- ``oluc export mcap`` named its output file, not the trajectory and line, for two tags sharing a topic;
+- ``oluc replay`` of a gateway recording fused the T lines of every tag into one track;
+- ``oluc score`` pooled several estimated tags against one untagged truth, and ``--evo`` of a multi-tag truth wrote
+  a reference (9 m RMSE) that had nothing to do with the 0.8 m scored;
+- ``oluc report`` of two runs of one name kept one TUM copy of the two;
+- ``oluc adapt`` of a header-only file said the model needed features the file has.
 """
 
 from __future__ import annotations
