@@ -66,6 +66,17 @@ LABEL_SOLVE_TOL = 1e-3
 SELF_SUPERVISED_FAMILIES: tuple[Family, ...] = ()
 
 
+def _folds(text: str) -> int:
+    """K of a cross-validation: an integer of at least 2 (one fold leaves nothing to fit on)."""
+    try:
+        k = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if k < 2:
+        raise argparse.ArgumentTypeError(f"cross-validation needs at least 2 folds, got {k}")
+    return k
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "adapt", help="fit a trained cascade to a new site (few labels, or walks without truth)",
@@ -78,7 +89,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--site", help="site.toml of the walks (self-supervised mode)")
     p.add_argument("--out", required=True, metavar="MODEL2", help="adapted model file to write")
     p.add_argument("--seed", type=int, default=0, help="seed of the cross-validation folds")
-    p.add_argument("--folds", type=int, default=5, help="K of the cross-validation (default 5)")
+    p.add_argument("--folds", type=_folds, default=5, help="K of the cross-validation (default 5)")
     p.add_argument("--folds-by", choices=("rows", "links"), default="rows",
                    help="few-shot: hold out single rows (default) or whole links in the cross-validation")
     p.add_argument("--check", action="store_true",
@@ -104,6 +115,8 @@ def pseudo_label_table(model: CascadeModel, paths: list[str], site_path: str, *,
     walks, raws, parts = [], [], []
     for path in paths:
         table = read_measurements(path)
+        if len(table) == 0:
+            raise InputError("no rows: the file holds a header only, no walk to label", path=path)
         # float64 inference: the labels, and so the adapted model, do not depend on the float32 kernel's rounding
         correction = model.predict(model.table_features(table), exact=True).correction()
         for inp in measurements_for_tags(table, anchors, source=source, correction=correction):
@@ -135,6 +148,8 @@ def pseudo_label_table(model: CascadeModel, paths: list[str], site_path: str, *,
 
 def _few_shot(model: CascadeModel, args: argparse.Namespace) -> tuple[AdaptResult, dict]:
     table = read_measurements(args.labels)
+    if len(table) == 0:
+        raise InputError("no rows: the file holds a header only, nothing to adapt to", path=args.labels)
     cfg = AdaptConfig(folds=args.folds, folds_by=args.folds_by, seed=args.seed)
     res = adapt_cascade(model, Labels.of(model, table), config=cfg)
     return res, {"n_labels": res.n_labels, "n_pseudo_labels": 0}

@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import InputError
+from calib.io.inputfile import open_regular
 from calib.io.site import Site, read_site
-from calib.io.trajectory import Trajectory, read_trajectory
+from calib.io.trajectory import Trajectory, read_trajectory, read_truth
 from fusion.metrics import bias_reduction_rate, interpolate_truth, position_errors, score
 
 # A walk "closes" when its truth at the estimate's first and last time is this close (2-D): only then is the
@@ -65,8 +66,11 @@ def input_kind(path: Path) -> str:
         return "run"
     if path.suffix == ".log":
         return "measurements"
-    with open(path, encoding="latin-1") as fh:
-        header = {c.strip() for c in fh.readline().split(",")}
+    try:
+        with open_regular(path) as fh:
+            header = {c.strip() for c in fh.readline().decode("latin-1").split(",")}
+    except OSError as exc:
+        raise InputError(f"cannot read: {exc.strerror or exc}", path=path) from None
     if "anchor" in header:
         return "measurements"
     if {"t", "x", "y", "z"} <= header:
@@ -81,6 +85,17 @@ def truth_gap_m(truth: Trajectory, t_start_s: float, t_end_s: float) -> float:
 
 
 def _score_one(name: str, traj: Trajectory, run: RunResult, path: Path | None) -> MethodResult:
+    if len(traj) == 0:
+        raise InputError("holds no estimates (a header only): nothing to report", path=path)
+    try:
+        return _scored(name, traj, run, path)
+    except InputError as exc:
+        if exc.path is not None:
+            raise
+        raise InputError(exc.reason, path=path) from None
+
+
+def _scored(name: str, traj: Trajectory, run: RunResult, path: Path | None) -> MethodResult:
     truth, window = run.truth, (run.site.eval_window_s if run.site is not None else None)
     gap = truth_gap_m(truth, traj.t_s[0], traj.t_s[-1]) if truth is not None and len(traj) else None
     loop = run.loop_forced or (gap is not None and gap <= LOOP_CLOSED_M)
@@ -116,7 +131,7 @@ def _method_name(f: Path) -> str:
 
 def _read_optional(run_dir: Path) -> tuple[Site | None, Trajectory | None]:
     site = read_site(run_dir / "site.toml") if (run_dir / "site.toml").exists() else None
-    truth = read_trajectory(run_dir / "truth.csv") if (run_dir / "truth.csv").exists() else None
+    truth = read_truth(run_dir / "truth.csv") if (run_dir / "truth.csv").exists() else None
     return site, truth
 
 
@@ -151,7 +166,7 @@ def load_trajectories(files: list[Path], *, truth_file: Path | None = None, site
     for ctx, members in groups.items():
         site, truth = _read_optional(ctx) if ctx is not None else (None, None)
         if truth_file is not None:
-            truth = read_trajectory(truth_file)
+            truth = read_truth(truth_file)
         if site_file is not None:
             site = read_site(site_file)
         name = ctx.name if ctx is not None else (truth_file.stem if truth_file is not None else "trajectories")

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Sequence
 
 from calib.errors import InputError
+from calib.io.inputfile import open_regular
 
 Records = list[tuple[int, list[str]]]  # (file line, cells) per data row
 
@@ -29,7 +30,8 @@ def read_text(path: str | Path, *, kind: str = "CSV") -> str:
     ``kind`` names the format in the NUL message."""
     path_s = str(path)
     try:
-        raw = Path(path).read_bytes()
+        with open_regular(path) as fh:
+            raw = fh.read()
     except OSError as exc:
         raise InputError(f"cannot read: {exc.strerror}", path=path_s) from None
     try:

@@ -39,6 +39,7 @@ from scipy.spatial.transform import Rotation
 from calib.errors import InputError
 from calib.io.atomic import write_text_atomic
 from calib.io.csvtext import read_text
+from calib.io.inputfile import open_regular
 from calib.records.pose import PoseTrack, check_unit_quaternions, read_pose_csv
 
 log = logging.getLogger(__name__)
@@ -118,7 +119,7 @@ def motive_from_site(
 def is_motive_csv(path: str | Path) -> bool:
     """True when the file starts like a Motive export (``Format Version,...``)."""
     try:
-        with open(path, "rb") as fh:
+        with open_regular(path) as fh:
             head = fh.read(64)
     except OSError:
         return False
