@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 
 from calib.errors import ConfigError, InputError
 from fusion.multilateration import Fix
+from fusion.nlos import NlosConfig
 from fusion.rls import RlsConfig
 from fusion.selfcal import SelfCalPrior
 from fusion.smoother import SmootherConfig
@@ -50,13 +51,14 @@ class EstimatorOptions:
     """Everything an estimator is configured by. height: the one tag height (it replaces whatever height the
     configs carry). rls / smoother: the algorithms' own options. near_site: (3,) a rough start, m, site frame, only to
     choose between mirror fixes. self_calibration: estimate the anchors' range offsets with the track (batch
-    smoother only)."""
+    smoother only). nlos: the class-aware estimators' link model and EM loop (:mod:`fusion.nlos`)."""
 
     height: Height = field(default_factory=Height)
     rls: RlsConfig = field(default_factory=RlsConfig)
     smoother: SmootherConfig = field(default_factory=SmootherConfig)
     near_site: NDArray[np.float64] | None = None
     self_calibration: SelfCalPrior | None = None
+    nlos: NlosConfig = field(default_factory=NlosConfig)
 
     def rls_config(self) -> RlsConfig:
         h = self.height
@@ -73,8 +75,9 @@ class Track:
 
     t_s: (E,) s, host clock. p_tag_site: (E, 3) m, site frame (z the known height in 2-D). cov_site: (E, 3, 3) m^2
     or None (z row and column 0 in 2-D). method: the registry name. fix: the range-only start. accepted: (N,) per
-    input range where the estimator decides per range (RLS), else None. info: the method's own figures (JSON-ready:
-    iterations, rejections, update times...).
+    input range where the estimator decides per range (RLS), else None. p_los_posterior: (N,) per input range,
+    p(LoS) given the walk (class-aware estimators; NaN where a range was not used), else None. info: the method's
+    own figures (JSON-ready: iterations, rejections, update times...).
     """
 
     method: str
@@ -84,6 +87,7 @@ class Track:
     fix: Fix | None = None
     accepted: NDArray[np.bool_] | None = None
     info: Mapping[str, object] = field(default_factory=dict)
+    p_los_posterior: NDArray[np.float64] | None = None
 
     @classmethod
     def of(cls, method: str, est: TrackEstimate, **kwargs: object) -> "Track":

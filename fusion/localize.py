@@ -15,7 +15,7 @@ from typing import Mapping
 import numpy as np
 from numpy.typing import NDArray
 
-from calib.correction import Correction, NoiseRule
+from calib.correction import ClassRanges, Correction, NoiseRule
 from calib.errors import InputError
 from calib.measurement import UwbTable
 from calib.site import Site
@@ -80,6 +80,16 @@ def _ranges(
     return r, correction.sigma_m, correction.p_los
 
 
+def _offset_classes(table: UwbTable, classes: ClassRanges | None, source: RangeSource) -> ClassRanges | None:
+    """The corrector's class hypotheses with the site's range offsets taken off both class ranges, as off the
+    range itself."""
+    if classes is None:
+        return None
+    off = source.range_offsets_m
+    return ClassRanges(classes.p_los, apply_range_offsets(table.anchor, classes.range_los_m, off), classes.sigma_los_m,
+                       apply_range_offsets(table.anchor, classes.range_nlos_m, off), classes.sigma_nlos_m)
+
+
 def measurements_for_tags(
     table: UwbTable, anchors: Anchors, *, source: RangeSource = RangeSource(), correction: Correction | None = None,
 ) -> list[TagInput]:
@@ -94,6 +104,7 @@ def measurements_for_tags(
     t = table.t_s
     r, sig, p = _ranges(table, source, correction)
     r = apply_range_offsets(table.anchor, r, source.range_offsets_m)
+    classes = None if correction is None else _offset_classes(table, correction.classes, source)
     keep_pm = np.ones(len(table), dtype=bool)
     if source.pm_threshold_db is not None:
         if not table.has("pm_db"):
@@ -114,6 +125,8 @@ def measurements_for_tags(
         rows = np.flatnonzero(ok)
         pt = p[rows]
         meas = RangeMeasurements(t[rows], idx_all[rows], r[rows], sig[rows], np.clip(pt, 0.0, 1.0))
+        if classes is not None:
+            meas = meas.with_classes(classes, rows)
         if dropped:
             log.info("tag '%s': dropped %s of %d rows", tag, dropped, int(sel.sum()))
         out.append(TagInput(str(tag), meas, int(sel.sum()), dropped, rows))

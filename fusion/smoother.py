@@ -314,7 +314,7 @@ class SmootherResult:
     fix: Fix
 
 
-def _from_fix(meas: RangeMeasurements, fix: Fix) -> RangeMeasurements:
+def from_fix(meas: RangeMeasurements, fix: Fix) -> RangeMeasurements:
     """The ranges from the fix's window on: before it the tag has no unique position (see initial_fix)."""
     keep = meas.t_s >= fix.t_start_s
     if not np.any(keep):
@@ -322,6 +322,9 @@ def _from_fix(meas: RangeMeasurements, fix: Fix) -> RangeMeasurements:
     if not np.all(keep):
         log.info("smoother: %d ranges before the first fix are not used", int(np.sum(~keep)))
     return meas.select(keep)
+
+
+_from_fix = from_fix
 
 
 def _heights(config: SmootherConfig, t_s: NDArray[np.float64]) -> NDArray[np.float64] | None:
@@ -536,10 +539,28 @@ class FixedLagSmoother:
         self._t_prev = math.nan
         self._p_prev = fix.p_site.copy()
         self._v_prev = np.zeros(3)
+        self._last_var_m2 = 0.0  # mean per-axis variance of the last estimate (0 while covariances are off)
 
     @property
     def n_epochs(self) -> int:
         return self._k + 1
+
+    def predicted(self, t_s: float) -> tuple[NDArray[np.float64], float]:
+        """Where the tag is expected at t_s before that epoch's ranges (the update's linearisation point), and a
+        1-sigma spread of that expectation, m: the last marginal's (when covariances are on) grown by the motion
+        prior over the step."""
+        if self._k < 0:
+            p, spread = self._fix.p_site.copy(), self.config.first_sigma_m
+        else:
+            dt = max(t_s - self._t_prev, 0.0)
+            cv = self._fb.constant_velocity
+            p = self._p_prev + self._v_prev * dt if cv else self._p_prev.copy()
+            grow2 = (self.config.accel_psd_m2_s3 * dt**3 / 3.0 if cv else (self.config.walk_speed_mps * dt) ** 2)
+            spread = math.sqrt(self._last_var_m2 + grow2)
+        h = self._fb.height_at(t_s)
+        if h is not None:
+            p[2] = h
+        return p, spread
 
     def update(
         self, t_s: float, anchor_idx: NDArray[np.int64], range_m: NDArray[np.float64], sigma_m: NDArray[np.float64],
@@ -591,6 +612,7 @@ class FixedLagSmoother:
             if h is not None:
                 cov[2, :] = 0.0
                 cov[:, 2] = 0.0
+            self._last_var_m2 = float(np.trace(cov)) / (2.0 if h is not None else 3.0)
         self._k, self._t_prev, self._p_prev = k, t_s, p
         if v is not None:
             self._v_prev = v

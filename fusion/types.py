@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from calib.correction import ClassRanges
 from calib.errors import InputError
 
 
@@ -62,6 +63,8 @@ class RangeMeasurements:
     range_m: (N,) float64, metres: the range the estimators use (raw, offset-corrected or cascade-corrected).
     sigma_m: (N,) float64, metres, > 0: its standard deviation.
     p_los: (N,) float64 in [0, 1], or NaN where no classifier ran.
+    classes: each range's LoS and NLoS hypotheses (range and sigma of each class, p(LoS)), where the corrector
+    gave them; the class-aware estimators (:mod:`fusion.nlos`) weigh them, the others ignore them.
     """
 
     t_s: NDArray[np.float64]
@@ -69,6 +72,7 @@ class RangeMeasurements:
     range_m: NDArray[np.float64]
     sigma_m: NDArray[np.float64]
     p_los: NDArray[np.float64]
+    classes: ClassRanges | None = None
 
     def __post_init__(self) -> None:
         t = _vector("t_s", self.t_s, np.float64, None)
@@ -93,6 +97,8 @@ class RangeMeasurements:
             raise InputError("p_los must lie in [0, 1]")
         for name, arr in (("t_s", t), ("anchor_idx", idx), ("range_m", r), ("sigma_m", s), ("p_los", p)):
             object.__setattr__(self, name, arr)
+        if self.classes is not None and len(self.classes.p_los) != n:
+            raise InputError(f"classes has {len(self.classes.p_los)} ranges, expected {n}")
 
     @classmethod
     def create(
@@ -114,9 +120,23 @@ class RangeMeasurements:
         return len(self.t_s)
 
     def select(self, index: NDArray) -> "RangeMeasurements":
+        c = self.classes
+        cls = None if c is None else ClassRanges(c.p_los[index], c.range_los_m[index], c.sigma_los_m[index],
+                                                   c.range_nlos_m[index], c.sigma_nlos_m[index])
         return RangeMeasurements(
-            self.t_s[index], self.anchor_idx[index], self.range_m[index], self.sigma_m[index], self.p_los[index]
+            self.t_s[index], self.anchor_idx[index], self.range_m[index], self.sigma_m[index], self.p_los[index], cls
         )
+
+    def with_classes(self, classes: ClassRanges, rows: NDArray[np.int64]) -> "RangeMeasurements":
+        """These measurements with the class hypotheses of table rows ``rows`` (one per measurement)."""
+        c = classes
+        sel = ClassRanges(c.p_los[rows], c.range_los_m[rows], c.sigma_los_m[rows], c.range_nlos_m[rows],
+                          c.sigma_nlos_m[rows])
+        return RangeMeasurements(self.t_s, self.anchor_idx, self.range_m, self.sigma_m, self.p_los, sel)
+
+    def with_ranges(self, range_m: NDArray[np.float64], sigma_m: NDArray[np.float64]) -> "RangeMeasurements":
+        """The same measurements with other ranges and sigmas (the classes kept)."""
+        return RangeMeasurements(self.t_s, self.anchor_idx, range_m, sigma_m, self.p_los, self.classes)
 
     def check_anchors(self, anchors: Anchors) -> None:
         if len(self) and int(self.anchor_idx.max()) >= len(anchors):

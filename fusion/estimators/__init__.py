@@ -10,6 +10,7 @@ from calib.errors import ConfigError, InputError
 from fusion.estimator import Estimator, EstimatorOptions, Track, require_ranges
 from fusion.estimators.gtsam_batch import GtsamBatchEstimator
 from fusion.estimators.gtsam_fixed_lag import GtsamFixedLagEstimator
+from fusion.estimators.gtsam_nlos import GtsamFixedLagNlosEstimator, GtsamNlosEstimator
 from fusion.estimators.rls import RlsEstimator
 from fusion.multilateration import Fix, initial_fix
 from fusion.types import Anchors, RangeMeasurements
@@ -18,6 +19,8 @@ ESTIMATORS: Mapping[str, Estimator] = {e.name: e for e in (
     RlsEstimator(),
     GtsamBatchEstimator(),
     GtsamFixedLagEstimator(),
+    GtsamNlosEstimator(),
+    GtsamFixedLagNlosEstimator(),
 )}
 METHODS: tuple[str, ...] = tuple(ESTIMATORS)
 LIVE_ESTIMATOR = "rls"  # per range, from its own start: the live estimate

@@ -1,0 +1,230 @@
+"""Class-aware ranges: each range's LoS and NLoS hypotheses, a per-link class state over time, its posterior.
+
+A range has two hypotheses (:class:`Hypotheses`): LoS, the cascade's LoS-class range and sigma (Gaussian); NLoS,
+its NLoS-class range and sigma, the excess over the geometric range one-sided and heavy-tailed (Gaussian below the
+NLoS range, Cauchy above it: a blocked path only ever adds length, and by how much varies widely). The cascade's
+p(LoS) weighs them. A link's class persists over a walk, so each link (one anchor of one tag) carries a two-state
+hidden Markov chain (mean dwell ``dwell_s`` in either class); its evidence per range is the cascade's p(LoS) and
+the likelihood of the range under each hypothesis at the estimator's own geometric range.
+
+- batch (:func:`link_posterior`): forward-backward over each link's ranges;
+- causal (:class:`LinkFilter`): forward only, one range at a time (fixed-lag smoother, RLS).
+
+What an estimator takes from the posterior gamma = p(LoS | everything) is one Gaussian range per range, the M-step
+of EM on the two-component likelihood (:func:`weighted_ranges`): precision gamma / s_L^2 + (1 - gamma) w / s_N^2
+about the precision-weighted mean of the two class ranges, w the Cauchy side's IRLS weight at the current residual.
+:func:`fusion.smoother_nlos.smooth_nlos` alternates the two until the posterior settles.
+
+Without the corrector's class outputs (raw ranges) both hypotheses are the range itself, the NLoS one
+``raw_nlos_sigma_factor`` times wider, and p(LoS) is 1/2 before the residuals speak.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calib.errors import InputError
+from fusion.types import RangeMeasurements
+
+_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+_LOG_PI = math.log(math.pi)
+# A likelihood ratio beyond this (in log) says nothing more: it keeps one wild range from pinning a link's state.
+_MAX_LOG_RATIO = 30.0
+
+
+@dataclass(frozen=True)
+class NlosConfig:
+    """dwell_s: mean time a link stays in one class, s. p_clip: the cascade's p(LoS) is trusted within
+    [p_clip, 1 - p_clip]. raw_nlos_sigma_factor: without class outputs, the NLoS hypothesis' sigma over the range's.
+    max_iterations / tol: the EM loop stops after max_iterations, or once no range's posterior moved more than tol.
+    """
+
+    dwell_s: float = 5.0
+    p_clip: float = 0.02
+    raw_nlos_sigma_factor: float = 3.0
+    max_iterations: int = 6
+    tol: float = 0.02
+
+    def __post_init__(self) -> None:
+        if not self.dwell_s > 0:
+            raise InputError(f"dwell_s must be positive, got {self.dwell_s}")
+        if not 0 <= self.p_clip < 0.5:
+            raise InputError(f"p_clip must lie in [0, 0.5), got {self.p_clip}")
+        if not self.raw_nlos_sigma_factor >= 1:
+            raise InputError(f"raw_nlos_sigma_factor must be >= 1, got {self.raw_nlos_sigma_factor}")
+        if self.max_iterations < 1:
+            raise InputError(f"max_iterations must be at least 1, got {self.max_iterations}")
+        if not self.tol > 0:
+            raise InputError(f"tol must be positive, got {self.tol}")
+
+
+@dataclass(frozen=True, eq=False)
+class Hypotheses:
+    """Per range, (N,) float64: the cascade's p(LoS) (clipped; 1/2 where none), each class's range and sigma, m."""
+
+    p_cascade: NDArray[np.float64]
+    range_los_m: NDArray[np.float64]
+    sigma_los_m: NDArray[np.float64]
+    range_nlos_m: NDArray[np.float64]
+    sigma_nlos_m: NDArray[np.float64]
+
+    @classmethod
+    def of(cls, meas: RangeMeasurements, config: NlosConfig) -> "Hypotheses":
+        """From the measurements' class outputs where usable, else from the range itself (see the module)."""
+        r, s = meas.range_m, meas.sigma_m
+        rl, sl, rn, sn = r.copy(), s.copy(), r.copy(), s * config.raw_nlos_sigma_factor
+        p = np.where(np.isfinite(meas.p_los), meas.p_los, 0.5)
+        c = meas.classes
+        if c is not None:
+            ok = (np.isfinite(c.p_los) & np.isfinite(c.range_los_m) & np.isfinite(c.range_nlos_m)
+                  & (c.sigma_los_m > 0) & (c.sigma_nlos_m > 0))
+            rl[ok], sl[ok], rn[ok], sn[ok], p[ok] = (
+                c.range_los_m[ok], c.sigma_los_m[ok], c.range_nlos_m[ok], c.sigma_nlos_m[ok], c.p_los[ok])
+        p = np.clip(p, config.p_clip, 1.0 - config.p_clip)
+        return cls(p, rl, sl, rn, sn)
+
+
+def log_likelihoods(hyp: Hypotheses, geometric_m: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
+    """(N,) log-likelihood of each range under LoS (Gaussian) and NLoS (Gaussian below the NLoS range, Cauchy
+    above: each half carries half the mass) at the geometric ranges ``geometric_m``."""
+    el = (hyp.range_los_m - geometric_m) / hyp.sigma_los_m
+    en = (hyp.range_nlos_m - geometric_m) / hyp.sigma_nlos_m
+    ll = -0.5 * el * el - np.log(hyp.sigma_los_m) - _LOG_SQRT_2PI
+    gauss = -0.5 * en * en - _LOG_SQRT_2PI
+    cauchy = -np.log1p(en * en) - _LOG_PI
+    ln = np.where(en > 0, cauchy, gauss) - np.log(hyp.sigma_nlos_m)
+    return ll, ln
+
+
+def evidence_log_ratio(hyp: Hypotheses, geometric_m: NDArray[np.float64] | None) -> NDArray[np.float64]:
+    """(N,) log of the evidence ratio LoS : NLoS per range: the cascade's odds, times the likelihood ratio of the
+    range at ``geometric_m`` (None: the cascade alone)."""
+    p = hyp.p_cascade
+    lr = np.log(p) - np.log1p(-p)
+    if geometric_m is not None:
+        ll, ln = log_likelihoods(hyp, geometric_m)
+        lr = lr + ll - ln
+    return np.clip(lr, -_MAX_LOG_RATIO, _MAX_LOG_RATIO)
+
+
+def switch_probability(dt_s: NDArray[np.float64] | float, dwell_s: float) -> NDArray[np.float64] | float:
+    """Probability that a link's class differs after dt_s: the symmetric two-state chain of rate 1 / dwell_s."""
+    return 0.5 * (1.0 - np.exp(-2.0 * np.maximum(dt_s, 0.0) / dwell_s))
+
+
+def _forward_backward(log_ratio: list[float], switch: list[float]) -> list[float]:
+    """Posterior p(LoS) of one link's ranges: forward-backward on the two-state chain; switch[k] is the switch
+    probability from range k - 1 to k (switch[0] unused: the chain starts at 1/2)."""
+    n = len(log_ratio)
+    # Evidence as p(LoS | this range alone) under a flat prior: e_L = q, e_N = 1 - q, on a common scale.
+    q = [1.0 / (1.0 + math.exp(-x)) for x in log_ratio]
+    fwd = [0.0] * n
+    f = 0.5
+    for k in range(n):
+        if k:
+            sw = switch[k]
+            f = f * (1.0 - sw) + (1.0 - f) * sw
+        a, b = f * q[k], (1.0 - f) * (1.0 - q[k])
+        f = a / (a + b)
+        fwd[k] = f
+    out = [0.0] * n
+    bl = bn = 1.0  # backward messages for LoS / NLoS, renormalised each step
+    for k in range(n - 1, -1, -1):
+        a, b = fwd[k] * bl, (1.0 - fwd[k]) * bn
+        out[k] = a / (a + b)
+        ml, mn = q[k] * bl, (1.0 - q[k]) * bn
+        sw = switch[k]
+        bl, bn = (1.0 - sw) * ml + sw * mn, sw * ml + (1.0 - sw) * mn
+        s = bl + bn
+        bl, bn = bl / s, bn / s
+    return out
+
+
+def link_posterior(
+    meas: RangeMeasurements, hyp: Hypotheses, geometric_m: NDArray[np.float64] | None, config: NlosConfig,
+) -> NDArray[np.float64]:
+    """(N,) p(LoS | all of the link's evidence) per range: forward-backward over each anchor's ranges in time."""
+    lr = evidence_log_ratio(hyp, geometric_m)
+    out = np.empty(len(meas))
+    for j in np.unique(meas.anchor_idx).tolist():
+        rows = np.flatnonzero(meas.anchor_idx == j)
+        t = meas.t_s[rows]
+        sw = switch_probability(np.diff(t, prepend=t[0]), config.dwell_s)
+        out[rows] = _forward_backward(lr[rows].tolist(), np.asarray(sw).tolist())
+    return out
+
+
+def weighted_ranges(
+    hyp: Hypotheses, gamma: NDArray[np.float64], geometric_m: NDArray[np.float64] | None,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(range_m, sigma_m), (N,) each: the EM M-step's one Gaussian per range for posterior ``gamma`` (see the
+    module); ``geometric_m`` sets the Cauchy side's weight (None: weight 1)."""
+    wl = gamma / (hyp.sigma_los_m * hyp.sigma_los_m)
+    wn = (1.0 - gamma) / (hyp.sigma_nlos_m * hyp.sigma_nlos_m)
+    if geometric_m is not None:
+        en = (hyp.range_nlos_m - geometric_m) / hyp.sigma_nlos_m
+        wn = wn * np.where(en > 0, 1.0 / (1.0 + en * en), 1.0)
+    w = wl + wn
+    return (wl * hyp.range_los_m + wn * hyp.range_nlos_m) / w, 1.0 / np.sqrt(w)
+
+
+def weighted_range(
+    gamma: float, range_los_m: float, sigma_los_m: float, range_nlos_m: float, sigma_nlos_m: float,
+    geometric_m: float,
+) -> tuple[float, float]:
+    """:func:`weighted_ranges` for one range, in floats (the causal paths' per-range step)."""
+    wl = gamma / (sigma_los_m * sigma_los_m)
+    wn = (1.0 - gamma) / (sigma_nlos_m * sigma_nlos_m)
+    en = (range_nlos_m - geometric_m) / sigma_nlos_m
+    if en > 0:
+        wn /= 1.0 + en * en
+    w = wl + wn
+    return (wl * range_los_m + wn * range_nlos_m) / w, 1.0 / math.sqrt(w)
+
+
+def log_ratio_one(
+    p_cascade: float, range_los_m: float, sigma_los_m: float, range_nlos_m: float, sigma_nlos_m: float,
+    geometric_m: float, spread_m: float = 0.0,
+) -> float:
+    """:func:`evidence_log_ratio` for one range in floats; ``spread_m`` widens both hypotheses by the geometric
+    range's own uncertainty (a prediction's, in the causal paths)."""
+    s_l = math.sqrt(sigma_los_m * sigma_los_m + spread_m * spread_m)
+    s_n = math.sqrt(sigma_nlos_m * sigma_nlos_m + spread_m * spread_m)
+    el = (range_los_m - geometric_m) / s_l
+    en = (range_nlos_m - geometric_m) / s_n
+    ll = -0.5 * el * el - math.log(s_l) - _LOG_SQRT_2PI
+    ln = (-math.log1p(en * en) - _LOG_PI if en > 0 else -0.5 * en * en - _LOG_SQRT_2PI) - math.log(s_n)
+    x = math.log(p_cascade) - math.log1p(-p_cascade) + ll - ln
+    return max(-_MAX_LOG_RATIO, min(_MAX_LOG_RATIO, x))
+
+
+class LinkFilter:
+    """The forward half of :func:`link_posterior`, one range at a time: per anchor the filtered p(LoS) and the
+    time of its last range. :meth:`step` takes a range's evidence log-ratio and returns p(LoS | the link so far)."""
+
+    __slots__ = ("dwell_s", "_p", "_t")
+
+    def __init__(self, n_anchors: int, dwell_s: float) -> None:
+        self.dwell_s = dwell_s
+        self._p = [0.5] * n_anchors
+        self._t = [math.nan] * n_anchors
+
+    def predicted(self, anchor_idx: int, t_s: float) -> float:
+        """p(LoS) of the link at t_s before its range there."""
+        f, t0 = self._p[anchor_idx], self._t[anchor_idx]
+        if t0 != t0:  # NaN: the link's first range
+            return f
+        sw = 0.5 * (1.0 - math.exp(-2.0 * max(t_s - t0, 0.0) / self.dwell_s))
+        return f * (1.0 - sw) + (1.0 - f) * sw
+
+    def step(self, anchor_idx: int, t_s: float, log_ratio: float) -> float:
+        f = self.predicted(anchor_idx, t_s)
+        q = 1.0 / (1.0 + math.exp(-log_ratio))
+        a, b = f * q, (1.0 - f) * (1.0 - q)
+        f = a / (a + b)
+        self._p[anchor_idx], self._t[anchor_idx] = f, t_s
+        return f
