@@ -60,21 +60,33 @@ from models.artifact import load_model  # noqa: E402
 from models.cascade import CascadeModel  # noqa: E402
 
 ESTIMATORS = ("rls", "gtsam")
+# The class-aware estimators (fusion.nlos) run on the cascade's ranges, beside the plain ones.
+NLOS_ESTIMATORS = ("rls-nlos", "gtsam-nlos")
 
 
-def train_on_lab(work: Path, *, seed: int, minutes: float | None) -> Path:
-    """Steps 1: simulate, label from mocap and train, as the demo does. Returns the model's path."""
+def _simulate(scenario: str, run: Path, seed: int, dur: tuple[str, ...], *, reuse: bool) -> None:
+    if not (reuse and (run / "uwb.log").exists()):
+        run_captured(["simulate", scenario, "--out", run, "--seed", seed, *dur])
+
+
+def train_on_lab(work: Path, *, seed: int, minutes: float | None, lab_seed: int | None = None,
+                 reuse: bool = False) -> Path:
+    """Steps 1: simulate, label from mocap and train, as the demo does. Returns the model's path. lab_seed: the
+    lab sessions' seed (default ``seed``); reuse: keep sessions and model a previous run left in ``work``."""
     dur = () if minutes is None else ("--minutes", str(minutes))
+    lab_seed = seed if lab_seed is None else lab_seed
+    model = work / "oluc.json"
+    if reuse and model.exists():
+        return model
     labels = []
     for k, (sc, nlos) in enumerate(LAB_SCENARIOS.items()):
         run = work / "sim" / sc
-        run_captured(["simulate", sc, "--out", run, "--seed", seed + k, *dur])
+        _simulate(sc, run, lab_seed + k, dur, reuse=reuse)
         f = run / "labels.mocap.uwb.csv"
         run_captured(["calib", "labels", "--mocap", run / "mocap.csv", "--uwb", run / "uwb.log",
                       "--site", run / "site.toml", "--out", f, "--nlos", nlos])
         labels.append(f)
-    model = work / "oluc.json"
-    run_captured(["train", *labels, "--out", model, "--split", "blocked", "--seed", seed])
+    run_captured(["train", *labels, "--out", model, "--split", "blocked", "--seed", lab_seed])
     return model
 
 
@@ -94,12 +106,11 @@ class _Venue:
                    site.tag_height_m(table.tag[0] if len(table) else ""))
 
 
-def _figures(table: UwbTable, range_m: np.ndarray, sigma_m: np.ndarray, p_los: np.ndarray | None,
-             venue: _Venue) -> dict[str, dict[str, float]]:
-    correction = Correction(np.full(len(table), np.nan) if p_los is None else p_los, range_m, sigma_m)
+def _figures(table: UwbTable, correction: Correction, venue: _Venue,
+             estimators: Sequence[str] = ESTIMATORS) -> dict[str, dict[str, float]]:
     meas = measurements_for_tags(table, venue.anchors, correction=correction)[0].meas
     out = {}
-    for est_name in ESTIMATORS:
+    for est_name in estimators:
         est = localize(meas, venue.anchors, method=est_name,
                        options=EstimatorOptions(height=Height(venue.height_m)))
         sc = score(Trajectory(est.t_s, est.p_tag_site), venue.truth, window_s=venue.site.eval_window_s)
@@ -112,21 +123,27 @@ def _range_rmse(err: np.ndarray, rows: np.ndarray) -> float:
     return float(np.sqrt(np.mean(err[rows] ** 2))) if rows.any() else float("nan")
 
 
-def score_walk(walk: str, model: CascadeModel, work: Path, *, seed: int, minutes: float | None) -> dict:
+def _plain(range_m: np.ndarray, sigma_m: np.ndarray | float) -> Correction:
+    r = np.asarray(range_m, dtype=np.float64)
+    return Correction(np.full(len(r), np.nan), r, np.broadcast_to(np.asarray(sigma_m, dtype=np.float64), r.shape))
+
+
+def score_walk(walk: str, model: CascadeModel, work: Path, *, seed: int, minutes: float | None,
+               reuse: bool = False) -> dict:
     """Steps 2-3 for one walk."""
     run = work / "sim" / walk
     walk_seed = seed + 100 + VENUES.index(walk)
     dur = () if minutes is None else ("--minutes", str(minutes))
-    run_captured(["simulate", walk, "--out", run, "--seed", walk_seed, *dur])
+    _simulate(walk, run, walk_seed, dur, reuse=reuse)
     ceiling = per_range_ceiling(walk, seed=walk_seed, minutes=minutes)
     lab = ceiling.labels
     venue = _Venue.read(run, lab)
     cor = model.predict_table(lab, warn=False)
     res = {
-        "raw": _figures(lab, lab.range_m, np.full(len(lab), DEFAULT_SIGMA_M), None, venue),
-        "oluc": _figures(lab, cor.range_m, cor.sigma_m, cor.p_los, venue),
-        "ceiling": _figures(lab, ceiling.range_mean_m, ceiling.sigma_m, None, venue),
-        "ceiling_median": _figures(lab, ceiling.range_median_m, ceiling.sigma_m, None, venue),
+        "raw": _figures(lab, _plain(lab.range_m, DEFAULT_SIGMA_M), venue),
+        "oluc": _figures(lab, cor.correction(), venue, ESTIMATORS + NLOS_ESTIMATORS),
+        "ceiling": _figures(lab, _plain(ceiling.range_mean_m, ceiling.sigma_m), venue),
+        "ceiling_median": _figures(lab, _plain(ceiling.range_median_m, ceiling.sigma_m), venue),
     }
     truth_m, nlos = lab.true_range_m, lab.nlos == 1
     clean = np.abs(lab.range_m - truth_m) <= 1.0
@@ -139,15 +156,30 @@ def score_walk(walk: str, model: CascadeModel, work: Path, *, seed: int, minutes
     base = res["raw"]["rls"]["mean_2d_m"]
     res["cut"] = {f"{m}+{e}": 1.0 - res[m][e]["mean_2d_m"] / base
                   for m in ("oluc", "ceiling", "ceiling_median") for e in ESTIMATORS}
+    res["of_ceiling"] = of_ceiling(res)
     return res
 
 
-def run_bench(work: Path, *, walks: Sequence[str], seed: int = 0, minutes: float | None = None) -> dict:
+def of_ceiling(res: dict) -> dict[str, float]:
+    """Each OLUC estimator's cut of the raw ranges' mean error through the same estimator family, as a share of
+    the ceiling's cut (issue 14's acceptance: GTSAM >= 0.85, RLS >= 0.80)."""
+    out = {}
+    for est in ESTIMATORS + NLOS_ESTIMATORS:
+        fam = est.removesuffix("-nlos")
+        raw = res["raw"][fam]["mean_2d_m"]
+        ceil_cut = 1.0 - res["ceiling"][fam]["mean_2d_m"] / raw
+        out[est] = (1.0 - res["oluc"][est]["mean_2d_m"] / raw) / ceil_cut if ceil_cut > 0 else float("nan")
+    return out
+
+
+def run_bench(work: Path, *, walks: Sequence[str], seed: int = 0, minutes: float | None = None,
+              lab_seed: int | None = None, reuse: bool = False) -> dict:
     t0 = time.perf_counter()
     with contextlib.redirect_stdout(sys.stderr):
-        model = load_model(train_on_lab(work, seed=seed, minutes=minutes))
-        walks_out = {w: score_walk(w, model, work, seed=seed, minutes=minutes) for w in walks}
-    return {"seed": seed, "minutes": minutes, "walks": walks_out, "seconds": time.perf_counter() - t0}
+        model = load_model(train_on_lab(work, seed=seed, minutes=minutes, lab_seed=lab_seed, reuse=reuse))
+        walks_out = {w: score_walk(w, model, work, seed=seed, minutes=minutes, reuse=reuse) for w in walks}
+    return {"seed": seed, "lab_seed": seed if lab_seed is None else lab_seed, "minutes": minutes, "walks": walks_out,
+            "seconds": time.perf_counter() - t0}
 
 
 def format_table(res: dict) -> str:
@@ -170,7 +202,15 @@ def format_table(res: dict) -> str:
     lines.append("")
     lines.append("mean 2-D error, m (cut: against raw+RLS); " + "; ".join(
         f"{k} cut {100 * min(v):.0f}-{100 * max(v):.0f} %" for k, v in cuts.items()))
-    lines.append(f"{res['seconds']:.0f} s")
+    lines.append("")
+    lines.append("OLUC's cut of raw's mean error through the same estimator, as a share of the ceiling's "
+                 "(target: GTSAM >= 0.85, RLS >= 0.80)")
+    ests = ESTIMATORS + NLOS_ESTIMATORS
+    lines.append("| walk | " + " | ".join(ests) + " |")
+    lines.append("|" + "---|" * (len(ests) + 1))
+    for w, r in res["walks"].items():
+        lines.append(f"| {w} | " + " | ".join(f"{r['of_ceiling'][e]:.2f}" for e in ests) + " |")
+    lines.append(f"lab seed {res['lab_seed']}, venue seed {res['seed']}; {res['seconds']:.0f} s")
     return "\n".join(lines)
 
 
@@ -179,14 +219,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--work", type=Path, help="where the runs go (default: a temporary directory)")
     ap.add_argument("--minutes", type=float, help="every session's length (default: each scenario's own, 5 min)")
     ap.add_argument("--walks", nargs="+", default=list(VENUES), choices=VENUES, metavar="WALK")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="the venue walks' seed (and the lab's unless --lab-seed)")
+    ap.add_argument("--lab-seed", type=int, help="the lab sessions' and training's seed (default: --seed)")
+    ap.add_argument("--reuse", action="store_true",
+                    help="keep the sessions and the model a previous run left in --work (same seeds)")
     ap.add_argument("--json", action="store_true", help="print the figures as JSON")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     logging.getLogger("models").setLevel(logging.ERROR)  # the domain check warns once per walk; the table says it
     with tempfile.TemporaryDirectory(prefix="oluc-venue-") as tmp:
         work = args.work or Path(tmp)
-        res = run_bench(work, walks=args.walks, seed=args.seed, minutes=args.minutes)
+        res = run_bench(work, walks=args.walks, seed=args.seed, minutes=args.minutes, lab_seed=args.lab_seed,
+                        reuse=args.reuse)
     print(json.dumps(res, indent=1) if args.json else format_table(res))
     return 0
 

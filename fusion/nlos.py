@@ -228,3 +228,23 @@ class LinkFilter:
         f = a / (a + b)
         self._p[anchor_idx], self._t[anchor_idx] = f, t_s
         return f
+
+
+class ClassPicker:
+    """The class-aware RLS's per-range step (:data:`fusion.rls.RangePicker`): the link's forward filter updated
+    with the range's evidence at the filter's predicted distance (widened by its spread), and the M-step range and
+    variance handed back. ``posterior``: (N,) the filtered p(LoS) of each range taken (NaN: not reached)."""
+
+    def __init__(self, meas: RangeMeasurements, n_anchors: int, config: NlosConfig) -> None:
+        hyp = Hypotheses.of(meas, config)
+        self._cols = tuple(a.tolist() for a in (hyp.p_cascade, hyp.range_los_m, hyp.sigma_los_m, hyp.range_nlos_m,
+                                                   hyp.sigma_nlos_m))
+        self._links = LinkFilter(n_anchors, config.dwell_s)
+        self.posterior = np.full(len(meas), np.nan)
+
+    def __call__(self, k: int, anchor_idx: int, t_s: float, dist_m: float, var_m2: float) -> tuple[float, float]:
+        p, rl, sl, rn, sn = (c[k] for c in self._cols)
+        g = self._links.step(anchor_idx, t_s, log_ratio_one(p, rl, sl, rn, sn, dist_m, math.sqrt(var_m2)))
+        self.posterior[k] = g
+        r, s = weighted_range(g, rl, sl, rn, sn, dist_m)
+        return r, s * s

@@ -26,6 +26,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -186,11 +187,13 @@ class Rls:
             return new, RlsStep(False, REJECT_GATE, innov, innov_sigma)
         return new, RlsStep(True, None, innov, innov_sigma)
 
-    def run(self, meas: RangeMeasurements, *, fix: Fix | None = None) -> RlsResult:
+    def run(self, meas: RangeMeasurements, *, fix: Fix | None = None,
+            picker: Callable[[RangeMeasurements], RangePicker] | None = None) -> RlsResult:
         """Track a recorded walk. Starts from ``fix``, else from a multilateration over the first
         ``init_window_s`` seconds of the ranges themselves in which enough anchors answered; ranges before that
         window are not used. One estimate per ``output_epoch_s``: the state after the last range of the epoch, at
-        that range's time."""
+        that range's time. picker: makes the per-range :data:`RangePicker` for the ranges the filter takes (from
+        the fix's window on)."""
         if len(meas) == 0:
             raise InputError("no measurements to track")
         meas.check_anchors(self.anchors)
@@ -205,7 +208,8 @@ class Rls:
         last = epochs.start[1:] - 1 + k0
         flt = _Filter.from_state(self, self.initial_state(float(meas.t_s[k0]), fix))
         code = np.full(n, _CODE_BEFORE_FIX, dtype=np.int8)
-        p_out, c_out = self._track(flt, meas.select(slice(k0, n)), last - k0, code[k0:])
+        used = meas.select(slice(k0, n))
+        p_out, c_out = self._track(flt, used, last - k0, code[k0:], None if picker is None else picker(used))
         accepted = code == 0
         rejected = count_codes(code, _CODE_NAMES)
         if rejected:
@@ -213,7 +217,8 @@ class Rls:
         return RlsResult(TrackEstimate(meas.t_s[last], p_out, c_out), accepted, rejected, fix)
 
     def _track(
-        self, flt: "_Filter", meas: RangeMeasurements, last: NDArray[np.int64], code_out: NDArray[np.int8]
+        self, flt: "_Filter", meas: RangeMeasurements, last: NDArray[np.int64], code_out: NDArray[np.int8],
+        pick: RangePicker | None = None,
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Run ``flt`` over every range of ``meas``; write each range's code into ``code_out``; return the position
         (E, 3) and covariance (E, 3, 3) after each range listed in ``last`` (increasing)."""
@@ -229,7 +234,7 @@ class Rls:
                  else [self.config.height_m or 0.0] * len(meas))
         out_at = np.zeros(len(meas), dtype=bool)
         out_at[last] = True
-        codes, rows, _, _ = flt.sweep(t_s, (ax, ay, az), z_cond, var, tag_z, idx, out_at.tolist())
+        codes, rows, _, _ = flt.sweep(t_s, (ax, ay, az), z_cond, var, tag_z, idx, out_at.tolist(), pick)
         codes = [g or c for g, c in zip(codes, c_code.tolist())]
         code_out[:] = codes
         table = np.asarray(rows, dtype=np.float64).reshape(len(rows), 9)
@@ -238,6 +243,10 @@ class Rls:
         cov[:, iu[0], iu[1]] = table[:, 3:]
         cov[:, iu[1], iu[0]] = table[:, 3:]
         return table[:, :3].copy(), cov
+
+
+# (range index, anchor index, time s, predicted distance m, its variance m^2) -> (range m, variance m^2)
+RangePicker = Callable[[int, int, float, float, float], tuple[float, float]]
 
 
 class _Filter:
@@ -280,10 +289,12 @@ class _Filter:
     def sweep(
         self, t_s: list[float], anchor_xyz: tuple[list[float], list[float], list[float]], z_m: list[float | None],
         var_m2: list[float], tag_z: list[float], anchor_idx: list[int], out_at: list[bool],
+        pick: RangePicker | None = None,
     ) -> tuple[list[int], list[tuple[float, ...]], float, float]:
         """Take ranges one after the other: predict to each ``t_s``, then the conditioned range ``z_m`` (None:
         conditioning rejected it; predict only) to the anchor at ``anchor_xyz``, variance ``var_m2``; ``tag_z`` is
-        the known height in 2-D mode. Returns per range its code (0 accepted or predict-only, _CODE_GATE gated
+        the known height in 2-D mode. ``pick``: per range the range and variance to take instead, from the
+        predicted distance and its variance (the class-aware RLS, :mod:`fusion.nlos`). Returns per range its code (0 accepted or predict-only, _CODE_GATE gated
         out), the (x, y, z, P triangle) rows after the ranges flagged in ``out_at``, and the last range's
         innovation and its sigma. All in locals: this loop is the RLS's whole cost."""
         a, b, c, d, e, f = self.p
@@ -309,9 +320,14 @@ class _Filter:
                     h0, h1, h2 = 1.0, 0.0, 0.0
                 else:
                     h0, h1, h2 = dx / dist, dy / dist, (0.0 if planar else dz / dist)
-                innov = z - dist
                 u0, u1, u2 = a * h0 + b * h1 + c * h2, b * h0 + d * h1 + e * h2, c * h0 + e * h1 + f * h2
-                s = h0 * u0 + h1 * u1 + h2 * u2 + var_m2[k]
+                s = h0 * u0 + h1 * u1 + h2 * u2
+                if pick is None:
+                    vk = var_m2[k]
+                else:
+                    z, vk = pick(k, i, t, dist, s)
+                s += vk
+                innov = z - dist
                 innov_sigma = math.sqrt(s)
                 if gate is not None and abs(innov) > gate * innov_sigma:
                     n_rej = counts[i] + 1
@@ -328,7 +344,7 @@ class _Filter:
                         if not planar:
                             f += w
                         u0, u1, u2 = a * h0 + b * h1 + c * h2, b * h0 + d * h1 + e * h2, c * h0 + e * h1 + f * h2
-                        s = h0 * u0 + h1 * u1 + h2 * u2 + var_m2[k]
+                        s = h0 * u0 + h1 * u1 + h2 * u2 + vk
                 if not gated:
                     k0, k1, k2 = u0 / s, u1 / s, u2 / s
                     x0, x1, x2 = x0 + k0 * innov, x1 + k1 * innov, x2 + k2 * innov

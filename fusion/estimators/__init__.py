@@ -12,6 +12,7 @@ from fusion.estimators.gtsam_batch import GtsamBatchEstimator
 from fusion.estimators.gtsam_fixed_lag import GtsamFixedLagEstimator
 from fusion.estimators.gtsam_nlos import GtsamFixedLagNlosEstimator, GtsamNlosEstimator
 from fusion.estimators.rls import RlsEstimator
+from fusion.estimators.rls_nlos import RlsNlosEstimator
 from fusion.multilateration import Fix, initial_fix
 from fusion.types import Anchors, RangeMeasurements
 
@@ -21,6 +22,7 @@ ESTIMATORS: Mapping[str, Estimator] = {e.name: e for e in (
     GtsamFixedLagEstimator(),
     GtsamNlosEstimator(),
     GtsamFixedLagNlosEstimator(),
+    RlsNlosEstimator(),
 )}
 METHODS: tuple[str, ...] = tuple(ESTIMATORS)
 LIVE_ESTIMATOR = "rls"  # per range, from its own start: the live estimate

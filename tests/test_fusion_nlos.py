@@ -1,0 +1,199 @@
+"""Class-aware ranges (fusion.nlos, fusion.mixture_factor, fusion.smoother_nlos, the -nlos estimators): the
+max-mixture factor's Jacobian against finite differences and against RangeFactor3, the link chain's posterior
+against brute-force enumeration, and the estimators on a walk whose links are blocked in spells."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.symbol_shorthand import A, X
+
+from calib.correction import ClassRanges, mixture
+from calib.errors import InputError
+from fusion.estimator import EstimatorOptions
+from fusion.estimators import METHODS, localize
+from fusion.mixture_factor import RangeHypotheses, chosen, max_mixture_factor
+from fusion.nlos import (
+    Hypotheses,
+    LinkFilter,
+    NlosConfig,
+    _forward_backward,
+    link_posterior,
+    switch_probability,
+    weighted_ranges,
+)
+from fusion.synthetic import synthetic_walk
+from fusion.types import Height, RangeMeasurements
+
+TAG = np.array([1.0, 2.0, 1.2])
+ANCHOR = np.array([4.0, -1.0, 2.5])
+
+
+def _values(tag: np.ndarray, anchor: np.ndarray) -> gtsam.Values:
+    v = gtsam.Values()
+    v.insert(X(0), gtsam.Point3(*tag))
+    v.insert(A(0), gtsam.Point3(*anchor))
+    return v
+
+
+def _jacobians(factor: gtsam.NonlinearFactor, tag: np.ndarray, anchor: np.ndarray) -> np.ndarray:
+    """(rows, 6) whitened Jacobian of the linearised factor, tag then anchor columns."""
+    a, _ = factor.linearize(_values(tag, anchor)).jacobian()
+    return np.asarray(a)
+
+
+def _numerical(factor: gtsam.NonlinearFactor, tag: np.ndarray, anchor: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    cols = []
+    for which in range(6):
+        d = np.zeros(6)
+        d[which] = eps
+        plus = factor.whitenedError(_values(tag + d[:3], anchor + d[3:]))
+        minus = factor.whitenedError(_values(tag - d[:3], anchor - d[3:]))
+        cols.append((np.asarray(plus) - np.asarray(minus)) / (2 * eps))
+    return np.column_stack(cols)
+
+
+@pytest.mark.parametrize("measured_excess_m", [-0.05, 0.02, 0.6, 2.5])
+@pytest.mark.parametrize("p_los", [0.9, 0.4, 0.05])
+def test_max_mixture_jacobian_matches_finite_differences(measured_excess_m: float, p_los: float) -> None:
+    h = float(np.linalg.norm(TAG - ANCHOR))
+    r = h + measured_excess_m
+    hyp = RangeHypotheses(p_los, r - 0.02, 0.05, r - 0.5, 0.25)
+    f = max_mixture_factor(X(0), A(0), hyp)
+    np.testing.assert_allclose(_jacobians(f, TAG, ANCHOR), _numerical(f, TAG, ANCHOR), atol=1e-6)
+
+
+def test_max_mixture_degenerates_to_the_builtin_range_factor() -> None:
+    """All weight on LoS: the same whitened error and Jacobian as RangeFactor3 (and zero second row)."""
+    h = float(np.linalg.norm(TAG - ANCHOR))
+    for r in (h - 0.3, h + 0.1, h + 1.5):
+        hyp = RangeHypotheses(1.0, r, 0.07, r - 0.4, 0.3)
+        mm = max_mixture_factor(X(0), A(0), hyp)
+        ref = gtsam.RangeFactor3(X(0), A(0), r, gtsam.noiseModel.Isotropic.Sigma(1, 0.07))
+        vals = _values(TAG, ANCHOR)
+        assert mm.whitenedError(vals)[0] == pytest.approx(ref.whitenedError(vals)[0], abs=1e-12)
+        assert mm.whitenedError(vals)[1] == pytest.approx(0.0, abs=1e-12)
+        jm, jr = _jacobians(mm, TAG, ANCHOR), _jacobians(ref, TAG, ANCHOR)
+        np.testing.assert_allclose(jm[:1], jr, atol=1e-12)
+        np.testing.assert_allclose(jm[1], 0.0, atol=1e-12)
+
+
+def test_max_mixture_picks_nlos_for_a_long_range_and_los_near_the_geometry() -> None:
+    h = 5.0
+    assert chosen(RangeHypotheses(0.7, h + 0.8, 0.05, h + 0.3, 0.3), h) == 1
+    assert chosen(RangeHypotheses(0.3, h + 0.01, 0.05, h - 0.4, 0.3), h) == 0
+
+
+def _brute_force(q: list[float], switch: list[float]) -> list[float]:
+    """p(LoS) per step by summing over every state sequence (1 = LoS), evidence q / (1 - q), start 1/2."""
+    n = len(q)
+    num, den = [0.0] * n, 0.0
+    for states in itertools.product((1, 0), repeat=n):
+        w = 0.5
+        for k, s in enumerate(states):
+            if k:
+                w *= switch[k] if s != states[k - 1] else 1.0 - switch[k]
+            w *= q[k] if s else 1.0 - q[k]
+        den += w
+        for k, s in enumerate(states):
+            num[k] += w * s
+    return [x / den for x in num]
+
+
+def test_forward_backward_equals_enumeration_and_the_filter_its_forward_pass() -> None:
+    rng = np.random.default_rng(3)
+    q = rng.uniform(0.05, 0.95, 6).tolist()
+    sw = [0.0] + rng.uniform(0.01, 0.4, 5).tolist()
+    lr = [math.log(x / (1 - x)) for x in q]
+    np.testing.assert_allclose(_forward_backward(lr, sw), _brute_force(q, sw), atol=1e-12)
+    # forward only: the posterior of the last step given everything equals the filtered one
+    t = np.concatenate([[0.0], np.cumsum(rng.uniform(0.05, 0.5, 5))])
+    sw = switch_probability(np.diff(t, prepend=0.0), 2.0).tolist()
+    flt = LinkFilter(1, 2.0)
+    last = [flt.step(0, tk, x) for tk, x in zip(t.tolist(), lr)][-1]
+    assert last == pytest.approx(_brute_force(q, sw)[-1], abs=1e-12)
+
+
+def test_weighted_ranges_are_the_class_ranges_where_the_posterior_is_decided() -> None:
+    hyp = Hypotheses(np.array([0.5, 0.5]), np.array([5.0, 5.0]), np.array([0.05, 0.05]), np.array([4.6, 4.6]),
+                     np.array([0.3, 0.3]))
+    r, s = weighted_ranges(hyp, np.array([1.0, 0.0]), None)
+    np.testing.assert_allclose(r, [5.0, 4.6])
+    np.testing.assert_allclose(s, [0.05, 0.3])
+    # the heavy side: an NLoS range far longer than the geometry weighs less (wider sigma)
+    _, s_far = weighted_ranges(hyp, np.array([0.0, 0.0]), np.array([4.6, 3.0]))
+    assert s_far[1] > 3 * s_far[0]
+
+
+def test_config_errors_are_named() -> None:
+    with pytest.raises(InputError, match="dwell_s"):
+        NlosConfig(dwell_s=0.0)
+    with pytest.raises(InputError, match="max_iterations"):
+        NlosConfig(max_iterations=0)
+
+
+def _blocked_walk(minutes: float = 1.0, seed: int = 0):
+    """A rectangle walk whose anchors are blocked in 10-s spells (30 % of them), excess 0.4 m + exponential; a
+    noisy cascade (p about 0.75 right), class ranges from its offsets."""
+    w = synthetic_walk(shape="rectangle", duration_s=minutes * 60, noise_sigma_m=0.05, height_m=1.2, seed=seed)
+    m = w.meas
+    rng = np.random.default_rng(seed)
+    nl = np.zeros(len(m), dtype=bool)
+    for j in range(3):
+        sel = m.anchor_idx == j
+        spells = rng.random(int(m.t_s[sel][-1] // 10) + 1) < 0.3
+        nl[sel] = spells[(m.t_s[sel] // 10).astype(int)]
+    r = m.range_m + np.where(nl, 0.4 + rng.exponential(0.3, len(m)), 0.0)
+    p = np.clip(np.where(nl, 0.25, 0.75) + rng.normal(0, 0.2, len(m)), 0.01, 0.99)
+    sl, sn = np.full(len(m), 0.05), np.full(len(m), 0.3)
+    rm, sm = mixture(p, r, sl, r - 0.7, sn)
+    return w, RangeMeasurements(m.t_s, m.anchor_idx, rm, sm, p, ClassRanges(p, r, sl, r - 0.7, sn)), nl
+
+
+def _rmse_2d(track, walk) -> float:
+    truth = np.column_stack([np.interp(track.t_s, walk.t_truth_s, walk.p_truth_site[:, k]) for k in range(2)])
+    return float(np.sqrt(np.mean(np.sum((track.p_tag_site[:, :2] - truth) ** 2, axis=1))))
+
+
+@pytest.fixture(scope="module")
+def blocked():
+    return _blocked_walk()
+
+
+def test_link_posterior_beats_the_cascade_from_time_context_alone(blocked) -> None:
+    _, meas, nl = blocked
+    cfg = NlosConfig()
+    g = link_posterior(meas, Hypotheses.of(meas, cfg), None, cfg)
+    assert np.mean((g < 0.5) == nl) > np.mean((meas.p_los < 0.5) == nl) + 0.05
+
+
+@pytest.mark.parametrize(("plain", "aware"), [("gtsam", "gtsam-nlos"), ("gtsam-fixed-lag", "gtsam-fixed-lag-nlos"),
+                                              ("rls", "rls-nlos")])
+def test_class_aware_estimators_beat_their_plain_forms_and_report_the_posterior(blocked, plain, aware) -> None:
+    walk, meas, nl = blocked
+    opt = EstimatorOptions(height=Height(1.2))
+    base = localize(meas, walk.anchors, method=plain, options=opt)
+    track = localize(meas, walk.anchors, method=aware, options=opt)
+    assert aware in METHODS and base.p_los_posterior is None
+    assert _rmse_2d(track, walk) < 0.97 * _rmse_2d(base, walk)
+    g = track.p_los_posterior
+    assert g is not None and g.shape == (len(meas),)
+    ok = np.isfinite(g)
+    assert ok.mean() > 0.95
+    assert np.mean((g[ok] < 0.5) == nl[ok]) > np.mean((meas.p_los[ok] < 0.5) == nl[ok]) + 0.05
+
+
+def test_batch_em_settles_and_stops_at_its_cap(blocked) -> None:
+    walk, meas, _ = blocked
+    track = localize(meas, walk.anchors, method="gtsam-nlos", options=EstimatorOptions(height=Height(1.2)))
+    info = track.info
+    assert info["nlos_converged"] and info["nlos_iterations"] <= NlosConfig().max_iterations
+    assert info["nlos_changes"][-1] < NlosConfig().tol
+    capped = localize(meas, walk.anchors, method="gtsam-nlos",
+                      options=EstimatorOptions(height=Height(1.2), nlos=NlosConfig(max_iterations=1)))
+    assert capped.info["nlos_iterations"] == 1 and len(capped.info["nlos_changes"]) == 1
+    assert not capped.info["nlos_converged"]
