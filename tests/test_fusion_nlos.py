@@ -197,3 +197,41 @@ def test_batch_em_settles_and_stops_at_its_cap(blocked) -> None:
                       options=EstimatorOptions(height=Height(1.2), nlos=NlosConfig(max_iterations=1)))
     assert capped.info["nlos_iterations"] == 1 and len(capped.info["nlos_changes"]) == 1
     assert not capped.info["nlos_converged"]
+
+
+@pytest.fixture(scope="module")
+def sim_run(tmp_path_factory: pytest.TempPathFactory):
+    from calib.sim.run import simulate
+    from models.artifact import save_model
+    from models.synthetic import random_cascade
+
+    d = tmp_path_factory.mktemp("nlos-cli")
+    simulate("lab-nlos", d / "run", seed=3, minutes=0.5)
+    save_model(random_cascade(seed=2), d / "model.json")
+    return d
+
+
+def test_localize_writes_the_posterior_side_file(sim_run, capsys) -> None:
+    import csv
+    import json
+
+    from app.cli import main
+
+    run, out = sim_run / "run", sim_run / "out"
+    argv = ["localize", str(run), "--site", str(run / "site.toml"), "--model", str(sim_run / "model.json"),
+            "--method", "gtsam-nlos", "--out", str(out / "traj.csv"), "--posterior", str(out / "post.csv"), "--json"]
+    assert main(argv) == 0
+    summary = json.loads(capsys.readouterr().out)
+    tag = next(iter(summary["tags"].values()))
+    assert summary["posterior"] == str(out / "post.csv") and tag["nlos_iterations"] >= 1
+    with open(out / "post.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert list(rows[0]) == ["row", "t", "tag", "anchor", "p_los", "p_los_posterior"]
+    assert len(rows) == tag["n_ranges"]
+    post = np.array([float(r["p_los_posterior"]) for r in rows if r["p_los_posterior"]])
+    assert len(post) > 0.9 * len(rows) and np.all((post >= 0) & (post <= 1))
+    # a method without a posterior: one-line error, nothing written
+    argv[argv.index("gtsam-nlos")] = "gtsam"
+    argv[argv.index(str(out / "post.csv"))] = str(out / "none.csv")
+    assert main(argv) == 2
+    assert "--posterior needs" in capsys.readouterr().err and not (out / "none.csv").exists()

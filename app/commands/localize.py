@@ -1,4 +1,4 @@
-"""``oluc localize UWB --site S [--model MODEL] --method {rls,gtsam,gtsam-fixed-lag} --out TRAJ [--tum F]``
+"""``oluc localize UWB --site S [--model MODEL] --method M --out TRAJ [--tum F] [--posterior CSV]``
 
 With ``--model`` the cascade (numpy inference) gives each range its corrected value, sigma and p(LoS); without
 it the estimators take the raw ranges with one default sigma, or columns a corrector already wrote
@@ -16,7 +16,7 @@ import numpy as np
 
 from app.argtools import add_field_option, config_from_args, examples, field_default
 from app.commands._common import print_json
-from calib.atomic import check_output_file
+from calib.atomic import atomic_file, check_output_file
 from calib.correction import P_LOS_COLUMN, RANGE_COLUMN, SIGMA_COLUMN, Correction, read_correction
 from calib.errors import InputError
 from calib.measurement import UwbTable, concat
@@ -27,7 +27,7 @@ from fusion.baselines import ConstantOffset, fit_constant_offset
 from fusion.conditioning import ConditioningConfig
 from fusion.estimator import EstimatorOptions, Track, choose_height
 from fusion.estimators import METHODS, localize
-from fusion.localize import RangeSource, measurements_for_tags, site_anchors
+from fusion.localize import RangeSource, TagInput, measurements_for_tags, site_anchors
 from fusion.rls import RlsConfig
 from fusion.selfcal import SelfCalPrior, prior_from_site
 from fusion.site_offsets import site_range_offsets
@@ -48,7 +48,11 @@ _RLS_FIELDS = ("process_psd_m2_s",)
 _SMOOTHER_FIELDS = ("epoch_s", "motion", "robust", "robust_k", "lag_s", "accel_psd_m2_s3", "covariance")
 
 _METHOD_HELP = ("rls: recursive least squares, one estimate per --epoch-s (fast, causal); gtsam: batch smoother "
-                "over the whole walk; gtsam-fixed-lag: the smoother over a --lag-s window, as live")
+                "over the whole walk; gtsam-fixed-lag: the smoother over a --lag-s window, as live; the -nlos "
+                "forms weigh each range's LoS and NLoS hypotheses (--model) by a per-link class state over time "
+                "(gtsam-nlos: forward-backward, EM with the smoother's residuals; rls-nlos, gtsam-fixed-lag-nlos: "
+                "forward only) and report each range's posterior p(LoS) (--posterior)")
+POSTERIOR_HEADER = "row,t,tag,anchor,p_los,p_los_posterior\n"
 
 
 def _add_range_options(p: argparse.ArgumentParser) -> None:
@@ -121,6 +125,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--method", choices=METHODS, default="rls", help=_METHOD_HELP)
     p.add_argument("--out", required=True, metavar="TRAJ", help="trajectory CSV to write")
     p.add_argument("--tum", metavar="F", help="also write the TUM format for evo")
+    p.add_argument("--posterior", metavar="CSV",
+                   help="also write each range's p(LoS) from the corrector and its posterior given the walk (the "
+                        "-nlos methods): row (of the input table, from 0), t, tag, anchor, p_los, p_los_posterior")
     p.add_argument("--tag", help="localize only this tag (default: every tag, each on its own)")
     p.add_argument("--dim", choices=("auto", "2", "3"), default="auto",
                    help="2: track x, y at the tag's known height; auto: 2 where the site gives a height")
@@ -213,6 +220,14 @@ def _height_profile(args: argparse.Namespace) -> HeightProfile | None:
 def compute_trajectory(args: argparse.Namespace, *, model: CascadeModel | None = None) -> tuple[Trajectory, dict]:
     """What ``oluc localize`` computes from its parsed ``args``, without writing it. ``model``: the cascade
     already loaded from ``args.model`` (``oluc batch`` loads it once per worker, not once per run)."""
+    traj, summary, _ = compute_with_posterior(args, model=model)
+    return traj, summary
+
+
+def compute_with_posterior(
+    args: argparse.Namespace, *, model: CascadeModel | None = None,
+) -> tuple[Trajectory, dict, list[str]]:
+    """:func:`compute_trajectory`, and the lines of the ``--posterior`` file (empty where no method gave one)."""
     site = read_site(args.site)
     anchors = site_anchors(site)
     table = read_measurements(args.uwb)
@@ -227,17 +242,31 @@ def compute_trajectory(args: argparse.Namespace, *, model: CascadeModel | None =
         if not inputs:
             raise InputError(f"no measurements of tag '{args.tag}'", path=args.uwb)
     profile = _height_profile(args)
-    tracks, summary = [], {"method": args.method, "tags": {}}
+    tracks, summary, posterior = [], {"method": args.method, "tags": {}}, []
     for inp in inputs:
         options = _options(args, site, inp.tag, profile, selfcal)
         track = localize(inp.meas, anchors, method=args.method, options=options)
         _say_unresolved(inp.tag, track.info.get("self_calibration"))  # type: ignore[arg-type]
         tracks.append((inp.tag, track))
+        posterior.extend(_posterior_lines(inp, track, anchors.ids))
         summary["tags"][inp.tag] = {
             "n_ranges": len(inp.meas), "n_estimates": len(track), "dim": options.height.dim,
             "height_from": args.height_from if options.height.profile is not None else None,
             "dropped": inp.dropped, **track.info}
-    return _trajectory(tracks), summary
+    return _trajectory(tracks), summary, posterior
+
+
+def _posterior_lines(inp: TagInput, track: Track, anchor_ids: tuple[str, ...]) -> list[str]:
+    """One CSV line per range the estimator saw: its table row, time, tag, anchor, p(LoS) in and posterior out
+    (empty cells: unknown, or a range before the track's start)."""
+    g = track.p_los_posterior
+    if g is None or inp.rows is None:
+        return []
+    m = inp.meas
+    cell = lambda x: "" if not np.isfinite(x) else f"{x:.4f}"  # noqa: E731
+    return [f"{row},{t:.6f},{inp.tag},{anchor_ids[j]},{cell(p)},{cell(q)}\n"
+            for row, t, j, p, q in zip(inp.rows.tolist(), m.t_s.tolist(), m.anchor_idx.tolist(), m.p_los.tolist(),
+                                       g.tolist())]
 
 
 def _trajectory(tracks: list[tuple[str, Track]]) -> Trajectory:
@@ -251,13 +280,20 @@ def _trajectory(tracks: list[tuple[str, Track]]) -> Trajectory:
 
 
 def run(args: argparse.Namespace) -> int:
-    for out in (args.out, args.tum):
+    for out in (args.out, args.tum, args.posterior):
         if out is not None:
             check_output_file(out)
-    traj, summary = compute_trajectory(args)
+    traj, summary, posterior = compute_with_posterior(args)
+    if args.posterior and not posterior:
+        raise InputError(f"--posterior needs a method that gives one ({', '.join(m for m in METHODS if 'nlos' in m)})")
     write_trajectory(traj, args.out)
     if args.tum:
         write_tum(traj, args.tum)
+    if args.posterior:
+        with atomic_file(args.posterior, "w", newline="") as fh:
+            fh.write(POSTERIOR_HEADER)
+            fh.writelines(posterior)
+        summary["posterior"] = str(args.posterior)
     summary["out"] = str(args.out)
     if args.json:
         print_json(summary)
