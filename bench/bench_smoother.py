@@ -17,8 +17,13 @@ The RLS pass itself (issue 19, "rls"): the scalar RLS against the filterpy imple
 wall-clock and in CPU time of its thread: on a shared machine the wall-clock tail is mostly the scheduler running
 other processes in the middle of an update (the load average is printed), the CPU-time tail is the update's own.
 
-    python bench/bench_smoother.py [--walk-min 5] [--lengths 1 5 20 60] [--repeats 3] [--lag-s 3] [--only rls]
-                                   [--json]
+The class-aware smoother (issue 14, "nlos"): the batch EM (fusion.smoother_nlos.smooth_nlos: solves until the
+link posterior settles, marginals off) and the fixed-lag update with the forward link filter, on a walk of the same
+length whose links are blocked in spells (fusion.synthetic.blocked_walk), beside the plain smoother on the same
+ranges; targets as above (batch <= 1 s, fixed-lag p99 <= 5 ms).
+
+    python bench/bench_smoother.py [--walk-min 5] [--lengths 1 5 20 60] [--repeats 3] [--lag-s 3]
+                                   [--only {all,rls,nlos}] [--json]
 """
 
 from __future__ import annotations
@@ -33,10 +38,12 @@ from typing import Sequence
 
 import numpy as np
 
+from fusion.nlos import NlosConfig
 from fusion.rls import Rls, RlsConfig
 from fusion.rls_filterpy import FilterpyRls
 from fusion.smoother import SmootherConfig, smooth_batch, smooth_fixed_lag
-from fusion.synthetic import DEFAULT_ANCHORS, synthetic_walk
+from fusion.smoother_nlos import smooth_nlos, smooth_nlos_fixed_lag
+from fusion.synthetic import DEFAULT_ANCHORS, blocked_walk, synthetic_walk
 from fusion.types import group_epochs
 
 HEIGHT_M = 1.2
@@ -134,6 +141,63 @@ def bench_fixed_lag(minutes: float, repeats: int, cfg: SmootherConfig) -> dict:
             "rmse_m": _median(rmse), "rls_rmse_m": _rmse(rls_est, walk)}
 
 
+def bench_nlos(minutes: float, repeats: int, cfg: SmootherConfig) -> dict:
+    """The class-aware batch (EM) and fixed-lag smoother on a blocked walk, beside the plain batch smoother."""
+    walk = blocked_walk(duration_s=minutes * 60.0, height_m=HEIGHT_M, seed=0)
+    plain, em, em_total, fl, fl_cpu, fl_plain = [], [], [], [], [], []
+    for _ in range(repeats):
+        ref = smooth_batch(walk.meas, walk.anchors, config=cfg)
+        plain.append(ref.build_s + ref.solve_s)
+        res = smooth_nlos(walk.meas, walk.anchors, config=cfg, nlos=NlosConfig())
+        em.append(res.smoother_s)
+        em_total.append(res.solve_s)
+        f = smooth_nlos_fixed_lag(walk.meas, walk.anchors, config=cfg, nlos=NlosConfig())
+        fl.append(f.update_s * 1e3)
+        fl_cpu.append(f.update_cpu_s * 1e3)
+        fl_plain.append(smooth_fixed_lag(walk.meas, walk.anchors, config=cfg).update_s * 1e3)
+    post = res.p_los_posterior
+    ok = np.isfinite(post)
+    ms = np.concatenate(fl)
+    return {"minutes": minutes, "ranges": len(walk.meas), "batch_s": _median(em), "batch_runs_s": em,
+            "em_total_s": _median(em_total),
+            "em_solves": res.iterations, "converged": res.converged, "plain_batch_s": _median(plain),
+            "rmse_m": _rmse(res.result.estimate, walk), "plain_rmse_m": _rmse(ref.estimate, walk),
+            "posterior_accuracy": float(np.mean((post[ok] < 0.5) == walk.nlos[ok])),
+            "cascade_accuracy": float(np.mean((walk.meas.p_los < 0.5) == walk.nlos)),
+            "fixed_lag_p50_ms": float(np.median(ms)), "fixed_lag_p99_ms": _median([np.percentile(x, 99) for x in fl]),
+            "fixed_lag_cpu_p99_ms": _median([np.percentile(x, 99) for x in fl_cpu]),
+            "plain_fixed_lag_p99_ms": _median([np.percentile(x, 99) for x in fl_plain]),
+            "fixed_lag_rmse_m": _rmse(f.estimate, walk)}
+
+
+def _print_nlos(r: dict) -> None:
+    runs = ", ".join(f"{x:.3f}" for x in r["batch_runs_s"])
+    print(f"class-aware batch (EM, {r['em_solves']} solves, settled {r['converged']}) {r['minutes']:g} min, "
+          f"{r['ranges']} ranges: build + solve {r['batch_s']:.3f} s (runs {runs}) [target <= 1 s], with the RLS "
+          f"start and the E-steps {r['em_total_s']:.3f} s; plain batch build + solve {r['plain_batch_s']:.3f} s; RMSE {r['rmse_m']:.4f} m (plain {r['plain_rmse_m']:.4f} m); "
+          f"p(LoS) accuracy posterior {r['posterior_accuracy']:.3f}, cascade {r['cascade_accuracy']:.3f}")
+    print(f"class-aware fixed-lag: update p50 {r['fixed_lag_p50_ms']:.2f} ms, p99 {r['fixed_lag_p99_ms']:.2f} ms "
+          f"[target <= 5 ms], CPU p99 {r['fixed_lag_cpu_p99_ms']:.2f} ms; plain fixed-lag on the same walk p99 "
+          f"{r['plain_fixed_lag_p99_ms']:.2f} ms; RMSE {r['fixed_lag_rmse_m']:.4f} m")
+
+
+def _report_nlos(args: argparse.Namespace) -> int:
+    cfg = SmootherConfig(height_m=HEIGHT_M, motion=args.motion, lag_s=args.lag_s, covariance=False)
+    out: dict = {"setting": f"3 anchors x 10 Hz, 2-D, {args.motion}, Huber, blocked links, repeats {args.repeats}",
+                 "load_avg_1min": {"start": os.getloadavg()[0]}}
+    out["nlos"] = bench_nlos(args.walk_min, args.repeats, cfg)
+    out["load_avg_1min"]["end"] = os.getloadavg()[0]
+    out["targets"] = {"nlos_batch_within_1s": out["nlos"]["batch_s"] <= 1.0,
+                      "nlos_fixed_lag_p99_le_5ms": out["nlos"]["fixed_lag_p99_ms"] <= 5.0}
+    if args.json:
+        sys.stdout.write(json.dumps(out) + "\n")
+        return 0
+    load = out["load_avg_1min"]
+    print(f"{out['setting']}; load average {load['start']:.2f} -> {load['end']:.2f} on {os.cpu_count()} CPUs")
+    _print_nlos(out["nlos"])
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--walk-min", type=float, default=5.0, help="walk length for the batch and fixed-lag targets")
@@ -141,13 +205,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--lag-s", type=float, default=3.0)
     ap.add_argument("--motion", choices=("random_walk", "constant_velocity"), default="constant_velocity")
-    ap.add_argument("--only", choices=("all", "rls"), default="all", help="rls: the RLS pass alone")
+    ap.add_argument("--only", choices=("all", "rls", "nlos"), default="all",
+                    help="rls: the RLS pass alone; nlos: the class-aware smoother alone")
     ap.add_argument("--json", action="store_true", help="one JSON object on stdout")
     args = ap.parse_args(argv)
     if args.repeats < 1:
         ap.error("--repeats must be at least 1")
     if args.only == "rls":
         return _report_rls(args)
+    if args.only == "nlos":
+        return _report_nlos(args)
     base = SmootherConfig(height_m=HEIGHT_M, motion=args.motion, lag_s=args.lag_s, covariance=False)
     with_cov = SmootherConfig(height_m=HEIGHT_M, motion=args.motion, lag_s=args.lag_s, covariance=True)
     out: dict = {"setting": f"3 anchors x 10 Hz, 2-D, {args.motion}, Huber, repeats {args.repeats}",

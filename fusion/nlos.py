@@ -40,14 +40,17 @@ _MAX_LOG_RATIO = 30.0
 class NlosConfig:
     """dwell_s: mean time a link stays in one class, s. p_clip: the cascade's p(LoS) is trusted within
     [p_clip, 1 - p_clip]. raw_nlos_sigma_factor: without class outputs, the NLoS hypothesis' sigma over the range's.
-    max_iterations / tol: the EM loop stops after max_iterations, or once no range's posterior moved more than tol.
+    max_iterations / tol / settled_share: the EM loop stops after max_iterations solves, or once no more than
+    settled_share of the ranges' posteriors moved by more than tol (a few ranges near 1/2 can swing between
+    iterations without moving the track).
     """
 
     dwell_s: float = 5.0
     p_clip: float = 0.02
     raw_nlos_sigma_factor: float = 3.0
     max_iterations: int = 6
-    tol: float = 0.02
+    tol: float = 0.05
+    settled_share: float = 0.002
 
     def __post_init__(self) -> None:
         if not self.dwell_s > 0:
@@ -60,6 +63,8 @@ class NlosConfig:
             raise InputError(f"max_iterations must be at least 1, got {self.max_iterations}")
         if not self.tol > 0:
             raise InputError(f"tol must be positive, got {self.tol}")
+        if not 0 <= self.settled_share < 1:
+            raise InputError(f"settled_share must lie in [0, 1), got {self.settled_share}")
 
 
 @dataclass(frozen=True, eq=False)

@@ -48,12 +48,15 @@ from fusion.smoother import (
 )
 from fusion.types import Anchors, RangeMeasurements, TrackEstimate, group_epochs
 
+EM_STEP_TOL = 1e-3  # relative error decrease at which an intermediate solve stops
+
 
 @dataclass(frozen=True, eq=False)
 class NlosResult:
-    """result: the last solve. p_los_posterior: (N,) per input range (NaN before the fix's window). iterations:
-    solves made; converged: the posterior settled within tol before the cap; changes: the largest posterior move
-    after each solve. solve_s: all solves together, s."""
+    """result: the last solve. p_los_posterior: (N,) per input range (NaN before the fix's window). iterations: EM
+    solves made; converged: the posterior settled before the cap; changes: after each solve, the share of ranges
+    whose posterior moved by more than ``tol``. solve_s: the whole EM (RLS start, E-steps, solves), s; smoother_s:
+    graph building and solving summed over the solves, s (what the plain smoother's bench figure counts)."""
 
     result: SmootherResult
     p_los_posterior: NDArray[np.float64]
@@ -61,6 +64,7 @@ class NlosResult:
     converged: bool
     changes: tuple[float, ...]
     solve_s: float
+    smoother_s: float = 0.0
 
 
 def geometric_ranges(
@@ -84,30 +88,37 @@ def smooth_nlos(
     used = from_fix(meas, fix)
     hyp = Hypotheses.of(used, nlos)
     gamma = link_posterior(used, hyp, None, nlos)
-    quiet = dataclasses.replace(config, covariance=False, batch_solver="gauss-newton")
+    # The solves before the last need not converge tightly: the next E-step moves the ranges anyway (a
+    # generalised EM step); the last one is held to the caller's tolerance.
+    quiet = dataclasses.replace(config, covariance=False, batch_solver="gauss-newton",
+                                relative_error_tol=max(config.relative_error_tol, EM_STEP_TOL))
+    final = dataclasses.replace(config, batch_solver="gauss-newton")
     geo: NDArray[np.float64] | None = None
     p_init = None
     changes: list[float] = []
+    smoother_s = 0.0
     t0 = time.perf_counter()
-    for it in range(nlos.max_iterations):
-        last = it == nlos.max_iterations - 1
+    for _ in range(nlos.max_iterations):
         r, s = weighted_ranges(hyp, gamma, geo)
         res = smooth_batch(used.with_ranges(r, s), anchors, config=quiet, initial_p_site=p_init, fix=fix)
+        smoother_s += res.build_s + res.solve_s
         p_init = res.estimate.p_site
         geo = geometric_ranges(p_init, res.epochs.of_meas, used.anchor_idx, anchors)
         new = link_posterior(used, hyp, geo, nlos)
-        changes.append(float(np.max(np.abs(new - gamma))))
+        changes.append(float(np.mean(np.abs(new - gamma) > nlos.tol)))
         gamma = new
-        if changes[-1] < nlos.tol or last:
+        if changes[-1] <= nlos.settled_share:
             break
-    converged = changes[-1] < nlos.tol
-    if config.covariance:  # the marginals at the settled posterior: one more solve, from the answer
+    converged = changes[-1] <= nlos.settled_share
+    if config.covariance or not converged:
+        # The track at the last posterior, to the caller's tolerance and with its marginals (from the answer: a
+        # couple of iterations). Settled and without marginals, the last solve stands: its posterior moved by less.
         r, s = weighted_ranges(hyp, gamma, geo)
-        res = smooth_batch(used.with_ranges(r, s), anchors, config=dataclasses.replace(config, batch_solver="gauss-newton"),
-                           initial_p_site=p_init, fix=fix)
+        res = smooth_batch(used.with_ranges(r, s), anchors, config=final, initial_p_site=p_init, fix=fix)
+        smoother_s += res.build_s + res.solve_s
     post = np.full(len(meas), np.nan)
     post[keep] = gamma
-    return NlosResult(res, post, len(changes), converged, tuple(changes), time.perf_counter() - t0)
+    return NlosResult(res, post, len(changes), converged, tuple(changes), time.perf_counter() - t0, smoother_s)
 
 
 class NlosFixedLag:
@@ -145,12 +156,14 @@ class NlosFixedLag:
 @dataclass(frozen=True, eq=False)
 class NlosFixedLagResult:
     """estimate: the newest position after each epoch; update_s: (E,) seconds per update (the link filter
-    included); p_los_posterior: (N,) filtered p(LoS) per input range (NaN before the fix's window)."""
+    included); p_los_posterior: (N,) filtered p(LoS) per input range (NaN before the fix's window); update_cpu_s:
+    (E,) CPU seconds of this thread per update."""
 
     estimate: TrackEstimate
     update_s: NDArray[np.float64]
     p_los_posterior: NDArray[np.float64]
     fix: Fix
+    update_cpu_s: NDArray[np.float64] | None = None
 
 
 def smooth_nlos_fixed_lag(
@@ -172,17 +185,19 @@ def smooth_nlos_fixed_lag(
     p = np.empty((n, 3))
     cov = np.empty((n, 3, 3)) if config.covariance else None
     dt = np.empty(n)
+    cpu = np.empty(n)
     gamma = np.empty(len(used))
     starts, t_e = epochs.start.tolist(), epochs.t_s.tolist()
     for k in range(n):
         lo, hi = starts[k], starts[k + 1]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         est, g = smoother.update(t_e[k], used.anchor_idx[lo:hi], hyp, slice(lo, hi))
         dt[k] = time.perf_counter() - t0
+        cpu[k] = time.thread_time() - c0
         p[k] = est.p_site
         gamma[lo:hi] = g
         if cov is not None and est.cov_site is not None:
             cov[k] = est.cov_site
     post = np.full(len(meas), np.nan)
     post[keep] = gamma
-    return NlosFixedLagResult(TrackEstimate(epochs.t_s.copy(), p, cov), dt, post, fix)
+    return NlosFixedLagResult(TrackEstimate(epochs.t_s.copy(), p, cov), dt, post, fix, cpu)

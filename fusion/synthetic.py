@@ -13,6 +13,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from calib.correction import ClassRanges, mixture
 from calib.errors import InputError
 from fusion.range_model import predicted_ranges_m
 from fusion.types import Anchors, RangeMeasurements
@@ -106,3 +107,28 @@ def synthetic_walk(
     t_truth = np.arange(0.0, t[-1] + 1e-9, 0.01)
     p_truth = path_site(shape, t_truth, speed_mps=speed_mps, height_m=height_m)
     return SyntheticWalk(anchors, t_truth, p_truth, meas, nlos)
+
+
+def blocked_walk(
+    *, shape: Shape = "rectangle", duration_s: float = 60.0, noise_sigma_m: float = 0.05, spell_s: float = 10.0,
+    blocked_share: float = 0.3, height_m: float = 1.2, seed: int = 0,
+) -> SyntheticWalk:
+    """A walk whose links are blocked in spells (each anchor, each ``spell_s``, blocked with probability
+    ``blocked_share``): a blocked range is longer by 0.4 m plus an exponential excess of mean 0.3 m. A noisy
+    classifier (p(LoS) about 0.75 on the right side, spread 0.2) and class hypotheses as a cascade gives them (LoS:
+    the range, sigma 0.05 m; NLoS: the range less the mean excess 0.7 m, sigma 0.3 m), the range and sigma by the
+    mixture rule. The class-aware estimators' test and bench walk."""
+    w = synthetic_walk(shape=shape, duration_s=duration_s, noise_sigma_m=noise_sigma_m, height_m=height_m, seed=seed)
+    m = w.meas
+    rng = np.random.default_rng(seed)
+    nl = np.zeros(len(m), dtype=bool)
+    for j in range(len(w.anchors)):
+        sel = m.anchor_idx == j
+        spells = rng.random(int(m.t_s[sel][-1] // spell_s) + 1) < blocked_share
+        nl[sel] = spells[(m.t_s[sel] // spell_s).astype(int)]
+    r = m.range_m + np.where(nl, 0.4 + rng.exponential(0.3, len(m)), 0.0)
+    p = np.clip(np.where(nl, 0.25, 0.75) + rng.normal(0, 0.2, len(m)), 0.01, 0.99)
+    sl, sn = np.full(len(m), 0.05), np.full(len(m), 0.3)
+    rm, sm = mixture(p, r, sl, r - 0.7, sn)
+    meas = RangeMeasurements(m.t_s, m.anchor_idx, rm, sm, p, ClassRanges(p, r, sl, r - 0.7, sn))
+    return SyntheticWalk(w.anchors, w.t_truth_s, w.p_truth_site, meas, nl)

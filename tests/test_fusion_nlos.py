@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import A, X
 
-from calib.correction import ClassRanges, mixture
 from calib.errors import InputError
 from fusion.estimator import EstimatorOptions
 from fusion.estimators import METHODS, localize
@@ -26,8 +25,8 @@ from fusion.nlos import (
     switch_probability,
     weighted_ranges,
 )
-from fusion.synthetic import synthetic_walk
-from fusion.types import Height, RangeMeasurements
+from fusion.synthetic import blocked_walk
+from fusion.types import Height
 
 TAG = np.array([1.0, 2.0, 1.2])
 ANCHOR = np.array([4.0, -1.0, 2.5])
@@ -136,24 +135,6 @@ def test_config_errors_are_named() -> None:
         NlosConfig(max_iterations=0)
 
 
-def _blocked_walk(minutes: float = 1.0, seed: int = 0):
-    """A rectangle walk whose anchors are blocked in 10-s spells (30 % of them), excess 0.4 m + exponential; a
-    noisy cascade (p about 0.75 right), class ranges from its offsets."""
-    w = synthetic_walk(shape="rectangle", duration_s=minutes * 60, noise_sigma_m=0.05, height_m=1.2, seed=seed)
-    m = w.meas
-    rng = np.random.default_rng(seed)
-    nl = np.zeros(len(m), dtype=bool)
-    for j in range(3):
-        sel = m.anchor_idx == j
-        spells = rng.random(int(m.t_s[sel][-1] // 10) + 1) < 0.3
-        nl[sel] = spells[(m.t_s[sel] // 10).astype(int)]
-    r = m.range_m + np.where(nl, 0.4 + rng.exponential(0.3, len(m)), 0.0)
-    p = np.clip(np.where(nl, 0.25, 0.75) + rng.normal(0, 0.2, len(m)), 0.01, 0.99)
-    sl, sn = np.full(len(m), 0.05), np.full(len(m), 0.3)
-    rm, sm = mixture(p, r, sl, r - 0.7, sn)
-    return w, RangeMeasurements(m.t_s, m.anchor_idx, rm, sm, p, ClassRanges(p, r, sl, r - 0.7, sn)), nl
-
-
 def _rmse_2d(track, walk) -> float:
     truth = np.column_stack([np.interp(track.t_s, walk.t_truth_s, walk.p_truth_site[:, k]) for k in range(2)])
     return float(np.sqrt(np.mean(np.sum((track.p_tag_site[:, :2] - truth) ** 2, axis=1))))
@@ -161,7 +142,8 @@ def _rmse_2d(track, walk) -> float:
 
 @pytest.fixture(scope="module")
 def blocked():
-    return _blocked_walk()
+    w = blocked_walk()
+    return w, w.meas, w.nlos
 
 
 def test_link_posterior_beats_the_cascade_from_time_context_alone(blocked) -> None:
@@ -192,7 +174,7 @@ def test_batch_em_settles_and_stops_at_its_cap(blocked) -> None:
     track = localize(meas, walk.anchors, method="gtsam-nlos", options=EstimatorOptions(height=Height(1.2)))
     info = track.info
     assert info["nlos_converged"] and info["nlos_iterations"] <= NlosConfig().max_iterations
-    assert info["nlos_changes"][-1] < NlosConfig().tol
+    assert info["nlos_changes"][-1] <= NlosConfig().settled_share
     capped = localize(meas, walk.anchors, method="gtsam-nlos",
                       options=EstimatorOptions(height=Height(1.2), nlos=NlosConfig(max_iterations=1)))
     assert capped.info["nlos_iterations"] == 1 and len(capped.info["nlos_changes"]) == 1
