@@ -9,7 +9,8 @@ What runs (the CLI in-process, ``app.cli.run_captured``):
    directory per dynamic walk, with the authors' LS/ESKF estimates and their evaluation window in ``site.toml``.
 2. ``oluc train W/import/static_los.uwb.csv W/import/static_nlos.uwb.csv --out W/hanyang.json --split grouped``:
    the cascade and the constant offset learn from the static sets only; no dynamic walk enters training.
-3. Per walk R and method M (rls, gtsam): ``oluc localize R --site R/site.toml --method M --out T`` with the raw
+3. Per walk R and method M (rls, gtsam; and the class-aware rls-nlos, gtsam-nlos on OLUC's ranges, gtsam-nlos on
+   the raw ones): ``oluc localize R --site R/site.toml --method M --out T`` with the raw
    ranges, ``--offset-from`` the two static files (mean bias per anchor), or ``--model W/hanyang.json``. Every
    track starts from a multilateration of the ranges alone: no truth enters an estimate.
 4. ``oluc score T --truth R/truth.csv --site R/site.toml --json`` (the site's window is the authors'), and the same
@@ -35,6 +36,8 @@ from app.cli import run_captured
 REPO = Path(__file__).resolve().parents[1]
 METHODS = ("rls", "gtsam")
 SOURCES = ("raw", "offset", "oluc")
+# The class-aware estimators (fusion.nlos), on the ranges they are meant for: the cascade's (and raw for reference).
+NLOS_RUNS = (("oluc", "rls-nlos"), ("oluc", "gtsam-nlos"), ("raw", "gtsam-nlos"))
 
 
 def _json(argv: Sequence[object]) -> dict:
@@ -54,13 +57,12 @@ def run_bench(data: Path, work: Path) -> dict:
     for run in sorted(p for p in (imp / "dynamic").iterdir() if p.is_dir()):
         site, truth = run / "site.toml", run / "truth.csv"
         fig: dict[str, float | None] = {}
-        for src in SOURCES:
-            for method in METHODS:
-                traj = work / "tracks" / run.name / f"{src}+{method}.csv"
-                traj.parent.mkdir(parents=True, exist_ok=True)
-                run_captured(["localize", str(run), "--site", str(site), "--method", method, "--out", str(traj),
-                              *extra[src]])
-                fig[f"{src}+{method}"] = _json(["score", traj, "--truth", truth, "--site", site, "--json"])["rmse_2d_m"]
+        for src, method in [(s, m) for s in SOURCES for m in METHODS] + list(NLOS_RUNS):
+            traj = work / "tracks" / run.name / f"{src}+{method}.csv"
+            traj.parent.mkdir(parents=True, exist_ok=True)
+            run_captured(["localize", str(run), "--site", str(site), "--method", method, "--out", str(traj),
+                          *extra[src]])
+            fig[f"{src}+{method}"] = _json(["score", traj, "--truth", truth, "--site", site, "--json"])["rmse_2d_m"]
         for name in ("LS", "ESKF"):
             fig[f"authors_{name}"] = _json(["score", run / "baselines" / f"{name}.csv", "--truth", truth, "--site",
                                             site, "--json"])["rmse_2d_m"]
@@ -71,12 +73,17 @@ def run_bench(data: Path, work: Path) -> dict:
 
 
 def format_table(res: dict) -> str:
-    cols = [f"{s}+{m}" for m in METHODS for s in SOURCES] + ["authors_LS", "authors_ESKF"]
+    cols = ([f"{s}+{m}" for m in METHODS for s in SOURCES] + [f"{s}+{m}" for s, m in NLOS_RUNS]
+            + ["authors_LS", "authors_ESKF"])
     lines = [f"Hanyang {res['data']}: 2-D RMSE (m) under the authors' protocol; cascade and offset trained on "
              f"{res['trained_on']}", "", f"{'run':14s}" + "".join(f"{c:>14s}" for c in cols) + "  OLUC+GTSAM < ESKF"]
     for name, fig in res["runs"].items():
         below = fig["oluc+gtsam"] is not None and fig["oluc+gtsam"] < fig["authors_ESKF"]
         lines.append(f"{name:14s}" + "".join(f"{fig[c]:14.3f}" for c in cols) + f"  {'yes' if below else 'no'}")
+    for col in ("oluc+gtsam", "oluc+gtsam-nlos"):
+        ratio = [f[col] / f["raw+gtsam"] for f in res["runs"].values()]
+        lines.append(f"{col} / raw+gtsam: mean {sum(ratio) / len(ratio):.3f}, worst {max(ratio):.3f} "
+                     "(issue 14: every walk <= 1, mean <= 0.90)")
     lines.append(f"seconds: {res['seconds']}")
     return "\n".join(lines)
 

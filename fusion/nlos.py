@@ -23,10 +23,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
+from calib.correction import mixture
 from calib.errors import InputError
 from fusion.types import RangeMeasurements
 
@@ -34,6 +36,8 @@ _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 _LOG_PI = math.log(math.pi)
 # A likelihood ratio beyond this (in log) says nothing more: it keeps one wild range from pinning a link's state.
 _MAX_LOG_RATIO = 30.0
+
+MStep = Literal["em", "moments"]
 
 
 @dataclass(frozen=True)
@@ -46,17 +50,24 @@ class NlosConfig:
     """
 
     dwell_s: float = 5.0
+    cascade_weight: float = 1.0
+    residual_weight: float = 1.0
+    m_step: MStep = "em"
     p_clip: float = 0.02
     raw_nlos_sigma_factor: float = 3.0
     max_iterations: int = 6
     tol: float = 0.05
-    settled_share: float = 0.002
+    settled_share: float = 0.01
 
     def __post_init__(self) -> None:
         if not self.dwell_s > 0:
             raise InputError(f"dwell_s must be positive, got {self.dwell_s}")
         if not 0 <= self.p_clip < 0.5:
             raise InputError(f"p_clip must lie in [0, 0.5), got {self.p_clip}")
+        if self.m_step not in ("em", "moments"):
+            raise InputError(f"unknown M-step '{self.m_step}' (em or moments)")
+        if not (self.cascade_weight >= 0 and self.residual_weight >= 0):
+            raise InputError("cascade_weight and residual_weight must be >= 0")
         if not self.raw_nlos_sigma_factor >= 1:
             raise InputError(f"raw_nlos_sigma_factor must be >= 1, got {self.raw_nlos_sigma_factor}")
         if self.max_iterations < 1:
@@ -105,14 +116,18 @@ def log_likelihoods(hyp: Hypotheses, geometric_m: NDArray[np.float64]) -> tuple[
     return ll, ln
 
 
-def evidence_log_ratio(hyp: Hypotheses, geometric_m: NDArray[np.float64] | None) -> NDArray[np.float64]:
+def evidence_log_ratio(
+    hyp: Hypotheses, geometric_m: NDArray[np.float64] | None, *, cascade_weight: float = 1.0,
+    residual_weight: float = 1.0,
+) -> NDArray[np.float64]:
     """(N,) log of the evidence ratio LoS : NLoS per range: the cascade's odds, times the likelihood ratio of the
-    range at ``geometric_m`` (None: the cascade alone)."""
+    range at ``geometric_m`` (None: the cascade alone), each raised to its weight (below 1: successive ranges of a
+    link are not independent evidence)."""
     p = hyp.p_cascade
-    lr = np.log(p) - np.log1p(-p)
+    lr = cascade_weight * (np.log(p) - np.log1p(-p))
     if geometric_m is not None:
         ll, ln = log_likelihoods(hyp, geometric_m)
-        lr = lr + ll - ln
+        lr = lr + residual_weight * (ll - ln)
     return np.clip(lr, -_MAX_LOG_RATIO, _MAX_LOG_RATIO)
 
 
@@ -153,7 +168,8 @@ def link_posterior(
     meas: RangeMeasurements, hyp: Hypotheses, geometric_m: NDArray[np.float64] | None, config: NlosConfig,
 ) -> NDArray[np.float64]:
     """(N,) p(LoS | all of the link's evidence) per range: forward-backward over each anchor's ranges in time."""
-    lr = evidence_log_ratio(hyp, geometric_m)
+    lr = evidence_log_ratio(hyp, geometric_m, cascade_weight=config.cascade_weight,
+                            residual_weight=config.residual_weight)
     out = np.empty(len(meas))
     for j in np.unique(meas.anchor_idx).tolist():
         rows = np.flatnonzero(meas.anchor_idx == j)
@@ -164,10 +180,14 @@ def link_posterior(
 
 
 def weighted_ranges(
-    hyp: Hypotheses, gamma: NDArray[np.float64], geometric_m: NDArray[np.float64] | None,
+    hyp: Hypotheses, gamma: NDArray[np.float64], geometric_m: NDArray[np.float64] | None, m_step: MStep = "em",
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """(range_m, sigma_m), (N,) each: the EM M-step's one Gaussian per range for posterior ``gamma`` (see the
-    module); ``geometric_m`` sets the Cauchy side's weight (None: weight 1)."""
+    """(range_m, sigma_m), (N,) each: one Gaussian per range for posterior ``gamma``: the EM M-step's (see the
+    module; ``geometric_m`` sets the Cauchy side's weight, None: weight 1), or (``moments``) the two-class
+    mixture's mean and standard deviation (:func:`calib.correction.mixture` at gamma: the classes' disagreement
+    widens sigma, so an unsure range weighs little)."""
+    if m_step == "moments":
+        return mixture(gamma, hyp.range_los_m, hyp.sigma_los_m, hyp.range_nlos_m, hyp.sigma_nlos_m)
     wl = gamma / (hyp.sigma_los_m * hyp.sigma_los_m)
     wn = (1.0 - gamma) / (hyp.sigma_nlos_m * hyp.sigma_nlos_m)
     if geometric_m is not None:
@@ -179,9 +199,11 @@ def weighted_ranges(
 
 def weighted_range(
     gamma: float, range_los_m: float, sigma_los_m: float, range_nlos_m: float, sigma_nlos_m: float,
-    geometric_m: float,
+    geometric_m: float, m_step: MStep = "em",
 ) -> tuple[float, float]:
     """:func:`weighted_ranges` for one range, in floats (the causal paths' per-range step)."""
+    if m_step == "moments":
+        return mixture(gamma, range_los_m, sigma_los_m, range_nlos_m, sigma_nlos_m)
     wl = gamma / (sigma_los_m * sigma_los_m)
     wn = (1.0 - gamma) / (sigma_nlos_m * sigma_nlos_m)
     en = (range_nlos_m - geometric_m) / sigma_nlos_m
@@ -193,17 +215,17 @@ def weighted_range(
 
 def log_ratio_one(
     p_cascade: float, range_los_m: float, sigma_los_m: float, range_nlos_m: float, sigma_nlos_m: float,
-    geometric_m: float, spread_m: float = 0.0,
+    geometric_m: float, spread_m: float = 0.0, weights: tuple[float, float] = (1.0, 1.0),
 ) -> float:
     """:func:`evidence_log_ratio` for one range in floats; ``spread_m`` widens both hypotheses by the geometric
-    range's own uncertainty (a prediction's, in the causal paths)."""
+    range's own uncertainty (a prediction's, in the causal paths); weights: the cascade's and the residual's."""
     s_l = math.sqrt(sigma_los_m * sigma_los_m + spread_m * spread_m)
     s_n = math.sqrt(sigma_nlos_m * sigma_nlos_m + spread_m * spread_m)
     el = (range_los_m - geometric_m) / s_l
     en = (range_nlos_m - geometric_m) / s_n
     ll = -0.5 * el * el - math.log(s_l) - _LOG_SQRT_2PI
     ln = (-math.log1p(en * en) - _LOG_PI if en > 0 else -0.5 * en * en - _LOG_SQRT_2PI) - math.log(s_n)
-    x = math.log(p_cascade) - math.log1p(-p_cascade) + ll - ln
+    x = weights[0] * (math.log(p_cascade) - math.log1p(-p_cascade)) + weights[1] * (ll - ln)
     return max(-_MAX_LOG_RATIO, min(_MAX_LOG_RATIO, x))
 
 
@@ -245,11 +267,14 @@ class ClassPicker:
         self._cols = tuple(a.tolist() for a in (hyp.p_cascade, hyp.range_los_m, hyp.sigma_los_m, hyp.range_nlos_m,
                                                    hyp.sigma_nlos_m))
         self._links = LinkFilter(n_anchors, config.dwell_s)
+        self._weights = (config.cascade_weight, config.residual_weight)
+        self._m_step = config.m_step
         self.posterior = np.full(len(meas), np.nan)
 
     def __call__(self, k: int, anchor_idx: int, t_s: float, dist_m: float, var_m2: float) -> tuple[float, float]:
         p, rl, sl, rn, sn = (c[k] for c in self._cols)
-        g = self._links.step(anchor_idx, t_s, log_ratio_one(p, rl, sl, rn, sn, dist_m, math.sqrt(var_m2)))
+        g = self._links.step(anchor_idx, t_s, log_ratio_one(p, rl, sl, rn, sn, dist_m, math.sqrt(var_m2),
+                                                            self._weights))
         self.posterior[k] = g
-        r, s = weighted_range(g, rl, sl, rn, sn, dist_m)
+        r, s = weighted_range(g, rl, sl, rn, sn, dist_m, self._m_step)
         return r, s * s

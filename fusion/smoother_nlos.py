@@ -99,7 +99,7 @@ def smooth_nlos(
     smoother_s = 0.0
     t0 = time.perf_counter()
     for _ in range(nlos.max_iterations):
-        r, s = weighted_ranges(hyp, gamma, geo)
+        r, s = weighted_ranges(hyp, gamma, geo, nlos.m_step)
         res = smooth_batch(used.with_ranges(r, s), anchors, config=quiet, initial_p_site=p_init, fix=fix)
         smoother_s += res.build_s + res.solve_s
         p_init = res.estimate.p_site
@@ -113,7 +113,7 @@ def smooth_nlos(
     if config.covariance or not converged:
         # The track at the last posterior, to the caller's tolerance and with its marginals (from the answer: a
         # couple of iterations). Settled and without marginals, the last solve stands: its posterior moved by less.
-        r, s = weighted_ranges(hyp, gamma, geo)
+        r, s = weighted_ranges(hyp, gamma, geo, nlos.m_step)
         res = smooth_batch(used.with_ranges(r, s), anchors, config=final, initial_p_site=p_init, fix=fix)
         smoother_s += res.build_s + res.solve_s
     post = np.full(len(meas), np.nan)
@@ -130,6 +130,7 @@ class NlosFixedLag:
         self.anchors = anchors
         self._fls = FixedLagSmoother(anchors, config=config, fix=fix)
         self._links = LinkFilter(len(anchors), nlos.dwell_s)
+        self._nlos = nlos
         self._xyz = anchors.p_site.tolist()
 
     def update(
@@ -144,8 +145,10 @@ class NlosFixedLag:
         for j, pc, rl, sl, rn, sn in cols:
             ax, ay, az = self._xyz[j]
             h = math.sqrt((px - ax) ** 2 + (py - ay) ** 2 + (pz - az) ** 2)
-            g = self._links.step(j, t_s, log_ratio_one(pc, rl, sl, rn, sn, h, spread))
-            r, s = weighted_range(g, rl, sl, rn, sn, h)
+            cfg = self._nlos
+            lr = log_ratio_one(pc, rl, sl, rn, sn, h, spread, (cfg.cascade_weight, cfg.residual_weight))
+            g = self._links.step(j, t_s, lr)
+            r, s = weighted_range(g, rl, sl, rn, sn, h, cfg.m_step)
             r_out.append(r)
             s_out.append(s)
             gam.append(g)

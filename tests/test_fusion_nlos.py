@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import A, X
 
+from calib.correction import mixture
 from calib.errors import InputError
 from fusion.estimator import EstimatorOptions
 from fusion.estimators import METHODS, localize
@@ -217,3 +218,12 @@ def test_localize_writes_the_posterior_side_file(sim_run, capsys) -> None:
     argv[argv.index(str(out / "post.csv"))] = str(out / "none.csv")
     assert main(argv) == 2
     assert "--posterior needs" in capsys.readouterr().err and not (out / "none.csv").exists()
+
+
+def test_moments_m_step_is_the_mixture_rule_at_the_posterior() -> None:
+    hyp = Hypotheses(np.array([0.5]), np.array([5.0]), np.array([0.05]), np.array([4.6]), np.array([0.3]))
+    r, s = weighted_ranges(hyp, np.array([0.7]), None, "moments")
+    r_ref, s_ref = mixture(0.7, 5.0, 0.05, 4.6, 0.3)
+    assert r[0] == pytest.approx(r_ref) and s[0] == pytest.approx(s_ref)
+    with pytest.raises(InputError, match="M-step"):
+        NlosConfig(m_step="max")  # type: ignore[arg-type]
