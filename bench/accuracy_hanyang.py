@@ -75,11 +75,14 @@ def run_bench(data: Path, work: Path) -> dict:
 def format_table(res: dict) -> str:
     cols = ([f"{s}+{m}" for m in METHODS for s in SOURCES] + [f"{s}+{m}" for s, m in NLOS_RUNS]
             + ["authors_LS", "authors_ESKF"])
+    width = [max(14, len(c) + 2) for c in cols]
     lines = [f"Hanyang {res['data']}: 2-D RMSE (m) under the authors' protocol; cascade and offset trained on "
-             f"{res['trained_on']}", "", f"{'run':14s}" + "".join(f"{c:>14s}" for c in cols) + "  OLUC+GTSAM < ESKF"]
+             f"{res['trained_on']}", "",
+             f"{'run':14s}" + "".join(f"{c:>{w}s}" for c, w in zip(cols, width)) + "  OLUC+GTSAM < ESKF"]
     for name, fig in res["runs"].items():
         below = fig["oluc+gtsam"] is not None and fig["oluc+gtsam"] < fig["authors_ESKF"]
-        lines.append(f"{name:14s}" + "".join(f"{fig[c]:14.3f}" for c in cols) + f"  {'yes' if below else 'no'}")
+        lines.append(f"{name:14s}" + "".join(f"{fig[c]:{w}.3f}" for c, w in zip(cols, width))
+                     + f"  {'yes' if below else 'no'}")
     for col in ("oluc+gtsam", "oluc+gtsam-nlos"):
         ratio = [f[col] / f["raw+gtsam"] for f in res["runs"].values()]
         lines.append(f"{col} / raw+gtsam: mean {sum(ratio) / len(ratio):.3f}, worst {max(ratio):.3f} "
