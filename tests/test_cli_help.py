@@ -76,7 +76,7 @@ def test_method_help_names_the_choices_and_the_default(capsys):
     with pytest.raises(SystemExit):
         main(["localize", "--help"])
     out = capsys.readouterr().out
-    assert "{rls,gtsam,gtsam-fixed-lag}" in out and "(default: rls)" in out
+    assert "{" + ",".join(METHODS) + "}" in out and "(default: rls)" in out
     assert "(default: huber)" in out and "(default: 4)" in out  # the smoother's and the RLS's tuning
 
 
