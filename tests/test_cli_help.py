@@ -10,6 +10,7 @@ import pytest
 
 from app.argtools import HelpFormatter, states_default
 from app.cli import build_parser, main
+from fusion.estimators import METHODS
 
 
 def _commands(parser: argparse.ArgumentParser, path: tuple[str, ...] = ()):
