@@ -128,7 +128,7 @@ def start_diagnosis(run: Path, labels: Path) -> dict:
 
     site = read_site(run / "site.toml")
     anchors = site_anchors(site)
-    ns = argparse.Namespace(model=None, sigma_m=DEFAULT_SIGMA_M, start_near=[0.0, 0.0, 0.0], walks=[run], dim="3",
+    ns = argparse.Namespace(model=None, default_sigma_m=DEFAULT_SIGMA_M, start_near=[0.0, 0.0, 0.0], walks=[run], dim="3",
                             site=run / "site.toml")
     walk = _walks(ns, site, anchors)[0]
     truth = read_trajectory(run / "truth.csv")
