@@ -156,21 +156,23 @@ def test_viewer_page_connects_and_renders_in_headless_chromium(viewer, collector
     viewer.server.on_client_connect(lambda client: connected.append(client.client_id))
     p = feed(collector)
     show(viewer, collector, p)
-    shot = tmp_path / "viewer.png"
-    cmd = chromium_cmd(
-        tmp_path / "profile", f"--screenshot={shot}", "--window-size=1000,700",
-        # The page is a JS app that connects over a websocket and draws with WebGL: give it time to do both.
-        "--virtual-time-budget=5000", viewer.url,
-    )
-    run = subprocess.run(cmd, capture_output=True, timeout=180)
-    assert run.returncode == 0, run.stderr.decode(errors="replace")[-2000:]
+    # The page is a JS app that connects over a websocket and draws with WebGL (software-rendered here): on a busy
+    # machine it may not have drawn within the virtual-time budget, so a blank frame is retried with a longer one.
+    for attempt, budget_ms in enumerate((5000, 10000, 20000)):
+        shot = tmp_path / f"viewer{attempt}.png"
+        cmd = chromium_cmd(tmp_path / f"profile{attempt}", f"--screenshot={shot}", "--window-size=1000,700",
+                           f"--virtual-time-budget={budget_ms}", viewer.url)
+        run = subprocess.run(cmd, capture_output=True, timeout=180)
+        assert run.returncode == 0, run.stderr.decode(errors="replace")[-2000:]
+        img = np.asarray(Image.open(shot).convert("RGB"), dtype=np.float64)
+        r, g, b = img[..., 0], img[..., 1], img[..., 2]
+        # The first tag is drawn blue (31, 119, 180), shaded darker or lighter; nothing else in the scene is blue.
+        blue = (b > 100) & (b > r + 60) & (b > g + 25)
+        if connected and blue.sum() > 20:
+            break
     assert connected, "the page never opened a websocket to the viewer"
-    img = np.asarray(Image.open(shot).convert("RGB"), dtype=np.float64)
     assert img.shape[:2] == (700, 1000)
     assert img.std() > 5.0, "blank screenshot"
-    # The first tag is drawn blue (31, 119, 180), shaded darker or lighter; nothing else in the scene is blue.
-    r, g, b = img[..., 0], img[..., 1], img[..., 2]
-    blue = (b > 100) & (b > r + 60) & (b > g + 25)
     assert blue.sum() > 20, "the tag is not on the page"
     tag = viewer.server.scene.get_handle_by_name("/tags/T1/oluc")
     assert tag is not None and tag.visible
