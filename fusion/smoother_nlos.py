@@ -74,19 +74,24 @@ def geometric_ranges(
     return np.linalg.norm(p_site[of_meas] - anchors.p_site[anchor_idx], axis=1)
 
 
-def smooth_nlos(
-    meas: RangeMeasurements, anchors: Anchors, *, config: SmootherConfig = SmootherConfig(),
-    nlos: NlosConfig = NlosConfig(), fix: Fix | None = None,
-) -> NlosResult:
-    """The walk smoothed with its ranges' class posterior, by EM (see the module)."""
+def _prepare(meas: RangeMeasurements, anchors: Anchors, config: SmootherConfig, nlos: NlosConfig, fix: Fix | None
+             ) -> tuple[Fix, NDArray[np.bool_], RangeMeasurements, Hypotheses]:
+    """(the start fix, which ranges are at or after it, those ranges, their class hypotheses)."""
     if len(meas) == 0:
         raise InputError("no measurements to smooth")
     meas.check_anchors(anchors)
     if fix is None:
         fix = initial_fix(meas, anchors, height_m=FactorBuilder(anchors, config).height_at(float(meas.t_s[0])))
-    keep = meas.t_s >= fix.t_start_s
     used = from_fix(meas, fix)
-    hyp = Hypotheses.of(used, nlos)
+    return fix, meas.t_s >= fix.t_start_s, used, Hypotheses.of(used, nlos)
+
+
+def smooth_nlos(
+    meas: RangeMeasurements, anchors: Anchors, *, config: SmootherConfig = SmootherConfig(),
+    nlos: NlosConfig = NlosConfig(), fix: Fix | None = None,
+) -> NlosResult:
+    """The walk smoothed with its ranges' class posterior, by EM (see the module)."""
+    fix, keep, used, hyp = _prepare(meas, anchors, config, nlos, fix)
     gamma = link_posterior(used, hyp, None, nlos)
     # The solves before the last need not converge tightly: the next E-step moves the ranges anyway (a
     # generalised EM step); the last one is held to the caller's tolerance.
@@ -174,14 +179,7 @@ def smooth_nlos_fixed_lag(
     nlos: NlosConfig = NlosConfig(), fix: Fix | None = None,
 ) -> NlosFixedLagResult:
     """Replay a recorded walk through :class:`NlosFixedLag`, epoch by epoch, as live."""
-    if len(meas) == 0:
-        raise InputError("no measurements to smooth")
-    meas.check_anchors(anchors)
-    if fix is None:
-        fix = initial_fix(meas, anchors, height_m=FactorBuilder(anchors, config).height_at(float(meas.t_s[0])))
-    keep = meas.t_s >= fix.t_start_s
-    used = from_fix(meas, fix)
-    hyp = Hypotheses.of(used, nlos)
+    fix, keep, used, hyp = _prepare(meas, anchors, config, nlos, fix)
     epochs = group_epochs(used.t_s, used.anchor_idx, epoch_s=config.epoch_s)
     smoother = NlosFixedLag(anchors, config=config, nlos=nlos, fix=fix)
     n = len(epochs)

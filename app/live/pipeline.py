@@ -45,6 +45,18 @@ log = logging.getLogger(__name__)
 # -- correction ---------------------------------------------------------------------------------------------------
 
 
+
+def drain(q: queue.Queue) -> int:
+    """Empty ``q`` without processing it (a stopped worker's leftovers); how many items it held."""
+    n = 0
+    while True:
+        try:
+            q.get_nowait()
+        except queue.Empty:
+            return n
+        q.task_done()
+        n += 1
+
 class Corrector(Protocol):
     """Raw readings in, :class:`~calib.records.correction.Correction` (the type files and fusion use too) out. Inputs: (N,)
     anchor ids, and (N,) arrays of the measured quantities by name (:data:`calib.records.features.MEASURED`; powers in dBm,
@@ -471,14 +483,7 @@ class TagPipeline:
         self._stopping.set()
         if self._thread.is_alive():
             self._thread.join(timeout_s)
-        n_left = 0
-        while True:
-            try:
-                self.lines.get_nowait()
-            except queue.Empty:
-                break
-            self.lines.task_done()
-            n_left += 1
+        n_left = drain(self.lines)
         if n_left:
             with self._lock:
                 self._counts.unprocessed += n_left

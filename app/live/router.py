@@ -33,7 +33,7 @@ from typing import Callable
 import numpy as np
 
 from app.live._throttle import Throttle
-from app.live.pipeline import Corrector, PositionEstimate, Prepared, TagPipeline, _Secondary
+from app.live.pipeline import Corrector, PositionEstimate, Prepared, TagPipeline, _Secondary, drain
 from app.live.serial_reader import ReceivedLine
 from calib.io.protocol import BadLine, Banner, Reading, parse_line
 
@@ -224,14 +224,7 @@ class TagRouter:
         self._stopping.set()
         if self._thread.is_alive():
             self._thread.join(timeout_s)
-        n_left = 0
-        while True:
-            try:
-                self.lines.get_nowait()
-            except queue.Empty:
-                break
-            self.lines.task_done()
-            n_left += 1
+        n_left = drain(self.lines)
         if n_left:
             with self._lock:
                 self.unprocessed += n_left
