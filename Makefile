@@ -20,6 +20,7 @@ demo: install
 
 lint: install
 	$(VENV)/bin/ruff check app calib fusion models tests bench
+	$(VENV)/bin/mypy
 
 test: install lint
 	$(PY) -m pytest -q

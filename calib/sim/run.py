@@ -505,7 +505,7 @@ def _labels(sc: Scenario, ex: _Exchanges, links: _Links, ln: SerialLines, true_r
 
 
 def _label_table(sc: Scenario, cols: dict[str, object], ex: _Exchanges, mo: _Motion, w: NDArray[np.intp],
-                 exact_range: NDArray[np.float64], duration_s: float, seed: int, source: str) -> UwbTable:
+                 exact_range: NDArray[np.float64], *, duration_s: float, seed: int, source: str) -> UwbTable:
     anchor_ids = list(sc.anchors_m)
     if mo.placements is not None:
         k = len(mo.placements)
@@ -661,7 +661,7 @@ def _measure_run(pr: _Prepared, profile: RadioProfile, rig: RigProfile, *, sourc
     cols = _labels(pr.sc, ex, links, ln, true_range, t_dev_ms, pr.tag_ids, profile)
     w = np.flatnonzero(ln.written)
     labels = _label_table(pr.sc, cols, ex, pr.motion, w, np.linalg.norm(links.p_anc - p_true, axis=1),
-                          pr.duration_s, pr.seed, source)
+                          duration_s=pr.duration_s, seed=pr.seed, source=source)
     return _Measured(links, ln, labels, w, tape, rng_rig)
 
 
