@@ -83,8 +83,8 @@ def _read_table(path: Path, numeric: tuple[str, ...], verbatim: tuple[str, ...] 
         if times[k] < times[k - 1]:
             raise InputError("time goes backwards", path=path_s, line=records[k][0], column="Time")
     values = float_block(records, [header.index(n) for n in numeric], numeric, path=path_s)
-    cells = {n: [c[header.index(n)].strip() for _, c in records] for n in verbatim}
-    return _Table(times, values, cells, [line for line, _ in records])
+    kept = {n: [c[header.index(n)].strip() for _, c in records] for n in verbatim}
+    return _Table(times, values, kept, [line for line, _ in records])
 
 
 _ANCHOR_LAYOUT = "expected 'anchor<k>:' holding '- position:'/'- orientation:' items, each with 'data: [...]'"

@@ -208,8 +208,8 @@ def _sigint_deferred() -> Iterator[None]:
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    got: list[int] = []
-    before = {sig: signal.signal(sig, lambda signum, frame: got.append(signum))
+    got: list[signal.Signals] = []
+    before = {sig: signal.signal(sig, lambda signum, frame: got.append(signal.Signals(signum)))
               for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield

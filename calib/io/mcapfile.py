@@ -158,6 +158,7 @@ class McapTrajectoryWriter:
         self._pose_schema = self._register_pose_schema()
         self._channels: dict[str, int] = {}
         self._scene_written = False
+        self._closed = False
         self.messages = 0
         self._flush()
 
@@ -208,6 +209,8 @@ class McapTrajectoryWriter:
 
     def write(self, t_s: float, p_site: NDArray, cov_site: NDArray | None = None, tag: str = "") -> None:
         """One estimate: t_s host clock, s; p_site (3,) m; cov_site (3,) m^2 diagonal or None."""
+        if self._closed:
+            raise ValueError(f"{self.path}: write after close")
         t_ns = _ns(t_s)
         if not self._scene_written:
             self._write_scene(t_ns)
@@ -222,13 +225,13 @@ class McapTrajectoryWriter:
 
     def close(self) -> None:
         """The summary and footer (then, live, the file closed). Safe to call twice."""
-        if self._writer is None:
+        if self._closed:
             return
         if not self._scene_written:
             self._write_scene(0)
-        writer, self._writer = self._writer, None
+        self._closed = True  # before finishing: a failed finish is not tried again
         with output_errors(self.path):
-            writer.finish()
+            self._writer.finish()
             self._flush()
         if self._appender is not None:
             self._appender.close()

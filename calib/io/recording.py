@@ -14,6 +14,7 @@ import os
 import time
 from collections import Counter
 from dataclasses import dataclass, field
+from io import FileIO
 from pathlib import Path
 from types import TracebackType
 from typing import Iterator
@@ -222,8 +223,8 @@ class RecordingWriter:
             raise output_error(OSError(errno.EISDIR, "is a directory"), self.path)
         make_dirs(self.path.parent, shown=self.path)
         with output_errors(self.path):
-            self._appender = Appender(self.path) if retry else None
-            self._fh = None if retry else open(self.path, "ab", buffering=0)
+            # Exactly one of the two: the retrying appender, or the file written straight through.
+            self._sink: Appender | FileIO = Appender(self.path) if retry else open(self.path, "ab", buffering=0)
         self._fsync_interval_s = fsync_interval_s
         self._last_sync = time.monotonic()
         self._unsynced = False
@@ -234,10 +235,10 @@ class RecordingWriter:
         thread) at least once an interval, e.g. to keep the fsync off a latency-critical path."""
         # One write call per entry: a reader never sees half a prefix, and a kill -9 loses at most that entry.
         entry = f"{t_host_s:.6f} ".encode("ascii") + raw + b"\n"
-        if self._appender is not None:
-            self._appender.append(entry)
+        if isinstance(self._sink, Appender):
+            self._sink.append(entry)
         else:
-            self._fh.write(entry)
+            self._sink.write(entry)
         self.lines_written += 1
         self._unsynced = True
         if sync:
@@ -247,19 +248,20 @@ class RecordingWriter:
         """fsync what was written since the last sync once the interval has passed. A reader calls it while the
         port is quiet too, so the last lines before a pause reach the disk within the interval."""
         now = time.monotonic()
-        if self._appender is not None:
+        sink = self._sink
+        if isinstance(sink, Appender):
             # The port may stay quiet while the disk fills and frees: the unwritten lines go out from here too.
-            self._appender.retry()
+            sink.retry()
         if self._unsynced and now - self._last_sync >= self._fsync_interval_s:
-            if self._appender is not None:
+            if isinstance(sink, Appender):
                 self._unsynced = False
-                self._appender.sync()
+                sink.sync()
                 self._last_sync = now
                 return
             # Cleared before the fsync: an entry written meanwhile by another thread marks the file again.
             self._unsynced = False
             try:
-                os.fsync(self._fh.fileno())
+                os.fsync(sink.fileno())
             except OSError:
                 self._unsynced = True
                 raise
@@ -267,15 +269,16 @@ class RecordingWriter:
 
     def status(self) -> AppendStatus | None:
         """With ``retry``: what was written, failed, is pending or was lost; else None."""
-        return None if self._appender is None else self._appender.status()
+        return self._sink.status() if isinstance(self._sink, Appender) else None
 
     def close(self) -> None:
-        if self._appender is not None:
-            self._appender.close()
+        sink = self._sink
+        if isinstance(sink, Appender):
+            sink.close()
             return
-        if not self._fh.closed:
-            os.fsync(self._fh.fileno())
-            self._fh.close()
+        if not sink.closed:
+            os.fsync(sink.fileno())
+            sink.close()
 
     def __enter__(self) -> "RecordingWriter":
         return self

@@ -216,7 +216,7 @@ class _Columns:
         cols = {c: v for c, v in self.values.items() if c in self.present or c in _REQUIRED}
         if not any(self.values["tag"]):  # one tag, no id: no column, as `oluc import` writes a one-tag walk
             cols.pop("tag", None)
-        return UwbTable.from_arrays(source=source, **cols)
+        return UwbTable.from_arrays(extra=None, source=source, **cols)
 
 
 def read_bag_ranges(path: str | Path, mapping: FieldMap = FieldMap()) -> UwbTable:
@@ -287,20 +287,20 @@ def _iter_rosbags(path: Path, topics: tuple[str, ...]) -> Iterator[BagMessage]:
                 yield BagMessage(conn.topic, conn.msgtype, int(t_ns), reader.deserialize(raw, conn.msgtype))
     except InputError:
         raise
-    except (AnyReaderError, *_corrupt_errors()) as exc:
+    except _corrupt_errors(AnyReaderError) as exc:
         raise InputError(f"cannot read the bag: {_reason(exc)}", path=path) from None
 
 
-def _corrupt_errors() -> tuple[type[BaseException], ...]:
-    """What the readers raise on a cut or corrupt file, beside their own error classes: struct and value errors
-    from a record whose lengths lie, rosbags' serde and typesys errors from a message that is not its type."""
+def _corrupt_errors(*own: type[BaseException]) -> tuple[type[BaseException], ...]:
+    """What the readers raise on a cut or corrupt file, beside their own error classes ``own``: struct and value
+    errors from a record whose lengths lie, rosbags' serde and typesys errors from a message that is not its type."""
     from rosbags.rosbag1 import ReaderError as ReaderError1
     from rosbags.rosbag2 import ReaderError as ReaderError2
     from rosbags.serde import SerdeError
     from rosbags.typesys import TypesysError
 
-    return (ReaderError1, ReaderError2, SerdeError, TypesysError, struct.error, ValueError, KeyError, IndexError,
-            EOFError, UnicodeDecodeError)
+    return (*own, ReaderError1, ReaderError2, SerdeError, TypesysError, struct.error, ValueError, KeyError,
+            IndexError, EOFError, UnicodeDecodeError)
 
 
 
@@ -333,7 +333,7 @@ def _iter_mcap(path: Path, topics: tuple[str, ...]) -> Iterator[BagMessage]:
         raise
     except OSError as exc:
         raise InputError(f"cannot read: {exc.strerror}", path=path) from None
-    except (McapError, *_corrupt_errors()) as exc:
+    except _corrupt_errors(McapError) as exc:
         raise InputError(f"cannot read the MCAP file: {_reason(exc)}", path=path) from None
 
 

@@ -227,6 +227,7 @@ class _Reader:
         self.parts.append(_lists_to_columns(values, extras))
 
     def _last_row(self, cells: list[str], line: int):
+        assert self.header is not None  # rows are read only once the header is
         numeric_last = len(cells) <= self.ncol and COLUMNS.get(self.header[len(cells) - 1] if cells else "",
                                                                _NO_SPEC).kind == "float"
         why = cut_reason(cells, self.ncol, numeric_last)

@@ -187,19 +187,19 @@ class ConstantOffset:
         nlos: (N,) class to apply (0/1; from the truth or a classifier), or None for the class-pooled offset.
         per_anchor: use the anchor's own offset where training saw that anchor (in that class).
         """
-        anchor = [str(a) for a in anchor]
-        n = len(anchor)
+        names = [str(a) for a in anchor]
+        n = len(names)
         if nlos is None:
             if not per_anchor:
                 return np.full(n, self.global_m)
-            return np.array([self.anchor_m.get(a, self.global_m) for a in anchor], dtype=np.float64)
+            return np.array([self.anchor_m.get(a, self.global_m) for a in names], dtype=np.float64)
         out = np.empty(n)
         for name, c in _CLASS_CODES:
             base = self.class_m.get(name)
             base = self.global_m if base is None else base
             table = self.class_anchor_m.get(name, {})
             for i in np.flatnonzero(np.asarray(nlos) == c):
-                out[i] = table.get(anchor[i], base) if per_anchor else base
+                out[i] = table.get(names[i], base) if per_anchor else base
         return out
 
     def apply(self, anchor: NDArray, range_m: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -542,11 +542,11 @@ def label_measurements(
     t_measured = t_host - latency_s  # on the host clock
     alignment = None
     clock = options.clock
-    if clock is None and options.time_offset_s is None:
+    if clock is None and options.time_offset_s is not None:
+        clock = ClockModel(float(options.time_offset_s))
+    elif clock is None:
         alignment = _auto_alignment(uwb, rig, boxes, t_measured, max_gap_s=max_gap_s)
         clock = alignment.clock
-    elif clock is None:
-        clock = ClockModel(float(options.time_offset_s))
 
     t_mocap = clock.mocap_from_host(t_measured)
     true_m, valid = true_ranges(rig, t_mocap, uwb.tag, uwb.anchor, max_gap_s=max_gap_s)

@@ -8,7 +8,7 @@ as the strings read, so a read/write round trip keeps them.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Iterable, Literal, Mapping
+from typing import Any, Generic, Iterable, Literal, Mapping, TypeVar, overload
 
 import numpy as np
 from numpy.typing import NDArray
@@ -60,6 +60,7 @@ def _empty(kind: ColumnKind, n: int) -> NDArray:
 
 def _coerce(name: str, values: Iterable | NDArray, n: int | None) -> NDArray:
     kind = COLUMNS[name].kind
+    arr: NDArray
     if kind == "float":
         arr = np.asarray(values, dtype=np.float64).reshape(-1)
     elif kind == "label":
@@ -71,6 +72,24 @@ def _coerce(name: str, values: Iterable | NDArray, n: int | None) -> NDArray:
     if n is not None and arr.shape[0] != n:
         raise ValueError(f"column '{name}' has {arr.shape[0]} values, expected {n}")
     return arr
+
+
+_ScalarT = TypeVar("_ScalarT", bound=np.generic)
+
+
+class _Column(Generic[_ScalarT]):
+    """A typed read-only accessor of a table's known column (see :meth:`UwbTable.get`)."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+
+    @overload
+    def __get__(self, table: None, owner: type | None = None) -> "_Column[_ScalarT]": ...
+    @overload
+    def __get__(self, table: "UwbTable", owner: type | None = None) -> NDArray[_ScalarT]: ...
+
+    def __get__(self, table: "UwbTable | None", owner: type | None = None) -> "NDArray[_ScalarT] | _Column[_ScalarT]":
+        return self if table is None else table.get(self.name)
 
 
 @dataclass(frozen=True, eq=False)
@@ -149,54 +168,22 @@ class UwbTable:
         return _empty(COLUMNS[name].kind, len(self))
 
     # Typed accessors: units in the names, shapes (N,).
-    @property
-    def t_s(self) -> NDArray[np.float64]:
-        return self.get("t")
-
-    @property
-    def t_dev_ms(self) -> NDArray[np.float64]:
-        return self.get("t_dev_ms")
-
-    @property
-    def anchor(self) -> NDArray:
-        return self.columns["anchor"]
-
-    @property
-    def tag(self) -> NDArray:
-        return self.get("tag")
-
-    @property
-    def range_m(self) -> NDArray[np.float64]:
-        return self.columns["range_m"]
-
-    @property
-    def rss_dbm(self) -> NDArray[np.float64]:
-        return self.get("rss_dbm")
-
-    @property
-    def fppl_dbm(self) -> NDArray[np.float64]:
-        return self.get("fppl_dbm")
-
-    @property
-    def pm_db(self) -> NDArray[np.float64]:
-        return self.get("pm_db")
-
-    @property
-    def true_range_m(self) -> NDArray[np.float64]:
-        return self.get("true_range_m")
+    t_s = _Column[np.float64]("t")
+    t_dev_ms = _Column[np.float64]("t_dev_ms")
+    anchor = _Column[Any]("anchor")
+    tag = _Column[Any]("tag")
+    range_m = _Column[np.float64]("range_m")
+    rss_dbm = _Column[np.float64]("rss_dbm")
+    fppl_dbm = _Column[np.float64]("fppl_dbm")
+    pm_db = _Column[np.float64]("pm_db")
+    true_range_m = _Column[np.float64]("true_range_m")
+    nlos = _Column[np.int8]("nlos")
+    group = _Column[Any]("group")
 
     @property
     def bias_m(self) -> NDArray[np.float64]:
         """Raw range minus true range (NaN where unlabelled)."""
         return self.range_m - self.true_range_m
-
-    @property
-    def nlos(self) -> NDArray[np.int8]:
-        return self.get("nlos")
-
-    @property
-    def group(self) -> NDArray:
-        return self.get("group")
 
     def link_ids(self) -> NDArray:
         """Grouping key for grouped splits: ``group`` where given, else ``tag|anchor`` (BRIEF sec. 4)."""

@@ -94,7 +94,7 @@ def rotate(q_xyzw: NDArray, v: NDArray, *, inverse: bool = False) -> NDArray:
 
 
 def check_unit_quaternions(
-    q_xyzw: NDArray[np.float64], *, path: str | Path, lines: Sequence[int], column: str
+    q_xyzw: NDArray[np.float64], *, path: str | Path, lines: Sequence[int] | NDArray[np.integer], column: str
 ) -> NDArray[np.float64]:
     """The norms (N,) of quaternions read from a file; InputError naming the line of the first that is not unit."""
     norm = np.linalg.norm(np.asarray(q_xyzw, dtype=np.float64).reshape(-1, 4), axis=1)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
 MIN_SPEED_MPS = 0.5
@@ -61,13 +61,21 @@ class Walk:
         return np.concatenate([v, v[-1:]])
 
 
+@dataclass(frozen=True, eq=False)
+class TagWalk(Walk):
+    """A walk with the tag in hand: its antenna's track, p_tag_site and r_tag_site, is always there."""
+
+    p_tag_site: NDArray[np.float64]
+    r_tag_site: NDArray[np.float64]
+
+
 def path_length_m(path_xy: NDArray[np.float64]) -> float:
     """Length of a sampled path (M, 2), m."""
     return float(np.linalg.norm(np.diff(np.asarray(path_xy, dtype=np.float64), axis=0), axis=1).sum())
 
 
 def rounded_polygon(
-    vertices: Sequence[Sequence[float]], *, radius_m: float, closed: bool = True
+    vertices: ArrayLike, *, radius_m: float, closed: bool = True
 ) -> NDArray[np.float64]:
     """A polyline through ``vertices`` (M, 2) with every corner rounded by a circular arc (radius at most
     ``radius_m``, less where the legs are short), densely sampled. A closed one starts on the leg from the first
@@ -352,7 +360,7 @@ def rotation_zyx(
     return Rotation.from_euler("ZYX", angles).as_matrix().reshape(-1, 3, 3)
 
 
-def _with_tag(walk: Walk, s_t: NDArray[np.float64], style: WalkStyle, rng: np.random.Generator) -> Walk:
+def _with_tag(walk: Walk, s_t: NDArray[np.float64], style: WalkStyle, rng: np.random.Generator) -> TagWalk:
     t = walk.t_s
     fwd = style.hand_forward_m + style.wave_m[0] * _waves(rng, t, style.wave_hz)
     left = -style.hand_right_m + style.wave_m[1] * _waves(rng, t, style.wave_hz)
@@ -367,7 +375,7 @@ def _with_tag(walk: Walk, s_t: NDArray[np.float64], style: WalkStyle, rng: np.ra
     yaw = walk.heading_rad + np.radians(style.yaw_deg) * _waves(rng, t, style.wave_hz)
     pitch = np.radians(style.tilt_deg) * _waves(rng, t, style.wave_hz)
     roll = np.radians(style.tilt_deg) * _waves(rng, t, style.wave_hz)
-    return Walk(t, walk.p_body_site, walk.heading_rad, p_tag, rotation_zyx(yaw, pitch, roll))
+    return TagWalk(t, walk.p_body_site, walk.heading_rad, p_tag, rotation_zyx(yaw, pitch, roll))
 
 
 def stand_still(

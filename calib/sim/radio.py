@@ -173,16 +173,12 @@ class RadioProfile:
     def noiseless(self) -> "RadioProfile":
         """The same radio with every noise and every bias off: the range it reports is the true range."""
         return dataclasses.replace(
-            self, level_bias=False, geometric_delay=False, sensitivity_fppl_dbm=-1e9, **dict.fromkeys(_NOISES, 0.0),
+            self, level_bias=False, geometric_delay=False, sensitivity_fppl_dbm=-1e9, shadowing_std_db=0.0,
+            multipath_gain_log_sd=0.0, rss_noise_db=0.0, fppl_noise_db=0.0, antenna_delay_offset_m=0.0,
+            fp_ratio_bias_m_per_db=0.0, ground_bias_m=0.0, multipath_bias_std_m=0.0, late_at_10db_m=0.0,
+            late_jitter_log_sd=0.0, range_noise_m=0.0, outlier_prob=0.0, dropout_prob=0.0, range_resolution_m=0.0,
+            rxpacc_log_sd=0.0,
         )
-
-
-# What noiseless() turns off: every noise sd, bias and probability of the profile.
-_NOISES = (
-    "shadowing_std_db", "multipath_gain_log_sd", "rss_noise_db", "fppl_noise_db", "antenna_delay_offset_m",
-    "fp_ratio_bias_m_per_db", "ground_bias_m", "multipath_bias_std_m", "late_at_10db_m", "late_jitter_log_sd",
-    "range_noise_m", "outlier_prob", "dropout_prob", "range_resolution_m", "rxpacc_log_sd",
-)
 
 
 DEFAULT_PROFILE = RadioProfile()

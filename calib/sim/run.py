@@ -38,6 +38,7 @@ from calib.records.measurement import UwbTable
 from calib.sim.fields import make_field
 from calib.sim.geometry import blockage
 from calib.sim.motion import (
+    TagWalk,
     Walk,
     WalkStyle,
     aisle_waypoints,
@@ -143,12 +144,12 @@ def _nearest(t_query: NDArray[np.float64], t: NDArray[np.float64]) -> NDArray[np
 
 
 def _stationary_walk(sc: Scenario, duration_s: float, rate_hz: float, rng: np.random.Generator
-                     ) -> tuple[Walk, NDArray[np.float64], list[tuple[float, float]]]:
+                     ) -> tuple[TagWalk, NDArray[np.float64], list[tuple[float, float]]]:
     """A tripod at K placements: the walk (tag only), the placements (K, 3), and the logged windows."""
     k = sc.stationary_points
     x0, x1, y0, y1 = sc.area_xy
     anchors = np.array(list(sc.anchors_m.values()))
-    pts = []
+    pts: list[NDArray[np.float64]] = []
     while len(pts) < k:
         p = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1), rng.uniform(1.0, 1.5)])
         if np.min(np.linalg.norm(anchors[:, :2] - p[:2], axis=1)) >= 1.0:
@@ -158,7 +159,7 @@ def _stationary_walk(sc: Scenario, duration_s: float, rate_hz: float, rng: np.ra
     n = int(round(duration_s * rate_hz)) + 1
     t = np.arange(n) / rate_hz
     idx = np.minimum((t / (duration_s / k)).astype(int), k - 1)
-    walk = Walk(t, np.full((n, 3), np.nan), np.zeros(n), placements[idx],
+    walk = TagWalk(t, np.full((n, 3), np.nan), np.zeros(n), placements[idx],
                 rotation_zyx(yaw[idx], np.zeros(n), np.zeros(n)))
     dwell = duration_s / k
     # The operator pauses the log while moving the tripod and stepping away.
@@ -275,27 +276,31 @@ class _Motion:
     """Who moves: ``walks`` one per tag (the tag carriers), ``others`` everyone else; the tripod placements (K, 3)
     of a stationary set, and the windows the log runs in (mocap clock)."""
 
-    walks: list[Walk]
+    walks: list[TagWalk]
     others: list[Walk]
     placements: NDArray[np.float64] | None
     windows: list[tuple[float, float]]
 
 
-def _tag_walk(sc: Scenario, duration_s: float, rate: float, rng: np.random.Generator) -> Walk:
+def _tag_walk(sc: Scenario, duration_s: float, rate: float, rng: np.random.Generator) -> TagWalk:
     """One tag carrier's walk of a moving scenario."""
+    style, closed = sc.style, False
     if sc.walk == "random":
         path = random_waypoints(rng, area_xy=sc.area_xy, length_m=duration_s * 1.6 + 20.0)
-        return walk_path(path, duration_s=duration_s, rate_hz=rate, style=sc.style, rng=rng, closed=False)
-    if sc.walk == "aisles":
+    elif sc.walk == "aisles":
         # Each person at their own pace, starting after their own pause.
         style = dataclasses.replace(sc.style, speed_mps=float(rng.uniform(0.85, 1.15)),
                                     stand_s=float(rng.uniform(1.0, min(10.0, duration_s / 8.0))))
         xs, ys = sc.aisles_xy
         path = aisle_waypoints(rng, xs, ys, length_m=duration_s * 1.6 + 20.0)
-        return walk_path(path, duration_s=duration_s, rate_hz=rate, style=style, rng=rng, closed=False)
-    if sc.path_xy is not None:
-        return walk_path(sc.path_xy, duration_s=duration_s, rate_hz=rate, style=sc.style, rng=rng, closed=True)
-    raise ValueError(f"scenario {sc.name!r} walks a path but defines none")
+    elif sc.path_xy is not None:
+        path, closed = sc.path_xy, True
+    else:
+        raise ValueError(f"scenario {sc.name!r} walks a path but defines none")
+    walk = walk_path(path, duration_s=duration_s, rate_hz=rate, style=style, rng=rng, closed=closed)
+    if not isinstance(walk, TagWalk):
+        raise ValueError("the walker carries no tag")
+    return walk
 
 
 def _motion(sc: Scenario, duration_s: float, n_tags: int, rate: float, rng_motion: np.random.Generator,
@@ -309,8 +314,6 @@ def _motion(sc: Scenario, duration_s: float, n_tags: int, rate: float, rng_motio
     else:
         walks = [_tag_walk(sc, duration_s, rate, rng_motion) for _ in range(n_tags)]
     others = _people(sc, duration_s, rng_people)
-    if any(w.p_tag_site is None or w.r_tag_site is None for w in walks):
-        raise ValueError("the walker carries no tag")
     return _Motion(walks, others, placements, windows)
 
 
@@ -357,7 +360,7 @@ def _schedule(duration_s: float, windows: list[tuple[float, float]], n_tags: int
     return _Exchanges((k // n_anc) % n_tags, k % n_anc, latency, t_host, tau, tau - latency)
 
 
-def _per_tag_rows(ex: _Exchanges, walks: list[Walk], attr: str) -> NDArray[np.float64]:
+def _per_tag_rows(ex: _Exchanges, walks: list[TagWalk], attr: str) -> NDArray[np.float64]:
     """A walk's (F, 3) samples at each exchange's instant, linearly interpolated, from the walk of its tag."""
     out = np.empty((len(ex), 3))
     for k, w in enumerate(walks):
@@ -366,7 +369,7 @@ def _per_tag_rows(ex: _Exchanges, walks: list[Walk], attr: str) -> NDArray[np.fl
     return out
 
 
-def _tag_rotations(ex: _Exchanges, walks: list[Walk]) -> NDArray[np.float64]:
+def _tag_rotations(ex: _Exchanges, walks: list[TagWalk]) -> NDArray[np.float64]:
     out = np.empty((len(ex), 3, 3))
     for k, w in enumerate(walks):
         sel = ex.tag_idx == k
@@ -475,12 +478,12 @@ def _labelled_positions(mo: _Motion, ex: _Exchanges, duration_s: float, rig: Rig
 
 
 def _labels(sc: Scenario, ex: _Exchanges, links: _Links, ln: SerialLines, true_range: NDArray[np.float64],
-            t_dev_ms: NDArray[np.float64], tag_ids: list[str], profile: RadioProfile) -> dict[str, object]:
+            t_dev_ms: NDArray[np.float64], tag_ids: list[str], profile: RadioProfile) -> dict[str, NDArray]:
     """Labels: exactly what a reader parses from the log, plus the truth."""
     anchor_ids = list(sc.anchors_m)
     w = np.flatnonzero(ln.written)
     radio = links.radio
-    cols: dict[str, object] = dict(
+    cols: dict[str, NDArray] = dict(
         t=np.array([float(f"{v:.6f}") for v in ex.t_host_s[w].tolist()]),
         anchor=np.array([anchor_ids[j] for j in ex.anchor_idx[w]], dtype=object),
         range_m=np.array([float(s) for s in ln.range_txt]),
@@ -504,7 +507,7 @@ def _labels(sc: Scenario, ex: _Exchanges, links: _Links, ln: SerialLines, true_r
     return cols
 
 
-def _label_table(sc: Scenario, cols: dict[str, object], ex: _Exchanges, mo: _Motion, w: NDArray[np.intp],
+def _label_table(sc: Scenario, cols: dict[str, NDArray], ex: _Exchanges, mo: _Motion, w: NDArray[np.intp],
                  exact_range: NDArray[np.float64], *, duration_s: float, seed: int, source: str) -> UwbTable:
     anchor_ids = list(sc.anchors_m)
     if mo.placements is not None:
@@ -545,12 +548,13 @@ def _site(sc: Scenario, mo: _Motion, tape: NDArray[np.float64] | None, clock: Cl
         obstacles["boxes"] = [b.to_toml() for b in sc.boxes]
     if sc.bystanders or sc.standing_people_xy or len(tag_ids) > 1:
         # People move: a geometry labeller reading the site cannot use them (calib.labelling.labels skips "people").
-        obstacles["people"] = {
+        people: dict[str, object] = {
             "walking": sc.bystanders,
             "standing_xy": [[float(x), float(y)] for x, y in sc.standing_people_xy],
         }
         if len(tag_ids) > 1:
-            obstacles["people"]["tag_carriers"] = len(tag_ids)
+            people["tag_carriers"] = len(tag_ids)
+        obstacles["people"] = people
     extra_tables: dict[str, object] = {}
     if sc.mocap:
         extra_tables["mocap"] = {
@@ -573,7 +577,7 @@ def _site(sc: Scenario, mo: _Motion, tape: NDArray[np.float64] | None, clock: Cl
     )
 
 
-def _write_mocap(sc: Scenario, walk: Walk, path: Path, *, seed: int, rig: RigProfile, rng: np.random.Generator
+def _write_mocap(sc: Scenario, walk: TagWalk, path: Path, *, seed: int, rig: RigProfile, rng: np.random.Generator
                  ) -> None:
     rate = rig.mocap_rate_hz
     anchor_ids = list(sc.anchors_m)

@@ -101,6 +101,6 @@ def test_without_retry_a_write_error_still_raises(tmp_path):
         def write(self, _):
             raise OSError(errno.ENOSPC, "No space left on device")
 
-    rec._fh = Full()
+    rec._sink = Full()
     with pytest.raises(OSError, match="space"):
         rec.write(1.0, b"x")
