@@ -24,6 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib.errors import InputError
+from calib.records.measurement import UwbTable, concat
 from calib.sim.radio import DEFAULT_PROFILE, Blockage, FieldValues, LinkGeometry, RadioProfile, measure
 
 log = logging.getLogger(__name__)
@@ -46,21 +47,16 @@ DEFAULT_HALL = HallObstacles()
 
 @dataclass(frozen=True, eq=False)
 class StaticLinks:
-    """Labelled static measurements, (N,) each: bias_m = estimated - true range, rss_dbm, fppl_dbm, nlos (bool),
-    the link's true range_m, heights z_tag_m and z_anchor_m (NaN where unknown) and a link id."""
+    """Labelled static measurements: the table (range, true range, RSS, FPPL, label, the link id as its group) and
+    the antenna heights z_tag_m and z_anchor_m (N,) of each row (NaN where unknown)."""
 
-    bias_m: NDArray[np.float64]
-    rss_dbm: NDArray[np.float64]
-    fppl_dbm: NDArray[np.float64]
-    nlos: NDArray[np.bool_]
-    range_m: NDArray[np.float64]
+    table: UwbTable
     z_tag_m: NDArray[np.float64]
     z_anchor_m: NDArray[np.float64]
-    link: NDArray
 
     @property
-    def pm_db(self) -> NDArray[np.float64]:
-        return self.rss_dbm - self.fppl_dbm
+    def nlos(self) -> NDArray[np.bool_]:
+        return self.table.nlos == 1
 
 
 def iiot19_links(folder: str | Path) -> StaticLinks:
@@ -72,14 +68,9 @@ def iiot19_links(folder: str | Path) -> StaticLinks:
     site = read_iiot19_site(subset_paths(Path(folder), "iiot19")[1])
     location = table.extra["location"]
     return StaticLinks(
-        table.bias_m,
-        table.rss_dbm,
-        table.fppl_dbm,
-        table.nlos == 1,
-        table.true_range_m,
+        table,
         np.array([site.points[loc][2] for loc in location]),
         np.array([site.anchors[a][2] for a in table.anchor]),
-        table.group,
     )
 
 
@@ -96,9 +87,10 @@ def simulate_links(
     and so are the model's gross outliers: IIoT19 holds none (its LoS biases stay within 0.44 m), so the published
     set was screened, and their rate is an assumption of the profile, not something IIoT19 can calibrate."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, 19]))
-    ids, first, inverse = np.unique(links.link.astype(str), return_index=True, return_inverse=True)
+    true_range_m = links.table.true_range_m
+    ids, first, inverse = np.unique(links.table.group.astype(str), return_index=True, return_inverse=True)
     k = len(ids)
-    d = links.range_m[first]
+    d = true_range_m[first]
     zt = np.where(np.isfinite(links.z_tag_m[first]), links.z_tag_m[first], default_z_tag_m)
     za = np.where(np.isfinite(links.z_anchor_m[first]), links.z_anchor_m[first], default_z_anchor_m)
     dz = np.clip(za - zt, -d, d)
@@ -115,7 +107,7 @@ def simulate_links(
     a_fp = np.where(nlos_link, rng.gamma(hall.fp_loss_shape, hall.fp_loss_scale_db, k), 0.0)
 
     geom = LinkGeometry(
-        range_m=links.range_m.copy(),
+        range_m=true_range_m.copy(),
         u_tag_body=to_body(u_site, yaw_tag)[inverse],
         u_anchor_body=to_body(-u_site, yaw_anchor)[inverse],
         h_tag_m=zt[inverse],
@@ -126,16 +118,12 @@ def simulate_links(
     fields = FieldValues(*(z[inverse] for z in z_fields))
     out = measure(profile, geom, block, fields, rng)
     keep = out.received & ~out.outlier
-    return StaticLinks(
-        (out.range_m - links.range_m)[keep],
-        out.rss_dbm[keep],
-        out.fppl_dbm[keep],
-        links.nlos[keep],
-        links.range_m[keep],
-        geom.h_tag_m[keep],
-        geom.h_anchor_m[keep],
-        links.link[keep],
+    real = links.table.select(keep)
+    table = UwbTable.from_arrays(
+        anchor=real.anchor, range_m=out.range_m[keep], true_range_m=real.true_range_m, rss_dbm=out.rss_dbm[keep],
+        fppl_dbm=out.fppl_dbm[keep], nlos=real.nlos, group=real.group, source=f"simulated seed {seed}",
     )
+    return StaticLinks(table, geom.h_tag_m[keep], geom.h_anchor_m[keep])
 
 
 def simulate_pooled(
@@ -148,15 +136,15 @@ def simulate_pooled(
     """:func:`simulate_links` over several seeds, stacked: 74 LoS links are too few for one draw of the per-link
     unknowns (headings, fields, blocker loss) to pin a statistic down."""
     runs = [simulate_links(links, profile=profile, hall=hall, seed=s) for s in seeds]
-    return StaticLinks(*(np.concatenate([getattr(r, f) for r in runs]) for f in (
-        "bias_m", "rss_dbm", "fppl_dbm", "nlos", "range_m", "z_tag_m", "z_anchor_m", "link")))
+    return StaticLinks(concat(r.table for r in runs), np.concatenate([r.z_tag_m for r in runs]),
+                       np.concatenate([r.z_anchor_m for r in runs]))
 
 
 def class_stats(data: StaticLinks) -> dict[str, dict[str, float]]:
     """Per class ("los", "nlos"): n, bias mean and RMSE (m), and PM quantiles (dB, keys pm_q05 ...)."""
     out: dict[str, dict[str, float]] = {}
     for name, mask in (("los", ~data.nlos), ("nlos", data.nlos)):
-        b, pm = data.bias_m[mask], data.pm_db[mask]
+        b, pm = data.table.bias_m[mask], data.table.pm_db[mask]
         row: dict[str, float] = {"n": float(mask.sum())}
         row["bias_mean_m"] = float(b.mean()) if len(b) else math.nan
         row["bias_rmse_m"] = float(np.sqrt(np.mean(b * b))) if len(b) else math.nan
@@ -165,7 +153,7 @@ def class_stats(data: StaticLinks) -> dict[str, dict[str, float]]:
         for q in BIAS_QUANTILES:
             row[f"bias_q{round(q * 100):02d}"] = float(np.quantile(b, q)) if len(b) else math.nan
         row["corr_bias_pm"] = float(np.corrcoef(b, pm)[0, 1]) if len(b) > 2 else math.nan
-        for col, values in (("rss", data.rss_dbm[mask]), ("fppl", data.fppl_dbm[mask])):
+        for col, values in (("rss", data.table.rss_dbm[mask]), ("fppl", data.table.fppl_dbm[mask])):
             for q in LEVEL_QUANTILES:
                 row[f"{col}_q{round(q * 100):02d}"] = float(np.quantile(values, q)) if len(values) else math.nan
         out[name] = row

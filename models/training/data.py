@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Sequence
 
@@ -57,16 +57,21 @@ MIN_CLASS_ROWS = 10
 
 @dataclass(frozen=True)
 class Labelled:
-    """Rows usable for training: every feature, the label and the truth present. Arrays (N,) or (N, F)."""
+    """Rows usable for training: every feature, the label and the truth present. Arrays (N,) or (N, F); the
+    label, the ranges and the bias are the table's own columns."""
 
     table: UwbTable
     features: tuple[str, ...]
     x: NDArray[np.float64]
-    nlos: NDArray[np.int8]
-    bias_m: NDArray[np.float64]
-    range_m: NDArray[np.float64]
-    true_range_m: NDArray[np.float64]
     n_dropped: int
+    nlos: NDArray[np.int8] = field(init=False)
+    bias_m: NDArray[np.float64] = field(init=False)
+    range_m: NDArray[np.float64] = field(init=False)
+    true_range_m: NDArray[np.float64] = field(init=False)
+
+    def __post_init__(self) -> None:
+        for name in ("nlos", "bias_m", "range_m", "true_range_m"):
+            object.__setattr__(self, name, getattr(self.table, name))  # frozen: set once, here
 
     @cached_property
     def fault(self) -> NDArray[np.bool_]:
@@ -85,7 +90,7 @@ class Labelled:
             log.warning("%s: %d of %d row(s) lack a label, the truth or a feature: not used for training",
                         table.source or "data", n_drop, len(table))
         t = table.select(ok)
-        lab = cls(t, feats, x[ok], t.nlos, t.bias_m, t.range_m, t.true_range_m, n_drop)
+        lab = cls(t, feats, x[ok], n_drop)
         counts = {c: int(np.sum(lab.nlos == c)) for c in CLASSES}
         if all(n < MIN_CLASS_ROWS for n in counts.values()):
             raise InputError(f"training the cascade needs at least {MIN_CLASS_ROWS} labelled rows of a class; the "
@@ -103,8 +108,7 @@ class Labelled:
         return tuple(c for c in CLASSES if int(np.sum(self.nlos == c)) >= MIN_CLASS_ROWS)
 
     def select(self, mask: NDArray) -> "Labelled":
-        return Labelled(self.table.select(mask), self.features, self.x[mask], self.nlos[mask], self.bias_m[mask],
-                        self.range_m[mask], self.true_range_m[mask], 0)
+        return Labelled(self.table.select(mask), self.features, self.x[mask], 0)
 
     def sha256(self) -> str:
         """Hash of what training saw: feature names and values, labels, truth and groups."""

@@ -5,11 +5,9 @@ from __future__ import annotations
 from collections import Counter
 
 import numpy as np
-import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from calib.errors import InputError
 from calib.io.linescan import scan_block
 from calib.io.protocol import readings_to_columns, with_checksum
 from calib.io.recording import CUT_REASON, iter_recording, parse_recorded, scan_recording
@@ -153,16 +151,6 @@ def test_a_cut_last_entry_is_a_bad_line_not_a_short_reading(tmp_path):
     assert table.range_m.tolist() == [1.25]
     assert stats.bad == Counter({CUT_REASON: 1})
     assert [e.raw for e in iter_recording(path)][-1] == b"R,2,A1,4."  # the bytes themselves are kept
-
-
-@pytest.mark.parametrize(("data", "line"), [(b"1.0 ok\nnotime\n", 2), (b"2.0 a\n1.0 b\n", 2), (b"1 a\n\n", 2),
-                                            (b"1.0 a\n2.0 b\n1.5 c", 3), (b"nan x\n", 1)])
-def test_bad_prefix_is_the_exact_error(tmp_path, data, line):
-    path = tmp_path / "r.log"
-    path.write_bytes(data)
-    with pytest.raises(InputError) as exc:
-        scan_recording(path)
-    assert exc.value.line == line and exc.value.column == "t"
 
 
 def test_empty_block_and_empty_file(tmp_path):

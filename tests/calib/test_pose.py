@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+from refusal_support import refusal
 
 from calib.errors import InputError
 from calib.records.pose import POSE_COLUMNS, PoseTrack, read_pose_csv, write_pose_csv
@@ -83,29 +84,38 @@ def test_shapes_are_checked():
 
 
 GOOD = "t,x,y,z,qx,qy,qz,qw\n0.0,1,2,3,0,0,0,1\n0.1,1,2,3,0,0,0,1\n"
+# The next row, good as it stands: each case spoils one of its cells.
+NEXT = {"t": "0.2", "x": "1", "y": "2", "z": "3", "qx": "0", "qy": "0", "qz": "0", "qw": "1"}
 
 
-@pytest.mark.parametrize(
-    ("text", "line", "column", "reason"),
-    [
-        ("t,x,y,z,qx,qy,qz\n0,1,2,3,0,0,0\n", 1, "qw", "missing"),
-        (GOOD + "0.2,1,abc,3,0,0,0,1\n", 4, "y", "not a number"),
-        (GOOD + "0.2,1,2,nan,0,0,0,1\n", 4, "z", "finite"),
-        (GOOD + "0.2,1,2,3,0,0,,1\n", 4, "qz", "empty"),
-        (GOOD + "0.05,1,2,3,0,0,0,1\n", 4, "t", "backwards"),
-        (GOOD + "0.2,1,2,3,0,0,0,2\n", 4, "qw", "norm"),
-        (GOOD + "0.2,1,2,3,0,0,0\n", 4, None, "fields"),
-        (GOOD + "\n0.2,1,2,3,0,0,0,1\n", 4, None, "blank"),
-    ],
-)
-def test_bad_input_names_file_line_and_column(tmp_path, text, line, column, reason):
-    path = tmp_path / "bad.pose.csv"
+def _refused_at(path, text: str, match: str) -> tuple:
     path.write_text(text)
-    with pytest.raises(InputError, match=reason) as info:
-        read_pose_csv(path)
-    assert info.value.path == str(path)
-    assert info.value.line == line
-    assert info.value.column == column
+    return refusal(read_pose_csv, path, match=match)
+
+
+# The cell spoiled, by column: the value written there and the reason the reader gives.
+SPOILED = {
+    "y": ("abc", "not a number"),
+    "z": ("nan", "finite"),
+    "qz": ("", "empty"),
+    "t": ("0.05", "backwards"),
+    "qw": ("2", "norm"),
+}
+
+
+@pytest.mark.parametrize("column", SPOILED)
+def test_a_bad_cell_names_file_line_and_column(tmp_path, column):
+    path = tmp_path / "bad.pose.csv"
+    value, reason = SPOILED[column]
+    row = ",".join(value if c == column else v for c, v in NEXT.items())
+    assert _refused_at(path, GOOD + row + "\n", reason) == (str(path), 4, column)
+
+
+def test_a_missing_column_a_short_row_and_a_blank_line_name_file_and_line(tmp_path):
+    path = tmp_path / "bad.pose.csv"
+    assert _refused_at(path, "t,x,y,z,qx,qy,qz\n0,1,2,3,0,0,0\n", "missing") == (str(path), 1, "qw")
+    assert _refused_at(path, GOOD + "0.2,1,2,3,0,0,0\n", "fields") == (str(path), 4, None)
+    assert _refused_at(path, GOOD + "\n0.2,1,2,3,0,0,0,1\n", "blank") == (str(path), 4, None)
 
 
 def test_a_corrupted_copy_of_a_written_track_is_refused_at_its_line(tmp_path):

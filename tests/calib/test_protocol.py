@@ -44,46 +44,39 @@ def test_arduino_dw1000_ranging_output_with_and_without_fp_power():
     assert r2.fppl_dbm == -85.0
 
 
-@pytest.mark.parametrize(
-    ("raw", "reason"),
-    [
-        (b"", "empty"),
-        (b"\r\n", "empty"),
-        (b"hello, world", "format"),
-        (b"R,1,A1,3.2,-80", "format"),
-        (b"R,1,A1,abc,-80,-81", "number"),
-        (b"R,1,A1,nan,-80,-81", "number"),
-        (b"D,1,A1,3,1,1,1,1,1,32", "number"),
-        (b"\xff\xfe\x00garbage", "format"),
-        (b"R,1,,3.2,-80,-81", "format"),
-        (b"from: zz\t Range: 1 m", "format"),
-    ],
-)
-def test_garbage_raises_badline_with_reason(raw, reason):
-    with pytest.raises(BadLine) as exc:
-        parse_line(raw)
-    assert exc.value.reason == reason
+# Lines that are not readings: the reason a reader counts them under.
+GARBAGE = [
+    (b"", "empty"),
+    (b"\r\n", "empty"),
+    (b"hello, world", "format"),
+    (b"R,1,A1,3.2,-80", "format"),
+    (b"R,1,A1,abc,-80,-81", "number"),
+    (b"R,1,A1,nan,-80,-81", "number"),
+    (b"D,1,A1,3,1,1,1,1,1,32", "number"),
+    (b"\xff\xfe\x00garbage", "format"),
+    (b"R,1,,3.2,-80,-81", "format"),
+    (b"from: zz\t Range: 1 m", "format"),
+]
+# Values a DW1000 cannot report: bad lines too, with the rule they break.
+IMPOSSIBLE = [
+    (b"R,1,A1,1e300,-80,-81", "range_m out of [-1, 1000] m"),
+    (b"R,1,A1,1000.5,-80,-81", "range_m out of [-1, 1000] m"),
+    (b"R,1,A1,-1.01,-80,-81", "range_m out of [-1, 1000] m"),
+    (b"R,1,A1,3.2,12,-81", "rss_dbm out of [-150, 0] dBm"),
+    (b"R,1,A1,3.2,-80,-151", "fppl_dbm out of [-150, 0] dBm"),
+    (b"R,1,A1,3.2,-80,1e300", "fppl_dbm out of [-150, 0] dBm"),
+    (b"D,1,A1,1e300,8000,9000,7000,6000,1000,64", "range_m out of [-1, 1000] m"),
+    (b"D,1,A1,3.0,8000,9000,7000,6000,0,64", "rxpacc below 1"),
+    (b"D,1,A1,3.0,8000,9000,7000,6000,-5,64", "rxpacc below 1"),
+    (b"D,1,A1,3.0,8000,-9000,7000,6000,1000,64", "register below 0"),
+    (b"D,1,A1,3.0,8000,9000,7000,1e9,1,16", "rss_dbm out of [-150, 0] dBm"),
+    (b"from: 1A2B\t Range: 1e300 m\t RX power: -80.12 dBm", "range_m out of [-1, 1000] m"),
+    (b"from: 1A2B\t Range: 3 m\t RX power: -80.12 dBm\t FP power: 5 dBm", "fppl_dbm out of [-150, 0] dBm"),
+]
 
 
-@pytest.mark.parametrize(
-    ("raw", "reason"),
-    [
-        (b"R,1,A1,1e300,-80,-81", "range_m out of [-1, 1000] m"),
-        (b"R,1,A1,1000.5,-80,-81", "range_m out of [-1, 1000] m"),
-        (b"R,1,A1,-1.01,-80,-81", "range_m out of [-1, 1000] m"),
-        (b"R,1,A1,3.2,12,-81", "rss_dbm out of [-150, 0] dBm"),
-        (b"R,1,A1,3.2,-80,-151", "fppl_dbm out of [-150, 0] dBm"),
-        (b"R,1,A1,3.2,-80,1e300", "fppl_dbm out of [-150, 0] dBm"),
-        (b"D,1,A1,1e300,8000,9000,7000,6000,1000,64", "range_m out of [-1, 1000] m"),
-        (b"D,1,A1,3.0,8000,9000,7000,6000,0,64", "rxpacc below 1"),
-        (b"D,1,A1,3.0,8000,9000,7000,6000,-5,64", "rxpacc below 1"),
-        (b"D,1,A1,3.0,8000,-9000,7000,6000,1000,64", "register below 0"),
-        (b"D,1,A1,3.0,8000,9000,7000,1e9,1,16", "rss_dbm out of [-150, 0] dBm"),
-        (b"from: 1A2B\t Range: 1e300 m\t RX power: -80.12 dBm", "range_m out of [-1, 1000] m"),
-        (b"from: 1A2B\t Range: 3 m\t RX power: -80.12 dBm\t FP power: 5 dBm", "fppl_dbm out of [-150, 0] dBm"),
-    ],
-)
-def test_values_a_dw1000_cannot_report_are_bad_lines_with_their_rule(raw, reason):
+@pytest.mark.parametrize(("raw", "reason"), GARBAGE + IMPOSSIBLE)
+def test_a_bad_line_raises_badline_with_its_reason(raw, reason):
     with pytest.raises(BadLine) as exc:
         parse_line(raw)
     assert exc.value.reason == reason

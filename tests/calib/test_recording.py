@@ -49,7 +49,8 @@ def test_entry_cut_mid_write_is_kept(tmp_path):
 
 @pytest.mark.parametrize(
     ("data", "line"),
-    [(b"1.0 ok\nnotime\n", 2), (b"1.0 ok\nabc line\n", 2), (b"2.0 a\n1.0 b\n", 2), (b"inf x\n", 1)],
+    [(b"1.0 ok\nnotime\n", 2), (b"1.0 ok\nabc line\n", 2), (b"2.0 a\n1.0 b\n", 2), (b"inf x\n", 1), (b"nan x\n", 1),
+     (b"1 a\n\n", 2), (b"1.0 a\n2.0 b\n1.5 c", 3)],
 )
 def test_bad_time_prefix_names_the_line(tmp_path, data, line):
     path = tmp_path / "r.log"

@@ -80,20 +80,14 @@ def test_columnar_and_row_rules_agree(rows, final_newline, eol, drop):
 
 
 @pytest.mark.parametrize(
-    ("cell", "column", "words"),
-    [
-        ("1e300", "range_m", "out of [-1000, 1000] m"),
-        ("-1000.5", "range_m", "out of [-1000, 1000] m"),
-        ("1000.001", "range_m", "out of [-1000, 1000] m"),
-        ("nan", "range_m", "finite"),
-        ("inf", "range_m", "finite"),
-    ],
+    ("cell", "words"),
+    [(c, "out of [-1000, 1000] m") for c in ("1e300", "-1000.5", "1000.001")] + [(c, "finite") for c in ("nan", "inf")],
 )
-def test_ranges_no_dw1000_reports_are_errors_with_line_and_column(cell, column, words):
+def test_ranges_no_dw1000_reports_are_errors_with_line_and_column(cell, words):
     text = f"t,anchor,range_m\n0,A,1\n0.1,A,{cell}\n0.2,A,2\n"
     with pytest.raises(InputError) as exc:
         read_uwb_csv("x.csv", text=text)
-    assert (exc.value.line, exc.value.column) == (3, column)
+    assert (exc.value.line, exc.value.column) == (3, "range_m")
     assert words in str(exc.value) and str(exc.value).startswith("x.csv:3 column 'range_m'")
 
 

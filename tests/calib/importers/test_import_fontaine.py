@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from refusal_support import edit_line, refusal
 
 from app.cli import main
 from calib.errors import InputError
@@ -164,12 +165,8 @@ def test_missing_column_and_ragged_row(tmp_path: Path) -> None:
 
 def test_site_rejects_a_moving_anchor(tmp_path: Path) -> None:
     _, meta = _write_pair(tmp_path, [{}, {}])
-    text = meta.read_text().splitlines()
-    text[2] = text[2].replace(",12324,", ",12000,")
-    meta.write_text("\n".join(text) + "\n")
-    with pytest.raises(InputError, match="moved") as exc:
-        fontaine.read_iiot19_site(meta)
-    assert (exc.value.path, exc.value.line, exc.value.column) == (str(meta), 3, "x_anchor")
+    edit_line(meta, 3, ",12324,", ",12000,")
+    assert refusal(fontaine.read_iiot19_site, meta, match="moved") == (str(meta), 3, "x_anchor")
 
 
 def test_site_in_metres(tmp_path: Path) -> None:

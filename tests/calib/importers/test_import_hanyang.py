@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from refusal_support import edit_line, refusal
 
 from app.cli import main
 from calib.errors import InputError
@@ -293,23 +294,16 @@ def test_small_run(tmp_path: Path) -> None:
 def test_dynamic_bad_input(tmp_path: Path) -> None:
     run = _dynamic(tmp_path)
     a3 = run / "A3.csv"
-    lines = a3.read_text().splitlines()
-    lines[4] = lines[4].replace(",2.0,0.5,1.9,", ",2.5,0.5,1.9,")
-    a3.write_text("\n".join(lines) + "\n")
-    with pytest.raises(InputError, match="moves") as exc:
-        hanyang.read_hanyang_dynamic_run(run)
-    assert (exc.value.path, exc.value.line, exc.value.column) == (str(a3), 5, "field.x")
-    lines[4] = lines[4].replace(",2.5,0.5,1.9,", ",2.0,0.5,1.9,").replace(",-80.0,", ",loud,")
-    a3.write_text("\n".join(lines) + "\n")
-    with pytest.raises(InputError) as exc:
-        hanyang.read_hanyang_dynamic_run(run)
-    assert (exc.value.line, exc.value.column) == (5, "field.rssi")
-    lines[4] = lines[4].replace(",loud,", ",-80.0,")
+    good = a3.read_text()
+    edit_line(a3, 5, ",2.0,0.5,1.9,", ",2.5,0.5,1.9,")
+    assert refusal(hanyang.read_hanyang_dynamic_run, run, match="moves") == (str(a3), 5, "field.x")
+    a3.write_text(good)
+    edit_line(a3, 5, ",-80.0,", ",loud,")
+    assert refusal(hanyang.read_hanyang_dynamic_run, run) == (str(a3), 5, "field.rssi")
+    lines = good.splitlines(keepends=True)
     lines[6], lines[7] = lines[7], lines[6]
-    a3.write_text("\n".join(lines) + "\n")
-    with pytest.raises(InputError, match="backwards") as exc:
-        hanyang.read_hanyang_dynamic_run(run)
-    assert (exc.value.line, exc.value.column) == (8, "%time")
+    a3.write_text("".join(lines))
+    assert refusal(hanyang.read_hanyang_dynamic_run, run, match="backwards") == (str(a3), 8, "%time")
 
 
 def test_dynamic_window_that_never_opens(tmp_path: Path) -> None:

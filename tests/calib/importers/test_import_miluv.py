@@ -1,11 +1,11 @@
 from __future__ import annotations
 
-import csv
 import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
+from refusal_support import refusal, replace_line, set_cell, source_rows
 
 from app.cli import main
 from calib.errors import InputError
@@ -44,11 +44,6 @@ def loaded(imported) -> dict[str, tuple]:
     }
 
 
-def _source_rows(path: Path) -> list[dict[str, str]]:
-    with open(path, newline="") as fh:
-        return list(csv.DictReader(fh))
-
-
 def test_rows_per_file_are_those_the_readers_load(imported, loaded, miluv_dir):
     report, _ = imported
     assert set(report.rows) == {f"{r}/uwb.csv" for r in RUNS} | {
@@ -80,7 +75,7 @@ def test_uwb_columns_units_and_values_follow_the_source(imported, loaded, miluv_
             "t", "tag", "anchor", "range_m", "rss_dbm", "fppl_dbm", "true_range_m", "nlos",
             "range_miluv_m", "range_std_miluv_m", "fpp2_dbm",
         ]
-        src = [r for r in _source_rows(miluv_dir / run / "uwb_range.csv") if int(r["to_id"]) < 10]
+        src = [r for r in source_rows(miluv_dir / run / "uwb_range.csv") if int(r["to_id"]) < 10]
         assert len(src) == n_t2a
         np.testing.assert_array_equal(table.t_s, [float(r["timestamp"]) for r in src])
         np.testing.assert_array_equal(table.range_m, [float(r["range_raw"]) for r in src])
@@ -153,14 +148,6 @@ def _mini_copy(miluv_dir: Path, dst: Path, *, uwb_lines: int = 40, mocap_lines: 
     return dst / exp / "ifo001"
 
 
-def _corrupt(path: Path, line: int, column: str, value: str) -> None:
-    with open(path, newline="") as fh:
-        rows = list(csv.reader(fh))
-    rows[line - 1][rows[0].index(column)] = value
-    with open(path, "w", newline="") as fh:
-        csv.writer(fh, lineterminator="\n").writerows(rows)
-
-
 def test_a_small_real_copy_imports(miluv_dir, tmp_path):
     _mini_copy(miluv_dir, tmp_path / "src")
     report = miluv.import_dataset(tmp_path / "src", tmp_path / "out")
@@ -183,23 +170,17 @@ def test_a_corrupted_copy_is_refused_naming_file_line_and_column(
     miluv_dir, tmp_path, name, line, column, value, reason
 ):
     robot_dir = _mini_copy(miluv_dir, tmp_path / "src")
-    _corrupt(robot_dir / name, line, column, value)
-    with pytest.raises(InputError, match=reason) as info:
-        miluv.import_dataset(tmp_path / "src", tmp_path / "out")
-    assert info.value.path == str(robot_dir / name)
-    assert info.value.line == line
-    assert info.value.column == column
+    set_cell(robot_dir / name, line, column, value)
+    where = refusal(miluv.import_dataset, tmp_path / "src", tmp_path / "out", match=reason)
+    assert where == (str(robot_dir / name), line, column)
 
 
 def test_a_broken_config_line_and_an_unknown_experiment_are_refused(miluv_dir, tmp_path):
     _mini_copy(miluv_dir, tmp_path / "src")
     tags = tmp_path / "src" / "config" / "tags.yaml"
-    lines = tags.read_text().splitlines(keepends=True)
-    lines[3] = '  "11": "[-0.17542, oops, -0.05307]"\n'
-    tags.write_text("".join(lines))
-    with pytest.raises(InputError, match="not a list of numbers") as info:
-        miluv.import_dataset(tmp_path / "src", tmp_path / "out")
-    assert (info.value.path, info.value.line) == (str(tags), 4)
+    replace_line(tags, 4, '  "11": "[-0.17542, oops, -0.05307]"')
+    where = refusal(miluv.import_dataset, tmp_path / "src", tmp_path / "out", match="not a list of numbers")
+    assert where[:2] == (str(tags), 4)
 
     shutil.copy(miluv_dir / "config" / "tags.yaml", tags)
     (tmp_path / "src" / "cirObstacles_1_random3_0").rename(tmp_path / "src" / "someOtherExperiment_0")
@@ -209,7 +190,7 @@ def test_a_broken_config_line_and_an_unknown_experiment_are_refused(miluv_dir, t
 
 def test_cli_reports_bad_input_in_one_line_and_exits_2(miluv_dir, tmp_path, capsys):
     robot_dir = _mini_copy(miluv_dir, tmp_path / "src")
-    _corrupt(robot_dir / "uwb_range.csv", 12, "fpp1", "loud")
+    set_cell(robot_dir / "uwb_range.csv", 12, "fpp1", "loud")
     rc = main(["import", "miluv", str(tmp_path / "src"), "--out", str(tmp_path / "out")])
     err = capsys.readouterr().err.strip()
     assert rc == 2

@@ -1,14 +1,13 @@
 from __future__ import annotations
 
-import csv
 import datetime as dt
 import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
+from refusal_support import refusal, replace_line, set_cell, source_rows
 
-from calib.errors import InputError
 from calib.importers import rcv
 from calib.io.site import read_site
 from calib.io.trajectory import read_trajectory
@@ -17,11 +16,6 @@ from calib.records.pose import read_pose_csv
 
 # sequence4 (a hover) is the smallest sequence: the fast tests import it alone, through a folder of links.
 SEQ = "sequence4"
-
-
-def _source(path: Path) -> list[dict[str, str]]:
-    with open(path, newline="") as fh:
-        return list(csv.DictReader(fh))
 
 
 @pytest.fixture(scope="module")
@@ -37,14 +31,15 @@ def merged_source(rcv_dir: Path) -> list[tuple[dt.datetime, str, dict[str, str]]
     """The four anchor files merged by time, as the importer must merge them (stable: ties in file order)."""
     rows = []
     for k in (1, 2, 3, 4):
-        rows += [(dt.datetime.fromisoformat(r["Time"]), str(k), r) for r in _source(rcv_dir / SEQ / f"anchor_{k}.csv")]
+        rows += [(dt.datetime.fromisoformat(r["Time"]), str(k), r)
+                 for r in source_rows(rcv_dir / SEQ / f"anchor_{k}.csv")]
     return sorted(rows, key=lambda r: r[0])
 
 
 def test_rows_per_file_are_those_the_readers_load(imported, rcv_dir):
     report, run = imported
-    n_ranges = sum(len(_source(rcv_dir / SEQ / f"anchor_{k}.csv")) for k in (1, 2, 3, 4))
-    n_gt = len(_source(rcv_dir / SEQ / "gt.csv"))
+    n_ranges = sum(len(source_rows(rcv_dir / SEQ / f"anchor_{k}.csv")) for k in (1, 2, 3, 4))
+    n_gt = len(source_rows(rcv_dir / SEQ / "gt.csv"))
     assert (n_ranges, n_gt) == (2123, 9126)
     assert report.rows == {
         f"{SEQ}/uwb.csv": n_ranges,
@@ -82,7 +77,7 @@ def test_uwb_columns_units_and_values_follow_the_source(imported, merged_source)
 
 def test_tag_pose_truth_and_site_come_from_gt_and_anchor_yaml(imported, rcv_dir):
     _, run = imported
-    gt = _source(rcv_dir / SEQ / "gt.csv")
+    gt = source_rows(rcv_dir / SEQ / "gt.csv")
     pose = read_pose_csv(run / "mocap" / "tag.pose.csv")
     truth = read_trajectory(run / "truth.csv")
     site = read_site(run / "site.toml")
@@ -106,7 +101,7 @@ def test_gross_outliers_are_kept_and_reported(imported, rcv_dir):
     bias = table.range_m - np.linalg.norm(p_tag - site.p_anchors_site(table.anchor.tolist()), axis=1)
     gross = np.abs(bias) > rcv.GROSS_OUTLIER_M
     negative_in_source = sum(
-        float(r["Range"]) < 0 for k in (1, 2, 3, 4) for r in _source(rcv_dir / SEQ / f"anchor_{k}.csv")
+        float(r["Range"]) < 0 for k in (1, 2, 3, 4) for r in source_rows(rcv_dir / SEQ / f"anchor_{k}.csv")
     )
     assert int(np.sum(table.range_m < 0)) == negative_in_source == 6
     assert int(gross.sum()) == 6
@@ -121,8 +116,8 @@ def test_all_five_sequences_import_with_every_row(rcv_dir, tmp_path):
     report = rcv.import_dataset(rcv_dir, tmp_path)
     for n in (1, 2, 3, 4, 5):
         seq = rcv_dir / f"sequence{n}"
-        n_ranges = sum(len(_source(seq / f"anchor_{k}.csv")) for k in (1, 2, 3, 4))
-        n_gt = len(_source(seq / "gt.csv"))
+        n_ranges = sum(len(source_rows(seq / f"anchor_{k}.csv")) for k in (1, 2, 3, 4))
+        n_gt = len(source_rows(seq / "gt.csv"))
         assert report.rows[f"sequence{n}/uwb.csv"] == n_ranges
         assert report.rows[f"sequence{n}/mocap/tag.pose.csv"] == report.rows[f"sequence{n}/truth.csv"] == n_gt
     assert sum(v for k, v in report.rows.items() if k.endswith("uwb.csv")) == 18844
@@ -134,14 +129,6 @@ def _copy_sequence(rcv_dir: Path, dst: Path) -> Path:
     for p in (dst / SEQ).iterdir():
         p.chmod(0o644)  # the shared data is read-only; its copy must be writable to corrupt it
     return dst / SEQ
-
-
-def _corrupt(path: Path, line: int, column: str, value: str) -> None:
-    with open(path, newline="") as fh:
-        rows = list(csv.reader(fh))
-    rows[line - 1][rows[0].index(column)] = value
-    with open(path, "w", newline="") as fh:
-        csv.writer(fh, lineterminator="\n").writerows(rows)
 
 
 @pytest.mark.parametrize(
@@ -157,20 +144,14 @@ def _corrupt(path: Path, line: int, column: str, value: str) -> None:
 )
 def test_a_corrupted_copy_is_refused_naming_file_line_and_column(rcv_dir, tmp_path, name, line, column, value, reason):
     seq = _copy_sequence(rcv_dir, tmp_path / "src")
-    _corrupt(seq / name, line, column, value)
-    with pytest.raises(InputError, match=reason) as info:
-        rcv.import_dataset(tmp_path / "src", tmp_path / "out")
-    assert info.value.path == str(seq / name)
-    assert info.value.line == line
-    assert info.value.column == column
+    set_cell(seq / name, line, column, value)
+    where = refusal(rcv.import_dataset, tmp_path / "src", tmp_path / "out", match=reason)
+    assert where == (str(seq / name), line, column)
 
 
 def test_a_malformed_anchor_yaml_is_refused_at_its_line(rcv_dir, tmp_path):
     seq = _copy_sequence(rcv_dir, tmp_path / "src")
-    lines = (seq / "anchor.yaml").read_text().splitlines(keepends=True)
-    k = next(i for i, s in enumerate(lines) if "data:" in s)
-    lines[k] = "      data: [-0.984, 0.955]\n"
-    (seq / "anchor.yaml").write_text("".join(lines))
-    with pytest.raises(InputError, match="position needs 3") as info:
-        rcv.import_dataset(tmp_path / "src", tmp_path / "out")
-    assert (info.value.path, info.value.line) == (str(seq / "anchor.yaml"), k + 1)
+    line = 1 + next(i for i, s in enumerate((seq / "anchor.yaml").read_text().splitlines()) if "data:" in s)
+    replace_line(seq / "anchor.yaml", line, "      data: [-0.984, 0.955]")
+    where = refusal(rcv.import_dataset, tmp_path / "src", tmp_path / "out", match="position needs 3")
+    assert where[:2] == (str(seq / "anchor.yaml"), line)

@@ -40,7 +40,7 @@ def test_iiot19_reads_as_the_data_readme_says(iiot19):
     assert (s["los"]["n"], s["nlos"]["n"]) == (5022, 12138)
     assert s["los"]["bias_rmse_m"] == pytest.approx(0.130, abs=0.0005)
     assert s["nlos"]["bias_rmse_m"] == pytest.approx(0.440, abs=0.0005)
-    assert len(np.unique(iiot19.link)) == 248
+    assert len(np.unique(iiot19.table.group)) == 248
     assert np.all(np.isfinite(iiot19.z_tag_m)) and np.all(np.isfinite(iiot19.z_anchor_m))
 
 
