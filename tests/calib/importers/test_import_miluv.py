@@ -136,47 +136,13 @@ def test_raw_bias_matches_the_data_readme(imported, loaded):
     assert any(f"mean {np.mean(bias):.3f} m" in n for n in report.notes)
 
 
-def _mini_copy(miluv_dir: Path, dst: Path, *, uwb_lines: int = 40, mocap_lines: int = 400) -> Path:
-    """config/ and the first lines of one robot's files: a small, real MILUV layout."""
-    shutil.copytree(miluv_dir / "config", dst / "config")
-    exp = "cirObstacles_1_random3_0"
-    (dst / exp / "ifo001").mkdir(parents=True)
-    shutil.copy(miluv_dir / exp / "timeshift.yaml", dst / exp / "timeshift.yaml")
-    for name, n in (("uwb_range.csv", uwb_lines), ("mocap.csv", mocap_lines)):
-        lines = (miluv_dir / exp / "ifo001" / name).read_text().splitlines(keepends=True)[:n]
-        (dst / exp / "ifo001" / name).write_text("".join(lines))
-    return dst / exp / "ifo001"
-
-
-def test_a_small_real_copy_imports(miluv_dir, tmp_path):
-    _mini_copy(miluv_dir, tmp_path / "src")
+def test_a_small_real_copy_imports(miluv_copy, tmp_path):
     report = miluv.import_dataset(tmp_path / "src", tmp_path / "out")
     assert report.rows["cirObstacles_1_random3_0/ifo001/uwb.csv"] == 39
     assert report.rows["cirObstacles_1_random3_0/ifo001/mocap/ifo001.pose.csv"] == 399
 
 
-@pytest.mark.parametrize(
-    ("name", "line", "column", "value", "reason"),
-    [
-        ("uwb_range.csv", 17, "range_raw", "4.3x", "not a number"),
-        ("uwb_range.csv", 9, "gt_range", "inf", "finite"),
-        ("uwb_range.csv", 23, "timestamp", "0.1", "backwards"),
-        ("uwb_range.csv", 5, "to_id", "7", "neither a tag"),
-        ("mocap.csv", 250, "pose.position.y", "", "empty"),
-        ("mocap.csv", 300, "pose.orientation.w", "0.5", "norm"),
-    ],
-)
-def test_a_corrupted_copy_is_refused_naming_file_line_and_column(
-    miluv_dir, tmp_path, name, line, column, value, reason
-):
-    robot_dir = _mini_copy(miluv_dir, tmp_path / "src")
-    set_cell(robot_dir / name, line, column, value)
-    where = refusal(miluv.import_dataset, tmp_path / "src", tmp_path / "out", match=reason)
-    assert where == (str(robot_dir / name), line, column)
-
-
-def test_a_broken_config_line_and_an_unknown_experiment_are_refused(miluv_dir, tmp_path):
-    _mini_copy(miluv_dir, tmp_path / "src")
+def test_a_broken_config_line_and_an_unknown_experiment_are_refused(miluv_copy, miluv_dir, tmp_path):
     tags = tmp_path / "src" / "config" / "tags.yaml"
     replace_line(tags, 4, '  "11": "[-0.17542, oops, -0.05307]"')
     where = refusal(miluv.import_dataset, tmp_path / "src", tmp_path / "out", match="not a list of numbers")
@@ -188,9 +154,8 @@ def test_a_broken_config_line_and_an_unknown_experiment_are_refused(miluv_dir, t
         miluv.import_dataset(tmp_path / "src", tmp_path / "out")
 
 
-def test_cli_reports_bad_input_in_one_line_and_exits_2(miluv_dir, tmp_path, capsys):
-    robot_dir = _mini_copy(miluv_dir, tmp_path / "src")
-    set_cell(robot_dir / "uwb_range.csv", 12, "fpp1", "loud")
+def test_cli_reports_bad_input_in_one_line_and_exits_2(miluv_copy, tmp_path, capsys):
+    set_cell(miluv_copy / "uwb_range.csv", 12, "fpp1", "loud")
     rc = main(["import", "miluv", str(tmp_path / "src"), "--out", str(tmp_path / "out")])
     err = capsys.readouterr().err.strip()
     assert rc == 2

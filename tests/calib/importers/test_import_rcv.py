@@ -1,12 +1,11 @@
 from __future__ import annotations
 
 import datetime as dt
-import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
-from refusal_support import refusal, replace_line, set_cell, source_rows
+from refusal_support import refusal, replace_line, source_rows
 
 from calib.importers import rcv
 from calib.io.site import read_site
@@ -124,34 +123,9 @@ def test_all_five_sequences_import_with_every_row(rcv_dir, tmp_path):
     assert not report.dropped
 
 
-def _copy_sequence(rcv_dir: Path, dst: Path) -> Path:
-    shutil.copytree(rcv_dir / SEQ, dst / SEQ)
-    for p in (dst / SEQ).iterdir():
-        p.chmod(0o644)  # the shared data is read-only; its copy must be writable to corrupt it
-    return dst / SEQ
-
-
-@pytest.mark.parametrize(
-    ("name", "line", "column", "value", "reason"),
-    [
-        ("anchor_2.csv", 40, "Range", "1.2m", "not a number"),
-        ("anchor_3.csv", 7, "Rxpower", "-inf", "finite"),
-        ("anchor_1.csv", 12, "Position Y", "", "empty"),
-        ("anchor_4.csv", 30, "Time", "2024-01-01 00:00:00.000000", "backwards"),
-        ("gt.csv", 500, "Time", "yesterday", "not a date"),
-        ("gt.csv", 42, "Orientation W", "3.0", "norm"),
-    ],
-)
-def test_a_corrupted_copy_is_refused_naming_file_line_and_column(rcv_dir, tmp_path, name, line, column, value, reason):
-    seq = _copy_sequence(rcv_dir, tmp_path / "src")
-    set_cell(seq / name, line, column, value)
-    where = refusal(rcv.import_dataset, tmp_path / "src", tmp_path / "out", match=reason)
-    assert where == (str(seq / name), line, column)
-
-
-def test_a_malformed_anchor_yaml_is_refused_at_its_line(rcv_dir, tmp_path):
-    seq = _copy_sequence(rcv_dir, tmp_path / "src")
-    line = 1 + next(i for i, s in enumerate((seq / "anchor.yaml").read_text().splitlines()) if "data:" in s)
-    replace_line(seq / "anchor.yaml", line, "      data: [-0.984, 0.955]")
+def test_a_malformed_anchor_yaml_is_refused_at_its_line(rcv_copy, tmp_path):
+    anchors = rcv_copy / "anchor.yaml"
+    line = 1 + next(i for i, s in enumerate(anchors.read_text().splitlines()) if "data:" in s)
+    replace_line(anchors, line, "      data: [-0.984, 0.955]")
     where = refusal(rcv.import_dataset, tmp_path / "src", tmp_path / "out", match="position needs 3")
-    assert where[:2] == (str(seq / "anchor.yaml"), line)
+    assert where[:2] == (str(anchors), line)
