@@ -41,8 +41,11 @@ def replace_line(path: Path, line: int, text: str) -> None:
     path.write_text("".join(lines))
 
 
-def refusal(read: Callable[..., object], *args: object, match: str = "") -> tuple[str | None, int | None, str | None]:
-    """Where ``read(*args)`` raises its InputError (whose message matches ``match``): (path, line, column)."""
+def refusal(
+    read: Callable[..., object], *args: object, match: str | None = None
+) -> tuple[str | None, int | None, str | None]:
+    """Where ``read(*args)`` raises its InputError (whose message matches ``match``, if given): (path, line,
+    column)."""
     with pytest.raises(InputError, match=match) as info:
         read(*args)
     return info.value.path, info.value.line, info.value.column
