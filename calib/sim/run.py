@@ -160,7 +160,7 @@ def _stationary_walk(sc: Scenario, duration_s: float, rate_hz: float, rng: np.ra
     t = np.arange(n) / rate_hz
     idx = np.minimum((t / (duration_s / k)).astype(int), k - 1)
     walk = TagWalk(t, np.full((n, 3), np.nan), np.zeros(n), placements[idx],
-                rotation_zyx(yaw[idx], np.zeros(n), np.zeros(n)))
+                   rotation_zyx(yaw[idx], np.zeros(n), np.zeros(n)))
     dwell = duration_s / k
     # The operator pauses the log while moving the tripod and stepping away.
     windows = [(i * dwell + STATIONARY_SETUP_S, (i + 1) * dwell - STATIONARY_STEP_AWAY_S) for i in range(k)]

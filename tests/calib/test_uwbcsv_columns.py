@@ -81,7 +81,8 @@ def test_columnar_and_row_rules_agree(rows, final_newline, eol, drop):
 
 @pytest.mark.parametrize(
     ("cell", "words"),
-    [(c, "out of [-1000, 1000] m") for c in ("1e300", "-1000.5", "1000.001")] + [(c, "finite") for c in ("nan", "inf")],
+    [(c, "out of [-1000, 1000] m") for c in ("1e300", "-1000.5", "1000.001")]
+    + [(c, "finite") for c in ("nan", "inf")],
 )
 def test_ranges_no_dw1000_reports_are_errors_with_line_and_column(cell, words):
     text = f"t,anchor,range_m\n0,A,1\n0.1,A,{cell}\n0.2,A,2\n"
