@@ -130,7 +130,9 @@ class Rls:
         self.models = tuple(AnchorRange(a, h0) for a in anchors.p_site)
         self.dim = self.height.dim
         self._conditioner = RangeConditioner(len(anchors), config=config.conditioning)
-        self._anchor_xyz = [tuple([v] for v in a) for a in anchors.p_site.tolist()]  # update()'s sweep of one
+        # update()'s sweep of one range: each anchor's coordinates as one-element columns
+        self._anchor_xyz: list[tuple[list[float], list[float], list[float]]] = [
+            ([x], [y], [z]) for x, y, z in anchors.p_site.tolist()]
 
     def height_at(self, t_s: float) -> float | None:
         """The known tag z at ``t_s`` (2-D mode), or None (3-D)."""
@@ -187,6 +189,22 @@ class Rls:
             return new, RlsStep(False, REJECT_GATE, innov, innov_sigma)
         return new, RlsStep(True, None, innov, innov_sigma)
 
+    def walk_start(self, meas: RangeMeasurements, fix: Fix | None) -> tuple[Fix, int, NDArray[np.int64]]:
+        """Where tracking a recorded walk starts: the fix (``fix``, else a multilateration over the first
+        ``init_window_s`` seconds in which enough anchors answered), the index of the first range at or after its
+        window, and the index of the last range of each output epoch from there."""
+        if len(meas) == 0:
+            raise InputError("no measurements to track")
+        meas.check_anchors(self.anchors)
+        if fix is None:
+            fix = initial_fix(meas, self.anchors, height_m=self.height_at(float(meas.t_s[0])),
+                              window_s=self.config.init_window_s)
+        k0 = int(np.searchsorted(meas.t_s, fix.t_start_s, side="left"))
+        if k0 >= len(meas):
+            raise InputError("no ranges after the initial fix's window")
+        epochs = group_epochs(meas.t_s[k0:], meas.anchor_idx[k0:], epoch_s=self.config.output_epoch_s)
+        return fix, k0, epochs.start[1:] - 1 + k0
+
     def run(self, meas: RangeMeasurements, *, fix: Fix | None = None,
             picker: Callable[[RangeMeasurements], RangePicker] | None = None) -> RlsResult:
         """Track a recorded walk. Starts from ``fix``, else from a multilateration over the first
@@ -194,18 +212,8 @@ class Rls:
         window are not used. One estimate per ``output_epoch_s``: the state after the last range of the epoch, at
         that range's time. picker: makes the per-range :data:`RangePicker` for the ranges the filter takes (from
         the fix's window on)."""
-        if len(meas) == 0:
-            raise InputError("no measurements to track")
-        meas.check_anchors(self.anchors)
-        if fix is None:
-            fix = initial_fix(meas, self.anchors, height_m=self.height_at(float(meas.t_s[0])),
-                              window_s=self.config.init_window_s)
+        fix, k0, last = self.walk_start(meas, fix)
         n = len(meas)
-        k0 = int(np.searchsorted(meas.t_s, fix.t_start_s, side="left"))
-        if k0 >= n:
-            raise InputError("no ranges after the initial fix's window")
-        epochs = group_epochs(meas.t_s[k0:], meas.anchor_idx[k0:], epoch_s=self.config.output_epoch_s)
-        last = epochs.start[1:] - 1 + k0
         flt = _Filter.from_state(self, self.initial_state(float(meas.t_s[k0]), fix))
         code = np.full(n, _CODE_BEFORE_FIX, dtype=np.int8)
         used = meas.select(slice(k0, n))

@@ -10,15 +10,15 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 
 import numpy as np
 from filterpy.kalman import predict as kf_predict
 from filterpy.kalman import update as kf_update
 
-from calib.errors import InputError
-from fusion.multilateration import Fix, initial_fix
-from fusion.rls import REJECT_BEFORE_FIX, REJECT_GATE, Rls, RlsResult, RlsState, RlsStep
-from fusion.types import RangeMeasurements, TrackEstimate, group_epochs
+from fusion.multilateration import Fix
+from fusion.rls import REJECT_BEFORE_FIX, REJECT_GATE, RangePicker, Rls, RlsResult, RlsState, RlsStep
+from fusion.types import RangeMeasurements, TrackEstimate
 
 log = logging.getLogger(__name__)
 
@@ -61,27 +61,22 @@ class FilterpyRls(Rls):
         new = RlsState(prior.t_s, np.asarray(x).reshape(-1), cov, cstate, tuple(counts))
         return new, RlsStep(True, None, innov, innov_sigma)
 
-    def run(self, meas: RangeMeasurements, *, fix: Fix | None = None) -> RlsResult:
-        if len(meas) == 0:
-            raise InputError("no measurements to track")
-        meas.check_anchors(self.anchors)
-        if fix is None:
-            fix = initial_fix(meas, self.anchors, height_m=self.height_at(float(meas.t_s[0])),
-                              window_s=self.config.init_window_s)
+    def run(self, meas: RangeMeasurements, *, fix: Fix | None = None,
+            picker: Callable[[RangeMeasurements], RangePicker] | None = None) -> RlsResult:
+        """As :meth:`Rls.run`, one filterpy update per range; the ranges as given (``picker`` is the fast
+        filter's alone: the reference has no per-range choice to hold it to)."""
+        if picker is not None:
+            raise ValueError("the filterpy reference takes no range picker")
+        fix, k0, last = self.walk_start(meas, fix)
         n = len(meas)
         accepted = np.zeros(n, dtype=bool)
         rejected: dict[str, int] = {}
-        k0 = int(np.searchsorted(meas.t_s, fix.t_start_s, side="left"))
-        if k0 >= n:
-            raise InputError("no ranges after the initial fix's window")
         if k0:
             rejected[REJECT_BEFORE_FIX] = k0
         state = self.initial_state(float(meas.t_s[k0]), fix)
-        epochs = group_epochs(meas.t_s[k0:], meas.anchor_idx[k0:], epoch_s=self.config.output_epoch_s)
-        last = epochs.start[1:] - 1 + k0
         t_out = meas.t_s[last]
-        p_out = np.empty((len(epochs), 3))
-        c_out = np.empty((len(epochs), 3, 3))
+        p_out = np.empty((len(last), 3))
+        c_out = np.empty((len(last), 3, 3))
         e = 0
         for k in range(k0, n):
             state, step = self.update(

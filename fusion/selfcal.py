@@ -36,17 +36,17 @@ from numpy.typing import NDArray
 
 from calib.errors import InputError
 from calib.io.site import Site
-from fusion.multilateration import Fix, initial_fix
+from fusion.multilateration import Fix
 from fusion.selfcal_nlos import LinkBiasWalk, add_link_bias_walk
 from fusion.selfcal_observability import layout_ambiguities, project_out_gauge
 from fusion.smoother import (
     FactorBuilder,
     SmootherConfig,
-    _from_fix,
     _heights,
     _initial_positions,
     _keys,
     chain_order_keys,
+    walk_start,
 )
 from fusion.types import Anchors, Epochs, RangeMeasurements, TrackEstimate, group_epochs
 
@@ -73,10 +73,15 @@ class SelfCalPrior:
             if not np.all(np.isfinite(v) & (v > 0)):
                 raise InputError(f"{name} must be finite and positive")
             object.__setattr__(self, name, v)
-        base = np.zeros(len(self.offset_sigma_m)) if self.site_offset_m is None else self.site_offset_m
-        object.__setattr__(self, "site_offset_m", np.asarray(base, dtype=np.float64).reshape(-1))
-        if not len(self.offset_sigma_m) == len(self.anchor_sigma_m) == len(self.site_offset_m):
+        if self.site_offset_m is not None:
+            object.__setattr__(self, "site_offset_m", np.asarray(self.site_offset_m, dtype=np.float64).reshape(-1))
+        if not len(self.offset_sigma_m) == len(self.anchor_sigma_m) == len(self.subtracted_m):
             raise ValueError("offset_sigma_m, anchor_sigma_m and site_offset_m need one value per anchor")
+
+    @property
+    def subtracted_m(self) -> NDArray[np.float64]:
+        """(A,) m, the offsets already subtracted from the ranges: ``site_offset_m``, or none (zeros)."""
+        return np.zeros(len(self.offset_sigma_m)) if self.site_offset_m is None else self.site_offset_m
 
 
 def prior_from_site(site: Site, anchors: Anchors, *, refine_anchors: bool = False) -> SelfCalPrior:
@@ -227,10 +232,7 @@ def _prepare(walks: list[Walk], anchors: Anchors) -> list[_Prepared]:
     for w in walks:
         if len(w.meas) == 0:
             raise InputError("a walk has no usable ranges")
-        w.meas.check_anchors(anchors)
-        fb = FactorBuilder(anchors, w.config)
-        fix = w.fix or initial_fix(w.meas, anchors, height_m=fb.height_at(float(w.meas.t_s[0])))
-        meas = _from_fix(w.meas, fix)
+        fix, meas = walk_start(w.meas, anchors, w.config, w.fix)
         epochs = group_epochs(meas.t_s, meas.anchor_idx, epoch_s=w.config.epoch_s)
         if w.start is None:
             init = _initial_positions(meas, anchors, epochs, w.config, fix)
@@ -259,14 +261,15 @@ def _add_walk(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, w: _Prepa
     fb.add_first(graph, w.base, w.fix.p_site)
     m = w.meas
     nlos = np.zeros(len(m), dtype=bool)
-    if cfg.nlos_walk is not None:
+    walk = cfg.nlos_walk
+    if walk is not None:
         nlos = np.isfinite(m.p_los) & (m.p_los < cfg.los_p_min) & ~informs
     fb.add_walk(graph, w.epochs, m, base=w.base, range_mask=~informs & ~nlos)
     x_keys = _keys("x", len(w.epochs), w.base)
     bias_key = np.array([B(int(j)) for j in m.anchor_idx.tolist()], dtype=np.int64)
     made: list[int] = []
-    if np.any(nlos):
-        state, made = add_link_bias_walk(graph, values, cfg.nlos_walk, t_s=m.t_s[nlos], anchor_idx=m.anchor_idx[nlos],
+    if walk is not None and np.any(nlos):
+        state, made = add_link_bias_walk(graph, values, walk, t_s=m.t_s[nlos], anchor_idx=m.anchor_idx[nlos],
                                          key_base=key_base)
         bias_key[nlos] = state
     for i in np.flatnonzero(informs | nlos).tolist():
@@ -476,6 +479,6 @@ def self_calibrate(
         np.where(free_a, p_a, anchors.p_site), np.where(free_a.any(axis=1), np.fmax(sig_a[:, 0], sig_a[:, 1]),
                                                         prior.anchor_sigma_m),
         s.n_informing, int(sum(len(w.meas) for w in prepared)), names(weak_b), names(weak_a),
-        s.iterations, prior.site_offset_m, anchors.p_site.copy(), names(weak_h), s.error,
+        s.iterations, prior.subtracted_m, anchors.p_site.copy(), names(weak_h), s.error,
         layout_ambiguities(np.where(free_a, p_a, anchors.p_site), planar=planar),
     )

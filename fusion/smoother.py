@@ -29,8 +29,9 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, SupportsFloat, SupportsIndex, SupportsInt
 
 import gtsam
 import numpy as np
@@ -128,6 +129,7 @@ class FactorBuilder:
         self._zero3 = gtsam.Point3(0.0, 0.0, 0.0)
         self._q_psd = np.full(3, c.accel_psd_m2_s3)
         k = c.robust_k if c.robust_k is not None else DEFAULT_ROBUST_K.get(c.robust, 0.0)
+        self._kernel: gtsam.noiseModel.mEstimator.Base | None
         if c.robust == "huber":
             self._kernel = gtsam.noiseModel.mEstimator.Huber.Create(k)
         elif c.robust == "cauchy":
@@ -223,21 +225,23 @@ class FactorBuilder:
         sigmas, which = np.unique(meas.sigma_m, return_inverse=True)
         noises = [self.range_noise(float(sg)) for sg in sigmas]
         range_factor = gtsam.RangeFactor3
-        rows = zip(x_of_range, meas.anchor_idx.tolist(), meas.range_m.tolist(), which.tolist())
+        rows: Iterable[tuple[int, int, float, int]] = zip(
+            x_of_range, meas.anchor_idx.tolist(), meas.range_m.tolist(), which.tolist())
         if range_mask is not None:
             rows = (row for row, use in zip(rows, range_mask.tolist()) if use)
         for xk, j, r, m in rows:
             add(range_factor(xk, a_keys[j], r, noises[m]))
         t_e = epochs.t_s
-        if self.planar:
-            prior, noise = gtsam.PriorFactorPoint3, self._height_noise
-            if self.config.height_profile is not None:
-                for xk, h in zip(x_keys, self.config.height_profile.at_many(t_e).tolist()):
-                    add(prior(xk, np.array([0.0, 0.0, h]), noise))
-            else:
-                z = np.array([0.0, 0.0, float(self.config.height_m)])
-                for xk in x_keys:
-                    add(prior(xk, z, noise))
+        # 2-D mode: each epoch held to the known height (a profile wins over a constant)
+        prior, noise = gtsam.PriorFactorPoint3, self._height_noise
+        profile, height_m = self.config.height_profile, self.config.height_m
+        if profile is not None:
+            for xk, h in zip(x_keys, profile.at_many(t_e).tolist()):
+                add(prior(xk, np.array([0.0, 0.0, h]), noise))
+        elif height_m is not None:
+            z = np.array([0.0, 0.0, float(height_m)])
+            for xk in x_keys:
+                add(prior(xk, z, noise))
         if n < 2:
             return
         dt = np.maximum(np.diff(t_e), _MIN_STEP_S)
@@ -324,7 +328,16 @@ def from_fix(meas: RangeMeasurements, fix: Fix) -> RangeMeasurements:
     return meas.select(keep)
 
 
-_from_fix = from_fix
+def walk_start(meas: RangeMeasurements, anchors: Anchors, config: SmootherConfig, fix: Fix | None
+               ) -> tuple[Fix, RangeMeasurements]:
+    """A recorded walk's start: ``fix``, else the range-only multilateration over its first ranges; and its ranges
+    from the fix's window on."""
+    if len(meas) == 0:
+        raise InputError("no measurements to smooth")
+    meas.check_anchors(anchors)
+    if fix is None:
+        fix = initial_fix(meas, anchors, height_m=config.height.at(float(meas.t_s[0])))
+    return fix, from_fix(meas, fix)
 
 
 def _heights(config: SmootherConfig, t_s: NDArray[np.float64]) -> NDArray[np.float64] | None:
@@ -357,13 +370,8 @@ def smooth_batch(
     multilateration for the first-epoch prior (default: from the first second of ranges in which enough anchors
     answered); ranges before its window are not used.
     """
-    if len(meas) == 0:
-        raise InputError("no measurements to smooth")
-    meas.check_anchors(anchors)
+    fix, meas = walk_start(meas, anchors, config, fix)
     fb = FactorBuilder(anchors, config)
-    if fix is None:
-        fix = initial_fix(meas, anchors, height_m=fb.height_at(float(meas.t_s[0])))
-    meas = _from_fix(meas, fix)
     epochs = group_epochs(meas.t_s, meas.anchor_idx, epoch_s=config.epoch_s)
     if initial_p_site is None:
         initial_p_site = _initial_positions(meas, anchors, epochs, config, fix)
@@ -388,9 +396,9 @@ def smooth_batch(
     if fb.constant_velocity:
         vel0 = np.zeros((n, 3))
         if n > 1:
-            v = np.diff(init, axis=0) / np.maximum(np.diff(t_e), _MIN_STEP_S)[:, None]
-            vel0[1:] = v
-            vel0[0] = v[0]
+            step_v = np.diff(init, axis=0) / np.maximum(np.diff(t_e), _MIN_STEP_S)[:, None]
+            vel0[1:] = step_v
+            vel0[0] = step_v[0]
         for key, v0 in zip(_keys("v", n), vel0):
             insert(key, v0)
     ordering = _chain_ordering(n, velocity=fb.constant_velocity, n_anchors=len(anchors))
@@ -436,7 +444,8 @@ def _optimize(
     gn_params.setOrdering(ordering)
     raised: list[bool] = []
     # Round-off can raise the error by a hair once converged: not a failed step.
-    gn_params.iterationHook = lambda _it, before, after: raised.append(not after <= before * (1.0 + 1e-9))
+    gn_params.iterationHook = lambda _it, before, after: raised.append(
+        not float(after) <= float(before) * (1.0 + 1e-9))
     gn = gtsam.GaussNewtonOptimizer(graph, values, gn_params)
     err0 = gn.error()
     try:
@@ -499,6 +508,11 @@ class EpochEstimate:
     velocity_site: NDArray[np.float64] | None
     update_s: float
     update_cpu_s: float = math.nan
+
+
+# The timestamps the fixed-lag smoother's update takes, typed as gtsam's stub spells them (a Mapping's key type is
+# invariant, so a dict[int, float] would not pass for it).
+KeyTimes = dict[SupportsInt | SupportsIndex, SupportsFloat | SupportsIndex]
 
 
 class FixedLagSmoother:
@@ -594,7 +608,7 @@ class FixedLagSmoother:
                      np.asarray(sigma_m, np.float64).reshape(-1), t_s=t_s)
         xk = X(k)
         values.insert(xk, p_guess)
-        stamps = dict.fromkeys(self._anchor_keys, t_s)
+        stamps: KeyTimes = dict.fromkeys(self._anchor_keys, t_s)
         stamps[xk] = t_s
         if cv:
             vk = V(k)
@@ -635,12 +649,7 @@ def smooth_fixed_lag(
     meas: RangeMeasurements, anchors: Anchors, *, config: SmootherConfig = SmootherConfig(), fix: Fix | None = None,
 ) -> FixedLagResult:
     """Replay a recorded walk through the fixed-lag smoother, epoch by epoch, as the live tracker would."""
-    if len(meas) == 0:
-        raise InputError("no measurements to smooth")
-    meas.check_anchors(anchors)
-    if fix is None:
-        fix = initial_fix(meas, anchors, height_m=FactorBuilder(anchors, config).height_at(float(meas.t_s[0])))
-    meas = _from_fix(meas, fix)
+    fix, meas = walk_start(meas, anchors, config, fix)
     epochs = group_epochs(meas.t_s, meas.anchor_idx, epoch_s=config.epoch_s)
     fls = FixedLagSmoother(anchors, config=config, fix=fix)
     n = len(epochs)

@@ -7,16 +7,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from calib.errors import InputError
 from calib.records.correction import ClassRanges
 
 
-def _vector(name: str, values: object, dtype: type, n: int | None) -> NDArray:
-    arr = np.asarray(values, dtype=dtype).reshape(-1)
+def _vector(name: str, values: ArrayLike, dtype: type, n: int | None) -> NDArray[Any]:
+    arr: NDArray[Any] = np.asarray(values, dtype=dtype).reshape(-1)
     if n is not None and arr.shape[0] != n:
         raise InputError(f"{name} has {arr.shape[0]} values, expected {n}")
     return arr
@@ -104,35 +105,34 @@ class RangeMeasurements:
     def create(
         cls,
         *,
-        t_s: object,
-        anchor_idx: object,
-        range_m: object,
-        sigma_m: float | object,
-        p_los: object | None = None,
+        t_s: ArrayLike,
+        anchor_idx: ArrayLike,
+        range_m: ArrayLike,
+        sigma_m: ArrayLike,
+        p_los: ArrayLike | None = None,
     ) -> "RangeMeasurements":
         """Build from arrays; a scalar ``sigma_m`` applies to every measurement, ``p_los`` defaults to NaN."""
-        n = len(np.asarray(t_s).reshape(-1))
-        sig = np.broadcast_to(np.asarray(sigma_m, dtype=np.float64), (n,)).copy() if np.ndim(sigma_m) == 0 else sigma_m
-        p = np.full(n, np.nan) if p_los is None else p_los
-        return cls(t_s, anchor_idx, range_m, sig, p)  # type: ignore[arg-type]
+        t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+        n = len(t)
+        sig = np.asarray(sigma_m, dtype=np.float64)
+        if sig.ndim == 0:
+            sig = np.broadcast_to(sig, (n,)).copy()
+        p = np.full(n, np.nan) if p_los is None else np.asarray(p_los, dtype=np.float64)
+        return cls(t, np.asarray(anchor_idx, dtype=np.int64), np.asarray(range_m, dtype=np.float64), sig, p)
 
     def __len__(self) -> int:
         return len(self.t_s)
 
-    def select(self, index: NDArray) -> "RangeMeasurements":
-        c = self.classes
-        cls = None if c is None else ClassRanges(c.p_los[index], c.range_los_m[index], c.sigma_los_m[index],
-                                                   c.range_nlos_m[index], c.sigma_nlos_m[index])
+    def select(self, index: NDArray | slice) -> "RangeMeasurements":
+        cls = None if self.classes is None else self.classes.select(index)
         return RangeMeasurements(
             self.t_s[index], self.anchor_idx[index], self.range_m[index], self.sigma_m[index], self.p_los[index], cls
         )
 
     def with_classes(self, classes: ClassRanges, rows: NDArray[np.int64]) -> "RangeMeasurements":
         """These measurements with the class hypotheses of table rows ``rows`` (one per measurement)."""
-        c = classes
-        sel = ClassRanges(c.p_los[rows], c.range_los_m[rows], c.sigma_los_m[rows], c.range_nlos_m[rows],
-                          c.sigma_nlos_m[rows])
-        return RangeMeasurements(self.t_s, self.anchor_idx, self.range_m, self.sigma_m, self.p_los, sel)
+        return RangeMeasurements(self.t_s, self.anchor_idx, self.range_m, self.sigma_m, self.p_los,
+                                 classes.select(rows))
 
     def with_ranges(self, range_m: NDArray[np.float64], sigma_m: NDArray[np.float64]) -> "RangeMeasurements":
         """The same measurements with other ranges and sigmas (the classes kept)."""

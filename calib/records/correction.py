@@ -10,8 +10,9 @@ reads them back from a table, naming the file, line and column of a bad cell.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
-from typing import Literal, TypeVar
+from typing import Literal, Self, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -69,6 +70,16 @@ class ClassRanges:
     range_nlos_m: NDArray[np.float64]
     sigma_nlos_m: NDArray[np.float64]
 
+    def usable(self) -> NDArray[np.bool_]:
+        """Where p(LoS) and both class ranges exist and both sigmas are positive."""
+        return (np.isfinite(self.p_los) & np.isfinite(self.range_los_m) & np.isfinite(self.range_nlos_m)
+                & (self.sigma_los_m > 0) & (self.sigma_nlos_m > 0))
+
+    def select(self, index: NDArray | slice) -> Self:
+        """The rows ``index`` of every array field (a subclass's too; its other fields kept)."""
+        arrays = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return dataclasses.replace(self, **{k: v[index] for k, v in arrays.items() if isinstance(v, np.ndarray)})
+
 
 @dataclass(frozen=True, eq=False)
 class Correction:
@@ -103,7 +114,7 @@ class Correction:
         if rule not in ("class", "routed", "mixture"):
             raise InputError(f"unknown noise rule '{rule}' (class or mixture)")
         p, rl, sl, rn, sn = c.p_los, c.range_los_m, c.sigma_los_m, c.range_nlos_m, c.sigma_nlos_m
-        ok = np.isfinite(p) & np.isfinite(rl) & np.isfinite(rn) & (sl > 0) & (sn > 0)
+        ok = c.usable()
         if np.any((p[ok] < 0) | (p[ok] > 1)):
             raise InputError("p_los must lie in [0, 1]")
         r, s = np.full(len(p), np.nan), np.full(len(p), np.nan)

@@ -251,6 +251,15 @@ def test_run_matches_filterpy_with_a_height_profile_and_a_fix_given():
     assert fast.rejected["before_fix"] == int(np.searchsorted(meas.t_s, 3.0)) and REJECT_GATE in fast.rejected
 
 
+def test_filterpy_reference_refuses_a_range_picker():
+    """The reference takes the ranges as given: a picker (the class-aware RLS's) has nothing to be checked against."""
+    from fusion.rls_filterpy import FilterpyRls
+
+    walk = synthetic_walk(shape="rectangle", duration_s=5.0, anchors=ANCHORS, noise_sigma_m=0.05, seed=6)
+    with pytest.raises(ValueError, match="no range picker"):
+        FilterpyRls(ANCHORS, config=RlsConfig(height_m=1.2)).run(walk.meas, picker=lambda used: lambda *a: (0.0, 1.0))
+
+
 @pytest.mark.parametrize("cfg", [_CONFIGS[2], _CONFIGS[3]], ids=["2d", "3d"])
 def test_update_matches_filterpy_step_by_step(cfg):
     """The live path: update() one range at a time gives the reference's states and steps, gate counts
