@@ -29,7 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib.errors import InputError
-from calib.records.correction import mixture
+from calib.records.correction import ClassRanges, mixture
 from fusion.types import RangeMeasurements
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
@@ -78,15 +78,9 @@ class NlosConfig:
             raise InputError(f"settled_share must lie in [0, 1), got {self.settled_share}")
 
 
-@dataclass(frozen=True, eq=False)
-class Hypotheses:
-    """Per range, (N,) float64: the cascade's p(LoS) (clipped; 1/2 where none), each class's range and sigma, m."""
-
-    p_cascade: NDArray[np.float64]
-    range_los_m: NDArray[np.float64]
-    sigma_los_m: NDArray[np.float64]
-    range_nlos_m: NDArray[np.float64]
-    sigma_nlos_m: NDArray[np.float64]
+class Hypotheses(ClassRanges):
+    """Per range, (N,) float64: each class's range and sigma, m, and p_los the cascade's p(LoS), clipped to
+    [p_clip, 1 - p_clip] (1/2 where none)."""
 
     @classmethod
     def of(cls, meas: RangeMeasurements, config: NlosConfig) -> "Hypotheses":
@@ -96,8 +90,7 @@ class Hypotheses:
         p = np.where(np.isfinite(meas.p_los), meas.p_los, 0.5)
         c = meas.classes
         if c is not None:
-            ok = (np.isfinite(c.p_los) & np.isfinite(c.range_los_m) & np.isfinite(c.range_nlos_m)
-                  & (c.sigma_los_m > 0) & (c.sigma_nlos_m > 0))
+            ok = c.usable()
             rl[ok], sl[ok], rn[ok], sn[ok], p[ok] = (
                 c.range_los_m[ok], c.sigma_los_m[ok], c.range_nlos_m[ok], c.sigma_nlos_m[ok], c.p_los[ok])
         p = np.clip(p, config.p_clip, 1.0 - config.p_clip)
@@ -123,7 +116,7 @@ def evidence_log_ratio(
     """(N,) log of the evidence ratio LoS : NLoS per range: the cascade's odds, times the likelihood ratio of the
     range at ``geometric_m`` (None: the cascade alone), each raised to its weight (below 1: successive ranges of a
     link are not independent evidence)."""
-    p = hyp.p_cascade
+    p = hyp.p_los
     lr = cascade_weight * (np.log(p) - np.log1p(-p))
     if geometric_m is not None:
         ll, ln = log_likelihoods(hyp, geometric_m)
@@ -264,7 +257,7 @@ class ClassPicker:
 
     def __init__(self, meas: RangeMeasurements, n_anchors: int, config: NlosConfig) -> None:
         hyp = Hypotheses.of(meas, config)
-        self._cols = tuple(a.tolist() for a in (hyp.p_cascade, hyp.range_los_m, hyp.sigma_los_m, hyp.range_nlos_m,
+        self._cols = tuple(a.tolist() for a in (hyp.p_los, hyp.range_los_m, hyp.sigma_los_m, hyp.range_nlos_m,
                                                    hyp.sigma_nlos_m))
         self._links = LinkFilter(n_anchors, config.dwell_s)
         self._weights = (config.cascade_weight, config.residual_weight)

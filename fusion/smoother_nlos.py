@@ -145,7 +145,7 @@ class NlosFixedLag:
         p, spread = self._fls.predicted(t_s)
         px, py, pz = p.tolist()
         r_out, s_out, gam = [], [], []
-        cols = zip(anchor_idx.tolist(), hyp.p_cascade[rows].tolist(), hyp.range_los_m[rows].tolist(),
+        cols = zip(anchor_idx.tolist(), hyp.p_los[rows].tolist(), hyp.range_los_m[rows].tolist(),
                    hyp.sigma_los_m[rows].tolist(), hyp.range_nlos_m[rows].tolist(), hyp.sigma_nlos_m[rows].tolist())
         for j, pc, rl, sl, rn, sn in cols:
             ax, ay, az = self._xyz[j]

@@ -24,6 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import minimize
 
+from calib.records.correction import ClassRanges
 from models.cascade import CascadeModel, CascadeOutput, mixture, route
 
 FAULT_M = 1.0
@@ -32,15 +33,10 @@ MAX_SHIFT = 3.0
 
 
 @dataclass(frozen=True, eq=False)
-class SigmaRows:
+class SigmaRows(ClassRanges):
     """What the combined sigma depends on, per labelled row: p(LoS), each class's range and sigma (m), the true
     range (m), and the block the row's residual is averaged in (:func:`time_blocks`)."""
 
-    p_los: NDArray[np.float64]
-    range_los_m: NDArray[np.float64]
-    sigma_los_m: NDArray[np.float64]
-    range_nlos_m: NDArray[np.float64]
-    sigma_nlos_m: NDArray[np.float64]
     true_range_m: NDArray[np.float64]
     block: NDArray[np.int64]
 
@@ -48,9 +44,6 @@ class SigmaRows:
     def of(cls, out: CascadeOutput, true_range_m: NDArray[np.float64], block: NDArray[np.int64]) -> "SigmaRows":
         return cls(out.p_los, out.range_los_m, out.sigma_los_m, out.range_nlos_m, out.sigma_nlos_m,
                    np.asarray(true_range_m, dtype=np.float64), np.asarray(block, dtype=np.int64))
-
-    def select(self, rows: NDArray) -> "SigmaRows":
-        return SigmaRows(*(getattr(self, f)[rows] for f in self.__dataclass_fields__))
 
     def __len__(self) -> int:
         return len(self.p_los)

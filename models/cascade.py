@@ -92,14 +92,10 @@ class Corrected(NamedTuple):
 
 
 @dataclass(frozen=True)
-class CascadeOutput:
-    """Cascade outputs for N measurements, each (N,) float64 (NaN where a row lacks a feature), metres."""
+class CascadeOutput(ClassRanges):
+    """Cascade outputs for N measurements, each (N,) float64 (NaN where a row lacks a feature), metres: the class
+    outputs, then the routed and the mixture range and sigma."""
 
-    p_los: NDArray[np.float64]
-    range_los_m: NDArray[np.float64]
-    sigma_los_m: NDArray[np.float64]
-    range_nlos_m: NDArray[np.float64]
-    sigma_nlos_m: NDArray[np.float64]
     range_routed_m: NDArray[np.float64]
     sigma_routed_m: NDArray[np.float64]
     range_mix_m: NDArray[np.float64]
@@ -301,10 +297,7 @@ class CascadeModel:
         c = one(range_m, rss_dbm, fppl_dbm) if one is not None else self._predict_one_numpy(range_m, rss_dbm, fppl_dbm)
         if self.guard is None or self.combine != "mixture":
             return c
-        p = self.guard.mixture_p_one(c.p_los)
-        q = 1.0 - p
-        r = p * c.range_los_m + q * c.range_nlos_m
-        s = math.sqrt(p * c.sigma_los_m ** 2 + q * c.sigma_nlos_m ** 2 + p * q * (c.range_los_m - c.range_nlos_m) ** 2)
+        r, s = mixture(self.guard.mixture_p_one(c.p_los), c.range_los_m, c.sigma_los_m, c.range_nlos_m, c.sigma_nlos_m)
         return c._replace(range_m=r, sigma_m=s)
 
     @cached_property
