@@ -147,6 +147,12 @@ def no_stream(name: str) -> ConfigError:
     return ConfigError(f"estimator '{name}' has no streaming form", key="method")
 
 
+def update_times(update_s: NDArray[np.float64]) -> dict[str, float]:
+    """A per-epoch estimator's ``info``: the median and 99th percentile of its (E,) update times, ms."""
+    return {"update_p50_ms": float(np.median(update_s) * 1e3),
+            "update_p99_ms": float(np.percentile(update_s, 99) * 1e3)}
+
+
 def require_ranges(meas: RangeMeasurements) -> None:
     if len(meas) == 0:
         raise InputError("no usable ranges to localize from")

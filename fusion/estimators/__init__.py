@@ -10,7 +10,7 @@ from calib.errors import ConfigError, InputError
 from fusion.estimator import Estimator, EstimatorOptions, Track, require_ranges
 from fusion.estimators.gtsam_batch import GtsamBatchEstimator
 from fusion.estimators.gtsam_fixed_lag import GtsamFixedLagEstimator
-from fusion.estimators.gtsam_nlos import GtsamFixedLagNlosEstimator, GtsamNlosEstimator
+from fusion.estimators.gtsam_nlos import GtsamNlosEstimator
 from fusion.estimators.rls import RlsEstimator
 from fusion.estimators.rls_nlos import RlsNlosEstimator
 from fusion.multilateration import Fix, initial_fix
@@ -21,7 +21,7 @@ ESTIMATORS: Mapping[str, Estimator] = {e.name: e for e in (
     GtsamBatchEstimator(),
     GtsamFixedLagEstimator(),
     GtsamNlosEstimator(),
-    GtsamFixedLagNlosEstimator(),
+    GtsamNlosEstimator(fixed_lag=True),
     RlsNlosEstimator(),
 )}
 METHODS: tuple[str, ...] = tuple(ESTIMATORS)

@@ -5,9 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
-
-from fusion.estimator import EstimatorOptions, StreamingEstimator, Track
+from fusion.estimator import EstimatorOptions, StreamingEstimator, Track, update_times
 from fusion.multilateration import Fix
 from fusion.smoother import smooth_fixed_lag
 from fusion.streaming import FixedLagStream
@@ -21,9 +19,7 @@ class GtsamFixedLagEstimator:
 
     def batch(self, meas: RangeMeasurements, anchors: Anchors, options: EstimatorOptions, fix: Fix) -> Track:
         fl = smooth_fixed_lag(meas, anchors, config=options.smoother_config(), fix=fix)
-        return Track.of(self.name, fl.estimate, fix=fl.fix,
-                        info={"update_p50_ms": float(np.median(fl.update_s) * 1e3),
-                              "update_p99_ms": float(np.percentile(fl.update_s, 99) * 1e3)})
+        return Track.of(self.name, fl.estimate, fix=fl.fix, info=update_times(fl.update_s))
 
     def stream(self, anchors: Anchors, options: EstimatorOptions) -> StreamingEstimator:
         return FixedLagStream(anchors, config=options.smoother_config())
