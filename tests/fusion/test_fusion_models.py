@@ -86,6 +86,25 @@ def test_correction_combined_rules():
         _classes(p, rl, sl, rn, sn).combined("median")  # type: ignore[arg-type]
 
 
+def test_class_ranges_select_and_usable_serve_the_records_built_on_them():
+    """select slices every array field of a record extending ClassRanges and keeps its other fields; usable
+    needs p(LoS), both class ranges and both positive sigmas."""
+    from models.cascade import CascadeOutput
+
+    a = np.arange(4.0)
+    out = CascadeOutput(a / 4, a, a + 0.1, a - 1, np.array([0.2, 0.0, 0.2, 0.2]), a + 10, a + 20, a + 30, a + 40,
+                        combine="mixture", p_threshold=0.3)
+    sel = out.select(np.array([3, 1]))
+    assert isinstance(sel, CascadeOutput) and sel.combine == "mixture" and sel.p_threshold == 0.3
+    np.testing.assert_array_equal(sel.range_los_m, [3.0, 1.0])
+    np.testing.assert_array_equal(sel.sigma_mix_m, [43.0, 41.0])
+    np.testing.assert_array_equal(sel.range_m, [33.0, 31.0])
+    c = ClassRanges(np.array([0.5, np.nan, 0.5, 0.5]), a, np.full(4, 0.1), np.array([1.0, 1.0, np.nan, 1.0]),
+                    np.array([0.3, 0.3, 0.3, 0.0]))
+    np.testing.assert_array_equal(c.usable(), [True, False, False, False])
+    np.testing.assert_array_equal(c.select(slice(0, 2)).p_los, c.p_los[:2])
+
+
 def test_mixture_same_for_floats_and_arrays():
     from calib.records.correction import mixture
 
