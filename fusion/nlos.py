@@ -22,7 +22,7 @@ Without the corrector's class outputs (raw ranges) both hypotheses are the range
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -41,12 +41,32 @@ MStep = Literal["em", "moments"]
 
 
 @dataclass(frozen=True)
+class EmStop:
+    """When :func:`fusion.smoother_nlos.smooth_nlos`'s EM loop stops: after max_iterations solves, or once no more
+    than settled_share of the ranges' posteriors moved by more than tol (a few ranges near 1/2 can swing between
+    iterations without moving the track)."""
+
+    max_iterations: int = 6
+    tol: float = 0.05
+    settled_share: float = 0.01
+
+    def __post_init__(self) -> None:
+        if self.max_iterations < 1:
+            raise InputError(f"max_iterations must be at least 1, got {self.max_iterations}")
+        if not self.tol > 0:
+            raise InputError(f"tol must be positive, got {self.tol}")
+        if not 0 <= self.settled_share < 1:
+            raise InputError(f"settled_share must lie in [0, 1), got {self.settled_share}")
+
+
+@dataclass(frozen=True)
 class NlosConfig:
-    """dwell_s: mean time a link stays in one class, s. p_clip: the cascade's p(LoS) is trusted within
-    [p_clip, 1 - p_clip]. raw_nlos_sigma_factor: without class outputs, the NLoS hypothesis' sigma over the range's.
-    max_iterations / tol / settled_share: the EM loop stops after max_iterations solves, or once no more than
-    settled_share of the ranges' posteriors moved by more than tol (a few ranges near 1/2 can swing between
-    iterations without moving the track).
+    """The link model and how the estimators weigh it. dwell_s: mean time a link stays in one class, s.
+    cascade_weight, residual_weight: the exponents of the cascade's odds and of the residuals' likelihood ratio in
+    a range's evidence (:func:`evidence_log_ratio`). m_step: how a range's two hypotheses become one Gaussian
+    (:func:`weighted_ranges`). p_clip: the cascade's p(LoS) is trusted within [p_clip, 1 - p_clip].
+    raw_nlos_sigma_factor: without class outputs, the NLoS hypothesis' sigma over the range's. em: when the batch
+    EM loop stops.
     """
 
     dwell_s: float = 5.0
@@ -55,9 +75,7 @@ class NlosConfig:
     m_step: MStep = "em"
     p_clip: float = 0.02
     raw_nlos_sigma_factor: float = 3.0
-    max_iterations: int = 6
-    tol: float = 0.05
-    settled_share: float = 0.01
+    em: EmStop = field(default_factory=EmStop)
 
     def __post_init__(self) -> None:
         if not self.dwell_s > 0:
@@ -70,12 +88,6 @@ class NlosConfig:
             raise InputError("cascade_weight and residual_weight must be >= 0")
         if not self.raw_nlos_sigma_factor >= 1:
             raise InputError(f"raw_nlos_sigma_factor must be >= 1, got {self.raw_nlos_sigma_factor}")
-        if self.max_iterations < 1:
-            raise InputError(f"max_iterations must be at least 1, got {self.max_iterations}")
-        if not self.tol > 0:
-            raise InputError(f"tol must be positive, got {self.tol}")
-        if not 0 <= self.settled_share < 1:
-            raise InputError(f"settled_share must lie in [0, 1), got {self.settled_share}")
 
 
 class Hypotheses(ClassRanges):

@@ -3,7 +3,7 @@
 Batch (:func:`smooth_nlos`): the posterior p(LoS) per range starts from the cascade and the link's time context
 alone; then, alternately, the smoother solves the walk on the M-step ranges (:func:`fusion.nlos.weighted_ranges`)
 and the posterior is recomputed by forward-backward from the cascade and the smoother's own range residuals, until
-no posterior moves more than ``tol`` or ``max_iterations`` solves were made. Each solve starts from the previous
+no posterior moves more than ``em.tol`` or ``em.max_iterations`` solves were made. Each solve starts from the previous
 one's positions, so after the first it takes a couple of iterations.
 
 Why built-in range factors with EM weights rather than a max-mixture factor in the graph: a python CustomFactor
@@ -55,7 +55,7 @@ EM_STEP_TOL = 1e-3  # relative error decrease at which an intermediate solve sto
 class NlosResult:
     """result: the last solve. p_los_posterior: (N,) per input range (NaN before the fix's window). iterations: EM
     solves made; converged: the posterior settled before the cap; changes: after each solve, the share of ranges
-    whose posterior moved by more than ``tol``. solve_s: the whole EM (RLS start, E-steps, solves), s; smoother_s:
+    whose posterior moved by more than ``em.tol``. solve_s: the whole EM (RLS start, E-steps, solves), s; smoother_s:
     graph building and solving summed over the solves, s (what the plain smoother's bench figure counts)."""
 
     result: SmootherResult
@@ -103,18 +103,18 @@ def smooth_nlos(
     changes: list[float] = []
     smoother_s = 0.0
     t0 = time.perf_counter()
-    for _ in range(nlos.max_iterations):
+    for _ in range(nlos.em.max_iterations):
         r, s = weighted_ranges(hyp, gamma, geo, nlos.m_step)
         res = smooth_batch(used.with_ranges(r, s), anchors, config=quiet, initial_p_site=p_init, fix=fix)
         smoother_s += res.build_s + res.solve_s
         p_init = res.estimate.p_site
         geo = geometric_ranges(p_init, res.epochs.of_meas, used.anchor_idx, anchors)
         new = link_posterior(used, hyp, geo, nlos)
-        changes.append(float(np.mean(np.abs(new - gamma) > nlos.tol)))
+        changes.append(float(np.mean(np.abs(new - gamma) > nlos.em.tol)))
         gamma = new
-        if changes[-1] <= nlos.settled_share:
+        if changes[-1] <= nlos.em.settled_share:
             break
-    converged = changes[-1] <= nlos.settled_share
+    converged = changes[-1] <= nlos.em.settled_share
     if config.covariance or not converged:
         # The track at the last posterior, to the caller's tolerance and with its marginals (from the answer: a
         # couple of iterations). Settled and without marginals, the last solve stands: its posterior moved by less.

@@ -18,6 +18,7 @@ from fusion.estimator import EstimatorOptions
 from fusion.estimators import METHODS, localize
 from fusion.mixture_factor import RangeHypotheses, chosen, max_mixture_factor
 from fusion.nlos import (
+    EmStop,
     Hypotheses,
     LinkFilter,
     NlosConfig,
@@ -133,7 +134,7 @@ def test_config_errors_are_named() -> None:
     with pytest.raises(InputError, match="dwell_s"):
         NlosConfig(dwell_s=0.0)
     with pytest.raises(InputError, match="max_iterations"):
-        NlosConfig(max_iterations=0)
+        NlosConfig(em=EmStop(max_iterations=0))
 
 
 def _rmse_2d(track, walk) -> float:
@@ -174,10 +175,10 @@ def test_batch_em_settles_and_stops_at_its_cap(blocked) -> None:
     walk, meas, _ = blocked
     track = localize(meas, walk.anchors, method="gtsam-nlos", options=EstimatorOptions(height=Height(1.2)))
     info = track.info
-    assert info["nlos_converged"] and info["nlos_iterations"] <= NlosConfig().max_iterations
-    assert info["nlos_changes"][-1] <= NlosConfig().settled_share
+    assert info["nlos_converged"] and info["nlos_iterations"] <= EmStop().max_iterations
+    assert info["nlos_changes"][-1] <= EmStop().settled_share
     capped = localize(meas, walk.anchors, method="gtsam-nlos",
-                      options=EstimatorOptions(height=Height(1.2), nlos=NlosConfig(max_iterations=1)))
+                      options=EstimatorOptions(height=Height(1.2), nlos=NlosConfig(em=EmStop(max_iterations=1))))
     assert capped.info["nlos_iterations"] == 1 and len(capped.info["nlos_changes"]) == 1
     assert not capped.info["nlos_converged"]
 
