@@ -26,8 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from calib.errors import InputError
-from fusion.multilateration import Fix, initial_fix
+from fusion.multilateration import Fix
 from fusion.nlos import (
     Hypotheses,
     LinkFilter,
@@ -39,12 +38,11 @@ from fusion.nlos import (
 )
 from fusion.smoother import (
     EpochEstimate,
-    FactorBuilder,
     FixedLagSmoother,
     SmootherConfig,
     SmootherResult,
-    from_fix,
     smooth_batch,
+    walk_start,
 )
 from fusion.types import Anchors, RangeMeasurements, TrackEstimate, group_epochs
 
@@ -77,12 +75,7 @@ def geometric_ranges(
 def _prepare(meas: RangeMeasurements, anchors: Anchors, config: SmootherConfig, nlos: NlosConfig, fix: Fix | None
              ) -> tuple[Fix, NDArray[np.bool_], RangeMeasurements, Hypotheses]:
     """(the start fix, which ranges are at or after it, those ranges, their class hypotheses)."""
-    if len(meas) == 0:
-        raise InputError("no measurements to smooth")
-    meas.check_anchors(anchors)
-    if fix is None:
-        fix = initial_fix(meas, anchors, height_m=FactorBuilder(anchors, config).height_at(float(meas.t_s[0])))
-    used = from_fix(meas, fix)
+    fix, used = walk_start(meas, anchors, config, fix)
     return fix, meas.t_s >= fix.t_start_s, used, Hypotheses.of(used, nlos)
 
 
