@@ -22,14 +22,14 @@ Without the corrector's class outputs (raw ranges) both hypotheses are the range
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
 from calib.errors import InputError
-from calib.records.correction import mixture
+from calib.records.correction import ClassRanges, mixture
 from fusion.types import RangeMeasurements
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
@@ -41,12 +41,32 @@ MStep = Literal["em", "moments"]
 
 
 @dataclass(frozen=True)
+class EmStop:
+    """When :func:`fusion.smoother_nlos.smooth_nlos`'s EM loop stops: after max_iterations solves, or once no more
+    than settled_share of the ranges' posteriors moved by more than tol (a few ranges near 1/2 can swing between
+    iterations without moving the track)."""
+
+    max_iterations: int = 6
+    tol: float = 0.05
+    settled_share: float = 0.01
+
+    def __post_init__(self) -> None:
+        if self.max_iterations < 1:
+            raise InputError(f"max_iterations must be at least 1, got {self.max_iterations}")
+        if not self.tol > 0:
+            raise InputError(f"tol must be positive, got {self.tol}")
+        if not 0 <= self.settled_share < 1:
+            raise InputError(f"settled_share must lie in [0, 1), got {self.settled_share}")
+
+
+@dataclass(frozen=True)
 class NlosConfig:
-    """dwell_s: mean time a link stays in one class, s. p_clip: the cascade's p(LoS) is trusted within
-    [p_clip, 1 - p_clip]. raw_nlos_sigma_factor: without class outputs, the NLoS hypothesis' sigma over the range's.
-    max_iterations / tol / settled_share: the EM loop stops after max_iterations solves, or once no more than
-    settled_share of the ranges' posteriors moved by more than tol (a few ranges near 1/2 can swing between
-    iterations without moving the track).
+    """The link model and how the estimators weigh it. dwell_s: mean time a link stays in one class, s.
+    cascade_weight, residual_weight: the exponents of the cascade's odds and of the residuals' likelihood ratio in
+    a range's evidence (:func:`evidence_log_ratio`). m_step: how a range's two hypotheses become one Gaussian
+    (:func:`weighted_ranges`). p_clip: the cascade's p(LoS) is trusted within [p_clip, 1 - p_clip].
+    raw_nlos_sigma_factor: without class outputs, the NLoS hypothesis' sigma over the range's. em: when the batch
+    EM loop stops.
     """
 
     dwell_s: float = 5.0
@@ -55,9 +75,7 @@ class NlosConfig:
     m_step: MStep = "em"
     p_clip: float = 0.02
     raw_nlos_sigma_factor: float = 3.0
-    max_iterations: int = 6
-    tol: float = 0.05
-    settled_share: float = 0.01
+    em: EmStop = field(default_factory=EmStop)
 
     def __post_init__(self) -> None:
         if not self.dwell_s > 0:
@@ -70,23 +88,11 @@ class NlosConfig:
             raise InputError("cascade_weight and residual_weight must be >= 0")
         if not self.raw_nlos_sigma_factor >= 1:
             raise InputError(f"raw_nlos_sigma_factor must be >= 1, got {self.raw_nlos_sigma_factor}")
-        if self.max_iterations < 1:
-            raise InputError(f"max_iterations must be at least 1, got {self.max_iterations}")
-        if not self.tol > 0:
-            raise InputError(f"tol must be positive, got {self.tol}")
-        if not 0 <= self.settled_share < 1:
-            raise InputError(f"settled_share must lie in [0, 1), got {self.settled_share}")
 
 
-@dataclass(frozen=True, eq=False)
-class Hypotheses:
-    """Per range, (N,) float64: the cascade's p(LoS) (clipped; 1/2 where none), each class's range and sigma, m."""
-
-    p_cascade: NDArray[np.float64]
-    range_los_m: NDArray[np.float64]
-    sigma_los_m: NDArray[np.float64]
-    range_nlos_m: NDArray[np.float64]
-    sigma_nlos_m: NDArray[np.float64]
+class Hypotheses(ClassRanges):
+    """Per range, (N,) float64: each class's range and sigma, m, and p_los the cascade's p(LoS), clipped to
+    [p_clip, 1 - p_clip] (1/2 where none)."""
 
     @classmethod
     def of(cls, meas: RangeMeasurements, config: NlosConfig) -> "Hypotheses":
@@ -96,8 +102,7 @@ class Hypotheses:
         p = np.where(np.isfinite(meas.p_los), meas.p_los, 0.5)
         c = meas.classes
         if c is not None:
-            ok = (np.isfinite(c.p_los) & np.isfinite(c.range_los_m) & np.isfinite(c.range_nlos_m)
-                  & (c.sigma_los_m > 0) & (c.sigma_nlos_m > 0))
+            ok = c.usable()
             rl[ok], sl[ok], rn[ok], sn[ok], p[ok] = (
                 c.range_los_m[ok], c.sigma_los_m[ok], c.range_nlos_m[ok], c.sigma_nlos_m[ok], c.p_los[ok])
         p = np.clip(p, config.p_clip, 1.0 - config.p_clip)
@@ -123,7 +128,7 @@ def evidence_log_ratio(
     """(N,) log of the evidence ratio LoS : NLoS per range: the cascade's odds, times the likelihood ratio of the
     range at ``geometric_m`` (None: the cascade alone), each raised to its weight (below 1: successive ranges of a
     link are not independent evidence)."""
-    p = hyp.p_cascade
+    p = hyp.p_los
     lr = cascade_weight * (np.log(p) - np.log1p(-p))
     if geometric_m is not None:
         ll, ln = log_likelihoods(hyp, geometric_m)
@@ -264,7 +269,7 @@ class ClassPicker:
 
     def __init__(self, meas: RangeMeasurements, n_anchors: int, config: NlosConfig) -> None:
         hyp = Hypotheses.of(meas, config)
-        self._cols = tuple(a.tolist() for a in (hyp.p_cascade, hyp.range_los_m, hyp.sigma_los_m, hyp.range_nlos_m,
+        self._cols = tuple(a.tolist() for a in (hyp.p_los, hyp.range_los_m, hyp.sigma_los_m, hyp.range_nlos_m,
                                                    hyp.sigma_nlos_m))
         self._links = LinkFilter(n_anchors, config.dwell_s)
         self._weights = (config.cascade_weight, config.residual_weight)

@@ -3,7 +3,7 @@
 Batch (:func:`smooth_nlos`): the posterior p(LoS) per range starts from the cascade and the link's time context
 alone; then, alternately, the smoother solves the walk on the M-step ranges (:func:`fusion.nlos.weighted_ranges`)
 and the posterior is recomputed by forward-backward from the cascade and the smoother's own range residuals, until
-no posterior moves more than ``tol`` or ``max_iterations`` solves were made. Each solve starts from the previous
+no posterior moves more than ``em.tol`` or ``em.max_iterations`` solves were made. Each solve starts from the previous
 one's positions, so after the first it takes a couple of iterations.
 
 Why built-in range factors with EM weights rather than a max-mixture factor in the graph: a python CustomFactor
@@ -26,8 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from calib.errors import InputError
-from fusion.multilateration import Fix, initial_fix
+from fusion.multilateration import Fix
 from fusion.nlos import (
     Hypotheses,
     LinkFilter,
@@ -39,12 +38,11 @@ from fusion.nlos import (
 )
 from fusion.smoother import (
     EpochEstimate,
-    FactorBuilder,
     FixedLagSmoother,
     SmootherConfig,
     SmootherResult,
-    from_fix,
     smooth_batch,
+    walk_start,
 )
 from fusion.types import Anchors, RangeMeasurements, TrackEstimate, group_epochs
 
@@ -55,7 +53,7 @@ EM_STEP_TOL = 1e-3  # relative error decrease at which an intermediate solve sto
 class NlosResult:
     """result: the last solve. p_los_posterior: (N,) per input range (NaN before the fix's window). iterations: EM
     solves made; converged: the posterior settled before the cap; changes: after each solve, the share of ranges
-    whose posterior moved by more than ``tol``. solve_s: the whole EM (RLS start, E-steps, solves), s; smoother_s:
+    whose posterior moved by more than ``em.tol``. solve_s: the whole EM (RLS start, E-steps, solves), s; smoother_s:
     graph building and solving summed over the solves, s (what the plain smoother's bench figure counts)."""
 
     result: SmootherResult
@@ -77,12 +75,7 @@ def geometric_ranges(
 def _prepare(meas: RangeMeasurements, anchors: Anchors, config: SmootherConfig, nlos: NlosConfig, fix: Fix | None
              ) -> tuple[Fix, NDArray[np.bool_], RangeMeasurements, Hypotheses]:
     """(the start fix, which ranges are at or after it, those ranges, their class hypotheses)."""
-    if len(meas) == 0:
-        raise InputError("no measurements to smooth")
-    meas.check_anchors(anchors)
-    if fix is None:
-        fix = initial_fix(meas, anchors, height_m=FactorBuilder(anchors, config).height_at(float(meas.t_s[0])))
-    used = from_fix(meas, fix)
+    fix, used = walk_start(meas, anchors, config, fix)
     return fix, meas.t_s >= fix.t_start_s, used, Hypotheses.of(used, nlos)
 
 
@@ -103,18 +96,18 @@ def smooth_nlos(
     changes: list[float] = []
     smoother_s = 0.0
     t0 = time.perf_counter()
-    for _ in range(nlos.max_iterations):
+    for _ in range(nlos.em.max_iterations):
         r, s = weighted_ranges(hyp, gamma, geo, nlos.m_step)
         res = smooth_batch(used.with_ranges(r, s), anchors, config=quiet, initial_p_site=p_init, fix=fix)
         smoother_s += res.build_s + res.solve_s
         p_init = res.estimate.p_site
         geo = geometric_ranges(p_init, res.epochs.of_meas, used.anchor_idx, anchors)
         new = link_posterior(used, hyp, geo, nlos)
-        changes.append(float(np.mean(np.abs(new - gamma) > nlos.tol)))
+        changes.append(float(np.mean(np.abs(new - gamma) > nlos.em.tol)))
         gamma = new
-        if changes[-1] <= nlos.settled_share:
+        if changes[-1] <= nlos.em.settled_share:
             break
-    converged = changes[-1] <= nlos.settled_share
+    converged = changes[-1] <= nlos.em.settled_share
     if config.covariance or not converged:
         # The track at the last posterior, to the caller's tolerance and with its marginals (from the answer: a
         # couple of iterations). Settled and without marginals, the last solve stands: its posterior moved by less.
@@ -145,7 +138,7 @@ class NlosFixedLag:
         p, spread = self._fls.predicted(t_s)
         px, py, pz = p.tolist()
         r_out, s_out, gam = [], [], []
-        cols = zip(anchor_idx.tolist(), hyp.p_cascade[rows].tolist(), hyp.range_los_m[rows].tolist(),
+        cols = zip(anchor_idx.tolist(), hyp.p_los[rows].tolist(), hyp.range_los_m[rows].tolist(),
                    hyp.sigma_los_m[rows].tolist(), hyp.range_nlos_m[rows].tolist(), hyp.sigma_nlos_m[rows].tolist())
         for j, pc, rl, sl, rn, sn in cols:
             ax, ay, az = self._xyz[j]
