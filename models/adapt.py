@@ -263,21 +263,26 @@ class _Problem:
             return fit_logistic(x, self.base[rows], y, c.family, c.penalty)
         return fit_linear(x, y - self.base[rows], c.family, c.penalty)
 
+    def output(self, rows: NDArray, delta: NDArray) -> NDArray[np.float64]:
+        """The adapted network's output on ``rows``: the trained one plus the design's change."""
+        return self.base[rows] + self.x[rows] @ delta
+
     def loss(self, rows: NDArray, delta: NDArray) -> NDArray[np.float64]:
-        out = self.base[rows] + self.x[rows] @ delta
+        out = self.output(rows, delta)
         if self.classifier:
             return log_loss(out, self.y[rows])
         e = self.y[rows] - out
         return e * e
 
 
+# (rows, a candidate's delta) -> a per-row loss on those rows
 GuardLoss = Callable[[NDArray[np.bool_], NDArray[np.float64]], NDArray[np.float64]]
 
 
 def choose_and_fit(prob: "_Problem | _SigmaProblem", groups: NDArray, config: AdaptConfig, *, guard: GuardLoss | None = None
                    ) -> tuple[NDArray[np.float64], HeadChoice]:
     """Cross-validate every candidate on the problem's rows, refit the chosen one on all of them. ``guard(rows,
-    out)``: a second per-row loss of the network's output on those rows that no candidate may worsen."""
+    delta)``: a second per-row loss on those rows under a candidate's delta, that no candidate may worsen."""
     n = len(prob.y)
     if n < max(MIN_ROWS, config.folds):
         return np.zeros(prob.x.shape[1]), HeadChoice(prob.name, n, NO_CHANGE, {}, "too few rows")
@@ -293,7 +298,7 @@ def choose_and_fit(prob: "_Problem | _SigmaProblem", groups: NDArray, config: Ad
             delta = prob.delta(train, c)
             losses[c][test] = prob.loss(test, delta)
             if guards is not None and guard is not None:
-                guards[c][test] = guard(test, prob.base[test] + prob.x[test] @ delta)
+                guards[c][test] = guard(test, delta)
     chosen = _choose(losses, order, config.one_se, guards)
     choice = HeadChoice(prob.name, n, chosen, {c.label: float(np.mean(v)) for c, v in losses.items()}, kind)
     return prob.delta(np.ones(n, dtype=bool), chosen), choice
@@ -342,14 +347,14 @@ def _regressor_problem(reg: Regressor, z: NDArray, lab: Labels, rows: NDArray, n
     return _Problem(name, x, y, x @ theta, classifier=False)
 
 
-def _range_guard(model: CascadeModel, labels: Labels) -> GuardLoss:
-    """Squared error (m^2) of the cascade's combined range on labelled rows, as a function of LaNANN's NLoS logit
-    there (the regressors as ``model`` has them)."""
+def _range_guard(model: CascadeModel, labels: Labels, lanann: _Problem) -> GuardLoss:
+    """Squared error (m^2) of the cascade's combined range on labelled rows, as a function of the change to
+    LaNANN (``lanann``: its problem, whose output is the NLoS logit; the regressors as ``model`` has them)."""
     out = model.predict(labels.x, exact=True)
     true_m = labels.x[:, 0] - labels.bias_m
 
-    def loss(rows: NDArray[np.bool_], logit: NDArray[np.float64]) -> NDArray[np.float64]:
-        p = sigmoid(-logit)
+    def loss(rows: NDArray[np.bool_], delta: NDArray[np.float64]) -> NDArray[np.float64]:
+        p = sigmoid(-lanann.output(rows, delta))
         rl, rn = out.range_los_m[rows], out.range_nlos_m[rows]
         r = p * rl + (1.0 - p) * rn if model.combine == "mixture" else np.where(p >= model.p_threshold, rl, rn)
         return (r - true_m[rows]) ** 2
@@ -427,7 +432,7 @@ def adapt_cascade(model: CascadeModel, labels: Labels, *, config: AdaptConfig = 
     with_regs = replace(model, regressors=regs)
     lx, ltheta = design(model.lanann, z)
     lan = _Problem("lanann", lx, labels.nlos.astype(np.float64), lx @ ltheta, classifier=True)
-    delta, ch = choose_and_fit(lan, labels.groups, config, guard=_range_guard(with_regs, labels))
+    delta, ch = choose_and_fit(lan, labels.groups, config, guard=_range_guard(with_regs, labels, lan))
     choices.insert(0, ch)
     lanann = model.lanann if ch.chosen.family == "none" else with_delta(model.lanann, delta)
     record = {"n_labels": len(labels), "networks": {c.network: c.as_dict() for c in choices},

@@ -76,8 +76,9 @@ class AnnFusion:
         if p.suffix != ".npz":  # what np.savez does with a file name
             p = p.with_name(p.name + ".npz")
         with atomic_file(p, "wb") as fh:
-            np.savez(fh, format=np.array(_FORMAT), n_layers=np.array(len(self.weights)), x_mean_m=self.x_mean_m,
-                     x_scale_m=self.x_scale_m, y_scale_m=np.array(self.y_scale_m), **arrays)
+            # float arrays only (no pickle); naming allow_pickle also keeps ``**arrays`` off that keyword
+            np.savez(fh, allow_pickle=False, format=np.array(_FORMAT), n_layers=np.array(len(self.weights)),
+                     x_mean_m=self.x_mean_m, x_scale_m=self.x_scale_m, y_scale_m=np.array(self.y_scale_m), **arrays)
 
     @classmethod
     def load(cls, path: str | Path) -> "AnnFusion":

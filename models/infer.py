@@ -17,12 +17,15 @@ Three paths compute the same function:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
 ACTIVATIONS: tuple[str, ...] = ("sigmoid", "relu", "tanh")
+
+# The float type a fast path computes in (float32 by default, float64 to compare with the reference).
+FloatType = type[np.floating[Any]]
 
 
 def sigmoid(z: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -153,7 +156,7 @@ class MemberStack:
     """
 
     def __init__(self, heads: Sequence[Head], mean: NDArray[np.float64], std: NDArray[np.float64], *,
-                 dtype: type = np.float32) -> None:
+                 dtype: FloatType = np.float32) -> None:
         if not heads:
             raise ValueError("a stack needs at least one head")
         self.mean = np.asarray(mean, np.float64)
@@ -238,7 +241,7 @@ class FusedStack:
         mean: NDArray[np.float64],
         std: NDArray[np.float64],
         *,
-        dtype: type = np.float32,
+        dtype: FloatType = np.float32,
     ) -> None:
         if not heads:
             raise ValueError("a fused stack needs at least one head")
@@ -268,17 +271,18 @@ class _SingleWorkspace:
     scalar 0.0, and centring four values in an explicit tuple beats a comprehension.
     """
 
-    def __init__(self, layers: Sequence[_Layer], means: tuple[float, ...], dtype: type) -> None:
+    def __init__(self, layers: Sequence[_Layer], means: tuple[float, ...], dtype: FloatType) -> None:
         n_feat = len(means)
         self.x = np.zeros(n_feat + 1, dtype=dtype)
         self.x[-1] = 1.0
         self.xv = self.x[:n_feat]
         self.center = _centerer(means)
-        self.steps: list[tuple[NDArray, NDArray, NDArray, list[tuple[bool, NDArray, NDArray | None]]]] = []
+        # per layer: input, matrix, output buffer, and per segment (its view, None for tanh or the ReLU's zeros)
+        self.steps: list[tuple[NDArray, NDArray, NDArray, list[tuple[NDArray, NDArray | None]]]] = []
         src = self.x
         for layer in layers:
             buf = np.empty(layer.w.shape[1], dtype=dtype)
-            views = [(kind == "tanh", buf[a:b], None if kind == "tanh" else np.zeros(b - a, dtype=dtype))
+            views = [(buf[a:b], None if kind == "tanh" else np.zeros(b - a, dtype=dtype))
                      for kind, a, b in layer.segments]
             self.steps.append((src, layer.w, buf, views))
             src = buf
@@ -289,8 +293,8 @@ class _SingleWorkspace:
         dot, tanh, maximum = np.dot, np.tanh, np.maximum
         for src, w, dst, views in self.steps:
             dot(src, w, out=dst)
-            for is_tanh, v, zero in views:
-                if is_tanh:
+            for v, zero in views:
+                if zero is None:
                     tanh(v, out=v)
                 else:
                     maximum(v, zero, out=v)
@@ -314,7 +318,7 @@ class _Member:
     out_offset: NDArray[np.float64]
 
 
-def _fuse(heads_in: Sequence[Head], mean: NDArray, std: NDArray, dtype: type) -> list[_Layer]:
+def _fuse(heads_in: Sequence[Head], mean: NDArray, std: NDArray, dtype: FloatType) -> list[_Layer]:
     heads = [_Member(net, i, 1.0 / len(h.nets), h.out_scale, h.out_offset)
              for i, h in enumerate(heads_in) for net in h.nets]
     out_start = np.concatenate([[0], np.cumsum([h.n_out for h in heads_in])]).astype(int)

@@ -27,12 +27,16 @@ import sys
 import sysconfig
 import tempfile
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Sequence, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
 
 from models.infer import Head
+
+# the result type NativeCascade.bind_one builds: a tuple subclass of seven floats (Corrected)
+_TupleT = TypeVar("_TupleT", bound=tuple[float, ...])
+
 
 log = logging.getLogger(__name__)
 
@@ -256,13 +260,14 @@ class NativeCascade:
             raise ValueError("the model does not fit the C kernel")
         return out
 
-    def bind_one(self, result_type: type) -> Callable[[float, float, float], Any]:
+    def bind_one(self, result_type: type[_TupleT]) -> Callable[[float, float, float], _TupleT]:
         """(range_m, rss_dbm, fppl_dbm) -> ``result_type`` (a 7-tuple type, e.g. Corrected) of
         :meth:`forward_one`'s values, through the CPython extension where it builds. The callable holds this object's
         kernel model: keep this object alive while it is used."""
         module = load_one_module()
         if module is None:
-            return lambda r, s, f: result_type._make(self.forward_one(r, s, f))
+            # what NamedTuple._make does, and what the extension does in C
+            return lambda r, s, f: tuple.__new__(result_type, self.forward_one(r, s, f))
         return functools.partial(module.one, ctypes.addressof(self._model), self._mixture, result_type)
 
     def forward_one(self, range_m: float, rss_dbm: float, fppl_dbm: float) -> list[float]:

@@ -49,6 +49,14 @@ def build_mlp(shape: MlpShape, *, zero_output: bool = False, dtype: torch.dtype 
     return nn.Sequential(*mods).to(dtype)
 
 
+def output_layer(seq: nn.Sequential) -> nn.Linear:
+    """The last Linear of a stack built by :func:`build_mlp`."""
+    last = seq[-1]
+    if not isinstance(last, nn.Linear):
+        raise TypeError(f"a network built by build_mlp ends in a Linear, this one in {last!r}")
+    return last
+
+
 def mlp_from_torch(seq: nn.Sequential) -> Mlp:
     """Numpy copy (float64) of a Linear/activation stack built by :func:`build_mlp`."""
     weights: list[np.ndarray] = []

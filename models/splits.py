@@ -43,7 +43,8 @@ def links_per_class(table: UwbTable) -> dict[int, int]:
     return {0: int(np.sum(~major)), 1: int(np.sum(major))}
 
 
-def resolve_split(table: UwbTable, fractions: Sequence[float], kind: SplitKind = "auto") -> SplitChoice:
+def resolve_split(table: UwbTable, fractions: Sequence[float] | NDArray[np.float64], kind: SplitKind = "auto"
+                  ) -> SplitChoice:
     """The split ``kind`` stands for on this data. "auto": grouped by link where each class present has at least
     :data:`MIN_LINKS_PER_PART` links expected in the smallest part, else contiguous time blocks per link where
     every row has a time, else random rows (which flatter: rows of one link fall on both sides)."""

@@ -15,7 +15,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from models.networks import MlpShape, build_mlp, mlp_from_torch
+from models.networks import MlpShape, build_mlp, mlp_from_torch, output_layer
 from models.training.config import SIGMA_DEFAULT, NetConfig
 from models.training.jobs import FitReport, Job, JobResult, clamped, scale_output, shrinkage, widen
 
@@ -100,7 +100,7 @@ def run_job(job: Job, progress: bool = False) -> JobResult:
         shape = MlpShape(x.shape[1], cfg.layers, cfg.units, cfg.activation)
         classifier = job.name == "lanann"
         loss_fn = bce if classifier else mse
-        members: list[nn.Module] = []
+        members: list[nn.Sequential] = []
         reports: list[FitReport] = []
         for m in range(cfg.members):
             seed = job.seeds.members[m]
@@ -126,7 +126,7 @@ def run_job(job: Job, progress: bool = False) -> JobResult:
         torch.manual_seed(job.seeds.sigma)
         snet = build_mlp(MlpShape(x.shape[1], sc.layers, sc.units, sc.activation), zero_output=True)
         with torch.no_grad():
-            snet[-1].bias.fill_(math.log(max(float(r.std()), 1e-6)))
+            output_layer(snet).bias.fill_(math.log(max(float(r.std()), 1e-6)))
         srep = fit_net(snet, gauss_nll, x, r, xv, rv, sc, seed=job.seeds.sigma, desc=job.name + " sigma",
                     progress=progress)
         with torch.no_grad():

@@ -10,6 +10,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from models.networks import output_layer
 from models.stacked import StackedMlp, StackSettings, fit_stacked, seeded_nets
 from models.training.config import SIGMA_DEFAULT, NetConfig
 from models.training.jobs import FitReport, Job, JobResult, clamped, scale_output, shrinkage, widen
@@ -66,7 +67,7 @@ def _run_stack(jobs: Sequence[Job]) -> list[JobResult]:
                         zero_output=True)
     with torch.no_grad():
         for net, res in zip(snets, r):
-            net[-1].bias.fill_(math.log(max(float(res.std()), 1e-6)))
+            output_layer(net).bias.fill_(math.log(max(float(res.std()), 1e-6)))
     sig = StackedMlp(snets, sc.activation)
     srep = fit_stacked(sig, "nll", x, r, xv, rv, _settings([sc] * len(jobs), len(x)), seed=j0.seeds.sigma)
     with torch.no_grad():

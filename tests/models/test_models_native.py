@@ -152,3 +152,15 @@ def test_one_measurement_through_the_extension_equals_the_ctypes_call():
         np.testing.assert_array_equal(np.array(got), np.array(ref))
     with pytest.raises(TypeError):
         native.load_one_module().one(0, 1, tuple, 1.0, 2.0, 3.0)  # no model at address 0
+
+
+@needs_cc
+def test_without_the_extension_the_ctypes_call_builds_the_same_result(monkeypatch):
+    from models.cascade import Corrected
+
+    model = random_cascade(seed=10)
+    args = (12.5, -101.0, -110.0)
+    with_extension = model.native.bind_one(Corrected)(*args)
+    monkeypatch.setattr(native, "load_one_module", lambda: None)
+    got = model.native.bind_one(Corrected)(*args)
+    assert type(got) is Corrected and got == with_extension
