@@ -22,15 +22,22 @@ from app.cli import run_captured
 LAB = {"lab-los": "0", "lab-nlos": "geometry"}
 
 
-def run_bench(work: Path, minutes: float, lab_seed: int, venue: str, venue_seed: int) -> dict:
+def lab_labels(work: Path, minutes: float, seed: int) -> list[Path]:
+    """The two lab sessions simulated (seeds ``seed`` and ``seed + 1``) and labelled from mocap, as ``oluc demo``
+    does: the label files, under ``work/<scenario>``."""
     labels = []
     for k, (sc, nlos) in enumerate(LAB.items()):
         run = work / sc
-        run_captured(["simulate", sc, "--out", run, "--seed", lab_seed + k, "--minutes", minutes])
+        run_captured(["simulate", sc, "--out", run, "--seed", seed + k, "--minutes", minutes])
         f = run / "labels.mocap.uwb.csv"
         run_captured(["calib", "labels", "--mocap", run / "mocap.csv", "--uwb", run / "uwb.log", "--site",
                       run / "site.toml", "--out", f, "--nlos", nlos])
         labels.append(f)
+    return labels
+
+
+def run_bench(work: Path, minutes: float, lab_seed: int, venue: str, venue_seed: int) -> dict:
+    labels = lab_labels(work, minutes, lab_seed)
     model = work / "oluc.json"
     train = json.loads(run_captured(["train", *labels, "--out", model, "--json"]))
     walk = work / venue

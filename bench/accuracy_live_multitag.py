@@ -20,20 +20,13 @@ import sys
 import tempfile
 from pathlib import Path
 
-from accuracy_lab_train import LAB
+from accuracy_lab_train import lab_labels
 
 from app.cli import run_captured
 
 
 def lab_model(work: Path, minutes: float, seed: int) -> Path:
-    labels = []
-    for k, (sc, nlos) in enumerate(LAB.items()):
-        run = work / sc
-        run_captured(["simulate", sc, "--out", run, "--seed", seed + k, "--minutes", minutes])
-        f = run / "labels.mocap.uwb.csv"
-        run_captured(["calib", "labels", "--mocap", run / "mocap.csv", "--uwb", run / "uwb.log", "--site",
-                      run / "site.toml", "--out", f, "--nlos", nlos])
-        labels.append(f)
+    labels = lab_labels(work, minutes, seed)
     model = work / "oluc.json"
     run_captured(["train", *labels, "--out", model, "--json"])
     return model

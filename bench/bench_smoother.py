@@ -34,7 +34,7 @@ import math
 import os
 import sys
 import time
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -181,21 +181,32 @@ def _print_nlos(r: dict) -> None:
           f"{r['plain_fixed_lag_p99_ms']:.2f} ms; RMSE {r['fixed_lag_rmse_m']:.4f} m")
 
 
-def _report_nlos(args: argparse.Namespace) -> int:
-    cfg = SmootherConfig(height_m=HEIGHT_M, motion=args.motion, lag_s=args.lag_s, covariance=False)
-    out: dict = {"setting": f"3 anchors x 10 Hz, 2-D, {args.motion}, Huber, blocked links, repeats {args.repeats}",
-                 "load_avg_1min": {"start": os.getloadavg()[0]}}
-    out["nlos"] = bench_nlos(args.walk_min, args.repeats, cfg)
+def _started(setting: str) -> dict:
+    """A report's head: its setting and the load average as the measuring starts."""
+    return {"setting": setting, "load_avg_1min": {"start": os.getloadavg()[0]}}
+
+
+def _report(out: dict, targets: Callable[[dict], dict], as_json: bool, show: Callable[[dict], None]) -> int:
+    """Stamps the load average at the end and which targets ``out`` meets, then writes it: one JSON line, or its
+    setting and load as a line of text followed by ``show(out)``."""
     out["load_avg_1min"]["end"] = os.getloadavg()[0]
-    out["targets"] = {"nlos_batch_within_1s": out["nlos"]["batch_s"] <= 1.0,
-                      "nlos_fixed_lag_p99_le_5ms": out["nlos"]["fixed_lag_p99_ms"] <= 5.0}
-    if args.json:
+    out["targets"] = targets(out)
+    if as_json:
         sys.stdout.write(json.dumps(out) + "\n")
         return 0
     load = out["load_avg_1min"]
     print(f"{out['setting']}; load average {load['start']:.2f} -> {load['end']:.2f} on {os.cpu_count()} CPUs")
-    _print_nlos(out["nlos"])
+    show(out)
     return 0
+
+
+def _report_nlos(args: argparse.Namespace) -> int:
+    cfg = SmootherConfig(height_m=HEIGHT_M, motion=args.motion, lag_s=args.lag_s, covariance=False)
+    out = _started(f"3 anchors x 10 Hz, 2-D, {args.motion}, Huber, blocked links, repeats {args.repeats}")
+    out["nlos"] = bench_nlos(args.walk_min, args.repeats, cfg)
+    return _report(out, lambda o: {"nlos_batch_within_1s": o["nlos"]["batch_s"] <= 1.0,
+                                   "nlos_fixed_lag_p99_le_5ms": o["nlos"]["fixed_lag_p99_ms"] <= 5.0},
+                   args.json, lambda o: _print_nlos(o["nlos"]))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -217,8 +228,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _report_nlos(args)
     base = SmootherConfig(height_m=HEIGHT_M, motion=args.motion, lag_s=args.lag_s, covariance=False)
     with_cov = SmootherConfig(height_m=HEIGHT_M, motion=args.motion, lag_s=args.lag_s, covariance=True)
-    out: dict = {"setting": f"3 anchors x 10 Hz, 2-D, {args.motion}, Huber, repeats {args.repeats}",
-                 "load_avg_1min": {"start": os.getloadavg()[0]}}
+    out = _started(f"3 anchors x 10 Hz, 2-D, {args.motion}, Huber, repeats {args.repeats}")
     out["rls"] = bench_rls(args.walk_min, args.repeats)
     out["batch"] = bench_batch(args.walk_min, args.repeats, with_cov, rls_repeats=args.repeats)
     out["fixed_lag"] = bench_fixed_lag(args.walk_min, args.repeats, with_cov)
@@ -228,19 +238,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         x = np.log([s["minutes"] for s in scaling])
         y = np.log([s["batch_s"] for s in scaling])
         out["scaling_exponent"] = float(np.polyfit(x, y, 1)[0])
-    out["load_avg_1min"]["end"] = os.getloadavg()[0]
-    out["targets"] = {
+    return _report(out, _all_targets, args.json, _print_all)
+
+
+def _all_targets(out: dict) -> dict:
+    return {
         "batch_within_1s": out["batch"]["batch_s"] <= 1.0,
         "fixed_lag_p99_le_5ms": out["fixed_lag"]["p99_ms"] <= 5.0,
         "fixed_lag_cpu_p99_le_5ms": out["fixed_lag"]["cpu_p99_ms"] <= 5.0,
         **_rls_targets(out["rls"]),
     }
-    if args.json:
-        sys.stdout.write(json.dumps(out) + "\n")
-        return 0
-    b, f = out["batch"], out["fixed_lag"]
-    load = out["load_avg_1min"]
-    print(f"{out['setting']}; load average {load['start']:.2f} -> {load['end']:.2f} on {os.cpu_count()} CPUs")
+
+
+def _print_all(out: dict) -> None:
+    b, f, scaling = out["batch"], out["fixed_lag"], out["scaling"]
     _print_rls(out["rls"])
     runs = ", ".join(f"{x:.3f}" for x in b["batch_runs_s"])
     print(f"batch {b['minutes']:g} min ({b['epochs']} epochs, {b['ranges']} ranges): {b['batch_s']:.3f} s "
@@ -263,7 +274,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     if "scaling_exponent" in out:
         e = out["scaling_exponent"]
         print(f"log-log slope {e:.3f} (1 = linear){'' if math.isfinite(e) else ' (n/a)'}")
-    return 0
 
 
 def _rls_targets(r: dict) -> dict:
@@ -282,18 +292,9 @@ def _print_rls(r: dict) -> None:
 
 
 def _report_rls(args: argparse.Namespace) -> int:
-    out: dict = {"setting": f"3 anchors x 10 Hz, 2-D, repeats {args.repeats}",
-                 "load_avg_1min": {"start": os.getloadavg()[0]}}
+    out = _started(f"3 anchors x 10 Hz, 2-D, repeats {args.repeats}")
     out["rls"] = bench_rls(args.walk_min, args.repeats)
-    out["load_avg_1min"]["end"] = os.getloadavg()[0]
-    out["targets"] = _rls_targets(out["rls"])
-    if args.json:
-        sys.stdout.write(json.dumps(out) + "\n")
-        return 0
-    load = out["load_avg_1min"]
-    print(f"{out['setting']}; load average {load['start']:.2f} -> {load['end']:.2f} on {os.cpu_count()} CPUs")
-    _print_rls(out["rls"])
-    return 0
+    return _report(out, lambda o: _rls_targets(o["rls"]), args.json, lambda o: _print_rls(o["rls"]))
 
 
 if __name__ == "__main__":

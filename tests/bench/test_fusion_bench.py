@@ -6,13 +6,20 @@ import importlib.util
 import json
 from pathlib import Path
 
+import pytest
+
 BENCH = Path(__file__).resolve().parents[2] / "bench" / "bench_smoother.py"
 
 
-def test_bench_smoother_main_runs(capsys):
+@pytest.fixture(scope="module")
+def mod():
     spec = importlib.util.spec_from_file_location("bench_smoother", BENCH)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
+    return mod
+
+
+def test_bench_smoother_main_runs(mod, capsys):
     assert mod.main(["--walk-min", "0.2", "--lengths", "0.1", "0.2", "--repeats", "2", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     b, f = out["batch"], out["fixed_lag"]
@@ -31,18 +38,24 @@ def test_bench_smoother_main_runs(capsys):
     assert r["speedup_vs_filterpy"] == r["filterpy_s"] / r["rls_s"]
 
 
-def test_bench_smoother_rls_only(capsys):
-    spec = importlib.util.spec_from_file_location("bench_smoother", BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+def test_bench_smoother_rls_only(mod, capsys):
     assert mod.main(["--walk-min", "0.2", "--repeats", "1", "--only", "rls"]) == 0
     assert "speed-up" in capsys.readouterr().out
 
 
-def test_bench_smoother_prints_the_figures(capsys):
-    spec = importlib.util.spec_from_file_location("bench_smoother", BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+def test_bench_smoother_prints_the_figures(mod, capsys):
     assert mod.main(["--walk-min", "0.1", "--lengths", "0.1", "--repeats", "1"]) == 0
     text = capsys.readouterr().out
     assert "batch / RLS" in text and "CPU p50" in text and "load average" in text
+
+
+def test_bench_smoother_nlos_only(mod, capsys):
+    assert mod.main(["--walk-min", "0.2", "--repeats", "1", "--only", "nlos", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out) == {"setting", "load_avg_1min", "nlos", "targets"} and "blocked links" in out["setting"]
+    assert set(out["load_avg_1min"]) == {"start", "end"}
+    assert out["targets"] == {"nlos_batch_within_1s": out["nlos"]["batch_s"] <= 1.0,
+                              "nlos_fixed_lag_p99_le_5ms": out["nlos"]["fixed_lag_p99_ms"] <= 5.0}
+    assert mod.main(["--walk-min", "0.2", "--repeats", "1", "--only", "nlos"]) == 0
+    text = capsys.readouterr().out
+    assert "load average" in text and "class-aware batch" in text and "class-aware fixed-lag" in text
