@@ -69,8 +69,32 @@ static inline oluc_vf oluc_vactivate(int act, oluc_vf a)
     return 1.0f - 2.0f / (oluc_vexpf(2.0f * a) + 1.0f);  /* tanh */
 }
 
-/* All networks on one block of rows, z[f] the standardised feature f; acc[h] += each network's output. A layer's
-   weights are W (n_in x n_out, row per input) then b (n_out). */
+/* One network of the program (see oluc_model.prog): its layer count, the head its output adds to, its widths
+   dims[0 .. n_layers] and its hidden layers' activations acts[0 .. n_layers - 2]. */
+typedef struct {
+    int n_layers, head;
+    const int32_t *dims, *acts;
+} oluc_net;
+
+/* The network the program holds at p; *next: where the following one starts. */
+static inline oluc_net oluc_net_at(const int32_t *p, const int32_t **next)
+{
+    oluc_net net;
+    net.n_layers = p[0];
+    net.head = p[1];
+    net.dims = p + 2;
+    net.acts = p + 3 + p[0];
+    *next = p + 2 + (p[0] + 1) + (p[0] - 1);
+    return net;
+}
+
+/* The weights after a layer of n_in inputs and n_out units: its W (n_in x n_out, row per input), then b. */
+static inline const float *oluc_after_layer(const float *w, int n_in, int n_out)
+{
+    return w + n_out * n_in + n_out;
+}
+
+/* All networks on one block of rows, z[f] the standardised feature f; acc[h] += each network's output. */
 static void oluc_nets_block(const oluc_model *m, const oluc_vf *z, oluc_vf *acc)
 {
     oluc_vf h[2][OLUC_MAXW];
@@ -78,11 +102,11 @@ static void oluc_nets_block(const oluc_model *m, const oluc_vf *z, oluc_vf *acc)
     const float *w = m->weights;
     int k, l, j, i;
     for (k = 0; k < m->prog[0]; ++k) {
-        const int L = p[0], head = p[1];
-        const int32_t *dims = p + 2, *acts = p + 3 + L;
+        const oluc_net net = oluc_net_at(p, &p);
+        const int32_t *acts = net.acts;
         const oluc_vf *src = z;
-        for (l = 0; l < L; ++l) {
-            const int n_in = dims[l], n_out = dims[l + 1];
+        for (l = 0; l < net.n_layers; ++l) {
+            const int n_in = net.dims[l], n_out = net.dims[l + 1];
             const float *b = w + n_out * n_in;
             oluc_vf *dst = h[l & 1];
             /* four units at a time: four independent chains of multiply-adds keep the pipeline full */
@@ -105,13 +129,12 @@ static void oluc_nets_block(const oluc_model *m, const oluc_vf *z, oluc_vf *acc)
             for (; j < n_out; ++j) {
                 oluc_vf a = src[0] * w[j] + b[j];
                 for (i = 1; i < n_in; ++i) a += src[i] * w[i * n_out + j];
-                if (l == L - 1) acc[head] += a;
+                if (l == net.n_layers - 1) acc[net.head] += a;
                 else dst[j] = oluc_vactivate(acts[l], a);
             }
-            w += n_out * n_in + n_out;
+            w = oluc_after_layer(w, n_in, n_out);
             src = dst;
         }
-        p += 2 + (L + 1) + (L - 1);
     }
 }
 
@@ -155,28 +178,26 @@ static void oluc_nets_one(const oluc_model *m, const float *z, double *acc)
     int k, l, j;
     memset(h, 0, sizeof h);
     for (k = 0; k < m->prog[0]; ++k) {
-        const int L = p[0], head = p[1];
-        const int32_t *dims = p + 2, *acts = p + 3 + L;
+        const oluc_net net = oluc_net_at(p, &p);
         const float *src = z;
-        for (l = 0; l < L; ++l) {
-            const int n_in = dims[l], n_out = dims[l + 1];
+        for (l = 0; l < net.n_layers; ++l) {
+            const int n_in = net.dims[l], n_out = net.dims[l + 1];
             float *dst = h[l & 1];
             oluc_dense_one(w, src, n_in, n_out, dst);
-            if (l == L - 1) {
-                acc[head] += (double)dst[0];
-            } else if (acts[l] == ACT_RELU) {
+            if (l == net.n_layers - 1) {
+                acc[net.head] += (double)dst[0];
+            } else if (net.acts[l] == ACT_RELU) {
                 for (j = 0; j < n_out; ++j) dst[j] = dst[j] > 0.0f ? dst[j] : 0.0f;
             } else {
                 for (j = 0; j < n_out; j += OLUC_BLOCK) {
                     memcpy(&v, dst + j, sizeof v);
-                    v = oluc_vactivate(acts[l], v);
+                    v = oluc_vactivate(net.acts[l], v);
                     memcpy(dst + j, &v, sizeof v);
                 }
             }
-            w += n_out * n_in + n_out;
+            w = oluc_after_layer(w, n_in, n_out);
             src = dst;
         }
-        p += 2 + (L + 1) + (L - 1);
     }
 }
 
