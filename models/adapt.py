@@ -39,6 +39,7 @@ from calib.errors import InputError
 from calib.records.measurement import UwbTable
 from models.adapt_sigma import SigmaRows, fit_shift, nll, rows_for, usable
 from models.cascade import CLASSES, CascadeModel, Regressor
+from models.classes import REGRESSOR_OF, RangeClass
 from models.features import usable_rows
 from models.infer import Mlp, sigmoid
 
@@ -421,10 +422,11 @@ def adapt_cascade(model: CascadeModel, labels: Labels, *, config: AdaptConfig = 
     z = model.standardizer.transform(labels.x)
     choices = []
     regs = dict(model.regressors)
-    for k, cls in enumerate(CLASSES):
-        rows = labels.nlos == k
+    for rc in RangeClass:
+        cls = rc.key
+        rows = labels.nlos == rc
         reg = model.regressors[cls]
-        prob = _regressor_problem(reg, z, labels, rows, "lbcann" if cls == "los" else "nbcann")
+        prob = _regressor_problem(reg, z, labels, rows, REGRESSOR_OF[rc])
         delta, ch = choose_and_fit(prob, labels.groups[rows], config)
         choices.append(ch)
         if ch.chosen.family != "none":

@@ -24,6 +24,7 @@ from calib.labelling.baselines import ConstantOffset, PmThreshold
 from calib.records.measurement import UwbTable
 from models.calibration import expected_calibration_error
 from models.cascade import CascadeModel, CascadeOutput
+from models.classes import LOS, NLOS
 
 
 def rmse(err: NDArray[np.float64]) -> float | None:
@@ -145,8 +146,8 @@ def concat_predictions(preds: Sequence[Predictions]) -> Predictions:
 
 def _class_rmse(err: NDArray, nlos: NDArray, prefix: str = "") -> dict[str, float | None]:
     return {
-        f"{prefix}rmse_los_m": rmse(err[nlos == 0]),
-        f"{prefix}rmse_nlos_m": rmse(err[nlos == 1]),
+        f"{prefix}rmse_los_m": rmse(err[nlos == LOS]),
+        f"{prefix}rmse_nlos_m": rmse(err[nlos == NLOS]),
         f"{prefix}rmse_all_m": rmse(err),
     }
 
@@ -159,38 +160,39 @@ def metrics(p: Predictions) -> dict:
     truth = p.true_range_m[keep]
     raw = p.range_m[keep]
     labelled = nlos >= 0
+    is_los, is_nlos = nlos == LOS, nlos == NLOS
     pred_los = o.is_los[keep]
 
     def err(r: NDArray) -> NDArray:
         return r[keep] - truth
 
     res: dict = {"n": int(keep.sum())}
-    res["accuracy"] = _share((pred_los == (nlos == 0))[labelled])
+    res["accuracy"] = _share((pred_los == is_los)[labelled])
     # expected calibration error of p(LoS) over ten bins (0: the share of LoS rows matches p in every bin)
-    res["p_los_ece"] = expected_calibration_error(o.p_los[keep][labelled], nlos[labelled] == 0)
+    res["p_los_ece"] = expected_calibration_error(o.p_los[keep][labelled], is_los[labelled])
     res.update(_class_rmse(err(o.range_m), nlos))
     res.update(_class_rmse(raw - truth, nlos, "raw_"))
     res["combine"] = o.combine
-    res["n_los"] = int(np.sum(nlos == 0))
-    res["n_nlos"] = int(np.sum(nlos == 1))
+    res["n_los"] = int(np.sum(is_los))
+    res["n_nlos"] = int(np.sum(is_nlos))
     res["confusion"] = {
-        "los_as_los": int(np.sum((nlos == 0) & pred_los)),
-        "los_as_nlos": int(np.sum((nlos == 0) & ~pred_los)),
-        "nlos_as_los": int(np.sum((nlos == 1) & pred_los)),
-        "nlos_as_nlos": int(np.sum((nlos == 1) & ~pred_los)),
+        "los_as_los": int(np.sum(is_los & pred_los)),
+        "los_as_nlos": int(np.sum(is_los & ~pred_los)),
+        "nlos_as_los": int(np.sum(is_nlos & pred_los)),
+        "nlos_as_nlos": int(np.sum(is_nlos & ~pred_los)),
     }
     e_l = err(o.range_los_m)
     e_n = err(o.range_nlos_m)
-    res["lbcann_rmse_los_m"] = rmse(e_l[nlos == 0])
-    res["nbcann_rmse_nlos_m"] = rmse(e_n[nlos == 1])
+    res["lbcann_rmse_los_m"] = rmse(e_l[is_los])
+    res["nbcann_rmse_nlos_m"] = rmse(e_n[is_nlos])
     res["routed"] = _class_rmse(err(o.range_routed_m), nlos)
     res["mixture"] = _class_rmse(err(o.range_mix_m), nlos)
     res["sigma"] = {
         "corrected": sigma_calibration(err(o.range_m), o.sigma_m[keep]),
         "routed": sigma_calibration(err(o.range_routed_m), o.sigma_routed_m[keep]),
         "mixture": sigma_calibration(err(o.range_mix_m), o.sigma_mix_m[keep]),
-        "lbcann_los": sigma_calibration(e_l[nlos == 0], o.sigma_los_m[keep][nlos == 0]),
-        "nbcann_nlos": sigma_calibration(e_n[nlos == 1], o.sigma_nlos_m[keep][nlos == 1]),
+        "lbcann_los": sigma_calibration(e_l[is_los], o.sigma_los_m[keep][is_los]),
+        "nbcann_nlos": sigma_calibration(e_n[is_nlos], o.sigma_nlos_m[keep][is_nlos]),
     }
     base: dict = {}
     for name in OFFSET_BASELINES:

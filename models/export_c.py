@@ -173,7 +173,7 @@ def _source(model: CascadeModel, name: str) -> str:
         return terms if n == 1 else f"({terms}) / {n}.0f"
 
     ri = model.features.index("range_m")
-    los, nlos = model.regressors["los"], model.regressors["nlos"]
+    los, nlos = (model.regressors[c] for c in CLASSES)
 
     def regress(var: str, r, gname: str) -> str:
         y = f"{mean_expr(gname + '_mean')} * {_f(r.out_std)} + {_f(r.out_mean)}"

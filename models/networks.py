@@ -12,6 +12,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from models.classes import CLASS_KEYS
 from models.infer import ACTIVATIONS, Mlp
 
 _TORCH_ACT = {"sigmoid": nn.Sigmoid, "relu": nn.ReLU, "tanh": nn.Tanh}
@@ -114,7 +115,7 @@ class TorchCascade(nn.Module):
         self.mean = nn.Parameter(torch.tensor(model.standardizer.mean, dtype=dtype), requires_grad=False)
         self.std = nn.Parameter(torch.tensor(model.standardizer.std, dtype=dtype), requires_grad=False)
         self.lanann = Ensemble([torch_from_mlp(m, dtype=dtype) for m in model.lanann])
-        los, nlos = model.regressors["los"], model.regressors["nlos"]
+        los, nlos = (model.regressors[c] for c in CLASS_KEYS)
         self.lbcann = Ensemble([torch_from_mlp(m, dtype=dtype) for m in los.nets])
         self.nbcann = Ensemble([torch_from_mlp(m, dtype=dtype) for m in nlos.nets])
         self.lsig = torch_from_mlp(los.sigma_net, dtype=dtype)

@@ -44,6 +44,7 @@ import numpy as np
 from calib.errors import ConfigError
 from calib.records.measurement import UwbTable
 from models.cascade import CascadeModel
+from models.classes import CLASSES
 from models.evaluate import metrics
 from models.splits import SplitKind, assign_parts, resolve_split
 from models.training.assemble import assemble, make_jobs, predict_rows, prepare
@@ -98,8 +99,9 @@ def train_cascade(
     info = {
         "data_sha256": data.sha256(),
         "sources": [str(s) for s in sources] or ([table.source] if table.source else []),
-        "rows": {"used": len(data.x), "dropped": data.n_dropped, "los": int(np.sum(data.nlos == 0)),
-                 "nlos": int(np.sum(data.nlos == 1)), "groups": int(len(np.unique(data.table.link_ids()))),
+        "rows": {"used": len(data.x), "dropped": data.n_dropped,
+                 **{c.key: int(np.sum(data.nlos == c)) for c in CLASSES},
+                 "groups": int(len(np.unique(data.table.link_ids()))),
                  "isolated_faults": int(data.fault.sum())},
         "split": {"kind": choice.kind, "asked": split, "reason": choice.reason, "seed": seed, "fractions": fr},
         "config": config.as_dict(),
