@@ -78,9 +78,17 @@ def _scalar(value: Any, convert: Callable[[str], Any] | None, what: str) -> Any:
         raise ValueError(str(exc) or f"{value!r} not accepted") from None
 
 
-def _checked(value: Any, action: argparse.Action) -> Any:
+def _converter(action: argparse.Action, parser: argparse.ArgumentParser) -> Callable[[str], Any] | None:
+    """The option's ``type``, a name registered with ``parser.register("type", ...)`` looked up as argparse does."""
+    if isinstance(action.type, str):
+        return parser._registry_get("type", action.type, action.type)
+    return action.type
+
+
+def _checked(value: Any, action: argparse.Action, parser: argparse.ArgumentParser) -> Any:
     many = action.nargs in ("+", "*") or isinstance(action.nargs, int) or isinstance(action, argparse._AppendAction)
     what = "a number" if action.type in (int, float) else "a string"
+    convert = _converter(action, parser)
     if many:
         if not isinstance(value, list):
             raise ValueError(f"expected a list, not {_kind(value)}")
@@ -88,9 +96,9 @@ def _checked(value: Any, action: argparse.Action) -> Any:
             raise ValueError(f"expected a list of {action.nargs}, not of {len(value)}")
         if action.nargs == "+" and not value:
             raise ValueError("expected a list of one or more")
-        out = [_scalar(v, action.type, what) for v in value]
+        out = [_scalar(v, convert, what) for v in value]
     else:
-        out = [_scalar(value, action.type, what)]
+        out = [_scalar(value, convert, what)]
     if action.choices is not None:
         for v in out:
             if v not in action.choices:
@@ -121,7 +129,7 @@ def _defaults_for(doc: TomlDoc, name: str, table: dict, parser: argparse.Argumen
                     raise ValueError(f"expected true or false, not {_kind(value)}")
                 values[action.dest] = _switch_value(value, action)
             else:
-                values[action.dest] = _checked(value, action)
+                values[action.dest] = _checked(value, action, parser)
         except ValueError as exc:
             raise doc.error(dotted, f"[{name}] {key}: {exc}") from None
     return values

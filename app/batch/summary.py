@@ -72,7 +72,7 @@ def report_is_current(path: Path, records: Sequence[dict], failed: Sequence[dict
 
 
 def _pooled_errors(records: Sequence[dict], methods: Sequence[str]) -> dict[str, np.ndarray]:
-    out = {m: [] for m in methods}
+    out: dict[str, list[float]] = {m: [] for m in methods}
     for rec in records:
         for err in rec.get("err_2d_m", {}).values():
             out[rec["method"]].extend(err)

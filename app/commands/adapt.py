@@ -32,6 +32,7 @@ import logging
 from dataclasses import dataclass, replace
 
 import numpy as np
+from numpy.typing import NDArray
 
 from app.argtools import examples
 from app.commands._common import print_json
@@ -112,7 +113,8 @@ def pseudo_label_table(model: CascadeModel, paths: list[str], site_path: str, *,
     site = read_site(site_path)
     anchors = site_anchors(site)
     source = RangeSource(range_offsets_m=site_range_offsets(site))
-    walks, raws, parts = [], [], []
+    walks, raws = [], []
+    parts: list[tuple[str, NDArray[np.int64], UwbTable, NDArray[np.float64]]] = []  # group, rows, table, corrected
     for path in paths:
         table = read_measurements(path)
         if len(table) == 0:
@@ -128,19 +130,19 @@ def pseudo_label_table(model: CascadeModel, paths: list[str], site_path: str, *,
             walks.append(Walk(inp.meas, SmootherConfig(height_m=height, covariance=True,
                                                        relative_error_tol=LABEL_SOLVE_TOL), fix))
             raws.append(table.range_m[inp.rows])
-            parts.append((path, inp, table, correction.range_m[inp.rows]))
+            parts.append((f"{path}:{inp.tag}", inp.rows, table, correction.range_m[inp.rows]))
     if not walks:
         raise InputError("no walk with usable ranges to label")
     labels, _ = label_walks(walks, anchors, prior_from_site(site, anchors), raw_range_m=raws, config=config)
     tables, tracked, err = [], [], []
-    for (path, inp, table, corrected), lab in zip(parts, labels):
+    for (group, walk_rows, table, corrected), lab in zip(parts, labels):
         keep = lab.labelled
-        rows = inp.rows[keep]
+        rows = walk_rows[keep]
         tables.append(table.select(rows).with_columns(
-            true_range_m=lab.true_range_m[keep], nlos=lab.nlos[keep], group=[f"{path}:{inp.tag}"] * len(rows)))
+            true_range_m=lab.true_range_m[keep], nlos=lab.nlos[keep], group=[group] * len(rows)))
         near = np.isfinite(lab.track_range_m)
-        tracked.append(table.select(inp.rows[near]).with_columns(
-            true_range_m=lab.track_range_m[near], group=[f"{path}:{inp.tag}"] * int(near.sum())))
+        tracked.append(table.select(walk_rows[near]).with_columns(
+            true_range_m=lab.track_range_m[near], group=[group] * int(near.sum())))
         err.append(corrected[keep] - lab.true_range_m[keep])
     e = np.concatenate(err)
     return _Pseudo(concat(tables), float(np.sqrt(np.mean(e * e))) if len(e) else float("nan"), concat(tracked))
@@ -176,11 +178,11 @@ def _self_supervised(model: CascadeModel, args: argparse.Namespace) -> tuple[Ada
         records[-1]["networks"] = {**records[-1]["networks"], sig.network: sig.as_dict()}
     calibrated = replace(calibrated, info={**calibrated.info, "adaptations": records})
     res = AdaptResult(calibrated, (*res.choices, sig), res.n_labels)
-    extra = {"n_labels": 0, "n_pseudo_labels": len(pseudo.table), "walks": n_walks,
-             "pseudo_agreement_m": {"unadapted": pseudo.agreement_m}}
+    agreement_m = {"unadapted": pseudo.agreement_m}
+    extra = {"n_labels": 0, "n_pseudo_labels": len(pseudo.table), "walks": n_walks, "pseudo_agreement_m": agreement_m}
     if res.changed and args.check:
         again = pseudo_label_table(res.model, walks, args.site)
-        extra["pseudo_agreement_m"]["adapted"] = again.agreement_m
+        agreement_m["adapted"] = again.agreement_m
         if not again.agreement_m < pseudo.agreement_m:
             log.warning("the adapted model agrees no better with the re-smoothed walks (%.3f m against %.3f m): "
                         "the model is written unchanged", again.agreement_m, pseudo.agreement_m)

@@ -34,6 +34,6 @@ def run(args: argparse.Namespace) -> int:
     if args.view:
         walk = res.runs[0]
         print(f"[demo] replaying {walk.name} at http://127.0.0.1:{args.viewer_port} (Ctrl-C to stop)")
-        run_captured(["replay", walk / "uwb.log", "--site", walk / "site.toml",
-                      "--model", Path(args.out) / "models" / "oluc.json", "--viewer-port", args.viewer_port])
+        run_captured(["replay", str(walk / "uwb.log"), "--site", str(walk / "site.toml"),
+                      "--model", str(Path(args.out) / "models" / "oluc.json"), "--viewer-port", str(args.viewer_port)])
     return 0

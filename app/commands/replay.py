@@ -10,6 +10,7 @@ the replay's progress and ``--truth`` (or the run directory's truth.csv) beside 
 from __future__ import annotations
 
 import argparse
+import queue
 import sys
 from pathlib import Path
 
@@ -24,6 +25,7 @@ from app.live.replay import (
     merge_recordings,
     recording_anchor,
 )
+from app.live.serial_reader import ReceivedLine
 from app.live.session import PortSpec, build_routed_session, format_summary, run_until, tag_names
 from app.live.snapshot import ReplayProgress
 from app.live.wiring import banked_estimator_factory, estimator_factory, load_corrector, smoother_factory
@@ -83,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     sources: list[DirectSource | PtyReplaySource] = []
     feeder: list[DirectFeeder] = []  # direct: one feeder for every port, their lines merged on the host clock
 
-    def make_source(spec: PortSpec, q):  # type: ignore[no-untyped-def]
+    def make_source(spec: PortSpec, q: queue.Queue[ReceivedLine]) -> DirectSource | PtyReplaySource:
         if args.via_pty:  # a pty per port, as the ports were
             src: DirectSource | PtyReplaySource = PtyReplaySource(lines_of[spec.label], q, tag=spec.label,
                                                                   speed=speed, anchor=spec.anchor, t0_s=t0_s)

@@ -86,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
             raise InputError("--evo needs --truth: evo compares against a reference trajectory")
         write_evo_pair(args.evo, *scored_pairs(est, truth, window_s=window), source=args.traj)
     if args.json:
-        out = s.as_dict()
+        out: dict[str, object] = dict(s.as_dict())
         if per is not None:
             out["tags"] = {t: v.as_dict() for t, v in per.items()}
         print_json(out)

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import queue
 import sys
 import time
 from pathlib import Path
@@ -33,7 +34,7 @@ from app.argtools import examples
 from app.commands._common import add_live_output_options, print_json
 from app.live.port_lock import PortLock, lock_port
 from app.live.secondary import SecondaryBudget
-from app.live.serial_reader import SerialReader
+from app.live.serial_reader import ReceivedLine, SerialReader
 from app.live.session import (
     PortSpec,
     TrajectorySink,
@@ -138,7 +139,7 @@ def _track(args: argparse.Namespace, ports: list[str]) -> int:
 
         viewer = LiveViewer(site, [s.label for s in specs if not s.anchor], port=args.viewer_port)
 
-    def make_source(spec: PortSpec, q):  # type: ignore[no-untyped-def]
+    def make_source(spec: PortSpec, q: queue.Queue[ReceivedLine]) -> SerialReader:
         return SerialReader(port_of[spec.label], q, tag=spec.label, anchor=spec.anchor, baud=args.baud,
                             recorder=recorders[spec.label])
 

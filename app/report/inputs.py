@@ -3,6 +3,7 @@ and the methods' scores against truth."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -111,7 +112,7 @@ def _estimator_of(name: str) -> str | None:
     return name.split("+", 1)[1] if "+" in name else None
 
 
-def score_methods(run: RunResult, named: list[tuple[str, Trajectory, Path | None]]) -> RunResult:
+def score_methods(run: RunResult, named: Sequence[tuple[str, Trajectory, Path | None]]) -> RunResult:
     """Score every trajectory and each one's reduction of mean 2-D error against raw ranges, same estimator."""
     scored = [_score_one(n, t, run, p) for n, t, p in named]
     means = {m.name: m.mean_2d_m for m in scored}

@@ -57,7 +57,8 @@ def _ends(m: MethodResult, colour: str) -> go.Scatter:
 
 
 def trajectory_figure(run: RunResult) -> str:
-    fig, owners = go.Figure(), []
+    fig = go.Figure()
+    owners: list[str | None] = []  # the method each trace belongs to; None for truth, anchors
     if run.truth is not None:
         p = run.truth.p_site[_stride(len(run.truth))]
         fig.add_scatter(x=p[:, 0], y=p[:, 1], mode="lines", name="truth", line=dict(color=TRUTH_COLOUR, width=3))

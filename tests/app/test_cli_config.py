@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 
 import pytest
 
 from app.cli import main, parse_args, run_captured
+from app.configfile import apply_config
 
 
 def _write(path, text):
@@ -46,6 +48,15 @@ def test_nested_commands_and_append_options(tmp_path):
     assert parse_args(track).port == ["/dev/ttyA"] and parse_args(track).no_viewer is True
     # The command line's ports replace the file's, not add to them.
     assert parse_args([*track, "--port", "/dev/ttyB", "--port", "/dev/ttyC"]).port == ["/dev/ttyB", "/dev/ttyC"]
+
+
+def test_an_option_typed_by_a_registered_name_is_converted_as_on_the_command_line(tmp_path):
+    parser = argparse.ArgumentParser()
+    walk = parser.add_subparsers(dest="command").add_parser("walk")
+    walk.register("type", "metres", float)
+    walk.add_argument("--step-m", type="metres")
+    apply_config(_write(tmp_path / "c.toml", '[walk]\nstep-m = 0.5\n'), parser, ["walk"])
+    assert parser.parse_args(["walk"]).step_m == parser.parse_args(["walk", "--step-m", "0.5"]).step_m == 0.5
 
 
 @pytest.mark.parametrize("text,where,why", [
