@@ -65,6 +65,11 @@ class Parser(argparse.ArgumentParser):
                 action, f"invalid choice: {str(value)!r} ({hint}choose from {', '.join(choices)})")
 
 
+def add_json_option(p: argparse.ArgumentParser | argparse._ArgumentGroup, what: str = "") -> None:
+    """``--json``: the command's result as one JSON object on stdout; ``what`` says what the object holds."""
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout" + (f": {what}" if what else ""))
+
+
 def examples(*lines: str) -> str:
     """An epilog of example command lines."""
     return "examples:\n" + "\n".join(f"  {line}" for line in lines)

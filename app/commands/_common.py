@@ -8,6 +8,8 @@ import math
 import sys
 from typing import Any
 
+from app.argtools import add_json_option
+
 
 def _clean(value: Any) -> Any:
     """JSON-safe: NaN/inf become null (BRIEF: a figure that cannot be computed is null)."""
@@ -27,8 +29,17 @@ def print_json(obj: Any) -> None:
     sys.stdout.write(json.dumps(_clean(obj), allow_nan=False) + "\n")
 
 
-def add_live_output_options(p: argparse.ArgumentParser) -> None:
-    """The options ``track`` and ``replay`` share: where estimates go, the viewer, the smoother."""
+def add_live_inputs(p: argparse.ArgumentParser) -> None:
+    """The site and the model ``track`` and ``replay`` both run on."""
+    p.add_argument("--site", required=True, metavar="S", help="site.toml with the anchors")
+    p.add_argument("--model", required=True, metavar="MODEL",
+                   help="trained model file, or 'raw' to track on uncorrected ranges")
+
+
+def add_live_output_options(p: argparse.ArgumentParser, *, json_note: str = "") -> None:
+    """The options ``track`` and ``replay`` share: the final stats, where estimates go, the viewer, the smoother;
+    ``json_note`` ends ``--json``'s help."""
+    add_json_option(p, "the final stats, at the end" + json_note)
     p.add_argument("--out", metavar="TRAJ",
                    help="trajectory CSV; each estimate is appended as it is made (the fixed-lag smoother's, one per "
                         "round of ranges; with --no-smoother the RLS's, one per range)")

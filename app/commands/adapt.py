@@ -34,7 +34,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from app.argtools import examples
+from app.argtools import add_field_option, add_json_option, examples
 from app.commands._common import print_json
 from calib.errors import InputError
 from calib.io.atomic import check_output_file
@@ -89,14 +89,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--labels", metavar="FEW.uwb.csv", help="a few labelled ranges of the new site")
     p.add_argument("--site", help="site.toml of the walks (self-supervised mode)")
     p.add_argument("--out", required=True, metavar="MODEL2", help="adapted model file to write")
-    p.add_argument("--seed", type=int, default=0, help="seed of the cross-validation folds")
-    p.add_argument("--folds", type=_folds, default=5, help="K of the cross-validation (default 5)")
-    p.add_argument("--folds-by", choices=("rows", "links"), default="rows",
-                   help="few-shot: hold out single rows (default) or whole links in the cross-validation")
+    add_field_option(p, "--seed", AdaptConfig, "seed", help="seed of the cross-validation folds")
+    add_field_option(p, "--folds", AdaptConfig, "folds", type=_folds, help="K of the cross-validation")
+    add_field_option(p, "--folds-by", AdaptConfig, "folds_by", help="few-shot: a fold holds out rows or whole links")
     p.add_argument("--check", action="store_true",
                    help="self-supervised: smooth the walks again with the adapted model and keep it only if its "
                         "ranges agree better with the new labels (a second joint solve)")
-    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    add_json_option(p)
     p.set_defaults(func=run)
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from app.argtools import examples
+from app.argtools import add_json_option, examples
 from app.batch.plan import default_methods, method_names
 from app.commands._common import print_json
 
@@ -35,7 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="local Dask cluster of N worker processes, one thread each (default: the cores)")
     g.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="use this running Dask scheduler instead")
     p.add_argument("--force", action="store_true", help="run every task again, even those already done")
-    p.add_argument("--json", action="store_true", help="one JSON object on stdout: runs, skipped, failed")
+    add_json_option(p, "runs, skipped, failed")
     p.set_defaults(func=run)
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.argtools import examples
+from app.argtools import add_json_option, examples
 from app.commands._common import print_json
 from app.commands.calib_site import register_site
 from calib.errors import InputError, OutputError
@@ -107,7 +107,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     lab.add_argument("--site-out", metavar="PATH",
                      help="where to write the site with the anchors surveyed from mocap "
                           "(default: F's name with .site.toml; give S to update it in place)")
-    lab.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    add_json_option(lab)
     lab.set_defaults(func=run)
     register_site(csub)
 

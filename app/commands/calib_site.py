@@ -16,7 +16,7 @@ import logging
 
 import numpy as np
 
-from app.argtools import add_field_option, examples
+from app.argtools import add_field_option, add_json_option, examples
 from app.commands._common import print_json
 from calib.errors import InputError
 from calib.io.atomic import check_output_file
@@ -57,7 +57,7 @@ def register_site(csub: argparse._SubParsersAction) -> None:
                         "Q m/sqrt(s) (e.g. 0.05); default: those ranges enter as corrected")
     p.add_argument("--nlos-knot-s", type=float, default=LinkBiasWalk.knot_s,
                    help="spacing of that bias's states, s")
-    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    add_json_option(p)
     p.set_defaults(func=run)
 
 

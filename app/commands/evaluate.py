@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from app.argtools import examples
+from app.argtools import add_json_option, examples
 from app.commands._common import print_json
 from app.commands.train import format_figures
 from calib.errors import ModelError
@@ -20,7 +20,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                        "oluc evaluate --model oluc.json test/*.uwb.csv --json"))
     p.add_argument("--model", required=True, metavar="MODEL", help="model file from `oluc train`")
     p.add_argument("data", nargs="+", metavar="DATA", help="labelled UWB CSV(s), recordings or run directories")
-    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    add_json_option(p)
     p.set_defaults(func=run)
 
 

@@ -6,7 +6,7 @@ import argparse
 
 import numpy as np
 
-from app.argtools import examples
+from app.argtools import add_json_option, examples
 from app.commands._common import print_json
 from calib.errors import InputError
 from calib.io.mcapfile import ANCHOR_TOPIC, POSE_TYPE, pose_topic, write_trajectory_mcap
@@ -26,7 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.add_argument("traj", metavar="TRAJ", help="trajectory CSV (t,x,y,z [,cov_xx,cov_yy,cov_zz] [,tag])")
     m.add_argument("--out", required=True, metavar="F.mcap", help="MCAP file to write (whole or not at all)")
     m.add_argument("--site", metavar="S", help="site.toml whose anchors make the scene (default: none, no scene)")
-    m.add_argument("--json", action="store_true", help="one JSON object on stdout: messages, poses, topics")
+    add_json_option(m, "messages, poses, topics")
     m.set_defaults(func=run)
 
 

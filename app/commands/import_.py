@@ -6,7 +6,7 @@ import argparse
 import importlib
 from pathlib import Path
 
-from app.argtools import examples
+from app.argtools import add_json_option, examples
 from app.commands import import_rosbag
 from app.commands._common import print_json
 from calib.errors import InputError
@@ -22,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("src", metavar="SRC", help="the data set's folder as published (rosbag: the bag)")
     p.add_argument("--out", required=True, metavar="DIR",
                    help="folder to write the canonical files to (one run directory per session)")
-    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    add_json_option(p)
     import_rosbag.add_options(p)
     p.set_defaults(func=run)
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from app.argtools import examples
+from app.argtools import add_json_option, examples
 from app.commands._common import print_json
 from calib.info import format_summary, summarize
 from calib.io.uwbcsv import scan_measurements
@@ -14,7 +14,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("info", help="rows, anchors, groups, time span, LoS/NLoS counts, raw bias stats",
                        epilog=examples("oluc info run/", "oluc info labels.uwb.csv --json"))
     p.add_argument("files", nargs="+", metavar="FILE", help="UWB CSV, recording (.log) or run directory")
-    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    add_json_option(p)
     p.set_defaults(func=run)
 
 

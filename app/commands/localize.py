@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from app.argtools import add_field_option, config_from_args, examples, field_default
+from app.argtools import add_field_option, add_json_option, config_from_args, examples, field_default
 from app.commands._common import print_json
 from calib.errors import InputError
 from calib.io.atomic import atomic_file, check_output_file
@@ -145,7 +145,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     _add_range_options(p)
     _add_rls_options(p)
     _add_smoother_options(p)
-    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    add_json_option(p)
     p.set_defaults(func=run)
 
 

@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 from app.argtools import examples
-from app.commands._common import add_live_output_options, print_json
+from app.commands._common import add_live_inputs, add_live_output_options, print_json
 from app.live.replay import (
     DirectFeeder,
     DirectSource,
@@ -41,19 +41,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="*.uwb.log recording, or a run directory with uwb.log; several (the ports of one `oluc "
                         "track` run) are replayed together on one clock, a file named *.anchor-<A>.uwb.log as "
                         "anchor A's port")
-    p.add_argument("--site", required=True, metavar="S", help="site.toml with the anchors")
-    p.add_argument("--model", required=True, metavar="MODEL",
-                   help="trained model file, or 'raw' to track on uncorrected ranges")
+    add_live_inputs(p)
     p.add_argument("--speed", type=float, default=1.0, metavar="X",
                    help="times real time (default 1; 'inf' as fast as possible, not with --via-pty)")
     p.add_argument("--via-pty", action="store_true", help="through a pseudo-terminal and the real serial reader")
     p.add_argument("--truth", metavar="TRUTH",
                    help="true trajectory (t,x,y,z[,tag]) shown in the viewer beside the estimates (default: the "
                         "run directory's truth.csv where it has one)")
-    add_live_output_options(p)
-    p.add_argument("--json", action="store_true",
-                   help="at the end, the final stats as one JSON object on stdout; the command then exits when the "
-                        "replay ends, the viewer too")
+    add_live_output_options(p, json_note="; the command then exits when the replay ends, the viewer too")
     p.set_defaults(func=run)
 
 

@@ -6,7 +6,7 @@ import argparse
 
 import numpy as np
 
-from app.argtools import examples
+from app.argtools import add_json_option, examples
 from app.commands._common import print_json
 from calib.errors import InputError
 from calib.io.site import read_site
@@ -26,7 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--loop-edge-s", type=float, default=0.0, help="average the first/last S seconds for the loop")
     p.add_argument("--tag", help="score only this tag's estimates (against its truth where the truth has a tag "
                                  "column); without it, a truth with a tag column scores every tag")
-    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    add_json_option(p)
     p.add_argument("--evo", metavar="DIR",
                    help="also write DIR/estimate.tum and DIR/reference.tum (the scored estimates and the truth "
                         "interpolated at their times, inside the window) for `evo_ape tum DIR/reference.tum "

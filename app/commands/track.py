@@ -31,18 +31,11 @@ import time
 from pathlib import Path
 
 from app.argtools import examples
-from app.commands._common import add_live_output_options, print_json
+from app.commands._common import add_live_inputs, add_live_output_options, print_json
 from app.live.port_lock import PortLock, lock_port
 from app.live.secondary import SecondaryBudget
 from app.live.serial_reader import ReceivedLine, SerialReader
-from app.live.session import (
-    PortSpec,
-    TrajectorySink,
-    build_routed_session,
-    format_summary,
-    run_until,
-    tag_names,
-)
+from app.live.session import PortSpec, TrajectorySink, build_routed_session, format_summary, run_until, tag_names
 from app.live.wiring import banked_estimator_factory, estimator_factory, load_corrector, smoother_factory
 from calib.errors import InputError
 from calib.io.mcapfile import McapTrajectoryWriter
@@ -59,18 +52,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="serial port of anchor A's device (arduino-dw1000 DW1000Ranging anchor, or R lines): each "
                         "line's peer is the tag (repeatable, mixable with --port)")
     p.add_argument("--baud", type=int, default=115200, metavar="B", help="baud rate (default 115200)")
-    p.add_argument("--site", required=True, metavar="S", help="site.toml with the anchors")
-    p.add_argument("--model", required=True, metavar="MODEL",
-                   help="trained model file, or 'raw' to track on uncorrected ranges")
+    add_live_inputs(p)
     p.add_argument("--record", metavar="F",
                    help="recording to append to (default: oluc-track-<date>-<time>.uwb.log here); with several "
                         "ports one file per tag, the tag id put before .uwb.log")
-    add_live_output_options(p)
     p.add_argument("--mcap", metavar="F",
                    help="also record the estimates --out gets as MCAP for Foxglove (poses with covariance, the "
                         "anchors as a scene; see `oluc export mcap`), each appended and flushed as it is made "
                         "(default: none)")
-    p.add_argument("--json", action="store_true", help="at exit, the final stats as one JSON object on stdout")
+    add_live_output_options(p)
     p.set_defaults(func=run)
 
 

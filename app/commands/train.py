@@ -10,7 +10,7 @@ import sys
 import typing
 from dataclasses import replace
 
-from app.argtools import examples
+from app.argtools import add_json_option, examples
 from app.commands._common import print_json
 from calib.errors import ConfigError
 from calib.io.atomic import check_output_file
@@ -55,7 +55,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "(default); legacy: one network at a time")
     p.add_argument("--val-frac", type=float, default=0.15, help="validation share (default 0.15)")
     p.add_argument("--test-frac", type=float, default=0.15, help="held-out test share without --cv (default 0.15)")
-    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    add_json_option(p)
     p.set_defaults(func=run)
 
 
