@@ -14,7 +14,7 @@ from typing import Sequence
 import numpy as np
 
 from app.batch.task import SCORE_KEYS
-from app.commands._common import _clean
+from app.commands._common import json_safe
 from calib.io.atomic import atomic_file, write_text_atomic
 
 ROW_KEYS = ("run", "method", "tag", *SCORE_KEYS)
@@ -29,7 +29,7 @@ def summary_rows(records: Sequence[dict]) -> list[dict]:
 def batch_json(records: Sequence[dict], skipped: Sequence[tuple[str, str]], failed: Sequence[dict]) -> dict:
     """The ``--json`` object (BRIEF sec. 6): ``runs``, ``skipped`` (the runs of which at least one method was
     reused from an earlier batch), ``skipped_tasks`` ({run, method} of each) and ``failed`` ({run, method, error})."""
-    return _clean({
+    return json_safe({
         "runs": summary_rows(records),
         "skipped": sorted({run for run, _ in skipped}),
         "skipped_tasks": [{"run": run, "method": m} for run, m in skipped],

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from app.batch.plan import RECORD_FORMAT, TaskSpec, file_sha256, split_method
-from app.commands._common import _clean
+from app.commands._common import json_safe
 from calib.errors import ModelError, OlucError
 from calib.io.atomic import write_text_atomic
 from calib.io.site import read_site
@@ -108,7 +108,7 @@ def _run_task(task: TaskSpec) -> dict:
     write_trajectory(traj, task.csv_path)  # both atomic: the old file or the whole new one
     write_tum(traj, task.tum_path)
     rows, errors = score_tags(read_trajectory(task.csv_path), task, list(info["tags"]))
-    record = _clean({
+    record = json_safe({
         "format": RECORD_FORMAT, "key": task.key, "run": task.run.name, "method": task.method,
         "inputs": {"uwb": str(task.run.uwb), "site": str(task.run.site),
                    "truth": None if task.run.truth is None else str(task.run.truth),

@@ -4,29 +4,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from typing import Any
 
 from app.argtools import add_json_option
-
-
-def _clean(value: Any) -> Any:
-    """JSON-safe: NaN/inf become null (BRIEF: a figure that cannot be computed is null)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_clean(v) for v in value]
-    if hasattr(value, "item") and callable(value.item):
-        return _clean(value.item())
-    return value
+from models.artifact import _json_safe as json_safe  # the model file's conversion: one JSON-safe rule
 
 
 def print_json(obj: Any) -> None:
-    """One JSON object on stdout and nothing else."""
-    sys.stdout.write(json.dumps(_clean(obj), allow_nan=False) + "\n")
+    """One JSON object on stdout and nothing else; NaN/inf as null (BRIEF: a figure that cannot be computed is
+    null)."""
+    sys.stdout.write(json.dumps(json_safe(obj), allow_nan=False) + "\n")
 
 
 def add_live_inputs(p: argparse.ArgumentParser) -> None:
