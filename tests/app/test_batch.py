@@ -184,14 +184,19 @@ def test_multi_tag_run_scores_each_tag(walks: list[Path], tmp_path: Path) -> Non
     assert set(read_trajectory(two.csv_path).tag) == {"T1", "T2"}
 
 
-def test_progress_plain_lines_show_done_failed_and_eta() -> None:
+def _progress_of_two(*, bar: bool, second_error: str) -> str:
+    """What Progress writes for two tasks, the first done, the second failed with ``second_error``."""
     out = io.StringIO()
-    p = Progress(2, stream=out, bar=False)
+    p = Progress(2, stream=out, bar=bar)
     fake = TaskSpec(_Run(), "raw+rls", None, None, Path("o"), "k")  # type: ignore[arg-type]
     p.update(fake, None)
-    p.update(fake, "x.csv:3 column 'range_m': 'a' is not a number")
+    p.update(fake, second_error)
     p.close()
-    lines = out.getvalue().splitlines()
+    return out.getvalue()
+
+
+def test_progress_plain_lines_show_done_failed_and_eta() -> None:
+    lines = _progress_of_two(bar=False, second_error="x.csv:3 column 'range_m': 'a' is not a number").splitlines()
     assert len(lines) == 2
     assert lines[0].startswith("oluc batch: 1/2 walk raw+rls ok; 0 failed, ETA ")
     assert lines[1].startswith("oluc batch: 2/2 walk raw+rls FAILED: x.csv:3") and "1 failed, ETA 0 s" in lines[1]
@@ -202,13 +207,7 @@ class _Run:
 
 
 def test_progress_bar_counts_tasks_and_failures() -> None:
-    out = io.StringIO()
-    p = Progress(2, stream=out, bar=True)
-    fake = TaskSpec(_Run(), "raw+rls", None, None, Path("o"), "k")  # type: ignore[arg-type]
-    p.update(fake, None)
-    p.update(fake, "boom")
-    p.close()
-    text = out.getvalue()
+    text = _progress_of_two(bar=True, second_error="boom")
     assert "2/2" in text and "failed=1" in text and "ETA" not in text  # the bar, not the plain lines
 
 

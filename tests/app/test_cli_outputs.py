@@ -309,23 +309,23 @@ def test_simulate_on_a_read_only_and_on_a_full_file_system(inputs: dict[str, Pat
     assert _left(r) == ["fill"]  # no sim, no sim.partial
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("command", [c for c in COMMANDS if c != "simulate"])
-def test_read_only_out(inputs: dict[str, Path], tmp_path: Path, command: str) -> None:
-    _namespace_or_skip()
-    argv, name = COMMANDS[command]
-    r = _run_in_namespace(_read_only(tmp_path), argv(inputs, tmp_path), tmp_path)
-    _assert_one_line(r, command, tmp_path / name, "read-only file system")
+# The file system each case mounts, and the one line's reason; every command's output on a read-only one, every
+# writing command's on a full one (where nothing but the filler may be left behind).
+_FILE_SYSTEMS = {"read-only": (_read_only, "read-only file system"), "full": (_full, "no space left on device")}
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("command", [c for c in WRITING if c != "simulate"])
-def test_full_disk_out(inputs: dict[str, Path], tmp_path: Path, command: str) -> None:
+@pytest.mark.parametrize(("command", "fs"), [(c, "read-only") for c in COMMANDS if c != "simulate"]
+                         + [(c, "full") for c in WRITING if c != "simulate"])
+def test_out_on_a_read_only_or_full_file_system(inputs: dict[str, Path], tmp_path: Path, command: str,
+                                                fs: str) -> None:
     _namespace_or_skip()
+    mount, reason = _FILE_SYSTEMS[fs]
     argv, name = COMMANDS[command]
-    r = _run_in_namespace(_full(tmp_path), argv(inputs, tmp_path), tmp_path)
-    _assert_one_line(r, command, tmp_path / name, "no space left on device")
-    assert _left(r) == ["fill"]
+    r = _run_in_namespace(mount(tmp_path), argv(inputs, tmp_path), tmp_path)
+    _assert_one_line(r, command, tmp_path / name, reason)
+    if fs == "full":
+        assert _left(r) == ["fill"]
 
 
 # --- every writer of the library goes through calib.io.atomic ---
