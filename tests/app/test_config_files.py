@@ -10,11 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import tomli_w
+from cli_support import overwrite_bytes, read_or_refuse
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from app.cli import main
-from calib.errors import ConfigError, InputError, OlucError
+from calib.errors import ConfigError, InputError
 from calib.io.clockfile import read_clock, write_clock
 from calib.io.site import Site, TagSpec, read_site, site_to_dict, write_site
 from calib.labelling.clock import ClockModel
@@ -251,11 +252,6 @@ def _mutate(doc: dict, path: tuple, value: object, delete: bool) -> dict:
     return doc
 
 
-def _byte_mutation(data: bytes, at: int, junk: bytes) -> bytes:
-    at %= len(data) + 1
-    return data[:at] + junk + data[at + len(junk):]
-
-
 @settings(max_examples=300, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(which=st.integers(0, 10**6), value=_toml_values, delete=st.booleans(), at=st.integers(0, 10**6),
        junk=st.binary(max_size=4) | st.sampled_from([b"\xff", b"\xef\xbb\xbf", b"\x00", b"[", b"=", b"\n"]),
@@ -265,16 +261,11 @@ def test_fuzzed_site_files_read_or_fail_as_oluc_errors(which, value, delete, at,
     doc = _mutate(_SITE_DOC, paths[which % len(paths)], value, delete)
     data = tomli_w.dumps(doc).encode()
     if raw:
-        data = _byte_mutation(data, at, junk)
-    with tempfile.TemporaryDirectory() as d:
-        p = Path(d) / "site.toml"
-        p.write_bytes(data)
-        try:
-            site = read_site(p)
-        except OlucError as exc:
-            assert "\n" not in str(exc)
-            return
-        # what it read, it writes and reads back to the same site
+        data = overwrite_bytes(data, at, junk)
+    site = read_or_refuse(data, "site.toml", read_site)
+    if site is None:
+        return
+    with tempfile.TemporaryDirectory() as d:  # what it read, it writes and reads back to the same site
         write_site(site, Path(d) / "back.toml")
         back = read_site(Path(d) / "back.toml")
     assert tomli_w.dumps(site_to_dict(back)) == tomli_w.dumps(site_to_dict(site))
@@ -292,15 +283,10 @@ def test_fuzzed_clock_files_read_or_fail_as_oluc_errors(key, value, delete, at, 
         doc[key] = value
     data = tomli_w.dumps(doc).encode()
     if raw:
-        data = _byte_mutation(data, at, junk)
-    with tempfile.TemporaryDirectory() as d:
-        p = Path(d) / "clock.toml"
-        p.write_bytes(data)
-        try:
-            clock = read_clock(p)
-        except OlucError as exc:
-            assert "\n" not in str(exc)
-            return
+        data = overwrite_bytes(data, at, junk)
+    clock = read_or_refuse(data, "clock.toml", read_clock)
+    if clock is None:
+        return
     assert all(math.isfinite(v) for v in (clock.offset_s, clock.drift_ppm, clock.t0_s))
     assert math.isfinite(float(clock.mocap_from_host(clock.host_from_mocap(1.0))))
 

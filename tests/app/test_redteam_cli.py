@@ -12,20 +12,17 @@ from __future__ import annotations
 import hashlib
 import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
+from cli_support import oluc_process, run_bounded
 
 from app.cli import main
 from calib.io.uwbcsv import write_uwb_csv
 from calib.sim.run import simulate
 from models.artifact import save_model
 from models.synthetic import random_cascade, synthetic_links
-
-REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture
@@ -99,17 +96,11 @@ def test_out_beside_an_input_still_written(inputs: dict[str, Path], tmp_path: Pa
     out.unlink()
 
 
-def _cli(argv: list[str]) -> subprocess.Popen[bytes]:
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    return subprocess.Popen([sys.executable, "-m", "app.cli", *argv], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, env=env, cwd=REPO)
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("delay_s", [0.0, 0.1, 0.3])
 def test_sigterm_during_simulate_leaves_nothing_and_says_so(tmp_path: Path, delay_s: float) -> None:
     out = tmp_path / "sim"
-    p = _cli(["simulate", "lab-los", "--minutes", "4", "--out", str(out)])
+    p = oluc_process(["simulate", "lab-los", "--minutes", "4", "--out", str(out)])
     deadline = time.monotonic() + 30.0
     while not (tmp_path / "sim.partial").exists() and p.poll() is None and time.monotonic() < deadline:
         time.sleep(0.005)  # the run directory is being written
@@ -153,33 +144,22 @@ def fifo(tmp_path: Path) -> Path:
     return p
 
 
-def _run_bounded(argv: list[str], timeout_s: float = 30.0) -> tuple[int, list[str]]:
-    p = _cli(argv)
-    try:
-        _, err = p.communicate(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        p.kill()
-        p.communicate()
-        pytest.fail(f"oluc {' '.join(argv)} still blocked after {timeout_s} s")
-    return p.returncode, err.decode().strip().splitlines()
-
-
 def test_site_toml_that_is_a_fifo_is_one_line(inputs: dict[str, Path], fifo: Path, tmp_path: Path) -> None:
-    rc, err = _run_bounded(["localize", str(inputs["run"] / "uwb.log"), "--site", str(fifo),
+    rc, err = run_bounded(["localize", str(inputs["run"] / "uwb.log"), "--site", str(fifo),
                             "--out", str(tmp_path / "t.csv")])
     assert rc == 2 and len(err) == 1, err
     assert str(fifo) in err[0] and "not a regular file" in err[0]
 
 
 def test_model_file_that_is_a_fifo_is_one_line(inputs: dict[str, Path], fifo: Path, tmp_path: Path) -> None:
-    rc, err = _run_bounded(["correct", "--model", str(fifo), str(inputs["run"] / "uwb.log"),
+    rc, err = run_bounded(["correct", "--model", str(fifo), str(inputs["run"] / "uwb.log"),
                             "--out", str(tmp_path / "c.csv")])
     assert rc == 2 and len(err) == 1, err
     assert str(fifo) in err[0] and "not a regular file" in err[0]
 
 
 def test_grid_file_that_is_a_fifo_is_one_line(inputs: dict[str, Path], fifo: Path, tmp_path: Path) -> None:
-    rc, err = _run_bounded(["train", str(inputs["data"]), "--grid-file", str(fifo), "--out",
+    rc, err = run_bounded(["train", str(inputs["data"]), "--grid-file", str(fifo), "--out",
                             str(tmp_path / "m.json")])
     assert rc == 2 and len(err) == 1, err
     assert str(fifo) in err[0] and "not a regular file" in err[0]

@@ -29,14 +29,13 @@ import sys
 from pathlib import Path
 
 import pytest
+from cli_support import REPO, run_bounded
 
 from app.cli import main
 from calib.io.uwbcsv import write_uwb_csv
 from calib.sim.run import simulate
 from models.artifact import save_model
 from models.synthetic import random_cascade, synthetic_links
-
-REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
@@ -60,19 +59,6 @@ def _one_error_line(capsys: pytest.CaptureFixture, command: str) -> str:
     return err[0]
 
 
-def _run_bounded(argv: list[str], timeout_s: float = 30.0) -> tuple[int, list[str]]:
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    p = subprocess.Popen([sys.executable, "-m", "app.cli", *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         env=env, cwd=REPO)
-    try:
-        _, err = p.communicate(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        p.kill()
-        p.communicate()
-        pytest.fail(f"oluc {' '.join(argv)} still blocked after {timeout_s} s")
-    return p.returncode, err.decode().strip().splitlines()
-
-
 # -- oluc report ------------------------------------------------------------------------------------------------------
 
 
@@ -84,7 +70,7 @@ def test_report_given_a_fifo_is_one_line(run_dir: Path, tmp_path: Path, where: s
             "--out", str(tmp_path / "r.html")]
     if where != "input":
         argv += [where, str(fifo)]
-    rc, err = _run_bounded(argv)
+    rc, err = run_bounded(argv)
     assert rc == 2 and len(err) == 1, err
     assert str(fifo) in err[0] and "not a regular file" in err[0]
     assert not (tmp_path / "r.html").exists()
@@ -191,7 +177,7 @@ def test_calib_labels_site_out_onto_the_site_input_is_refused(run_dir: Path, tmp
 def test_uwb_csv_that_is_a_fifo_nobody_writes_is_one_line(run_dir: Path, tmp_path: Path) -> None:
     fifo = tmp_path / "in.uwb.csv"
     os.mkfifo(fifo)
-    rc, err = _run_bounded(["localize", str(fifo), "--site", str(run_dir / "site.toml"),
+    rc, err = run_bounded(["localize", str(fifo), "--site", str(run_dir / "site.toml"),
                             "--out", str(tmp_path / "t.csv")])
     assert rc == 2 and len(err) == 1, err
     assert str(fifo) in err[0] and "not a regular file" in err[0]

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_support import overwrite_bytes, read_or_refuse
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -247,16 +248,10 @@ def test_fuzzed_model_files_load_or_fail_as_oluc_errors(which, value, delete, re
         text = json.dumps(doc)
     data = text.encode()
     if raw == 0:  # now and then bytes overwritten too
-        at %= len(data) + 1
-        data = data[:at] + junk + data[at + len(junk):]
-    with tempfile.TemporaryDirectory() as d:
-        p = Path(d) / "m.json"
-        p.write_bytes(data)
-        try:
-            model = load_model(p)
-        except OlucError as exc:
-            assert "\n" not in str(exc)
-            return
+        data = overwrite_bytes(data, at, junk)
+    model = read_or_refuse(data, "m.json", load_model)
+    if model is None:
+        return
     # a model that loads gives finite corrections, and exports to C or says why not in one line
     r = model.predict_one(5.0, -85.0, -90.0)
     assert np.isfinite([r.range_m, r.sigma_m, r.p_los]).all()
