@@ -29,21 +29,22 @@ def data_dir() -> Path:
     return _require(data_root())
 
 
-@pytest.fixture(scope="session")
-def fontaine_dir(data_dir: Path) -> Path:
-    return _require(data_dir / "fontaine-idlab")
+# Fixture name -> the data set's folder under the data root; a test that asks for one skips (fails under CI) without it.
+DATA_SETS = {
+    "fontaine_dir": "fontaine-idlab",
+    "hanyang_dir": "hanyang-outdoor",
+    "miluv_dir": "miluv-obstacles",
+    "rcv_dir": "rcv-inha",
+}
 
 
-@pytest.fixture(scope="session")
-def hanyang_dir(data_dir: Path) -> Path:
-    return _require(data_dir / "hanyang-outdoor")
+def _data_set_fixture(name: str, folder: str) -> object:
+    def data_set(data_dir: Path) -> Path:
+        return _require(data_dir / folder)
+
+    data_set.__doc__ = f"The folder of the {folder} data set."
+    return pytest.fixture(scope="session", name=name)(data_set)
 
 
-@pytest.fixture(scope="session")
-def miluv_dir(data_dir: Path) -> Path:
-    return _require(data_dir / "miluv-obstacles")
-
-
-@pytest.fixture(scope="session")
-def rcv_dir(data_dir: Path) -> Path:
-    return _require(data_dir / "rcv-inha")
+for _name, _folder in DATA_SETS.items():
+    globals()[_name] = _data_set_fixture(_name, _folder)
