@@ -59,20 +59,21 @@ def test_an_option_typed_by_a_registered_name_is_converted_as_on_the_command_lin
     assert parser.parse_args(["walk"]).step_m == parser.parse_args(["walk", "--step-m", "0.5"]).step_m == 0.5
 
 
-@pytest.mark.parametrize("text,where,why", [
-    ('[localize]\nmethd = "gtsam"\n', "c.toml:2 key 'localize.methd'", "did you mean 'method'?"),
-    ('[localize]\nmethod = "kalman"\n', "c.toml:2 key 'localize.method'", "'kalman' is not one of rls"),
-    ('[localize]\nlag-s = "long"\n', "c.toml:2 key 'localize.lag-s'", "expected a number, not the string 'long'"),
-    ('[localize]\nsmooth-window = 2.5\n', "key 'localize.smooth-window'", "expected an integer, not float"),
-    ('[localize]\nno-covariance = 1\n', "key 'localize.no-covariance'", "expected true or false"),
-    ('[localize]\nstart-near = [1, 2]\n', "key 'localize.start-near'", "expected a list of 3, not of 2"),
-    ('[localise]\nmethod = "gtsam"\n', "c.toml:1 key 'localise'", "did you mean 'localize'?"),
-    ('[train]\nepochs = 3\n', "key 'train.epochs'", "[train] has no option 'epochs'"),  # checked though not run
-    ('[calib.labels]\nup-axis = "x"\n', "key 'calib.labels.up-axis'", "'x' is not one of y, z"),
-    ('localize = 3\n', "key 'localize'", "must be a table [localize]"),
-    ('[localize\n', "c.toml:1", "not valid TOML"),
+@pytest.mark.parametrize("text,line,key,why", [
+    ('[localize]\nmethd = "gtsam"\n', 2, "localize.methd", "did you mean 'method'?"),
+    ('[localize]\nmethod = "kalman"\n', 2, "localize.method", "'kalman' is not one of rls"),
+    ('[localize]\nlag-s = "long"\n', 2, "localize.lag-s", "expected a number, not the string 'long'"),
+    ('[localize]\nsmooth-window = 2.5\n', 2, "localize.smooth-window", "expected an integer, not float"),
+    ('[localize]\nno-covariance = 1\n', 2, "localize.no-covariance", "expected true or false"),
+    ('[localize]\nstart-near = [1, 2]\n', 2, "localize.start-near", "expected a list of 3, not of 2"),
+    ('[localise]\nmethod = "gtsam"\n', 1, "localise", "did you mean 'localize'?"),
+    ('[train]\nepochs = 3\n', 2, "train.epochs", "[train] has no option 'epochs'"),  # checked though not run
+    ('[calib.labels]\nup-axis = "x"\n', 2, "calib.labels.up-axis", "'x' is not one of y, z"),
+    ('localize = 3\n', 1, "localize", "must be a table [localize]"),
+    ('[localize\n', 1, None, "not valid TOML"),
 ])
-def test_a_bad_config_is_one_line_naming_file_table_and_key(tmp_path, capsys, text, where, why):
+def test_a_bad_config_is_one_line_naming_file_table_and_key(tmp_path, capsys, text, line, key, why):
+    where = f"c.toml:{line}" + (f" key '{key}'" if key is not None else "")
     cfg = _write(tmp_path / "c.toml", text)
     with pytest.raises(SystemExit) as exc:
         main(["--config", str(cfg), *LOCALIZE])

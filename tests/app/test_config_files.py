@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import tempfile
 from pathlib import Path
+from typing import Callable, TypeVar
 
 import numpy as np
 import pytest
@@ -24,6 +25,7 @@ ANCHORS = '[anchors]\nA1 = [0.0, 0.0, 2.1]\nA2 = [5.0, 0.0, 2.1]\nA3 = [0.0, 5.0
 SITE = 'frame = "ENU"\n' + ANCHORS
 CLOCK = "offset_s = 12.5\ndrift_ppm = 3.0\nt0_s = 100.0\n"
 BOM = b"\xef\xbb\xbf"
+T = TypeVar("T")
 
 
 def _write(tmp_path: Path, text: str | bytes, name: str = "site.toml") -> Path:
@@ -59,26 +61,29 @@ def test_site_wrong_type_tables_exit_2_with_one_line(tmp_path, capsys, text, key
     assert f"{site}:{line} key '{key}'" in err, err
 
 
-@pytest.mark.parametrize(("body", "key", "line"), [
-    ("A1 = [1e308, 0.0, 2.1]\n", "anchors.A1", 2),
-    ("A1 = [nan, 0.0, 2.1]\n", "anchors.A1", 2),
-    ("A1 = [0.0, inf, 2.1]\n", "anchors.A1", 2),
-    ("A1 = [0.0, 0.0, -inf]\n", "anchors.A1", 2),
-    ("A1 = [0.0, 0.0, true]\n", "anchors.A1", 2),
-    ("A1 = [0.0, 0.0, 1979-05-27]\n", "anchors.A1", 2),
-    ("A1 = '0 0 0'\n", "anchors.A1", 2),
-    ("A1 = [0, 0, 1]\n[tags.T]\nheight_m = nan\n", "tags.T.height_m", 4),
-    ("A1 = [0, 0, 1]\n[eval]\nwindow_s = [0.0, inf]\n", "eval.window_s", 4),
-    ("A1 = [0, 0, 1]\n[points]\nP1 = [1e300, 0, 0]\n", "points.P1", 4),
-    ("A1 = [0, 0, 1]\n[lever_arms_m]\nTag = [0, 0, 'x']\n", "lever_arms_m.Tag", 4),
-])
-def test_site_bad_values_name_file_line_and_key(tmp_path, body, key, line):
+def _assert_bad_site_value(tmp_path: Path, body: str, key: str, line: int) -> None:
     p = _write(tmp_path, "[anchors]\n" + body)
     with pytest.raises(ConfigError) as exc:
         read_site(p)
     assert exc.value.key == key and exc.value.line == line and str(p) in str(exc.value)
     assert isinstance(exc.value, InputError) and exc.value.column == key  # what callers of InputError read
     assert "\n" not in str(exc.value)
+
+
+@pytest.mark.parametrize("position", ["[1e308, 0.0, 2.1]", "[nan, 0.0, 2.1]", "[0.0, inf, 2.1]", "[0.0, 0.0, -inf]",
+                                      "[0.0, 0.0, true]", "[0.0, 0.0, 1979-05-27]", "'0 0 0'"])
+def test_site_bad_anchor_position_names_file_line_and_key(tmp_path, position):
+    _assert_bad_site_value(tmp_path, f"A1 = {position}\n", "anchors.A1", 2)
+
+
+@pytest.mark.parametrize(("table", "key"), [
+    ("[tags.T]\nheight_m = nan\n", "tags.T.height_m"),
+    ("[eval]\nwindow_s = [0.0, inf]\n", "eval.window_s"),
+    ("[points]\nP1 = [1e300, 0, 0]\n", "points.P1"),
+    ("[lever_arms_m]\nTag = [0, 0, 'x']\n", "lever_arms_m.Tag"),
+])
+def test_site_bad_values_in_other_tables_name_file_line_and_key(tmp_path, table, key):
+    _assert_bad_site_value(tmp_path, "A1 = [0, 0, 1]\n" + table, key, 4)
 
 
 def test_non_utf8_site_and_clock_exit_2_naming_the_line(tmp_path, capsys):
@@ -125,22 +130,26 @@ def test_sec6_tables_are_read_typed_and_round_trip(tmp_path):
         s.anchors_sigma_m, s.range_offsets_m, s.range_offsets_sigma_m)
 
 
-@pytest.mark.parametrize(("extra", "key", "reason"), [
-    ("[anchors_sigma_m]\nA9 = 0.3\n", "anchors_sigma_m.A9", r"not in \[anchors\]"),
-    ("[anchors_sigma_m]\nA1 = 0.0\n", "anchors_sigma_m.A1", "must be positive"),
-    ("[anchors_sigma_m]\nA1 = -0.1\n", "anchors_sigma_m.A1", "must be positive"),
-    ("[anchors_sigma_m]\nA1 = nan\n", "anchors_sigma_m.A1", "not a finite number"),
-    ("[range_offsets_m]\nA1 = inf\n", "range_offsets_m.A1", "not a finite number"),
-    ("[range_offsets_m]\nA1 = 1e6\n", "range_offsets_m.A1", "out of range"),
-    ("[range_offsets_m]\nA1 = '0.2'\n", "range_offsets_m.A1", "must be a number"),
-    ("[range_offsets_sigma_m]\nA2 = 0\n", "range_offsets_sigma_m.A2", "must be positive"),
-    ("range_offsets_sigma_m = 0.1\n", "range_offsets_sigma_m", "must be a table"),
+@pytest.mark.parametrize(("table", "anchor", "value", "reason"), [
+    ("anchors_sigma_m", "A9", "0.3", r"not in \[anchors\]"),
+    ("anchors_sigma_m", "A1", "0.0", "must be positive"),
+    ("anchors_sigma_m", "A1", "-0.1", "must be positive"),
+    ("anchors_sigma_m", "A1", "nan", "not a finite number"),
+    ("range_offsets_m", "A1", "inf", "not a finite number"),
+    ("range_offsets_m", "A1", "1e6", "out of range"),
+    ("range_offsets_m", "A1", "'0.2'", "must be a number"),
+    ("range_offsets_sigma_m", "A2", "0", "must be positive"),
 ])
-def test_sec6_tables_are_checked(tmp_path, extra, key, reason):
-    text = SITE + extra if extra.startswith("[") else extra + SITE
+def test_sec6_tables_are_checked(tmp_path, table, anchor, value, reason):
     with pytest.raises(ConfigError, match=reason) as exc:
-        read_site(_write(tmp_path, text))
-    assert exc.value.key == key and exc.value.line is not None
+        read_site(_write(tmp_path, SITE + f"[{table}]\n{anchor} = {value}\n"))
+    assert exc.value.key == f"{table}.{anchor}" and exc.value.line is not None
+
+
+def test_a_sec6_key_that_is_not_a_table_is_an_error(tmp_path):
+    with pytest.raises(ConfigError, match="must be a table") as exc:
+        read_site(_write(tmp_path, "range_offsets_sigma_m = 0.1\n" + SITE))
+    assert exc.value.key == "range_offsets_sigma_m" and exc.value.line is not None
 
 
 def test_writer_refuses_a_site_the_reader_would_refuse(tmp_path):
@@ -252,6 +261,13 @@ def _mutate(doc: dict, path: tuple, value: object, delete: bool) -> dict:
     return doc
 
 
+def _read_written(doc: dict, name: str, read: Callable[[Path], T], *, damage: tuple[int, bytes] | None) -> T | None:
+    """``doc`` written as TOML, its bytes overwritten by ``damage`` (offset, junk) where given, and read back:
+    what the reader made of it, or None where it refused it in one line."""
+    data = tomli_w.dumps(doc).encode()
+    return read_or_refuse(data if damage is None else overwrite_bytes(data, *damage), name, read)
+
+
 @settings(max_examples=300, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(which=st.integers(0, 10**6), value=_toml_values, delete=st.booleans(), at=st.integers(0, 10**6),
        junk=st.binary(max_size=4) | st.sampled_from([b"\xff", b"\xef\xbb\xbf", b"\x00", b"[", b"=", b"\n"]),
@@ -259,10 +275,7 @@ def _mutate(doc: dict, path: tuple, value: object, delete: bool) -> dict:
 def test_fuzzed_site_files_read_or_fail_as_oluc_errors(which, value, delete, at, junk, raw):
     paths = _paths(_SITE_DOC)
     doc = _mutate(_SITE_DOC, paths[which % len(paths)], value, delete)
-    data = tomli_w.dumps(doc).encode()
-    if raw:
-        data = overwrite_bytes(data, at, junk)
-    site = read_or_refuse(data, "site.toml", read_site)
+    site = _read_written(doc, "site.toml", read_site, damage=(at, junk) if raw else None)
     if site is None:
         return
     with tempfile.TemporaryDirectory() as d:  # what it read, it writes and reads back to the same site
@@ -281,10 +294,7 @@ def test_fuzzed_clock_files_read_or_fail_as_oluc_errors(key, value, delete, at, 
         doc.pop(key, None)
     else:
         doc[key] = value
-    data = tomli_w.dumps(doc).encode()
-    if raw:
-        data = overwrite_bytes(data, at, junk)
-    clock = read_or_refuse(data, "clock.toml", read_clock)
+    clock = _read_written(doc, "clock.toml", read_clock, damage=(at, junk) if raw else None)
     if clock is None:
         return
     assert all(math.isfinite(v) for v in (clock.offset_s, clock.drift_ppm, clock.t0_s))
