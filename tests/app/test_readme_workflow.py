@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
+from cli_support import killed_if_left
 from live_support import open_raw_pty, write_all
 
 REPO = Path(__file__).resolve().parents[2]
@@ -50,27 +51,26 @@ def _track(argv: list[str], walk_log: Path, env: dict[str, str]) -> None:
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", *argv, "--record", str(out) + ".uwb.log"],
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
-        time.sleep(3.0)  # the tracker opens the port and loads the model
-        entries = [ln.split(b" ", 1) for ln in walk_log.read_bytes().splitlines() if b" " in ln]
-        raw = [e[1] for e in entries]
-        t0_s, start = float(entries[0][0]), time.monotonic()
-        for (t_s, line) in entries:  # at ten times the walk's pace: the smoother keeps up, as it does live
-            lag_s = (float(t_s) - t0_s) / 10.0 - (time.monotonic() - start)
-            if lag_s > 0:
-                time.sleep(lag_s)
-            write_all(master, line + b"\n")
-        deadline = time.monotonic() + 60.0
-        while time.monotonic() < deadline:
-            rec = Path(str(out) + ".uwb.log")
-            if rec.exists() and rec.read_bytes().count(b"\n") >= len(raw):
-                break
-            time.sleep(0.2)
-        time.sleep(1.0)
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=60)
+        with killed_if_left(proc):
+            time.sleep(3.0)  # the tracker opens the port and loads the model
+            entries = [ln.split(b" ", 1) for ln in walk_log.read_bytes().splitlines() if b" " in ln]
+            raw = [e[1] for e in entries]
+            t0_s, start = float(entries[0][0]), time.monotonic()
+            for (t_s, line) in entries:  # at ten times the walk's pace: the smoother keeps up, as it does live
+                lag_s = (float(t_s) - t0_s) / 10.0 - (time.monotonic() - start)
+                if lag_s > 0:
+                    time.sleep(lag_s)
+                write_all(master, line + b"\n")
+            deadline = time.monotonic() + 60.0
+            while time.monotonic() < deadline:
+                rec = Path(str(out) + ".uwb.log")
+                if rec.exists() and rec.read_bytes().count(b"\n") >= len(raw):
+                    break
+                time.sleep(0.2)
+            time.sleep(1.0)
+            proc.send_signal(signal.SIGINT)
+            _, err = proc.communicate(timeout=60)
     finally:
-        if proc.poll() is None:
-            proc.kill()
         os.close(master)
         os.close(slave)
     assert proc.returncode == 0, err.decode()

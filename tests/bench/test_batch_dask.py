@@ -14,6 +14,7 @@ from typing import Iterator
 
 import pytest
 from batch_support import assert_figures_equal, command_figures, make_walks
+from cli_support import killed_if_left
 
 pytestmark = pytest.mark.slow
 
@@ -181,16 +182,13 @@ def test_interrupted_batch_resumes_where_it_stopped(local_batch: tuple[dict, Pat
     cmd = [sys.executable, "-m", "app.cli", "batch", *map(str, walks), "--out", str(out), "--model", str(model),
            "--workers", "1"]
     batch = subprocess.Popen(cmd, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    try:
+    with killed_if_left(batch):
         deadline = time.monotonic() + 120
         while len(list(out.glob("*/*.json"))) < 3:
             assert batch.poll() is None and time.monotonic() < deadline, "the batch did not get going"
             time.sleep(0.05)
         batch.send_signal(signal.SIGINT)
         _, stderr = batch.communicate(timeout=60)
-    finally:
-        if batch.poll() is None:
-            batch.kill()
     assert batch.returncode == 130, stderr[-2000:]
     assert not (out / "summary.json").exists()
     done = len(list(out.glob("*/*.json")))
