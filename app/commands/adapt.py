@@ -81,6 +81,10 @@ def _folds(text: str) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "adapt", help="fit a trained cascade to a new site (few labels, or walks without truth)",
+        description="Few-shot (--labels): a few labelled ranges of the new site; the class offsets and output "
+                    "layers move toward them only where cross-validation says it helps. Self-supervised (WALK... "
+                    "--site S): walks without truth, labelled by the self-calibrated smoother; only the sigmas move, "
+                    "and --check keeps the result only if a second smoothing agrees better.",
         epilog=examples("oluc adapt --model models/oluc.json --labels site2/tape.uwb.csv --out models/site2.json",
                         "oluc adapt --model models/oluc.json runs/walk1 runs/walk2 --site site2/site.toml "
                         "--out models/site2.json"))

@@ -42,12 +42,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "track` run) are replayed together on one clock, a file named *.anchor-<A>.uwb.log as "
                         "anchor A's port")
     add_live_inputs(p)
-    p.add_argument("--speed", type=float, default=1.0, metavar="X",
-                   help="times real time (default 1; 'inf' as fast as possible, not with --via-pty)")
-    p.add_argument("--via-pty", action="store_true", help="through a pseudo-terminal and the real serial reader")
     p.add_argument("--truth", metavar="TRUTH",
                    help="true trajectory (t,x,y,z[,tag]) shown in the viewer beside the estimates (default: the "
                         "run directory's truth.csv where it has one)")
+    p.add_argument("--speed", type=float, default=1.0, metavar="X",
+                   help="times real time (default 1; 'inf' as fast as possible, not with --via-pty)")
+    p.add_argument("--via-pty", action="store_true", help="through a pseudo-terminal and the real serial reader")
     add_live_output_options(p, json_note="; the command then exits when the replay ends, the viewer too")
     p.set_defaults(func=run)
 
