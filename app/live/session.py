@@ -24,8 +24,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Mapping, Protocol, Sequence
 
-from numpy.typing import NDArray
-
 from app.live.pipeline import (
     Corrector,
     EstimatorFactory,
@@ -76,18 +74,12 @@ def tag_names(site: Site, n: int) -> list[str]:
     return [f"T{i + 1}" for i in range(n)]
 
 
-class EstimateWriter(Protocol):
-    """What a :class:`TrajectorySink` appends to: a trajectory CSV or an MCAP file."""
-
-    def write(self, t_s: float, p_site: NDArray, cov_site: NDArray | None = None, tag: str = "") -> None: ...
-
-
 class TrajectorySink:
-    """Appends each OLUC estimate to one trajectory file (CSV with a ``tag`` column, or MCAP); a lock serialises the
-    tags' threads. ``smoothed``: write the smoother's estimates (one per epoch, from the updates that carry them) rather than the
+    """Appends each OLUC estimate to one trajectory CSV (``tag`` column); a lock serialises the tags' threads.
+    ``smoothed``: write the smoother's estimates (one per epoch, from the updates that carry them) rather than the
     per-range ones."""
 
-    def __init__(self, writer: EstimateWriter, *, smoothed: bool) -> None:
+    def __init__(self, writer: TrajectoryWriter, *, smoothed: bool) -> None:
         self._writer = writer
         self._smoothed = smoothed
         self._lock = threading.Lock()
