@@ -4,31 +4,30 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from typing import Any
 
-
-def _clean(value: Any) -> Any:
-    """JSON-safe: NaN/inf become null (BRIEF: a figure that cannot be computed is null)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_clean(v) for v in value]
-    if hasattr(value, "item") and callable(value.item):
-        return _clean(value.item())
-    return value
+from app.argtools import add_json_option
+from models.artifact import _json_safe as json_safe  # the model file's conversion: one JSON-safe rule
 
 
 def print_json(obj: Any) -> None:
-    """One JSON object on stdout and nothing else."""
-    sys.stdout.write(json.dumps(_clean(obj), allow_nan=False) + "\n")
+    """One JSON object on stdout and nothing else; NaN/inf as null (BRIEF: a figure that cannot be computed is
+    null)."""
+    sys.stdout.write(json.dumps(json_safe(obj), allow_nan=False) + "\n")
 
 
-def add_live_output_options(p: argparse.ArgumentParser) -> None:
-    """The options ``track`` and ``replay`` share: where estimates go, the viewer, the smoother."""
+def add_live_inputs(p: argparse.ArgumentParser) -> None:
+    """The site and the model ``track`` and ``replay`` both run on."""
+    p.add_argument("--site", required=True, metavar="S", help="site.toml with the anchors")
+    p.add_argument("--model", required=True, metavar="MODEL",
+                   help="trained model file, or 'raw' to track on uncorrected ranges")
+
+
+def add_live_output_options(p: argparse.ArgumentParser, *, json_note: str = "") -> None:
+    """The options ``track`` and ``replay`` share: the final stats, where estimates go, the viewer, the smoother;
+    ``json_note`` ends ``--json``'s help."""
+    add_json_option(p, "the final stats, at the end" + json_note)
     p.add_argument("--out", metavar="TRAJ",
                    help="trajectory CSV; each estimate is appended as it is made (the fixed-lag smoother's, one per "
                         "round of ranges; with --no-smoother the RLS's, one per range)")

@@ -32,8 +32,9 @@ import logging
 from dataclasses import dataclass, replace
 
 import numpy as np
+from numpy.typing import NDArray
 
-from app.argtools import examples
+from app.argtools import add_field_option, add_json_option, examples
 from app.commands._common import print_json
 from calib.errors import InputError
 from calib.io.atomic import check_output_file
@@ -80,6 +81,10 @@ def _folds(text: str) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "adapt", help="fit a trained cascade to a new site (few labels, or walks without truth)",
+        description="Few-shot (--labels): a few labelled ranges of the new site; the class offsets and output "
+                    "layers move toward them only where cross-validation says it helps. Self-supervised (WALK... "
+                    "--site S): walks without truth, labelled by the self-calibrated smoother; only the sigmas move, "
+                    "and --check keeps the result only if a second smoothing agrees better.",
         epilog=examples("oluc adapt --model models/oluc.json --labels site2/tape.uwb.csv --out models/site2.json",
                         "oluc adapt --model models/oluc.json runs/walk1 runs/walk2 --site site2/site.toml "
                         "--out models/site2.json"))
@@ -88,14 +93,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--labels", metavar="FEW.uwb.csv", help="a few labelled ranges of the new site")
     p.add_argument("--site", help="site.toml of the walks (self-supervised mode)")
     p.add_argument("--out", required=True, metavar="MODEL2", help="adapted model file to write")
-    p.add_argument("--seed", type=int, default=0, help="seed of the cross-validation folds")
-    p.add_argument("--folds", type=_folds, default=5, help="K of the cross-validation (default 5)")
-    p.add_argument("--folds-by", choices=("rows", "links"), default="rows",
-                   help="few-shot: hold out single rows (default) or whole links in the cross-validation")
+    add_field_option(p, "--seed", AdaptConfig, "seed", help="seed of the cross-validation folds")
+    add_field_option(p, "--folds", AdaptConfig, "folds", type=_folds, help="K of the cross-validation")
+    add_field_option(p, "--folds-by", AdaptConfig, "folds_by", help="few-shot: a fold holds out rows or whole links")
     p.add_argument("--check", action="store_true",
                    help="self-supervised: smooth the walks again with the adapted model and keep it only if its "
                         "ranges agree better with the new labels (a second joint solve)")
-    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    add_json_option(p)
     p.set_defaults(func=run)
 
 
@@ -112,7 +116,8 @@ def pseudo_label_table(model: CascadeModel, paths: list[str], site_path: str, *,
     site = read_site(site_path)
     anchors = site_anchors(site)
     source = RangeSource(range_offsets_m=site_range_offsets(site))
-    walks, raws, parts = [], [], []
+    walks, raws = [], []
+    parts: list[tuple[str, NDArray[np.int64], UwbTable, NDArray[np.float64]]] = []  # group, rows, table, corrected
     for path in paths:
         table = read_measurements(path)
         if len(table) == 0:
@@ -128,19 +133,19 @@ def pseudo_label_table(model: CascadeModel, paths: list[str], site_path: str, *,
             walks.append(Walk(inp.meas, SmootherConfig(height_m=height, covariance=True,
                                                        relative_error_tol=LABEL_SOLVE_TOL), fix))
             raws.append(table.range_m[inp.rows])
-            parts.append((path, inp, table, correction.range_m[inp.rows]))
+            parts.append((f"{path}:{inp.tag}", inp.rows, table, correction.range_m[inp.rows]))
     if not walks:
         raise InputError("no walk with usable ranges to label")
     labels, _ = label_walks(walks, anchors, prior_from_site(site, anchors), raw_range_m=raws, config=config)
     tables, tracked, err = [], [], []
-    for (path, inp, table, corrected), lab in zip(parts, labels):
+    for (group, walk_rows, table, corrected), lab in zip(parts, labels):
         keep = lab.labelled
-        rows = inp.rows[keep]
+        rows = walk_rows[keep]
         tables.append(table.select(rows).with_columns(
-            true_range_m=lab.true_range_m[keep], nlos=lab.nlos[keep], group=[f"{path}:{inp.tag}"] * len(rows)))
+            true_range_m=lab.true_range_m[keep], nlos=lab.nlos[keep], group=[group] * len(rows)))
         near = np.isfinite(lab.track_range_m)
-        tracked.append(table.select(inp.rows[near]).with_columns(
-            true_range_m=lab.track_range_m[near], group=[f"{path}:{inp.tag}"] * int(near.sum())))
+        tracked.append(table.select(walk_rows[near]).with_columns(
+            true_range_m=lab.track_range_m[near], group=[group] * int(near.sum())))
         err.append(corrected[keep] - lab.true_range_m[keep])
     e = np.concatenate(err)
     return _Pseudo(concat(tables), float(np.sqrt(np.mean(e * e))) if len(e) else float("nan"), concat(tracked))
@@ -176,11 +181,11 @@ def _self_supervised(model: CascadeModel, args: argparse.Namespace) -> tuple[Ada
         records[-1]["networks"] = {**records[-1]["networks"], sig.network: sig.as_dict()}
     calibrated = replace(calibrated, info={**calibrated.info, "adaptations": records})
     res = AdaptResult(calibrated, (*res.choices, sig), res.n_labels)
-    extra = {"n_labels": 0, "n_pseudo_labels": len(pseudo.table), "walks": n_walks,
-             "pseudo_agreement_m": {"unadapted": pseudo.agreement_m}}
+    agreement_m = {"unadapted": pseudo.agreement_m}
+    extra = {"n_labels": 0, "n_pseudo_labels": len(pseudo.table), "walks": n_walks, "pseudo_agreement_m": agreement_m}
     if res.changed and args.check:
         again = pseudo_label_table(res.model, walks, args.site)
-        extra["pseudo_agreement_m"]["adapted"] = again.agreement_m
+        agreement_m["adapted"] = again.agreement_m
         if not again.agreement_m < pseudo.agreement_m:
             log.warning("the adapted model agrees no better with the re-smoothed walks (%.3f m against %.3f m): "
                         "the model is written unchanged", again.agreement_m, pseudo.agreement_m)

@@ -10,11 +10,12 @@ the replay's progress and ``--truth`` (or the run directory's truth.csv) beside 
 from __future__ import annotations
 
 import argparse
+import queue
 import sys
 from pathlib import Path
 
 from app.argtools import examples
-from app.commands._common import add_live_output_options, print_json
+from app.commands._common import add_live_inputs, add_live_output_options, print_json
 from app.live.replay import (
     DirectFeeder,
     DirectSource,
@@ -24,6 +25,7 @@ from app.live.replay import (
     merge_recordings,
     recording_anchor,
 )
+from app.live.serial_reader import ReceivedLine
 from app.live.session import PortSpec, build_routed_session, format_summary, run_until, tag_names
 from app.live.snapshot import ReplayProgress
 from app.live.wiring import banked_estimator_factory, estimator_factory, load_corrector, smoother_factory
@@ -39,19 +41,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="*.uwb.log recording, or a run directory with uwb.log; several (the ports of one `oluc "
                         "track` run) are replayed together on one clock, a file named *.anchor-<A>.uwb.log as "
                         "anchor A's port")
-    p.add_argument("--site", required=True, metavar="S", help="site.toml with the anchors")
-    p.add_argument("--model", required=True, metavar="MODEL",
-                   help="trained model file, or 'raw' to track on uncorrected ranges")
-    p.add_argument("--speed", type=float, default=1.0, metavar="X",
-                   help="times real time (default 1; 'inf' as fast as possible, not with --via-pty)")
-    p.add_argument("--via-pty", action="store_true", help="through a pseudo-terminal and the real serial reader")
+    add_live_inputs(p)
     p.add_argument("--truth", metavar="TRUTH",
                    help="true trajectory (t,x,y,z[,tag]) shown in the viewer beside the estimates (default: the "
                         "run directory's truth.csv where it has one)")
-    add_live_output_options(p)
-    p.add_argument("--json", action="store_true",
-                   help="at the end, the final stats as one JSON object on stdout; the command then exits when the "
-                        "replay ends, the viewer too")
+    p.add_argument("--speed", type=float, default=1.0, metavar="X",
+                   help="times real time (default 1; 'inf' as fast as possible, not with --via-pty)")
+    p.add_argument("--via-pty", action="store_true", help="through a pseudo-terminal and the real serial reader")
+    add_live_output_options(p, json_note="; the command then exits when the replay ends, the viewer too")
     p.set_defaults(func=run)
 
 
@@ -83,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     sources: list[DirectSource | PtyReplaySource] = []
     feeder: list[DirectFeeder] = []  # direct: one feeder for every port, their lines merged on the host clock
 
-    def make_source(spec: PortSpec, q):  # type: ignore[no-untyped-def]
+    def make_source(spec: PortSpec, q: queue.Queue[ReceivedLine]) -> DirectSource | PtyReplaySource:
         if args.via_pty:  # a pty per port, as the ports were
             src: DirectSource | PtyReplaySource = PtyReplaySource(lines_of[spec.label], q, tag=spec.label,
                                                                   speed=speed, anchor=spec.anchor, t0_s=t0_s)
