@@ -6,8 +6,8 @@ the best any per-range corrector could do on the same radio profile.
 What runs (CLI steps in-process, as ``oluc demo`` runs them, so the figures are the demo's):
 
 1. ``oluc simulate lab-los`` / ``lab-nlos`` (seeds S, S+1), ``oluc calib labels`` from each Motive export (clock
-   aligned automatically; lab-los labelled LoS, lab-nlos from its obstacle geometry), ``oluc train --split blocked
-   --seed S``: the cascade sees the lab only.
+   aligned automatically; lab-los labelled LoS, lab-nlos from its obstacle geometry), ``oluc train --seed S``
+   (the split its default, as the demo's): the cascade sees the lab only.
 2. Each venue walk simulated with the demo's seed (S + 100 + its place in ``app.demo.VENUES``), its labelled rows
    corrected by the cascade (p-weighted mixture, the default), and localized by RLS and by the GTSAM smoother
    (2-D at the tag's height from the site file), raw and corrected; scored against the simulator's truth in the
@@ -70,7 +70,7 @@ def _simulate(scenario: str, run: Path, seed: int, dur: tuple[str, ...], *, reus
 
 
 def train_on_lab(work: Path, *, seed: int, minutes: float | None, lab_seed: int | None = None,
-                 reuse: bool = False) -> Path:
+                 reuse: bool = False, split: str | None = None) -> Path:
     """Steps 1: simulate, label from mocap and train, as the demo does. Returns the model's path. lab_seed: the
     lab sessions' seed (default ``seed``); reuse: keep sessions and model a previous run left in ``work``."""
     dur = () if minutes is None else ("--minutes", str(minutes))
@@ -86,7 +86,9 @@ def train_on_lab(work: Path, *, seed: int, minutes: float | None, lab_seed: int 
         run_captured(["calib", "labels", "--mocap", run / "mocap.csv", "--uwb", run / "uwb.log",
                       "--site", run / "site.toml", "--out", f, "--nlos", nlos])
         labels.append(f)
-    run_captured(["train", *labels, "--out", model, "--split", "blocked", "--seed", lab_seed])
+    # The demo's own call: the split chosen from the data unless the caller names one.
+    split_opt = () if split is None else ("--split", split)
+    run_captured(["train", *labels, "--out", model, *split_opt, "--seed", lab_seed])
     return model
 
 
@@ -173,10 +175,11 @@ def of_ceiling(res: dict) -> dict[str, float]:
 
 
 def run_bench(work: Path, *, walks: Sequence[str], seed: int = 0, minutes: float | None = None,
-              lab_seed: int | None = None, reuse: bool = False) -> dict:
+              lab_seed: int | None = None, reuse: bool = False, split: str | None = None) -> dict:
     t0 = time.perf_counter()
     with contextlib.redirect_stdout(sys.stderr):
-        model = load_model(train_on_lab(work, seed=seed, minutes=minutes, lab_seed=lab_seed, reuse=reuse))
+        model = load_model(train_on_lab(work, seed=seed, minutes=minutes, lab_seed=lab_seed, reuse=reuse,
+                                        split=split))
         walks_out = {w: score_walk(w, model, work, seed=seed, minutes=minutes, reuse=reuse) for w in walks}
     return {"seed": seed, "lab_seed": seed if lab_seed is None else lab_seed, "minutes": minutes, "walks": walks_out,
             "seconds": time.perf_counter() - t0}
@@ -223,6 +226,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--lab-seed", type=int, help="the lab sessions' and training's seed (default: --seed)")
     ap.add_argument("--reuse", action="store_true",
                     help="keep the sessions and the model a previous run left in --work (same seeds)")
+    ap.add_argument("--split", help="oluc train's --split (default: train's own, as the demo)")
     ap.add_argument("--json", action="store_true", help="print the figures as JSON")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
@@ -230,7 +234,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="oluc-venue-") as tmp:
         work = args.work or Path(tmp)
         res = run_bench(work, walks=args.walks, seed=args.seed, minutes=args.minutes, lab_seed=args.lab_seed,
-                        reuse=args.reuse)
+                        reuse=args.reuse, split=args.split)
     print(json.dumps(res, indent=1) if args.json else format_table(res))
     return 0
 

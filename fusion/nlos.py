@@ -10,10 +10,13 @@ the likelihood of the range under each hypothesis at the estimator's own geometr
 - batch (:func:`link_posterior`): forward-backward over each link's ranges;
 - causal (:class:`LinkFilter`): forward only, one range at a time (fixed-lag smoother, RLS).
 
-What an estimator takes from the posterior gamma = p(LoS | everything) is one Gaussian range per range, the M-step
-of EM on the two-component likelihood (:func:`weighted_ranges`): precision gamma / s_L^2 + (1 - gamma) w / s_N^2
-about the precision-weighted mean of the two class ranges, w the Cauchy side's IRLS weight at the current residual.
-:func:`fusion.smoother_nlos.smooth_nlos` alternates the two until the posterior settles.
+What an estimator takes from the posterior gamma = p(LoS | everything) is one Gaussian range per range
+(:func:`weighted_ranges`): by default (``moments``) the two-class mixture's mean and standard deviation at gamma,
+whose sigma the classes' disagreement widens where gamma is unsure; or (``em``) the M-step of EM on the
+two-component likelihood, precision gamma / s_L^2 + (1 - gamma) w / s_N^2 about the precision-weighted mean of the
+two class ranges, w the Cauchy side's IRLS weight at the current residual, which trusts an unsure range as much as
+its sharper class. :func:`fusion.smoother_nlos.smooth_nlos` alternates posterior and solve until the posterior
+settles.
 
 Without the corrector's class outputs (raw ranges) both hypotheses are the range itself, the NLoS one
 ``raw_nlos_sigma_factor`` times wider, and p(LoS) is 1/2 before the residuals speak.
@@ -46,18 +49,24 @@ class NlosConfig:
     [p_clip, 1 - p_clip]. raw_nlos_sigma_factor: without class outputs, the NLoS hypothesis' sigma over the range's.
     max_iterations / tol / settled_share: the EM loop stops after max_iterations solves, or once no more than
     settled_share of the ranges' posteriors moved by more than tol (a few ranges near 1/2 can swing between
-    iterations without moving the track).
+    iterations without moving the track). learn_rates: each link's
+    two switching rates (LoS to NLoS, NLoS to LoS) are learned from its own ranges by Baum-Welch
+    (:func:`learn_link_rates`, rate_iterations rounds, dwell_s the prior of one spell of each class), in the batch
+    posterior; off, and in the causal filters: both rates 1 / dwell_s. A person crossing a link blocks it for a second or so, a wall for as long as the walk stays
+    behind it: no one dwell fits both.
     """
 
     dwell_s: float = 5.0
     cascade_weight: float = 1.0
     residual_weight: float = 1.0
-    m_step: MStep = "em"
+    m_step: MStep = "moments"
     p_clip: float = 0.02
     raw_nlos_sigma_factor: float = 3.0
     max_iterations: int = 6
     tol: float = 0.05
     settled_share: float = 0.01
+    learn_rates: bool = False
+    rate_iterations: int = 4
 
     def __post_init__(self) -> None:
         if not self.dwell_s > 0:
@@ -72,6 +81,8 @@ class NlosConfig:
             raise InputError(f"raw_nlos_sigma_factor must be >= 1, got {self.raw_nlos_sigma_factor}")
         if self.max_iterations < 1:
             raise InputError(f"max_iterations must be at least 1, got {self.max_iterations}")
+        if self.rate_iterations < 1:
+            raise InputError(f"rate_iterations must be at least 1, got {self.rate_iterations}")
         if not self.tol > 0:
             raise InputError(f"tol must be positive, got {self.tol}")
         if not 0 <= self.settled_share < 1:
@@ -164,19 +175,115 @@ def _forward_backward(log_ratio: list[float], switch: list[float]) -> list[float
     return out
 
 
+@dataclass(frozen=True)
+class LinkRates:
+    """A link's class switching rates, 1/s: LoS to NLoS and NLoS to LoS (mean spells 1 / rate)."""
+
+    los_to_nlos: float
+    nlos_to_los: float
+
+    @classmethod
+    def symmetric(cls, dwell_s: float) -> "LinkRates":
+        return cls(1.0 / dwell_s, 1.0 / dwell_s)
+
+    def switches(self, dt_s: NDArray[np.float64]) -> tuple[list[float], list[float]]:
+        """Per step of dt_s, P(NLoS at its end | LoS at its start) and P(LoS | NLoS): the two-state chain's."""
+        total = self.los_to_nlos + self.nlos_to_los
+        settle = -np.expm1(-total * np.maximum(dt_s, 0.0))
+        return ((self.los_to_nlos / total) * settle).tolist(), ((self.nlos_to_los / total) * settle).tolist()
+
+    @property
+    def p_los(self) -> float:
+        """The chain's stationary p(LoS): where a link's first range starts."""
+        return self.nlos_to_los / (self.los_to_nlos + self.nlos_to_los)
+
+
+def _forward_backward_counts(
+    q: list[float], to_nlos: list[float], to_los: list[float], p_los0: float,
+) -> tuple[list[float], float, float, list[float]]:
+    """Forward-backward on a two-state chain with per-step switch probabilities (to_nlos[k], to_los[k]: from
+    range k - 1 to k; index 0 unused) and evidence q (p(LoS) of each range alone under a flat prior). Returns the
+    posterior p(LoS) per range and the expected counts Baum-Welch needs: switches LoS to NLoS, NLoS to LoS, and
+    per step k >= 1 the expected LoS share of its time (P(LoS at range k - 1)), to weigh the caller's dt."""
+    n = len(q)
+    fwd = [0.0] * n
+    a, b = p_los0 * q[0], (1.0 - p_los0) * (1.0 - q[0])
+    f = a / (a + b)
+    fwd[0] = f
+    for k in range(1, n):
+        pred = f * (1.0 - to_nlos[k]) + (1.0 - f) * to_los[k]
+        a, b = pred * q[k], (1.0 - pred) * (1.0 - q[k])
+        f = a / (a + b)
+        fwd[k] = f
+    out = [0.0] * n
+    occ = [0.0] * n  # occ[k]: P(LoS at range k - 1 | everything), the LoS share of step k's time
+    n_ln = n_nl = 0.0
+    bl = bn = 1.0
+    for k in range(n - 1, 0, -1):
+        a, b = fwd[k] * bl, (1.0 - fwd[k]) * bn
+        out[k] = a / (a + b)
+        el, en = q[k] * bl, (1.0 - q[k]) * bn
+        fl, fn = fwd[k - 1], 1.0 - fwd[k - 1]
+        sl, sn = to_nlos[k], to_los[k]
+        x_ll, x_ln, x_nl, x_nn = fl * (1.0 - sl) * el, fl * sl * en, fn * sn * el, fn * (1.0 - sn) * en
+        z = x_ll + x_ln + x_nl + x_nn
+        n_ln += x_ln / z
+        n_nl += x_nl / z
+        occ[k] = (x_ll + x_ln) / z
+        bl, bn = (1.0 - sl) * el + sl * en, sn * el + (1.0 - sn) * en
+        z = bl + bn
+        bl, bn = bl / z, bn / z
+    a, b = fwd[0] * bl, (1.0 - fwd[0]) * bn
+    out[0] = a / (a + b)
+    return out, n_ln, n_nl, occ[1:]
+
+
+def learn_link_rates(
+    log_ratio: NDArray[np.float64], t_s: NDArray[np.float64], dwell_s: float, iterations: int,
+) -> tuple[NDArray[np.float64], LinkRates]:
+    """One link's posterior p(LoS) per range and its switching rates, by Baum-Welch from the symmetric chain of
+    ``dwell_s``: each rate is (expected switches out of the class + 1) / (expected time in it + dwell_s), the
+    continuous-time estimate with one prior spell of dwell_s per class, so that a short walk keeps the prior."""
+    q = (1.0 / (1.0 + np.exp(-log_ratio))).tolist()
+    dt = np.diff(t_s)
+    rates = LinkRates.symmetric(dwell_s)
+    for _ in range(iterations):
+        to_nlos, to_los = rates.switches(np.concatenate([[0.0], dt]))
+        post, n_ln, n_nl, occ = _forward_backward_counts(q, to_nlos, to_los, rates.p_los)
+        t_los = float(np.dot(dt, occ)) if len(dt) else 0.0
+        t_nlos = float(dt.sum()) - t_los if len(dt) else 0.0
+        rates = LinkRates((n_ln + 1.0) / (t_los + dwell_s), (n_nl + 1.0) / (t_nlos + dwell_s))
+    to_nlos, to_los = rates.switches(np.concatenate([[0.0], dt]))
+    post = _forward_backward_counts(q, to_nlos, to_los, rates.p_los)[0]
+    return np.asarray(post), rates
+
+
 def link_posterior(
     meas: RangeMeasurements, hyp: Hypotheses, geometric_m: NDArray[np.float64] | None, config: NlosConfig,
 ) -> NDArray[np.float64]:
-    """(N,) p(LoS | all of the link's evidence) per range: forward-backward over each anchor's ranges in time."""
+    """(N,) p(LoS | all of the link's evidence) per range: forward-backward over each anchor's ranges in time
+    (each link's rates learned by Baum-Welch with ``config.learn_rates``)."""
+    return link_posterior_rates(meas, hyp, geometric_m, config)[0]
+
+
+def link_posterior_rates(
+    meas: RangeMeasurements, hyp: Hypotheses, geometric_m: NDArray[np.float64] | None, config: NlosConfig,
+) -> tuple[NDArray[np.float64], dict[int, LinkRates]]:
+    """:func:`link_posterior` and each link's rates (anchor index: rates)."""
     lr = evidence_log_ratio(hyp, geometric_m, cascade_weight=config.cascade_weight,
                             residual_weight=config.residual_weight)
     out = np.empty(len(meas))
+    rates: dict[int, LinkRates] = {}
     for j in np.unique(meas.anchor_idx).tolist():
         rows = np.flatnonzero(meas.anchor_idx == j)
         t = meas.t_s[rows]
+        if config.learn_rates:
+            out[rows], rates[j] = learn_link_rates(lr[rows], t, config.dwell_s, config.rate_iterations)
+            continue
         sw = switch_probability(np.diff(t, prepend=t[0]), config.dwell_s)
         out[rows] = _forward_backward(lr[rows].tolist(), np.asarray(sw).tolist())
-    return out
+        rates[j] = LinkRates.symmetric(config.dwell_s)
+    return out, rates
 
 
 def weighted_ranges(

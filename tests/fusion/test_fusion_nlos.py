@@ -20,9 +20,13 @@ from fusion.mixture_factor import RangeHypotheses, chosen, max_mixture_factor
 from fusion.nlos import (
     Hypotheses,
     LinkFilter,
+    LinkRates,
     NlosConfig,
     _forward_backward,
+    _forward_backward_counts,
+    learn_link_rates,
     link_posterior,
+    link_posterior_rates,
     switch_probability,
     weighted_ranges,
 )
@@ -118,6 +122,88 @@ def test_forward_backward_equals_enumeration_and_the_filter_its_forward_pass() -
     assert last == pytest.approx(_brute_force(q, sw)[-1], abs=1e-12)
 
 
+def test_asymmetric_forward_backward_counts_equal_enumeration() -> None:
+    rng = np.random.default_rng(5)
+    n, p0 = 6, 0.3
+    q = rng.uniform(0.05, 0.95, n).tolist()
+    to_n = [0.0] + rng.uniform(0.02, 0.4, n - 1).tolist()
+    to_l = [0.0] + rng.uniform(0.02, 0.4, n - 1).tolist()
+    post, n_ln, n_nl, occ = _forward_backward_counts(q, to_n, to_l, p0)
+    z = n_ln_ref = n_nl_ref = 0.0
+    p_ref, occ_ref = np.zeros(n), np.zeros(n - 1)
+    for states in itertools.product((1, 0), repeat=n):  # 1: LoS
+        w = (p0 if states[0] else 1.0 - p0) * (q[0] if states[0] else 1.0 - q[0])
+        for k in range(1, n):
+            a, b = states[k - 1], states[k]
+            w *= (1.0 - to_n[k] if b else to_n[k]) if a else (to_l[k] if b else 1.0 - to_l[k])
+            w *= q[k] if b else 1.0 - q[k]
+        z += w
+        p_ref += w * np.array(states)
+        occ_ref += w * np.array(states[:-1])
+        n_ln_ref += w * sum(a and not b for a, b in zip(states[:-1], states[1:]))
+        n_nl_ref += w * sum(b and not a for a, b in zip(states[:-1], states[1:]))
+    np.testing.assert_allclose(post, p_ref / z, atol=1e-12)
+    np.testing.assert_allclose(occ, occ_ref / z, atol=1e-12)
+    assert n_ln == pytest.approx(n_ln_ref / z, abs=1e-12) and n_nl == pytest.approx(n_nl_ref / z, abs=1e-12)
+    # equal switch probabilities from an even start: the symmetric chain
+    sw = [0.0] + [0.2] * (n - 1)
+    lr = [math.log(x / (1 - x)) for x in q]
+    np.testing.assert_allclose(_forward_backward_counts(q, sw, sw, 0.5)[0], _forward_backward(lr, sw), atol=1e-12)
+
+
+def _two_state_chain(rates: LinkRates, dt_s: float, n: int, seed: int) -> np.ndarray:
+    """(n,) bool LoS states of the continuous-time chain sampled every dt_s."""
+    rng = np.random.default_rng(seed)
+    to_n, to_l = rates.switches(np.full(n, dt_s))
+    los = np.empty(n, dtype=bool)
+    los[0] = True
+    u = rng.random(n)
+    for k in range(1, n):
+        los[k] = (u[k] >= to_n[k]) if los[k - 1] else (u[k] < to_l[k])
+    return los
+
+
+def test_baum_welch_learns_a_links_switching_rates() -> None:
+    truth = LinkRates(0.3, 1.5)  # LoS spells of 3.3 s, NLoS blockages of 0.7 s (a person crossing)
+    dt, n = 0.1, 6000
+    los = _two_state_chain(truth, dt, n, seed=1)
+    t = np.arange(n) * dt
+    # the sampled chain's own rates: switches out of a class over the time spent in it
+    seen = LinkRates(np.sum(los[:-1] & ~los[1:]) / (dt * np.sum(los[:-1])),
+                     np.sum(~los[:-1] & los[1:]) / (dt * np.sum(~los[:-1])))
+    # clear evidence per range (a Gaussian log-likelihood ratio, mean +-8, sd 4): the rates are the chain's, less
+    # the prior's pull (one spell of 5 s per class)
+    noise = np.random.default_rng(2).normal(0.0, 1.0, n)
+    _, learned = learn_link_rates(np.where(los, 8.0, -8.0) + 4.0 * noise, t, dwell_s=5.0, iterations=8)
+    assert learned.los_to_nlos == pytest.approx(seen.los_to_nlos, rel=0.1)
+    assert learned.nlos_to_los == pytest.approx(seen.nlos_to_los, rel=0.1)
+    assert learned.p_los == pytest.approx(los.mean(), abs=0.02)
+    # weak evidence (mean +-1, variance 2): the learned chain classifies at least as well as the fixed 5-s dwell
+    lr = np.where(los, 1.0, -1.0) + math.sqrt(2.0) * noise
+    post, weak = learn_link_rates(lr, t, dwell_s=5.0, iterations=8)
+    assert weak.nlos_to_los > 3 * weak.los_to_nlos  # blockages are short
+    fixed = _forward_backward(lr.tolist(), np.asarray(switch_probability(np.diff(t, prepend=0.0), 5.0)).tolist())
+    acc = lambda g: float(np.mean((np.asarray(g) >= 0.5) == los))  # noqa: E731
+    assert acc(post) >= acc(fixed) and acc(post) > acc(1.0 / (1.0 + np.exp(-lr))) + 0.1
+    # a few ranges say little about the rates: they stay near the prior dwell
+    _, short = learn_link_rates(lr[:20], t[:20], dwell_s=5.0, iterations=8)
+    assert 0.5 / 5.0 < short.los_to_nlos < 2.0 / 5.0 and 0.5 / 5.0 < short.nlos_to_los < 2.0 / 5.0
+
+
+def test_link_posterior_learns_rates_per_link_unless_told_not_to(blocked) -> None:
+    _, meas, _ = blocked
+    cfg = NlosConfig(learn_rates=True)
+    hyp = Hypotheses.of(meas, cfg)
+    g, rates = link_posterior_rates(meas, hyp, None, cfg)
+    assert sorted(rates) == sorted(np.unique(meas.anchor_idx).tolist())
+    assert len({r.los_to_nlos for r in rates.values()}) == len(rates)
+    off = NlosConfig(learn_rates=False)
+    g_off, rates_off = link_posterior_rates(meas, hyp, None, off)
+    assert all(r == LinkRates.symmetric(off.dwell_s) for r in rates_off.values())
+    np.testing.assert_array_equal(g_off, link_posterior(meas, hyp, None, off))
+    assert not np.allclose(g, g_off)
+
+
 def test_weighted_ranges_are_the_class_ranges_where_the_posterior_is_decided() -> None:
     hyp = Hypotheses(np.array([0.5, 0.5]), np.array([5.0, 5.0]), np.array([0.05, 0.05]), np.array([4.6, 4.6]),
                      np.array([0.3, 0.3]))
@@ -132,6 +218,8 @@ def test_weighted_ranges_are_the_class_ranges_where_the_posterior_is_decided() -
 def test_config_errors_are_named() -> None:
     with pytest.raises(InputError, match="dwell_s"):
         NlosConfig(dwell_s=0.0)
+    with pytest.raises(InputError, match="rate_iterations"):
+        NlosConfig(rate_iterations=0)
     with pytest.raises(InputError, match="max_iterations"):
         NlosConfig(max_iterations=0)
 
