@@ -1,13 +1,14 @@
 """Simulated venue walks (issue 6): the cascade trained on the lab, run on the venue, against raw ranges and against
 the best any per-range corrector could do on the same radio profile.
 
-    python bench/accuracy_venue.py [--work DIR] [--minutes M] [--walks venue-line-1 ...] [--seed S] [--json]
+    python bench/accuracy_venue.py [--work DIR] [--minutes M] [--walks venue-line-1 ...] [--seed S] [--lab-seed L]
+        [--split KIND] [--reuse] [--json]
 
 What runs (CLI steps in-process, as ``oluc demo`` runs them, so the figures are the demo's):
 
-1. ``oluc simulate lab-los`` / ``lab-nlos`` (seeds S, S+1), ``oluc calib labels`` from each Motive export (clock
-   aligned automatically; lab-los labelled LoS, lab-nlos from its obstacle geometry), ``oluc train --seed S``
-   (the split its default, as the demo's): the cascade sees the lab only.
+1. ``oluc simulate lab-los`` / ``lab-nlos`` (seeds L, L+1; L = S by default), ``oluc calib labels`` from each
+   Motive export (clock aligned automatically; lab-los labelled LoS, lab-nlos from its obstacle geometry),
+   ``oluc train --seed L`` (the split its default, as the demo's): the cascade sees the lab only.
 2. Each venue walk simulated with the demo's seed (S + 100 + its place in ``app.demo.VENUES``), its labelled rows
    corrected by the cascade (p-weighted mixture, the default), and localized by RLS and by the GTSAM smoother
    (2-D at the tag's height from the site file), raw and corrected; scored against the simulator's truth in the
