@@ -265,6 +265,7 @@ def run_once(*, seconds: float, n_anchors: int, rate_hz: float, model: str, smoo
         "pipeline_p50_ms": _pct(pipe_ms, 50), "pipeline_p99_ms": _pct(pipe_ms, 99),
         "writer_late_p99_ms": _pct(late_ms, 99), "writer_late_max_ms": float(late_ms.max()),
         "cpu_process_pct": 100.0 * (cpu1 - cpu0) / wall, "cpu_live_threads_pct": 100.0 * (th1 - th0) / wall,
+        "cpu_process_per_line_ms": 1e3 * (cpu1 - cpu0) / len(lines),
     }
 
 
@@ -329,7 +330,6 @@ def run_multi_once(*, seconds: float, n_tags: int, n_anchors: int, rate_hz: floa
         specs = [PortSpec(lab, lab.removeprefix("anchor-") if anchor_ports else "") for lab in labels]
         session = build_routed_session(specs, site=site, corrector=load_corrector(model),
                                        estimator_factory=banked_estimator_factory(site),
-                                       raw_estimator_factory=estimator_factory(site),
                                        smoother_factory=smoother_factory(site) if smoother else None,
                                        secondary_budget=SecondaryBudget(), make_source=make_source,
                                        out=Path(tmp) / "bench.csv", sinks=[measure],
@@ -362,6 +362,7 @@ def run_multi_once(*, seconds: float, n_tags: int, n_anchors: int, rate_hz: floa
         names = {th for lab in labels for th in (f"serial-{lab}", f"record-sync-{lab}")} | {"tag-router",
                                                                                           "smoother-tags"}
         cpu0, th0, wall0 = time.process_time(), _thread_cpu_s(names), time.perf_counter()
+        parts0 = {k: _thread_cpu_s(v) for k, v in _parts(labels).items()}
         for th in threads:
             th.start()
         for th in threads:
@@ -371,6 +372,7 @@ def run_multi_once(*, seconds: float, n_tags: int, n_anchors: int, rate_hz: floa
                 time.monotonic() < deadline:
             time.sleep(0.005)
         cpu1, th1, wall1 = time.process_time(), _thread_cpu_s(names), time.perf_counter()
+        parts = {k: _thread_cpu_s(v) - parts0[k] for k, v in _parts(labels).items()}
         final = session.close()
         totals = session.totals()
         recorded = {lab: [e.raw for e in iter_recording(rec.path)] for lab, rec in recs.items()}
@@ -399,7 +401,16 @@ def run_multi_once(*, seconds: float, n_tags: int, n_anchors: int, rate_hz: floa
         **_figures("all", lat_ms), **_figures("warm", lat_ms[steady]), **_figures("smoothed_all", sm_ms),
         "pipeline_p50_ms": _pct(pipe_ms, 50), "pipeline_p99_ms": _pct(pipe_ms, 99),
         "cpu_process_pct": 100.0 * (cpu1 - cpu0) / wall, "cpu_live_threads_pct": 100.0 * (th1 - th0) / wall,
+        # CPU per line: what the host's load inflates least (the wall-clock figures count the waits for a core)
+        "cpu_process_per_line_ms": 1e3 * (cpu1 - cpu0) / len(lines),
+        **{f"cpu_{k}_per_line_ms": 1e3 * v / len(lines) for k, v in parts.items()},
     }
+
+
+def _parts(labels: list[str]) -> dict[str, set[str]]:
+    """The live threads by their part of the work: the readers (recording included), the router, the smoother."""
+    return {"readers": {th for lab in labels for th in (f"serial-{lab}", f"record-sync-{lab}")},
+            "router": {"tag-router"}, "secondary": {"smoother-tags"}}
 
 
 def _nan_to_null(v: object) -> object:
@@ -492,7 +503,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{med['writer_late_p99_ms']:.3f} ms){sm}; receipt -> RLS estimate p50 "
               f"{med['pipeline_p50_ms']:.3f} ms, p99 {med['pipeline_p99_ms']:.3f} ms; CPU "
               f"{med['cpu_process_pct']:.1f} % of a core (reader + sync + pipeline threads "
-              f"{med['cpu_live_threads_pct']:.1f} %); host load {load_before:.1f} -> {load_after:.1f} on "
+              f"{med['cpu_live_threads_pct']:.1f} %), {1e3 * med['cpu_process_per_line_ms']:.0f} us CPU a line; host load {load_before:.1f} -> {load_after:.1f} on "
               f"{os.cpu_count()} CPUs")
         print(f"{args.rate_hz * args.anchors:g} lines/s: estimate latency from the write p50 "
               f"{med['written_all_p50_ms']:.3f} ms, p99 {med['written_all_p99_ms']:.3f} ms (target <= "
@@ -527,7 +538,9 @@ def _main_multi(args: argparse.Namespace) -> int:
           f"{med['all_p99_ms']:.2f} ms (after warm-up p99 {med['warm_p99_ms']:.2f}); receipt -> estimate p99 "
           f"{med['pipeline_p99_ms']:.2f} ms; smoothed p50 {med['smoothed_all_p50_ms']:.2f} p99 "
           f"{med['smoothed_all_p99_ms']:.2f} ms; CPU {med['cpu_process_pct']:.0f} % of a core (live threads "
-          f"{med['cpu_live_threads_pct']:.0f} %); tags tracked {[r['tags_tracked'] for r in runs]}; smoothed "
+          f"{med['cpu_live_threads_pct']:.0f} %); CPU a line {1e3 * med['cpu_process_per_line_ms']:.0f} us (readers "
+          f"{1e3 * med['cpu_readers_per_line_ms']:.0f}, router {1e3 * med['cpu_router_per_line_ms']:.0f}, secondary "
+          f"{1e3 * med['cpu_secondary_per_line_ms']:.0f}); tags tracked {[r['tags_tracked'] for r in runs]}; smoothed "
           f"{[r['smoothed'] for r in runs]}, shed {[r['shed'] for r in runs]}; recording byte for byte: "
           f"{'yes' if result['all_recorded_exact'] else 'NO'}; dropped {result['drops']}, unaccounted "
           f"{result['unaccounted']}; host load {load_before:.1f} -> {load_after:.1f} on {os.cpu_count()} CPUs")

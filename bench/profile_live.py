@@ -24,7 +24,7 @@ from bench_live_latency import bench_site, gateway_lines
 from app.live.router import TagRouter
 from app.live.serial_reader import ReceivedLine
 from app.live.session import PortSpec, build_routed_session
-from app.live.wiring import banked_estimator_factory, estimator_factory, load_corrector, smoother_factory
+from app.live.wiring import banked_estimator_factory, load_corrector, smoother_factory
 
 
 class _Idle:
@@ -52,7 +52,6 @@ def main(argv: list[str] | None = None) -> int:
     lines = gateway_lines(site, args.seconds, 10.0, seed=0, n_tags=args.tags)
     session = build_routed_session([PortSpec("G")], site=site, corrector=load_corrector(args.model),
                                    estimator_factory=banked_estimator_factory(site),
-                                   raw_estimator_factory=estimator_factory(site),
                                    smoother_factory=None if args.no_smoother else smoother_factory(site),
                                    make_source=lambda spec, q: _Idle())
     router: TagRouter = session.router  # type: ignore[assignment]

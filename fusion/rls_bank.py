@@ -15,6 +15,7 @@ scalar filter).
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 from numpy.typing import NDArray
@@ -23,13 +24,19 @@ from fusion.rls import Rls, RlsState
 from fusion.types import Anchors
 
 _MIN_DISTANCE_M = 1e-9  # as fusion.rls: below it the range's direction is undefined
+# Below this many tags a round costs less tag by tag than as ~60 array operations of ~1-2 us each (measured: a round
+# of one tag 200 us as arrays, 10 us in floats; break-even near 12).
+SMALL_ROUND = 8
 
 
 class RlsBank:
     """Slots of RLS states (``add``), updated a round at a time (``update``). Shapes: x (K, 3) m, site frame (z 0 in
     2-D mode); p (K, 6) m^2, the covariance's upper triangle (xx, xy, xz, yy, yz, zz); t (K,) s."""
 
-    def __init__(self, rls: Rls, *, capacity: int = 16) -> None:
+    def __init__(self, rls: Rls, *, capacity: int = 16, small_round: int = SMALL_ROUND) -> None:
+        # small_round: a round of at most this many tags steps tag by tag in Python floats (the same operations,
+        # the same results), below the fixed cost of the array operations
+        self._small_round = small_round
         self._rls = rls
         self._config = dataclasses.replace(rls.config, height_m=None, height_profile=None)
         self.anchors: Anchors = rls.anchors
@@ -90,19 +97,70 @@ class RlsBank:
         """One range for each of ``slots`` (distinct), all (M,): predict each to its ``t_s``, then take the range
         as the scalar filter does. ValueError for repeated slots or a sigma that is not > 0 on a range taken."""
         s = np.asarray(slots, dtype=np.int64)
-        if len(np.unique(s)) != len(s):
+        slot_list = s.tolist()
+        if len(set(slot_list)) != len(slot_list):
             raise ValueError("RlsBank.update takes one range per slot")
+        if len(slot_list) <= self._small_round:
+            self.update_few(slot_list, np.asarray(t_s, dtype=np.float64).tolist(),
+                            np.asarray(anchor_idx, dtype=np.int64).tolist(),
+                            np.asarray(range_m, dtype=np.float64).tolist(),
+                            np.asarray(sigma_m, dtype=np.float64).tolist())
+            return
         t = np.asarray(t_s, dtype=np.float64)
         idx = np.asarray(anchor_idx, dtype=np.int64)
-        z = np.empty(len(s))
-        for j, (k, tj, i, r) in enumerate(zip(s.tolist(), t.tolist(), idx.tolist(), np.asarray(range_m).tolist())):
-            self._cond[k], cond = self._conditioner.step(self._cond[k], tj, i, r)
-            z[j] = np.nan if cond.range_m is None else cond.range_m
+        z = self._condition(s, t, idx, np.asarray(range_m, dtype=np.float64))
         var = np.asarray(sigma_m, dtype=np.float64) ** 2
         ok = ~np.isnan(z)
         if np.any(ok & ~(var > 0)):
             raise ValueError("sigma_m must be positive")
         self._sweep(s, t, idx, z, var, ok)
+
+    @property
+    def small_round(self) -> int:
+        """Rounds of at most this many tags step tag by tag (:meth:`update_few`)."""
+        return self._small_round
+
+    def update_few(self, slots: list[int], t_s: list[float], anchor_idx: list[int], range_m: list[float],
+                   sigma_m: list[float]) -> None:
+        """:meth:`update` for a small round given as lists (distinct slots, not checked here), tag by tag in Python
+        floats: the same operations and results, without the fixed cost of the array operations."""
+        c = self._conditioner.config
+        stateless = c.smoothing_window == 1 and c.max_rate_mps is None
+        zs = []
+        for k, t, i, r, sig in zip(slots, t_s, anchor_idx, range_m, sigma_m):
+            if stateless:
+                z = math.nan if r <= c.min_range_m or (c.max_range_m is not None and r > c.max_range_m) else r
+            else:
+                self._cond[k], cond = self._conditioner.step(self._cond[k], t, i, r)
+                z = math.nan if cond.range_m is None else cond.range_m
+            if not math.isnan(z) and not sig * sig > 0:
+                raise ValueError("sigma_m must be positive")
+            zs.append(z)
+        for k, t, i, z, sig in zip(slots, t_s, anchor_idx, zs, sigma_m):
+            self._step_one(k, t, i, z, sig * sig)
+
+    def position(self, slot: int) -> NDArray[np.float64]:
+        """(3,) m, site frame, of one slot (z the known height in 2-D mode)."""
+        p = self.x[slot].copy()
+        if self.planar[slot]:
+            p[2] = self.z_m[slot]
+        return p
+
+    def _condition(self, s: NDArray[np.int64], t: NDArray[np.float64], idx: NDArray[np.int64],
+                   r: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The conditioned ranges (NaN: rejected). Without smoothing and the rate rule a range's fate is its own
+        (the range limits), so a round is one array operation; else each tag's anchors' histories step in turn."""
+        c = self._conditioner.config
+        if c.smoothing_window == 1 and c.max_rate_mps is None:
+            bad = r <= c.min_range_m
+            if c.max_range_m is not None:
+                bad |= r > c.max_range_m
+            return np.where(bad, np.nan, r)
+        z = np.empty(len(s))
+        for j, (k, tj, i, rj) in enumerate(zip(s.tolist(), t.tolist(), idx.tolist(), r.tolist())):
+            self._cond[k], cond = self._conditioner.step(self._cond[k], tj, i, rj)
+            z[j] = np.nan if cond.range_m is None else cond.range_m
+        return z
 
     def _sweep(self, s: NDArray[np.int64], t: NDArray[np.float64], idx: NDArray[np.int64], z: NDArray[np.float64],
                var: NDArray[np.float64], ok: NDArray[np.bool_]) -> None:
@@ -146,6 +204,47 @@ class RlsBank:
             self.p[s, j] = v
         self.t[s] = t_prev
         self.counts[s, idx] = np.where(gated, count + 1, np.where(take, 0, count))
+
+    def _step_one(self, k: int, t: float, i: int, z: float, var: float) -> None:
+        """:meth:`_sweep` for one slot in Python floats, operation for operation (z NaN: rejected, predict only)."""
+        cfg = self._config
+        planar = bool(self.planar[k])
+        x0, x1, x2 = self.x[k].tolist()
+        a, b, c, d, e, f = self.p[k].tolist()
+        t_prev = float(self.t[k])
+        q = cfg.process_psd_m2_s * (t - t_prev) if t > t_prev else 0.0
+        a, d = a + q, d + q
+        if not planar:
+            f = f + q
+        t_prev = max(t, t_prev)
+        ax, ay, az = self._a_xyz[i].tolist()
+        dx, dy, dz = x0 - ax, x1 - ay, (float(self.z_m[k]) if planar else x2) - az
+        dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+        ok = not math.isnan(z)
+        if dist < _MIN_DISTANCE_M:
+            h0, h1, h2 = 1.0, 0.0, 0.0
+        else:
+            h0, h1, h2 = dx / dist, dy / dist, (0.0 if planar else dz / dist)
+        innov = z - dist if ok else 0.0
+        u0, u1, u2 = a * h0 + b * h1 + c * h2, b * h0 + d * h1 + e * h2, c * h0 + e * h1 + f * h2
+        sv = h0 * u0 + h1 * u1 + h2 * u2 + var
+        count = int(self.counts[k, i])
+        gated = False
+        if cfg.gate_sigma is not None and ok and abs(innov) > cfg.gate_sigma * math.sqrt(sv):
+            gated = count + 1 < cfg.max_gate_rejects
+            if not gated:  # lost track: widen by the miss (see fusion.rls)
+                w = max(cfg.init_sigma_m**2, innov * innov)
+                a, d = a + w, d + w
+                if not planar:
+                    f = f + w
+                u0, u1, u2 = a * h0 + b * h1 + c * h2, b * h0 + d * h1 + e * h2, c * h0 + e * h1 + f * h2
+                sv = h0 * u0 + h1 * u1 + h2 * u2 + var
+        take = ok and not gated
+        k0, k1, k2 = (u0 / sv, u1 / sv, u2 / sv) if take else (0.0, 0.0, 0.0)
+        self.x[k] = (x0 + k0 * innov, x1 + k1 * innov, x2 + k2 * innov)
+        self.p[k] = (a - k0 * u0, b - k0 * u1, c - k0 * u2, d - k1 * u1, e - k1 * u2, f - k2 * u2)
+        self.t[k] = t_prev
+        self.counts[k, i] = count + 1 if gated else (0 if take else count)
 
     def positions(self, slots: NDArray[np.int64]) -> NDArray[np.float64]:
         """(M, 3) m, site frame (z the known height in 2-D mode)."""

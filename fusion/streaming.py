@@ -11,9 +11,10 @@ import logging
 import math
 from collections import deque
 from concurrent.futures import Executor, Future, ThreadPoolExecutor
-from typing import Sequence
+from typing import Sequence, cast
 
 import numpy as np
+from numpy.typing import NDArray
 
 from fusion.estimator import StreamFix
 from fusion.multilateration import Fix, initial_fix
@@ -160,12 +161,23 @@ class BankedRlsStream:
     def update_many(streams: Sequence["BankedRlsStream"], t_s: Sequence[float], anchor_idx: Sequence[int],
                     range_m: Sequence[float], sigma_m: Sequence[float]) -> list[StreamFix | None]:
         """One range for each of ``streams`` (distinct tags), in one step per bank for the tags started."""
-        out: list[StreamFix | None] = [None] * len(streams)
+        return [None if f is None else StreamFix(f[0], f[1], _full_cov(f[2]))
+                for f in BankedRlsStream.update_many_diag(streams, t_s, anchor_idx, range_m, sigma_m)]
+
+    @staticmethod
+    def update_many_diag(streams: Sequence["BankedRlsStream"], t_s: Sequence[float], anchor_idx: Sequence[int],
+                         range_m: Sequence[float], sigma_m: Sequence[float]) -> list[DiagFix | None]:
+        """:meth:`update_many` with each estimate as (t_s, p_tag_site (3,), the covariance's upper triangle (6,):
+        xx, xy, xz, yy, yz, zz), without a (3, 3) array per tag."""
+        out: list[DiagFix | None] = [None] * len(streams)
         rows: dict[int, list[int]] = {}  # id of a bank -> rows of its started tags
         for j, st in enumerate(streams):
-            if st._start is not None:
-                out[j] = st._start.update(t_s[j], anchor_idx[j], range_m[j], sigma_m[j])
-                state = st._start.state()
+            start = st._start
+            if start is not None:
+                fix = start.update(t_s[j], anchor_idx[j], range_m[j], sigma_m[j])
+                if fix is not None:
+                    out[j] = (fix.t_s, fix.p_tag_site, _triangle(fix.cov_site))
+                state = start.state()
                 if state is not None:  # started: from now on in the bank
                     st._slot = st._bank.add(st._rls, state)
                     st._start = None
@@ -173,13 +185,39 @@ class BankedRlsStream:
                 rows.setdefault(id(st._bank), []).append(j)
         for js in rows.values():
             bank = streams[js[0]]._bank
+            if len(js) <= bank.small_round:
+                ks = [cast(int, streams[j]._slot) for j in js]
+                bank.update_few(ks, [t_s[j] for j in js], [anchor_idx[j] for j in js], [range_m[j] for j in js],
+                                [sigma_m[j] for j in js])
+                for j, k in zip(js, ks):
+                    out[j] = (float(bank.t[k]), bank.position(k), bank.p[k].copy())
+                continue
             slots = np.array([streams[j]._slot for j in js], dtype=np.int64)
             bank.update(slots, np.array([t_s[j] for j in js]), np.array([anchor_idx[j] for j in js]),
                         np.array([range_m[j] for j in js]), np.array([sigma_m[j] for j in js]))
             pos = bank.positions(slots)
-            for row, (j, k) in enumerate(zip(js, slots.tolist())):
-                out[j] = StreamFix(float(bank.t[k]), pos[row], bank.cov_site(k))
+            tri = bank.p[slots]
+            t_out = bank.t[slots].tolist()
+            for row, j in enumerate(js):
+                out[j] = (t_out[row], pos[row], tri[row])
         return out
+
+
+DiagFix = tuple[float, NDArray[np.float64], NDArray[np.float64]]  # (t_s, p_tag_site (3,), covariance triangle (6,))
+
+
+def _triangle(cov: NDArray[np.float64] | None) -> NDArray[np.float64]:
+    """The upper triangle (xx, xy, xz, yy, yz, zz) of a (3, 3) covariance; NaN for none."""
+    if cov is None:
+        return np.full(6, np.nan)
+    return np.asarray(cov, dtype=np.float64)[[0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]]
+
+
+def _full_cov(tri: NDArray[np.float64]) -> NDArray[np.float64] | None:
+    if np.isnan(tri[0]):
+        return None
+    a, b, c, d, e, f = tri.tolist()
+    return np.array([[a, b, c], [b, d, e], [c, e, f]])
 
 
 class FixedLagStream:

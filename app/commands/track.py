@@ -42,7 +42,7 @@ from app.live.session import (
     run_until,
     tag_names,
 )
-from app.live.wiring import banked_estimator_factory, estimator_factory, load_corrector, smoother_factory
+from app.live.wiring import banked_estimator_factory, load_corrector, smoother_factory
 from calib.errors import InputError
 from calib.io.mcapfile import McapTrajectoryWriter
 from calib.io.recording import RecordingWriter
@@ -152,7 +152,7 @@ def _track(args: argparse.Namespace, ports: list[str]) -> int:
     session = build_routed_session(
         specs, site=site, corrector=corrector, estimator_factory=factory,
         smoother_factory=None if args.no_smoother else smoother_factory(site), secondary_budget=SecondaryBudget(),
-        make_source=make_source, raw_estimator_factory=estimator_factory(site), out=args.out,
+        make_source=make_source, out=args.out,
         viewer=viewer, sinks=sinks, closers=closers, statuses=statuses,
     )
     for spec in specs:

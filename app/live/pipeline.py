@@ -230,16 +230,16 @@ class _Secondary:
 
     m: RangeMeasurement | None
     prior: PositionEstimate | None
-    raw: RangeMeasurement
+    raw: RangeMeasurement | None  # None where the line's raw-range estimate was made already (a router's round)
     update: TagUpdate
 
     @property
     def anchor(self) -> str:
-        return self.raw.anchor
+        return self.update.reading.anchor
 
     @property
     def t_host_s(self) -> float:
-        return self.raw.t_host_s
+        return self.update.line.t_host_s
 
     @property
     def t_rx_perf_s(self) -> float:
@@ -249,12 +249,13 @@ class _Secondary:
 @dataclass(frozen=True, slots=True)
 class Prepared:
     """A line between :meth:`TagPipeline.prepare` and :meth:`TagPipeline.finish`: its corrected range (the site's
-    offset subtracted) and whether the estimators can take it."""
+    offset subtracted), whether the estimators can take it, and its raw range for the raw-range estimator."""
 
     line: ReceivedLine
     reading: Reading
     corrected: RangeMeasurement
     usable: bool
+    raw: RangeMeasurement
 
 
 class TagPipeline:
@@ -393,21 +394,30 @@ class TagPipeline:
         range_m -= self._offsets_m.get(reading.anchor, 0.0)
         usable = math.isfinite(range_m) and math.isfinite(sigma_m) and sigma_m > 0.0 and math.isfinite(p_los)
         corrected = RangeMeasurement(line.t_host_s, reading.anchor, p_anchor, range_m, sigma_m, p_los)
-        return Prepared(line, reading, corrected, usable)
+        raw = RangeMeasurement(line.t_host_s, reading.anchor, p_anchor, reading.range_m, self._raw_sigma_m, 1.0)
+        return Prepared(line, reading, corrected, usable, raw)
 
-    def finish(self, prep: Prepared, estimate: PositionEstimate | None) -> TagUpdate:
-        """The rest of a line's work once its estimate is made: the raw-range estimate, the counts, the outputs,
-        then the secondary estimators."""
+    @property
+    def raw_estimator(self) -> Estimator | None:
+        """The estimator on raw ranges, if any."""
+        return self._raw_estimator
+
+    def finish(self, prep: Prepared, estimate: PositionEstimate | None, *,
+               raw_estimate: PositionEstimate | None = None, raw_done: bool = False) -> TagUpdate:
+        """The rest of a line's work once its estimate is made: the raw-range estimate (unless ``raw_done``: the
+        caller made it, ``raw_estimate``, for many tags at once), the counts, the outputs, then the secondary
+        estimators."""
         line, reading, corrected, usable = prep.line, prep.reading, prep.corrected, prep.usable
-        p_anchor, p_los, range_m, sigma_m = corrected.p_anchor_site, corrected.p_los, corrected.range_m, corrected.sigma_m
+        p_los, range_m, sigma_m = corrected.p_los, corrected.range_m, corrected.sigma_m
         if not usable and not self._uncorrectable_warned:
             self._uncorrectable_warned = True
             log.warning("%s: model %s cannot correct a %s line (a feature it needs is missing, e.g. FP power); "
                         "such ranges feed only the raw estimate", self.tag, self._corrector.name, reading.kind)
-        raw = RangeMeasurement(line.t_host_s, reading.anchor, p_anchor, reading.range_m, self._raw_sigma_m, 1.0)
-        raw_estimate = None
-        if self._raw_estimator is not None and self._submit is None:
-            raw_estimate = self._raw_estimator.update(raw)
+        raw_estimator = self._raw_estimator
+        raw = None if raw_done or raw_estimator is None else prep.raw
+        if raw is not None and raw_estimator is not None and self._submit is None:
+            raw_estimate = raw_estimator.update(raw)
+            raw = None
         t_done_s = self._clock()
         latency_s = t_done_s - line.t_rx_perf_s
         nlos = (p_los < 0.5) if math.isfinite(p_los) else None
@@ -427,15 +437,20 @@ class TagPipeline:
             self._trim(t_done_s)
         update = TagUpdate(self.tag, line, reading, p_los, range_m, sigma_m, estimate, raw_estimate, latency_s)
         self._emit(update)
+        smooth = usable and self._smoother is not None
         if self._submit is not None:
-            self._submit(_Secondary(corrected if usable else None, estimate, raw, update))
-        elif usable and self._smoother is not None:
-            self._run_secondary(_Secondary(corrected, estimate, raw, update), raw_estimator=None)
+            if smooth or raw is not None:
+                self._submit(_Secondary(corrected if usable else None, estimate, raw, update))
+        elif smooth:
+            self._run_secondary(_Secondary(corrected, estimate, None, update))
         return update
 
-    def _run_secondary(self, item: _Secondary, *, raw_estimator: Estimator | None) -> None:
-        """The raw-range estimate (where ``raw_estimator``) and the smoother's; one update with what they gave."""
-        raw_estimate = None if raw_estimator is None else raw_estimator.update(item.raw)
+    def _run_secondary(self, item: _Secondary) -> None:
+        """The raw-range estimate (where the item still needs one) and the smoother's; one update with what they
+        gave."""
+        raw_estimate = None
+        if item.raw is not None and self._raw_estimator is not None:
+            raw_estimate = self._raw_estimator.update(item.raw)
         smoothed = None
         if item.m is not None and self._smoother is not None:
             smoothed = self._smoother.update(item.m, item.prior)
@@ -449,7 +464,7 @@ class TagPipeline:
     def secondary(self, item: _Secondary) -> None:
         """The secondary thread's step: a failure is counted and logged, and the thread goes on."""
         try:
-            self._run_secondary(item, raw_estimator=self._raw_estimator)
+            self._run_secondary(item)
         except Exception:
             with self._lock:
                 self._counts.errors += 1

@@ -33,7 +33,7 @@ from typing import Callable
 import numpy as np
 
 from app.live._throttle import Throttle
-from app.live.pipeline import Corrector, PositionEstimate, Prepared, TagPipeline, _Secondary, drain
+from app.live.pipeline import Corrector, PositionEstimate, Prepared, RangeMeasurement, TagPipeline, _Secondary, drain
 from app.live.serial_reader import ReceivedLine
 from calib.io.protocol import BadLine, Banner, Reading, parse_line
 
@@ -61,6 +61,12 @@ class RoutedSecondary:
     @property
     def t_rx_perf_s(self) -> float:
         return self.item.t_rx_perf_s
+
+
+def _batched(estimator: object) -> bool:
+    """Whether ``estimator`` takes one range of each of many tags in one step (``update_many``)."""
+    batched = getattr(estimator, "batched", None)
+    return batched is not None and bool(batched())
 
 
 def route(line: ReceivedLine, reading: Reading) -> tuple[str, Reading]:
@@ -183,26 +189,35 @@ class TagRouter:
             self._run_round([preps[i] for i in items])
 
     def _run_round(self, preps: list[tuple[TagPipeline, Prepared]]) -> None:
-        estimates: dict[int, PositionEstimate | None] = {}
-        together = [j for j, (p, prep) in enumerate(preps) if prep.usable and getattr(p.estimator, "batched",
-                                                                                       lambda: False)()]
-        if together:
-            ests = [preps[j][0].estimator for j in together]
-            try:
-                made = type(ests[0]).update_many(ests, [preps[j][1].corrected for j in together])  # type: ignore
-                estimates.update(zip(together, made))
-            except Exception:  # counted; the round's lines still reach the outputs, without an estimate
-                self._failed(preps[together[0]][0].tag, len(together))
-                estimates.update((j, None) for j in together)
+        estimates = self._together(preps, lambda p: p.estimator, lambda prep: prep.corrected, usable_only=True)
+        raws = self._together(preps, lambda p: p.raw_estimator, lambda prep: prep.raw, usable_only=False)
         for j, (pipeline, prep) in enumerate(preps):
             try:
                 if j in estimates:
                     est = estimates[j]
                 else:
                     est = pipeline.estimator.update(prep.corrected) if prep.usable else None
-                pipeline.finish(prep, est)
+                pipeline.finish(prep, est, raw_estimate=raws.get(j), raw_done=j in raws)
             except Exception:  # a bug in an estimator must not end tracking, nor the other tags'
                 self._failed(pipeline.tag, 1)
+
+    def _together(self, preps: list[tuple[TagPipeline, Prepared]], which: Callable[[TagPipeline], object],
+                  measurement: Callable[[Prepared], RangeMeasurement], *, usable_only: bool,
+                  ) -> dict[int, PositionEstimate | None]:
+        """The estimates of the round's lines whose estimator (``which``) takes many tags in one step (the banked
+        RLS), by the line's place in the round; a failed step is counted and leaves those lines without one."""
+        together = [j for j, (p, prep) in enumerate(preps)
+                    if (prep.usable or not usable_only) and _batched(which(p))]
+        if not together:
+            return {}
+        ests = [which(preps[j][0]) for j in together]
+        update_many = getattr(type(ests[0]), "update_many")  # a static method over the estimators of one kind
+        try:
+            made = update_many(ests, [measurement(preps[j][1]) for j in together])
+        except Exception:  # counted; the round's lines still reach the outputs, without this estimate
+            self._failed(preps[together[0]][0].tag, len(together))
+            return dict.fromkeys(together)
+        return dict(zip(together, made))
 
     def _failed(self, tag: str, n: int) -> None:
         with self._lock:

@@ -7,7 +7,7 @@ import logging
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Callable, Mapping, Sequence
+from typing import Callable, Mapping, Sequence, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -36,8 +36,9 @@ from models.cascade import CascadeModel
 
 log = logging.getLogger(__name__)
 
-RAW_MODEL = "raw"
-START_FIX_WORKERS = 2  # threads for the tags' start fixes (banked_estimator_factory)  # ``--model raw``: no correction, every range taken as LoS
+RAW_MODEL = "raw"  # ``--model raw``: no correction, every range taken as LoS
+START_FIX_WORKERS = 2  # threads for the tags' start fixes (banked_estimator_factory)
+_DIAG = [0, 3, 5]  # the diagonal's places in a covariance's upper triangle (xx, xy, xz, yy, yz, zz)
 
 
 class CascadeCorrector:
@@ -94,12 +95,14 @@ class LiveEstimator:
     def update_many(estimators: Sequence["LiveEstimator"], ms: Sequence[RangeMeasurement],
                     ) -> list[PositionEstimate | None]:
         """One measurement for each of ``estimators`` (distinct tags, all :meth:`batched`), in one step."""
-        fixes = BankedRlsStream.update_many(
-            [e.stream for e in estimators],  # type: ignore[misc]
+        streams = [e.stream for e in estimators]
+        if not all(isinstance(st, BankedRlsStream) for st in streams):
+            raise TypeError("update_many takes batched estimators only")
+        fixes = BankedRlsStream.update_many_diag(
+            cast("list[BankedRlsStream]", streams),
             [m.t_host_s for m in ms], [e._index[m.anchor] for e, m in zip(estimators, ms)],
             [m.range_m for m in ms], [m.sigma_m for m in ms])
-        return [None if f is None else PositionEstimate(f.t_s, f.p_tag_site, np.diag(f.cov_site).copy())
-                for f in fixes]
+        return [None if f is None else PositionEstimate(f[0], f[1], f[2][_DIAG]) for f in fixes]
 
     def update(self, m: RangeMeasurement, prior: PositionEstimate | None = None) -> PositionEstimate | None:
         start = None

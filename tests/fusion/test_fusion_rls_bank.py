@@ -19,8 +19,9 @@ def _walks(n_tags: int):
                    frac=0.1, seed=k, jump_at=4.0 + 0.5 * k) for k in range(n_tags)]
 
 
+@pytest.mark.parametrize("small_round", [0, 100], ids=["arrays", "floats"])
 @pytest.mark.parametrize("cfg", [_CONFIGS[2], _CONFIGS[3], _CONFIGS[4]], ids=["2d", "3d", "3d-no-gate"])
-def test_a_round_of_many_tags_gives_each_the_scalar_filters_state(cfg):
+def test_a_round_of_many_tags_gives_each_the_scalar_filters_state(cfg, small_round):
     walks = _walks(5)
     # Tags at different heights share a bank (2-D); each starts from its own fix.
     rlss = [Rls(ANCHORS, config=cfg if cfg.height_m is None else dataclasses.replace(cfg, height_m=1.0 + 0.1 * k))
@@ -28,7 +29,7 @@ def test_a_round_of_many_tags_gives_each_the_scalar_filters_state(cfg):
     states = [r.initial_state(0.0, multilaterate(
         ANCHORS.p_site, np.linalg.norm(ANCHORS.p_site - np.array([3.0 + k, 4.0, 1.0]), axis=1),
         height_m=r.config.height_m)) for k, r in enumerate(rlss)]
-    bank = RlsBank(rlss[0], capacity=2)  # grows as tags come
+    bank = RlsBank(rlss[0], capacity=2, small_round=small_round)  # grows as tags come
     slots = [bank.add(r, s) for r, s in zip(rlss, states)]
     n = min(len(m) for m in walks)
     gated = 0

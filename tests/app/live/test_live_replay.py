@@ -28,7 +28,6 @@ def test_estimator(monkeypatch):
     """Both commands on the small test estimator, so these tests pin the live path and not fusion's numbers."""
     factory = lambda site: (lambda tag: LatestRangesLS())  # noqa: E731
     for cmd in (replay_cmd, track_cmd):  # the tags' estimators and their raw-range ones
-        monkeypatch.setattr(cmd, "estimator_factory", factory)
         monkeypatch.setattr(cmd, "banked_estimator_factory", factory)
     # No smoother: --out then holds the per-range estimates, one per good line.
     monkeypatch.setattr(replay_cmd, "smoother_factory", lambda site: None)
