@@ -207,6 +207,8 @@ def run_once(*, seconds: float, n_anchors: int, rate_hz: float, model: str, smoo
         if not reader.wait_connected(timeout_s=10.0):
             raise RuntimeError(f"reader did not open {port}")
         names = {f"serial-{TAG}", f"record-sync-{TAG}", f"pipeline-{TAG}"}
+        parts_of = {"readers": {f"serial-{TAG}", f"record-sync-{TAG}"}, "pipeline": {f"pipeline-{TAG}"},
+                    "secondary": {f"smoother-{TAG}"}}
         stop = threading.Event()
 
         def tag_writer() -> None:
@@ -221,6 +223,7 @@ def run_once(*, seconds: float, n_anchors: int, rate_hz: float, model: str, smoo
 
         writer = threading.Thread(target=tag_writer, name="bench-tag")
         cpu0, th0, wall0 = time.process_time(), _thread_cpu_s(names), time.perf_counter()
+        parts0 = {k: _thread_cpu_s(v) for k, v in parts_of.items()}
         writer.start()
         next_render = wall0
         while writer.is_alive():
@@ -232,6 +235,7 @@ def run_once(*, seconds: float, n_anchors: int, rate_hz: float, model: str, smoo
         while (reader.counters().lines < len(lines) or not session.idle()) and time.monotonic() < deadline:
             time.sleep(0.005)
         cpu1, th1, wall1 = time.process_time(), _thread_cpu_s(names), time.perf_counter()
+        parts = {k: _thread_cpu_s(v) - parts0[k] for k, v in parts_of.items()}
         stats = session.close()[0]
         recorded = [e.raw for e in iter_recording(rec.path)]
     os.close(master)
@@ -266,6 +270,9 @@ def run_once(*, seconds: float, n_anchors: int, rate_hz: float, model: str, smoo
         "writer_late_p99_ms": _pct(late_ms, 99), "writer_late_max_ms": float(late_ms.max()),
         "cpu_process_pct": 100.0 * (cpu1 - cpu0) / wall, "cpu_live_threads_pct": 100.0 * (th1 - th0) / wall,
         "cpu_process_per_line_ms": 1e3 * (cpu1 - cpu0) / len(lines),
+        # the tracker's own threads (the simulated tag's apart): readers, pipeline, secondary estimators
+        "cpu_tracker_pct": 100.0 * sum(parts.values()) / wall,
+        **{f"cpu_{k}_pct": 100.0 * v / wall for k, v in parts.items()},
     }
 
 
@@ -503,7 +510,9 @@ def main(argv: list[str] | None = None) -> int:
               f"{med['writer_late_p99_ms']:.3f} ms){sm}; receipt -> RLS estimate p50 "
               f"{med['pipeline_p50_ms']:.3f} ms, p99 {med['pipeline_p99_ms']:.3f} ms; CPU "
               f"{med['cpu_process_pct']:.1f} % of a core (reader + sync + pipeline threads "
-              f"{med['cpu_live_threads_pct']:.1f} %), {1e3 * med['cpu_process_per_line_ms']:.0f} us CPU a line; host load {load_before:.1f} -> {load_after:.1f} on "
+              f"{med['cpu_live_threads_pct']:.1f} %), {1e3 * med['cpu_process_per_line_ms']:.0f} us CPU a line; the "
+              f"tracker's threads {med['cpu_tracker_pct']:.1f} % (readers {med['cpu_readers_pct']:.1f}, pipeline "
+              f"{med['cpu_pipeline_pct']:.1f}, secondary {med['cpu_secondary_pct']:.1f}); host load {load_before:.1f} -> {load_after:.1f} on "
               f"{os.cpu_count()} CPUs")
         print(f"{args.rate_hz * args.anchors:g} lines/s: estimate latency from the write p50 "
               f"{med['written_all_p50_ms']:.3f} ms, p99 {med['written_all_p99_ms']:.3f} ms (target <= "

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -27,6 +28,19 @@ _MIN_DISTANCE_M = 1e-9  # as fusion.rls: below it the range's direction is undef
 # Below this many tags a round costs less tag by tag than as ~60 array operations of ~1-2 us each (measured: a round
 # of one tag 200 us as arrays, 10 us in floats; break-even near 12).
 SMALL_ROUND = 8
+
+
+class _Row(NamedTuple):
+    """One slot's values for a step in floats: mode, known height m, x (3,) m, p (6,) m^2, t s, the anchor's
+    position (3,) m, and that anchor's gate-reject count."""
+
+    planar: bool
+    z_m: float
+    x: list[float]
+    p: list[float]
+    t_s: float
+    a_xyz: list[float]
+    count: int
 
 
 class RlsBank:
@@ -136,8 +150,7 @@ class RlsBank:
             if not math.isnan(z) and not sig * sig > 0:
                 raise ValueError("sigma_m must be positive")
             zs.append(z)
-        for k, t, i, z, sig in zip(slots, t_s, anchor_idx, zs, sigma_m):
-            self._step_one(k, t, i, z, sig * sig)
+        self._step_few(slots, t_s, anchor_idx, zs, [sig * sig for sig in sigma_m])
 
     def position(self, slot: int) -> NDArray[np.float64]:
         """(3,) m, site frame, of one slot (z the known height in 2-D mode)."""
@@ -205,20 +218,31 @@ class RlsBank:
         self.t[s] = t_prev
         self.counts[s, idx] = np.where(gated, count + 1, np.where(take, 0, count))
 
-    def _step_one(self, k: int, t: float, i: int, z: float, var: float) -> None:
-        """:meth:`_sweep` for one slot in Python floats, operation for operation (z NaN: rejected, predict only)."""
+    def _step_few(self, ks: list[int], ts: list[float], idxs: list[int], zs: list[float], vs: list[float]) -> None:
+        """:meth:`_sweep` tag by tag in Python floats, operation for operation (z NaN: rejected, predict only); the
+        slots' rows are read and written back in one array operation each."""
+        planar_l, zt_l = self.planar[ks].tolist(), self.z_m[ks].tolist()
+        x_l, p_l, t_l = self.x[ks].tolist(), self.p[ks].tolist(), self.t[ks].tolist()
+        a_l = self._a_xyz[idxs].tolist()
+        cnt_l = self.counts[ks, idxs].tolist()
+        for row in range(len(ks)):
+            slot = _Row(planar_l[row], zt_l[row], x_l[row], p_l[row], t_l[row], a_l[row], cnt_l[row])
+            x_l[row], p_l[row], t_l[row], cnt_l[row] = self._step_one(slot, ts[row], zs[row], vs[row])
+        self.x[ks], self.p[ks], self.t[ks], self.counts[ks, idxs] = x_l, p_l, t_l, cnt_l
+
+    def _step_one(self, row: "_Row", t: float, z: float, var: float) -> tuple[list[float], list[float], float, int]:
+        """One slot's step (its row's values in, the new x, p, t and gate count of its anchor out)."""
         cfg = self._config
-        planar = bool(self.planar[k])
-        x0, x1, x2 = self.x[k].tolist()
-        a, b, c, d, e, f = self.p[k].tolist()
-        t_prev = float(self.t[k])
+        planar, zt, t_prev, count = row.planar, row.z_m, row.t_s, row.count
+        x0, x1, x2 = row.x
+        a, b, c, d, e, f = row.p
         q = cfg.process_psd_m2_s * (t - t_prev) if t > t_prev else 0.0
         a, d = a + q, d + q
         if not planar:
             f = f + q
         t_prev = max(t, t_prev)
-        ax, ay, az = self._a_xyz[i].tolist()
-        dx, dy, dz = x0 - ax, x1 - ay, (float(self.z_m[k]) if planar else x2) - az
+        ax, ay, az = row.a_xyz
+        dx, dy, dz = x0 - ax, x1 - ay, (zt if planar else x2) - az
         dist = math.sqrt(dx * dx + dy * dy + dz * dz)
         ok = not math.isnan(z)
         if dist < _MIN_DISTANCE_M:
@@ -228,7 +252,6 @@ class RlsBank:
         innov = z - dist if ok else 0.0
         u0, u1, u2 = a * h0 + b * h1 + c * h2, b * h0 + d * h1 + e * h2, c * h0 + e * h1 + f * h2
         sv = h0 * u0 + h1 * u1 + h2 * u2 + var
-        count = int(self.counts[k, i])
         gated = False
         if cfg.gate_sigma is not None and ok and abs(innov) > cfg.gate_sigma * math.sqrt(sv):
             gated = count + 1 < cfg.max_gate_rejects
@@ -241,10 +264,9 @@ class RlsBank:
                 sv = h0 * u0 + h1 * u1 + h2 * u2 + var
         take = ok and not gated
         k0, k1, k2 = (u0 / sv, u1 / sv, u2 / sv) if take else (0.0, 0.0, 0.0)
-        self.x[k] = (x0 + k0 * innov, x1 + k1 * innov, x2 + k2 * innov)
-        self.p[k] = (a - k0 * u0, b - k0 * u1, c - k0 * u2, d - k1 * u1, e - k1 * u2, f - k2 * u2)
-        self.t[k] = t_prev
-        self.counts[k, i] = count + 1 if gated else (0 if take else count)
+        return ([x0 + k0 * innov, x1 + k1 * innov, x2 + k2 * innov],
+                [a - k0 * u0, b - k0 * u1, c - k0 * u2, d - k1 * u1, e - k1 * u2, f - k2 * u2], t_prev,
+                count + 1 if gated else (0 if take else count))
 
     def positions(self, slots: NDArray[np.int64]) -> NDArray[np.float64]:
         """(M, 3) m, site frame (z the known height in 2-D mode)."""
