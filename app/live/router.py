@@ -28,12 +28,21 @@ import queue
 import threading
 from collections import Counter
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
 from app.live._throttle import Throttle
-from app.live.pipeline import Corrector, PositionEstimate, Prepared, RangeMeasurement, TagPipeline, _Secondary, drain
+from app.live.pipeline import (
+    BadLineSink,
+    Corrector,
+    PositionEstimate,
+    Prepared,
+    RangeMeasurement,
+    TagPipeline,
+    _Secondary,
+    drain,
+)
 from app.live.serial_reader import ReceivedLine
 from calib.io.protocol import BadLine, Banner, Reading, parse_line
 
@@ -83,13 +92,14 @@ class TagRouter:
     ``make_pipeline`` makes a tag's pipeline on its first good line."""
 
     def __init__(self, lines: "queue.Queue[ReceivedLine]", *, corrector: Corrector, make_pipeline: PipelineFactory,
-                 max_batch: int = 512) -> None:
+                 max_batch: int = 512, bad_line_sinks: Sequence[BadLineSink] = ()) -> None:
         if max_batch < 1:
             raise ValueError(f"max_batch must be >= 1, got {max_batch}")
         self.lines = lines
         self._corrector = corrector
         self._make = make_pipeline
         self._max_batch = max_batch
+        self._bad_line_sinks = tuple(bad_line_sinks)  # told every line the parser refused (the viewer's anchors)
         self._lock = threading.Lock()
         self._pipelines: dict[str, TagPipeline] = {}
         self._routed: Counter[str] = Counter()  # good lines per tag
@@ -148,6 +158,8 @@ class TagRouter:
             if (n := self._bad_log.tick()) is not None:
                 log.warning("%s: bad line (%s) %r; %d bad lines so far%s", line.tag, exc, line.raw[:60], n_bad,
                             f", {n} not shown" if n else "")
+            for sink in self._bad_line_sinks:
+                sink(line, exc)
         return None
 
     def process_batch(self, batch: list[ReceivedLine]) -> None:

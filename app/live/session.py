@@ -391,7 +391,8 @@ def build_routed_session(
             raw_sigma_m=raw_sigma_m, stale_after_s=stale_after_s)
         return pipeline
 
-    router = TagRouter(q, corrector=corrector, make_pipeline=make_pipeline)
+    router = TagRouter(q, corrector=corrector, make_pipeline=make_pipeline,
+                       bad_line_sinks=() if collector is None else (collector.bad_line,))
     return LiveSession(sources=sources, viewer=viewer, closers=all_closers, statuses=all_statuses, router=router,
                        secondary=worker, port_sources=own, collector=collector, progress=progress)
 

@@ -245,8 +245,9 @@ class SnapshotCollector:
                 st.raw_trail.add(update.raw_estimate.p_tag_site)
 
     def bad_line(self, line: ReceivedLine, error: BadLine) -> None:
-        """A line the parser refused: counted against its anchor where the line still names a site anchor."""
-        anchor = anchor_of_line(line.raw)
+        """A line the parser refused: counted against its anchor, the port's on an anchor-side port, else where the
+        line still names a site anchor."""
+        anchor = line.anchor or anchor_of_line(line.raw)
         an = self._anchors.get(anchor) if anchor is not None else None
         if an is not None:
             with self._lock:

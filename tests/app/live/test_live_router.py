@@ -242,3 +242,24 @@ def test_track_anchor_ports_tracks_every_tag_and_replay_reads_the_recordings_bac
     assert set(again["tags"]) == set(tags)
     assert all(n - 8 <= s["estimates"] <= n - 5 for s in again["tags"].values()), again["tags"]
     assert set(read_trajectory(tmp_path / "r.csv").tag) == {"1A", "2B"}
+
+
+class _Viewer:
+    """The viewer's place in a session, for its collector: shows nothing."""
+
+    def show(self, snapshot, flush: bool = False) -> None: ...  # type: ignore[no-untyped-def]
+
+    def close(self) -> None: ...
+
+
+def test_a_routed_session_counts_bad_lines_against_their_anchor_in_the_viewer():
+    session, q = _session(_site(), [PortSpec("G"), PortSpec("anchor-A3", "A3")], lambda u: None, viewer=_Viewer())
+    broken = with_checksum("T,10,P1,A2,3.20,-80.10,-82.00")[:-2] + "00"  # a gateway line naming A2, checksum off
+    session.router.process_batch([
+        _line(broken.encode(), 100.0),
+        _line(b"from: 1A2B\t Range: x m\t RX power: -80.10 dBm", 100.0, port="anchor-A3", anchor="A3"),
+        _line(b"garbage", 100.0),
+    ])
+    anchors = {a.name: a.bad_lines for a in session.snapshot([]).anchors}
+    assert anchors == {"A1": 0, "A2": 1, "A3": 1}  # the anchor port's line is its anchor's, whatever tag it names
+    assert session.totals()["bad_lines"] == 3
