@@ -16,11 +16,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import NamedTuple
+from typing import NamedTuple, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
 
+from fusion.conditioning import ConditioningState
 from fusion.rls import Rls, RlsState
 from fusion.types import Anchors
 
@@ -28,6 +29,7 @@ _MIN_DISTANCE_M = 1e-9  # as fusion.rls: below it the range's direction is undef
 # Below this many tags a round costs less tag by tag than as ~60 array operations of ~1-2 us each (measured: a round
 # of one tag 200 us as arrays, 10 us in floats; break-even near 12).
 SMALL_ROUND = 8
+T = TypeVar("T", bound=np.generic)
 
 
 class _Row(NamedTuple):
@@ -40,7 +42,7 @@ class _Row(NamedTuple):
     p: list[float]
     t_s: float
     a_xyz: list[float]
-    count: int
+    gate_count: int
 
 
 class RlsBank:
@@ -57,23 +59,30 @@ class RlsBank:
         self._a_xyz = np.asarray(rls.anchors.p_site, dtype=np.float64)
         self._conditioner = rls._conditioner
         self._n = 0
-        self._cond: list = []
+        self._cond: list[ConditioningState] = []
+        # empty until _grow gives them room
+        self.x: NDArray[np.float64] = np.zeros((0, 3))
+        self.p: NDArray[np.float64] = np.zeros((0, 6))
+        self.t: NDArray[np.float64] = np.zeros(0)
+        self.z_m: NDArray[np.float64] = np.zeros(0)
+        self.planar: NDArray[np.bool_] = np.zeros(0, dtype=np.bool_)
+        self.counts: NDArray[np.int64] = np.zeros((0, len(self.anchors)), dtype=np.int64)
         self._grow(max(capacity, 1))
 
     def _grow(self, capacity: int) -> None:
-        def more(a: NDArray | None, shape: tuple[int, ...], dtype: type) -> NDArray:
-            out = np.zeros((capacity, *shape), dtype=dtype)
-            if a is not None:
-                out[: self._n] = a[: self._n]
+        n = self._n
+
+        def more(a: NDArray[T], width: int | None = None) -> NDArray[T]:
+            out = np.zeros((capacity,) if width is None else (capacity, width), dtype=a.dtype)
+            out[:n] = a[:n]
             return out
 
-        old = getattr(self, "x", None) is not None
-        self.x = more(self.x if old else None, (3,), np.float64)
-        self.p = more(self.p if old else None, (6,), np.float64)
-        self.t = more(self.t if old else None, (), np.float64)
-        self.z_m = more(self.z_m if old else None, (), np.float64)
-        self.planar = more(self.planar if old else None, (), np.bool_)
-        self.counts = more(self.counts if old else None, (len(self.anchors),), np.int64)
+        self.x = more(self.x, 3)
+        self.p = more(self.p, 6)
+        self.t = more(self.t)
+        self.z_m = more(self.z_m)
+        self.planar = more(self.planar)
+        self.counts = more(self.counts, len(self.anchors))
 
     def __len__(self) -> int:
         return self._n
@@ -233,7 +242,7 @@ class RlsBank:
     def _step_one(self, row: "_Row", t: float, z: float, var: float) -> tuple[list[float], list[float], float, int]:
         """One slot's step (its row's values in, the new x, p, t and gate count of its anchor out)."""
         cfg = self._config
-        planar, zt, t_prev, count = row.planar, row.z_m, row.t_s, row.count
+        planar, zt, t_prev, count = row.planar, row.z_m, row.t_s, row.gate_count
         x0, x1, x2 = row.x
         a, b, c, d, e, f = row.p
         q = cfg.process_psd_m2_s * (t - t_prev) if t > t_prev else 0.0

@@ -22,7 +22,8 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, Mapping, Protocol, Sequence
+from types import FrameType
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Optional, Protocol, Sequence, Union
 
 from app.live.pipeline import (
     Corrector,
@@ -397,11 +398,14 @@ def build_routed_session(
                        secondary=worker, port_sources=own, collector=collector, progress=progress)
 
 
+SignalHandler = Union[Callable[[int, Optional[FrameType]], Any], int, signal.Handlers, None]  # signal.signal's
+
+
 def run_until(session: LiveSession, *, finished: Callable[[], bool] | None = None,
               refresh_s: float = 0.1) -> bool:
     """On the main thread: refresh the viewer until ``finished()`` or Ctrl-C / SIGTERM. True when interrupted."""
     terminated = threading.Event()
-    previous: dict[int, object] = {}
+    previous: dict[signal.Signals, SignalHandler] = {}
     if threading.current_thread() is threading.main_thread():
         # A flag rather than KeyboardInterrupt: the interrupt must not land inside a viser call or a file write.
         # The old handlers come back before shutdown, so a second Ctrl-C still breaks a shutdown that hangs.
@@ -418,7 +422,7 @@ def run_until(session: LiveSession, *, finished: Callable[[], bool] | None = Non
         return True
     finally:
         for sig, handler in previous.items():
-            signal.signal(sig, handler)  # type: ignore[arg-type]
+            signal.signal(sig, handler)
 
 
 def format_summary(stats: Sequence[TagStats]) -> str:

@@ -145,6 +145,13 @@ class _TagNodes:
         self.stale = False
 
 
+def _set_value(handle: object, value: object) -> None:
+    """Set a viser GUI input's value (which sends it to the page)."""
+    # viser's handles take ``value`` both from _GuiInputHandle (a property with a setter) and from their props
+    # class (GuiCheckboxProps etc. declare a ``value`` field); mypy resolves the setter away and calls it read-only.
+    handle.value = value  # type: ignore[attr-defined]
+
+
 def _moved(p: NDArray[np.float64] | None, sent: NDArray[np.float64] | None) -> bool:
     return p is not None and (sent is None or float(np.max(np.abs(p - sent))) >= _MOVE_M)
 
@@ -300,7 +307,7 @@ class LiveViewer:
         return None if v == "none" else v
 
     def set_rings_tag(self, tag: str | None) -> None:
-        self._rings_dropdown.value = "none" if tag is None else tag
+        _set_value(self._rings_dropdown, "none" if tag is None else tag)
 
     def set_paused(self, paused: bool) -> None:
         self._paused = paused
@@ -321,7 +328,7 @@ class LiveViewer:
             nodes.trail_sent = -1
             nodes.trail_t_s = -math.inf
         if self._corrected_box.value != show:
-            self._corrected_box.value = show
+            _set_value(self._corrected_box, show)
 
     def _set_show_raw(self, show: bool) -> None:
         self._show_raw = show
@@ -358,7 +365,7 @@ class LiveViewer:
         current = self._rings_dropdown.value
         self._rings_dropdown.options = ("none", *options)
         # Rings of one tag: one tag's rings read well, fifty tags' do not.
-        self._rings_dropdown.value = options[0] if current == "none" and len(options) == 1 else current
+        _set_value(self._rings_dropdown, options[0] if current == "none" and len(options) == 1 else current)
 
     def _draw_tag(self, tag: TagSnapshot, nodes: _TagNodes) -> None:
         if tag.stale != nodes.stale:
@@ -367,9 +374,11 @@ class LiveViewer:
             nodes.oluc.color = colour
             nodes.trail.colors = np.array(colour, np.uint8)
             nodes.label.text = f"{tag.name} (stale)" if tag.stale else tag.name
-        if _moved(tag.p_tag_site, nodes.p_sent):
-            nodes.p_sent = tag.p_tag_site
-            nodes.oluc.position = tuple(float(v) for v in tag.p_tag_site)  # type: ignore[union-attr]
+        p_site = tag.p_tag_site
+        if p_site is not None and _moved(p_site, nodes.p_sent):
+            nodes.p_sent = p_site
+            x_m, y_m, z_m = (float(v) for v in p_site)
+            nodes.oluc.position = (x_m, y_m, z_m)
             if not nodes.oluc.visible:
                 nodes.oluc.visible = True
 
@@ -455,7 +464,7 @@ class LiveViewer:
                 self._replay_folder.visible = True
             value = round(100.0 * snap.replay.fraction, 1)
             if self._replay_bar.value != value:
-                self._replay_bar.value = value
+                _set_value(self._replay_bar, value)
             text = replay_text(snap.replay)
             if self._replay_md.content != text:
                 self._replay_md.content = text
