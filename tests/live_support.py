@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import math
 import os
 import struct
+import subprocess
 import termios
 import time
 import tty
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable, Iterable, Iterator
 
 import numpy as np
 from numpy.typing import NDArray
@@ -136,3 +139,20 @@ def write_all(fd: int, data: bytes) -> None:
     view = memoryview(data)
     while view:
         view = view[os.write(fd, view):]
+
+
+@contextlib.contextmanager
+def stopped(proc: subprocess.Popen, fds: Callable[[], Iterable[int]] = tuple) -> Iterator[subprocess.Popen]:
+    """On the way out, an assertion's included: ``proc`` killed if it still runs, and the file descriptors that
+    ``fds()`` gives then (a test that replugs its pty swaps them) closed, one already closed passed over."""
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for fd in fds():
+            try:
+                os.close(fd)
+            except OSError:
+                pass

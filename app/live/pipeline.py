@@ -57,6 +57,27 @@ def drain(q: queue.Queue) -> int:
         q.task_done()
         n += 1
 
+def parse_counted(line: ReceivedLine, name: str, *, count_banner: Callable[[ReceivedLine], None],
+                  count_bad: Callable[[ReceivedLine, str], int], throttle: Throttle,
+                  sinks: Sequence[BadLineSink]) -> Reading | None:
+    """The line's reading, or None for a banner (``count_banner``, logged) or a bad line (``count_bad`` by reason,
+    which returns the bad lines so far; a warning at most once per ``throttle``; every sink told). ``name``: the
+    tag or port, for the log."""
+    try:
+        return parse_line(line.raw)
+    except Banner as exc:
+        count_banner(line)
+        log.info("%s: device banner %s", name, exc.text[:60])
+    except BadLine as exc:
+        n_bad = count_bad(line, exc.reason)
+        if (n := throttle.tick()) is not None:
+            log.warning("%s: bad line (%s) %r; %d bad lines so far%s", name, exc, line.raw[:60], n_bad,
+                        f", {n} not shown" if n else "")
+        for sink in sinks:
+            sink(line, exc)
+    return None
+
+
 class Corrector(Protocol):
     """Raw readings in, :class:`~calib.records.correction.Correction` (the type files and fusion use too) out. Inputs: (N,)
     anchor ids, and (N,) arrays of the measured quantities by name (:data:`calib.records.features.MEASURED`; powers in dBm,
@@ -340,23 +361,17 @@ class TagPipeline:
                                       float(c.sigma_m[0]))
 
     def _parse(self, line: ReceivedLine) -> Reading | None:
-        try:
-            return parse_line(line.raw)
-        except Banner as exc:
-            with self._lock:
-                self._counts.banners += 1
-            log.info("%s: device banner %s", self.tag, exc.text[:60])
-            return None
-        except BadLine as exc:
-            with self._lock:
-                self._counts.bad[exc.reason] += 1
-                n_bad = sum(self._counts.bad.values())
-            if (n := self._bad_log.tick()) is not None:
-                log.warning("%s: bad line (%s) %r; %d bad lines so far%s", self.tag, exc, line.raw[:60], n_bad,
-                            f", {n} not shown" if n else "")
-            for bad_sink in self._bad_line_sinks:
-                bad_sink(line, exc)
-            return None
+        return parse_counted(line, self.tag, count_banner=self._count_banner, count_bad=self._count_bad,
+                             throttle=self._bad_log, sinks=self._bad_line_sinks)
+
+    def _count_banner(self, line: ReceivedLine) -> None:
+        with self._lock:
+            self._counts.banners += 1
+
+    def _count_bad(self, line: ReceivedLine, reason: str) -> int:
+        with self._lock:
+            self._counts.bad[reason] += 1
+            return sum(self._counts.bad.values())
 
     def anchor_position(self, reading: Reading) -> NDArray[np.float64] | None:
         """Counts a good line; its anchor's position (3,), m, site frame, or None (counted, warned once) for an

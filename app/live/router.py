@@ -32,6 +32,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from app.live._loop import serve
 from app.live._throttle import Throttle
 from app.live.pipeline import (
     BadLineSink,
@@ -42,9 +43,10 @@ from app.live.pipeline import (
     TagPipeline,
     _Secondary,
     drain,
+    parse_counted,
 )
 from app.live.serial_reader import ReceivedLine
-from calib.io.protocol import BadLine, Banner, Reading, parse_line
+from calib.io.protocol import Reading
 
 log = logging.getLogger(__name__)
 
@@ -145,22 +147,17 @@ class TagRouter:
     # -- processing ------------------------------------------------------------------------------------------------
 
     def _parse(self, line: ReceivedLine) -> Reading | None:
-        try:
-            return parse_line(line.raw)
-        except Banner as exc:
-            with self._lock:
-                self.banners[line.tag] += 1
-            log.info("%s: device banner %s", line.tag, exc.text[:60])
-        except BadLine as exc:
-            with self._lock:
-                self.bad.setdefault(line.tag, Counter())[exc.reason] += 1
-                n_bad = sum(sum(c.values()) for c in self.bad.values())
-            if (n := self._bad_log.tick()) is not None:
-                log.warning("%s: bad line (%s) %r; %d bad lines so far%s", line.tag, exc, line.raw[:60], n_bad,
-                            f", {n} not shown" if n else "")
-            for sink in self._bad_line_sinks:
-                sink(line, exc)
-        return None
+        return parse_counted(line, line.tag, count_banner=self._count_banner, count_bad=self._count_bad,
+                             throttle=self._bad_log, sinks=self._bad_line_sinks)
+
+    def _count_banner(self, line: ReceivedLine) -> None:
+        with self._lock:
+            self.banners[line.tag] += 1
+
+    def _count_bad(self, line: ReceivedLine, reason: str) -> int:
+        with self._lock:
+            self.bad.setdefault(line.tag, Counter())[reason] += 1
+            return sum(sum(c.values()) for c in self.bad.values())
 
     def process_batch(self, batch: list[ReceivedLine]) -> None:
         """Parse and route every line, correct the good ones in one call, then run each tag's estimators in the
@@ -270,19 +267,16 @@ class TagRouter:
         return batch
 
     def _run(self) -> None:
-        while True:
-            batch = self._take()
-            if not batch:
-                if self._stopping.is_set():
-                    return
-                continue
-            try:
-                self.process_batch(batch)
-            except Exception:
-                with self._lock:
-                    self.errors += 1
-                if self._error_log.tick() is not None:
-                    log.exception("processing a batch of %d lines failed", len(batch))
-            finally:
-                for _ in batch:
-                    self.lines.task_done()
+        serve(self._take, self._work, self._stopping)  # _take waits for a line itself
+
+    def _work(self, batch: list[ReceivedLine]) -> None:
+        try:
+            self.process_batch(batch)
+        except Exception:
+            with self._lock:
+                self.errors += 1
+            if self._error_log.tick() is not None:
+                log.exception("processing a batch of %d lines failed", len(batch))
+        finally:
+            for _ in batch:
+                self.lines.task_done()

@@ -29,6 +29,8 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Callable, Generic, Protocol, TypeVar
 
+from app.live._loop import serve
+
 log = logging.getLogger(__name__)
 
 
@@ -126,25 +128,25 @@ class SecondaryWorker(Generic[P]):
         return batch
 
     def _run(self) -> None:
-        while True:
-            batch = self._take()
-            if not batch:
-                if self._stopping.is_set():
-                    return
-                self._wake.wait(0.05)
-                self._wake.clear()
-                continue
-            batch = self._thin(batch)
-            if len(batch) > 1 and self._clock() - batch[0].t_rx_perf_s > self._budget.max_behind_s:
-                batch = self._coalesce(batch)
-            for item in batch:
-                t0 = self._clock()
-                self._step(item)
-                self.fed += 1
-                if not self._stopping.is_set():
-                    self._rest(self._clock() - t0)
-            with self._lock:
-                self._busy = False
+        serve(self._take, self._work, self._stopping, idle=self._wait)
+
+    def _wait(self) -> None:
+        self._wake.wait(0.05)
+        self._wake.clear()
+
+    def _work(self, batch: list[P]) -> None:
+        """Thin, coalesce when behind, then step what is left, resting after each step to keep within the duty."""
+        batch = self._thin(batch)
+        if len(batch) > 1 and self._clock() - batch[0].t_rx_perf_s > self._budget.max_behind_s:
+            batch = self._coalesce(batch)
+        for item in batch:
+            t0 = self._clock()
+            self._step(item)
+            self.fed += 1
+            if not self._stopping.is_set():
+                self._rest(self._clock() - t0)
+        with self._lock:
+            self._busy = False
 
     def _thin(self, batch: list[P]) -> list[P]:
         """Leave out a range that comes less than 1 / max_anchor_hz after the last one fed of its anchor."""

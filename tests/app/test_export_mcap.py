@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -15,7 +14,7 @@ from typing import Iterator
 
 import numpy as np
 import pytest
-from live_support import make_site, open_raw_pty, point_link, synthetic_walk, write_all
+from live_support import make_site, open_raw_pty, point_link, stopped, synthetic_walk, write_all
 from mcap.exceptions import EndOfFile
 from mcap.reader import make_reader
 from mcap.records import Channel, Message, Schema
@@ -194,7 +193,7 @@ def test_track_records_the_mcap_live(tmp_path: Path) -> None:
            "--no-viewer", "--no-smoother"]
     proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     stderr = _collect(proc)
-    try:
+    with stopped(proc, lambda: (master, slave)):
         _wait(lambda: any("(connection 1)" in ln for ln in stderr), "no connection", proc, stderr)
         half = len(walk.lines) // 2
         for line in walk.lines[:half]:
@@ -211,15 +210,6 @@ def test_track_records_the_mcap_live(tmp_path: Path) -> None:
         _wait(lambda: _rows(out) >= len(walk.lines) - 5, "second half not tracked", proc, stderr)
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        for fd in (master, slave):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
     assert proc.returncode == 0
     traj = read_trajectory(out)
     got = read_mcap(mc)

@@ -10,7 +10,7 @@ import time
 
 import pytest
 import serial
-from live_support import make_site, open_raw_pty, point_link, synthetic_walk, write_all
+from live_support import make_site, open_raw_pty, point_link, stopped, synthetic_walk, write_all
 from test_live_track_pty import StderrWatch
 
 from app.live.port_lock import PortBusy, lock_port
@@ -61,7 +61,7 @@ def test_a_second_track_on_a_busy_port_exits_2_naming_the_port_and_the_first_tra
     rec1, rec2 = tmp_path / "one.uwb.log", tmp_path / "two.uwb.log"
     first = subprocess.Popen(base + ["--port", str(link), "--record", str(rec1)], cwd=tmp_path, env=env,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    try:
+    with stopped(first, lambda: (master, slave)):
         StderrWatch(first).wait_connection(1)
         # The same device under its own name: refused at once, before anything is opened or written.
         second = subprocess.run(base + ["--port", dev, "--record", str(rec2)], cwd=tmp_path, env=env,
@@ -78,11 +78,5 @@ def test_a_second_track_on_a_busy_port_exits_2_naming_the_port_and_the_first_tra
             time.sleep(0.02)
         first.send_signal(signal.SIGINT)
         first.communicate(timeout=60)
-    finally:
-        if first.poll() is None:
-            first.kill()
-            first.wait()
-        os.close(master)
-        os.close(slave)
     assert first.returncode == 0
     assert [e.raw for e in iter_recording(rec1)] == lines  # the first tracker got every byte

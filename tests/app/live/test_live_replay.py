@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 import pytest
-from live_support import LatestRangesLS, make_site, open_raw_pty, synthetic_walk, write_all
+from live_support import LatestRangesLS, make_site, open_raw_pty, stopped, synthetic_walk, write_all
 
 import app.commands.replay as replay_cmd
 import app.commands.track as track_cmd
@@ -199,7 +199,7 @@ def test_replay_with_the_viewer_stays_up_until_ctrl_c(tmp_path):
         [sys.executable, "-m", "app.cli", "replay", str(tmp_path / "walk.uwb.log"), "--site", str(tmp_path / "site.toml"),
          "--model", "raw", "--speed", "inf", "--viewer-port", "0"],
         cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    try:
+    with stopped(proc):
         err = b""
         deadline = time.monotonic() + 60
         while b"the viewer stays up" not in err:
@@ -210,10 +210,6 @@ def test_replay_with_the_viewer_stays_up_until_ctrl_c(tmp_path):
         assert b"viewer at http://127.0.0.1:" in err
         proc.send_signal(signal.SIGINT)
         out, rest = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
     assert proc.returncode == 0, (err + rest).decode(errors="replace")
     assert out.decode().startswith("T1: 180 lines, 180 good")  # the summary, after the Ctrl-C
 

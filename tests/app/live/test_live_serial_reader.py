@@ -39,6 +39,27 @@ def _reader(readers, port, q, **kw) -> SerialReader:
     return r
 
 
+@pytest.fixture
+def pty():
+    """A raw pty (master, slave, slave's path), closed after the test."""
+    fds = open_raw_pty()
+    yield fds
+    for fd in fds[:2]:
+        try:
+            os.close(fd)
+        except OSError:
+            pass  # the test closed it (an unplug)
+
+
+def _recording_reader(tmp_path, readers, port, *, maxsize: int = 100, **kw):  # type: ignore[no-untyped-def]
+    """A reader of ``port`` recording to ``r.uwb.log``, connected: (recorder, queue, reader)."""
+    rec = RecordingWriter(tmp_path / "r.uwb.log")
+    q: queue.Queue = queue.Queue(maxsize=maxsize)
+    r = _reader(readers, port, q, recorder=rec, **kw)
+    assert r.wait_connected(timeout_s=5)
+    return rec, q, r
+
+
 def _drain(q: queue.Queue) -> list:
     out = []
     while True:
@@ -48,12 +69,9 @@ def _drain(q: queue.Queue) -> list:
             return out
 
 
-def test_every_line_is_recorded_raw_and_queued(tmp_path, readers):
-    master, slave, path = open_raw_pty()
-    rec = RecordingWriter(tmp_path / "r.uwb.log")
-    q: queue.Queue = queue.Queue(maxsize=100)
-    r = _reader(readers, path, q, recorder=rec)
-    assert r.wait_connected(timeout_s=5)
+def test_every_line_is_recorded_raw_and_queued(tmp_path, readers, pty):
+    master, slave, path = pty
+    rec, q, r = _recording_reader(tmp_path, readers, path)
     lines = [b"R,1,A1,3.00,-80.00,-82.00", b"R,2,A2,4.00,-80.00,-82.00\r", b"\x00\xff\xfe junk \x80", b"", b"\r",
              b"from: 1A2B\t Range: 2.31 m\t RX power: -79.10 dBm"]
     # Split writes so that lines straddle reads, as they do on a real port.
@@ -72,16 +90,11 @@ def test_every_line_is_recorded_raw_and_queued(tmp_path, readers):
     assert [e.raw for e in iter_recording(rec.path)] == lines
     c = r.counters()
     assert (c.lines, c.bytes, c.drops, c.connects, c.disconnects) == (len(lines), len(data), 0, 1, 0)
-    os.close(master)
-    os.close(slave)
 
 
-def test_full_queue_drops_and_counts_but_records_everything(tmp_path, readers):
-    master, slave, path = open_raw_pty()
-    rec = RecordingWriter(tmp_path / "r.uwb.log")
-    q: queue.Queue = queue.Queue(maxsize=5)
-    r = _reader(readers, path, q, recorder=rec)
-    assert r.wait_connected(timeout_s=5)
+def test_full_queue_drops_and_counts_but_records_everything(tmp_path, readers, pty):
+    master, slave, path = pty
+    rec, q, r = _recording_reader(tmp_path, readers, path, maxsize=5)
     lines = [f"R,{i},A1,3.00,-80.00,-82.00".encode() for i in range(200)]
     write_all(master, b"".join(x + b"\n" for x in lines))
     _wait(lambda: r.counters().lines == 200)
@@ -91,8 +104,6 @@ def test_full_queue_drops_and_counts_but_records_everything(tmp_path, readers):
     r.stop()
     rec.close()
     assert [e.raw for e in iter_recording(rec.path)] == lines
-    os.close(master)
-    os.close(slave)
 
 
 def test_unplug_records_the_cut_line_and_replug_at_the_same_path_reconnects(tmp_path, readers):
@@ -147,20 +158,15 @@ def test_port_absent_at_start_is_waited_for(tmp_path, readers):
     os.close(slave)
 
 
-def test_stop_passes_on_a_fragment_and_bounds_a_line_without_end(tmp_path, readers):
-    master, slave, path = open_raw_pty()
-    rec = RecordingWriter(tmp_path / "r.uwb.log")
-    q: queue.Queue = queue.Queue(maxsize=100)
-    r = _reader(readers, path, q, recorder=rec, max_line_bytes=16)
-    assert r.wait_connected(timeout_s=5)
+def test_stop_passes_on_a_fragment_and_bounds_a_line_without_end(tmp_path, readers, pty):
+    master, slave, path = pty
+    rec, q, r = _recording_reader(tmp_path, readers, path, max_line_bytes=16)
     write_all(master, b"x" * 40)
     _wait(lambda: r.counters().bytes == 40)
     r.stop()
     rec.close()
     assert [e.raw for e in iter_recording(rec.path)] == [b"x" * 16, b"x" * 16, b"x" * 8]
     assert r.counters().oversize == 2
-    os.close(master)
-    os.close(slave)
 
 
 def test_recording_is_fsynced_off_the_reader_thread_while_lines_come_and_while_the_port_is_quiet(

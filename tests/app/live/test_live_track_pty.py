@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from live_support import make_site, open_raw_pty, point_link, synthetic_walk, wait_drained, write_all
+from live_support import make_site, open_raw_pty, point_link, stopped, synthetic_walk, wait_drained, write_all
 from scipy.spatial import cKDTree
 
 from calib.io.protocol import with_checksum
@@ -104,7 +104,7 @@ def test_track_through_a_pty_processes_every_good_line_and_records_every_line(tm
     proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     watch = StderrWatch(proc)
     sent: list[bytes] = []
-    try:
+    with stopped(proc, lambda: (master, slave)):
         watch.wait_connection(1)
         n_good = 0
         t_start = time.perf_counter()
@@ -141,15 +141,6 @@ def test_track_through_a_pty_processes_every_good_line_and_records_every_line(tm
         _wait_for(lambda: _entries(rec) >= len(sent), "recording incomplete", watch)
         proc.send_signal(signal.SIGINT)
         stdout, _ = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        for fd in (master, slave):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
     assert proc.returncode == 0, "\n".join(watch.lines[-30:])
 
     # The recording holds every line sent, unchanged, in order.
