@@ -46,6 +46,15 @@ log = logging.getLogger(__name__)
 
 
 
+def stop_worker(stopping: threading.Event, thread: threading.Thread, q: queue.Queue, timeout_s: float) -> int:
+    """Tell a worker to stop (it processes what is queued first), wait for it up to ``timeout_s``, and empty its
+    queue of what it left: how many lines that was (unprocessed)."""
+    stopping.set()
+    if thread.is_alive():
+        thread.join(timeout_s)
+    return drain(q)
+
+
 def drain(q: queue.Queue) -> int:
     """Empty ``q`` without processing it (a stopped worker's leftovers); how many items it held."""
     n = 0
@@ -510,10 +519,7 @@ class TagPipeline:
     def stop(self, *, timeout_s: float = 10.0) -> None:
         """Process what is queued, then end the worker (and the smoother's, after it). Stop the line source first,
         or this never drains. Lines a stuck worker leaves queued past ``timeout_s`` are counted as unprocessed."""
-        self._stopping.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout_s)
-        n_left = drain(self.lines)
+        n_left = stop_worker(self._stopping, self._thread, self.lines, timeout_s)
         if n_left:
             with self._lock:
                 self._counts.unprocessed += n_left

@@ -42,8 +42,8 @@ from app.live.pipeline import (
     RangeMeasurement,
     TagPipeline,
     _Secondary,
-    drain,
     parse_counted,
+    stop_worker,
 )
 from app.live.serial_reader import ReceivedLine
 from calib.io.protocol import Reading
@@ -245,10 +245,7 @@ class TagRouter:
     def stop(self, *, timeout_s: float = 10.0) -> None:
         """Process what is queued, then end; lines left queued past ``timeout_s`` are counted as unprocessed. Stop
         the sources first."""
-        self._stopping.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout_s)
-        n_left = drain(self.lines)
+        n_left = stop_worker(self._stopping, self._thread, self.lines, timeout_s)
         if n_left:
             with self._lock:
                 self.unprocessed += n_left

@@ -56,6 +56,23 @@ class SourceCounters:
     connected: bool = False
 
 
+@dataclass(frozen=True, slots=True)
+class ReaderTiming:
+    """A reader's waits, s: the port's read timeout, how often the recording's fsync is checked, the reconnect
+    backoff (doubling from initial to max)."""
+
+    read_timeout_s: float = 0.1
+    sync_poll_s: float = 0.1
+    backoff_initial_s: float = 0.1
+    backoff_max_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.backoff_initial_s <= self.backoff_max_s:
+            raise ValueError("need 0 < backoff_initial_s <= backoff_max_s")
+        if not self.sync_poll_s > 0.0:
+            raise ValueError("sync_poll_s must be > 0")
+
+
 class SerialPort(Protocol):
     """The part of ``serial.Serial`` the reader uses."""
 
@@ -103,24 +120,14 @@ class SerialReader:
         max_line_bytes: int = 4096,
         open_port: PortOpener = open_pyserial,
     ) -> None:
-        if not 0.0 < backoff_initial_s <= backoff_max_s:
-            raise ValueError("need 0 < backoff_initial_s <= backoff_max_s")
+        self._opt = ReaderTiming(read_timeout_s, sync_poll_s, backoff_initial_s, backoff_max_s)
         if max_line_bytes < 1:
             raise ValueError("max_line_bytes must be >= 1")
-        if not sync_poll_s > 0.0:
-            raise ValueError("sync_poll_s must be > 0")
-        self.port = port
-        self.tag = tag
-        self.anchor = anchor
-        self.baud = baud
+        self._max_line_bytes = max_line_bytes
+        self.port, self.tag, self.anchor, self.baud = port, tag, anchor, baud
         self._out = out
         self._recorder = recorder
         self._clock = clock
-        self._read_timeout_s = read_timeout_s
-        self._sync_poll_s = sync_poll_s
-        self._backoff_initial_s = backoff_initial_s
-        self._backoff_max_s = backoff_max_s
-        self._max_line_bytes = max_line_bytes
         self._open_port = open_port
         self._stop = threading.Event()
         self._cond = threading.Condition()
@@ -174,20 +181,20 @@ class SerialReader:
     # -- thread ----------------------------------------------------------------------------------------------------
 
     def _run(self) -> None:
-        backoff_s = self._backoff_initial_s
+        backoff_s = self._opt.backoff_initial_s
         failing_since_log = False
         while not self._stop.is_set():
             try:
-                ser = self._open_port(self.port, self.baud, self._read_timeout_s)
+                ser = self._open_port(self.port, self.baud, self._opt.read_timeout_s)
             except (serial.SerialException, OSError, ValueError) as exc:
                 # Log the first failure of a streak only: an unplugged tag would otherwise fill the log.
                 if not failing_since_log:
                     log.warning("%s: cannot open %s (%s); retrying", self.tag, self.port, exc)
                     failing_since_log = True
                 self._stop.wait(backoff_s)
-                backoff_s = min(2.0 * backoff_s, self._backoff_max_s)
+                backoff_s = min(2.0 * backoff_s, self._opt.backoff_max_s)
                 continue
-            backoff_s = self._backoff_initial_s
+            backoff_s = self._opt.backoff_initial_s
             failing_since_log = False
             with self._cond:
                 self._ser = ser
@@ -272,7 +279,7 @@ class SerialReader:
         """fsync the recording once its interval has passed, while lines come and while the port is quiet, until the
         reader has ended; then once more, after the last line it recorded. os.fsync releases the GIL, so the reader
         and the pipeline run on while the disk works."""
-        while not self._stop.wait(self._sync_poll_s):
+        while not self._stop.wait(self._opt.sync_poll_s):
             self._sync_recorder()
         self._thread.join(5.0)  # the reader records the fragment it held as it stops
         self._sync_recorder()
