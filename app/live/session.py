@@ -25,6 +25,8 @@ from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING, Any, Callable, Mapping, Optional, Protocol, Sequence, Union
 
+from numpy.typing import NDArray
+
 from app.live.pipeline import (
     Corrector,
     EstimatorFactory,
@@ -75,12 +77,19 @@ def tag_names(site: Site, n: int) -> list[str]:
     return [f"T{i + 1}" for i in range(n)]
 
 
+class EstimateWriter(Protocol):
+    """What takes estimates one at a time: the trajectory CSV (:class:`~calib.io.trajectory.TrajectoryWriter`),
+    the MCAP file. t_s: host clock, s; p_site (3,) m; cov_site (3,) m^2 diagonal or None."""
+
+    def write(self, t_s: float, p_site: NDArray, cov_site: NDArray | None = None, tag: str = "") -> None: ...
+
+
 class TrajectorySink:
-    """Appends each OLUC estimate to one trajectory CSV (``tag`` column); a lock serialises the tags' threads.
+    """Appends each OLUC estimate to one trajectory file (``tag`` column); a lock serialises the tags' threads.
     ``smoothed``: write the smoother's estimates (one per epoch, from the updates that carry them) rather than the
     per-range ones."""
 
-    def __init__(self, writer: TrajectoryWriter, *, smoothed: bool) -> None:
+    def __init__(self, writer: EstimateWriter, *, smoothed: bool) -> None:
         self._writer = writer
         self._smoothed = smoothed
         self._lock = threading.Lock()
