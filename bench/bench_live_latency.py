@@ -319,11 +319,11 @@ def run_multi_once(*, seconds: float, n_tags: int, n_anchors: int, rate_hz: floa
             else:
                 k = pending[(u.line.tag, u.line.raw.rstrip(b"\r"))].popleft()
                 matched[id(u.line)] = (k, u.line)
-        if u.estimate is not None:
-            est.append((k, now - t_due[k], u.latency_s))
-            first_of_tag.setdefault(u.tag, k)
-        if u.smoothed is not None:
-            smooth.append((k, now - t_due[k]))
+            if u.estimate is not None:
+                est.append((k, now - t_due[k], u.latency_s))
+                first_of_tag.setdefault(u.tag, k)
+            if u.smoothed is not None:
+                smooth.append((k, now - t_due[k]))
 
     with tempfile.TemporaryDirectory() as tmp:
         recs = {lab: RecordingWriter(Path(tmp) / f"bench.{lab}.uwb.log") for lab in labels}
@@ -388,6 +388,8 @@ def run_multi_once(*, seconds: float, n_tags: int, n_anchors: int, rate_hz: floa
         os.close(slave)
     exact = all(recorded[lab] == [lines[k][3][:-1] for k in range(len(lines)) if port_of_line[k] == lab]
                 for lab in labels)
+    with lock:  # a worker stuck past its stop timeout may still be emitting: take one consistent copy
+        est, smooth = list(est), list(smooth)
     ks = np.array([e[0] for e in est], dtype=np.int64)
     lat_ms = np.array([e[1] for e in est]) * 1e3
     pipe_ms = np.array([e[2] for e in est]) * 1e3

@@ -87,6 +87,12 @@ def parse_counted(line: ReceivedLine, name: str, *, count_banner: Callable[[Rece
     return None
 
 
+def is_batched(estimator: object) -> bool:
+    """Whether ``estimator`` takes one range of each of many tags in one step (``update_many``)."""
+    batched = getattr(estimator, "batched", None)
+    return batched is not None and bool(batched())
+
+
 class Corrector(Protocol):
     """Raw readings in, :class:`~calib.records.correction.Correction` (the type files and fusion use too) out. Inputs: (N,)
     anchor ids, and (N,) arrays of the measured quantities by name (:data:`calib.records.features.MEASURED`; powers in dBm,
@@ -349,6 +355,9 @@ class TagPipeline:
                 smoother is not None or raw_estimator is not None):
             self._worker = SecondaryWorker(tag, self.secondary, budget=secondary_budget, clock=clock)
             self._submit = self._worker.submit
+        # whether the estimators take one range of each of many tags in one step (the banked RLS), for a router
+        self.batched = is_batched(estimator)
+        self.raw_batched = is_batched(raw_estimator)
         self._offsets_m = dict(range_offsets_m or {})
         self._t_last_line_s: float | None = None  # perf clock of the last good line, for staleness
 

@@ -74,12 +74,6 @@ class RoutedSecondary:
         return self.item.t_rx_perf_s
 
 
-def _batched(estimator: object) -> bool:
-    """Whether ``estimator`` takes one range of each of many tags in one step (``update_many``)."""
-    batched = getattr(estimator, "batched", None)
-    return batched is not None and bool(batched())
-
-
 def route(line: ReceivedLine, reading: Reading) -> tuple[str, Reading]:
     """The tag a parsed line belongs to, and the reading with the anchor it was ranged to (see the module)."""
     if line.anchor:
@@ -198,8 +192,10 @@ class TagRouter:
             self._run_round([preps[i] for i in items])
 
     def _run_round(self, preps: list[tuple[TagPipeline, Prepared]]) -> None:
-        estimates = self._together(preps, lambda p: p.estimator, lambda prep: prep.corrected, usable_only=True)
-        raws = self._together(preps, lambda p: p.raw_estimator, lambda prep: prep.raw, usable_only=False)
+        estimates = self._together([j for j, (p, prep) in enumerate(preps) if p.batched and prep.usable], preps,
+                                   lambda p: p.estimator, lambda prep: prep.corrected)
+        raws = self._together([j for j, (p, _) in enumerate(preps) if p.raw_batched], preps,
+                              lambda p: p.raw_estimator, lambda prep: prep.raw)
         for j, (pipeline, prep) in enumerate(preps):
             try:
                 if j in estimates:
@@ -210,13 +206,11 @@ class TagRouter:
             except Exception:  # a bug in an estimator must not end tracking, nor the other tags'
                 self._failed(pipeline.tag, 1)
 
-    def _together(self, preps: list[tuple[TagPipeline, Prepared]], which: Callable[[TagPipeline], object],
-                  measurement: Callable[[Prepared], RangeMeasurement], *, usable_only: bool,
+    def _together(self, together: list[int], preps: list[tuple[TagPipeline, Prepared]],
+                  which: Callable[[TagPipeline], object], measurement: Callable[[Prepared], RangeMeasurement],
                   ) -> dict[int, PositionEstimate | None]:
-        """The estimates of the round's lines whose estimator (``which``) takes many tags in one step (the banked
-        RLS), by the line's place in the round; a failed step is counted and leaves those lines without one."""
-        together = [j for j, (p, prep) in enumerate(preps)
-                    if (prep.usable or not usable_only) and _batched(which(p))]
+        """The estimates of the round's lines ``together`` (their places in the round), whose estimator (``which``)
+        takes many tags in one step (the banked RLS); a failed step is counted and leaves those lines without one."""
         if not together:
             return {}
         ests = [which(preps[j][0]) for j in together]

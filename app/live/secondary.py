@@ -102,7 +102,8 @@ class SecondaryWorker(Generic[P]):
                     self._pending.popleft()
                     self.shed += 1
         self._pending.append(item)
-        self._wake.set()
+        if not self._wake.is_set():  # set stays set until the worker, idle, clears it and takes what is queued
+            self._wake.set()
 
     def start(self) -> None:
         self._thread.start()
