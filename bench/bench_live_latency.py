@@ -207,6 +207,8 @@ def run_once(*, seconds: float, n_anchors: int, rate_hz: float, model: str, smoo
         if not reader.wait_connected(timeout_s=10.0):
             raise RuntimeError(f"reader did not open {port}")
         names = {f"serial-{TAG}", f"record-sync-{TAG}", f"pipeline-{TAG}"}
+        parts_of = {"readers": {f"serial-{TAG}", f"record-sync-{TAG}"}, "pipeline": {f"pipeline-{TAG}"},
+                    "secondary": {f"smoother-{TAG}"}}
         stop = threading.Event()
 
         def tag_writer() -> None:
@@ -221,6 +223,7 @@ def run_once(*, seconds: float, n_anchors: int, rate_hz: float, model: str, smoo
 
         writer = threading.Thread(target=tag_writer, name="bench-tag")
         cpu0, th0, wall0 = time.process_time(), _thread_cpu_s(names), time.perf_counter()
+        parts0 = {k: _thread_cpu_s(v) for k, v in parts_of.items()}
         writer.start()
         next_render = wall0
         while writer.is_alive():
@@ -232,6 +235,7 @@ def run_once(*, seconds: float, n_anchors: int, rate_hz: float, model: str, smoo
         while (reader.counters().lines < len(lines) or not session.idle()) and time.monotonic() < deadline:
             time.sleep(0.005)
         cpu1, th1, wall1 = time.process_time(), _thread_cpu_s(names), time.perf_counter()
+        parts = {k: _thread_cpu_s(v) - parts0[k] for k, v in parts_of.items()}
         stats = session.close()[0]
         recorded = [e.raw for e in iter_recording(rec.path)]
     os.close(master)
@@ -265,6 +269,10 @@ def run_once(*, seconds: float, n_anchors: int, rate_hz: float, model: str, smoo
         "pipeline_p50_ms": _pct(pipe_ms, 50), "pipeline_p99_ms": _pct(pipe_ms, 99),
         "writer_late_p99_ms": _pct(late_ms, 99), "writer_late_max_ms": float(late_ms.max()),
         "cpu_process_pct": 100.0 * (cpu1 - cpu0) / wall, "cpu_live_threads_pct": 100.0 * (th1 - th0) / wall,
+        "cpu_process_per_line_ms": 1e3 * (cpu1 - cpu0) / len(lines),
+        # the tracker's own threads (the simulated tag's apart): readers, pipeline, secondary estimators
+        "cpu_tracker_pct": 100.0 * sum(parts.values()) / wall,
+        **{f"cpu_{k}_pct": 100.0 * v / wall for k, v in parts.items()},
     }
 
 
@@ -311,11 +319,11 @@ def run_multi_once(*, seconds: float, n_tags: int, n_anchors: int, rate_hz: floa
             else:
                 k = pending[(u.line.tag, u.line.raw.rstrip(b"\r"))].popleft()
                 matched[id(u.line)] = (k, u.line)
-        if u.estimate is not None:
-            est.append((k, now - t_due[k], u.latency_s))
-            first_of_tag.setdefault(u.tag, k)
-        if u.smoothed is not None:
-            smooth.append((k, now - t_due[k]))
+            if u.estimate is not None:
+                est.append((k, now - t_due[k], u.latency_s))
+                first_of_tag.setdefault(u.tag, k)
+            if u.smoothed is not None:
+                smooth.append((k, now - t_due[k]))
 
     with tempfile.TemporaryDirectory() as tmp:
         recs = {lab: RecordingWriter(Path(tmp) / f"bench.{lab}.uwb.log") for lab in labels}
@@ -329,7 +337,6 @@ def run_multi_once(*, seconds: float, n_tags: int, n_anchors: int, rate_hz: floa
         specs = [PortSpec(lab, lab.removeprefix("anchor-") if anchor_ports else "") for lab in labels]
         session = build_routed_session(specs, site=site, corrector=load_corrector(model),
                                        estimator_factory=banked_estimator_factory(site),
-                                       raw_estimator_factory=estimator_factory(site),
                                        smoother_factory=smoother_factory(site) if smoother else None,
                                        secondary_budget=SecondaryBudget(), make_source=make_source,
                                        out=Path(tmp) / "bench.csv", sinks=[measure],
@@ -362,6 +369,7 @@ def run_multi_once(*, seconds: float, n_tags: int, n_anchors: int, rate_hz: floa
         names = {th for lab in labels for th in (f"serial-{lab}", f"record-sync-{lab}")} | {"tag-router",
                                                                                           "smoother-tags"}
         cpu0, th0, wall0 = time.process_time(), _thread_cpu_s(names), time.perf_counter()
+        parts0 = {k: _thread_cpu_s(v) for k, v in _parts(labels).items()}
         for th in threads:
             th.start()
         for th in threads:
@@ -371,6 +379,7 @@ def run_multi_once(*, seconds: float, n_tags: int, n_anchors: int, rate_hz: floa
                 time.monotonic() < deadline:
             time.sleep(0.005)
         cpu1, th1, wall1 = time.process_time(), _thread_cpu_s(names), time.perf_counter()
+        parts = {k: _thread_cpu_s(v) - parts0[k] for k, v in _parts(labels).items()}
         final = session.close()
         totals = session.totals()
         recorded = {lab: [e.raw for e in iter_recording(rec.path)] for lab, rec in recs.items()}
@@ -379,6 +388,8 @@ def run_multi_once(*, seconds: float, n_tags: int, n_anchors: int, rate_hz: floa
         os.close(slave)
     exact = all(recorded[lab] == [lines[k][3][:-1] for k in range(len(lines)) if port_of_line[k] == lab]
                 for lab in labels)
+    with lock:  # a worker stuck past its stop timeout may still be emitting: take one consistent copy
+        est, smooth = list(est), list(smooth)
     ks = np.array([e[0] for e in est], dtype=np.int64)
     lat_ms = np.array([e[1] for e in est]) * 1e3
     pipe_ms = np.array([e[2] for e in est]) * 1e3
@@ -399,7 +410,16 @@ def run_multi_once(*, seconds: float, n_tags: int, n_anchors: int, rate_hz: floa
         **_figures("all", lat_ms), **_figures("warm", lat_ms[steady]), **_figures("smoothed_all", sm_ms),
         "pipeline_p50_ms": _pct(pipe_ms, 50), "pipeline_p99_ms": _pct(pipe_ms, 99),
         "cpu_process_pct": 100.0 * (cpu1 - cpu0) / wall, "cpu_live_threads_pct": 100.0 * (th1 - th0) / wall,
+        # CPU per line: what the host's load inflates least (the wall-clock figures count the waits for a core)
+        "cpu_process_per_line_ms": 1e3 * (cpu1 - cpu0) / len(lines),
+        **{f"cpu_{k}_per_line_ms": 1e3 * v / len(lines) for k, v in parts.items()},
     }
+
+
+def _parts(labels: list[str]) -> dict[str, set[str]]:
+    """The live threads by their part of the work: the readers (recording included), the router, the smoother."""
+    return {"readers": {th for lab in labels for th in (f"serial-{lab}", f"record-sync-{lab}")},
+            "router": {"tag-router"}, "secondary": {"smoother-tags"}}
 
 
 def _nan_to_null(v: object) -> object:
@@ -492,7 +512,9 @@ def main(argv: list[str] | None = None) -> int:
               f"{med['writer_late_p99_ms']:.3f} ms){sm}; receipt -> RLS estimate p50 "
               f"{med['pipeline_p50_ms']:.3f} ms, p99 {med['pipeline_p99_ms']:.3f} ms; CPU "
               f"{med['cpu_process_pct']:.1f} % of a core (reader + sync + pipeline threads "
-              f"{med['cpu_live_threads_pct']:.1f} %); host load {load_before:.1f} -> {load_after:.1f} on "
+              f"{med['cpu_live_threads_pct']:.1f} %), {1e3 * med['cpu_process_per_line_ms']:.0f} us CPU a line; the "
+              f"tracker's threads {med['cpu_tracker_pct']:.1f} % (readers {med['cpu_readers_pct']:.1f}, pipeline "
+              f"{med['cpu_pipeline_pct']:.1f}, secondary {med['cpu_secondary_pct']:.1f}); host load {load_before:.1f} -> {load_after:.1f} on "
               f"{os.cpu_count()} CPUs")
         print(f"{args.rate_hz * args.anchors:g} lines/s: estimate latency from the write p50 "
               f"{med['written_all_p50_ms']:.3f} ms, p99 {med['written_all_p99_ms']:.3f} ms (target <= "
@@ -527,7 +549,9 @@ def _main_multi(args: argparse.Namespace) -> int:
           f"{med['all_p99_ms']:.2f} ms (after warm-up p99 {med['warm_p99_ms']:.2f}); receipt -> estimate p99 "
           f"{med['pipeline_p99_ms']:.2f} ms; smoothed p50 {med['smoothed_all_p50_ms']:.2f} p99 "
           f"{med['smoothed_all_p99_ms']:.2f} ms; CPU {med['cpu_process_pct']:.0f} % of a core (live threads "
-          f"{med['cpu_live_threads_pct']:.0f} %); tags tracked {[r['tags_tracked'] for r in runs]}; smoothed "
+          f"{med['cpu_live_threads_pct']:.0f} %); CPU a line {1e3 * med['cpu_process_per_line_ms']:.0f} us (readers "
+          f"{1e3 * med['cpu_readers_per_line_ms']:.0f}, router {1e3 * med['cpu_router_per_line_ms']:.0f}, secondary "
+          f"{1e3 * med['cpu_secondary_per_line_ms']:.0f}); tags tracked {[r['tags_tracked'] for r in runs]}; smoothed "
           f"{[r['smoothed'] for r in runs]}, shed {[r['shed'] for r in runs]}; recording byte for byte: "
           f"{'yes' if result['all_recorded_exact'] else 'NO'}; dropped {result['drops']}, unaccounted "
           f"{result['unaccounted']}; host load {load_before:.1f} -> {load_after:.1f} on {os.cpu_count()} CPUs")

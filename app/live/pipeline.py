@@ -46,6 +46,15 @@ log = logging.getLogger(__name__)
 
 
 
+def stop_worker(stopping: threading.Event, thread: threading.Thread, q: queue.Queue, timeout_s: float) -> int:
+    """Tell a worker to stop (it processes what is queued first), wait for it up to ``timeout_s``, and empty its
+    queue of what it left: how many lines that was (unprocessed)."""
+    stopping.set()
+    if thread.is_alive():
+        thread.join(timeout_s)
+    return drain(q)
+
+
 def drain(q: queue.Queue) -> int:
     """Empty ``q`` without processing it (a stopped worker's leftovers); how many items it held."""
     n = 0
@@ -56,6 +65,33 @@ def drain(q: queue.Queue) -> int:
             return n
         q.task_done()
         n += 1
+
+def parse_counted(line: ReceivedLine, name: str, *, count_banner: Callable[[ReceivedLine], None],
+                  count_bad: Callable[[ReceivedLine, str], int], throttle: Throttle,
+                  sinks: Sequence[BadLineSink]) -> Reading | None:
+    """The line's reading, or None for a banner (``count_banner``, logged) or a bad line (``count_bad`` by reason,
+    which returns the bad lines so far; a warning at most once per ``throttle``; every sink told). ``name``: the
+    tag or port, for the log."""
+    try:
+        return parse_line(line.raw)
+    except Banner as exc:
+        count_banner(line)
+        log.info("%s: device banner %s", name, exc.text[:60])
+    except BadLine as exc:
+        n_bad = count_bad(line, exc.reason)
+        if (n := throttle.tick()) is not None:
+            log.warning("%s: bad line (%s) %r; %d bad lines so far%s", name, exc, line.raw[:60], n_bad,
+                        f", {n} not shown" if n else "")
+        for sink in sinks:
+            sink(line, exc)
+    return None
+
+
+def is_batched(estimator: object) -> bool:
+    """Whether ``estimator`` takes one range of each of many tags in one step (``update_many``)."""
+    batched = getattr(estimator, "batched", None)
+    return batched is not None and bool(batched())
+
 
 class Corrector(Protocol):
     """Raw readings in, :class:`~calib.records.correction.Correction` (the type files and fusion use too) out. Inputs: (N,)
@@ -230,16 +266,16 @@ class _Secondary:
 
     m: RangeMeasurement | None
     prior: PositionEstimate | None
-    raw: RangeMeasurement
+    raw: RangeMeasurement | None  # None where the line's raw-range estimate was made already (a router's round)
     update: TagUpdate
 
     @property
     def anchor(self) -> str:
-        return self.raw.anchor
+        return self.update.reading.anchor
 
     @property
     def t_host_s(self) -> float:
-        return self.raw.t_host_s
+        return self.update.line.t_host_s
 
     @property
     def t_rx_perf_s(self) -> float:
@@ -249,12 +285,13 @@ class _Secondary:
 @dataclass(frozen=True, slots=True)
 class Prepared:
     """A line between :meth:`TagPipeline.prepare` and :meth:`TagPipeline.finish`: its corrected range (the site's
-    offset subtracted) and whether the estimators can take it."""
+    offset subtracted), whether the estimators can take it, and its raw range for the raw-range estimator."""
 
     line: ReceivedLine
     reading: Reading
     corrected: RangeMeasurement
     usable: bool
+    raw: RangeMeasurement
 
 
 class TagPipeline:
@@ -318,6 +355,9 @@ class TagPipeline:
                 smoother is not None or raw_estimator is not None):
             self._worker = SecondaryWorker(tag, self.secondary, budget=secondary_budget, clock=clock)
             self._submit = self._worker.submit
+        # whether the estimators take one range of each of many tags in one step (the banked RLS), for a router
+        self.batched = is_batched(estimator)
+        self.raw_batched = is_batched(raw_estimator)
         self._offsets_m = dict(range_offsets_m or {})
         self._t_last_line_s: float | None = None  # perf clock of the last good line, for staleness
 
@@ -339,23 +379,17 @@ class TagPipeline:
                                       float(c.sigma_m[0]))
 
     def _parse(self, line: ReceivedLine) -> Reading | None:
-        try:
-            return parse_line(line.raw)
-        except Banner as exc:
-            with self._lock:
-                self._counts.banners += 1
-            log.info("%s: device banner %s", self.tag, exc.text[:60])
-            return None
-        except BadLine as exc:
-            with self._lock:
-                self._counts.bad[exc.reason] += 1
-                n_bad = sum(self._counts.bad.values())
-            if (n := self._bad_log.tick()) is not None:
-                log.warning("%s: bad line (%s) %r; %d bad lines so far%s", self.tag, exc, line.raw[:60], n_bad,
-                            f", {n} not shown" if n else "")
-            for bad_sink in self._bad_line_sinks:
-                bad_sink(line, exc)
-            return None
+        return parse_counted(line, self.tag, count_banner=self._count_banner, count_bad=self._count_bad,
+                             throttle=self._bad_log, sinks=self._bad_line_sinks)
+
+    def _count_banner(self, line: ReceivedLine) -> None:
+        with self._lock:
+            self._counts.banners += 1
+
+    def _count_bad(self, line: ReceivedLine, reason: str) -> int:
+        with self._lock:
+            self._counts.bad[reason] += 1
+            return sum(self._counts.bad.values())
 
     def anchor_position(self, reading: Reading) -> NDArray[np.float64] | None:
         """Counts a good line; its anchor's position (3,), m, site frame, or None (counted, warned once) for an
@@ -393,21 +427,30 @@ class TagPipeline:
         range_m -= self._offsets_m.get(reading.anchor, 0.0)
         usable = math.isfinite(range_m) and math.isfinite(sigma_m) and sigma_m > 0.0 and math.isfinite(p_los)
         corrected = RangeMeasurement(line.t_host_s, reading.anchor, p_anchor, range_m, sigma_m, p_los)
-        return Prepared(line, reading, corrected, usable)
+        raw = RangeMeasurement(line.t_host_s, reading.anchor, p_anchor, reading.range_m, self._raw_sigma_m, 1.0)
+        return Prepared(line, reading, corrected, usable, raw)
 
-    def finish(self, prep: Prepared, estimate: PositionEstimate | None) -> TagUpdate:
-        """The rest of a line's work once its estimate is made: the raw-range estimate, the counts, the outputs,
-        then the secondary estimators."""
+    @property
+    def raw_estimator(self) -> Estimator | None:
+        """The estimator on raw ranges, if any."""
+        return self._raw_estimator
+
+    def finish(self, prep: Prepared, estimate: PositionEstimate | None, *,
+               raw_estimate: PositionEstimate | None = None, raw_done: bool = False) -> TagUpdate:
+        """The rest of a line's work once its estimate is made: the raw-range estimate (unless ``raw_done``: the
+        caller made it, ``raw_estimate``, for many tags at once), the counts, the outputs, then the secondary
+        estimators."""
         line, reading, corrected, usable = prep.line, prep.reading, prep.corrected, prep.usable
-        p_anchor, p_los, range_m, sigma_m = corrected.p_anchor_site, corrected.p_los, corrected.range_m, corrected.sigma_m
+        p_los, range_m, sigma_m = corrected.p_los, corrected.range_m, corrected.sigma_m
         if not usable and not self._uncorrectable_warned:
             self._uncorrectable_warned = True
             log.warning("%s: model %s cannot correct a %s line (a feature it needs is missing, e.g. FP power); "
                         "such ranges feed only the raw estimate", self.tag, self._corrector.name, reading.kind)
-        raw = RangeMeasurement(line.t_host_s, reading.anchor, p_anchor, reading.range_m, self._raw_sigma_m, 1.0)
-        raw_estimate = None
-        if self._raw_estimator is not None and self._submit is None:
-            raw_estimate = self._raw_estimator.update(raw)
+        raw_estimator = self._raw_estimator
+        raw = None if raw_done or raw_estimator is None else prep.raw
+        if raw is not None and raw_estimator is not None and self._submit is None:
+            raw_estimate = raw_estimator.update(raw)
+            raw = None
         t_done_s = self._clock()
         latency_s = t_done_s - line.t_rx_perf_s
         nlos = (p_los < 0.5) if math.isfinite(p_los) else None
@@ -427,15 +470,20 @@ class TagPipeline:
             self._trim(t_done_s)
         update = TagUpdate(self.tag, line, reading, p_los, range_m, sigma_m, estimate, raw_estimate, latency_s)
         self._emit(update)
+        smooth = usable and self._smoother is not None
         if self._submit is not None:
-            self._submit(_Secondary(corrected if usable else None, estimate, raw, update))
-        elif usable and self._smoother is not None:
-            self._run_secondary(_Secondary(corrected, estimate, raw, update), raw_estimator=None)
+            if smooth or raw is not None:
+                self._submit(_Secondary(corrected if usable else None, estimate, raw, update))
+        elif smooth:
+            self._run_secondary(_Secondary(corrected, estimate, None, update))
         return update
 
-    def _run_secondary(self, item: _Secondary, *, raw_estimator: Estimator | None) -> None:
-        """The raw-range estimate (where ``raw_estimator``) and the smoother's; one update with what they gave."""
-        raw_estimate = None if raw_estimator is None else raw_estimator.update(item.raw)
+    def _run_secondary(self, item: _Secondary) -> None:
+        """The raw-range estimate (where the item still needs one) and the smoother's; one update with what they
+        gave."""
+        raw_estimate = None
+        if item.raw is not None and self._raw_estimator is not None:
+            raw_estimate = self._raw_estimator.update(item.raw)
         smoothed = None
         if item.m is not None and self._smoother is not None:
             smoothed = self._smoother.update(item.m, item.prior)
@@ -449,7 +497,7 @@ class TagPipeline:
     def secondary(self, item: _Secondary) -> None:
         """The secondary thread's step: a failure is counted and logged, and the thread goes on."""
         try:
-            self._run_secondary(item, raw_estimator=self._raw_estimator)
+            self._run_secondary(item)
         except Exception:
             with self._lock:
                 self._counts.errors += 1
@@ -480,10 +528,7 @@ class TagPipeline:
     def stop(self, *, timeout_s: float = 10.0) -> None:
         """Process what is queued, then end the worker (and the smoother's, after it). Stop the line source first,
         or this never drains. Lines a stuck worker leaves queued past ``timeout_s`` are counted as unprocessed."""
-        self._stopping.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout_s)
-        n_left = drain(self.lines)
+        n_left = stop_worker(self._stopping, self._thread, self.lines, timeout_s)
         if n_left:
             with self._lock:
                 self._counts.unprocessed += n_left

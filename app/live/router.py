@@ -28,14 +28,25 @@ import queue
 import threading
 from collections import Counter
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
+from app.live._loop import serve
 from app.live._throttle import Throttle
-from app.live.pipeline import Corrector, PositionEstimate, Prepared, TagPipeline, _Secondary, drain
+from app.live.pipeline import (
+    BadLineSink,
+    Corrector,
+    PositionEstimate,
+    Prepared,
+    RangeMeasurement,
+    TagPipeline,
+    _Secondary,
+    parse_counted,
+    stop_worker,
+)
 from app.live.serial_reader import ReceivedLine
-from calib.io.protocol import BadLine, Banner, Reading, parse_line
+from calib.io.protocol import Reading
 
 log = logging.getLogger(__name__)
 
@@ -77,13 +88,14 @@ class TagRouter:
     ``make_pipeline`` makes a tag's pipeline on its first good line."""
 
     def __init__(self, lines: "queue.Queue[ReceivedLine]", *, corrector: Corrector, make_pipeline: PipelineFactory,
-                 max_batch: int = 512) -> None:
+                 max_batch: int = 512, bad_line_sinks: Sequence[BadLineSink] = ()) -> None:
         if max_batch < 1:
             raise ValueError(f"max_batch must be >= 1, got {max_batch}")
         self.lines = lines
         self._corrector = corrector
         self._make = make_pipeline
         self._max_batch = max_batch
+        self._bad_line_sinks = tuple(bad_line_sinks)  # told every line the parser refused (the viewer's anchors)
         self._lock = threading.Lock()
         self._pipelines: dict[str, TagPipeline] = {}
         self._routed: Counter[str] = Counter()  # good lines per tag
@@ -129,20 +141,17 @@ class TagRouter:
     # -- processing ------------------------------------------------------------------------------------------------
 
     def _parse(self, line: ReceivedLine) -> Reading | None:
-        try:
-            return parse_line(line.raw)
-        except Banner as exc:
-            with self._lock:
-                self.banners[line.tag] += 1
-            log.info("%s: device banner %s", line.tag, exc.text[:60])
-        except BadLine as exc:
-            with self._lock:
-                self.bad.setdefault(line.tag, Counter())[exc.reason] += 1
-                n_bad = sum(sum(c.values()) for c in self.bad.values())
-            if (n := self._bad_log.tick()) is not None:
-                log.warning("%s: bad line (%s) %r; %d bad lines so far%s", line.tag, exc, line.raw[:60], n_bad,
-                            f", {n} not shown" if n else "")
-        return None
+        return parse_counted(line, line.tag, count_banner=self._count_banner, count_bad=self._count_bad,
+                             throttle=self._bad_log, sinks=self._bad_line_sinks)
+
+    def _count_banner(self, line: ReceivedLine) -> None:
+        with self._lock:
+            self.banners[line.tag] += 1
+
+    def _count_bad(self, line: ReceivedLine, reason: str) -> int:
+        with self._lock:
+            self.bad.setdefault(line.tag, Counter())[reason] += 1
+            return sum(sum(c.values()) for c in self.bad.values())
 
     def process_batch(self, batch: list[ReceivedLine]) -> None:
         """Parse and route every line, correct the good ones in one call, then run each tag's estimators in the
@@ -183,26 +192,35 @@ class TagRouter:
             self._run_round([preps[i] for i in items])
 
     def _run_round(self, preps: list[tuple[TagPipeline, Prepared]]) -> None:
-        estimates: dict[int, PositionEstimate | None] = {}
-        together = [j for j, (p, prep) in enumerate(preps) if prep.usable and getattr(p.estimator, "batched",
-                                                                                       lambda: False)()]
-        if together:
-            ests = [preps[j][0].estimator for j in together]
-            try:
-                made = type(ests[0]).update_many(ests, [preps[j][1].corrected for j in together])  # type: ignore
-                estimates.update(zip(together, made))
-            except Exception:  # counted; the round's lines still reach the outputs, without an estimate
-                self._failed(preps[together[0]][0].tag, len(together))
-                estimates.update((j, None) for j in together)
+        estimates = self._together([j for j, (p, prep) in enumerate(preps) if p.batched and prep.usable], preps,
+                                   lambda p: p.estimator, lambda prep: prep.corrected)
+        raws = self._together([j for j, (p, _) in enumerate(preps) if p.raw_batched], preps,
+                              lambda p: p.raw_estimator, lambda prep: prep.raw)
         for j, (pipeline, prep) in enumerate(preps):
             try:
                 if j in estimates:
                     est = estimates[j]
                 else:
                     est = pipeline.estimator.update(prep.corrected) if prep.usable else None
-                pipeline.finish(prep, est)
+                pipeline.finish(prep, est, raw_estimate=raws.get(j), raw_done=j in raws)
             except Exception:  # a bug in an estimator must not end tracking, nor the other tags'
                 self._failed(pipeline.tag, 1)
+
+    def _together(self, together: list[int], preps: list[tuple[TagPipeline, Prepared]],
+                  which: Callable[[TagPipeline], object], measurement: Callable[[Prepared], RangeMeasurement],
+                  ) -> dict[int, PositionEstimate | None]:
+        """The estimates of the round's lines ``together`` (their places in the round), whose estimator (``which``)
+        takes many tags in one step (the banked RLS); a failed step is counted and leaves those lines without one."""
+        if not together:
+            return {}
+        ests = [which(preps[j][0]) for j in together]
+        update_many = getattr(type(ests[0]), "update_many")  # a static method over the estimators of one kind
+        try:
+            made = update_many(ests, [measurement(preps[j][1]) for j in together])
+        except Exception:  # counted; the round's lines still reach the outputs, without this estimate
+            self._failed(preps[together[0]][0].tag, len(together))
+            return dict.fromkeys(together)
+        return dict(zip(together, made))
 
     def _failed(self, tag: str, n: int) -> None:
         with self._lock:
@@ -221,10 +239,7 @@ class TagRouter:
     def stop(self, *, timeout_s: float = 10.0) -> None:
         """Process what is queued, then end; lines left queued past ``timeout_s`` are counted as unprocessed. Stop
         the sources first."""
-        self._stopping.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout_s)
-        n_left = drain(self.lines)
+        n_left = stop_worker(self._stopping, self._thread, self.lines, timeout_s)
         if n_left:
             with self._lock:
                 self.unprocessed += n_left
@@ -243,19 +258,16 @@ class TagRouter:
         return batch
 
     def _run(self) -> None:
-        while True:
-            batch = self._take()
-            if not batch:
-                if self._stopping.is_set():
-                    return
-                continue
-            try:
-                self.process_batch(batch)
-            except Exception:
-                with self._lock:
-                    self.errors += 1
-                if self._error_log.tick() is not None:
-                    log.exception("processing a batch of %d lines failed", len(batch))
-            finally:
-                for _ in batch:
-                    self.lines.task_done()
+        serve(self._take, self._work, self._stopping)  # _take waits for a line itself
+
+    def _work(self, batch: list[ReceivedLine]) -> None:
+        try:
+            self.process_batch(batch)
+        except Exception:
+            with self._lock:
+                self.errors += 1
+            if self._error_log.tick() is not None:
+                log.exception("processing a batch of %d lines failed", len(batch))
+        finally:
+            for _ in batch:
+                self.lines.task_done()

@@ -22,7 +22,10 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, Mapping, Protocol, Sequence
+from types import FrameType
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Optional, Protocol, Sequence, Union
+
+from numpy.typing import NDArray
 
 from app.live.pipeline import (
     Corrector,
@@ -74,12 +77,19 @@ def tag_names(site: Site, n: int) -> list[str]:
     return [f"T{i + 1}" for i in range(n)]
 
 
+class EstimateWriter(Protocol):
+    """What takes estimates one at a time: the trajectory CSV (:class:`~calib.io.trajectory.TrajectoryWriter`),
+    the MCAP file. t_s: host clock, s; p_site (3,) m; cov_site (3,) m^2 diagonal or None."""
+
+    def write(self, t_s: float, p_site: NDArray, cov_site: NDArray | None = None, tag: str = "") -> None: ...
+
+
 class TrajectorySink:
-    """Appends each OLUC estimate to one trajectory CSV (``tag`` column); a lock serialises the tags' threads.
+    """Appends each OLUC estimate to one trajectory file (``tag`` column); a lock serialises the tags' threads.
     ``smoothed``: write the smoother's estimates (one per epoch, from the updates that carry them) rather than the
     per-range ones."""
 
-    def __init__(self, writer: TrajectoryWriter, *, smoothed: bool) -> None:
+    def __init__(self, writer: EstimateWriter, *, smoothed: bool) -> None:
         self._writer = writer
         self._smoothed = smoothed
         self._lock = threading.Lock()
@@ -391,16 +401,20 @@ def build_routed_session(
             raw_sigma_m=raw_sigma_m, stale_after_s=stale_after_s)
         return pipeline
 
-    router = TagRouter(q, corrector=corrector, make_pipeline=make_pipeline)
+    router = TagRouter(q, corrector=corrector, make_pipeline=make_pipeline,
+                       bad_line_sinks=() if collector is None else (collector.bad_line,))
     return LiveSession(sources=sources, viewer=viewer, closers=all_closers, statuses=all_statuses, router=router,
                        secondary=worker, port_sources=own, collector=collector, progress=progress)
+
+
+SignalHandler = Union[Callable[[int, Optional[FrameType]], Any], int, signal.Handlers, None]  # signal.signal's
 
 
 def run_until(session: LiveSession, *, finished: Callable[[], bool] | None = None,
               refresh_s: float = 0.1) -> bool:
     """On the main thread: refresh the viewer until ``finished()`` or Ctrl-C / SIGTERM. True when interrupted."""
     terminated = threading.Event()
-    previous: dict[int, object] = {}
+    previous: dict[signal.Signals, SignalHandler] = {}
     if threading.current_thread() is threading.main_thread():
         # A flag rather than KeyboardInterrupt: the interrupt must not land inside a viser call or a file write.
         # The old handlers come back before shutdown, so a second Ctrl-C still breaks a shutdown that hangs.
@@ -417,7 +431,7 @@ def run_until(session: LiveSession, *, finished: Callable[[], bool] | None = Non
         return True
     finally:
         for sig, handler in previous.items():
-            signal.signal(sig, handler)  # type: ignore[arg-type]
+            signal.signal(sig, handler)
 
 
 def format_summary(stats: Sequence[TagStats]) -> str:

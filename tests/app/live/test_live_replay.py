@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 import pytest
-from live_support import LatestRangesLS, make_site, open_raw_pty, synthetic_walk, write_all
+from live_support import LatestRangesLS, make_site, open_raw_pty, stopped, synthetic_walk, write_all
 
 import app.commands.replay as replay_cmd
 import app.commands.track as track_cmd
@@ -28,7 +28,6 @@ def test_estimator(monkeypatch):
     """Both commands on the small test estimator, so these tests pin the live path and not fusion's numbers."""
     factory = lambda site: (lambda tag: LatestRangesLS())  # noqa: E731
     for cmd in (replay_cmd, track_cmd):  # the tags' estimators and their raw-range ones
-        monkeypatch.setattr(cmd, "estimator_factory", factory)
         monkeypatch.setattr(cmd, "banked_estimator_factory", factory)
     # No smoother: --out then holds the per-range estimates, one per good line.
     monkeypatch.setattr(replay_cmd, "smoother_factory", lambda site: None)
@@ -200,7 +199,7 @@ def test_replay_with_the_viewer_stays_up_until_ctrl_c(tmp_path):
         [sys.executable, "-m", "app.cli", "replay", str(tmp_path / "walk.uwb.log"), "--site", str(tmp_path / "site.toml"),
          "--model", "raw", "--speed", "inf", "--viewer-port", "0"],
         cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    try:
+    with stopped(proc):
         err = b""
         deadline = time.monotonic() + 60
         while b"the viewer stays up" not in err:
@@ -211,10 +210,6 @@ def test_replay_with_the_viewer_stays_up_until_ctrl_c(tmp_path):
         assert b"viewer at http://127.0.0.1:" in err
         proc.send_signal(signal.SIGINT)
         out, rest = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
     assert proc.returncode == 0, (err + rest).decode(errors="replace")
     assert out.decode().startswith("T1: 180 lines, 180 good")  # the summary, after the Ctrl-C
 
