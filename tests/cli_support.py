@@ -6,9 +6,8 @@ import os
 import subprocess
 import sys
 import tempfile
-from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable, Iterator, TypeVar
+from typing import Callable, TypeVar
 
 import pytest
 
@@ -36,17 +35,6 @@ def run_bounded(argv: list[str], timeout_s: float = 30.0) -> tuple[int, list[str
         p.communicate()
         pytest.fail(f"oluc {' '.join(argv)} still blocked after {timeout_s} s")
     return p.returncode, err.decode().strip().splitlines()
-
-
-@contextmanager
-def killed_if_left(proc: subprocess.Popen) -> Iterator[subprocess.Popen]:
-    """Kills ``proc`` where it still runs when the block ends (a wait that failed), so no test leaves it behind."""
-    try:
-        yield proc
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
 
 
 def overwrite_bytes(data: bytes, at: int, junk: bytes) -> bytes:

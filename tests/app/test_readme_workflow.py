@@ -13,8 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
-from cli_support import killed_if_left
-from live_support import open_raw_pty, write_all
+from live_support import open_raw_pty, stopped, write_all
 
 REPO = Path(__file__).resolve().parents[2]
 BLOCK = re.compile(r"<!-- workflow: (?P<name>[\w-]+) -->\s*```sh\n(?P<body>.*?)```", re.S)
@@ -51,7 +50,7 @@ def _track(argv: list[str], walk_log: Path, env: dict[str, str]) -> None:
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", *argv, "--record", str(out) + ".uwb.log"],
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
-        with killed_if_left(proc):
+        with stopped(proc):
             time.sleep(3.0)  # the tracker opens the port and loads the model
             entries = [ln.split(b" ", 1) for ln in walk_log.read_bytes().splitlines() if b" " in ln]
             raw = [e[1] for e in entries]

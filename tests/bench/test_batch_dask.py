@@ -14,7 +14,7 @@ from typing import Iterator
 
 import pytest
 from batch_support import assert_figures_equal, command_figures, make_walks
-from cli_support import killed_if_left
+from live_support import stopped
 
 pytestmark = pytest.mark.slow
 
@@ -182,7 +182,7 @@ def test_interrupted_batch_resumes_where_it_stopped(local_batch: tuple[dict, Pat
     cmd = [sys.executable, "-m", "app.cli", "batch", *map(str, walks), "--out", str(out), "--model", str(model),
            "--workers", "1"]
     batch = subprocess.Popen(cmd, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    with killed_if_left(batch):
+    with stopped(batch):
         deadline = time.monotonic() + 120
         while len(list(out.glob("*/*.json"))) < 3:
             assert batch.poll() is None and time.monotonic() < deadline, "the batch did not get going"
