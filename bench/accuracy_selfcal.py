@@ -189,6 +189,7 @@ def run_hanyang(data: Path, work: Path) -> dict:
             if name == "with":
                 tag = next(iter(info["tags"].values()))["self_calibration"]
                 fig["offsets_m"] = tag["offsets_m"]
+                fig["offsets_sigma_m"] = tag["offsets_sigma_m"]
                 fig["unresolved_offsets"] = tag["unresolved_offsets"]
         fig["with_le_without"] = bool(fig["with_rmse_2d_m"] <= fig["without_rmse_2d_m"])
         runs[run.name] = fig

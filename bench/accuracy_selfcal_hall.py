@@ -119,8 +119,38 @@ def _oracle_walk(run: Path, out: Path, *, rows: str, exact: bool) -> Path:
     return out
 
 
+def information_bound_at_truth(run: Path, walk: Path, model: Path | None, work: Path) -> dict:
+    """What this walk could resolve at best (:func:`fusion.selfcal_bound.information_bound`): the graph ``calib
+    site --refine-anchors`` builds from ``walk`` (with ``model``'s corrections), linearised at the true layout,
+    track and LoS biases, the prior sigmas as in the bench (0.5 m anchors, the default offsets')."""
+    from app.commands.calib_site import _walks
+    from calib.io.trajectory import read_trajectory
+    from fusion.localize import DEFAULT_SIGMA_M, site_anchors
+    from fusion.selfcal import Walk, prior_from_site
+    from fusion.selfcal_bound import information_bound
+    from fusion.types import TrackEstimate
+
+    site_path = work / "true-layout.site.toml"
+    site = read_site(run / "site.toml")
+    write_site(dataclasses.replace(site, anchors_sigma_m={a: PRIOR_SIGMA_M for a in site.anchor_ids()}), site_path)
+    site = read_site(site_path)
+    anchors = site_anchors(site)
+    ns = argparse.Namespace(model=model, default_sigma_m=DEFAULT_SIGMA_M, start_near=None, walks=[walk], dim="auto",
+                            site=site_path)
+    truth = read_trajectory(run / "truth.csv")
+    walks = [Walk(w.meas, w.config, w.fix, TrackEstimate(truth.t_s, truth.p_site)) for w in _walks(ns, site, anchors)]
+    bias = los_bias_per_anchor(run / "labels.uwb.csv")
+    b = information_bound(walks, anchors, prior_from_site(site, anchors, refine_anchors=True),
+                          np.array([bias[a] for a in anchors.ids]))
+    return {"rms_3d_m": b.rms_3d_m, "rms_horizontal_m": b.rms_horizontal_m,
+            "height_sigma_m": dict(zip(anchors.ids, np.round(b.height_sigma_m, 4).tolist())),
+            "offset_sigma_m": dict(zip(anchors.ids, np.round(b.offset_sigma_m, 4).tolist())),
+            "common_offset_sigma_m": b.common_offset_sigma_m}
+
+
 def run_bench(work: Path, *, seed: int = 0, minutes: float = 5.0, model: Path | None = None,
-              los_oracle: bool = False, nlos_bias_walk: float | None = None, exact: str | None = None) -> dict:
+              los_oracle: bool = False, nlos_bias_walk: float | None = None, exact: str | None = None,
+              bound: bool = False) -> dict:
     run = work / "hall-8"
     run_captured(["simulate", "hall-8", "--out", run, "--seed", seed, "--minutes", minutes])
     site = work / "perturbed.site.toml"
@@ -159,6 +189,8 @@ def run_bench(work: Path, *, seed: int = 0, minutes: float = 5.0, model: Path | 
            "unresolved_offsets": cal["unresolved_offsets"], "unresolved_anchors": cal["unresolved_anchors"],
            "unresolved_anchor_heights": cal["unresolved_anchor_heights"],
            "los_bias_slope_m_per_m": los_bias_slope_m_per_m(run / "labels.uwb.csv")}
+    if bound:
+        res["bound"] = information_bound_at_truth(run, walk, None if walk != run else model, work)
     res["meets_target"] = bool(res["refined"]["rms_3d_m"] <= TARGET_ANCHOR_RMS_M
                                and res["max_offset_error_m"] <= TARGET_OFFSET_M)
     return res
@@ -177,6 +209,11 @@ def format_table(res: dict) -> str:
     lines.append("unresolved: offsets " + (",".join(res["unresolved_offsets"]) or "-") + "; anchors "
                  + (",".join(res["unresolved_anchors"]) or "-") + "; heights "
                  + (",".join(res["unresolved_anchor_heights"]) or "-"))
+    if "bound" in res:
+        b = res["bound"]
+        lines.append(f"at best (marginals at the truth): anchors {b['rms_3d_m']:.3f} m RMS (horizontal "
+                     f"{b['rms_horizontal_m']:.3f}), offsets sigma up to {max(b['offset_sigma_m'].values()):.3f} m, "
+                     f"heights sigma up to {max(b['height_sigma_m'].values()):.3f} m")
     lines.append(f"the LoS ranges' error grows {1000 * res['los_bias_slope_m_per_m']:.1f} mm per metre of range")
     return "\n".join(lines)
 
@@ -191,13 +228,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--nlos-bias-walk", type=float, metavar="Q", help="calib site --nlos-bias-walk Q")
     ap.add_argument("--exact-ranges", choices=("los", "all"),
                     help="diagnostic: the true ranges of the LoS-labelled (or of all) exchanges, raw")
+    ap.add_argument("--bound", action="store_true",
+                    help="also the graph's marginals at the truth: the layout and offsets this walk holds at best")
     ap.add_argument("--json", action="store_true", help="one JSON object on stdout")
     args = ap.parse_args(argv)
     with contextlib.ExitStack() as stack:
         work = args.work or Path(stack.enter_context(tempfile.TemporaryDirectory()))
         work.mkdir(parents=True, exist_ok=True)
         res = run_bench(work, seed=args.seed, minutes=args.minutes, model=args.model, los_oracle=args.los_oracle,
-                        nlos_bias_walk=args.nlos_bias_walk, exact=args.exact_ranges)
+                        nlos_bias_walk=args.nlos_bias_walk, exact=args.exact_ranges, bound=args.bound)
     print(json.dumps(res, indent=2) if args.json else format_table(res))
     return 0
 

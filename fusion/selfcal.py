@@ -107,17 +107,23 @@ class SelfCalConfig:
     short walk resolves. min_informing: an offset informed by fewer ranges is unresolved whatever its marginal
     says (through the common offset, an anchor never heard would otherwise borrow the others' precision).
     nlos_walk: a slowly varying bias per link on the ranges the cascade calls NLoS (:mod:`fusion.selfcal_nlos`;
-    None: those ranges enter as they come, with their sigma)."""
+    None: those ranges enter as they come, with their sigma). min_significance: an offset whose estimate lies
+    within this many posterior sigmas of its prior mean is held at the prior (0: never): a walk that cannot tell
+    an offset from its prior cannot then move it, so self-calibration does not cost the walks it cannot help
+    (on the Hanyang walks, offsets of 0.011 +- 0.013 and -0.007 +- 0.008 m cost up to 0.3 mm of 2-D RMSE)."""
 
     los_p_min: float = 0.9
     resolved_ratio: float = 0.7
     offset_spread_m: float | None = 0.03
     min_informing: int = 20
     nlos_walk: LinkBiasWalk | None = None
+    min_significance: float = 1.0
 
     def __post_init__(self) -> None:
         if self.offset_spread_m is not None and not self.offset_spread_m > 0:
             raise InputError(f"offset_spread_m must be positive, got {self.offset_spread_m}")
+        if not self.min_significance >= 0:
+            raise InputError(f"min_significance must be 0 or more, got {self.min_significance}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -347,10 +353,11 @@ class _Solved:
     error: float
 
 
-def _solve(walks: list[_Prepared], anchors: Anchors, prior: SelfCalPrior, free_offset: NDArray[np.bool_],
-           free_anchor: NDArray[np.bool_], cfg: SelfCalConfig, start: gtsam.Values | None) -> _Solved:
-    """One joint solve with the given offsets and anchor axes (free_anchor (A, 3)) free, the others pinned at
-    their priors."""
+def _build(walks: list[_Prepared], anchors: Anchors, prior: SelfCalPrior, free_offset: NDArray[np.bool_],
+           free_anchor: NDArray[np.bool_], cfg: SelfCalConfig,
+           ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, gtsam.Ordering, NDArray[np.int64]]:
+    """The joint graph with the given offsets and anchor axes (free_anchor (A, 3)) free, the others pinned at
+    their priors; its start values, an elimination ordering and the ranges informing each offset."""
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     n_inf = np.zeros(len(anchors), dtype=np.int64)
     sig_a = np.where(free_anchor, prior.anchor_sigma_m[:, None], _PINNED_SIGMA_M)
@@ -365,24 +372,35 @@ def _solve(walks: list[_Prepared], anchors: Anchors, prior: SelfCalPrior, free_o
         n_inf += np.bincount(w.meas.anchor_idx[informs], minlength=len(anchors))
         states += _add_walk(graph, values, w, anchors, informs, cfg, len(states))
         order += chain_order_keys(len(w.epochs), velocity=w.config.motion == "constant_velocity", base=w.base)
-    if start is not None:  # warm start from the previous solve (the same keys, fewer offsets)
-        for key in values.keys():
-            if start.exists(key):
-                values.update(key, start.atVector(key) if gtsam.Symbol(key).chr() in _VECTOR_KEYS
-                              else start.atPoint3(key))
     order += _keys("a", len(anchors)) + [B(j) for j in np.flatnonzero(free_offset).tolist()]
     if values.exists(_COMMON_KEY):
         order.append(_COMMON_KEY)
     # The link states tie each link's epochs together across the walk: COLAMD places them, the chain order cannot.
     ordering = gtsam.Ordering.ColamdNonlinearFactorGraph(graph) if states else gtsam.Ordering(order)
-    result, iterations, err0, err1 = gauss_newton(graph, values, ordering, walks[0].config)
-    log.info("self-calibration: %d factors, %d iterations, error %.1f -> %.1f", graph.size(), iterations, err0, err1)
+    return graph, values, ordering, n_inf
+
+
+def _marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> gtsam.Marginals | None:
     try:
-        marginals = gtsam.Marginals(graph, result)
+        return gtsam.Marginals(graph, values)
     except RuntimeError as exc:  # indeterminant: a variable the graph does not constrain
         log.warning("self-calibration: no marginals (%s)", str(exc).strip().splitlines()[0])
-        marginals = None
-    return _Solved(result, marginals, n_inf, iterations, err1)
+        return None
+
+
+def _solve(walks: list[_Prepared], anchors: Anchors, prior: SelfCalPrior, free_offset: NDArray[np.bool_],
+           free_anchor: NDArray[np.bool_], cfg: SelfCalConfig, start: gtsam.Values | None) -> _Solved:
+    """One joint solve with the given offsets and anchor axes (free_anchor (A, 3)) free, the others pinned at
+    their priors."""
+    graph, values, ordering, n_inf = _build(walks, anchors, prior, free_offset, free_anchor, cfg)
+    if start is not None:  # warm start from the previous solve (the same keys, fewer offsets)
+        for key in values.keys():
+            if start.exists(key):
+                values.update(key, start.atVector(key) if gtsam.Symbol(key).chr() in _VECTOR_KEYS
+                              else start.atPoint3(key))
+    result, iterations, err0, err1 = gauss_newton(graph, values, ordering, walks[0].config)
+    log.info("self-calibration: %d factors, %d iterations, error %.1f -> %.1f", graph.size(), iterations, err0, err1)
+    return _Solved(result, _marginals(graph, result), n_inf, iterations, err1)
 
 
 def _posterior_sigmas(s: _Solved, free_offset: NDArray[np.bool_], free_anchor: NDArray[np.bool_], *, planar: bool
@@ -429,12 +447,40 @@ def _tracks(s: _Solved, walks: list[_Prepared]) -> list[TrackEstimate]:
     return out
 
 
-def _weak(s: _Solved, prior: SelfCalPrior, free_b: NDArray[np.bool_], free_a: NDArray[np.bool_],
-          cfg: SelfCalConfig, *, planar: bool) -> tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.bool_]]:
-    """(A,) offsets, anchors (horizontally) and anchor heights the walks do not resolve."""
+def _correlation_inflation(s: _Solved, walks: list[_Prepared], free_b: NDArray[np.bool_], cfg: SelfCalConfig
+                           ) -> NDArray[np.float64]:
+    """(A,) how much each free offset's marginal variance understates it: an offset is close to the mean of its
+    informing ranges' residuals, and where those are correlated in time (multipath, a slowly changing NLoS
+    share), their mean varies (1 + rho) / (1 - rho) times more than independent ones would (AR(1), rho the
+    lag-1 autocorrelation of the residuals in time order within each walk; 1 where there are too few)."""
+    n = len(free_b)
+    num, den = np.zeros(n), np.zeros(n)
+    p_a = np.array([s.values.atPoint3(A(j)) for j in range(n)], dtype=np.float64).reshape(-1, 3)
+    b = np.array([s.values.atVector(B(j))[0] if free_b[j] else 0.0 for j in range(n)])
+    for w in walks:
+        x = np.array([s.values.atPoint3(k) for k in _keys("x", len(w.epochs), w.base)], dtype=np.float64)
+        m, informs = w.meas, _informs(w.meas, free_b, cfg)
+        res = np.linalg.norm(x[w.epochs.of_meas] - p_a[m.anchor_idx], axis=1) + b[m.anchor_idx] - m.range_m
+        for j in np.flatnonzero(free_b).tolist():
+            r = res[informs & (m.anchor_idx == j)]
+            r = r - r.mean() if len(r) else r
+            num[j] += float(np.sum(r[1:] * r[:-1]))
+            den[j] += float(np.sum(r * r))
+    rho = np.clip(np.divide(num, den, out=np.zeros(n), where=den > 0), 0.0, 0.95)
+    return (1.0 + rho) / (1.0 - rho)
+
+
+def _weak(s: _Solved, walks: list[_Prepared], prior: SelfCalPrior, free_b: NDArray[np.bool_],
+          free_a: NDArray[np.bool_], cfg: SelfCalConfig, *, planar: bool
+          ) -> tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.bool_]]:
+    """(A,) offsets (too uncertain, too few ranges, or not told from the prior mean, their sigma widened for the
+    residuals' correlation), anchors (horizontally) and anchor heights the walks do not resolve."""
     sig_b, sig_a = _posterior_sigmas(s, free_b, free_a, planar=planar)
     limit_a = cfg.resolved_ratio * prior.anchor_sigma_m
-    weak_b = free_b & (~(sig_b < cfg.resolved_ratio * prior.offset_sigma_m) | (s.n_informing < cfg.min_informing))
+    b = np.array([s.values.atVector(B(j))[0] if free_b[j] else 0.0 for j in range(len(free_b))])
+    sig_eff = sig_b * np.sqrt(_correlation_inflation(s, walks, free_b, cfg))
+    weak_b = free_b & (~(sig_b < cfg.resolved_ratio * prior.offset_sigma_m) | (s.n_informing < cfg.min_informing)
+                       | ~(np.abs(b) > cfg.min_significance * sig_eff))
     weak_a = free_a[:, 0] & ~(sig_a[:, 0] < limit_a)
     weak_h = free_a[:, 2] & ~weak_a & ~(sig_a[:, 1] < limit_a)
     return weak_b, weak_a, weak_h
@@ -447,8 +493,9 @@ def self_calibrate(
 
     Solved once with everything free; what the marginals show unresolved is held at its prior and the graph is
     solved again, warm-started: an offset, an anchor (all three axes) or only an anchor's height (a walk at one
-    height hardly sees the height of an anchor it never comes near). The figures reported for the resolved ones
-    come from that second solve."""
+    height hardly sees the height of an anchor it never comes near), and again while a solve leaves another
+    offset within its (correlation-widened) sigma of the prior. The figures reported for the resolved ones come
+    from the last solve."""
     if not walks:
         raise InputError("no walks to calibrate from")
     if len(prior.offset_sigma_m) != len(anchors):
@@ -458,11 +505,15 @@ def self_calibrate(
     n = len(anchors)
     free_b, free_a = np.ones(n, dtype=bool), np.full((n, 3), prior.refine_anchors)
     s = _solve(prepared, anchors, prior, free_b, free_a, config, None)
-    weak_b, weak_a, weak_h = _weak(s, prior, free_b, free_a, config, planar=planar)
-    if np.any(weak_b) or np.any(weak_a) or np.any(weak_h):
+    held_b, held_a, held_h = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+    for _ in range(n + 1):  # what one solve holds can leave another offset within its sigma of the prior: again
+        weak_b, weak_a, weak_h = _weak(s, prepared, prior, free_b, free_a, config, planar=planar)
+        if not (np.any(weak_b) or np.any(weak_a) or np.any(weak_h)):
+            break
         ids = np.array(anchors.ids)
         log.info("self-calibration: held at their priors: offsets %s, anchors %s, heights %s",
                  list(ids[weak_b]), list(ids[weak_a]), list(ids[weak_h]))
+        held_b, held_a, held_h = held_b | weak_b, held_a | weak_a, held_h | weak_h
         free_b, free_a = free_b & ~weak_b, free_a & ~weak_a[:, None]
         free_a[:, 2] &= ~weak_h
         s2 = _solve(prepared, anchors, prior, free_b, free_a, config, s.values)
@@ -475,7 +526,7 @@ def self_calibrate(
         _tracks(s, prepared), tuple(anchors.ids), offset, np.where(free_b, sig_b, prior.offset_sigma_m),
         np.where(free_a, p_a, anchors.p_site), np.where(free_a.any(axis=1), np.fmax(sig_a[:, 0], sig_a[:, 1]),
                                                         prior.anchor_sigma_m),
-        s.n_informing, int(sum(len(w.meas) for w in prepared)), names(weak_b), names(weak_a),
-        s.iterations, prior.site_offset_m, anchors.p_site.copy(), names(weak_h), s.error,
+        s.n_informing, int(sum(len(w.meas) for w in prepared)), names(held_b), names(held_a),
+        s.iterations, prior.site_offset_m, anchors.p_site.copy(), names(held_h), s.error,
         layout_ambiguities(np.where(free_a, p_a, anchors.p_site), planar=planar),
     )

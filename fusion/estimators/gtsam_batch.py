@@ -1,13 +1,23 @@
-"""The batch GTSAM smoother (:func:`fusion.smoother.smooth_batch`), or with a self-calibration prior the joint
-track and anchor-offset estimate (:mod:`fusion.selfcal`), as a registry estimator. Batch only."""
+"""The batch GTSAM smoother (:func:`fusion.smoother.smooth_batch`), with a self-calibration prior on the ranges
+less the anchor offsets (and at the anchor positions) that the joint estimate (:mod:`fusion.selfcal`) finds, as
+a registry estimator. Batch only.
+
+Why the track comes from the plain smoother and not from the joint graph: the two solve the same walk with
+different solvers and factors, so the joint track differs from the uncalibrated one even where the walk resolves
+no offset (0.06 mm on a Hanyang walk); this way self-calibration changes the track only through what it
+estimated, and a walk that resolves nothing gets exactly the uncalibrated track, as ``calib site`` followed by
+``localize`` on its site would give."""
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 from fusion.estimator import EstimatorOptions, StreamingEstimator, Track, no_stream
 from fusion.multilateration import Fix
-from fusion.selfcal import Walk, self_calibrate
+import numpy as np
+
+from fusion.selfcal import SelfCalConfig, Walk, self_calibrate
 from fusion.smoother import smooth_batch
 from fusion.types import Anchors, RangeMeasurements
 
@@ -21,8 +31,13 @@ class GtsamBatchEstimator:
         config = options.smoother_config()
         if options.self_calibration is not None:
             sc = self_calibrate([Walk(meas, config, fix)], anchors, options.self_calibration)
-            return Track.of(self.name, sc.tracks[0], fix=fix,
-                            info={"iterations": sc.iterations, "self_calibration": sc.summary()})
+            los = ~np.isfinite(meas.p_los) | (meas.p_los >= SelfCalConfig().los_p_min)
+            meas = dataclasses.replace(meas, range_m=meas.range_m - np.where(los, sc.offset_m[meas.anchor_idx], 0.0),
+                                       classes=None)
+            anchors = Anchors(anchors.ids, sc.p_anchors_site)
+            sm = smooth_batch(meas, anchors, config=config, fix=fix)
+            return Track.of(self.name, sm.estimate, fix=sm.fix,
+                            info={"iterations": sc.iterations + sm.iterations, "self_calibration": sc.summary()})
         sm = smooth_batch(meas, anchors, config=config, fix=fix)
         return Track.of(self.name, sm.estimate, fix=sm.fix,
                         info={"iterations": sm.iterations, "error_initial": sm.error_initial,
