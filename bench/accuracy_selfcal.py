@@ -19,28 +19,31 @@ trains it, then ``oluc localize R --site R/site.toml --method gtsam --model M [-
 T --truth R/truth.csv --site R/site.toml``: 2-D RMSE with and without self-calibration. Target: with <= without on
 every walk.
 
-Measured (``--work /tmp/selfcal/rcv --hanyang``, two shared cores): RCV range RMSE, m, raw / truth-fitted offset /
-self-calibrated (ratio to truth-fitted): sequence 1 0.319 / 0.147 / 0.150 (1.02, met); 3 0.258 / 0.118 / 0.584
-(4.96, MISSED: in 3-D the solve settles at tag z = -0.9 m with offsets near -0.4 m, truth z = +1.0 m and +0.23 m:
-the anchors leave height and the common offset trading off, and the marginals, at sigma 0.08 m, do not show it);
-4 0.291 / 0.081 / 0.090 (1.12, met); collinear 2 0.224 / 0.064 / 0.082 and 5 0.233 / 0.057 / 0.065 (no target;
-the observability check names the rotation about the anchors' line).
+Measured (``--work /tmp/hall/rcv --sequences 1 3 4 --diagnose-start``, two shared cores, load 6-9): RCV range RMSE,
+m, raw / truth-fitted offset / self-calibrated (ratio to truth-fitted): sequence 1 0.319 / 0.147 / 0.150 (1.02,
+met); 3 0.258 / 0.118 / 0.584 (4.96, MISSED, see below); 4 0.291 / 0.081 / 0.090 (1.12, met); collinear 2 0.224 /
+0.064 / 0.082 and 5 0.233 / 0.057 / 0.065 (no target; the observability check names the rotation about the
+anchors' line).
 
-Why sequence 3 misses (``--diagnose-start``: the same solve started from the truth, which only picks the start):
-from the RLS start the graph error ends at 3875.6 (mean tag z -0.90 m, range RMSE 0.584 m), from the truth at
-3918.3 (z 1.38 m, 0.154 m; truth z 0.95 m): the ranges prefer the wrong minimum. The four anchors lie within
-0.59-1.10 m of height over a 4 x 4 m square and the tag flies 0.1-0.4 m above them, so a range changes with the
-tag's height by a few per cent of what it changes with the common offset; height and offset trade off, the
-mirror below the anchors fits these ranges better, and even the minimum next to the truth gives 1.31 x the
-truth-fitted offset. It is information, not the start: the minimum nearest the truth is neither the ranges'
-best fit nor good enough (sequence 4's truth start also ends lower, 1124.3 against 1149.9, at an RMSE of
-0.088 against 0.090).
-Hanyang 2-D RMSE, m, without / with (``--sequences 1 --hanyang``, the cascade as trained
-on this branch): los_A_case1 0.6255 / 0.6254, los_A_case2 0.4757 / 0.4757 (+0.04 mm), los_B_case3 0.3027 /
-0.3021, nlos_A_case1 0.6528 / 0.6527, nlos_A_case2 0.7798 / 0.7797, nlos_B_case3 0.3590 / 0.3593 (+0.27 mm):
-few ranges reach p(LoS) >= 0.9, so the offsets hardly move (several unresolved, named); the two walks that lose,
-lose less than a millimetre, below what any rule without truth could tell from noise. With the LoS gate at
-0.5 they moved 2-5 cm and four walks got worse (nlos_A_case1 0.646 -> 0.758).
+Why sequence 3 misses (``--diagnose-start``; the truth is used only by these diagnostics):
+- Not for lack of information: the graph linearised at the truth (``offsets_bound``) holds the four offsets to
+  0.010-0.020 m (sequences 1 and 4: 0.019-0.022 m).
+- Not the start alone: from the RLS start the solve ends at graph error 3875.6 (mean tag z -0.90 m, RMSE 0.584 m),
+  from the truth at 3918.3 (z 1.38 m, offsets 0.10-0.16 m, RMSE 0.154 m, 1.31 x; truth z 0.95 m): the ranges
+  prefer the minimum far from the truth, and the one next to it misses too.
+- The ranges do not follow the offset model: their error grows with the true range, 0.063 m per metre over all
+  anchors (0.055-0.075 on each; sequence 1: -0.006 overall, slopes of both signs), a 6 % scale no constant offset
+  follows. The tag flies at 0.95-1.01 m among anchors at 0.59-1.10 m, where moving it off the anchors' plane
+  lengthens every range nearly in proportion, so the graph buys the scale with the tag's height and pays with the
+  offsets. With the ranges divided by 1.063 (``scale_removed``) the same ``calib site`` gives 0.117 against a
+  truth-fitted 0.102 m (1.14 x, the target's 1.25 met). A per-anchor offset cannot represent this sequence's
+  ranges, and a walk whose tag stays in the anchors' plane cannot tell a scale from its height; what would is a
+  flight that leaves that plane, or anchors spread in height.
+Hanyang 2-D RMSE, m, without / with (``--hanyang``, the cascade trained on the static sets): see ``run_hanyang``;
+with an offset held at 0 unless the walk tells it from 0 beyond its sigma, and the track from the same smoother as
+without (on the LoS ranges less the offsets), los_A_case1 0.62549 / 0.62534, los_A_case2 0.47565 / 0.47565
+(nothing resolved: the same track), los_B_case3 0.30271 / 0.30206, nlos_A_case1 0.65279 / 0.65277, nlos_A_case2
+0.77983 / 0.77970, nlos_B_case3 0.35904 / 0.35930 (+0.26 mm).
 """
 
 from __future__ import annotations
@@ -145,6 +148,71 @@ def start_diagnosis(run: Path, labels: Path) -> dict:
     return out
 
 
+def range_scale(labels: Path) -> dict:
+    """The labelled ranges' error against the true range (truth, a diagnostic): one least-squares line over all
+    anchors (faults out) and its slope per anchor, m per m; a constant per-anchor offset cannot follow a slope."""
+    from calib.importers.rcv import GROSS_OUTLIER_M
+    from calib.io.uwbcsv import read_uwb_csv
+
+    lab = read_uwb_csv(labels)
+    err = lab.range_m - lab.true_range_m
+    ok = np.abs(err) <= GROSS_OUTLIER_M
+    slope, intercept = np.polyfit(lab.true_range_m[ok], err[ok], 1)
+    per = {str(a): float(np.polyfit(lab.true_range_m[ok & (lab.anchor == a)], err[ok & (lab.anchor == a)], 1)[0])
+           for a in np.unique(lab.anchor)}
+    return {"slope_m_per_m": float(slope), "intercept_m": float(intercept), "slope_per_anchor_m_per_m": per}
+
+
+def without_scale(n: int, run: Path, labels: Path, work: Path, slope: float) -> dict:
+    """``rcv_sequence`` on the sequence's ranges divided by (1 + slope), uwb.csv and labels alike (the slope from
+    the truth: a diagnostic of whether the walk holds the offsets once the ranges follow the offset model)."""
+    import dataclasses
+    import shutil
+
+    from calib.io.uwbcsv import read_uwb_csv, write_uwb_csv
+
+    scaled = work / "scale_removed" / f"sequence{n}"
+    shutil.rmtree(scaled, ignore_errors=True)
+    shutil.copytree(run, scaled)
+    for src, dst in ((run / "uwb.csv", scaled / "uwb.csv"), (labels, scaled.parent / f"sequence{n}.labels.uwb.csv")):
+        table = read_uwb_csv(src)
+        cols = {**table.columns, "range_m": table.range_m / (1.0 + slope)}
+        write_uwb_csv(dataclasses.replace(table, columns=cols), dst)
+    fig = rcv_sequence(n, scaled, scaled.parent / f"sequence{n}.labels.uwb.csv", work / "scale_removed")
+    return {k: fig.get(k) for k in ("raw_m", "truth_offset_m", "selfcal_m", "ratio_to_truth_offset", "offsets_m")}
+
+
+def offsets_bound(run: Path, labels: Path) -> dict | None:
+    """The offsets' posterior sigmas of the ``calib site --dim 3`` graph linearised at the truth (the true track,
+    the truth-fitted offsets): what the walk holds if the ranges follow the offset model
+    (:func:`fusion.selfcal_bound.information_bound`)."""
+    import argparse
+
+    from app.commands.calib_site import _walks
+    from calib.io.site import read_site
+    from calib.io.trajectory import read_trajectory
+    from calib.io.uwbcsv import read_uwb_csv
+    from fusion.baselines import fit_constant_offset
+    from fusion.localize import DEFAULT_SIGMA_M, site_anchors
+    from fusion.selfcal import Walk, prior_from_site
+    from fusion.selfcal_bound import information_bound
+    from fusion.types import TrackEstimate
+
+    site = read_site(run / "site.toml")
+    anchors = site_anchors(site)
+    ns = argparse.Namespace(model=None, default_sigma_m=DEFAULT_SIGMA_M, start_near=[0.0, 0.0, 0.0], walks=[run],
+                            dim="3", site=run / "site.toml")
+    truth = read_trajectory(run / "truth.csv")
+    walks = [Walk(w.meas, w.config, w.fix, TrackEstimate(truth.t_s, truth.p_site)) for w in _walks(ns, site, anchors)]
+    lab = read_uwb_csv(labels)
+    off = fit_constant_offset(lab.anchor, lab.range_m, lab.true_range_m).anchor_m
+    try:
+        b = information_bound(walks, anchors, prior_from_site(site, anchors), np.array([off[a] for a in anchors.ids]))
+    except RuntimeError:  # collinear anchors: a rotation no range sees leaves the graph indeterminant
+        return None
+    return dict(zip(anchors.ids, b.offset_sigma_m.tolist()))
+
+
 def run_rcv(data: Path, work: Path, sequences: Sequence[int], *, diagnose: bool = False) -> dict:
     runs, labels, _ = _rcv_bench().prepare(data, work)
     out = {}
@@ -152,7 +220,11 @@ def run_rcv(data: Path, work: Path, sequences: Sequence[int], *, diagnose: bool 
         geo = _rcv_bench().anchor_geometry(_site_anchors(runs[n]))
         out[f"sequence{n}"] = {"geometry": geo.kind, **rcv_sequence(n, runs[n], labels[n], work)}
         if diagnose:
-            out[f"sequence{n}"]["start_diagnosis"] = start_diagnosis(runs[n], labels[n])
+            scale = range_scale(labels[n])
+            out[f"sequence{n}"].update({
+                "start_diagnosis": start_diagnosis(runs[n], labels[n]), "range_scale": scale,
+                "offsets_bound_sigma_m": offsets_bound(runs[n], labels[n]),
+                "scale_removed": without_scale(n, runs[n], labels[n], work, scale["slope_m_per_m"])})
     return out
 
 

@@ -2,7 +2,7 @@
 --refine-anchors`` on a 5-minute one-tag walk of ``hall-8``, scored against the simulator's layout and LoS bias.
 
     python bench/accuracy_selfcal_hall.py [--work DIR] [--seed S] [--minutes M] [--model M] [--los-oracle]
-        [--nlos-bias-walk Q] [--exact-ranges los|all] [--json]
+        [--nlos-bias-walk Q] [--exact-ranges los|all] [--bound] [--json]
 
 1. ``oluc simulate hall-8 --seed S --minutes 5``; the cascade trained on the simulated lab as
    bench/accuracy_venue.py trains it (``train_on_lab``), unless ``--model`` gives one.
@@ -20,24 +20,36 @@
 (truth picks the rows), to separate what the classifier costs from what the walk cannot tell; ``--exact-ranges
 los|all``: the true ranges of those rows (or of every exchange), what the walk's geometry alone holds.
 
-Measured (seed 0, 5 minutes, 14,580 ranges, 61 % NLoS; two shared cores, load 6-7), anchors RMS after the rigid
-alignment, m (horizontal after the planar one), prior 0.266 (0.257) ->
-- cascade (lab-trained, ``train_on_lab``): 0.203 (0.153), offsets worst 0.078 m off; the corner anchors' heights
-  (A1, A3, A5, A7) named and held: target MISSED (27 s).
-- ``--los-oracle``: 0.248 (0.098), offsets worst 0.047 m off (7 of 8 within 3 cm); only A7's height held, the others
-  end 0.03-0.45 m off (the prior's 0.01-0.29 m), their posterior sigmas 0.1-0.35 m (errors correlated in space
-  make the marginals overconfident). The LoS ranges' error grows 3.7 mm per
-  metre of range (APS011 level bias, ground merge): over the hall that is a layout scaled by 0.4 %, 5.5 cm at
-  15 m from the centre, which no rigid alignment removes.
-- cascade + ``--nlos-bias-walk 0.05``: 0.404 (0.294), offsets worst 0.195 m: with the NLoS ranges' bias free, the
-  few confident LoS ranges (46-280 per anchor) leave the common offset and the scale loose; worse here.
-- ``--exact-ranges los``: 0.163 (0.087); ``--exact-ranges all``: 0.043 (0.021). The walk's geometry holds the
-  layout to 5 cm only through every exchange: the 39 % the radio sees in LoS leave the heights loose (from the
-  truth as start the solve ends in the same minimum: it is the information, not the start).
-Why the target is out of reach here: an anchor's height moves a range by dz / r of its change, 0.4 at the closest
-aisle point of a corner anchor and under 0.15 beyond 10 m, so a walk at one height holds the heights only through
-many ranges; the LoS ones alone are too few, and the NLoS ones count only as far as the cascade corrects them
-(this lab-trained one sees 56 % of the hall's ranges beyond its training range, 12.7 m).
+``--bound``: the graph's marginals at the truth (:func:`fusion.selfcal_bound.information_bound`: the true layout,
+track and LoS biases as the linearisation point, the bench's priors), the linearised Cramer-Rao bound of the layout
+after the best rigid alignment, of each anchor's height and of each offset. It takes every range's error as
+independent and the ranges as unbiased at their sigma, so no solve of the same walk does better.
+
+Measured (seed 0, 5 minutes, 14,580 ranges, 61 % NLoS; ``--model`` the lab-trained cascade; two shared cores, load
+6-9), anchors RMS after the rigid alignment, m (horizontal after the planar one), prior 0.266 (0.257):
+
+| ranges the graph gets                    | refined        | bound at the truth | heights sigma (bound) |
+|------------------------------------------|----------------|--------------------|-----------------------|
+| cascade (every range, the method)        | 0.212 (0.152)  | 0.097 (0.027)      | 0.06-0.18             |
+| ``--los-oracle`` (LoS-labelled, raw)     | 0.234 (0.090)  | 0.171 (0.079)      | up to 0.30            |
+| ``--exact-ranges los`` (true, LoS rows)  | 0.148 (0.086)  | 0.169 (0.077)      | up to 0.30            |
+| ``--exact-ranges all`` (true, every row) | 0.037 (0.012)  | 0.050 (0.025)      | up to 0.08            |
+
+Why the target (0.05 m in 3-D, every offset within 0.03 m) is out of reach for one walk: the walk keeps the tag at
+one height (1.15 +- 0.03 m), so an anchor's height moves a range only by dz / r of its change (0.4 at a corner
+anchor's closest aisle point, under 0.15 beyond 10 m) and trades against the anchor's offset; even with every
+range the cascade corrects taken as unbiased the bound is 0.097 m, and the 3-D target is met only with every
+exchange's true range (bound 0.050 m). The offsets' bound sigmas are 0.009-0.025 m, so eight offsets all within
+0.03 m is not what this walk holds either. What it does hold is the horizontal layout: the cascade's solve reaches
+0.152 m (bound 0.027 m), the gap being the bias left in the NLoS ranges it corrects (56 % of the hall's ranges
+lie beyond the lab cascade's training range, 12.7 m); the LoS ranges alone hold it to 0.08-0.09 m, at their bound.
+Other findings: the first solve, every height free, draws the corner anchors' heights 1.4-1.7 m toward the tag's
+plane (from the truth as start as well: the same minimum, graph error 5456.7 against 5457.2), which is why they are
+named and held; holding every height at its prior gives 0.155 (0.136), the true heights 0.130 (0.130): the
+horizontal error is not the heights'. The LoS ranges' error grows 3.7 mm per metre of range (APS011 level bias,
+ground merge), a 0.4 % scale no rigid alignment removes (5.5 cm at 15 m from the centre).
+``--nlos-bias-walk 0.05`` (a free per-link bias on the NLoS ranges) gave 0.404 (0.294): the few confident LoS
+ranges (46-280 per anchor) then leave the common offset and the scale loose.
 """
 
 from __future__ import annotations
@@ -119,10 +131,11 @@ def _oracle_walk(run: Path, out: Path, *, rows: str, exact: bool) -> Path:
     return out
 
 
-def information_bound_at_truth(run: Path, walk: Path, model: Path | None, work: Path) -> dict:
+def information_bound_at_truth(run: Path, walk: Path, model: Path | None, work: Path, *, exact: bool = False) -> dict:
     """What this walk could resolve at best (:func:`fusion.selfcal_bound.information_bound`): the graph ``calib
     site --refine-anchors`` builds from ``walk`` (with ``model``'s corrections), linearised at the true layout,
-    track and LoS biases, the prior sigmas as in the bench (0.5 m anchors, the default offsets')."""
+    track and LoS biases (exact: zero offsets, the ranges are the true ones), the prior sigmas as in the bench
+    (0.5 m anchors, the default offsets')."""
     from app.commands.calib_site import _walks
     from calib.io.trajectory import read_trajectory
     from fusion.localize import DEFAULT_SIGMA_M, site_anchors
@@ -141,7 +154,7 @@ def information_bound_at_truth(run: Path, walk: Path, model: Path | None, work: 
     walks = [Walk(w.meas, w.config, w.fix, TrackEstimate(truth.t_s, truth.p_site)) for w in _walks(ns, site, anchors)]
     bias = los_bias_per_anchor(run / "labels.uwb.csv")
     b = information_bound(walks, anchors, prior_from_site(site, anchors, refine_anchors=True),
-                          np.array([bias[a] for a in anchors.ids]))
+                          np.array([0.0 if exact else bias[a] for a in anchors.ids]))
     return {"rms_3d_m": b.rms_3d_m, "rms_horizontal_m": b.rms_horizontal_m,
             "height_sigma_m": dict(zip(anchors.ids, np.round(b.height_sigma_m, 4).tolist())),
             "offset_sigma_m": dict(zip(anchors.ids, np.round(b.offset_sigma_m, 4).tolist())),
@@ -190,7 +203,8 @@ def run_bench(work: Path, *, seed: int = 0, minutes: float = 5.0, model: Path | 
            "unresolved_anchor_heights": cal["unresolved_anchor_heights"],
            "los_bias_slope_m_per_m": los_bias_slope_m_per_m(run / "labels.uwb.csv")}
     if bound:
-        res["bound"] = information_bound_at_truth(run, walk, None if walk != run else model, work)
+        res["bound"] = information_bound_at_truth(run, walk, None if walk != run else model, work,
+                                                  exact=exact is not None)
     res["meets_target"] = bool(res["refined"]["rms_3d_m"] <= TARGET_ANCHOR_RMS_M
                                and res["max_offset_error_m"] <= TARGET_OFFSET_M)
     return res

@@ -13,10 +13,10 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from fusion.estimator import EstimatorOptions, StreamingEstimator, Track, no_stream
-from fusion.multilateration import Fix
 import numpy as np
 
+from fusion.estimator import EstimatorOptions, StreamingEstimator, Track, no_stream
+from fusion.multilateration import Fix
 from fusion.selfcal import SelfCalConfig, Walk, self_calibrate
 from fusion.smoother import smooth_batch
 from fusion.types import Anchors, RangeMeasurements
@@ -30,8 +30,10 @@ class GtsamBatchEstimator:
     def batch(self, meas: RangeMeasurements, anchors: Anchors, options: EstimatorOptions, fix: Fix) -> Track:
         config = options.smoother_config()
         if options.self_calibration is not None:
-            sc = self_calibrate([Walk(meas, config, fix)], anchors, options.self_calibration)
-            los = ~np.isfinite(meas.p_los) | (meas.p_los >= SelfCalConfig().los_p_min)
+            selfcal = SelfCalConfig()
+            sc = self_calibrate([Walk(meas, config, fix)], anchors, options.self_calibration, config=selfcal)
+            # The ranges that informed the offsets carry them; the others entered the joint graph without.
+            los = ~np.isfinite(meas.p_los) | (meas.p_los >= selfcal.los_p_min)
             meas = dataclasses.replace(meas, range_m=meas.range_m - np.where(los, sc.offset_m[meas.anchor_idx], 0.0),
                                        classes=None)
             anchors = Anchors(anchors.ids, sc.p_anchors_site)

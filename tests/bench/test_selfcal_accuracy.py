@@ -1,7 +1,8 @@
 """Issue 15 acceptance on RCV (bench/accuracy_selfcal.py): ``oluc calib site`` on a sequence's own uwb.csv, no
-truth, gives range RMSE <= 1.25 x the truth-fitted per-anchor offset and <= 0.6 x raw. Sequence 3 misses it: in
-3-D its anchors leave the tag's height and the common offset trading off (the solve lands at z = -0.9 m with
-offsets near -0.4 m, truth z = 1.0 m and +0.23 m); held as a strict xfail so that a fix shows."""
+truth, gives range RMSE <= 1.25 x the truth-fitted per-anchor offset and <= 0.6 x raw. Sequence 3 misses it, held
+as a strict xfail so that a fix shows: its ranges read 6 % long per metre, a scale no per-anchor offset follows,
+which the graph buys with the tag's height (the tag flies in the anchors' plane) and pays with the offsets; the
+diagnosis is tested strictly below."""
 
 from __future__ import annotations
 
@@ -15,8 +16,8 @@ from bench_support import load_bench
 @pytest.mark.data
 @pytest.mark.slow
 @pytest.mark.parametrize("sequence", [1, 4, pytest.param(3, marks=pytest.mark.xfail(strict=True, reason=(
-    "3-D height / common-offset ambiguity, the wrong minimum fits the ranges better: self-calibrated RMSE "
-    "0.58 m against 0.12 m truth-fitted")))])
+    "the ranges carry a 6 % scale that the tag's height absorbs: self-calibrated RMSE 0.58 m against 0.12 m "
+    "truth-fitted")))])
 def test_self_calibrated_offsets_meet_the_rcv_target(sequence: int, rcv_dir: Path, tmp_path, capsys) -> None:
     mod = load_bench("accuracy_selfcal")
     assert mod.main(["--data", str(rcv_dir.parent), "--sequences", str(sequence), "--work", str(tmp_path),
@@ -28,16 +29,21 @@ def test_self_calibrated_offsets_meet_the_rcv_target(sequence: int, rcv_dir: Pat
 
 @pytest.mark.data
 @pytest.mark.slow
-def test_sequence3_misses_for_lack_of_information_and_collinear_ones_are_named(rcv_dir: Path, tmp_path,
-                                                                               capsys) -> None:
-    """Sequence 3: the solve's own minimum has a lower graph error than the one reached from the truth, and the
-    latter's offsets miss the target too (0.154 m, 1.31 x). Sequence 2: the observability check names its line."""
+def test_sequence3_misses_for_a_range_scale_not_for_lack_of_information(rcv_dir: Path, tmp_path, capsys) -> None:
+    """Sequence 3: at the truth the graph holds the offsets to 2 cm; its ranges' error grows 5-8 cm per metre on
+    every anchor; with that scale divided out the same command meets the target (1.14 x); its own minimum has a
+    lower graph error than the one reached from the truth, below the anchors. Sequence 2: the observability check
+    names its line."""
     mod = load_bench("accuracy_selfcal")
     assert mod.main(["--data", str(rcv_dir.parent), "--sequences", "2", "3", "--work", str(tmp_path),
                      "--diagnose-start", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)["rcv"]
-    d = res["sequence3"]["start_diagnosis"]
+    s3 = res["sequence3"]
+    assert max(s3["offsets_bound_sigma_m"].values()) < 0.025
+    assert all(0.05 < v < 0.08 for v in s3["range_scale"]["slope_per_anchor_m_per_m"].values())
+    assert s3["scale_removed"]["ratio_to_truth_offset"] <= 1.25 < s3["ratio_to_truth_offset"]
+    d = s3["start_diagnosis"]
     assert d["rls_start"]["graph_error"] < d["truth_start"]["graph_error"]
     assert d["rls_start"]["mean_z_m"] < 0.0 < d["truth_mean_z_m"]
-    assert d["truth_start"]["range_rmse_m"] > 1.25 * res["sequence3"]["truth_offset_m"]
+    assert d["truth_start"]["range_rmse_m"] > 1.25 * s3["truth_offset_m"]
     assert any("rotation about their line" in note for note in res["sequence2"]["ambiguities"])

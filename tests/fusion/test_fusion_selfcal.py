@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import A, B, X
 
+from calib.errors import InputError
 from calib.records.measurement import UwbTable
 from fusion.localize import RangeSource, measurements_for_tags
 from fusion.selfcal import (
@@ -155,3 +156,47 @@ def test_refined_anchors_recover_the_layout_from_walks_at_three_heights() -> Non
     assert res.unresolved_anchors == ()
     moved = res.summary()["anchors_moved_m"]
     assert all(v > 0.0 for v in moved.values())
+
+
+def test_an_offset_the_walk_cannot_tell_from_its_prior_is_held_there() -> None:
+    """A2 has no offset left: its estimate lies within its sigma of 0, so it is held at 0 and named; the others,
+    decimetres off 0, stay free. Without the gate A2 would take its noise."""
+    meas = _walk_with_offsets(4)
+    meas = RangeMeasurements(meas.t_s, meas.anchor_idx, meas.range_m - np.where(meas.anchor_idx == 1, OFFSETS_M[1], 0.0),
+                             meas.sigma_m, meas.p_los)
+    cfg = SmootherConfig(height_m=1.2, covariance=False)
+    loose = self_calibrate([Walk(meas, cfg)], FOUR, _prior(),
+                           config=SelfCalConfig(offset_spread_m=None, min_significance=0.0))
+    assert loose.unresolved_offsets == () and loose.offset_m[1] != 0.0
+    assert abs(loose.offset_m[1]) < loose.offset_sigma_m[1]  # what the gate tests (with the correlation widening)
+    res = self_calibrate([Walk(meas, cfg)], FOUR, _prior(), config=SelfCalConfig(offset_spread_m=None))
+    assert res.unresolved_offsets == ("A2",)
+    assert res.offset_m[1] == 0.0 and res.offset_sigma_m[1] == DEFAULT_OFFSET_SIGMA_M
+    np.testing.assert_allclose(res.total_offset_m[[0, 2, 3]], OFFSETS_M[[0, 2, 3]], atol=0.02)
+    with pytest.raises(InputError, match="min_significance"):
+        SelfCalConfig(min_significance=-1.0)
+
+
+def test_a_walk_that_resolves_no_offset_gets_the_uncalibrated_track() -> None:
+    """Every range called NLoS: nothing informs the offsets, so ``--self-calibrate`` changes nothing; with LoS
+    ranges the track comes from the same smoother on the ranges less the offsets found."""
+    from fusion.estimator import EstimatorOptions
+    from fusion.estimators import localize
+    from fusion.types import Height
+
+    meas = _walk_with_offsets(5, duration_s=20.0)
+    nlos = RangeMeasurements(meas.t_s, meas.anchor_idx, meas.range_m, meas.sigma_m, np.full(len(meas), 0.2))
+    opts = EstimatorOptions(height=Height(1.2), smoother=SmootherConfig(covariance=False))
+    with_sc = EstimatorOptions(height=Height(1.2), smoother=SmootherConfig(covariance=False),
+                               self_calibration=_prior())
+    plain = localize(nlos, FOUR, method="gtsam", options=opts)
+    same = localize(nlos, FOUR, method="gtsam", options=with_sc)
+    assert same.info["self_calibration"]["unresolved_offsets"] == list(FOUR.ids)
+    np.testing.assert_array_equal(same.p_tag_site, plain.p_tag_site)
+    los = localize(meas, FOUR, method="gtsam", options=with_sc)
+    offsets = los.info["self_calibration"]["offsets_m"]
+    corrected = RangeMeasurements(meas.t_s, meas.anchor_idx,
+                                  meas.range_m - np.array([offsets[a] for a in FOUR.ids])[meas.anchor_idx],
+                                  meas.sigma_m, meas.p_los)
+    np.testing.assert_allclose(los.p_tag_site, localize(corrected, FOUR, method="gtsam", options=opts).p_tag_site,
+                               atol=1e-5)  # the start fix is from the uncorrected ranges there
