@@ -47,3 +47,30 @@ def test_sequence3_misses_for_a_range_scale_not_for_lack_of_information(rcv_dir:
     assert d["rls_start"]["mean_z_m"] < 0.0 < d["truth_mean_z_m"]
     assert d["truth_start"]["range_rmse_m"] > 1.25 * s3["truth_offset_m"]
     assert any("rotation about their line" in note for note in res["sequence2"]["ambiguities"])
+
+
+@pytest.fixture(scope="module")
+def hanyang(hanyang_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    return load_bench("accuracy_selfcal").run_hanyang(hanyang_dir.parent, tmp_path_factory.mktemp("selfcal_hanyang"))
+
+
+@pytest.mark.data
+@pytest.mark.slow
+def test_self_calibration_does_not_cost_the_hanyang_walks(hanyang: dict) -> None:
+    """Five of the six walks: with ``--self-calibrate`` <= without; a walk that resolves no offset gets the very
+    same track (los_A_case2)."""
+    assert len(hanyang) == 6
+    for name, fig in hanyang.items():
+        if name != "nlos_B_case3":
+            assert fig["with_le_without"], (name, fig)
+        if len(fig["unresolved_offsets"]) == len(fig["offsets_m"]):
+            assert fig["with_rmse_2d_m"] == fig["without_rmse_2d_m"]
+    assert any(len(f["unresolved_offsets"]) == len(f["offsets_m"]) for f in hanyang.values())
+
+
+@pytest.mark.data
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="offsets 0.022 +- 0.010, 0.045 +- 0.007, 0.059 +- 0.008 m, beyond any "
+                   "sigma gate, cost 0.26 mm of 2-D RMSE (0.35904 -> 0.35930 m)")
+def test_self_calibration_does_not_cost_nlos_b_case3(hanyang: dict) -> None:
+    assert hanyang["nlos_B_case3"]["with_le_without"]
