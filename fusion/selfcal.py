@@ -109,8 +109,7 @@ class SelfCalConfig:
     nlos_walk: a slowly varying bias per link on the ranges the cascade calls NLoS (:mod:`fusion.selfcal_nlos`;
     None: those ranges enter as they come, with their sigma). min_significance: an offset whose estimate lies
     within this many posterior sigmas of its prior mean is held at the prior (0: never): a walk that cannot tell
-    an offset from its prior cannot then move it, so self-calibration does not cost the walks it cannot help
-    (on the Hanyang walks, offsets of 0.011 +- 0.013 and -0.007 +- 0.008 m cost up to 0.3 mm of 2-D RMSE)."""
+    an offset from its prior cannot then move it, and a walk that resolves none keeps its uncalibrated track."""
 
     los_p_min: float = 0.9
     resolved_ratio: float = 0.7
