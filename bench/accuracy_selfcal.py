@@ -44,11 +44,11 @@ load 9-10): los_A_case1 0.62984 / 0.62823, los_A_case2 0.48808 / 0.48838, los_B_
 nlos_A_case1 0.65862 / 0.65943, nlos_A_case2 0.77393 / 0.77203, nlos_B_case3 0.36324 / 0.36240: three walks lose
 0.2-0.8 mm (the same three, within 0.05 mm, before an offset within its sigma of 0 was held and before the track
 came from the plain smoother). Why: the offsets come out +0.01 to +0.085 m with posterior sigmas of 4-8 mm, while
-the ranges the cascade calls LoS (p >= 0.9) read 0.16 m short to 0.27 m long against the truth, median -0.09 to
-+0.02 m per anchor, and the cascade's ranges as a whole read 0.07-0.21 m short: the NLoS corrections pull the
-track toward the anchors and the LoS ranges, few (50-220 per anchor), then look long. A cascade trained
-elsewhere gave 2 of 6 walks worse by under 0.3 mm. The sigmas are what a gate cannot see past: the error is the
-track's bias, not the offsets' noise.
+the ranges the cascade calls LoS (p >= 0.9) read, per anchor, 0.16 m short to 0.27 m long against the truth on
+average (medians -0.09 to +0.02 m), and the cascade's ranges as a whole read 0.06-0.21 m short: the NLoS
+corrections pull the track toward the anchors and the LoS ranges, few (50-220 per anchor), then look long. A
+cascade trained elsewhere gave 2 of 6 walks worse by under 0.3 mm. The sigmas are what a gate cannot see past: the
+error is the track's bias, not the offsets' noise.
 """
 
 from __future__ import annotations

@@ -70,7 +70,7 @@ def test_self_calibration_moves_the_hanyang_walks_by_under_a_millimetre(hanyang:
 @pytest.mark.data
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="los_A_case2, los_B_case3, nlos_A_case1 lose 0.2-0.8 mm: the offsets come "
-                   "out +0.01 to +0.085 m with sigmas of 5-8 mm while those walks' LoS-called ranges read 0-0.16 m "
-                   "short against the truth (the NLoS corrections, short by 0.07-0.2 m, pull the track)")
+                   "out +0.01 to +0.085 m with sigmas of 4-8 mm while the LoS-called ranges read -0.09 to +0.02 m "
+                   "(median per anchor) against the truth: the NLoS corrections, 0.06-0.21 m short, pull the track")
 def test_self_calibration_does_not_cost_any_hanyang_walk(hanyang: dict) -> None:
     assert all(fig["with_le_without"] for fig in hanyang.values())
