@@ -1,7 +1,8 @@
 """Which runs and methods a batch covers, and which of its (run, method) tasks are already done.
 
-A method is ``<correction>+<estimator>`` as ``oluc report`` names estimates: ``raw`` ranges or the ``oluc``
-cascade, through one of the estimators ``oluc localize --method`` offers. A task is done when its output folder
+A method is ``<correction>+<estimator>`` as ``oluc report`` names estimates: ``raw`` ranges, the ``oluc``
+cascade, or ``ann-fusion`` (raw ranges, the estimates corrected by a trained ANN-fusion net: ``oluc localize
+--ann-fusion``), through one of the estimators ``oluc localize --method`` offers. A task is done when its output folder
 holds a record whose key (a hash of the method, the run's input files, the model file and the OLUC version) equals
 the key computed now: so a changed walk, site, truth or model reruns exactly the tasks it touches.
 """
@@ -22,7 +23,8 @@ from fusion.estimators import METHODS as ESTIMATORS
 
 log = logging.getLogger(__name__)
 
-CORRECTIONS = ("oluc", "raw")
+CORRECTIONS = ("oluc", "raw", "ann-fusion")
+ANN_FUSION = "ann-fusion"
 RECORD_FORMAT = "oluc-batch-task/1"
 _GLOB_CHARS = set("*?[")
 _MEASUREMENT_SUFFIXES = (".csv", ".log")
@@ -69,6 +71,7 @@ class TaskSpec:
     model_sha256: str | None
     out_dir: Path
     key: str
+    ann_fusion: Path | None = None  # the ANN-fusion net of an ann-fusion+ method
 
     @property
     def csv_path(self) -> Path:
@@ -166,9 +169,11 @@ def file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def task_key(run: RunInput, method: str, model_sha256: str | None, hashes: dict[Path, str]) -> str:
+def task_key(run: RunInput, method: str, model_sha256: str | None, hashes: dict[Path, str], *,
+             ann_fusion: Path | None = None) -> str:
     """The content hash a finished task's record carries. ``hashes``: file hashes already computed (a site file
-    shared by many runs is read once)."""
+    shared by many runs is read once). ``ann_fusion``: the net of an ann-fusion+ method (its hash is part of the
+    key of those methods only, so the others' keys stay what they were)."""
     def h(p: Path | None) -> str | None:
         if p is None:
             return None
@@ -179,18 +184,26 @@ def task_key(run: RunInput, method: str, model_sha256: str | None, hashes: dict[
     uses_model = split_method(method)[0] == "oluc"
     body = {"format": RECORD_FORMAT, "oluc": installed_version(), "method": method, "uwb": h(run.uwb),
             "site": h(run.site), "truth": h(run.truth), "model": model_sha256 if uses_model else None}
+    if split_method(method)[0] == ANN_FUSION:
+        body["ann_fusion"] = h(ann_fusion)
     return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
 
 
 def plan_tasks(runs: Sequence[RunInput], methods: Sequence[str], out_dir: Path, *,
-               model: Path | None = None) -> list[TaskSpec]:
+               model: Path | None = None, ann_fusion: Path | None = None) -> list[TaskSpec]:
     """One task per (run, method), in that order."""
     for m in methods:
         split_method(m)
     if model is None and any(split_method(m)[0] == "oluc" for m in methods):
         raise InputError("the oluc+ methods need the cascade: give --model", column="--method")
+    if ann_fusion is None and any(split_method(m)[0] == ANN_FUSION for m in methods):
+        raise InputError("the ann-fusion+ methods need a trained net: give --ann-fusion", column="--method")
     if model is not None and not model.is_file():
         raise InputError("model file not found", path=model)
+    if ann_fusion is not None:
+        if not ann_fusion.is_file():
+            raise InputError("ANN-fusion net not found", path=ann_fusion)
+        ann_fusion = ann_fusion.absolute()
     model_sha = file_sha256(model) if model is not None else None
     model = None if model is None else model.absolute()
     out_dir = out_dir.absolute()
@@ -199,8 +212,9 @@ def plan_tasks(runs: Sequence[RunInput], methods: Sequence[str], out_dir: Path, 
     for run in runs:
         for m in methods:
             uses_model = split_method(m)[0] == "oluc"
+            net = ann_fusion if split_method(m)[0] == ANN_FUSION else None
             tasks.append(TaskSpec(run, m, model if uses_model else None, model_sha if uses_model else None,
-                                  out_dir / run.name, task_key(run, m, model_sha, hashes)))
+                                  out_dir / run.name, task_key(run, m, model_sha, hashes, ann_fusion=net), net))
     return tasks
 
 

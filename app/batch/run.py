@@ -71,10 +71,12 @@ def run_batch(
     patterns: Sequence[str], out_dir: Path, *, methods: Sequence[str] | None = None, model: Path | None = None,
     site: Path | None = None, workers: int | None = None, scheduler: str | None = None, force: bool = False,
     client: Client | None = None, progress_stream: IO[str] | None = None, bar: bool | None = None,
+    ann_fusion: Path | None = None,
 ) -> BatchResult:
     """Localize and score every (run, method) not already done under ``out_dir``; write the summaries.
 
     client: an open Dask client to use (else a local cluster of ``workers`` processes, or ``scheduler``).
+    ann_fusion: the trained ANN-fusion net the ann-fusion+ methods apply.
     """
     t0 = time.perf_counter()
     workers = default_workers() if workers is None else workers
@@ -82,7 +84,7 @@ def run_batch(
         raise InputError(f"must be at least 1, got {workers}", column="--workers")
     runs = discover_runs(patterns, site=site)
     chosen = tuple(dict.fromkeys(methods)) if methods else default_methods(has_model=model is not None)
-    tasks = plan_tasks(runs, chosen, out_dir, model=model)
+    tasks = plan_tasks(runs, chosen, out_dir, model=model, ann_fusion=ann_fusion)
     done = {} if force else {t.record_path: rec for t in tasks if (rec := finished_record(t)) is not None}
     todo = [t for t in tasks if t.record_path not in done]
     log.info("%d tasks: %d done before, %d to run", len(tasks), len(done), len(todo))

@@ -50,7 +50,8 @@ def cached_model(path: str, sha256: str) -> CascadeModel:
 
 
 def localize_args(task: TaskSpec, out_csv: Path) -> argparse.Namespace:
-    """The arguments ``oluc localize RUN --site S [--model M] --method E --out OUT`` parses to."""
+    """The arguments ``oluc localize RUN --site S [--model M | --ann-fusion NET] --method E --out OUT`` parses
+    to."""
     from app.commands import localize
 
     parser = argparse.ArgumentParser(prog="oluc")
@@ -59,6 +60,8 @@ def localize_args(task: TaskSpec, out_csv: Path) -> argparse.Namespace:
     argv = ["localize", str(task.run.uwb), "--site", str(task.run.site), "--method", estimator, "--out", str(out_csv)]
     if correction == "oluc":
         argv += ["--model", str(task.model)]
+    if task.ann_fusion is not None:
+        argv += ["--ann-fusion", str(task.ann_fusion)]
     return parser.parse_args(argv)
 
 
@@ -112,7 +115,8 @@ def _run_task(task: TaskSpec) -> dict:
         "format": RECORD_FORMAT, "key": task.key, "run": task.run.name, "method": task.method,
         "inputs": {"uwb": str(task.run.uwb), "site": str(task.run.site),
                    "truth": None if task.run.truth is None else str(task.run.truth),
-                   "model": None if task.model is None else str(task.model)},
+                   "model": None if task.model is None else str(task.model),
+                   **({"ann_fusion": str(task.ann_fusion)} if task.ann_fusion is not None else {})},
         "rows": rows, "err_2d_m": errors, "localize": info["tags"],
         "elapsed_s": time.perf_counter() - t0, "cpu_s": time.process_time() - cpu0, "host": socket.gethostname(), "pid": os.getpid(),
     })

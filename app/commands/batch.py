@@ -1,4 +1,4 @@
-"""``oluc batch RUN... --out DIR [--model MODEL] [--method M ...] [--workers N | --scheduler tcp://HOST:PORT] [--json]``
+"""``oluc batch RUN... --out DIR [--model MODEL] [--ann-fusion NET] [--method M ...] [--workers N | --scheduler tcp://HOST:PORT] [--json]``
 
 Every run directory (or UWB CSV / recording with ``--site``) through every method on Dask: ``DIR/<run>/<method>.csv``
 and ``.tum`` (what ``oluc localize`` writes), a record with the scores (what ``oluc score`` prints) and the content
@@ -25,6 +25,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "recordings; glob patterns are expanded (quote them to let oluc do it)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created; reused to resume)")
     p.add_argument("--model", help="cascade model file: enables the oluc+ methods")
+    p.add_argument("--ann-fusion", metavar="NET", help="trained ANN-fusion net (.npz, as oluc localize "
+                   "--ann-fusion-save writes): enables the ann-fusion+ methods (raw ranges, estimates corrected by "
+                   "the net)")
     p.add_argument("--method", nargs="+", choices=method_names(), metavar="M",
                    help=f"correction+estimator, of: {', '.join(method_names())} (default: "
                         f"{', '.join(default_methods(has_model=True))} with --model, else "
@@ -45,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     res = run_batch(args.runs, out, methods=args.method, model=Path(args.model) if args.model else None,
                     site=Path(args.site) if args.site else None, workers=args.workers, scheduler=args.scheduler,
-                    force=args.force)
+                    force=args.force, ann_fusion=Path(args.ann_fusion) if args.ann_fusion else None)
     if args.json:
         print_json(res.as_json())
     else:

@@ -3,7 +3,8 @@
 With ``--model`` the cascade (numpy inference) gives each range its corrected value, sigma and p(LoS); without
 it the estimators take the raw ranges with one default sigma, or columns a corrector already wrote
 (``--corrected``, ``--range-column`` ...). The range baselines are options: ``--offset-from`` (constant offset per
-anchor fitted on labelled files) and ``--pm-threshold-db`` (PM-threshold exclusion).
+anchor fitted on labelled files) and ``--pm-threshold-db`` (PM-threshold exclusion); the position baseline, ANN
+fusion, is ``--ann-fusion NET`` or ``--ann-fusion-from RUN...`` (:mod:`app.ann_fusion`).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from app import ann_fusion
 from app.argtools import add_field_option, config_from_args, examples, field_default
 from app.commands._common import print_json
 from calib.errors import InputError
@@ -119,7 +121,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "localize", help="trajectory from recorded ranges (RLS or GTSAM smoother)",
         epilog=examples("oluc localize run/ --site run/site.toml --out traj.csv",
                         "oluc localize run/uwb.log --site run/site.toml --model oluc.json --method gtsam "
-                        "--out traj.csv --tum traj.tum"))
+                        "--out traj.csv --tum traj.tum",
+                        "oluc localize walk3/ --site walk3/site.toml --ann-fusion-from walk1/ walk2/ --out traj.csv"))
     p.add_argument("uwb", metavar="UWB", help="UWB CSV, recording or run directory")
     p.add_argument("--site", required=True, metavar="S", help="site.toml with the anchor positions")
     p.add_argument("--model", metavar="MODEL",
@@ -145,6 +148,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     _add_range_options(p)
     _add_rls_options(p)
     _add_smoother_options(p)
+    ann_fusion.add_options(p)
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=run)
 
@@ -259,7 +263,12 @@ def compute_with_posterior(
             "n_ranges": len(inp.meas), "n_estimates": len(track), "dim": options.height.dim,
             "height_from": args.height_from if options.height.profile is not None else None,
             "dropped": inp.dropped, **track.info}
-    return _trajectory(tracks), summary, posterior
+    traj = _trajectory(tracks)
+    net = ann_fusion.ann_fusion_net(args, lambda a: compute_trajectory(a, model=model)[0])
+    if net is not None:
+        traj = ann_fusion.apply(net[0], traj)
+        summary["ann_fusion"] = net[1]
+    return traj, summary, posterior
 
 
 def _posterior_lines(inp: TagInput, track: Track, anchor_ids: tuple[str, ...]) -> list[str]:
@@ -286,7 +295,8 @@ def _trajectory(tracks: list[tuple[str, Track]]) -> Trajectory:
 
 
 def run(args: argparse.Namespace) -> int:
-    for out in (args.out, args.tum, args.posterior):
+    ann_fusion.check_options(args)
+    for out in (args.out, args.tum, args.posterior, args.ann_fusion_save):
         if out is not None:
             check_output_file(out)
     traj, summary, posterior = compute_with_posterior(args)
@@ -312,4 +322,8 @@ def run(args: argparse.Namespace) -> int:
                 sc = s["self_calibration"]
                 print("  range offsets, m: " + ", ".join(
                     f"{a} {v:+.3f} +- {sc['offsets_sigma_m'][a]:.3f}" for a, v in sc["offsets_m"].items()))
+        if "ann_fusion" in summary:
+            af = summary["ann_fusion"]
+            print("  x, y corrected by the ANN-fusion net " + (af["net"] if "net" in af else
+                  f"trained on {len(af['trained_on'])} runs" + (f" (saved to {af['saved']})" if af["saved"] else "")))
     return 0

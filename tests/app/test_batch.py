@@ -59,7 +59,7 @@ def _fake_run(d: Path, *, site: bool = True, truth: bool = False, uwb: str = "uw
 
 
 def test_methods_are_correction_plus_every_localize_estimator() -> None:
-    assert set(method_names()) == {f"{c}+{e}" for c in ("raw", "oluc") for e in METHODS}
+    assert set(method_names()) == {f"{c}+{e}" for c in ("raw", "oluc", "ann-fusion") for e in METHODS}
     assert default_methods(has_model=True) == ("oluc+rls", "oluc+gtsam", "raw+rls", "raw+gtsam")
     assert default_methods(has_model=False) == ("raw+rls", "raw+gtsam")
     assert split_method("oluc+gtsam-fixed-lag") == ("oluc", "gtsam-fixed-lag")
