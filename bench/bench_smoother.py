@@ -20,7 +20,8 @@ other processes in the middle of an update (the load average is printed), the CP
 The class-aware smoother (issue 14, "nlos"): the batch EM (fusion.smoother_nlos.smooth_nlos: solves until the
 link posterior settles, marginals off) and the fixed-lag update with the forward link filter, on a walk of the same
 length whose links are blocked in spells (fusion.synthetic.blocked_walk), beside the plain smoother on the same
-ranges; targets as above (batch <= 1 s, fixed-lag p99 <= 5 ms).
+ranges (their ratio: the cost of the class awareness); targets as above (batch <= 1 s, fixed-lag p99 <= 5 ms), in
+wall-clock and in CPU time (the batch: of the whole EM, the RLS start and the E-steps included).
 
     python bench/bench_smoother.py [--walk-min 5] [--lengths 1 5 20 60] [--repeats 3] [--lag-s 3]
                                    [--only {all,rls,nlos}] [--json]
@@ -141,44 +142,73 @@ def bench_fixed_lag(minutes: float, repeats: int, cfg: SmootherConfig) -> dict:
             "rmse_m": _median(rmse), "rls_rmse_m": _rmse(rls_est, walk)}
 
 
+def _cpu_timed(fn):  # type: ignore[no-untyped-def]
+    """fn() and the CPU seconds of this process it took (every thread: what the wall time is on idle cores)."""
+    c0 = time.process_time()
+    out = fn()
+    return out, time.process_time() - c0
+
+
 def bench_nlos(minutes: float, repeats: int, cfg: SmootherConfig) -> dict:
-    """The class-aware batch (EM) and fixed-lag smoother on a blocked walk, beside the plain batch smoother."""
+    """The class-aware batch (EM) and fixed-lag smoother on a blocked walk, beside the plain batch and fixed-lag
+    smoother on the same ranges, alternately in each repeat (a loaded machine shows in both)."""
     walk = blocked_walk(duration_s=minutes * 60.0, height_m=HEIGHT_M, seed=0)
-    plain, em, em_total, fl, fl_cpu, fl_plain = [], [], [], [], [], []
+    plain, plain_cpu, em, em_total, em_cpu, fl, fl_cpu, fl_plain, fl_plain_cpu = ([] for _ in range(9))
     for _ in range(repeats):
-        ref = smooth_batch(walk.meas, walk.anchors, config=cfg)
+        ref, c = _cpu_timed(lambda: smooth_batch(walk.meas, walk.anchors, config=cfg))
         plain.append(ref.build_s + ref.solve_s)
-        res = smooth_nlos(walk.meas, walk.anchors, config=cfg, nlos=NlosConfig())
+        plain_cpu.append(c)
+        res, c = _cpu_timed(lambda: smooth_nlos(walk.meas, walk.anchors, config=cfg, nlos=NlosConfig()))
         em.append(res.smoother_s)
         em_total.append(res.solve_s)
+        em_cpu.append(c)
         f = smooth_nlos_fixed_lag(walk.meas, walk.anchors, config=cfg, nlos=NlosConfig())
         fl.append(f.update_s * 1e3)
         fl_cpu.append(f.update_cpu_s * 1e3)
-        fl_plain.append(smooth_fixed_lag(walk.meas, walk.anchors, config=cfg).update_s * 1e3)
+        g = smooth_fixed_lag(walk.meas, walk.anchors, config=cfg)
+        fl_plain.append(g.update_s * 1e3)
+        fl_plain_cpu.append(g.update_cpu_s * 1e3)
     post = res.p_los_posterior
     ok = np.isfinite(post)
     ms = np.concatenate(fl)
+    p99 = lambda runs: _median([np.percentile(x, 99) for x in runs])  # noqa: E731
     return {"minutes": minutes, "ranges": len(walk.meas), "batch_s": _median(em), "batch_runs_s": em,
-            "em_total_s": _median(em_total),
+            "em_total_s": _median(em_total), "batch_cpu_s": _median(em_cpu), "batch_cpu_runs_s": em_cpu,
             "em_solves": res.iterations, "converged": res.converged, "plain_batch_s": _median(plain),
+            "plain_batch_cpu_s": _median(plain_cpu),
+            "batch_over_plain": _median(em) / _median(plain), "batch_cpu_over_plain": _median(em_cpu) / _median(plain_cpu),
             "rmse_m": _rmse(res.result.estimate, walk), "plain_rmse_m": _rmse(ref.estimate, walk),
             "posterior_accuracy": float(np.mean((post[ok] < 0.5) == walk.nlos[ok])),
             "cascade_accuracy": float(np.mean((walk.meas.p_los < 0.5) == walk.nlos)),
-            "fixed_lag_p50_ms": float(np.median(ms)), "fixed_lag_p99_ms": _median([np.percentile(x, 99) for x in fl]),
-            "fixed_lag_cpu_p99_ms": _median([np.percentile(x, 99) for x in fl_cpu]),
-            "plain_fixed_lag_p99_ms": _median([np.percentile(x, 99) for x in fl_plain]),
-            "fixed_lag_rmse_m": _rmse(f.estimate, walk)}
+            "fixed_lag_p50_ms": float(np.median(ms)), "fixed_lag_p99_ms": p99(fl),
+            "fixed_lag_cpu_p99_ms": p99(fl_cpu), "plain_fixed_lag_p99_ms": p99(fl_plain),
+            "plain_fixed_lag_cpu_p99_ms": p99(fl_plain_cpu),
+            "fixed_lag_cpu_p99_over_plain": p99(fl_cpu) / p99(fl_plain_cpu),
+            "fixed_lag_rmse_m": _rmse(f.estimate, walk), "plain_fixed_lag_rmse_m": _rmse(g.estimate, walk)}
 
 
 def _print_nlos(r: dict) -> None:
     runs = ", ".join(f"{x:.3f}" for x in r["batch_runs_s"])
+    cpu = ", ".join(f"{x:.3f}" for x in r["batch_cpu_runs_s"])
     print(f"class-aware batch (EM, {r['em_solves']} solves, settled {r['converged']}) {r['minutes']:g} min, "
           f"{r['ranges']} ranges: build + solve {r['batch_s']:.3f} s (runs {runs}) [target <= 1 s], with the RLS "
-          f"start and the E-steps {r['em_total_s']:.3f} s; plain batch build + solve {r['plain_batch_s']:.3f} s; RMSE {r['rmse_m']:.4f} m (plain {r['plain_rmse_m']:.4f} m); "
+          f"start and the E-steps {r['em_total_s']:.3f} s; CPU time of the whole EM {r['batch_cpu_s']:.3f} s "
+          f"(runs {cpu})")
+    print(f"  baseline plain batch (gtsam) on the same ranges: build + solve {r['plain_batch_s']:.3f} s, CPU "
+          f"{r['plain_batch_cpu_s']:.3f} s; class-aware / plain = {r['batch_over_plain']:.2f} (CPU "
+          f"{r['batch_cpu_over_plain']:.2f}); RMSE {r['rmse_m']:.4f} m (plain {r['plain_rmse_m']:.4f} m); "
           f"p(LoS) accuracy posterior {r['posterior_accuracy']:.3f}, cascade {r['cascade_accuracy']:.3f}")
     print(f"class-aware fixed-lag: update p50 {r['fixed_lag_p50_ms']:.2f} ms, p99 {r['fixed_lag_p99_ms']:.2f} ms "
-          f"[target <= 5 ms], CPU p99 {r['fixed_lag_cpu_p99_ms']:.2f} ms; plain fixed-lag on the same walk p99 "
-          f"{r['plain_fixed_lag_p99_ms']:.2f} ms; RMSE {r['fixed_lag_rmse_m']:.4f} m")
+          f"[target <= 5 ms], CPU p99 {r['fixed_lag_cpu_p99_ms']:.2f} ms; RMSE {r['fixed_lag_rmse_m']:.4f} m")
+    print(f"  baseline plain fixed-lag on the same walk: p99 {r['plain_fixed_lag_p99_ms']:.2f} ms, CPU p99 "
+          f"{r['plain_fixed_lag_cpu_p99_ms']:.2f} ms; class-aware / plain CPU p99 = "
+          f"{r['fixed_lag_cpu_p99_over_plain']:.2f}; RMSE {r['plain_fixed_lag_rmse_m']:.4f} m")
+
+
+def _nlos_targets(r: dict) -> dict:
+    return {"nlos_batch_within_1s": r["batch_s"] <= 1.0, "nlos_batch_cpu_within_1s": r["batch_cpu_s"] <= 1.0,
+            "nlos_fixed_lag_p99_le_5ms": r["fixed_lag_p99_ms"] <= 5.0,
+            "nlos_fixed_lag_cpu_p99_le_5ms": r["fixed_lag_cpu_p99_ms"] <= 5.0}
 
 
 def _report_nlos(args: argparse.Namespace) -> int:
@@ -187,8 +217,7 @@ def _report_nlos(args: argparse.Namespace) -> int:
                  "load_avg_1min": {"start": os.getloadavg()[0]}}
     out["nlos"] = bench_nlos(args.walk_min, args.repeats, cfg)
     out["load_avg_1min"]["end"] = os.getloadavg()[0]
-    out["targets"] = {"nlos_batch_within_1s": out["nlos"]["batch_s"] <= 1.0,
-                      "nlos_fixed_lag_p99_le_5ms": out["nlos"]["fixed_lag_p99_ms"] <= 5.0}
+    out["targets"] = _nlos_targets(out["nlos"])
     if args.json:
         sys.stdout.write(json.dumps(out) + "\n")
         return 0
@@ -206,7 +235,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--lag-s", type=float, default=3.0)
     ap.add_argument("--motion", choices=("random_walk", "constant_velocity"), default="constant_velocity")
     ap.add_argument("--only", choices=("all", "rls", "nlos"), default="all",
-                    help="rls: the RLS pass alone; nlos: the class-aware smoother alone")
+                    help="rls: the RLS pass alone; nlos: the class-aware smoother alone (all: both, and the rest)")
     ap.add_argument("--json", action="store_true", help="one JSON object on stdout")
     args = ap.parse_args(argv)
     if args.repeats < 1:
@@ -224,6 +253,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     out["fixed_lag"] = bench_fixed_lag(args.walk_min, args.repeats, with_cov)
     scaling = [out["batch"] if (m == args.walk_min) else bench_batch(m, args.repeats, base) for m in args.lengths]
     out["scaling"] = scaling
+    out["nlos"] = bench_nlos(args.walk_min, args.repeats, base)
     if len(scaling) >= 2:
         x = np.log([s["minutes"] for s in scaling])
         y = np.log([s["batch_s"] for s in scaling])
@@ -234,6 +264,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "fixed_lag_p99_le_5ms": out["fixed_lag"]["p99_ms"] <= 5.0,
         "fixed_lag_cpu_p99_le_5ms": out["fixed_lag"]["cpu_p99_ms"] <= 5.0,
         **_rls_targets(out["rls"]),
+        **_nlos_targets(out["nlos"]),
     }
     if args.json:
         sys.stdout.write(json.dumps(out) + "\n")
@@ -263,6 +294,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if "scaling_exponent" in out:
         e = out["scaling_exponent"]
         print(f"log-log slope {e:.3f} (1 = linear){'' if math.isfinite(e) else ' (n/a)'}")
+    _print_nlos(out["nlos"])
     return 0
 
 

@@ -46,7 +46,9 @@ class NlosConfig:
     [p_clip, 1 - p_clip]. raw_nlos_sigma_factor: without class outputs, the NLoS hypothesis' sigma over the range's.
     max_iterations / tol / settled_share: the EM loop stops after max_iterations solves, or once no more than
     settled_share of the ranges' posteriors moved by more than tol (a few ranges near 1/2 can swing between
-    iterations without moving the track).
+    iterations without moving the track). sigma_grid: the batch EM's M-step sigmas are rounded to a log grid of
+    this relative step (0: not rounded), so that ranges of nearly equal sigma share one noise model: every range
+    has its own otherwise, and building their models was a sixth of a solve; 2e-3 moves the track by microns.
     """
 
     dwell_s: float = 5.0
@@ -58,6 +60,7 @@ class NlosConfig:
     max_iterations: int = 6
     tol: float = 0.05
     settled_share: float = 0.01
+    sigma_grid: float = 2e-3
 
     def __post_init__(self) -> None:
         if not self.dwell_s > 0:
@@ -76,6 +79,8 @@ class NlosConfig:
             raise InputError(f"tol must be positive, got {self.tol}")
         if not 0 <= self.settled_share < 1:
             raise InputError(f"settled_share must lie in [0, 1), got {self.settled_share}")
+        if not 0 <= self.sigma_grid <= 0.05:
+            raise InputError(f"sigma_grid must lie in [0, 0.05], got {self.sigma_grid}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -195,6 +200,13 @@ def weighted_ranges(
         wn = wn * np.where(en > 0, 1.0 / (1.0 + en * en), 1.0)
     w = wl + wn
     return (wl * hyp.range_los_m + wn * hyp.range_nlos_m) / w, 1.0 / np.sqrt(w)
+
+
+def on_sigma_grid(sigma_m: NDArray[np.float64], step: float) -> NDArray[np.float64]:
+    """``sigma_m`` rounded to the log grid exp(step * k) (relative error at most step / 2); step 0: unchanged."""
+    if step == 0:
+        return sigma_m
+    return np.exp(np.round(np.log(sigma_m) / step) * step)
 
 
 def weighted_range(

@@ -34,6 +34,7 @@ from fusion.nlos import (
     NlosConfig,
     link_posterior,
     log_ratio_one,
+    on_sigma_grid,
     weighted_range,
     weighted_ranges,
 )
@@ -105,7 +106,7 @@ def smooth_nlos(
     t0 = time.perf_counter()
     for _ in range(nlos.max_iterations):
         r, s = weighted_ranges(hyp, gamma, geo, nlos.m_step)
-        res = smooth_batch(used.with_ranges(r, s), anchors, config=quiet, initial_p_site=p_init, fix=fix)
+        res = smooth_batch(used.with_ranges(r, on_sigma_grid(s, nlos.sigma_grid)), anchors, config=quiet, initial_p_site=p_init, fix=fix)
         smoother_s += res.build_s + res.solve_s
         p_init = res.estimate.p_site
         geo = geometric_ranges(p_init, res.epochs.of_meas, used.anchor_idx, anchors)
@@ -119,7 +120,7 @@ def smooth_nlos(
         # The track at the last posterior, to the caller's tolerance and with its marginals (from the answer: a
         # couple of iterations). Settled and without marginals, the last solve stands: its posterior moved by less.
         r, s = weighted_ranges(hyp, gamma, geo, nlos.m_step)
-        res = smooth_batch(used.with_ranges(r, s), anchors, config=final, initial_p_site=p_init, fix=fix)
+        res = smooth_batch(used.with_ranges(r, on_sigma_grid(s, nlos.sigma_grid)), anchors, config=final, initial_p_site=p_init, fix=fix)
         smoother_s += res.build_s + res.solve_s
     post = np.full(len(meas), np.nan)
     post[keep] = gamma

@@ -25,7 +25,9 @@ def test_bench_smoother_main_runs(capsys):
     assert b["batch_over_rls"] == b["batch_s"] / b["rls_init_s"]
     assert f["mean_over_rls"] == f["mean_ms"] / f["rls_per_epoch_ms"]
     assert set(out["targets"]) == {"batch_within_1s", "fixed_lag_p99_le_5ms", "fixed_lag_cpu_p99_le_5ms",
-                                   "rls_le_0_1s", "rls_ge_10x_filterpy"}
+                                   "rls_le_0_1s", "rls_ge_10x_filterpy", "nlos_batch_within_1s",
+                                   "nlos_batch_cpu_within_1s", "nlos_fixed_lag_p99_le_5ms",
+                                   "nlos_fixed_lag_cpu_p99_le_5ms"}
     r = out["rls"]  # the scalar RLS beside filterpy's on the same walk: same estimates, its speed-up
     assert r["max_abs_diff_m"] < 1e-9 and r["same_rejections"] and len(r["filterpy_runs_s"]) == 2
     assert r["speedup_vs_filterpy"] == r["filterpy_s"] / r["rls_s"]
@@ -46,3 +48,21 @@ def test_bench_smoother_prints_the_figures(capsys):
     assert mod.main(["--walk-min", "0.1", "--lengths", "0.1", "--repeats", "1"]) == 0
     text = capsys.readouterr().out
     assert "batch / RLS" in text and "CPU p50" in text and "load average" in text
+
+
+def test_bench_smoother_nlos_beside_the_plain_smoother(capsys):
+    """The class-aware smoother's figures, medians over the repeats, with the plain smoother's as ratios."""
+    spec = importlib.util.spec_from_file_location("bench_smoother", BENCH)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--walk-min", "0.3", "--repeats", "2", "--only", "nlos", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)["nlos"]
+    assert len(r["batch_runs_s"]) == len(r["batch_cpu_runs_s"]) == 2
+    assert min(r["batch_cpu_runs_s"]) <= r["batch_cpu_s"] <= max(r["batch_cpu_runs_s"])
+    assert r["batch_over_plain"] == r["batch_s"] / r["plain_batch_s"]
+    assert r["batch_cpu_over_plain"] == r["batch_cpu_s"] / r["plain_batch_cpu_s"]
+    assert r["fixed_lag_cpu_p99_over_plain"] == r["fixed_lag_cpu_p99_ms"] / r["plain_fixed_lag_cpu_p99_ms"]
+    assert r["rmse_m"] < r["plain_rmse_m"] and r["posterior_accuracy"] > r["cascade_accuracy"]
+    assert mod.main(["--walk-min", "0.3", "--repeats", "1", "--only", "nlos"]) == 0
+    text = capsys.readouterr().out
+    assert "class-aware / plain" in text and "baseline plain fixed-lag" in text

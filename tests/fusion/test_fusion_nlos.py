@@ -23,9 +23,11 @@ from fusion.nlos import (
     NlosConfig,
     _forward_backward,
     link_posterior,
+    on_sigma_grid,
     switch_probability,
     weighted_ranges,
 )
+from fusion.smoother import SmootherConfig
 from fusion.synthetic import blocked_walk
 from fusion.types import Height
 
@@ -180,6 +182,33 @@ def test_batch_em_settles_and_stops_at_its_cap(blocked) -> None:
                       options=EstimatorOptions(height=Height(1.2), nlos=NlosConfig(max_iterations=1)))
     assert capped.info["nlos_iterations"] == 1 and len(capped.info["nlos_changes"]) == 1
     assert not capped.info["nlos_converged"]
+
+
+def test_em_sigmas_on_the_grid_share_noise_models_and_keep_the_track(blocked, monkeypatch) -> None:
+    import fusion.smoother_nlos as sn
+
+    walk, meas, _ = blocked
+    cfg = SmootherConfig(height_m=1.2, covariance=False)
+    seen: list[int] = []
+    solve = sn.smooth_batch
+
+    def counting(m, *a, **k):  # type: ignore[no-untyped-def]
+        seen.append(len(np.unique(m.sigma_m)))
+        return solve(m, *a, **k)
+
+    monkeypatch.setattr(sn, "smooth_batch", counting)
+    exact = sn.smooth_nlos(meas, walk.anchors, config=cfg, nlos=NlosConfig(sigma_grid=0.0))
+    n_exact, seen[:] = seen[:], []
+    gridded = sn.smooth_nlos(meas, walk.anchors, config=cfg, nlos=NlosConfig())
+    assert min(n_exact) > 0.5 * len(meas) and max(seen) < 0.2 * min(n_exact)
+    assert exact.iterations == gridded.iterations
+    dp = np.abs(exact.result.estimate.p_site - gridded.result.estimate.p_site).max()
+    assert dp < 1e-3
+    np.testing.assert_allclose(gridded.p_los_posterior, exact.p_los_posterior, atol=0.02)
+    s = np.array([0.05, 0.0501, 0.3, 2.25])
+    assert np.all(np.abs(on_sigma_grid(s, 2e-3) / s - 1) <= 1e-3) and on_sigma_grid(s, 0.0) is s
+    with pytest.raises(InputError):
+        NlosConfig(sigma_grid=-1e-3)
 
 
 @pytest.fixture(scope="module")
