@@ -6,7 +6,8 @@ and p(LoS) can carry the classifier and the guard, measured rather than assumed.
    (fp_ampl1..3, std_noise, CIRpower, RXPACC, fpindex, and those normalised by RXPACC), against LaNANN's accuracy.
 2. The decision threshold: LaNANN's p(LoS) at 0.5, at the threshold that is best on each fold's validation part,
    and at the best threshold chosen on the held-out rows themselves (an oracle, an upper bound).
-3. The guard: the default fit (:func:`models.calibration.fit_guard`), a fit that minimises the NLoS error subject
+3. The guard: the default fit (:func:`models.calibration.fit_guard`), the default fit on NBCANN shrunk toward the
+   NLoS class offset by the share best on validation, a fit that minimises the NLoS error subject
    to the LoS bound on validation (Lagrangian, the same margin), and that fit made on the held-out rows themselves
    with 21 knots (an oracle: no guard on p(LoS) alone can do better on these folds).
 
@@ -153,6 +154,19 @@ def fit_guard_lagrangian(d: dict, *, margin: float = LOS_MARGIN, knots: tuple[fl
     return MixtureGuard(knots, tuple(float(np.clip(a, 0.0, 1.0)) for a in w))
 
 
+def shrunk_to_offset(fold: dict) -> NDArray[np.float64]:
+    """The default guard on NBCANN shrunk toward the NLoS class offset (the validation part's mean NLoS bias): by
+    the share in 0, 0.05 .. 1 that is best on the validation part's NLoS rows (0: the offset, 1: NBCANN)."""
+    v, t = fold["val"], fold["test"]
+    nl = v["c"] == 1
+    off = float(np.mean(v["y"][nl]))
+    shares = np.linspace(0.0, 1.0, 21)
+    a = shares[int(np.argmin([np.mean((v["y"][nl] - off - s * (v["bn"][nl] - off)) ** 2) for s in shares]))]
+    vb, tb = off + a * (v["bn"] - off), off + a * (t["bn"] - off)
+    g = fit_guard(v["p"], v["bl"], vb, v["y"], v["c"])
+    return _combined({**t, "bn": tb}, g)
+
+
 def _rmse_by_class(folds: list[dict], estimate) -> dict:  # type: ignore[no-untyped-def]
     err = {0: [], 1: []}
     for fold in folds:
@@ -181,6 +195,7 @@ def model_bounds(data: Path) -> dict:
         "raw": lambda f: np.zeros_like(f["test"]["y"]),
         "plain_mixture": lambda f: _combined(f["test"], None),
         "default_guard": lambda f: _combined(f["test"], fit_guard(*(f["val"][k] for k in ("p", "bl", "bn", "y", "c")))),
+        "default_guard_nbcann_shrunk_to_offset": shrunk_to_offset,
         "lagrangian_guard_on_validation": lambda f: _combined(f["test"], fit_guard_lagrangian(f["val"])),
         "oracle_guard_on_test_21_knots": lambda f: _combined(f["test"], fit_guard_lagrangian(f["test"], margin=0.0,
                                                                                              knots=k21)),
