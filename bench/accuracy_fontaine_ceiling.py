@@ -229,13 +229,13 @@ def main() -> int:
               f"{m['accuracy_at_validation_threshold']:.4f}; at the best threshold on the held-out rows (oracle) "
               f"{m['accuracy_at_oracle_threshold']:.4f}")
         for name, r in m["guards"].items():
-            print(f"  {name:32s} LoS {r['los_m']:.4f} m  NLoS {r['nlos_m']:.4f} m")
+            print(f"  {name:38s} LoS {r['los_m']:.4f} m  NLoS {r['nlos_m']:.4f} m")
     if "classifiers" in res:
         c = res["classifiers"]
         print(f"other classifiers, held-out links (majority share {c['majority_share']:.3f}):")
         for name, r in c.items():
             if isinstance(r, dict):
-                print(f"  {name:32s} accuracy {r['accuracy']:.4f}  [{r['seconds']} s]")
+                print(f"  {name:38s} accuracy {r['accuracy']:.4f}  [{r['seconds']} s]")
     return 0
 
 
