@@ -72,7 +72,9 @@ class NlosConfig:
     EM loop stops. learn_rates: each link's two switching rates (LoS to NLoS, NLoS to LoS) are learned from its own
     ranges by Baum-Welch (:func:`learn_link_rates`, rate_iterations rounds, dwell_s the prior of one spell of each
     class), in the batch posterior; off, and in the causal filters: both rates 1 / dwell_s. A person crossing a link
-    blocks it for a second or so, a wall for as long as the walk stays behind it: no one dwell fits both.
+    blocks it for a second or so, a wall for as long as the walk stays behind it: no one dwell fits both. sigma_grid: the batch EM's M-step sigmas are rounded to a log grid of this relative
+    step (0: not rounded), so that ranges of nearly equal sigma share one noise model: every range has its own
+    otherwise, and building their models was a sixth of a solve; 2e-3 moves the track by microns.
     """
 
     dwell_s: float = 5.0
@@ -84,6 +86,7 @@ class NlosConfig:
     em: EmStop = field(default_factory=EmStop)
     learn_rates: bool = False
     rate_iterations: int = 4
+    sigma_grid: float = 2e-3
 
     def __post_init__(self) -> None:
         if not self.dwell_s > 0:
@@ -98,6 +101,8 @@ class NlosConfig:
             raise InputError(f"raw_nlos_sigma_factor must be >= 1, got {self.raw_nlos_sigma_factor}")
         if self.rate_iterations < 1:
             raise InputError(f"rate_iterations must be at least 1, got {self.rate_iterations}")
+        if not 0 <= self.sigma_grid <= 0.05:
+            raise InputError(f"sigma_grid must lie in [0, 0.05], got {self.sigma_grid}")
 
 
 class Hypotheses(ClassRanges):
@@ -306,6 +311,13 @@ def weighted_ranges(
         wn = wn * np.where(en > 0, 1.0 / (1.0 + en * en), 1.0)
     w = wl + wn
     return (wl * hyp.range_los_m + wn * hyp.range_nlos_m) / w, 1.0 / np.sqrt(w)
+
+
+def on_sigma_grid(sigma_m: NDArray[np.float64], step: float) -> NDArray[np.float64]:
+    """``sigma_m`` rounded to the log grid exp(step * k) (relative error at most step / 2); step 0: unchanged."""
+    if step == 0:
+        return sigma_m
+    return np.exp(np.round(np.log(sigma_m) / step) * step)
 
 
 def weighted_range(
