@@ -3,11 +3,17 @@
 from __future__ import annotations
 
 import os
+import signal
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+
+# A shell that starts pytest in the background (`cmd &`) hands it SIGINT ignored, and every `oluc` the tests start
+# would inherit that and survive the Ctrl-C the interrupt tests send. A handled signal resets to the default at exec.
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def data_root() -> Path:
