@@ -357,7 +357,12 @@ def _range_guard(model: CascadeModel, labels: Labels, lanann: _Problem) -> Guard
     def loss(rows: NDArray[np.bool_], delta: NDArray[np.float64]) -> NDArray[np.float64]:
         p = sigmoid(-lanann.output(rows, delta))
         rl, rn = out.range_los_m[rows], out.range_nlos_m[rows]
-        r = p * rl + (1.0 - p) * rn if model.combine == "mixture" else np.where(p >= model.p_threshold, rl, rn)
+        if model.combine == "mixture":
+            # the model's guarded mixture (models.guard), as predict takes it
+            p_mix = p if model.guard is None else model.guard.mixture_p(p)
+            r = p_mix * rl + (1.0 - p_mix) * rn
+        else:
+            r = np.where(p >= model.p_threshold, rl, rn)
         return (r - true_m[rows]) ** 2
 
     return loss

@@ -26,6 +26,7 @@ from scipy.optimize import minimize
 
 from calib.records.correction import ClassRanges
 from models.cascade import CascadeModel, CascadeOutput, mixture, route
+from models.guard import MixtureGuard
 
 FAULT_M = 1.0
 BLOCK_S = 1.0
@@ -35,15 +36,19 @@ MAX_SHIFT = 3.0
 @dataclass(frozen=True, eq=False)
 class SigmaRows(ClassRanges):
     """What the combined sigma depends on, per labelled row: p(LoS), each class's range and sigma (m), the true
-    range (m), and the block the row's residual is averaged in (:func:`time_blocks`)."""
+    range (m), the block the row's residual is averaged in (:func:`time_blocks`), and the p the model's mixture is
+    taken at (its guard's, :meth:`models.guard.MixtureGuard.mixture_p`; None: p(LoS) itself, no guard)."""
 
     true_range_m: NDArray[np.float64]
     block: NDArray[np.int64]
+    p_mixture: NDArray[np.float64] | None = None
 
     @classmethod
-    def of(cls, out: CascadeOutput, true_range_m: NDArray[np.float64], block: NDArray[np.int64]) -> "SigmaRows":
+    def of(cls, out: CascadeOutput, true_range_m: NDArray[np.float64], block: NDArray[np.int64], *,
+           guard: MixtureGuard | None = None) -> "SigmaRows":
+        p_mix = None if guard is None else guard.mixture_p(out.p_los)
         return cls(out.p_los, out.range_los_m, out.sigma_los_m, out.range_nlos_m, out.sigma_nlos_m,
-                   np.asarray(true_range_m, dtype=np.float64), np.asarray(block, dtype=np.int64))
+                   np.asarray(true_range_m, dtype=np.float64), np.asarray(block, dtype=np.int64), p_mix)
 
     def __len__(self) -> int:
         return len(self.p_los)
@@ -51,11 +56,13 @@ class SigmaRows(ClassRanges):
 
 def combined(rows: SigmaRows, d: NDArray[np.float64], *, combine: str, p_threshold: float
              ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """The combined range and sigma (m) with each sigma head's log output shifted by d = (d_los, d_nlos)."""
+    """The combined range and sigma (m) with each sigma head's log output shifted by d = (d_los, d_nlos): the
+    model's own rule, its guarded mixture included, so that the shifts are fitted to the sigma the estimators get."""
     s_l = rows.sigma_los_m * math.exp(float(d[0]))
     s_n = rows.sigma_nlos_m * math.exp(float(d[1]))
     if combine == "mixture":
-        return mixture(rows.p_los, rows.range_los_m, s_l, rows.range_nlos_m, s_n)
+        p = rows.p_los if rows.p_mixture is None else rows.p_mixture
+        return mixture(p, rows.range_los_m, s_l, rows.range_nlos_m, s_n)
     return route(rows.p_los, rows.range_los_m, s_l, rows.range_nlos_m, s_n, p_threshold=p_threshold)
 
 
@@ -104,4 +111,4 @@ def usable(rows: SigmaRows, *, combine: str, p_threshold: float) -> NDArray[np.b
 def rows_for(model: CascadeModel, x: NDArray[np.float64], true_range_m: NDArray[np.float64],
              block: NDArray[np.int64]) -> SigmaRows:
     """The sigma problem's rows for features ``x`` (float64 inference, so the fit is reproducible)."""
-    return SigmaRows.of(model.predict(x, exact=True), true_range_m, block)
+    return SigmaRows.of(model.predict(x, exact=True), true_range_m, block, guard=model.guard)

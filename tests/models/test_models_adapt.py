@@ -3,13 +3,26 @@ change where the labels hold nothing to learn, and the output-layer algebra it r
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from calib.records.measurement import UwbTable
-from models.adapt import AdaptConfig, Labels, adapt_cascade, design, fit_logistic, folds_for, with_delta
+from models.adapt import (
+    AdaptConfig,
+    Labels,
+    _Problem,
+    _range_guard,
+    adapt_cascade,
+    design,
+    fit_logistic,
+    folds_for,
+    with_delta,
+)
 from models.cascade import CascadeModel
 from models.evaluate import metrics, predictions
+from models.guard import KNOTS_P, MixtureGuard
 from models.synthetic import random_cascade, synthetic_links
 from models.train import train_cascade
 
@@ -92,3 +105,18 @@ def test_labels_without_truth_are_an_error(model: CascadeModel) -> None:
     t = synthetic_links(n_links=3, rows_per_link=4, seed=1)
     with pytest.raises(Exception, match="no labelled rows"):
         Labels.of(model, t.with_columns(true_range_m=np.full(len(t), np.nan)))
+
+
+def test_lanann_range_guard_scores_the_guarded_mixture_the_model_predicts() -> None:
+    """The out-of-fold check on LaNANN's candidates scores the combined range as predict forms it (the guard's
+    mixture), not the plain p-weighted one."""
+    model = replace(random_cascade(combine="mixture", seed=6), guard=MixtureGuard(KNOTS_P, (0.0, 0.3, 0.6, 0.9, 1.0)))
+    t = synthetic_links(n_links=10, rows_per_link=10, seed=8)
+    labels = Labels.of(model, t)
+    out = model.predict(labels.x, exact=True)
+    z = model.standardizer.transform(labels.x)
+    lx, ltheta = design(model.lanann, z)
+    lan = _Problem("lanann", lx, labels.nlos.astype(np.float64), lx @ ltheta, classifier=True)
+    every = np.ones(len(labels), dtype=bool)
+    loss = _range_guard(model, labels, lan)(every, np.zeros(len(ltheta)))
+    np.testing.assert_allclose(loss, (out.range_m - (labels.x[:, 0] - labels.bias_m)) ** 2, rtol=1e-9, atol=1e-12)

@@ -3,13 +3,16 @@ likelihood widens the sigma of errors that persist and leaves white noise of the
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from models.adapt import AdaptConfig, calibrate_sigma
-from models.adapt_sigma import SigmaRows, fit_shift, nll, time_blocks
+from models.adapt_sigma import SigmaRows, combined, fit_shift, nll, rows_for, time_blocks
 from models.cascade import CascadeModel
-from models.synthetic import synthetic_links
+from models.guard import KNOTS_P, MixtureGuard
+from models.synthetic import random_cascade, synthetic_links
 from models.train import train_cascade
 
 
@@ -28,7 +31,8 @@ def _rows(n_blocks: int, per_block: int, *, p_los: float, bias_sd_m: float, seed
 
 
 def _concat(a: SigmaRows, b: SigmaRows) -> SigmaRows:
-    cols = {f: np.concatenate([getattr(a, f), getattr(b, f)]) for f in SigmaRows.__dataclass_fields__}
+    cols = {f: np.concatenate([getattr(a, f), getattr(b, f)]) for f in SigmaRows.__dataclass_fields__
+            if getattr(a, f) is not None}
     cols["block"] = np.concatenate([a.block, b.block + a.block.max() + 1])
     return SigmaRows(**cols)
 
@@ -88,3 +92,36 @@ def test_calibrate_sigma_leaves_a_calibrated_model_and_widens_for_persistent_err
     assert ch.chosen.family == "offset"
     assert np.all(wider.predict(x, exact=True).sigma_m > model.predict(x, exact=True).sigma_m)
     np.testing.assert_array_equal(wider.predict(x, exact=True).range_m, model.predict(x, exact=True).range_m)
+
+
+def _guarded() -> CascadeModel:
+    """A mixture cascade whose guard keeps most of the LoS regressor where p(LoS) is low."""
+    return replace(random_cascade(combine="mixture", seed=6), guard=MixtureGuard(KNOTS_P, (0.0, 0.3, 0.6, 0.9, 1.0)))
+
+
+def test_sigma_rows_combine_as_the_guarded_model_predicts() -> None:
+    model = _guarded()
+    t = synthetic_links(n_links=10, rows_per_link=10, seed=7)
+    x = model.table_features(t)
+    out = model.predict(x, exact=True)
+    rows = rows_for(model, x, t.true_range_m, np.arange(len(t)))
+    r, s = combined(rows, np.zeros(2), combine="mixture", p_threshold=0.5)
+    np.testing.assert_allclose(r, out.range_m, rtol=1e-12)
+    np.testing.assert_allclose(s, out.sigma_m, rtol=1e-12)
+    plain = replace(model, guard=None).predict(x, exact=True)
+    assert np.max(np.abs(plain.sigma_m - out.sigma_m)) > 0.05  # the guard changes what the estimators get
+    np.testing.assert_array_equal(rows.select(np.arange(5)).p_mixture, rows.p_mixture[:5])
+
+
+def test_calibrate_sigma_keeps_a_guarded_model_whose_sigma_is_right() -> None:
+    """Errors drawn with the sigma the guarded model hands the estimators: nothing to calibrate (fitted to the
+    unguarded mixture's sigma instead, a shift wins)."""
+    model = _guarded()
+    t = synthetic_links(n_links=60, rows_per_link=20, seed=43)
+    x = model.table_features(t)
+    out = model.predict(x, exact=True)
+    _, link = np.unique(t.link_ids(), return_inverse=True)
+    true = out.range_m - np.random.default_rng(43).normal(0.0, 1.0, len(t)) * out.sigma_m
+    ok = np.isfinite(true)
+    same, ch = calibrate_sigma(model, x[ok], true[ok], (link % 5)[ok], link[ok], AdaptConfig(folds=5))
+    assert same is model and ch.chosen.family == "none", ch.cv_loss
