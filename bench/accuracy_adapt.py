@@ -14,13 +14,16 @@ c) The demo's chain (lab sessions -> calib labels -> train, as bench/accuracy_ve
 
 Measured (seed 0, scenarios' own 5-minute walks for c): a) adapted RMSE 0.098-0.103 m in all five draws against
 raw 0.140, unadapted 0.129 and the 50-row per-anchor offset 0.127-0.132; b) x-split: accuracy 0.82 -> 0.83-0.87
-and NLoS RMSE 0.433 -> 0.317-0.420 in 5 of 5 draws; y-split: no gain (mostly no change chosen); c) from 66,914
-pseudo-labels only the sigmas moved (LoS x1.34, NLoS x2.51): OLUC+GTSAM rmse_2d better on 7 of 9 walks (line-2
-0.343 -> 0.349 and rectangle-2 0.189 -> 0.194 worse; rectangle-3 0.145 -> 0.109, lemniscate-3 0.112 -> 0.097);
-``--seed 1``: 7 of 9 (line-1 0.301 -> 0.325, lemniscate-1 0.177 -> 0.179 worse). The adapted model file is the same
-byte for byte when adapt runs twice ("reproducible"). adapt_s is wall time and follows the machine's load
-("load_average_1min"): 404 s at a load of 19 on two cores; the same labelling solve took 34-74 s at a load of 4-7
-(before the single joint solve's tolerance was loosened, 536 s at a load of 9).
+and NLoS RMSE 0.433 -> 0.317-0.420 in 5 of 5 draws; y-split: no gain (mostly no change chosen); c) from 68,294
+pseudo-labels only the sigmas moved (LoS x1.13, NLoS x2.64): OLUC+GTSAM rmse_2d better on 5 of 9 walks (line-1
+0.145 -> 0.153, line-2 0.381 -> 0.449, rectangle-2 0.1716 -> 0.1730, lemniscate-2 0.1521 -> 0.1524 worse;
+rectangle-3 0.120 -> 0.111, lemniscate-3 0.116 -> 0.097); ``--seed 1`` (62,546 pseudo-labels, LoS x1.35, NLoS
+x1.50): 8 of 9 (line-1 0.283 -> 0.289 worse). The count follows the lab model's draw: on the same seed-0
+sessions and walks, with the adaptation code unchanged, the lab cascade of the training before seeds by
+SeedSequence, p(LoS) temperature and the mixture guard gave 7 of 9, and ``oluc train --seed 2`` 6 of 9; line-2 is
+worse with every one of them. The adapted model file is the same byte for byte when adapt runs twice
+("reproducible"). adapt_s is wall time and follows the machine's load ("load_average_1min"): 96 s at a load of 7,
+404 s at a load of 19 on two cores.
 """
 
 from __future__ import annotations
