@@ -20,8 +20,8 @@ pseudo-labels only the sigmas moved (LoS x1.13, NLoS x2.64): OLUC+GTSAM rmse_2d 
 rectangle-3 0.120 -> 0.111, lemniscate-3 0.116 -> 0.097); ``--seed 1`` (62,546 pseudo-labels, LoS x1.35, NLoS
 x1.50): 8 of 9 (line-1 0.283 -> 0.289 worse). The count follows the lab model's draw: on the same seed-0
 sessions and walks, with the adaptation code unchanged, the lab cascade of the training before seeds by
-SeedSequence, p(LoS) temperature and the mixture guard gave 7 of 9, and ``oluc train --seed 2`` 6 of 9; line-2 is
-worse with every one of them. The adapted model file is the same byte for byte when adapt runs twice
+SeedSequence, p(LoS) temperature and the mixture guard gave 7 of 9, and ``oluc train --seed 1/2/3`` on their
+labels 8/6/7 of 9 (line-2 worse with all but seed 1). The adapted model file is the same byte for byte when adapt runs twice
 ("reproducible"). adapt_s is wall time and follows the machine's load ("load_average_1min"): 96 s at a load of 7,
 404 s at a load of 19 on two cores.
 """
