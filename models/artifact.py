@@ -29,6 +29,7 @@ import numpy as np
 from calib.errors import ModelError
 from calib.io.atomic import write_text_atomic
 from calib.io.inputfile import read_regular
+from calib.io.jsonsafe import json_safe
 from models.cascade import CLASSES, CascadeModel, Regressor
 from models.check import check_model_body, check_model_outputs
 from models.features import ALL_FEATURES, Domain, Standardizer
@@ -41,19 +42,6 @@ FORMAT_VERSION = 1
 
 def _canonical(obj: Any) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=False)
-
-
-def _json_safe(value: Any) -> Any:
-    """NaN/inf -> None, numpy scalars -> Python, tuples -> lists (the info block is free-form)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, Mapping):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    if hasattr(value, "item") and callable(value.item):
-        return _json_safe(value.item())
-    return value
 
 
 def model_to_dict(model: CascadeModel) -> dict:
@@ -77,8 +65,8 @@ def model_to_dict(model: CascadeModel) -> dict:
         "combine": model.combine,
         "p_threshold": model.p_threshold,
         "domain": None if model.domain is None else model.domain.as_dict(),
-        "baselines": _json_safe(model.baselines),
-        "info": _json_safe(model.info),
+        "baselines": json_safe(model.baselines),
+        "info": json_safe(model.info),
         **({} if model.guard is None else {"guard": model.guard.as_dict()}),
     }
 

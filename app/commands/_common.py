@@ -8,7 +8,7 @@ import sys
 from typing import Any
 
 from app.argtools import add_json_option
-from models.artifact import _json_safe as json_safe  # the model file's conversion: one JSON-safe rule
+from calib.io.jsonsafe import json_safe
 
 
 def print_json(obj: Any) -> None:
