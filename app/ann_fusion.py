@@ -58,7 +58,7 @@ def _run_files(run: str) -> tuple[Path, Path]:
     return site, truth
 
 
-def _pairs(est: Trajectory, truth: Trajectory) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def pairs(est: Trajectory, truth: Trajectory) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """(estimate, truth) pairs, tag by tag where both trajectories carry tags."""
     if est.tag is None or truth.tag is None:
         return pair_with_truth(est.t_s, est.p_site, truth.t_s, truth.p_site)
@@ -81,7 +81,7 @@ def train_from_runs(args: argparse.Namespace, localize: Localize) -> AnnFusion:
         site, truth_path = _run_files(run)
         one = argparse.Namespace(**{**vars(args), "uwb": run, "site": str(site), "ann_fusion": None,
                                     "ann_fusion_from": None, "ann_fusion_save": None, "height_from": None})
-        x, y = _pairs(localize(one), read_truth(truth_path))
+        x, y = pairs(localize(one), read_truth(truth_path))
         log.info("ANN fusion: %d pairs from %s", len(x), run)
         xs.append(x)
         ys.append(y)

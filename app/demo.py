@@ -19,7 +19,7 @@ import numpy as np
 
 from app.cli import run_captured
 from calib.io.atomic import make_dirs, write_text_atomic
-from calib.io.trajectory import Trajectory, read_trajectory, write_trajectory
+from calib.io.trajectory import read_trajectory, write_trajectory
 from fusion.estimators import get_estimator
 
 log = logging.getLogger(__name__)
@@ -85,20 +85,16 @@ def methods(models_dir: Path, lab_labels: Sequence[Path]) -> list[Method]:
 def _ann_fusion(runs: Sequence[Path], loop_run: Path, models_dir: Path) -> None:
     """The paper's ANN fusion: a net from raw+RLS positions to mocap positions, trained on the venue walks (and
     scored there, as the paper did), then applied to the unseen office loop."""
-    from models.ann_fusion import pair_with_truth, train_ann_fusion
+    from app import ann_fusion
+    from models.ann_fusion import train_ann_fusion
 
-    xs, ys = [], []
-    for run in runs:
-        est = read_trajectory(run / "estimates" / "raw+rls.csv")
-        truth = read_trajectory(run / "truth.csv")
-        x, y = pair_with_truth(est.t_s, est.p_site, truth.t_s, truth.p_site)
-        xs.append(x)
-        ys.append(y)
+    xs, ys = zip(*(ann_fusion.pairs(read_trajectory(run / "estimates" / "raw+rls.csv"),
+                                    read_trajectory(run / "truth.csv")) for run in runs))
     net = train_ann_fusion(np.vstack(xs), np.vstack(ys))
     net.save(models_dir / "ann_fusion.npz")
     for run in [*runs, loop_run]:
         est = read_trajectory(run / "estimates" / "raw+rls.csv")
-        write_trajectory(Trajectory(est.t_s, net.predict(est.p_site)), run / "estimates" / "ann-fusion+rls.csv")
+        write_trajectory(ann_fusion.apply(net, est), run / "estimates" / "ann-fusion+rls.csv")
 
 
 # Sessions of 2 minutes keep the whole demo within a few minutes on a 2-core machine; the benchmarks and the
