@@ -358,8 +358,7 @@ def _range_guard(model: CascadeModel, labels: Labels, lanann: _Problem) -> Guard
         p = sigmoid(-lanann.output(rows, delta))
         rl, rn = out.range_los_m[rows], out.range_nlos_m[rows]
         if model.combine == "mixture":
-            # the model's guarded mixture (models.guard), as predict takes it
-            p_mix = p if model.guard is None else model.guard.mixture_p(p)
+            p_mix = model.mixture_weight(p)  # the guarded mixture, as predict takes it
             r = p_mix * rl + (1.0 - p_mix) * rn
         else:
             r = np.where(p >= model.p_threshold, rl, rn)

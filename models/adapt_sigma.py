@@ -26,7 +26,6 @@ from scipy.optimize import minimize
 
 from calib.records.correction import ClassRanges
 from models.cascade import CascadeModel, CascadeOutput, mixture, route
-from models.guard import MixtureGuard
 
 FAULT_M = 1.0
 BLOCK_S = 1.0
@@ -37,7 +36,7 @@ MAX_SHIFT = 3.0
 class SigmaRows(ClassRanges):
     """What the combined sigma depends on, per labelled row: p(LoS), each class's range and sigma (m), the true
     range (m), the block the row's residual is averaged in (:func:`time_blocks`), and the p the model's mixture is
-    taken at (its guard's, :meth:`models.guard.MixtureGuard.mixture_p`; None: p(LoS) itself, no guard)."""
+    taken at (:meth:`models.cascade.CascadeModel.mixture_weight`; None: p(LoS) itself)."""
 
     true_range_m: NDArray[np.float64]
     block: NDArray[np.int64]
@@ -45,10 +44,9 @@ class SigmaRows(ClassRanges):
 
     @classmethod
     def of(cls, out: CascadeOutput, true_range_m: NDArray[np.float64], block: NDArray[np.int64], *,
-           guard: MixtureGuard | None = None) -> "SigmaRows":
-        p_mix = None if guard is None else guard.mixture_p(out.p_los)
+           p_mixture: NDArray[np.float64] | None = None) -> "SigmaRows":
         return cls(out.p_los, out.range_los_m, out.sigma_los_m, out.range_nlos_m, out.sigma_nlos_m,
-                   np.asarray(true_range_m, dtype=np.float64), np.asarray(block, dtype=np.int64), p_mix)
+                   np.asarray(true_range_m, dtype=np.float64), np.asarray(block, dtype=np.int64), p_mixture)
 
     def __len__(self) -> int:
         return len(self.p_los)
@@ -111,4 +109,5 @@ def usable(rows: SigmaRows, *, combine: str, p_threshold: float) -> NDArray[np.b
 def rows_for(model: CascadeModel, x: NDArray[np.float64], true_range_m: NDArray[np.float64],
              block: NDArray[np.int64]) -> SigmaRows:
     """The sigma problem's rows for features ``x`` (float64 inference, so the fit is reproducible)."""
-    return SigmaRows.of(model.predict(x, exact=True), true_range_m, block, guard=model.guard)
+    out = model.predict(x, exact=True)
+    return SigmaRows.of(out, true_range_m, block, p_mixture=model.mixture_weight(out.p_los))

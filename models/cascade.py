@@ -256,9 +256,13 @@ class CascadeModel:
             out = self._predict_numpy(x, exact=exact)
         if self.guard is None:
             return out
-        r_mix, s_mix = mixture(self.guard.mixture_p(out.p_los), out.range_los_m, out.sigma_los_m,
+        r_mix, s_mix = mixture(self.mixture_weight(out.p_los), out.range_los_m, out.sigma_los_m,
                                out.range_nlos_m, out.sigma_nlos_m)
         return replace(out, range_mix_m=r_mix, sigma_mix_m=s_mix)
+
+    def mixture_weight(self, p_los: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The weight the combined mixture takes the LoS class at: the guard's (:mod:`models.guard`), or p(LoS)."""
+        return p_los if self.guard is None else self.guard.mixture_p(p_los)
 
     def _predict_numpy(self, x: NDArray[np.float64], *, exact: bool) -> CascadeOutput:
         n = x.shape[0]
