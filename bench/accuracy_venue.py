@@ -2,7 +2,7 @@
 the best any per-range corrector could do on the same radio profile.
 
     python bench/accuracy_venue.py [--work DIR] [--minutes M] [--walks venue-line-1 ...] [--seed S] [--lab-seed L]
-        [--split KIND] [--reuse] [--json]
+        [--split KIND] [--reuse] [--gap] [--json]
 
 What runs (CLI steps in-process, as ``oluc demo`` runs them, so the figures are the demo's):
 
@@ -20,6 +20,12 @@ What runs (CLI steps in-process, as ``oluc demo`` runs them, so the figures are 
    late excess is skewed, and RLS, a least-squares filter, does a little better on the median). The geometric
    delay of a slab or of the detour round a person counts as fixed by the link's state, so the ceiling is generous.
    No corrector that sees one range at a time does better on this profile.
+4. With ``--gap``, where OLUC's gap to the ceiling is (:func:`gap_inputs`): the same walk localized by the plain
+   estimators on hybrids of OLUC's and the ceiling's ranges (the ceiling's on the LoS rows and OLUC's on the NLoS
+   rows, and the other way round; the cascade's own class outputs routed by the true class; OLUC's ranges with
+   the ceiling's sigma, and the other way round), each as a share of the ceiling's cut; and LBCANN's miss on the
+   LoS rows (its range less the ceiling's) within and beyond the distances the lab covered (99 % of its ranges)
+   (:func:`los_miss_by_reach`). The simulator's truth only measures here: nothing is fitted on it.
 
 "cut" is 1 - mean error / mean error of raw+RLS, the paper's bias reduction rate (Fig. 11: 63-67 %).
 
@@ -51,18 +57,20 @@ from calib.io.site import Site, read_site  # noqa: E402
 from calib.io.trajectory import Trajectory, read_trajectory  # noqa: E402
 from calib.records.correction import Correction  # noqa: E402
 from calib.records.measurement import UwbTable  # noqa: E402
-from calib.sim.ceiling import per_range_ceiling  # noqa: E402
+from calib.sim.ceiling import CeilingRanges, per_range_ceiling  # noqa: E402
 from fusion.estimator import EstimatorOptions  # noqa: E402
 from fusion.estimators import localize  # noqa: E402
 from fusion.localize import DEFAULT_SIGMA_M, measurements_for_tags, site_anchors  # noqa: E402
 from fusion.metrics import score  # noqa: E402
 from fusion.types import Anchors, Height  # noqa: E402
 from models.artifact import load_model  # noqa: E402
-from models.cascade import CascadeModel  # noqa: E402
+from models.cascade import CascadeModel, CascadeOutput  # noqa: E402
 
 ESTIMATORS = ("rls", "gtsam")
 # The class-aware estimators (fusion.nlos) run on the cascade's ranges, beside the plain ones.
 NLOS_ESTIMATORS = ("rls-nlos", "gtsam-nlos")
+# --gap's hybrids (gap_inputs), in the order the table shows them.
+GAP_INPUTS = ("los_perfect", "nlos_perfect", "true_class", "ceiling_sigma", "ceiling_ranges")
 
 
 def _simulate(scenario: str, run: Path, seed: int, dur: tuple[str, ...], *, reuse: bool) -> None:
@@ -131,8 +139,68 @@ def _plain(range_m: np.ndarray, sigma_m: np.ndarray | float) -> Correction:
     return Correction(np.full(len(r), np.nan), r, np.broadcast_to(np.asarray(sigma_m, dtype=np.float64), r.shape))
 
 
+def gap_inputs(cor: CascadeOutput, ceiling: CeilingRanges) -> dict[str, Correction]:
+    """The hybrids that locate OLUC's gap to the ceiling, per row of ``ceiling.labels`` (the truth's class only
+    chooses which rows take which input):
+
+    - los_perfect: the ceiling's range and sigma on the LoS rows, OLUC's combined output on the NLoS rows;
+    - nlos_perfect: the other way round;
+    - true_class: the cascade's own class outputs (LBCANN's range and sigma on LoS rows, NBCANN's on NLoS rows),
+      routed by the true class instead of LaNANN: what a perfect classifier would give with these regressors;
+    - ceiling_sigma: OLUC's combined ranges with the ceiling's sigma (how much the weights cost);
+    - ceiling_ranges: the ceiling's ranges with OLUC's combined sigma (how much the ranges cost).
+    """
+    nlos = ceiling.labels.nlos == 1
+    r, s = cor.range_m, cor.sigma_m
+    cr, cs = ceiling.range_mean_m, ceiling.sigma_m
+    return {
+        "los_perfect": _plain(np.where(nlos, r, cr), np.where(nlos, s, cs)),
+        "nlos_perfect": _plain(np.where(nlos, cr, r), np.where(nlos, cs, s)),
+        "true_class": _plain(np.where(nlos, cor.range_nlos_m, cor.range_los_m),
+                             np.where(nlos, cor.sigma_nlos_m, cor.sigma_los_m)),
+        "ceiling_sigma": _plain(r, cs),
+        "ceiling_ranges": _plain(cr, s),
+    }
+
+
+def los_miss_by_reach(cor: CascadeOutput, ceiling: CeilingRanges, lab_max_range_m: float) -> dict[str, dict]:
+    """LBCANN's miss on the LoS rows, its range less the ceiling's (what it should have removed and did not), on
+    the rows whose true range lies within the lab's longest range and on those beyond it: n, mean and RMSE, m."""
+    lab = ceiling.labels
+    miss = cor.range_los_m - ceiling.range_mean_m
+    ok = (lab.nlos == 0) & np.isfinite(miss) & (np.abs(lab.range_m - lab.true_range_m) <= 1.0)
+    out = {}
+    for name, rows in (("inside", ok & (lab.true_range_m <= lab_max_range_m)),
+                       ("beyond", ok & (lab.true_range_m > lab_max_range_m))):
+        m = miss[rows]
+        out[name] = {"n": int(rows.sum()), "mean_m": float(m.mean()) if len(m) else float("nan"),
+                     "rmse_m": float(np.sqrt(np.mean(m * m))) if len(m) else float("nan")}
+    return out
+
+
+def gap_figures(res: dict, table: UwbTable, cor: CascadeOutput, ceiling: CeilingRanges, venue: _Venue,
+                lab_max_range_m: float) -> dict:
+    """Step 4 for one walk (``res``: its figures so far, raw's and the ceiling's among them)."""
+    shares: dict[str, dict[str, float]] = {}
+    for name, corr in gap_inputs(cor, ceiling).items():
+        fig = _figures(table, corr, venue)
+        shares[name] = {}
+        for est in ESTIMATORS:
+            raw, ceil = res["raw"][est]["mean_2d_m"], res["ceiling"][est]["mean_2d_m"]
+            shares[name][est] = (raw - fig[est]["mean_2d_m"]) / (raw - ceil) if raw > ceil else float("nan")
+    return {"of_ceiling": shares, "los_miss": los_miss_by_reach(cor, ceiling, lab_max_range_m),
+            "lab_max_range_m": lab_max_range_m}
+
+
+def lab_max_range_m(model: CascadeModel) -> float:
+    """How far the model's training ranges reach: their 99th percentile (the maximum is a gross outlier's, up to
+    8 m long); inf where the model records no domain."""
+    fr = None if model.domain is None else model.domain.features.get("range_m")
+    return float("inf") if fr is None else float(fr.p99)
+
+
 def score_walk(walk: str, model: CascadeModel, work: Path, *, seed: int, minutes: float | None,
-               reuse: bool = False) -> dict:
+               reuse: bool = False, gap: bool = False) -> dict:
     """Steps 2-3 for one walk."""
     run = work / "sim" / walk
     walk_seed = seed + 100 + VENUES.index(walk)
@@ -160,6 +228,8 @@ def score_walk(walk: str, model: CascadeModel, work: Path, *, seed: int, minutes
     res["cut"] = {f"{m}+{e}": 1.0 - res[m][e]["mean_2d_m"] / base
                   for m in ("oluc", "ceiling", "ceiling_median") for e in ESTIMATORS}
     res["of_ceiling"] = of_ceiling(res)
+    if gap:
+        res["gap"] = gap_figures(res, lab, cor, ceiling, venue, lab_max_range_m(model))
     return res
 
 
@@ -176,12 +246,12 @@ def of_ceiling(res: dict) -> dict[str, float]:
 
 
 def run_bench(work: Path, *, walks: Sequence[str], seed: int = 0, minutes: float | None = None,
-              lab_seed: int | None = None, reuse: bool = False, split: str | None = None) -> dict:
+              lab_seed: int | None = None, reuse: bool = False, split: str | None = None, gap: bool = False) -> dict:
     t0 = time.perf_counter()
     with contextlib.redirect_stdout(sys.stderr):
         model = load_model(train_on_lab(work, seed=seed, minutes=minutes, lab_seed=lab_seed, reuse=reuse,
                                         split=split))
-        walks_out = {w: score_walk(w, model, work, seed=seed, minutes=minutes, reuse=reuse) for w in walks}
+        walks_out = {w: score_walk(w, model, work, seed=seed, minutes=minutes, reuse=reuse, gap=gap) for w in walks}
     return {"seed": seed, "lab_seed": seed if lab_seed is None else lab_seed, "minutes": minutes, "walks": walks_out,
             "seconds": time.perf_counter() - t0}
 
@@ -214,8 +284,27 @@ def format_table(res: dict) -> str:
     lines.append("|" + "---|" * (len(ests) + 1))
     for w, r in res["walks"].items():
         lines.append(f"| {w} | " + " | ".join(f"{r['of_ceiling'][e]:.2f}" for e in ests) + " |")
+    if all("gap" in r for r in res["walks"].values()):
+        lines += ["", *format_gap(res)]
     lines.append(f"lab seed {res['lab_seed']}, venue seed {res['seed']}; {res['seconds']:.0f} s")
     return "\n".join(lines)
+
+
+def format_gap(res: dict) -> list[str]:
+    """--gap's table: each hybrid's share of the ceiling's cut, RLS / GTSAM, and LBCANN's miss on LoS rows."""
+    reach = next(iter(res["walks"].values()))["gap"]["lab_max_range_m"]
+    lines = [f"Where the gap is: the plain estimators on hybrids (see gap_inputs), share of the ceiling's cut, "
+             f"RLS / GTSAM; LBCANN's miss on LoS rows (mean / RMSE, m) within and beyond the lab's {reach:.1f} m",
+             "| walk | OLUC | " + " | ".join(GAP_INPUTS) + " | LoS miss inside | LoS miss beyond |",
+             "|" + "---|" * (len(GAP_INPUTS) + 4)]
+    for w, r in res["walks"].items():
+        g = r["gap"]
+        cells = [f"{r['of_ceiling']['rls']:.2f} / {r['of_ceiling']['gtsam']:.2f}"]
+        cells += [f"{g['of_ceiling'][k]['rls']:.2f} / {g['of_ceiling'][k]['gtsam']:.2f}" for k in GAP_INPUTS]
+        cells += [f"{g['los_miss'][k]['mean_m']:+.3f} / {g['los_miss'][k]['rmse_m']:.3f} (n {g['los_miss'][k]['n']})"
+                  for k in ("inside", "beyond")]
+        lines.append(f"| {w} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -228,6 +317,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--reuse", action="store_true",
                     help="keep the sessions and the model a previous run left in --work (same seeds)")
     ap.add_argument("--split", help="oluc train's --split (default: train's own, as the demo)")
+    ap.add_argument("--gap", action="store_true",
+                    help="also localize the hybrids that show where OLUC's gap to the ceiling is (step 4)")
     ap.add_argument("--json", action="store_true", help="print the figures as JSON")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
@@ -235,7 +326,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="oluc-venue-") as tmp:
         work = args.work or Path(tmp)
         res = run_bench(work, walks=args.walks, seed=args.seed, minutes=args.minutes, lab_seed=args.lab_seed,
-                        reuse=args.reuse, split=args.split)
+                        reuse=args.reuse, split=args.split, gap=args.gap)
     print(json.dumps(res, indent=1) if args.json else format_table(res))
     return 0
 
