@@ -22,10 +22,11 @@ What runs (CLI steps in-process, as ``oluc demo`` runs them, so the figures are 
    No corrector that sees one range at a time does better on this profile.
 4. With ``--gap``, where OLUC's gap to the ceiling is (:func:`gap_inputs`): the same walk localized by the plain
    estimators on hybrids of OLUC's and the ceiling's ranges (the ceiling's on the LoS rows and OLUC's on the NLoS
-   rows, and the other way round; the cascade's own class outputs routed by the true class; OLUC's ranges with
-   the ceiling's sigma, and the other way round), each as a share of the ceiling's cut; and LBCANN's miss on the
-   LoS rows (its range less the ceiling's) within and beyond the distances the lab covered (99 % of its ranges)
-   (:func:`los_miss_by_reach`). The simulator's truth only measures here: nothing is fitted on it.
+   rows, and the other way round; OLUC's LoS rows alone; the cascade's own class outputs routed by the true
+   class; OLUC's ranges with the ceiling's sigma, and the other way round), each as a share of the ceiling's
+   cut; and LBCANN's miss on the LoS rows (its range less the ceiling's) within and beyond the distances the lab
+   covered (99 % of its ranges, :func:`los_miss_by_reach`). The simulator's truth only measures here: nothing is
+   fitted on it.
 
 "cut" is 1 - mean error / mean error of raw+RLS, the paper's bias reduction rate (Fig. 11: 63-67 %).
 
@@ -70,7 +71,7 @@ ESTIMATORS = ("rls", "gtsam")
 # The class-aware estimators (fusion.nlos) run on the cascade's ranges, beside the plain ones.
 NLOS_ESTIMATORS = ("rls-nlos", "gtsam-nlos")
 # --gap's hybrids (gap_inputs), in the order the table shows them.
-GAP_INPUTS = ("los_perfect", "nlos_perfect", "true_class", "ceiling_sigma", "ceiling_ranges")
+GAP_INPUTS = ("los_perfect", "nlos_perfect", "nlos_dropped", "true_class", "ceiling_sigma", "ceiling_ranges")
 
 
 def _simulate(scenario: str, run: Path, seed: int, dur: tuple[str, ...], *, reuse: bool) -> None:
@@ -145,6 +146,8 @@ def gap_inputs(cor: CascadeOutput, ceiling: CeilingRanges) -> dict[str, Correcti
 
     - los_perfect: the ceiling's range and sigma on the LoS rows, OLUC's combined output on the NLoS rows;
     - nlos_perfect: the other way round;
+    - nlos_dropped: OLUC's combined output on the LoS rows, the NLoS rows left out (a perfect NLoS detector that
+      discards what it finds);
     - true_class: the cascade's own class outputs (LBCANN's range and sigma on LoS rows, NBCANN's on NLoS rows),
       routed by the true class instead of LaNANN: what a perfect classifier would give with these regressors;
     - ceiling_sigma: OLUC's combined ranges with the ceiling's sigma (how much the weights cost);
@@ -156,6 +159,7 @@ def gap_inputs(cor: CascadeOutput, ceiling: CeilingRanges) -> dict[str, Correcti
     return {
         "los_perfect": _plain(np.where(nlos, r, cr), np.where(nlos, s, cs)),
         "nlos_perfect": _plain(np.where(nlos, cr, r), np.where(nlos, cs, s)),
+        "nlos_dropped": _plain(np.where(nlos, np.nan, r), s),
         "true_class": _plain(np.where(nlos, cor.range_nlos_m, cor.range_los_m),
                              np.where(nlos, cor.sigma_nlos_m, cor.sigma_los_m)),
         "ceiling_sigma": _plain(r, cs),

@@ -42,6 +42,9 @@ def test_each_hybrid_takes_each_row_from_the_side_its_class_names() -> None:
     assert np.array_equal(h["los_perfect"].sigma_m, np.where(nlos, cor.sigma_mix_m, ceil.sigma_m))
     assert np.array_equal(h["nlos_perfect"].range_m, np.where(nlos, ceil.range_mean_m, cor.range_mix_m))
     assert np.array_equal(h["nlos_perfect"].sigma_m, np.where(nlos, ceil.sigma_m, cor.sigma_mix_m))
+    # the NLoS rows left out: no range there (the estimators drop rows without one), OLUC's elsewhere
+    assert np.isnan(h["nlos_dropped"].range_m[nlos]).all()
+    assert np.array_equal(h["nlos_dropped"].range_m[los], cor.range_mix_m[los])
     assert np.array_equal(h["true_class"].range_m, np.where(nlos, cor.range_nlos_m, cor.range_los_m))
     assert np.array_equal(h["true_class"].sigma_m, np.where(nlos, cor.sigma_nlos_m, cor.sigma_los_m))
     assert np.array_equal(h["ceiling_sigma"].range_m, cor.range_mix_m)
