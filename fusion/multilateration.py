@@ -79,6 +79,77 @@ def _gauss_newton(
     return x, cost, max_iter, False
 
 
+def _costs_and_jacobians(
+    x: NDArray[np.float64], a: NDArray[np.float64], r: NDArray[np.float64], w: NDArray[np.float64],
+    height_m: float | None,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """:func:`_cost_and_jacobian` of S points at once: x (S, dim) -> cost (S,), res (S, M), jac (S, M, dim)."""
+    if height_m is None:
+        p = x
+    else:
+        p = np.empty((len(x), 3))
+        p[:, :2] = x
+        p[:, 2] = height_m
+    d = p[:, None, :] - a[None, :, :]
+    n = np.sqrt(np.add.reduce(d * d, axis=2))  # as np.linalg.norm sums, so that the starts agree with one-start runs
+    n_safe = np.maximum(n, 1e-9)
+    res = (n - r) * w
+    jac = (d / n_safe[:, :, None])[:, :, : x.shape[1]] * w[None, :, None]
+    return (res[:, None, :] @ res[:, :, None])[:, 0, 0], res, jac
+
+
+def _gauss_newton_many(
+    x0: NDArray[np.float64], a: NDArray[np.float64], r: NDArray[np.float64], w: NDArray[np.float64],
+    height_m: float | None, *, max_iter: int, tol_m: float,
+) -> list[tuple[NDArray[np.float64], float, int, bool]]:
+    """:func:`_gauss_newton` from each of the S starts x0 (S, dim) at once, each start with its own damping and its
+    own end, step for step as the one-start solver takes them (the same operations, the same results): one array
+    operation a step for all the starts rather than one per start (a fix from 9 or 17 starts took 4-11 ms CPU in
+    small numpy operations). Starts that have ended ride along in the arrays, their values left as they were."""
+    x = np.array(x0, dtype=np.float64)
+    n_s, dim = x.shape
+    cost, res, jac = _costs_and_jacobians(x, a, r, w, height_m)
+    lam = np.full(n_s, 1e-6)
+    n_iter = np.full(n_s, max_iter)
+    converged = np.zeros(n_s, dtype=bool)
+    active = np.ones(n_s, dtype=bool)
+    eye = np.eye(dim)
+    for it in range(1, max_iter + 1):
+        jac_t = jac.transpose(0, 2, 1)
+        jtj = jac_t @ jac
+        g = jac_t @ res[:, :, None]
+        damp = np.einsum("sii->si", jtj)[:, :, None] * eye + 1e-12 * eye
+        step, c_cost, c_res, c_jac = _damped_step(jtj, g, damp, lam, x, a, r, w, height_m)
+        searching = active & ~((c_cost <= cost) | (lam > 1e12))  # raised the cost: more damping, try again
+        while searching.any():
+            lam = np.where(searching, lam * 10.0, lam)
+            st, cc, cr, cj = _damped_step(jtj, g, damp, lam, x, a, r, w, height_m)
+            step[searching], c_cost[searching], c_res[searching], c_jac[searching] = (
+                st[searching], cc[searching], cr[searching], cj[searching])
+            searching &= ~((cc <= cost) | (lam > 1e12))
+        worse = active & (c_cost > cost)
+        better = active & ~worse
+        n_iter[worse], converged[worse] = it, True
+        x[better] += step[better]
+        cost[better], res[better], jac[better] = c_cost[better], c_res[better], c_jac[better]
+        lam = np.where(better, np.maximum(lam / 10.0, 1e-9), lam)
+        small = better & (np.sqrt(np.add.reduce(step * step, axis=1)) < tol_m)
+        n_iter[small], converged[small] = it, True
+        active &= ~(worse | small)
+        if not active.any():
+            break
+    return [(x[k].copy(), float(cost[k]), int(n_iter[k]), bool(converged[k])) for k in range(n_s)]
+
+
+def _damped_step(jtj: NDArray[np.float64], g: NDArray[np.float64], damp: NDArray[np.float64],
+                 lam: NDArray[np.float64], x: NDArray[np.float64], a: NDArray[np.float64], r: NDArray[np.float64],
+                 w: NDArray[np.float64], height_m: float | None,
+                 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Each start's Levenberg step at its damping ``lam`` and the cost, residuals and Jacobian where it lands."""
+    step = -np.linalg.solve(jtj + lam[:, None, None] * damp, g)[:, :, 0]
+    return (step, *_costs_and_jacobians(x + step, a, r, w, height_m))
+
+
 def _starts(a: NDArray[np.float64], r: NDArray[np.float64], height_m: float | None) -> list[NDArray[np.float64]]:
     c = a.mean(axis=0)
     dim = 3 if height_m is None else 2
@@ -139,7 +210,7 @@ def multilaterate(
     starts = _starts(a, r, height_m)
     if p0_site is not None:
         starts.insert(0, np.asarray(p0_site, dtype=np.float64).reshape(3)[:dim].copy())
-    sols = [_gauss_newton(x0, a, r, w, height_m, max_iter=max_iter, tol_m=tol_m) for x0 in starts]
+    sols = _gauss_newton_many(np.array(starts), a, r, w, height_m, max_iter=max_iter, tol_m=tol_m)
     best_cost = min(s[1] for s in sols)
     ties = [s for s in sols if s[1] <= best_cost + 1.0]
     if near_site is not None:

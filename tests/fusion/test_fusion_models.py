@@ -161,6 +161,28 @@ def test_multilateration_noiseless_is_exact(height):
         assert fix.cov_site[2, 2] == 0.0
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_multilateration_starts_at_once_match_one_start_at_a_time(seed):
+    """The solver takes every start in one array step (a live tag's start fix in 2 ms rather than 4-11): each
+    start's result, iterations and convergence are the one-start solver's, bit for bit."""
+    from fusion.multilateration import _gauss_newton, _gauss_newton_many, _starts
+
+    rng = np.random.default_rng(seed)
+    anchors = np.column_stack([rng.uniform(-5, 15, 8), rng.uniform(-5, 12, 8), rng.uniform(0.3, 3.0, 8)])
+    for trial in range(40):
+        height = None if trial % 2 else float(rng.uniform(0.5, 2.0))
+        m = int(rng.integers(3, 9))
+        a = anchors[rng.choice(8, m, replace=False)]
+        p = np.array([rng.uniform(-3, 14), rng.uniform(-3, 11), rng.uniform(0.0, 2.5)])
+        r = np.abs(np.linalg.norm(a - p, axis=1) + rng.normal(0.0, 0.3, m))
+        w = 1.0 / rng.uniform(0.05, 0.5, m)
+        starts = _starts(a, r, height)
+        one = [_gauss_newton(x0, a, r, w, height, max_iter=50, tol_m=1e-7) for x0 in starts]
+        many = _gauss_newton_many(np.array(starts), a, r, w, height, max_iter=50, tol_m=1e-7)
+        for (x1, c1, n1, ok1), (x2, c2, n2, ok2) in zip(one, many, strict=True):
+            assert np.array_equal(x1, x2) and c1 == c2 and n1 == n2 and ok1 == ok2
+
+
 def test_multilateration_far_tag_finds_the_global_minimum():
     # Hanyang-like: four anchors within 2 m, tag 40 m away. The centroid start alone ends behind the anchors.
     anchors = np.array([[0.7, 0.9, 0.5], [2.6, 0.9, 2.0], [2.6, -0.9, 2.0], [2.6, -0.9, 0.5]])
