@@ -146,7 +146,7 @@ def _damped_step(jtj: NDArray[np.float64], g: NDArray[np.float64], damp: NDArray
                  w: NDArray[np.float64], height_m: float | None,
                  ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """Each start's Levenberg step at its damping ``lam`` and the cost, residuals and Jacobian where it lands."""
-    step: NDArray[np.float64] = -np.linalg.solve(jtj + lam[:, None, None] * damp, g)[:, :, 0]
+    step = np.asarray(-np.linalg.solve(jtj + lam[:, None, None] * damp, g)[:, :, 0], dtype=np.float64)
     return (step, *_costs_and_jacobians(x + step, a, r, w, height_m))
 
 
