@@ -83,18 +83,19 @@ def _costs_and_jacobians(
     x: NDArray[np.float64], a: NDArray[np.float64], r: NDArray[np.float64], w: NDArray[np.float64],
     height_m: float | None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """:func:`_cost_and_jacobian` of S points at once: x (S, dim) -> cost (S,), res (S, M), jac (S, M, dim)."""
+    """:func:`_cost_and_jacobian` of S points at once: x (S, dim) -> cost (S,), res (S, M), jac (S, M, dim). a (M, 3)
+    or each row's own (S, M, 3); r and w (M,) or (S, M)."""
     if height_m is None:
         p = x
     else:
         p = np.empty((len(x), 3))
         p[:, :2] = x
         p[:, 2] = height_m
-    d = p[:, None, :] - a[None, :, :]
+    d = p[:, None, :] - a
     n = np.sqrt(np.add.reduce(d * d, axis=2))  # as np.linalg.norm sums, so that the starts agree with one-start runs
     n_safe = np.maximum(n, 1e-9)
     res = (n - r) * w
-    jac = (d / n_safe[:, :, None])[:, :, : x.shape[1]] * w[None, :, None]
+    jac = (d / n_safe[:, :, None])[:, :, : x.shape[1]] * w[..., None]
     return (res[:, None, :] @ res[:, :, None])[:, 0, 0], res, jac
 
 
@@ -105,7 +106,9 @@ def _gauss_newton_many(
     """:func:`_gauss_newton` from each of the S starts x0 (S, dim) at once, each start with its own damping and its
     own end, step for step as the one-start solver takes them (the same operations, the same results): one array
     operation a step for all the starts rather than one per start (a fix from 9 or 17 starts took 4-11 ms CPU in
-    small numpy operations). Starts that have ended ride along in the arrays, their values left as they were."""
+    small numpy operations). Starts that have ended ride along in the arrays, their values left as they were. a, r,
+    w: one problem's (M, 3), (M,), (M,), or each start's own (S, M, 3), (S, M), (S, M): many problems of M ranges
+    at once, each row's arithmetic its own."""
     x = np.array(x0, dtype=np.float64)
     n_s, dim = x.shape
     cost, res, jac = _costs_and_jacobians(x, a, r, w, height_m)
@@ -172,6 +175,42 @@ def _starts(a: NDArray[np.float64], r: NDArray[np.float64], height_m: float | No
     return starts
 
 
+@dataclass(frozen=True, eq=False)
+class _Problem:
+    """One multilateration, checked and with its starts (S, dim), ready for the solver; weights w = 1 / sigma."""
+
+    a: NDArray[np.float64]
+    r: NDArray[np.float64]
+    w: NDArray[np.float64]
+    height_m: float | None
+    near_site: NDArray[np.float64] | None
+    n_anchors: int
+    starts: NDArray[np.float64]
+
+
+def _problem(
+    p_anchors_site: NDArray[np.float64], range_m: NDArray[np.float64], *, sigma_m: NDArray[np.float64] | float,
+    height_m: float | None, p0_site: NDArray[np.float64] | None, near_site: NDArray[np.float64] | None,
+) -> _Problem:
+    a = np.asarray(p_anchors_site, dtype=np.float64).reshape(-1, 3)
+    r = np.asarray(range_m, dtype=np.float64).reshape(-1)
+    if a.shape[0] != r.shape[0]:
+        raise InputError(f"{a.shape[0]} anchor positions for {r.shape[0]} ranges")
+    sig = np.broadcast_to(np.asarray(sigma_m, dtype=np.float64), r.shape)
+    if not np.all(sig > 0):
+        raise InputError("sigma_m must be positive")
+    dim = 3 if height_m is None else 2
+    n_anchors = len(np.unique(a, axis=0))
+    if n_anchors < dim:
+        raise InputError(f"{n_anchors} distinct anchors cannot fix a {dim}-D position")
+    if n_anchors == dim:
+        log.warning("%d anchors for a %d-D position: the fix has a mirror ambiguity", n_anchors, dim)
+    starts = _starts(a, r, height_m)
+    if p0_site is not None:
+        starts.insert(0, np.asarray(p0_site, dtype=np.float64).reshape(3)[:dim].copy())
+    return _Problem(a, r, 1.0 / sig, height_m, near_site, n_anchors, np.array(starts))
+
+
 def multilaterate(
     p_anchors_site: NDArray[np.float64],
     range_m: NDArray[np.float64],
@@ -193,24 +232,31 @@ def multilaterate(
     tag is (a take-off pad, a door), picks the tie nearest to it; without it the lowest in 3-D (tags are carried
     below the anchors) and the first found in 2-D.
     """
-    a = np.asarray(p_anchors_site, dtype=np.float64).reshape(-1, 3)
-    r = np.asarray(range_m, dtype=np.float64).reshape(-1)
-    if a.shape[0] != r.shape[0]:
-        raise InputError(f"{a.shape[0]} anchor positions for {r.shape[0]} ranges")
-    sig = np.broadcast_to(np.asarray(sigma_m, dtype=np.float64), r.shape)
-    if not np.all(sig > 0):
-        raise InputError("sigma_m must be positive")
+    pr = _problem(p_anchors_site, range_m, sigma_m=sigma_m, height_m=height_m, p0_site=p0_site, near_site=near_site)
+    return _solved(pr, _gauss_newton_many(pr.starts, pr.a, pr.r, pr.w, pr.height_m, max_iter=max_iter, tol_m=tol_m))
+
+
+def _solve_many(problems: list[_Problem], *, max_iter: int = 50, tol_m: float = 1e-7) -> list[Fix]:
+    """:func:`multilaterate` of many problems, in one solver call for each group of the same number of ranges, mode
+    and starts: each problem's fix is the one it gets alone, bit for bit (every row's arithmetic is its own)."""
+    groups: dict[tuple[int, bool, float | None, int], list[int]] = {}
+    for i, pr in enumerate(problems):
+        groups.setdefault((len(pr.r), pr.height_m is None, pr.height_m, len(pr.starts)), []).append(i)
+    out: list[Fix | None] = [None] * len(problems)
+    for (_, _, height_m, n_starts), members in groups.items():
+        prs = [problems[i] for i in members]
+        rep = [np.repeat(np.stack([getattr(pr, f) for pr in prs]), n_starts, axis=0) for f in ("a", "r", "w")]
+        sols = _gauss_newton_many(np.concatenate([pr.starts for pr in prs]), rep[0], rep[1], rep[2], height_m,
+                                  max_iter=max_iter, tol_m=tol_m)
+        for j, (i, pr) in enumerate(zip(members, prs)):
+            out[i] = _solved(pr, sols[j * n_starts:(j + 1) * n_starts])
+    return [f for f in out if f is not None]
+
+
+def _solved(pr: _Problem, sols: list[tuple[NDArray[np.float64], float, int, bool]]) -> Fix:
+    """The fix among the starts' solutions (ties by the rule of :func:`multilaterate`) and its covariance."""
+    a, r, w, height_m, near_site = pr.a, pr.r, pr.w, pr.height_m, pr.near_site
     dim = 3 if height_m is None else 2
-    n_anchors = len(np.unique(a, axis=0))
-    if n_anchors < dim:
-        raise InputError(f"{n_anchors} distinct anchors cannot fix a {dim}-D position")
-    if n_anchors == dim:
-        log.warning("%d anchors for a %d-D position: the fix has a mirror ambiguity", n_anchors, dim)
-    w = 1.0 / sig
-    starts = _starts(a, r, height_m)
-    if p0_site is not None:
-        starts.insert(0, np.asarray(p0_site, dtype=np.float64).reshape(3)[:dim].copy())
-    sols = _gauss_newton_many(np.array(starts), a, r, w, height_m, max_iter=max_iter, tol_m=tol_m)
     best_cost = min(s[1] for s in sols)
     ties = [s for s in sols if s[1] <= best_cost + 1.0]
     if near_site is not None:
@@ -235,7 +281,28 @@ def multilaterate(
         log.warning("multilateration: singular geometry, covariance unknown")
     p = x if height_m is None else np.array([x[0], x[1], height_m])
     res_m = np.linalg.norm(p[None, :] - a, axis=1) - r
-    return Fix(p, cov, float(np.sqrt(np.mean(res_m**2))), n_iter, converged, n_anchors)
+    return Fix(p, cov, float(np.sqrt(np.mean(res_m**2))), n_iter, converged, pr.n_anchors)
+
+
+def _medians_by_anchor(idx: NDArray[np.int64], range_m: NDArray[np.float64], sigma_m: NDArray[np.float64],
+                       ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
+    """The anchors (sorted) and each one's median range and sigma, as np.median gives them (the middle value, or the
+    mean of the two middle ones), in floats: a window holds one or two ranges per anchor, and np.median per anchor
+    cost a live start more than its solve."""
+    by: dict[int, tuple[list[float], list[float]]] = {}
+    for a, r, sg in zip(idx.tolist(), range_m.tolist(), sigma_m.tolist()):
+        rs, ss = by.setdefault(a, ([], []))
+        rs.append(r)
+        ss.append(sg)
+    ids = sorted(by)
+    return (np.array(ids, dtype=np.int64), np.array([_median(by[a][0]) for a in ids]),
+            np.array([_median(by[a][1]) for a in ids]))
+
+
+def _median(values: list[float]) -> float:
+    v = sorted(values)
+    n = len(v)
+    return v[n // 2] if n % 2 else (v[n // 2 - 1] + v[n // 2]) / 2.0
 
 
 def _first_window(
@@ -274,6 +341,56 @@ def initial_fix(
     The fix's ``t_start_s`` is where that window begins: before it the ranges cannot place the tag uniquely (two
     anchors in 2-D leave a mirror pair), so trackers start there.
     """
+    start = _initial_problem(meas, anchors, height_m=height_m, window_s=window_s, near_site=near_site)
+    return start.fixed(_solve_many([start.problem])[0])
+
+
+def initial_fixes(starts: list[tuple[RangeMeasurements, float | None, float]], anchors: Anchors,
+                  ) -> list[Fix | Exception]:
+    """:func:`initial_fix` of many tags at once, each (meas, height_m, window_s): the solver's steps of all the
+    tags in one array operation (the live start of 50 tags in a few ms, where one by one took 2-4 ms each). Each
+    fix is the one :func:`initial_fix` gives, bit for bit; a tag whose ranges cannot be fixed gets its InputError in
+    its place, the others are fixed all the same."""
+    out: list[Fix | Exception] = []
+    prepared: list[tuple[int, _InitialProblem]] = []
+    for k, (meas, height_m, window_s) in enumerate(starts):
+        try:
+            prepared.append((k, _initial_problem(meas, anchors, height_m=height_m, window_s=window_s)))
+            out.append(InputError("not fixed"))  # replaced below
+        except InputError as exc:
+            out.append(exc)
+    try:
+        fixes = _solve_many([p.problem for _, p in prepared])
+    except np.linalg.LinAlgError:  # one tag's singular geometry must not cost the others their fix
+        for k, p in prepared:
+            try:
+                out[k] = p.fixed(_solve_many([p.problem])[0])
+            except np.linalg.LinAlgError as exc:
+                out[k] = exc
+        return out
+    for (k, p), fix in zip(prepared, fixes):
+        out[k] = p.fixed(fix)
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class _InitialProblem:
+    """An initial fix before its solve: the median ranges' problem, the fix's time, its window's start and width."""
+
+    problem: _Problem
+    t_s: float
+    t_start_s: float
+    window_s: float
+
+    def fixed(self, fix: Fix) -> Fix:
+        log.info("initial fix at t=%.3f s from %d anchors over %.2f s: %s (rms residual %.3f m)",
+                 self.t_s, len(self.problem.r), self.window_s, np.round(fix.p_site, 3), fix.rms_residual_m)
+        return Fix(fix.p_site, fix.cov_site, fix.rms_residual_m, fix.n_iter, fix.converged, fix.n_anchors, self.t_s,
+                   self.t_start_s)
+
+
+def _initial_problem(meas: RangeMeasurements, anchors: Anchors, *, height_m: float | None, window_s: float,
+                     near_site: NDArray[np.float64] | None = None) -> _InitialProblem:
     if len(meas) == 0:
         raise InputError("no measurements to initialise from")
     meas.check_anchors(anchors)
@@ -291,12 +408,7 @@ def initial_fix(
     i, j = found if found is not None else (0, len(meas))
     sel = np.zeros(len(meas), dtype=bool)
     sel[i:j] = True
-    ids = np.unique(meas.anchor_idx[sel])
-    r_med = np.array([np.median(meas.range_m[sel & (meas.anchor_idx == a)]) for a in ids])
-    s_med = np.array([np.median(meas.sigma_m[sel & (meas.anchor_idx == a)]) for a in ids])
-    fix = multilaterate(anchors.p_site[ids], r_med, sigma_m=s_med, height_m=height_m, near_site=near_site)
-    t_fix = float(np.median(meas.t_s[sel]))
-    log.info("initial fix at t=%.3f s from %d anchors over %.2f s: %s (rms residual %.3f m)",
-             t_fix, len(ids), w, np.round(fix.p_site, 3), fix.rms_residual_m)
-    return Fix(fix.p_site, fix.cov_site, fix.rms_residual_m, fix.n_iter, fix.converged, fix.n_anchors, t_fix,
-               float(meas.t_s[i]))
+    ids, r_med, s_med = _medians_by_anchor(meas.anchor_idx[i:j], meas.range_m[i:j], meas.sigma_m[i:j])
+    problem = _problem(anchors.p_site[ids], r_med, sigma_m=s_med, height_m=height_m, p0_site=None,
+                       near_site=near_site)
+    return _InitialProblem(problem, float(np.median(meas.t_s[sel])), float(meas.t_s[i]), w)

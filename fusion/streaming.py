@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 from collections import deque
 from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from typing import Sequence, cast
@@ -17,7 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fusion.estimator import StreamFix
-from fusion.multilateration import Fix, initial_fix
+from fusion.multilateration import Fix, initial_fix, initial_fixes
 from fusion.rls import Rls, RlsState, RlsTracker
 from fusion.rls_bank import RlsBank
 from fusion.smoother import FixedLagSmoother, SmootherConfig
@@ -26,6 +27,61 @@ from fusion.types import MIN_EPOCH_STEP_S, Anchors, Height, RangeMeasurements, e
 log = logging.getLogger(__name__)
 
 _Range = tuple[float, int, float, float]  # (t_s, anchor_idx, range_m, sigma_m)
+
+
+class StartFixes:
+    """The start fixes of many tags, solved together on the thread that needs the first of them
+    (:func:`fusion.multilateration.initial_fixes`: every tag's solver steps in one array operation).
+
+    A live gateway's tags start within a round of each other; a fix each, on threads, cost 2-4 ms of CPU apiece and
+    held the GIL against the lines' thread (50 tags: a second of stalled lines on a loaded host). Here a
+    :class:`StartBuffer` hands its request in (:meth:`submit`) and asks for the fix a round later; the first such
+    ask solves every request made by then, a few ms for all of them. Each fix is the one it gets alone, so when a
+    request is solved changes nothing, and a tag's hand-over stays where its ranges put it."""
+
+    def __init__(self, anchors: Anchors) -> None:
+        self._anchors = anchors
+        self._pending: list[_FixJob] = []
+        self._lock = threading.Lock()
+
+    def submit(self, items: list[_Range], height: Height) -> "_FixJob":
+        job = _FixJob(self, _start_measurements(items), height.at(items[0][0]), items[-1][0] - items[0][0])
+        with self._lock:
+            self._pending.append(job)
+        return job
+
+    def solve(self) -> None:
+        """Every fix asked for so far."""
+        with self._lock:
+            jobs, self._pending = self._pending, []
+        if not jobs:
+            return
+        fixes = initial_fixes([(j.meas, j.height_m, j.window_s) for j in jobs], self._anchors)
+        for job, fix in zip(jobs, fixes):
+            job.outcome = fix
+
+
+class _FixJob:
+    """One tag's start fix, solved with the others' (:class:`StartFixes`); ``result`` as a Future's."""
+
+    def __init__(self, owner: StartFixes, meas: RangeMeasurements, height_m: float | None, window_s: float) -> None:
+        self._owner = owner
+        self.meas, self.height_m, self.window_s = meas, height_m, window_s
+        self.outcome: Fix | Exception | None = None
+
+    def result(self) -> Fix:
+        if self.outcome is None:
+            self._owner.solve()
+        if isinstance(self.outcome, Exception):
+            raise self.outcome
+        assert self.outcome is not None
+        return self.outcome
+
+
+def _start_measurements(items: list[_Range]) -> RangeMeasurements:
+    t = np.array([b[0] for b in items])
+    return RangeMeasurements.create(t_s=t, anchor_idx=np.array([b[1] for b in items], dtype=np.int64),
+                                    range_m=[b[2] for b in items], sigma_m=np.array([b[3] for b in items]))
 
 
 class StartBuffer:
@@ -43,17 +99,18 @@ class StartBuffer:
     """
 
     def __init__(self, anchors: Anchors, *, height: Height, max_window_s: float, max_buffer_s: float = 10.0,
-                 executor: Executor | None = None) -> None:
+                 executor: Executor | None = None, fixes: StartFixes | None = None) -> None:
         # executor: where the fix runs; None, a thread of its own (starting one costs the caller tens of ms on a
-        # loaded host, so many tags share one pool)
+        # loaded host, so many tags share one pool). fixes: instead, solved with many tags' (StartFixes)
         self._executor = executor
+        self._fixes = fixes
         self._anchors = anchors
         self._height = height
         self._max_window_s = max_window_s
         self._max_buffer_s = max_buffer_s
         self._need = min(height.dim + 1, len(anchors))
         self.items: deque[_Range] = deque()
-        self._job: Future[Fix] | None = None
+        self._job: Future[Fix] | _FixJob | None = None
         self._job_items = 0  # ranges the job's fix is taken over (the oldest in ``items``)
         self._job_wait = 0  # ranges to buffer before the hand-over: one round, one per anchor the fix heard
         self._since_job = 0
@@ -88,7 +145,9 @@ class StartBuffer:
         if len({b[1] for b in self.items}) < self._need:
             return None  # the anchors that made up the number answered before the window
         snapshot = list(self.items)
-        if self._executor is not None:
+        if self._fixes is not None:
+            self._job = self._fixes.submit(snapshot, self._height)
+        elif self._executor is not None:
             self._job = self._executor.submit(self._fix, snapshot)
         else:
             pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="live-start-fix")
@@ -100,11 +159,8 @@ class StartBuffer:
         return None
 
     def _fix(self, items: list[_Range]) -> Fix:
-        t = np.array([b[0] for b in items])
-        meas = RangeMeasurements.create(t_s=t, anchor_idx=np.array([b[1] for b in items], dtype=np.int64),
-                                        range_m=[b[2] for b in items], sigma_m=np.array([b[3] for b in items]))
-        return initial_fix(meas, self._anchors, height_m=self._height.at(float(t[0])),
-                           window_s=float(t[-1] - t[0]))
+        return initial_fix(_start_measurements(items), self._anchors, height_m=self._height.at(items[0][0]),
+                           window_s=items[-1][0] - items[0][0])
 
 
 class RlsStream:
@@ -116,10 +172,10 @@ class RlsStream:
     by the filter's own rules.
     """
 
-    def __init__(self, rls: Rls, *, executor: Executor | None = None) -> None:
+    def __init__(self, rls: Rls, *, executor: Executor | None = None, fixes: StartFixes | None = None) -> None:
         self._rls = rls
         self._start = StartBuffer(rls.anchors, height=rls.height, max_window_s=rls.config.init_window_s,
-                                  executor=executor)
+                                  executor=executor, fixes=fixes)
         self._tracker: RlsTracker | None = None
 
     def update(self, t_s: float, anchor_idx: int, range_m: float, sigma_m: float,
@@ -147,10 +203,11 @@ class BankedRlsStream:
     in a slot of an :class:`~fusion.rls_bank.RlsBank` the tags share, so that :meth:`update_many` takes one range
     of each of several tags in one numpy step. The estimates are RlsStream's, range for range."""
 
-    def __init__(self, rls: Rls, bank: RlsBank, *, executor: Executor | None = None) -> None:
+    def __init__(self, rls: Rls, bank: RlsBank, *, executor: Executor | None = None,
+                 fixes: StartFixes | None = None) -> None:
         self._rls = rls
         self._bank = bank
-        self._start: RlsStream | None = RlsStream(rls, executor=executor)
+        self._start: RlsStream | None = RlsStream(rls, executor=executor, fixes=fixes)
         self._slot: int | None = None
 
     def update(self, t_s: float, anchor_idx: int, range_m: float, sigma_m: float,

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import logging
 import threading
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Callable, Mapping, Sequence, cast
 
@@ -29,7 +28,7 @@ from fusion.estimators import LIVE_ESTIMATOR, LIVE_SMOOTHER, get_estimator
 from fusion.localize import site_anchors
 from fusion.rls import Rls
 from fusion.rls_bank import RlsBank
-from fusion.streaming import BankedRlsStream
+from fusion.streaming import BankedRlsStream, StartFixes
 from fusion.types import Anchors
 from models.artifact import load_model
 from models.cascade import CascadeModel
@@ -37,7 +36,6 @@ from models.cascade import CascadeModel
 log = logging.getLogger(__name__)
 
 RAW_MODEL = "raw"  # ``--model raw``: no correction, every range taken as LoS
-START_FIX_WORKERS = 2  # threads for the tags' start fixes (banked_estimator_factory)
 _DIAG = [0, 3, 5]  # the diagonal's places in a covariance's upper triangle (xx, xy, xz, yy, yz, zz)
 
 
@@ -138,9 +136,10 @@ def banked_estimator_factory(site: Site) -> EstimatorFactory:
     are :func:`estimator_factory`'s."""
     anchors = site_anchors(site)
     banks: dict[int, RlsBank] = {}  # one bank for every tag (2-D tags at their own heights, 3-D ones apart)
-    # The tags' start fixes on one small pool: a thread started per tag held the router up to 30 ms each on a
-    # loaded host, with every line behind it.
-    pool = ThreadPoolExecutor(max_workers=START_FIX_WORKERS, thread_name_prefix="live-start-fix")
+    # The tags' start fixes solved together, on the router's thread when the first is due: on a pool of threads
+    # (2-4 ms of CPU each, holding the GIL) 50 tags starting at once stalled the lines for up to 1.5 s on a loaded
+    # host, and a thread started per tag held the router up to 30 ms each.
+    fixes = StartFixes(anchors)
 
     def make(tag: str) -> LiveEstimator:
         options = EstimatorOptions(height=choose_height(site_height_m=site.tag_height_m(tag), tag=tag))
@@ -148,7 +147,7 @@ def banked_estimator_factory(site: Site) -> EstimatorFactory:
         bank = banks.get(rls.dim)
         if bank is None:
             bank = banks[rls.dim] = RlsBank(rls)
-        return LiveEstimator(BankedRlsStream(rls, bank, executor=pool), anchors)
+        return LiveEstimator(BankedRlsStream(rls, bank, fixes=fixes), anchors)
 
     return make
 

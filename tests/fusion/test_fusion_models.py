@@ -183,6 +183,38 @@ def test_multilateration_starts_at_once_match_one_start_at_a_time(seed):
             assert np.array_equal(x1, x2) and c1 == c2 and n1 == n2 and ok1 == ok2
 
 
+def test_initial_fixes_of_many_tags_are_each_tags_own_fix():
+    """The live start of many tags solves them together: each fix is initial_fix's alone, bit for bit, whatever
+    its company (2-D and 3-D, different numbers of anchors), and a tag that cannot be fixed gets its error."""
+    from fusion.multilateration import initial_fixes
+
+    rng = np.random.default_rng(3)
+    p_anchors = np.column_stack([rng.uniform(-5, 15, 8), rng.uniform(-5, 12, 8), rng.uniform(0.3, 3.0, 8)])
+    anchors = Anchors(tuple(f"A{i}" for i in range(8)), p_anchors)
+    starts = []
+    for k in range(30):
+        p = np.array([rng.uniform(0, 10), rng.uniform(0, 8), 1.1])
+        n = int(rng.integers(6, 20))
+        idx = rng.integers(0, 8, n) if k % 7 else np.full(n, k % 8)  # every 7th: one anchor only
+        r = np.abs(np.linalg.norm(p_anchors[idx] - p, axis=1) + rng.normal(0, 0.1, n))
+        meas = RangeMeasurements.create(t_s=np.sort(rng.uniform(0, 0.3, n)), anchor_idx=idx, range_m=r,
+                                        sigma_m=rng.uniform(0.05, 0.2, n))
+        starts.append((meas, None if k % 3 == 0 else 1.1, 0.2))
+    together = initial_fixes(starts, anchors)
+    for (meas, height, window), got in zip(starts, together, strict=True):
+        try:
+            want = initial_fix(meas, anchors, height_m=height, window_s=window)
+        except InputError as exc:
+            assert isinstance(got, InputError) and str(got) == str(exc)
+            continue
+        assert not isinstance(got, Exception)
+        for f in ("p_site", "cov_site"):
+            assert np.array_equal(getattr(got, f), getattr(want, f))
+        assert (got.n_iter, got.t_s, got.t_start_s, got.rms_residual_m) == (
+            want.n_iter, want.t_s, want.t_start_s, want.rms_residual_m)
+    assert sum(isinstance(f, InputError) for f in together) >= 4
+
+
 def test_multilateration_far_tag_finds_the_global_minimum():
     # Hanyang-like: four anchors within 2 m, tag 40 m away. The centroid start alone ends behind the anchors.
     anchors = np.array([[0.7, 0.9, 0.5], [2.6, 0.9, 2.0], [2.6, -0.9, 2.0], [2.6, -0.9, 0.5]])

@@ -28,6 +28,7 @@ from calib.io.protocol import parse_line, with_checksum
 from calib.io.recording import iter_recording
 from calib.io.site import Site, TagSpec
 from calib.io.trajectory import read_trajectory
+from fusion.streaming import StartFixes
 
 
 class _NoSource:
@@ -129,7 +130,7 @@ def test_the_banked_rls_gives_every_tag_the_scalar_estimates_a_round_at_a_time()
         np.testing.assert_allclose(got[banked_estimator_factory][key], want, rtol=0, atol=1e-12)
 
 
-def test_the_banked_tags_start_on_a_shared_pool_not_a_thread_each(monkeypatch):
+def test_the_banked_tags_start_together_on_the_router_thread_without_a_thread(monkeypatch):
     started: list[str] = []
     start = threading.Thread.start
     monkeypatch.setattr(threading.Thread, "start", lambda self: (started.append(self.name), start(self))[1])
@@ -140,8 +141,14 @@ def test_the_banked_tags_start_on_a_shared_pool_not_a_thread_each(monkeypatch):
              for raw, t in zip(walk.lines, walk.line_t_s) for k in range(6)]
     session.router.process_batch(batch)
     assert sum(s.estimates > 0 for s in session.stats()) == 6  # every tag started
-    fix_threads = [n for n in started if n.startswith("live-start-fix")]
-    assert 1 <= len(fix_threads) <= 2, started
+    assert not [n for n in started if n.startswith("live-start-fix")], started
+    solves = []
+    real_solve = StartFixes.solve
+    monkeypatch.setattr(StartFixes, "solve", lambda self: (solves.append(len(self._pending)), real_solve(self))[1])
+    session, _ = _session(_site(), [PortSpec("G")], lambda u: None, factory=banked_estimator_factory)
+    session.router.process_batch(batch)
+    # the six tags' start fixes (corrected and raw ranges) asked for in one round are solved in one call
+    assert solves[0] == 12 and sum(solves) == 12, solves
 
 
 def test_host_times_of_one_tag_from_two_ports_are_made_non_decreasing():
