@@ -188,8 +188,8 @@ class RlsBank:
                var: NDArray[np.float64], ok: NDArray[np.bool_]) -> None:
         cfg = self._config
         planar, zt = self.planar[s], self.z_m[s]
-        x0, x1, x2 = (self.x[s, j] for j in range(3))
-        a, b, c, d, e, f = (self.p[s, j] for j in range(6))
+        x0, x1, x2 = self.x[s].T  # one gather each, then the columns as views
+        a, b, c, d, e, f = self.p[s].T
         t_prev = self.t[s]
         q = np.where(t > t_prev, cfg.process_psd_m2_s * (t - t_prev), 0.0)
         a, d = a + q, d + q
@@ -220,10 +220,8 @@ class RlsBank:
                 sv = h0 * u0 + h1 * u1 + h2 * u2 + var
         take = ok & ~gated
         k0, k1, k2 = (np.where(take, u / sv, 0.0) for u in (u0, u1, u2))
-        self.x[s, 0], self.x[s, 1], self.x[s, 2] = x0 + k0 * innov, x1 + k1 * innov, x2 + k2 * innov
-        new_p = (a - k0 * u0, b - k0 * u1, c - k0 * u2, d - k1 * u1, e - k1 * u2, f - k2 * u2)
-        for j, v in enumerate(new_p):
-            self.p[s, j] = v
+        self.x[s] = np.column_stack((x0 + k0 * innov, x1 + k1 * innov, x2 + k2 * innov))
+        self.p[s] = np.column_stack((a - k0 * u0, b - k0 * u1, c - k0 * u2, d - k1 * u1, e - k1 * u2, f - k2 * u2))
         self.t[s] = t_prev
         self.counts[s, idx] = np.where(gated, count + 1, np.where(take, 0, count))
 

@@ -219,13 +219,22 @@ class BankedRlsStream:
                     range_m: Sequence[float], sigma_m: Sequence[float]) -> list[StreamFix | None]:
         """One range for each of ``streams`` (distinct tags), in one step per bank for the tags started."""
         return [None if f is None else StreamFix(f[0], f[1], _full_cov(f[2]))
-                for f in BankedRlsStream.update_many_diag(streams, t_s, anchor_idx, range_m, sigma_m)]
+                for f in BankedRlsStream._update_rows(streams, t_s, anchor_idx, range_m, sigma_m, diag=False)]
 
     @staticmethod
     def update_many_diag(streams: Sequence["BankedRlsStream"], t_s: Sequence[float], anchor_idx: Sequence[int],
                          range_m: Sequence[float], sigma_m: Sequence[float]) -> list[DiagFix | None]:
-        """:meth:`update_many` with each estimate as (t_s, p_tag_site (3,), the covariance's upper triangle (6,):
-        xx, xy, xz, yy, yz, zz), without a (3, 3) array per tag."""
+        """:meth:`update_many` with each estimate as (t_s, p_tag_site (3,), the covariance's diagonal (3,): xx, yy,
+        zz, NaN for none), without a (3, 3) array per tag (the live path's estimates carry the diagonal)."""
+        return BankedRlsStream._update_rows(streams, t_s, anchor_idx, range_m, sigma_m, diag=True)
+
+    @staticmethod
+    def _update_rows(streams: Sequence["BankedRlsStream"], t_s: Sequence[float], anchor_idx: Sequence[int],
+                     range_m: Sequence[float], sigma_m: Sequence[float], *, diag: bool) -> list[DiagFix | None]:
+        """The estimates as (t_s, p_tag_site (3,), the covariance's diagonal (3,) with ``diag``, else its upper
+        triangle (6,): xx, xy, xz, yy, yz, zz); a bank's rows taken in one array operation."""
+        cov_of = _diagonal if diag else _triangle
+        cols = _TRI_DIAG if diag else slice(None)
         out: list[DiagFix | None] = [None] * len(streams)
         rows: dict[int, list[int]] = {}  # id of a bank -> rows of its started tags
         for j, st in enumerate(streams):
@@ -233,7 +242,7 @@ class BankedRlsStream:
             if start is not None:
                 fix = start.update(t_s[j], anchor_idx[j], range_m[j], sigma_m[j])
                 if fix is not None:
-                    out[j] = (fix.t_s, fix.p_tag_site, _triangle(fix.cov_site))
+                    out[j] = (fix.t_s, fix.p_tag_site, cov_of(fix.cov_site))
                 state = start.state()
                 if state is not None:  # started: from now on in the bank
                     st._slot = st._bank.add(st._rls, state)
@@ -246,21 +255,32 @@ class BankedRlsStream:
                 ks = [cast(int, streams[j]._slot) for j in js]
                 bank.update_few(ks, [t_s[j] for j in js], [anchor_idx[j] for j in js], [range_m[j] for j in js],
                                 [sigma_m[j] for j in js])
-                for j, k in zip(js, ks):
-                    out[j] = (float(bank.t[k]), bank.position(k), bank.p[k].copy())
+                p_rows = bank.p[ks][:, cols]
+                for row, (j, k) in enumerate(zip(js, ks)):
+                    out[j] = (float(bank.t[k]), bank.position(k), p_rows[row])
                 continue
             slots = np.array([streams[j]._slot for j in js], dtype=np.int64)
             bank.update(slots, np.array([t_s[j] for j in js]), np.array([anchor_idx[j] for j in js]),
                         np.array([range_m[j] for j in js]), np.array([sigma_m[j] for j in js]))
             pos = bank.positions(slots)
-            tri = bank.p[slots]
+            tri = bank.p[slots][:, cols]
             t_out = bank.t[slots].tolist()
             for row, j in enumerate(js):
                 out[j] = (t_out[row], pos[row], tri[row])
         return out
 
 
-DiagFix = tuple[float, NDArray[np.float64], NDArray[np.float64]]  # (t_s, p_tag_site (3,), covariance triangle (6,))
+DiagFix = tuple[float, NDArray[np.float64], NDArray[np.float64]]  # (t_s, p_tag_site (3,), cov diagonal or triangle)
+
+
+_TRI_DIAG = [0, 3, 5]  # the diagonal's places in a covariance's upper triangle (xx, xy, xz, yy, yz, zz)
+
+
+def _diagonal(cov: NDArray[np.float64] | None) -> NDArray[np.float64]:
+    """The diagonal (xx, yy, zz) of a (3, 3) covariance; NaN for none."""
+    if cov is None:
+        return np.full(3, np.nan)
+    return np.diagonal(np.asarray(cov, dtype=np.float64)).copy()
 
 
 def _triangle(cov: NDArray[np.float64] | None) -> NDArray[np.float64]:

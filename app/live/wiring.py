@@ -36,7 +36,6 @@ from models.cascade import CascadeModel
 log = logging.getLogger(__name__)
 
 RAW_MODEL = "raw"  # ``--model raw``: no correction, every range taken as LoS
-_DIAG = [0, 3, 5]  # the diagonal's places in a covariance's upper triangle (xx, xy, xz, yy, yz, zz)
 
 
 class CascadeCorrector:
@@ -100,7 +99,7 @@ class LiveEstimator:
             cast("list[BankedRlsStream]", streams),
             [m.t_host_s for m in ms], [e._index[m.anchor] for e, m in zip(estimators, ms)],
             [m.range_m for m in ms], [m.sigma_m for m in ms])
-        return [None if f is None else PositionEstimate(f[0], f[1], f[2][_DIAG]) for f in fixes]
+        return [None if f is None else PositionEstimate(f[0], f[1], f[2]) for f in fixes]
 
     def update(self, m: RangeMeasurement, prior: PositionEstimate | None = None) -> PositionEstimate | None:
         start = None
