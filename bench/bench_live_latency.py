@@ -305,7 +305,7 @@ def run_multi_once(*, seconds: float, n_tags: int, n_anchors: int, rate_hz: floa
     t_due = [0.0] * len(lines)
     est: list[tuple[int, float, float]] = []  # (line, due -> estimate at the outputs, receipt -> estimate)
     smooth: list[tuple[int, float]] = []
-    first_of_tag: dict[str, int] = {}
+    processed: list[tuple[str, bool]] = []  # (tag, with an RLS estimate) of each line's own update, in order
     lock = threading.Lock()
     # id of a ReceivedLine -> (line number, the line): the line is kept, so that its id is not reused
     matched: dict[int, tuple[int, ReceivedLine]] = {}
@@ -321,7 +321,8 @@ def run_multi_once(*, seconds: float, n_tags: int, n_anchors: int, rate_hz: floa
                 matched[id(u.line)] = (k, u.line)
             if u.estimate is not None:
                 est.append((k, now - t_due[k], u.latency_s))
-                first_of_tag.setdefault(u.tag, k)
+            if not u.follow_up:
+                processed.append((u.tag, u.estimate is not None))
             if u.smoothed is not None:
                 smooth.append((k, now - t_due[k]))
 
@@ -389,21 +390,22 @@ def run_multi_once(*, seconds: float, n_tags: int, n_anchors: int, rate_hz: floa
     exact = all(recorded[lab] == [lines[k][3][:-1] for k in range(len(lines)) if port_of_line[k] == lab]
                 for lab in labels)
     with lock:  # a worker stuck past its stop timeout may still be emitting: take one consistent copy
-        est, smooth = list(est), list(smooth)
+        est, smooth, processed = list(est), list(smooth), list(processed)
     ks = np.array([e[0] for e in est], dtype=np.int64)
     lat_ms = np.array([e[1] for e in est]) * 1e3
     pipe_ms = np.array([e[2] for e in est]) * 1e3
     sm_ms = np.array([e[1] for e in smooth]) * 1e3
     steady = np.array([lines[k][0] >= warmup_s for k in ks], dtype=bool)
-    # Per tag, the lines before its first estimate are its RLS start; every other line has an estimate, or was
-    # dropped, or left unprocessed.
-    n_start = sum(sum(1 for k in range(first) if lines[k][2] == tag) for tag, first in first_of_tag.items())
-    n_start += sum(1 for _, _, tag, _ in lines if tag not in first_of_tag)
-    unaccounted = len(lines) - len(lat_ms) - n_start - totals["dropped_lines"] - totals["bad_lines"]
+    acc = account_lines(processed)
+    n_start = acc["rls_start_lines"]
+    # every line was processed (with an estimate, or in its tag's RLS start), dropped, left unprocessed, or bad
+    unaccounted = (len(lines) - acc["estimated"] - n_start - acc["late_without_estimate"] - totals["dropped_lines"]
+                   - totals["bad_lines"])
     wall = wall1 - wall0
     return {
         "lines": len(lines), "tags": n_tags, "tags_tracked": sum(1 for s in final if s.estimates > 0),
         "recorded_exact": exact, "unaccounted": unaccounted, "rls_start_lines": n_start,
+        "without_estimate_after_start": acc["late_without_estimate"],
         "drops": totals["dropped_lines"], "bad": totals["bad_lines"], "estimates": sum(s.estimates for s in final),
         "smoothed": sum(s.smoothed for s in final), "shed": session.secondary_shed(),
         "errors": sum(s.errors for s in final),
@@ -414,6 +416,26 @@ def run_multi_once(*, seconds: float, n_tags: int, n_anchors: int, rate_hz: floa
         "cpu_process_per_line_ms": 1e3 * (cpu1 - cpu0) / len(lines),
         **{f"cpu_{k}_per_line_ms": 1e3 * v / len(lines) for k, v in parts.items()},
     }
+
+
+def account_lines(processed: list[tuple[str, bool]]) -> dict[str, int]:
+    """Where the processed lines went, from each line's own update in the order the tracker made them: (tag, with
+    an RLS estimate). A tag's lines before its first estimate are its RLS start; a line without one after it is
+    counted apart (expected 0). In processing order, not the lines' order: lines of one tag from several anchor
+    ports reach the tracker in the order their ports deliver them, and counting the start as the lines written
+    before the first estimated one counted a line written earlier but processed later twice (estimated, and in the
+    start), and missed one written later but processed earlier: ``unaccounted`` came out -2 in a run."""
+    started: set[str] = set()
+    out = {"estimated": 0, "rls_start_lines": 0, "late_without_estimate": 0}
+    for tag, estimated in processed:
+        if estimated:
+            started.add(tag)
+            out["estimated"] += 1
+        elif tag in started:
+            out["late_without_estimate"] += 1
+        else:
+            out["rls_start_lines"] += 1
+    return out
 
 
 def _parts(labels: list[str]) -> dict[str, set[str]]:
