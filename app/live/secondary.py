@@ -14,7 +14,8 @@ tag's usual 10 Hz): an ISAM2 update costs more the more epochs its lag holds, an
 the lag with epochs (at 1000 lines/s, 375 of them: 10-40 ms an update). This thinning depends on the ranges' times
 alone, never on the threads' timing. Then the worker takes whatever has piled up. When the oldest range waiting is
 more than ``max_behind_s`` old it is behind: it keeps the newest range of each anchor among those waiting (one round,
-the freshest) and sheds the rest; every range left out is counted. After each step it rests so that its steps take
+the freshest) and sheds the rest; and a range whose turn comes more than ``max_age_s`` after its line was received is
+shed then, so that a smoothed estimate is either timely or not made; every range left out is counted. After each step it rests so that its steps take
 at most ``duty`` of the wall time: while a smoother update runs it holds the GIL, and every line arriving meanwhile
 waits for it, so the share bounds how many lines it can delay. At an ordinary rate (a tag's 10 rounds a second) it
 never falls behind and sees every range, as when they ran on the line thread.
@@ -39,12 +40,17 @@ class SecondaryBudget:
     """duty: at most this share of the wall time in smoother updates, (0, 1]. max_behind_s: ranges waiting longer
     than this when the worker gets to them are coalesced to the newest per anchor, s. max_anchor_hz: at most this
     many ranges a second of each anchor go to the smoother (by host time), Hz. max_backlog: at most this many ranges
-    wait; beyond, the oldest is shed (a stuck estimator must not grow the memory without bound)."""
+    wait; beyond, the oldest is shed (a stuck estimator must not grow the memory without bound). max_age_s: a range
+    received longer ago than this when its turn comes is shed, s (None: never): it bounds the latency of the
+    smoothed estimates the worker still makes (50 tags at 4,000 lines/s ask for 500 smoother updates a second,
+    about 5 times what the duty leaves room for: coalescing alone kept a backlog of every tag's newest epoch, and the
+    smoothed estimates came 0.5-3 s late)."""
 
     duty: float = 0.3
     max_behind_s: float = 0.25
     max_anchor_hz: float = 20.0
     max_backlog: int = 4096
+    max_age_s: float | None = 0.035
 
     def __post_init__(self) -> None:
         if not 0.0 < self.duty <= 1.0:
@@ -55,6 +61,8 @@ class SecondaryBudget:
             raise ValueError(f"max_anchor_hz must be > 0, got {self.max_anchor_hz}")
         if self.max_backlog < 1:
             raise ValueError(f"max_backlog must be >= 1, got {self.max_backlog}")
+        if self.max_age_s is not None and not self.max_age_s > 0.0:
+            raise ValueError(f"max_age_s must be > 0 or None, got {self.max_age_s}")
 
 
 class Pending(Protocol):
@@ -140,13 +148,19 @@ class SecondaryWorker(Generic[P]):
         batch = self._thin(batch)
         if len(batch) > 1 and self._clock() - batch[0].t_rx_perf_s > self._budget.max_behind_s:
             batch = self._coalesce(batch)
+        max_age_s = self._budget.max_age_s
+        stale = 0
         for item in batch:
             t0 = self._clock()
+            if max_age_s is not None and t0 - item.t_rx_perf_s > max_age_s:
+                stale += 1  # its estimate would come too late to be of use: the worker moves on to fresher ones
+                continue
             self._step(item)
             self.fed += 1
             if not self._stopping.is_set():
                 self._rest(self._clock() - t0)
         with self._lock:
+            self.shed += stale
             self._busy = False
 
     def _thin(self, batch: list[P]) -> list[P]:

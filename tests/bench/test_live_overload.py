@@ -46,7 +46,7 @@ def test_a_stuck_smoother_never_holds_up_a_line_and_every_range_is_counted():
     sm, raw = BlockedSmoother(), Recorder()
     p = TagPipeline("T1", queue.Queue(), site=SITE, corrector=FixedCorrector(), estimator=Recorder(),
                     raw_estimator=raw, smoother=sm, sinks=[sunk.append],
-                    secondary_budget=SecondaryBudget(max_behind_s=1e-3, max_anchor_hz=1e6))
+                    secondary_budget=SecondaryBudget(max_behind_s=1e-3, max_anchor_hz=1e6, max_age_s=None))
     p.start()
     n = 300
     for i in range(n):
@@ -79,7 +79,7 @@ class Item:
 
 def test_each_anchor_feeds_the_secondary_estimators_at_most_max_anchor_hz_by_host_time():
     fed: list[Item] = []
-    w = SecondaryWorker("T1", fed.append, budget=SecondaryBudget(max_anchor_hz=20.0, max_behind_s=1e9))
+    w = SecondaryWorker("T1", fed.append, budget=SecondaryBudget(max_anchor_hz=20.0, max_behind_s=1e9, max_age_s=None))
     # 2 s of 3 anchors at 100 Hz each (600 lines/s): 20 Hz of each gets through, whatever the threads' timing.
     items = [Item(f"A{k % 3 + 1}", 0.01 * (k // 3) + 0.001 * (k % 3), 0.0) for k in range(600)]
     for it in items:
@@ -92,7 +92,7 @@ def test_each_anchor_feeds_the_secondary_estimators_at_most_max_anchor_hz_by_hos
         assert np.diff(t) == pytest.approx(np.full(39, 0.05))
     # An ordinary tag (10 Hz) is never thinned.
     fed.clear()
-    w = SecondaryWorker("T1", fed.append, budget=SecondaryBudget())
+    w = SecondaryWorker("T1", fed.append, budget=SecondaryBudget(max_age_s=None))  # thinning alone, whatever the host
     w.start()
     for k in range(60):
         w.submit(Item(f"A{k % 3 + 1}", 0.1 * (k // 3) + 0.003 * (k % 3), time.perf_counter()))
@@ -108,7 +108,8 @@ def test_a_stuck_secondary_estimator_holds_at_most_max_backlog_ranges():
         go.wait(30.0)
         fed.append(it)
 
-    w = SecondaryWorker("T1", stuck, budget=SecondaryBudget(max_backlog=50, max_anchor_hz=1e6, max_behind_s=1e9))
+    w = SecondaryWorker("T1", stuck, budget=SecondaryBudget(max_backlog=50, max_anchor_hz=1e6, max_behind_s=1e9,
+                                                                 max_age_s=None))
     w.start()
     w.submit(Item("A1", 0.0, time.perf_counter()))
     _wait(lambda: w.backlog() == 0)  # the first is being worked on (stuck)
@@ -120,12 +121,40 @@ def test_a_stuck_secondary_estimator_holds_at_most_max_backlog_ranges():
     assert [it.t_host_s for it in fed] == [0.0] + [float(k) for k in range(451, 501)]
 
 
+def test_a_range_whose_turn_comes_after_max_age_is_shed_so_smoothed_estimates_are_timely_or_not_made():
+    go = threading.Event()
+    fed: list[tuple[Item, float]] = []
+    clock = time.perf_counter
+
+    def step(it: Item) -> None:
+        go.wait(30.0)
+        fed.append((it, clock() - it.t_rx_perf_s))
+
+    w = SecondaryWorker("T1", step, budget=SecondaryBudget(max_age_s=0.05, max_anchor_hz=1e6, max_behind_s=1e9,
+                                                           duty=1.0))
+    w.start()
+    w.submit(Item("A1", 0.0, clock()))
+    _wait(lambda: w.backlog() == 0)  # the first is being worked on, stuck
+    for k in range(1, 11):
+        w.submit(Item(f"A{k % 3 + 1}", float(k), clock()))
+    time.sleep(0.1)  # those ten wait past max_age_s while the first one's step holds the worker
+    go.set()
+    _wait(lambda: w.fed == 1 and w.idle())
+    assert w.shed == 10
+    w.submit(Item("A1", 11.0, clock()))  # a fresh one is taken as ever
+    _wait(lambda: w.fed == 2)
+    w.stop()
+    assert [it.t_host_s for it, _ in fed] == [0.0, 11.0] and fed[1][1] < 1.0
+    with pytest.raises(ValueError, match="max_age_s"):
+        SecondaryBudget(max_age_s=0.0)
+
+
 def test_the_worker_rests_to_keep_within_its_duty():
     # A step that takes 20 ms at duty 0.25 rests 60 ms after it: 5 steps take >= 0.4 s (a lower bound, not timing).
     def slow(_: Item) -> None:
         time.sleep(0.02)
 
-    w = SecondaryWorker("T1", slow, budget=SecondaryBudget(duty=0.25, max_anchor_hz=1e6, max_behind_s=1e9))
+    w = SecondaryWorker("T1", slow, budget=SecondaryBudget(duty=0.25, max_anchor_hz=1e6, max_behind_s=1e9, max_age_s=None))
     w.start()
     t0 = time.perf_counter()
     for k in range(5):
