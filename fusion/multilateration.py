@@ -160,7 +160,7 @@ def _starts(a: NDArray[np.float64], r: NDArray[np.float64], height_m: float | No
         dz = 0.0
     else:
         dz = float(np.mean(np.abs(a[:, 2] - height_m)))
-    rho = math.sqrt(max(float(np.median(r)) ** 2 - dz * dz, 0.0))
+    rho = math.sqrt(max(_median(r.tolist()) ** 2 - dz * dz, 0.0))
     starts = [c[:dim].copy()]
     for k in range(8):
         phi = 2 * math.pi * k / 8
@@ -200,7 +200,7 @@ def _problem(
     if not np.all(sig > 0):
         raise InputError("sigma_m must be positive")
     dim = 3 if height_m is None else 2
-    n_anchors = len(np.unique(a, axis=0))
+    n_anchors = len(set(map(tuple, a.tolist())))  # distinct positions (np.unique on rows took 0.5 ms of a live start)
     if n_anchors < dim:
         raise InputError(f"{n_anchors} distinct anchors cannot fix a {dim}-D position")
     if n_anchors == dim:
@@ -300,6 +300,10 @@ def _medians_by_anchor(idx: NDArray[np.int64], range_m: NDArray[np.float64], sig
 
 
 def _median(values: list[float]) -> float:
+    """np.median's value of a list of floats (the middle one, or the mean of the two middle ones), without its
+    ~50 us of overhead; NaN anywhere goes to np.median, which gives NaN."""
+    if any(x != x for x in values):
+        return float(np.median(values))
     v = sorted(values)
     n = len(v)
     return v[n // 2] if n % 2 else (v[n // 2 - 1] + v[n // 2]) / 2.0
@@ -312,14 +316,15 @@ def _first_window(
     counts: dict[int, int] = {}
     j = 0
     n = len(t_s)
+    t, idx = t_s.tolist(), anchor_idx.tolist()  # floats and ints: numpy scalars cost a live start more than the fix
     for i in range(n):
-        while j < n and t_s[j] <= t_s[i] + window_s:
-            a = int(anchor_idx[j])
+        while j < n and t[j] <= t[i] + window_s:
+            a = idx[j]
             counts[a] = counts.get(a, 0) + 1
             j += 1
         if len(counts) >= need:
             return i, j
-        a = int(anchor_idx[i])
+        a = idx[i]
         counts[a] -= 1
         if counts[a] == 0:
             del counts[a]
@@ -395,7 +400,7 @@ def _initial_problem(meas: RangeMeasurements, anchors: Anchors, *, height_m: flo
         raise InputError("no measurements to initialise from")
     meas.check_anchors(anchors)
     dim = 3 if height_m is None else 2
-    need = min(dim + 1, len(np.unique(meas.anchor_idx)))
+    need = min(dim + 1, len(set(meas.anchor_idx.tolist())))
     if need < dim:
         raise InputError(f"only {need} anchors ever answered: a {dim}-D position cannot be fixed")
     span = max(float(meas.t_s[-1]) - float(meas.t_s[0]), 0.0)
@@ -406,9 +411,7 @@ def _initial_problem(meas: RangeMeasurements, anchors: Anchors, *, height_m: flo
             break
         w *= 2.0
     i, j = found if found is not None else (0, len(meas))
-    sel = np.zeros(len(meas), dtype=bool)
-    sel[i:j] = True
     ids, r_med, s_med = _medians_by_anchor(meas.anchor_idx[i:j], meas.range_m[i:j], meas.sigma_m[i:j])
     problem = _problem(anchors.p_site[ids], r_med, sigma_m=s_med, height_m=height_m, p0_site=None,
                        near_site=near_site)
-    return _InitialProblem(problem, float(np.median(meas.t_s[sel])), float(meas.t_s[i]), w)
+    return _InitialProblem(problem, _median(meas.t_s[i:j].tolist()), float(meas.t_s[i]), w)

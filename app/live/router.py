@@ -98,6 +98,7 @@ class TagRouter:
         self._bad_line_sinks = tuple(bad_line_sinks)  # told every line the parser refused (the viewer's anchors)
         self._lock = threading.Lock()
         self._pipelines: dict[str, TagPipeline] = {}
+        self._spare: dict[str, TagPipeline] = {}  # made ahead (:meth:`prepare`), not yet seen
         self._routed: Counter[str] = Counter()  # good lines per tag
         self._t_last_s: dict[str, float] = {}
         self.bad: dict[str, Counter[str]] = {}  # per port label: bad lines by reason
@@ -129,10 +130,18 @@ class TagRouter:
         with self._lock:
             return dict(self.bad.get(label, {})), self.banners[label]
 
+    def prepare(self, tags: Sequence[str]) -> None:
+        """Make the pipelines of tags expected (the site's) now, before the lines: made on the first line, 50 tags'
+        took 75-180 ms of the router's time with every line behind them. A tag counts as seen only from its first
+        line, as before."""
+        for tag in tags:
+            if tag not in self._pipelines and tag not in self._spare:
+                self._spare[tag] = self._make(tag)
+
     def _pipeline(self, tag: str) -> TagPipeline:
         p = self._pipelines.get(tag)
         if p is None:
-            p = self._make(tag)
+            p = self._spare.pop(tag, None) or self._make(tag)
             with self._lock:
                 self._pipelines[tag] = p
             log.info("tag %s: first line", tag)

@@ -403,6 +403,7 @@ def build_routed_session(
 
     router = TagRouter(q, corrector=corrector, make_pipeline=make_pipeline,
                        bad_line_sinks=() if collector is None else (collector.bad_line,))
+    router.prepare(list(site.tags))
     return LiveSession(sources=sources, viewer=viewer, closers=all_closers, statuses=all_statuses, router=router,
                        secondary=worker, port_sources=own, collector=collector, progress=progress)
 

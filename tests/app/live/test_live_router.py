@@ -270,3 +270,21 @@ def test_a_routed_session_counts_bad_lines_against_their_anchor_in_the_viewer():
     anchors = {a.name: a.bad_lines for a in session.snapshot([]).anchors}
     assert anchors == {"A1": 0, "A2": 1, "A3": 1}  # the anchor port's line is its anchor's, whatever tag it names
     assert session.totals()["bad_lines"] == 3
+
+
+def test_the_sites_tags_pipelines_are_made_before_the_lines_and_count_from_their_first_line():
+    site = Site({a: np.array(p) for a, p in ANCHORS_3.items()}, tags={"P1": TagSpec(1.1), "P2": TagSpec(1.1)})
+    made: list[str] = []
+    updates: list[TagUpdate] = []
+
+    def factory(s: Site):  # type: ignore[no-untyped-def]
+        inner = estimator_factory(s)
+        return lambda tag: (made.append(tag), inner(tag))[1]
+
+    session, _ = _session(site, [PortSpec("G")], updates.append, factory=factory)
+    assert sorted(made) == ["P1", "P1", "P2", "P2"]  # corrected and raw estimators, at build
+    assert session.stats() == []  # made, not seen
+    session.router.process_batch([_line(with_checksum(f"T,1,{t},A1,3.00,-80.00,-82.00").encode(), 1.0)
+                                  for t in ("P2", "P9")])
+    assert len(made) == 6  # P9, not in the site, made on its first line
+    assert sorted(s.tag for s in session.stats()) == ["P2", "P9"] and [u.tag for u in updates] == ["P2", "P9"]
