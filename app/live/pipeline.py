@@ -436,10 +436,11 @@ class TagPipeline:
         return self._raw_estimator
 
     def finish(self, prep: Prepared, estimate: PositionEstimate | None, *,
-               raw_estimate: PositionEstimate | None = None, raw_done: bool = False) -> TagUpdate:
+               raw_estimate: PositionEstimate | None = None, raw_done: bool = False,
+               secondary: bool = True) -> TagUpdate:
         """The rest of a line's work once its estimate is made: the raw-range estimate (unless ``raw_done``: the
         caller made it, ``raw_estimate``, for many tags at once), the counts, the outputs, then the secondary
-        estimators."""
+        estimators (not with ``secondary`` False: a caller behind sheds that work, and counts it)."""
         line, reading, corrected, usable = prep.line, prep.reading, prep.corrected, prep.usable
         p_los, range_m, sigma_m = corrected.p_los, corrected.range_m, corrected.sigma_m
         if not usable and not self._uncorrectable_warned:
@@ -470,7 +471,7 @@ class TagPipeline:
             self._trim(t_done_s)
         update = TagUpdate(self.tag, line, reading, p_los, range_m, sigma_m, estimate, raw_estimate, latency_s)
         self._emit(update)
-        smooth = usable and self._smoother is not None
+        smooth = usable and self._smoother is not None and secondary
         if self._submit is not None:
             if smooth or raw is not None:
                 self._submit(_Secondary(corrected if usable else None, estimate, raw, update))

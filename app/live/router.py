@@ -26,6 +26,7 @@ import dataclasses
 import logging
 import queue
 import threading
+import time
 from collections import Counter
 from dataclasses import dataclass
 from typing import Callable, Sequence
@@ -88,9 +89,20 @@ class TagRouter:
     ``make_pipeline`` makes a tag's pipeline on its first good line."""
 
     def __init__(self, lines: "queue.Queue[ReceivedLine]", *, corrector: Corrector, make_pipeline: PipelineFactory,
-                 max_batch: int = 512, bad_line_sinks: Sequence[BadLineSink] = ()) -> None:
+                 max_batch: int = 512, bad_line_sinks: Sequence[BadLineSink] = (),
+                 shed_raw_behind_s: float | None = None, clock: Callable[[], float] = time.perf_counter) -> None:
+        # shed_raw_behind_s: live (a secondary budget), a batch whose first line was received longer ago than this
+        # gets no raw-range estimates and hands nothing to the smoother: the raw-range RLS, a secondary estimator
+        # for comparison, cost the router as much as the lines' own RLS, the hand-over a tenth of a line, and under
+        # overload secondary work is shed, never a line. None (replay, tests): every line gets its raw-range
+        # estimate and feeds the smoother.
         if max_batch < 1:
             raise ValueError(f"max_batch must be >= 1, got {max_batch}")
+        if shed_raw_behind_s is not None and not shed_raw_behind_s > 0.0:
+            raise ValueError(f"shed_raw_behind_s must be > 0 or None, got {shed_raw_behind_s}")
+        self._shed_raw_behind_s = shed_raw_behind_s
+        self._clock = clock
+        self.shed = 0  # lines whose secondary work (raw-range estimate, smoother range) was shed, behind
         self.lines = lines
         self._corrector = corrector
         self._make = make_pipeline
@@ -197,21 +209,28 @@ class TagRouter:
         for i, (pipeline, _) in enumerate(preps):
             rounds.setdefault(seen[pipeline.tag], []).append(i)
             seen[pipeline.tag] += 1
+        behind = self._shed_raw_behind_s
+        raw = behind is None or self._clock() - batch[0].t_rx_perf_s <= behind
         for items in rounds.values():
-            self._run_round([preps[i] for i in items])
+            self._run_round([preps[i] for i in items], raw=raw)
 
-    def _run_round(self, preps: list[tuple[TagPipeline, Prepared]]) -> None:
+    def _run_round(self, preps: list[tuple[TagPipeline, Prepared]], *, raw: bool = True) -> None:
         estimates = self._together([j for j, (p, prep) in enumerate(preps) if p.batched and prep.usable], preps,
                                    lambda p: p.estimator, lambda prep: prep.corrected)
-        raws = self._together([j for j, (p, _) in enumerate(preps) if p.raw_batched], preps,
-                              lambda p: p.raw_estimator, lambda prep: prep.raw)
+        raw_rows = [j for j, (p, _) in enumerate(preps) if p.raw_batched]
+        if raw:
+            raws = self._together(raw_rows, preps, lambda p: p.raw_estimator, lambda prep: prep.raw)
+        else:  # behind: these lines' secondary work is shed (raw-range estimates done, without one)
+            raws = dict.fromkeys(raw_rows)
+            with self._lock:
+                self.shed += len(preps)
         for j, (pipeline, prep) in enumerate(preps):
             try:
                 if j in estimates:
                     est = estimates[j]
                 else:
                     est = pipeline.estimator.update(prep.corrected) if prep.usable else None
-                pipeline.finish(prep, est, raw_estimate=raws.get(j), raw_done=j in raws)
+                pipeline.finish(prep, est, raw_estimate=raws.get(j), raw_done=j in raws, secondary=raw)
             except Exception:  # a bug in an estimator must not end tracking, nor the other tags'
                 self._failed(pipeline.tag, 1)
 

@@ -187,8 +187,10 @@ class LiveSession:
         return {"lines": sum(c.lines for c in counters), "bad_lines": bad, "dropped_lines": dropped}
 
     def secondary_shed(self) -> int:
-        """Ranges the shared secondary worker left out under overload (0 without one)."""
-        return 0 if self._secondary is None else self._secondary.shed
+        """Ranges the secondary estimators left out under overload: the shared worker's, and the lines whose
+        secondary work a router behind shed (0 without either)."""
+        return ((0 if self._secondary is None else self._secondary.shed)
+                + (0 if self.router is None else self.router.shed))
 
     def summary_json(self, stats: Sequence[TagStats]) -> dict[str, object]:
         """``track --json``'s object (BRIEF sec. 6): the totals and, per tag, ``lines``, ``estimates``,
@@ -346,6 +348,10 @@ class PortSpec:
 
 PortSourceFactory = Callable[[PortSpec, "queue.Queue[ReceivedLine]"], LineSource]
 
+# Live, a router batch whose first line waited longer than this (the RLS estimate's latency target) sheds its
+# secondary work: raw-range estimates and smoother ranges (TagRouter's shed_raw_behind_s).
+RAW_SHED_BEHIND_S = 0.010
+
 
 def build_routed_session(
     ports: Sequence[PortSpec],
@@ -402,7 +408,8 @@ def build_routed_session(
         return pipeline
 
     router = TagRouter(q, corrector=corrector, make_pipeline=make_pipeline,
-                       bad_line_sinks=() if collector is None else (collector.bad_line,))
+                       bad_line_sinks=() if collector is None else (collector.bad_line,),
+                       shed_raw_behind_s=None if secondary_budget is None else RAW_SHED_BEHIND_S)
     router.prepare(list(site.tags))
     return LiveSession(sources=sources, viewer=viewer, closers=all_closers, statuses=all_statuses, router=router,
                        secondary=worker, port_sources=own, collector=collector, progress=progress)

@@ -23,7 +23,7 @@ from app.live.router import RoutedSecondary, route
 from app.live.secondary import SecondaryBudget
 from app.live.serial_reader import ReceivedLine
 from app.live.session import PortSpec, build_routed_session
-from app.live.wiring import banked_estimator_factory, estimator_factory
+from app.live.wiring import banked_estimator_factory, estimator_factory, smoother_factory
 from calib.io.protocol import parse_line, with_checksum
 from calib.io.recording import iter_recording
 from calib.io.site import Site, TagSpec
@@ -288,3 +288,33 @@ def test_the_sites_tags_pipelines_are_made_before_the_lines_and_count_from_their
                                   for t in ("P2", "P9")])
     assert len(made) == 6  # P9, not in the site, made on its first line
     assert sorted(s.tag for s in session.stats()) == ["P2", "P9"] and [u.tag for u in updates] == ["P2", "P9"]
+
+
+def test_a_router_behind_sheds_the_raw_range_estimates_never_the_lines_own():
+    updates: list[TagUpdate] = []
+    session, _ = _session(_site(), [PortSpec("G")], updates.append, factory=banked_estimator_factory,
+                          secondary_budget=SecondaryBudget(), smoother_factory=smoother_factory(_site()))
+    submitted: list[RoutedSecondary] = []
+    session._secondary.submit = submitted.append  # what the pipelines hand over, without the thread
+    walk = synthetic_walk(minutes=0.02, seed=1)
+    tagged = [with_checksum(",".join(["T", raw.split(b",")[1].decode(), "P1"]
+                                     + raw.split(b"*")[0].decode().split(",")[2:])).encode() for raw in walk.lines]
+    half = len(tagged) // 2
+    now = time.perf_counter()
+    fresh = [ReceivedLine("G", 5.0 + t, now, raw) for raw, t in zip(tagged[:half], walk.line_t_s)]
+    late = [ReceivedLine("G", 5.0 + t, now - 0.5, raw) for raw, t in zip(tagged[half:], walk.line_t_s[half:])]
+    session.router.process_batch(fresh)
+    n_raw = sum(u.raw_estimate is not None for u in updates)
+    n_submitted = len(submitted)
+    assert n_submitted == half
+    session.router.process_batch(late)  # received half a second ago: the router is behind
+    assert len(submitted) == n_submitted  # nothing handed to the smoother either
+    late_updates = updates[half:]
+    assert len(late_updates) == len(late) and all(u.estimate is not None for u in late_updates)
+    assert all(u.raw_estimate is None for u in late_updates) and n_raw > 0
+    assert session.router.shed == len(late) and session.secondary_shed() == len(late)
+    # without a budget (replay) nothing is shed, however late the lines
+    updates.clear()
+    session, _ = _session(_site(), [PortSpec("G")], updates.append, factory=banked_estimator_factory)
+    session.router.process_batch([ReceivedLine("G", 5.0 + t, 0.0, raw) for raw, t in zip(tagged, walk.line_t_s)])
+    assert session.router.shed == 0 and sum(u.raw_estimate is not None for u in updates) > half
