@@ -106,42 +106,62 @@ def _gauss_newton_many(
     """:func:`_gauss_newton` from each of the S starts x0 (S, dim) at once, each start with its own damping and its
     own end, step for step as the one-start solver takes them (the same operations, the same results): one array
     operation a step for all the starts rather than one per start (a fix from 9 or 17 starts took 4-11 ms CPU in
-    small numpy operations). Starts that have ended ride along in the arrays, their values left as they were. a, r,
-    w: one problem's (M, 3), (M,), (M,), or each start's own (S, M, 3), (S, M), (S, M): many problems of M ranges
-    at once, each row's arithmetic its own."""
+    small numpy operations). a, r, w: one problem's (M, 3), (M,), (M,), or each start's own (S, M, 3), (S, M),
+    (S, M): many problems of M ranges at once, each row's arithmetic its own. The starts still going are taken
+    apart from the ended ones once they are fewer than half (a few slow starts set the number of steps)."""
     x = np.array(x0, dtype=np.float64)
     n_s, dim = x.shape
+    per_row = a.ndim == 3
     cost, res, jac = _costs_and_jacobians(x, a, r, w, height_m)
     lam = np.full(n_s, 1e-6)
     n_iter = np.full(n_s, max_iter)
     converged = np.zeros(n_s, dtype=bool)
-    active = np.ones(n_s, dtype=bool)
-    eye = np.eye(dim)
+    rows = np.arange(n_s)  # the starts in the working arrays below, all still going
+    xs, cs, rs, js, ls = x, cost, res, jac, lam
+    a_s, r_s, w_s = a, r, w
     for it in range(1, max_iter + 1):
-        jac_t = jac.transpose(0, 2, 1)
-        jtj = jac_t @ jac
-        g = jac_t @ res[:, :, None]
-        damp = np.einsum("sii->si", jtj)[:, :, None] * eye + 1e-12 * eye
-        step, c_cost, c_res, c_jac = _damped_step(jtj, g, damp, lam, x, a, r, w, height_m)
-        searching = active & ~((c_cost <= cost) | (lam > 1e12))  # raised the cost: more damping, try again
-        while searching.any():
-            lam = np.where(searching, lam * 10.0, lam)
-            st, cc, cr, cj = _damped_step(jtj, g, damp, lam, x, a, r, w, height_m)
-            step[searching], c_cost[searching], c_res[searching], c_jac[searching] = (
-                st[searching], cc[searching], cr[searching], cj[searching])
-            searching &= ~((cc <= cost) | (lam > 1e12))
-        worse = active & (c_cost > cost)
-        better = active & ~worse
-        n_iter[worse], converged[worse] = it, True
-        x[better] += step[better]
-        cost[better], res[better], jac[better] = c_cost[better], c_res[better], c_jac[better]
-        lam = np.where(better, np.maximum(lam / 10.0, 1e-9), lam)
+        step, c_cost, c_res, c_jac, ls = _iteration(xs, cs, js, rs, ls, a_s, r_s, w_s, height_m)
+        worse = c_cost > cs
+        better = ~worse
+        n_iter[rows[worse]], converged[rows[worse]] = it, True
+        xs[better] += step[better]
+        cs[better], rs[better], js[better] = c_cost[better], c_res[better], c_jac[better]
+        ls = np.where(better, np.maximum(ls / 10.0, 1e-9), ls)
         small = better & (np.sqrt(np.add.reduce(step * step, axis=1)) < tol_m)
-        n_iter[small], converged[small] = it, True
-        active &= ~(worse | small)
-        if not active.any():
+        n_iter[rows[small]], converged[rows[small]] = it, True
+        going = ~(worse | small)
+        # the working rows' state back into the full arrays, then only the starts still going carry on
+        x[rows], cost[rows], lam[rows] = xs, cs, ls
+        if not going.any():
             break
+        if not going.all():
+            rows = rows[going]
+            xs, cs, rs, js, ls = xs[going], cs[going], rs[going], js[going], ls[going]
+            if per_row:
+                a_s, r_s, w_s = a_s[going], r_s[going], w_s[going]
     return [(x[k].copy(), float(cost[k]), int(n_iter[k]), bool(converged[k])) for k in range(n_s)]
+
+
+def _iteration(x: NDArray[np.float64], cost: NDArray[np.float64], jac: NDArray[np.float64], res: NDArray[np.float64],
+               lam: NDArray[np.float64], a: NDArray[np.float64], r: NDArray[np.float64], w: NDArray[np.float64],
+               height_m: float | None) -> tuple[NDArray[np.float64], ...]:
+    """One Levenberg iteration of every row: the step (more damping, tried again, where it raised the cost), the
+    cost, residuals and Jacobian where it lands, and the damping it took."""
+    dim = x.shape[1]
+    eye = np.eye(dim)
+    jac_t = jac.transpose(0, 2, 1)
+    jtj = jac_t @ jac
+    g = jac_t @ res[:, :, None]
+    damp = np.einsum("sii->si", jtj)[:, :, None] * eye + 1e-12 * eye
+    step, c_cost, c_res, c_jac = _damped_step(jtj, g, damp, lam, x, a, r, w, height_m)
+    searching = ~((c_cost <= cost) | (lam > 1e12))  # raised the cost: more damping, try again
+    while searching.any():
+        lam = np.where(searching, lam * 10.0, lam)
+        st, cc, cr, cj = _damped_step(jtj, g, damp, lam, x, a, r, w, height_m)
+        step[searching], c_cost[searching], c_res[searching], c_jac[searching] = (
+            st[searching], cc[searching], cr[searching], cj[searching])
+        searching &= ~((cc <= cost) | (lam > 1e12))
+    return step, c_cost, c_res, c_jac, lam
 
 
 def _damped_step(jtj: NDArray[np.float64], g: NDArray[np.float64], damp: NDArray[np.float64],

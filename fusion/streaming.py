@@ -45,7 +45,8 @@ class StartFixes:
         self._lock = threading.Lock()
 
     def submit(self, items: list[_Range], height: Height) -> "_FixJob":
-        job = _FixJob(self, _start_measurements(items), height.at(items[0][0]), items[-1][0] - items[0][0])
+        job = _FixJob(self, _start_measurements(items), height.at(items[0][0]), items[-1][0] - items[0][0],
+                      tuple(items))
         with self._lock:
             self._pending.append(job)
         return job
@@ -56,17 +57,24 @@ class StartFixes:
             jobs, self._pending = self._pending, []
         if not jobs:
             return
-        fixes = initial_fixes([(j.meas, j.height_m, j.window_s) for j in jobs], self._anchors)
-        for job, fix in zip(jobs, fixes):
-            job.outcome = fix
+        # The same ranges asked twice (a tag's corrected and raw-range estimators under --model raw) are solved once.
+        unique: dict[tuple[object, ...], _FixJob] = {}
+        for job in jobs:
+            unique.setdefault((job.items, job.height_m, job.window_s), job)
+        firsts = list(unique.values())
+        fixes = initial_fixes([(j.meas, j.height_m, j.window_s) for j in firsts], self._anchors)
+        by_key = {(j.items, j.height_m, j.window_s): fix for j, fix in zip(firsts, fixes)}
+        for job in jobs:
+            job.outcome = by_key[(job.items, job.height_m, job.window_s)]
 
 
 class _FixJob:
     """One tag's start fix, solved with the others' (:class:`StartFixes`); ``result`` as a Future's."""
 
-    def __init__(self, owner: StartFixes, meas: RangeMeasurements, height_m: float | None, window_s: float) -> None:
+    def __init__(self, owner: StartFixes, meas: RangeMeasurements, height_m: float | None, window_s: float,
+                 items: tuple[_Range, ...]) -> None:
         self._owner = owner
-        self.meas, self.height_m, self.window_s = meas, height_m, window_s
+        self.meas, self.height_m, self.window_s, self.items = meas, height_m, window_s, items
         self.outcome: Fix | Exception | None = None
 
     def result(self) -> Fix:
@@ -207,7 +215,9 @@ class BankedRlsStream:
                  fixes: StartFixes | None = None) -> None:
         self._rls = rls
         self._bank = bank
-        self._start: RlsStream | None = RlsStream(rls, executor=executor, fixes=fixes)
+        self._start: StartBuffer | None = StartBuffer(rls.anchors, height=rls.height,
+                                                      max_window_s=rls.config.init_window_s, executor=executor,
+                                                      fixes=fixes)
         self._slot: int | None = None
 
     def update(self, t_s: float, anchor_idx: int, range_m: float, sigma_m: float,
@@ -233,61 +243,73 @@ class BankedRlsStream:
                      range_m: Sequence[float], sigma_m: Sequence[float], *, diag: bool) -> list[DiagFix | None]:
         """The estimates as (t_s, p_tag_site (3,), the covariance's diagonal (3,) with ``diag``, else its upper
         triangle (6,): xx, xy, xz, yy, yz, zz); a bank's rows taken in one array operation."""
-        cov_of = _diagonal if diag else _triangle
         cols = _TRI_DIAG if diag else slice(None)
         out: list[DiagFix | None] = [None] * len(streams)
         rows: dict[int, list[int]] = {}  # id of a bank -> rows of its started tags
+        starting: list[tuple[int, BankedRlsStream, list[_Range]]] = []
         for j, st in enumerate(streams):
             start = st._start
-            if start is not None:
-                fix = start.update(t_s[j], anchor_idx[j], range_m[j], sigma_m[j])
-                if fix is not None:
-                    out[j] = (fix.t_s, fix.p_tag_site, cov_of(fix.cov_site))
-                state = start.state()
-                if state is not None:  # started: from now on in the bank
-                    st._slot = st._bank.add(st._rls, state)
-                    st._start = None
-            else:
+            if start is None:
                 rows.setdefault(id(st._bank), []).append(j)
+                continue
+            fix = start.add(t_s[j], anchor_idx[j], range_m[j], sigma_m[j])
+            if fix is not None:  # started: into the bank, its buffered ranges (this one the last) run through below
+                items = list(start.items)
+                st._slot = st._bank.add(st._rls, st._rls.initial_state(items[0][0], fix))
+                st._start = None
+                starting.append((j, st, items))
         for js in rows.values():
             bank = streams[js[0]]._bank
-            if len(js) <= bank.small_round:
-                ks = [cast(int, streams[j]._slot) for j in js]
-                bank.update_few(ks, [t_s[j] for j in js], [anchor_idx[j] for j in js], [range_m[j] for j in js],
-                                [sigma_m[j] for j in js])
-                p_rows = bank.p[ks][:, cols]
-                for row, (j, k) in enumerate(zip(js, ks)):
-                    out[j] = (float(bank.t[k]), bank.position(k), p_rows[row])
-                continue
-            slots = np.array([streams[j]._slot for j in js], dtype=np.int64)
-            bank.update(slots, np.array([t_s[j] for j in js]), np.array([anchor_idx[j] for j in js]),
-                        np.array([range_m[j] for j in js]), np.array([sigma_m[j] for j in js]))
-            pos = bank.positions(slots)
-            tri = bank.p[slots][:, cols]
-            t_out = bank.t[slots].tolist()
-            for row, j in enumerate(js):
-                out[j] = (t_out[row], pos[row], tri[row])
+            ks = [cast(int, streams[j]._slot) for j in js]
+            _bank_round(bank, ks, [t_s[j] for j in js], [anchor_idx[j] for j in js], [range_m[j] for j in js],
+                        [sigma_m[j] for j in js])
+            for j, row in zip(js, _bank_rows(bank, ks, cols)):
+                out[j] = row
+        for j, row in _replay_starts(starting, cols):
+            out[j] = row
         return out
+
+
+def _bank_round(bank: RlsBank, ks: list[int], t_s: list[float], idx: list[int], range_m: list[float],
+                sigma_m: list[float]) -> None:
+    """One range for each of the distinct slots ``ks``: tag by tag in floats for a small round, else as arrays."""
+    if len(ks) <= bank.small_round:
+        bank.update_few(ks, t_s, idx, range_m, sigma_m)
+    else:
+        bank.update(np.array(ks, dtype=np.int64), np.array(t_s), np.array(idx), np.array(range_m), np.array(sigma_m))
+
+
+def _bank_rows(bank: RlsBank, ks: list[int], cols: list[int] | slice) -> list[DiagFix]:
+    """(t_s, position (3,), covariance columns ``cols`` of the triangle) of the slots ``ks``, gathered at once."""
+    slots = np.array(ks, dtype=np.int64)
+    pos = bank.positions(slots)
+    tri = bank.p[slots][:, cols]
+    return [(t, pos[row], tri[row]) for row, t in enumerate(bank.t[slots].tolist())]
+
+
+def _replay_starts(starting: list[tuple[int, "BankedRlsStream", list[_Range]]], cols: list[int] | slice,
+                   ) -> list[tuple[int, DiagFix]]:
+    """Run the buffered ranges of the tags that start now through their new slots, as ``Rls.run(meas, fix=fix)``
+    does offline: the k-th range of every such tag of a bank in one round (50 tags handing over in one batch of
+    lines took 40 ms one range at a time). Each tag's estimate after its last range, by its row."""
+    out: list[tuple[int, DiagFix]] = []
+    by_bank: dict[int, list[tuple[int, BankedRlsStream, list[_Range]]]] = {}
+    for entry in starting:
+        by_bank.setdefault(id(entry[1]._bank), []).append(entry)
+    for group in by_bank.values():
+        bank = group[0][1]._bank
+        for k in range(max(len(items) for _, _, items in group)):
+            live = [(cast(int, st._slot), items[k]) for _, st, items in group if k < len(items)]
+            _bank_round(bank, [slot for slot, _ in live], *(list(col) for col in zip(*(r for _, r in live))))
+        rows = _bank_rows(bank, [cast(int, st._slot) for _, st, _ in group], cols)
+        out.extend((j, row) for (j, _, _), row in zip(group, rows))
+    return out
 
 
 DiagFix = tuple[float, NDArray[np.float64], NDArray[np.float64]]  # (t_s, p_tag_site (3,), cov diagonal or triangle)
 
 
 _TRI_DIAG = [0, 3, 5]  # the diagonal's places in a covariance's upper triangle (xx, xy, xz, yy, yz, zz)
-
-
-def _diagonal(cov: NDArray[np.float64] | None) -> NDArray[np.float64]:
-    """The diagonal (xx, yy, zz) of a (3, 3) covariance; NaN for none."""
-    if cov is None:
-        return np.full(3, np.nan)
-    return np.diagonal(np.asarray(cov, dtype=np.float64)).copy()
-
-
-def _triangle(cov: NDArray[np.float64] | None) -> NDArray[np.float64]:
-    """The upper triangle (xx, xy, xz, yy, yz, zz) of a (3, 3) covariance; NaN for none."""
-    if cov is None:
-        return np.full(6, np.nan)
-    return np.asarray(cov, dtype=np.float64)[[0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]]
 
 
 def _full_cov(tri: NDArray[np.float64]) -> NDArray[np.float64] | None:
