@@ -50,7 +50,7 @@ class SecondaryBudget:
     max_behind_s: float = 0.25
     max_anchor_hz: float = 20.0
     max_backlog: int = 4096
-    max_age_s: float | None = 0.035
+    max_age_s: float | None = 0.03
 
     def __post_init__(self) -> None:
         if not 0.0 < self.duty <= 1.0:
