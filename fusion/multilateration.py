@@ -120,7 +120,7 @@ def _gauss_newton_many(
     xs, cs, rs, js, ls = x, cost, res, jac, lam
     a_s, r_s, w_s = a, r, w
     for it in range(1, max_iter + 1):
-        step, c_cost, c_res, c_jac, ls = _iteration(xs, cs, js, rs, ls, a_s, r_s, w_s, height_m)
+        step, c_cost, c_res, c_jac, ls = _iteration(xs, cs, js, rs, ls, (a_s, r_s, w_s, height_m))
         worse = c_cost > cs
         better = ~worse
         n_iter[rows[worse]], converged[rows[worse]] = it, True
@@ -142,9 +142,11 @@ def _gauss_newton_many(
     return [(x[k].copy(), float(cost[k]), int(n_iter[k]), bool(converged[k])) for k in range(n_s)]
 
 
+_Ranges = tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], "float | None"]  # a, r, w, height_m
+
+
 def _iteration(x: NDArray[np.float64], cost: NDArray[np.float64], jac: NDArray[np.float64], res: NDArray[np.float64],
-               lam: NDArray[np.float64], a: NDArray[np.float64], r: NDArray[np.float64], w: NDArray[np.float64],
-               height_m: float | None) -> tuple[NDArray[np.float64], ...]:
+               lam: NDArray[np.float64], ranges: _Ranges) -> tuple[NDArray[np.float64], ...]:
     """One Levenberg iteration of every row: the step (more damping, tried again, where it raised the cost), the
     cost, residuals and Jacobian where it lands, and the damping it took."""
     dim = x.shape[1]
@@ -153,11 +155,11 @@ def _iteration(x: NDArray[np.float64], cost: NDArray[np.float64], jac: NDArray[n
     jtj = jac_t @ jac
     g = jac_t @ res[:, :, None]
     damp = np.einsum("sii->si", jtj)[:, :, None] * eye + 1e-12 * eye
-    step, c_cost, c_res, c_jac = _damped_step(jtj, g, damp, lam, x, a, r, w, height_m)
+    step, c_cost, c_res, c_jac = _damped_step(jtj, g, damp, lam, x, ranges)
     searching = ~((c_cost <= cost) | (lam > 1e12))  # raised the cost: more damping, try again
     while searching.any():
         lam = np.where(searching, lam * 10.0, lam)
-        st, cc, cr, cj = _damped_step(jtj, g, damp, lam, x, a, r, w, height_m)
+        st, cc, cr, cj = _damped_step(jtj, g, damp, lam, x, ranges)
         step[searching], c_cost[searching], c_res[searching], c_jac[searching] = (
             st[searching], cc[searching], cr[searching], cj[searching])
         searching &= ~((cc <= cost) | (lam > 1e12))
@@ -165,12 +167,11 @@ def _iteration(x: NDArray[np.float64], cost: NDArray[np.float64], jac: NDArray[n
 
 
 def _damped_step(jtj: NDArray[np.float64], g: NDArray[np.float64], damp: NDArray[np.float64],
-                 lam: NDArray[np.float64], x: NDArray[np.float64], a: NDArray[np.float64], r: NDArray[np.float64],
-                 w: NDArray[np.float64], height_m: float | None,
+                 lam: NDArray[np.float64], x: NDArray[np.float64], ranges: _Ranges,
                  ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """Each start's Levenberg step at its damping ``lam`` and the cost, residuals and Jacobian where it lands."""
     step = np.asarray(-np.linalg.solve(jtj + lam[:, None, None] * damp, g)[:, :, 0], dtype=np.float64)
-    return (step, *_costs_and_jacobians(x + step, a, r, w, height_m))
+    return (step, *_costs_and_jacobians(x + step, *ranges))
 
 
 def _starts(a: NDArray[np.float64], r: NDArray[np.float64], height_m: float | None) -> list[NDArray[np.float64]]:
