@@ -35,20 +35,34 @@ class StartFixes:
 
     A live gateway's tags start within a round of each other; a fix each, on threads, cost 2-4 ms of CPU apiece and
     held the GIL against the lines' thread (50 tags: a second of stalled lines on a loaded host). Here a
-    :class:`StartBuffer` hands its request in (:meth:`submit`) and asks for the fix a round later; the first such
-    ask solves every request made by then, a few ms for all of them. Each fix is the one it gets alone, so when a
-    request is solved changes nothing, and a tag's hand-over stays where its ranges put it."""
+    :class:`StartBuffer` hands its request in (:meth:`submit`) and asks for the fix a round later; the requests
+    are solved together once ``group`` of them wait, or when a fix is asked for, whichever comes first. Each fix is
+    the one it gets alone, so when a request is solved changes nothing, and a tag's hand-over stays where its
+    ranges put it."""
 
-    def __init__(self, anchors: Anchors) -> None:
+    def __init__(self, anchors: Anchors, *, group: int = 16) -> None:
+        # group: once this many requests wait they are solved at once, so that 50 tags starting together cost
+        # several short stalls of the lines rather than one long one at the first hand-over
+        if group < 1:
+            raise ValueError(f"group must be >= 1, got {group}")
         self._anchors = anchors
+        self._group = group
         self._pending: list[_FixJob] = []
+        self._solved: dict[tuple[object, ...], Fix | Exception] = {}  # the latest solves, by request
         self._lock = threading.Lock()
 
     def submit(self, items: list[_Range], height: Height) -> "_FixJob":
         job = _FixJob(self, _start_measurements(items), height.at(items[0][0]), items[-1][0] - items[0][0],
                       tuple(items))
         with self._lock:
-            self._pending.append(job)
+            # The same ranges asked again (a tag's corrected and raw-range estimators under --model raw) are
+            # solved once.
+            job.outcome = self._solved.get(job.key)
+            if job.outcome is None:
+                self._pending.append(job)
+            full = len(self._pending) >= self._group
+        if full:
+            self.solve()
         return job
 
     def solve(self) -> None:
@@ -57,15 +71,18 @@ class StartFixes:
             jobs, self._pending = self._pending, []
         if not jobs:
             return
-        # The same ranges asked twice (a tag's corrected and raw-range estimators under --model raw) are solved once.
         unique: dict[tuple[object, ...], _FixJob] = {}
         for job in jobs:
-            unique.setdefault((job.items, job.height_m, job.window_s), job)
+            unique.setdefault(job.key, job)
         firsts = list(unique.values())
         fixes = initial_fixes([(j.meas, j.height_m, j.window_s) for j in firsts], self._anchors)
-        by_key = {(j.items, j.height_m, j.window_s): fix for j, fix in zip(firsts, fixes)}
+        by_key = {j.key: fix for j, fix in zip(firsts, fixes)}
         for job in jobs:
-            job.outcome = by_key[(job.items, job.height_m, job.window_s)]
+            job.outcome = by_key[job.key]
+        with self._lock:
+            if len(self._solved) > 4 * self._group:  # only a round's worth is ever asked again
+                self._solved.clear()
+            self._solved.update(by_key)
 
 
 class _FixJob:
@@ -74,7 +91,8 @@ class _FixJob:
     def __init__(self, owner: StartFixes, meas: RangeMeasurements, height_m: float | None, window_s: float,
                  items: tuple[_Range, ...]) -> None:
         self._owner = owner
-        self.meas, self.height_m, self.window_s, self.items = meas, height_m, window_s, items
+        self.meas, self.height_m, self.window_s = meas, height_m, window_s
+        self.key: tuple[object, ...] = (items, height_m, window_s)
         self.outcome: Fix | Exception | None = None
 
     def result(self) -> Fix:
