@@ -27,7 +27,7 @@ def test_requests_are_solved_in_groups_each_fix_its_own_and_a_repeat_solved_once
     calls: list[int] = []
     real = initial_fixes
 
-    def counting(starts, anchors):  # type: ignore[no-untyped-def]
+    def counting(starts, anchors):
         calls.append(len(starts))
         return real(starts, anchors)
 
