@@ -265,12 +265,17 @@ class BankedRlsStream:
         out: list[DiagFix | None] = [None] * len(streams)
         rows: dict[int, list[int]] = {}  # id of a bank -> rows of its started tags
         starting: list[tuple[int, BankedRlsStream, list[_Range]]] = []
+        failed: Exception | None = None  # a tag's start fix that failed: raised once the others' work is done
         for j, st in enumerate(streams):
             start = st._start
             if start is None:
                 rows.setdefault(id(st._bank), []).append(j)
                 continue
-            fix = start.add(t_s[j], anchor_idx[j], range_m[j], sigma_m[j])
+            try:
+                fix = start.add(t_s[j], anchor_idx[j], range_m[j], sigma_m[j])
+            except Exception as exc:  # its buffer tries afresh next round
+                failed = failed or exc
+                continue
             if fix is not None:  # started: into the bank, its buffered ranges (this one the last) run through below
                 items = list(start.items)
                 st._slot = st._bank.add(st._rls, st._rls.initial_state(items[0][0], fix))
@@ -285,6 +290,8 @@ class BankedRlsStream:
                 out[j] = row
         for j, row in _replay_starts(starting, cols):
             out[j] = row
+        if failed is not None:
+            raise failed
         return out
 
 
