@@ -48,6 +48,7 @@ from app.live.pipeline import (
 )
 from app.live.serial_reader import ReceivedLine
 from calib.io.protocol import Reading
+from calib.records.features import MEASURED
 
 log = logging.getLogger(__name__)
 
@@ -178,6 +179,7 @@ class TagRouter:
         """Parse and route every line, correct the good ones in one call, then run each tag's estimators in the
         lines' order."""
         todo: list[tuple[TagPipeline, ReceivedLine, Reading, np.ndarray]] = []
+        routed: Counter[str] = Counter()
         for line in batch:
             reading = self._parse(line)
             if reading is None:
@@ -188,17 +190,18 @@ class TagRouter:
                 line = dataclasses.replace(line, t_host_s=t_last)
             self._t_last_s[tag] = line.t_host_s
             pipeline = self._pipeline(tag)
-            with self._lock:
-                self._routed[tag] += 1
+            routed[tag] += 1
             p_anchor = pipeline.anchor_position(reading)
             if p_anchor is not None:
                 todo.append((pipeline, line, reading, p_anchor))
+        with self._lock:  # once a batch, not once a line
+            self._routed.update(routed)
         if not todo:
             return
-        measured = [r.measured() for _, _, r, _ in todo]
+        readings = [r for _, _, r, _ in todo]
         c = self._corrector.correct(
-            anchor=np.array([r.anchor for _, _, r, _ in todo], dtype=object),
-            measured={m: np.array([d[m] for d in measured], dtype=np.float64) for m in measured[0]})
+            anchor=np.array([r.anchor for r in readings], dtype=object),
+            measured={m: np.array([getattr(r, m) for r in readings], dtype=np.float64) for m in MEASURED})
         p_los, range_m, sigma_m = (np.asarray(a, dtype=np.float64).tolist() for a in (c.p_los, c.range_m, c.sigma_m))
         preps = [(pipeline, pipeline.prepare(line, reading, p_anchor, p_los[i], range_m[i], sigma_m[i]))
                  for i, (pipeline, line, reading, p_anchor) in enumerate(todo)]
