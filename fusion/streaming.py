@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 from collections import deque
 from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from typing import Sequence, cast
@@ -17,7 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fusion.estimator import StreamFix
-from fusion.multilateration import Fix, initial_fix
+from fusion.multilateration import Fix, initial_fix, initial_fixes
 from fusion.rls import Rls, RlsState, RlsTracker
 from fusion.rls_bank import RlsBank
 from fusion.smoother import FixedLagSmoother, SmootherConfig
@@ -26,6 +27,87 @@ from fusion.types import MIN_EPOCH_STEP_S, Anchors, Height, RangeMeasurements, e
 log = logging.getLogger(__name__)
 
 _Range = tuple[float, int, float, float]  # (t_s, anchor_idx, range_m, sigma_m)
+
+
+class StartFixes:
+    """The start fixes of many tags, solved together on the thread that needs the first of them
+    (:func:`fusion.multilateration.initial_fixes`: every tag's solver steps in one array operation).
+
+    A live gateway's tags start within a round of each other; a fix each, on threads, cost 2-4 ms of CPU apiece and
+    held the GIL against the lines' thread (50 tags: a second of stalled lines on a loaded host). Here a
+    :class:`StartBuffer` hands its request in (:meth:`submit`) and asks for the fix a round later; the requests
+    are solved together once ``group`` of them wait, or when a fix is asked for, whichever comes first. Each fix is
+    the one it gets alone, so when a request is solved changes nothing, and a tag's hand-over stays where its
+    ranges put it."""
+
+    def __init__(self, anchors: Anchors, *, group: int = 16) -> None:
+        # group: once this many requests wait they are solved at once, so that 50 tags starting together cost
+        # several short stalls of the lines rather than one long one at the first hand-over
+        if group < 1:
+            raise ValueError(f"group must be >= 1, got {group}")
+        self._anchors = anchors
+        self._group = group
+        self._pending: list[_FixJob] = []
+        self._solved: dict[tuple[object, ...], Fix | Exception] = {}  # the latest solves, by request
+        self._lock = threading.Lock()
+
+    def submit(self, items: list[_Range], height: Height) -> "_FixJob":
+        job = _FixJob(self, _start_measurements(items), height.at(items[0][0]), items[-1][0] - items[0][0],
+                      tuple(items))
+        with self._lock:
+            # The same ranges asked again (a tag's corrected and raw-range estimators under --model raw) are
+            # solved once.
+            job.outcome = self._solved.get(job.key)
+            if job.outcome is None:
+                self._pending.append(job)
+            full = len(self._pending) >= self._group
+        if full:
+            self.solve()
+        return job
+
+    def solve(self) -> None:
+        """Every fix asked for so far."""
+        with self._lock:
+            jobs, self._pending = self._pending, []
+        if not jobs:
+            return
+        unique: dict[tuple[object, ...], _FixJob] = {}
+        for job in jobs:
+            unique.setdefault(job.key, job)
+        firsts = list(unique.values())
+        fixes = initial_fixes([(j.meas, j.height_m, j.window_s) for j in firsts], self._anchors)
+        by_key = {j.key: fix for j, fix in zip(firsts, fixes)}
+        for job in jobs:
+            job.outcome = by_key[job.key]
+        with self._lock:
+            if len(self._solved) > 4 * self._group:  # only a round's worth is ever asked again
+                self._solved.clear()
+            self._solved.update(by_key)
+
+
+class _FixJob:
+    """One tag's start fix, solved with the others' (:class:`StartFixes`); ``result`` as a Future's."""
+
+    def __init__(self, owner: StartFixes, meas: RangeMeasurements, height_m: float | None, window_s: float,
+                 items: tuple[_Range, ...]) -> None:
+        self._owner = owner
+        self.meas, self.height_m, self.window_s = meas, height_m, window_s
+        self.key: tuple[object, ...] = (items, height_m, window_s)
+        self.outcome: Fix | Exception | None = None
+
+    def result(self) -> Fix:
+        if self.outcome is None:
+            self._owner.solve()
+        if isinstance(self.outcome, Exception):
+            raise self.outcome
+        assert self.outcome is not None
+        return self.outcome
+
+
+def _start_measurements(items: list[_Range]) -> RangeMeasurements:
+    t = np.array([b[0] for b in items])
+    return RangeMeasurements.create(t_s=t, anchor_idx=np.array([b[1] for b in items], dtype=np.int64),
+                                    range_m=[b[2] for b in items], sigma_m=np.array([b[3] for b in items]))
 
 
 class StartBuffer:
@@ -43,17 +125,18 @@ class StartBuffer:
     """
 
     def __init__(self, anchors: Anchors, *, height: Height, max_window_s: float, max_buffer_s: float = 10.0,
-                 executor: Executor | None = None) -> None:
+                 executor: Executor | None = None, fixes: StartFixes | None = None) -> None:
         # executor: where the fix runs; None, a thread of its own (starting one costs the caller tens of ms on a
-        # loaded host, so many tags share one pool)
+        # loaded host, so many tags share one pool). fixes: instead, solved with many tags' (StartFixes)
         self._executor = executor
+        self._fixes = fixes
         self._anchors = anchors
         self._height = height
         self._max_window_s = max_window_s
         self._max_buffer_s = max_buffer_s
         self._need = min(height.dim + 1, len(anchors))
         self.items: deque[_Range] = deque()
-        self._job: Future[Fix] | None = None
+        self._job: Future[Fix] | _FixJob | None = None
         self._job_items = 0  # ranges the job's fix is taken over (the oldest in ``items``)
         self._job_wait = 0  # ranges to buffer before the hand-over: one round, one per anchor the fix heard
         self._since_job = 0
@@ -88,7 +171,9 @@ class StartBuffer:
         if len({b[1] for b in self.items}) < self._need:
             return None  # the anchors that made up the number answered before the window
         snapshot = list(self.items)
-        if self._executor is not None:
+        if self._fixes is not None:
+            self._job = self._fixes.submit(snapshot, self._height)
+        elif self._executor is not None:
             self._job = self._executor.submit(self._fix, snapshot)
         else:
             pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="live-start-fix")
@@ -100,11 +185,8 @@ class StartBuffer:
         return None
 
     def _fix(self, items: list[_Range]) -> Fix:
-        t = np.array([b[0] for b in items])
-        meas = RangeMeasurements.create(t_s=t, anchor_idx=np.array([b[1] for b in items], dtype=np.int64),
-                                        range_m=[b[2] for b in items], sigma_m=np.array([b[3] for b in items]))
-        return initial_fix(meas, self._anchors, height_m=self._height.at(float(t[0])),
-                           window_s=float(t[-1] - t[0]))
+        return initial_fix(_start_measurements(items), self._anchors, height_m=self._height.at(items[0][0]),
+                           window_s=items[-1][0] - items[0][0])
 
 
 class RlsStream:
@@ -116,10 +198,10 @@ class RlsStream:
     by the filter's own rules.
     """
 
-    def __init__(self, rls: Rls, *, executor: Executor | None = None) -> None:
+    def __init__(self, rls: Rls, *, executor: Executor | None = None, fixes: StartFixes | None = None) -> None:
         self._rls = rls
         self._start = StartBuffer(rls.anchors, height=rls.height, max_window_s=rls.config.init_window_s,
-                                  executor=executor)
+                                  executor=executor, fixes=fixes)
         self._tracker: RlsTracker | None = None
 
     def update(self, t_s: float, anchor_idx: int, range_m: float, sigma_m: float,
@@ -147,10 +229,13 @@ class BankedRlsStream:
     in a slot of an :class:`~fusion.rls_bank.RlsBank` the tags share, so that :meth:`update_many` takes one range
     of each of several tags in one numpy step. The estimates are RlsStream's, range for range."""
 
-    def __init__(self, rls: Rls, bank: RlsBank, *, executor: Executor | None = None) -> None:
+    def __init__(self, rls: Rls, bank: RlsBank, *, executor: Executor | None = None,
+                 fixes: StartFixes | None = None) -> None:
         self._rls = rls
         self._bank = bank
-        self._start: RlsStream | None = RlsStream(rls, executor=executor)
+        self._start: StartBuffer | None = StartBuffer(rls.anchors, height=rls.height,
+                                                      max_window_s=rls.config.init_window_s, executor=executor,
+                                                      fixes=fixes)
         self._slot: int | None = None
 
     def update(self, t_s: float, anchor_idx: int, range_m: float, sigma_m: float,
@@ -162,55 +247,94 @@ class BankedRlsStream:
                     range_m: Sequence[float], sigma_m: Sequence[float]) -> list[StreamFix | None]:
         """One range for each of ``streams`` (distinct tags), in one step per bank for the tags started."""
         return [None if f is None else StreamFix(f[0], f[1], _full_cov(f[2]))
-                for f in BankedRlsStream.update_many_diag(streams, t_s, anchor_idx, range_m, sigma_m)]
+                for f in BankedRlsStream._update_rows(streams, t_s, anchor_idx, range_m, sigma_m, diag=False)]
 
     @staticmethod
     def update_many_diag(streams: Sequence["BankedRlsStream"], t_s: Sequence[float], anchor_idx: Sequence[int],
                          range_m: Sequence[float], sigma_m: Sequence[float]) -> list[DiagFix | None]:
-        """:meth:`update_many` with each estimate as (t_s, p_tag_site (3,), the covariance's upper triangle (6,):
-        xx, xy, xz, yy, yz, zz), without a (3, 3) array per tag."""
+        """:meth:`update_many` with each estimate as (t_s, p_tag_site (3,), the covariance's diagonal (3,): xx, yy,
+        zz, NaN for none), without a (3, 3) array per tag (the live path's estimates carry the diagonal)."""
+        return BankedRlsStream._update_rows(streams, t_s, anchor_idx, range_m, sigma_m, diag=True)
+
+    @staticmethod
+    def _update_rows(streams: Sequence["BankedRlsStream"], t_s: Sequence[float], anchor_idx: Sequence[int],
+                     range_m: Sequence[float], sigma_m: Sequence[float], *, diag: bool) -> list[DiagFix | None]:
+        """The estimates as (t_s, p_tag_site (3,), the covariance's diagonal (3,) with ``diag``, else its upper
+        triangle (6,): xx, xy, xz, yy, yz, zz); a bank's rows taken in one array operation."""
+        cols = _TRI_DIAG if diag else slice(None)
         out: list[DiagFix | None] = [None] * len(streams)
         rows: dict[int, list[int]] = {}  # id of a bank -> rows of its started tags
+        starting: list[tuple[int, BankedRlsStream, list[_Range]]] = []
+        failed: Exception | None = None  # a tag's start fix that failed: raised once the others' work is done
         for j, st in enumerate(streams):
             start = st._start
-            if start is not None:
-                fix = start.update(t_s[j], anchor_idx[j], range_m[j], sigma_m[j])
-                if fix is not None:
-                    out[j] = (fix.t_s, fix.p_tag_site, _triangle(fix.cov_site))
-                state = start.state()
-                if state is not None:  # started: from now on in the bank
-                    st._slot = st._bank.add(st._rls, state)
-                    st._start = None
-            else:
+            if start is None:
                 rows.setdefault(id(st._bank), []).append(j)
+                continue
+            try:
+                fix = start.add(t_s[j], anchor_idx[j], range_m[j], sigma_m[j])
+            except Exception as exc:  # its buffer tries afresh next round
+                failed = failed or exc
+                continue
+            if fix is not None:  # started: into the bank, its buffered ranges (this one the last) run through below
+                items = list(start.items)
+                st._slot = st._bank.add(st._rls, st._rls.initial_state(items[0][0], fix))
+                st._start = None
+                starting.append((j, st, items))
         for js in rows.values():
             bank = streams[js[0]]._bank
-            if len(js) <= bank.small_round:
-                ks = [cast(int, streams[j]._slot) for j in js]
-                bank.update_few(ks, [t_s[j] for j in js], [anchor_idx[j] for j in js], [range_m[j] for j in js],
-                                [sigma_m[j] for j in js])
-                for j, k in zip(js, ks):
-                    out[j] = (float(bank.t[k]), bank.position(k), bank.p[k].copy())
-                continue
-            slots = np.array([streams[j]._slot for j in js], dtype=np.int64)
-            bank.update(slots, np.array([t_s[j] for j in js]), np.array([anchor_idx[j] for j in js]),
-                        np.array([range_m[j] for j in js]), np.array([sigma_m[j] for j in js]))
-            pos = bank.positions(slots)
-            tri = bank.p[slots]
-            t_out = bank.t[slots].tolist()
-            for row, j in enumerate(js):
-                out[j] = (t_out[row], pos[row], tri[row])
+            ks = [cast(int, streams[j]._slot) for j in js]
+            _bank_round(bank, ks, [t_s[j] for j in js], [anchor_idx[j] for j in js], [range_m[j] for j in js],
+                        [sigma_m[j] for j in js])
+            for j, row in zip(js, _bank_rows(bank, ks, cols)):
+                out[j] = row
+        for j, row in _replay_starts(starting, cols):
+            out[j] = row
+        if failed is not None:
+            raise failed
         return out
 
 
-DiagFix = tuple[float, NDArray[np.float64], NDArray[np.float64]]  # (t_s, p_tag_site (3,), covariance triangle (6,))
+def _bank_round(bank: RlsBank, ks: list[int], t_s: list[float], idx: list[int], range_m: list[float],
+                sigma_m: list[float]) -> None:
+    """One range for each of the distinct slots ``ks``: tag by tag in floats for a small round, else as arrays."""
+    if len(ks) <= bank.small_round:
+        bank.update_few(ks, t_s, idx, range_m, sigma_m)
+    else:
+        bank.update(np.array(ks, dtype=np.int64), np.array(t_s), np.array(idx), np.array(range_m), np.array(sigma_m))
 
 
-def _triangle(cov: NDArray[np.float64] | None) -> NDArray[np.float64]:
-    """The upper triangle (xx, xy, xz, yy, yz, zz) of a (3, 3) covariance; NaN for none."""
-    if cov is None:
-        return np.full(6, np.nan)
-    return np.asarray(cov, dtype=np.float64)[[0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]]
+def _bank_rows(bank: RlsBank, ks: list[int], cols: list[int] | slice) -> list[DiagFix]:
+    """(t_s, position (3,), covariance columns ``cols`` of the triangle) of the slots ``ks``, gathered at once."""
+    slots = np.array(ks, dtype=np.int64)
+    pos = bank.positions(slots)
+    tri = bank.p[slots][:, cols]
+    return [(t, pos[row], tri[row]) for row, t in enumerate(bank.t[slots].tolist())]
+
+
+def _replay_starts(starting: list[tuple[int, "BankedRlsStream", list[_Range]]], cols: list[int] | slice,
+                   ) -> list[tuple[int, DiagFix]]:
+    """Run the buffered ranges of the tags that start now through their new slots, as ``Rls.run(meas, fix=fix)``
+    does offline: the k-th range of every such tag of a bank in one round (50 tags handing over in one batch of
+    lines took 40 ms one range at a time). Each tag's estimate after its last range, by its row."""
+    out: list[tuple[int, DiagFix]] = []
+    by_bank: dict[int, list[tuple[int, BankedRlsStream, list[_Range]]]] = {}
+    for entry in starting:
+        by_bank.setdefault(id(entry[1]._bank), []).append(entry)
+    for group in by_bank.values():
+        bank = group[0][1]._bank
+        for k in range(max(len(items) for _, _, items in group)):
+            live = [(cast(int, st._slot), items[k]) for _, st, items in group if k < len(items)]
+            _bank_round(bank, [slot for slot, _ in live], *(list(col) for col in zip(*(r for _, r in live))))
+        rows = _bank_rows(bank, [cast(int, st._slot) for _, st, _ in group], cols)
+        out.extend((j, row) for (j, _, _), row in zip(group, rows))
+    return out
+
+
+DiagFix = tuple[float, NDArray[np.float64], NDArray[np.float64]]  # (t_s, p_tag_site (3,), cov diagonal or triangle)
+
+
+_TRI_DIAG = [0, 3, 5]  # the diagonal's places in a covariance's upper triangle (xx, xy, xz, yy, yz, zz)
 
 
 def _full_cov(tri: NDArray[np.float64]) -> NDArray[np.float64] | None:

@@ -26,6 +26,7 @@ import dataclasses
 import logging
 import queue
 import threading
+import time
 from collections import Counter
 from dataclasses import dataclass
 from typing import Callable, Sequence
@@ -47,6 +48,7 @@ from app.live.pipeline import (
 )
 from app.live.serial_reader import ReceivedLine
 from calib.io.protocol import Reading
+from calib.records.features import MEASURED
 
 log = logging.getLogger(__name__)
 
@@ -88,9 +90,20 @@ class TagRouter:
     ``make_pipeline`` makes a tag's pipeline on its first good line."""
 
     def __init__(self, lines: "queue.Queue[ReceivedLine]", *, corrector: Corrector, make_pipeline: PipelineFactory,
-                 max_batch: int = 512, bad_line_sinks: Sequence[BadLineSink] = ()) -> None:
+                 max_batch: int = 512, bad_line_sinks: Sequence[BadLineSink] = (),
+                 shed_raw_behind_s: float | None = None, clock: Callable[[], float] = time.perf_counter) -> None:
+        # shed_raw_behind_s: live (a secondary budget), a batch whose first line was received longer ago than this
+        # gets no raw-range estimates and hands nothing to the smoother: the raw-range RLS, a secondary estimator
+        # for comparison, cost the router as much as the lines' own RLS, the hand-over a tenth of a line, and under
+        # overload secondary work is shed, never a line. None (replay, tests): every line gets its raw-range
+        # estimate and feeds the smoother.
         if max_batch < 1:
             raise ValueError(f"max_batch must be >= 1, got {max_batch}")
+        if shed_raw_behind_s is not None and not shed_raw_behind_s > 0.0:
+            raise ValueError(f"shed_raw_behind_s must be > 0 or None, got {shed_raw_behind_s}")
+        self._shed_raw_behind_s = shed_raw_behind_s
+        self._clock = clock
+        self.shed = 0  # lines whose secondary work (raw-range estimate, smoother range) was shed, behind
         self.lines = lines
         self._corrector = corrector
         self._make = make_pipeline
@@ -98,6 +111,7 @@ class TagRouter:
         self._bad_line_sinks = tuple(bad_line_sinks)  # told every line the parser refused (the viewer's anchors)
         self._lock = threading.Lock()
         self._pipelines: dict[str, TagPipeline] = {}
+        self._spare: dict[str, TagPipeline] = {}  # made ahead (:meth:`prepare`), not yet seen
         self._routed: Counter[str] = Counter()  # good lines per tag
         self._t_last_s: dict[str, float] = {}
         self.bad: dict[str, Counter[str]] = {}  # per port label: bad lines by reason
@@ -129,10 +143,18 @@ class TagRouter:
         with self._lock:
             return dict(self.bad.get(label, {})), self.banners[label]
 
+    def prepare(self, tags: Sequence[str]) -> None:
+        """Make the pipelines of tags expected (the site's) now, before the lines: made on the first line, 50 tags'
+        took 75-180 ms of the router's time with every line behind them. A tag counts as seen only from its first
+        line, as before."""
+        for tag in tags:
+            if tag not in self._pipelines and tag not in self._spare:
+                self._spare[tag] = self._make(tag)
+
     def _pipeline(self, tag: str) -> TagPipeline:
         p = self._pipelines.get(tag)
         if p is None:
-            p = self._make(tag)
+            p = self._spare.pop(tag, None) or self._make(tag)
             with self._lock:
                 self._pipelines[tag] = p
             log.info("tag %s: first line", tag)
@@ -157,6 +179,7 @@ class TagRouter:
         """Parse and route every line, correct the good ones in one call, then run each tag's estimators in the
         lines' order."""
         todo: list[tuple[TagPipeline, ReceivedLine, Reading, np.ndarray]] = []
+        routed: Counter[str] = Counter()
         for line in batch:
             reading = self._parse(line)
             if reading is None:
@@ -167,17 +190,18 @@ class TagRouter:
                 line = dataclasses.replace(line, t_host_s=t_last)
             self._t_last_s[tag] = line.t_host_s
             pipeline = self._pipeline(tag)
-            with self._lock:
-                self._routed[tag] += 1
+            routed[tag] += 1
             p_anchor = pipeline.anchor_position(reading)
             if p_anchor is not None:
                 todo.append((pipeline, line, reading, p_anchor))
+        with self._lock:  # once a batch, not once a line
+            self._routed.update(routed)
         if not todo:
             return
-        measured = [r.measured() for _, _, r, _ in todo]
+        readings = [r for _, _, r, _ in todo]
         c = self._corrector.correct(
-            anchor=np.array([r.anchor for _, _, r, _ in todo], dtype=object),
-            measured={m: np.array([d[m] for d in measured], dtype=np.float64) for m in measured[0]})
+            anchor=np.array([r.anchor for r in readings], dtype=object),
+            measured={m: np.array([getattr(r, m) for r in readings], dtype=np.float64) for m in MEASURED})
         p_los, range_m, sigma_m = (np.asarray(a, dtype=np.float64).tolist() for a in (c.p_los, c.range_m, c.sigma_m))
         preps = [(pipeline, pipeline.prepare(line, reading, p_anchor, p_los[i], range_m[i], sigma_m[i]))
                  for i, (pipeline, line, reading, p_anchor) in enumerate(todo)]
@@ -188,21 +212,28 @@ class TagRouter:
         for i, (pipeline, _) in enumerate(preps):
             rounds.setdefault(seen[pipeline.tag], []).append(i)
             seen[pipeline.tag] += 1
+        behind = self._shed_raw_behind_s
+        raw = behind is None or self._clock() - batch[0].t_rx_perf_s <= behind
         for items in rounds.values():
-            self._run_round([preps[i] for i in items])
+            self._run_round([preps[i] for i in items], raw=raw)
 
-    def _run_round(self, preps: list[tuple[TagPipeline, Prepared]]) -> None:
+    def _run_round(self, preps: list[tuple[TagPipeline, Prepared]], *, raw: bool = True) -> None:
         estimates = self._together([j for j, (p, prep) in enumerate(preps) if p.batched and prep.usable], preps,
                                    lambda p: p.estimator, lambda prep: prep.corrected)
-        raws = self._together([j for j, (p, _) in enumerate(preps) if p.raw_batched], preps,
-                              lambda p: p.raw_estimator, lambda prep: prep.raw)
+        raw_rows = [j for j, (p, _) in enumerate(preps) if p.raw_batched]
+        if raw:
+            raws = self._together(raw_rows, preps, lambda p: p.raw_estimator, lambda prep: prep.raw)
+        else:  # behind: these lines' secondary work is shed (raw-range estimates done, without one)
+            raws = dict.fromkeys(raw_rows)
+            with self._lock:
+                self.shed += len(preps)
         for j, (pipeline, prep) in enumerate(preps):
             try:
                 if j in estimates:
                     est = estimates[j]
                 else:
                     est = pipeline.estimator.update(prep.corrected) if prep.usable else None
-                pipeline.finish(prep, est, raw_estimate=raws.get(j), raw_done=j in raws)
+                pipeline.finish(prep, est, raw_estimate=raws.get(j), raw_done=j in raws, secondary=raw)
             except Exception:  # a bug in an estimator must not end tracking, nor the other tags'
                 self._failed(pipeline.tag, 1)
 

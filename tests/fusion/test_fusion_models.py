@@ -161,6 +161,60 @@ def test_multilateration_noiseless_is_exact(height):
         assert fix.cov_site[2, 2] == 0.0
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_multilateration_starts_at_once_match_one_start_at_a_time(seed):
+    """The solver takes every start in one array step (a live tag's start fix in 2 ms rather than 4-11): each
+    start's result, iterations and convergence are the one-start solver's, bit for bit."""
+    from fusion.multilateration import _gauss_newton, _gauss_newton_many, _starts
+
+    rng = np.random.default_rng(seed)
+    anchors = np.column_stack([rng.uniform(-5, 15, 8), rng.uniform(-5, 12, 8), rng.uniform(0.3, 3.0, 8)])
+    for trial in range(40):
+        height = None if trial % 2 else float(rng.uniform(0.5, 2.0))
+        m = int(rng.integers(3, 9))
+        a = anchors[rng.choice(8, m, replace=False)]
+        p = np.array([rng.uniform(-3, 14), rng.uniform(-3, 11), rng.uniform(0.0, 2.5)])
+        r = np.abs(np.linalg.norm(a - p, axis=1) + rng.normal(0.0, 0.3, m))
+        w = 1.0 / rng.uniform(0.05, 0.5, m)
+        starts = _starts(a, r, height)
+        one = [_gauss_newton(x0, a, r, w, height, max_iter=50, tol_m=1e-7) for x0 in starts]
+        many = _gauss_newton_many(np.array(starts), a, r, w, height, max_iter=50, tol_m=1e-7)
+        for (x1, c1, n1, ok1), (x2, c2, n2, ok2) in zip(one, many, strict=True):
+            assert np.array_equal(x1, x2) and c1 == c2 and n1 == n2 and ok1 == ok2
+
+
+def test_initial_fixes_of_many_tags_are_each_tags_own_fix():
+    """The live start of many tags solves them together: each fix is initial_fix's alone, bit for bit, whatever
+    its company (2-D and 3-D, different numbers of anchors), and a tag that cannot be fixed gets its error."""
+    from fusion.multilateration import initial_fixes
+
+    rng = np.random.default_rng(3)
+    p_anchors = np.column_stack([rng.uniform(-5, 15, 8), rng.uniform(-5, 12, 8), rng.uniform(0.3, 3.0, 8)])
+    anchors = Anchors(tuple(f"A{i}" for i in range(8)), p_anchors)
+    starts = []
+    for k in range(30):
+        p = np.array([rng.uniform(0, 10), rng.uniform(0, 8), 1.1])
+        n = int(rng.integers(6, 20))
+        idx = rng.integers(0, 8, n) if k % 7 else np.full(n, k % 8)  # every 7th: one anchor only
+        r = np.abs(np.linalg.norm(p_anchors[idx] - p, axis=1) + rng.normal(0, 0.1, n))
+        meas = RangeMeasurements.create(t_s=np.sort(rng.uniform(0, 0.3, n)), anchor_idx=idx, range_m=r,
+                                        sigma_m=rng.uniform(0.05, 0.2, n))
+        starts.append((meas, None if k % 3 == 0 else 1.1, 0.2))
+    together = initial_fixes(starts, anchors)
+    for (meas, height, window), got in zip(starts, together, strict=True):
+        try:
+            want = initial_fix(meas, anchors, height_m=height, window_s=window)
+        except InputError as exc:
+            assert isinstance(got, InputError) and str(got) == str(exc)
+            continue
+        assert not isinstance(got, Exception)
+        for f in ("p_site", "cov_site"):
+            assert np.array_equal(getattr(got, f), getattr(want, f))
+        assert (got.n_iter, got.t_s, got.t_start_s, got.rms_residual_m) == (
+            want.n_iter, want.t_s, want.t_start_s, want.rms_residual_m)
+    assert sum(isinstance(f, InputError) for f in together) >= 4
+
+
 def test_multilateration_far_tag_finds_the_global_minimum():
     # Hanyang-like: four anchors within 2 m, tag 40 m away. The centroid start alone ends behind the anchors.
     anchors = np.array([[0.7, 0.9, 0.5], [2.6, 0.9, 2.0], [2.6, -0.9, 2.0], [2.6, -0.9, 0.5]])

@@ -23,11 +23,12 @@ from app.live.router import RoutedSecondary, route
 from app.live.secondary import SecondaryBudget
 from app.live.serial_reader import ReceivedLine
 from app.live.session import PortSpec, build_routed_session
-from app.live.wiring import banked_estimator_factory, estimator_factory
+from app.live.wiring import banked_estimator_factory, estimator_factory, smoother_factory
 from calib.io.protocol import parse_line, with_checksum
 from calib.io.recording import iter_recording
 from calib.io.site import Site, TagSpec
 from calib.io.trajectory import read_trajectory
+from fusion.streaming import StartFixes
 
 
 class _NoSource:
@@ -129,7 +130,7 @@ def test_the_banked_rls_gives_every_tag_the_scalar_estimates_a_round_at_a_time()
         np.testing.assert_allclose(got[banked_estimator_factory][key], want, rtol=0, atol=1e-12)
 
 
-def test_the_banked_tags_start_on_a_shared_pool_not_a_thread_each(monkeypatch):
+def test_the_banked_tags_start_together_on_the_router_thread_without_a_thread(monkeypatch):
     started: list[str] = []
     start = threading.Thread.start
     monkeypatch.setattr(threading.Thread, "start", lambda self: (started.append(self.name), start(self))[1])
@@ -140,8 +141,14 @@ def test_the_banked_tags_start_on_a_shared_pool_not_a_thread_each(monkeypatch):
              for raw, t in zip(walk.lines, walk.line_t_s) for k in range(6)]
     session.router.process_batch(batch)
     assert sum(s.estimates > 0 for s in session.stats()) == 6  # every tag started
-    fix_threads = [n for n in started if n.startswith("live-start-fix")]
-    assert 1 <= len(fix_threads) <= 2, started
+    assert not [n for n in started if n.startswith("live-start-fix")], started
+    solves = []
+    real_solve = StartFixes.solve
+    monkeypatch.setattr(StartFixes, "solve", lambda self: (solves.append(len(self._pending)), real_solve(self))[1])
+    session, _ = _session(_site(), [PortSpec("G")], lambda u: None, factory=banked_estimator_factory)
+    session.router.process_batch(batch)
+    # the six tags' start fixes (corrected and raw ranges) asked for in one round are solved in one call
+    assert solves[0] == 12 and sum(solves) == 12, solves
 
 
 def test_host_times_of_one_tag_from_two_ports_are_made_non_decreasing():
@@ -263,3 +270,51 @@ def test_a_routed_session_counts_bad_lines_against_their_anchor_in_the_viewer():
     anchors = {a.name: a.bad_lines for a in session.snapshot([]).anchors}
     assert anchors == {"A1": 0, "A2": 1, "A3": 1}  # the anchor port's line is its anchor's, whatever tag it names
     assert session.totals()["bad_lines"] == 3
+
+
+def test_the_sites_tags_pipelines_are_made_before_the_lines_and_count_from_their_first_line():
+    site = Site({a: np.array(p) for a, p in ANCHORS_3.items()}, tags={"P1": TagSpec(1.1), "P2": TagSpec(1.1)})
+    made: list[str] = []
+    updates: list[TagUpdate] = []
+
+    def factory(s: Site):  # type: ignore[no-untyped-def]
+        inner = estimator_factory(s)
+        return lambda tag: (made.append(tag), inner(tag))[1]
+
+    session, _ = _session(site, [PortSpec("G")], updates.append, factory=factory)
+    assert sorted(made) == ["P1", "P1", "P2", "P2"]  # corrected and raw estimators, at build
+    assert session.stats() == []  # made, not seen
+    session.router.process_batch([_line(with_checksum(f"T,1,{t},A1,3.00,-80.00,-82.00").encode(), 1.0)
+                                  for t in ("P2", "P9")])
+    assert len(made) == 6  # P9, not in the site, made on its first line
+    assert sorted(s.tag for s in session.stats()) == ["P2", "P9"] and [u.tag for u in updates] == ["P2", "P9"]
+
+
+def test_a_router_behind_sheds_the_raw_range_estimates_never_the_lines_own():
+    updates: list[TagUpdate] = []
+    session, _ = _session(_site(), [PortSpec("G")], updates.append, factory=banked_estimator_factory,
+                          secondary_budget=SecondaryBudget(), smoother_factory=smoother_factory(_site()))
+    submitted: list[RoutedSecondary] = []
+    session._secondary.submit = submitted.append  # what the pipelines hand over, without the thread
+    walk = synthetic_walk(minutes=0.02, seed=1)
+    tagged = [with_checksum(",".join(["T", raw.split(b",")[1].decode(), "P1"]
+                                     + raw.split(b"*")[0].decode().split(",")[2:])).encode() for raw in walk.lines]
+    half = len(tagged) // 2
+    now = time.perf_counter()
+    fresh = [ReceivedLine("G", 5.0 + t, now, raw) for raw, t in zip(tagged[:half], walk.line_t_s)]
+    late = [ReceivedLine("G", 5.0 + t, now - 0.5, raw) for raw, t in zip(tagged[half:], walk.line_t_s[half:])]
+    session.router.process_batch(fresh)
+    n_raw = sum(u.raw_estimate is not None for u in updates)
+    n_submitted = len(submitted)
+    assert n_submitted == half
+    session.router.process_batch(late)  # received half a second ago: the router is behind
+    assert len(submitted) == n_submitted  # nothing handed to the smoother either
+    late_updates = updates[half:]
+    assert len(late_updates) == len(late) and all(u.estimate is not None for u in late_updates)
+    assert all(u.raw_estimate is None for u in late_updates) and n_raw > 0
+    assert session.router.shed == len(late) and session.secondary_shed() == len(late)
+    # without a budget (replay) nothing is shed, however late the lines
+    updates.clear()
+    session, _ = _session(_site(), [PortSpec("G")], updates.append, factory=banked_estimator_factory)
+    session.router.process_batch([ReceivedLine("G", 5.0 + t, 0.0, raw) for raw, t in zip(tagged, walk.line_t_s)])
+    assert session.router.shed == 0 and sum(u.raw_estimate is not None for u in updates) > half
