@@ -520,8 +520,13 @@ class FixedLagSmoother:
 
     An exception to "estimators hold models, not estimates": ISAM2's Bayes tree is the estimate, and copying it per
     update would cost what the incremental solver saves. So this object owns it; :meth:`update` returns a value.
-    Variables older than ``lag_s`` are marginalised out; the anchors are re-stamped at every update so they never
-    are.
+    Variables older than ``lag_s`` are marginalised out, a whole step of at most ``MARGINALIZE_STEP_S`` at a time
+    (each is kept between ``lag_s`` and ``lag_s`` + one step); the anchors are re-stamped at every update so they
+    never are. Why in steps: marginalising a variable makes ISAM2 re-eliminate every clique from it to the root,
+    here the whole window (the anchors, in every range factor, sit at the root). Done every epoch, that was half of
+    an update's cost (1.7 ms of 2.8 at 8 anchors, 10 Hz, a 3 s lag); once a step of 1 s, the updates between
+    only touch the top of the tree. The newest estimate is the same (within 1e-15 m on the bench walk): what is
+    marginalised a little later was linearised at the same point.
 
     Relinearisation: positions and anchors when their step since the last linearisation reaches
     ``RELINEARIZE_POSITION_M``, checked at every update; velocities never. A velocity appears only in the motion
@@ -531,6 +536,7 @@ class FixedLagSmoother:
     """
 
     RELINEARIZE_POSITION_M = 0.01
+    MARGINALIZE_STEP_S = 1.0  # at most: the lag is cut into whole steps of at most this
 
     def __init__(self, anchors: Anchors, *, config: SmootherConfig = SmootherConfig(), fix: Fix) -> None:
         self.anchors = anchors
@@ -546,7 +552,11 @@ class FixedLagSmoother:
         params.relinearizeSkip = 1
         # Marginalisation removes factors every update: reuse their slots so a long live run stays bounded.
         params.findUnusedFactorSlots = True
-        self._smoother = gtsam.IncrementalFixedLagSmoother(config.lag_s, params)
+        # Every key is stamped with the end of its step (a whole multiple of step_s); ISAM2 marginalises a key
+        # whose stamp is more than its lag before the newest one's. Half a step more than lag_s: the stamps compare
+        # as whole steps whatever the rounding, so a key goes once the newest is more than lag_s past its step.
+        self._step_s = config.lag_s / max(1, math.ceil(config.lag_s / self.MARGINALIZE_STEP_S - 1e-9))
+        self._smoother = gtsam.IncrementalFixedLagSmoother(config.lag_s + 0.5 * self._step_s, params)
         self._anchor_keys = _keys("a", len(anchors))
         self._fix = fix
         self._k = -1
@@ -608,12 +618,13 @@ class FixedLagSmoother:
                      np.asarray(sigma_m, np.float64).reshape(-1), t_s=t_s)
         xk = X(k)
         values.insert(xk, p_guess)
-        stamps: KeyTimes = dict.fromkeys(self._anchor_keys, t_s)
-        stamps[xk] = t_s
+        stamp = math.ceil(t_s / self._step_s) * self._step_s
+        stamps: KeyTimes = dict.fromkeys(self._anchor_keys, stamp)
+        stamps[xk] = stamp
         if cv:
             vk = V(k)
             values.insert(vk, self._v_prev)
-            stamps[vk] = t_s
+            stamps[vk] = stamp
         sm = self._smoother
         sm.update(graph, values, stamps)
         p = np.array(sm.calculateEstimatePoint3(xk), dtype=np.float64)  # a copy: it is written below
