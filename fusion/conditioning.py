@@ -106,6 +106,9 @@ class RangeConditioner:
             run = hist.n_rejected_run + (1 if reason == REJECT_RATE else 0)
             new = AnchorHistory(hist.t_s, hist.range_m, run)
             return self._replace(state, anchor_idx, new), ConditionedRange(None, reason)
+        if c.smoothing_window == 1 and c.smoothing_max_gap_s >= 0.0:  # smoothing off (the default): the range
+            return self._replace(state, anchor_idx, AnchorHistory((t_s,), (range_m,), 0)), ConditionedRange(
+                float(range_m))
         ts = hist.t_s + (t_s,)
         rs = hist.range_m + (range_m,)
         keep = [k for k in range(len(ts)) if t_s - ts[k] <= c.smoothing_max_gap_s][-c.smoothing_window:]

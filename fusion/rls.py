@@ -293,6 +293,11 @@ class RlsTracker:
         a, b, c, d, e, f = self._flt.p
         return np.array([[a, b, c], [b, d, e], [c, e, f]])
 
+    def cov_diag(self) -> NDArray[np.float64]:
+        """(3,) m^2: :meth:`cov_site`'s diagonal (z 0 in 2-D mode)."""
+        p = self._flt.p
+        return np.array([p[0], p[3], p[5]])
+
     def state(self) -> RlsState:
         flt = self._flt
         return RlsState(flt.t_s, flt.x_array(), flt.cov_array(), self._cond, tuple(flt.counts))

@@ -137,6 +137,16 @@ class RlsStream:
             tracker.update(t_s, anchor_idx, range_m, sigma_m)
         return StreamFix(tracker.t_s, tracker.position(), tracker.cov_site())
 
+    def update_diag(self, t_s: float, anchor_idx: int, range_m: float, sigma_m: float) -> DiagEstimate | None:
+        """:meth:`update`'s estimate with the covariance's diagonal (3,) m^2 in place of the whole (the live
+        path's; no (3, 3) array made per range)."""
+        tracker = self._tracker
+        if tracker is None:
+            fix = self.update(t_s, anchor_idx, range_m, sigma_m)
+            return None if fix is None else (fix.t_s, fix.p_tag_site, cast(NDArray[np.float64], fix.cov_site).diagonal().copy())
+        tracker.update(t_s, anchor_idx, range_m, sigma_m)
+        return tracker.t_s, tracker.position(), tracker.cov_diag()
+
     def state(self) -> RlsState | None:
         """The filter's state once started, else None."""
         return None if self._tracker is None else self._tracker.state()
@@ -204,6 +214,7 @@ class BankedRlsStream:
 
 
 DiagFix = tuple[float, NDArray[np.float64], NDArray[np.float64]]  # (t_s, p_tag_site (3,), covariance triangle (6,))
+DiagEstimate = tuple[float, NDArray[np.float64], NDArray[np.float64]]  # (t_s, p_tag_site (3,), variances (3,))
 
 
 def _triangle(cov: NDArray[np.float64] | None) -> NDArray[np.float64]:
@@ -255,6 +266,11 @@ class FixedLagStream:
                 return None
             self._fls = FixedLagSmoother(self._anchors, config=self._config, fix=self._start_fix(prior))
         return self._advance(self._fls)
+
+    def needs_prior(self) -> bool:
+        """Whether :meth:`update` would use a prior now: until it has started (and after a failure); then it
+        ignores one, and a caller need not make it."""
+        return self._fls is None
 
     def _start_fix(self, prior: StreamFix) -> Fix:
         # The smoother's first-epoch prior and linearisation point; its own weak prior sigma (first_sigma_m) applies.

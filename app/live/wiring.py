@@ -29,7 +29,7 @@ from fusion.estimators import LIVE_ESTIMATOR, LIVE_SMOOTHER, get_estimator
 from fusion.localize import site_anchors
 from fusion.rls import Rls
 from fusion.rls_bank import RlsBank
-from fusion.streaming import BankedRlsStream
+from fusion.streaming import BankedRlsStream, DiagEstimate
 from fusion.types import Anchors
 from models.artifact import load_model
 from models.cascade import CascadeModel
@@ -63,6 +63,13 @@ class CascadeCorrector:
             return Correction(np.array([c.p_los]), np.array([c.range_m]), np.array([c.sigma_m]))
         return self.model.predict(feature_columns(self.model.features, values)).correction()
 
+    def correct_one(self, anchor: str, range_m: float, rss_dbm: float, fppl_dbm: float,
+                    ) -> tuple[float, float, float]:
+        """One reading, as :meth:`correct` takes a batch of one (the same numbers), without the arrays."""
+        with self._lock:
+            c = self.model.predict_one(float(range_m), float(rss_dbm), float(fppl_dbm))
+        return float(c.p_los), float(c.range_m), float(c.sigma_m)
+
 
 def load_corrector(model: str) -> Corrector:
     """The corrector for ``--model``: a model file (``oluc train``'s), or ``raw`` for ranges as the radio reports
@@ -86,6 +93,11 @@ class LiveEstimator:
     def __init__(self, stream: StreamingEstimator, anchors: Anchors) -> None:
         self.stream = stream
         self._index = {a: i for i, a in enumerate(anchors.ids)}
+        # A stream's cheaper paths, where it has them: its estimate with the covariance's diagonal (no (3, 3)
+        # array made and taken apart per range), whether it would use a prior now (no (3, 3) made for nothing).
+        self._update_diag: Callable[[float, int, float, float], DiagEstimate | None] | None = getattr(
+            stream, "update_diag", None)
+        self._needs_prior: Callable[[], bool] | None = getattr(stream, "needs_prior", None)
 
     def batched(self) -> bool:
         """Whether :meth:`update_many` takes this tag's ranges together with other tags' in one step."""
@@ -105,14 +117,18 @@ class LiveEstimator:
         return [None if f is None else PositionEstimate(f[0], f[1], f[2][_DIAG]) for f in fixes]
 
     def update(self, m: RangeMeasurement, prior: PositionEstimate | None = None) -> PositionEstimate | None:
+        if self._update_diag is not None:  # a stream of its own start: no prior
+            fix = self._update_diag(m.t_host_s, self._index[m.anchor], m.range_m, m.sigma_m)
+            return None if fix is None else PositionEstimate(*fix)
         start = None
-        if prior is not None:
+        if prior is not None and (self._needs_prior is None or self._needs_prior()):
             cov = None if prior.cov_site is None else np.diag(prior.cov_site)
             start = StreamFix(prior.t_host_s, prior.p_tag_site, cov)
         est = self.stream.update(m.t_host_s, self._index[m.anchor], m.range_m, m.sigma_m, start)
         if est is None:
             return None
-        return PositionEstimate(est.t_s, est.p_tag_site, None if est.cov_site is None else np.diag(est.cov_site).copy())
+        return PositionEstimate(est.t_s, est.p_tag_site,
+                                None if est.cov_site is None else est.cov_site.diagonal().copy())
 
 
 def _factory(site: Site, method: str) -> Callable[[str], LiveEstimator]:
