@@ -10,7 +10,9 @@ arrival and its hand-over.
 from __future__ import annotations
 
 import logging
+import os
 import queue
+import select
 import threading
 import time
 from dataclasses import dataclass
@@ -87,6 +89,22 @@ class SerialPort(Protocol):
 
 
 PortOpener = Callable[[str, int, float], SerialPort]
+
+
+_READ_MAX_BYTES = 65536  # one read takes all a port holds (a 115200 baud port brings 11.5 kB a second)
+
+
+def _posix_fds(ser: SerialPort) -> tuple[int | None, int | None]:
+    """A pyserial POSIX port's file descriptor and the pipe its ``cancel_read`` writes to; (None, None) for any
+    other port (other platforms, the tests' fakes), which is read through ``read``."""
+    abort = getattr(ser, "pipe_abort_read_r", None)
+    fileno = getattr(ser, "fileno", None)
+    if not isinstance(ser, serial.Serial) or not isinstance(abort, int) or fileno is None:
+        return None, None
+    try:
+        return int(fileno()), abort
+    except (OSError, ValueError, AttributeError, serial.SerialException):
+        return None, None
 
 
 def open_pyserial(port: str, baud: int, timeout_s: float) -> SerialPort:
@@ -221,12 +239,38 @@ class SerialReader:
                 log.warning("%s: lost %s (%s); reconnecting", self.tag, self.port, lost)
 
     def _read_until_lost(self, ser: SerialPort) -> None:
+        fd, abort = _posix_fds(ser)
+        if fd is not None and abort is not None:
+            self._select_until_lost(fd, abort)
+            return
         while not self._stop.is_set():
             # Block for the first byte (up to the read timeout), then take whatever else has arrived: a line is
             # handed on as soon as its LF is in, not after a fixed-size read fills up.
             chunk = ser.read(ser.in_waiting or 1)
             if chunk:
                 self._feed(chunk)
+
+    def _select_until_lost(self, fd: int, abort: int) -> None:
+        """pyserial's POSIX port read as :meth:`_read_until_lost` reads any port, in one wait and one read a
+        line: wait for the port (or ``cancel_read``'s pipe, up to the read timeout), then take all it holds.
+        ``read(in_waiting or 1)`` took two of each, and pyserial's loop around them, per line: the reader's
+        CPU at a tag's 80 lines/s was mostly that."""
+        timeout_s = self._opt.read_timeout_s
+        while not self._stop.is_set():
+            ready, _, _ = select.select([fd, abort], [], [], timeout_s)
+            if abort in ready:
+                os.read(abort, 1000)  # cancel_read: stop() is waking us
+                continue
+            if not ready:
+                continue
+            try:
+                chunk = os.read(fd, _READ_MAX_BYTES)
+            except (BlockingIOError, InterruptedError):
+                continue  # ready, yet nothing after all: wait again, as pyserial does
+            if not chunk:  # pyserial's own rule: ready but empty is a port that has gone
+                raise serial.SerialException("device reports readiness to read but returned no data "
+                                             "(device disconnected or multiple access on port?)")
+            self._feed(chunk)
 
     def _feed(self, chunk: bytes) -> None:
         t_host_s = self._host_time()
