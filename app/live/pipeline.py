@@ -19,7 +19,6 @@ are counted by reason and logged at most once a second; they never stop the work
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import queue
@@ -96,7 +95,10 @@ def is_batched(estimator: object) -> bool:
 class Corrector(Protocol):
     """Raw readings in, :class:`~calib.records.correction.Correction` (the type files and fusion use too) out. Inputs: (N,)
     anchor ids, and (N,) arrays of the measured quantities by name (:data:`calib.records.features.MEASURED`; powers in dBm,
-    NaN where not measured)."""
+    NaN where not measured).
+
+    Optionally ``correct_one(anchor, range_m, rss_dbm, fppl_dbm) -> (p_los, range_m, sigma_m)``: one reading, the
+    numbers ``correct`` gives for a batch of one, without its arrays (six per line on a tag's pipeline)."""
 
     @property
     def name(self) -> str: ...
@@ -116,6 +118,10 @@ class PassThroughCorrector:
 
     def correct(self, *, anchor: NDArray, measured: Mapping[str, NDArray[np.float64]]) -> Correction:
         return Correction.uncorrected(measured["range_m"], sigma_m=self.sigma_m)
+
+    def correct_one(self, anchor: str, range_m: float, rss_dbm: float, fppl_dbm: float,
+                    ) -> tuple[float, float, float]:
+        return 1.0, float(range_m), self.sigma_m
 
 
 # -- estimation ---------------------------------------------------------------------------------------------------
@@ -268,6 +274,7 @@ class _Secondary:
     prior: PositionEstimate | None
     raw: RangeMeasurement | None  # None where the line's raw-range estimate was made already (a router's round)
     update: TagUpdate
+    wake: bool = True  # whether the worker should take it now (it may close a smoother epoch), not with the next
 
     @property
     def anchor(self) -> str:
@@ -326,6 +333,8 @@ class TagPipeline:
         self.lines = lines
         self._anchors = {a: np.asarray(p, dtype=np.float64) for a, p in site.anchors.items()}
         self._corrector = corrector
+        self._correct_one: Callable[[str, float, float, float], tuple[float, float, float]] | None = getattr(
+            corrector, "correct_one", None)
         self._estimator = estimator
         self._raw_estimator = raw_estimator
         self._smoother = smoother
@@ -353,8 +362,10 @@ class TagPipeline:
         self._submit: Callable[[_Secondary], None] | None = secondary_submit  # a worker shared by many tags
         if secondary_submit is None and secondary_budget is not None and (
                 smoother is not None or raw_estimator is not None):
-            self._worker = SecondaryWorker(tag, self.secondary, budget=secondary_budget, clock=clock)
-            self._submit = self._worker.submit
+            worker = self._worker = SecondaryWorker(tag, self.secondary, budget=secondary_budget, clock=clock)
+            self._submit = lambda item: worker.submit(item, wake=item.wake)
+        self._n_anchors = len(self._anchors)
+        self._since_wake: set[str] = set()  # anchors handed to the secondary worker since it was last woken
         # whether the estimators take one range of each of many tags in one step (the banked RLS), for a router
         self.batched = is_batched(estimator)
         self.raw_batched = is_batched(raw_estimator)
@@ -373,6 +384,10 @@ class TagPipeline:
         p_anchor = self.anchor_position(reading)
         if p_anchor is None:
             return None
+        one = self._correct_one
+        if one is not None:
+            p_los, range_m, sigma_m = one(reading.anchor, reading.range_m, reading.rss_dbm, reading.fppl_dbm)
+            return self.process_corrected(line, reading, p_anchor, p_los, range_m, sigma_m)
         c = self._corrector.correct(anchor=np.array([reading.anchor], dtype=object),
                                     measured={m: np.array([v]) for m, v in reading.measured().items()})
         return self.process_corrected(line, reading, p_anchor, float(c.p_los[0]), float(c.range_m[0]),
@@ -473,10 +488,28 @@ class TagPipeline:
         smooth = usable and self._smoother is not None
         if self._submit is not None:
             if smooth or raw is not None:
-                self._submit(_Secondary(corrected if usable else None, estimate, raw, update))
+                self._submit(_Secondary(corrected if usable else None, estimate, raw, update,
+                                        self._wakes(reading.anchor)))
         elif smooth:
             self._run_secondary(_Secondary(corrected, estimate, None, update))
         return update
+
+    def _wakes(self, anchor: str) -> bool:
+        """Whether this range should wake the secondary worker: it may close a smoother epoch (every anchor of
+        the site has answered since the last wake, or this one answers again; the smoother's own rules), so its
+        smoothed estimate must not wait. Any other waits for the next such range, or the worker's poll (50 ms):
+        one wake-up an epoch rather than one a line, which cost more than the range's work (the raw-range
+        estimate comes that much later, in its follow-up update)."""
+        seen = self._since_wake
+        if anchor in seen:
+            seen.clear()
+            seen.add(anchor)  # it opens the next epoch
+            return True
+        seen.add(anchor)
+        if len(seen) >= self._n_anchors:
+            seen.clear()
+            return True
+        return False
 
     def _run_secondary(self, item: _Secondary) -> None:
         """The raw-range estimate (where the item still needs one) and the smoother's; one update with what they
@@ -491,8 +524,9 @@ class TagPipeline:
                 with self._lock:
                     self._counts.smoothed += 1
         if raw_estimate is not None or smoothed is not None:
-            self._emit(dataclasses.replace(item.update, estimate=None, raw_estimate=raw_estimate, smoothed=smoothed,
-                                           latency_s=self._clock() - item.update.line.t_rx_perf_s, follow_up=True))
+            u = item.update  # built field by field: dataclasses.replace costs more than the rest of this update
+            self._emit(TagUpdate(u.tag, u.line, u.reading, u.p_los, u.range_m, u.sigma_m, None, raw_estimate,
+                                 self._clock() - u.line.t_rx_perf_s, smoothed, True))
 
     def secondary(self, item: _Secondary) -> None:
         """The secondary thread's step: a failure is counted and logged, and the thread goes on."""

@@ -14,8 +14,8 @@ tag's usual 10 Hz): an ISAM2 update costs more the more epochs its lag holds, an
 the lag with epochs (at 1000 lines/s, 375 of them: 10-40 ms an update). This thinning depends on the ranges' times
 alone, never on the threads' timing. Then the worker takes whatever has piled up. When the oldest range waiting is
 more than ``max_behind_s`` old it is behind: it keeps the newest range of each anchor among those waiting (one round,
-the freshest) and sheds the rest; every range left out is counted. After each step it rests so that its steps take
-at most ``duty`` of the wall time: while a smoother update runs it holds the GIL, and every line arriving meanwhile
+the freshest) and sheds the rest; every range left out is counted. Once its steps since the last rest add up to a
+millisecond it rests, so that its steps take at most ``duty`` of the wall time: while a smoother update runs it holds the GIL, and every line arriving meanwhile
 waits for it, so the share bounds how many lines it can delay. At an ordinary rate (a tag's 10 rounds a second) it
 never falls behind and sees every range, as when they ran on the line thread.
 """
@@ -78,6 +78,9 @@ class SecondaryWorker(Generic[P]):
     """Runs ``step(item)`` for queued items on its own thread (``start``/``stop``), within ``budget``.
     ``step`` must not raise (the pipeline's counts and logs its own failures)."""
 
+    REST_AFTER_S = 1e-3  # steps of less than this, in all, before a rest
+    POLL_S = 0.05  # idle, it looks for items that did not wake it this often
+
     def __init__(self, name: str, step: Callable[[P], None], *, budget: SecondaryBudget = SecondaryBudget(),
                  clock: Callable[[], float] = time.perf_counter) -> None:
         self._step = step
@@ -92,17 +95,19 @@ class SecondaryWorker(Generic[P]):
         self.shed = 0  # items left out under overload
         self._min_gap_s = 1.0 / budget.max_anchor_hz
         self._last_fed_s: dict[str, float] = {}  # host time of each anchor's last range fed
+        self._unrested_s = 0.0  # time in steps since the last rest
         self._thread = threading.Thread(target=self._run, name=f"smoother-{name}", daemon=True)
 
-    def submit(self, item: P) -> None:
-        """Queue one item; never blocks. Past ``max_backlog`` waiting, the oldest is shed."""
+    def submit(self, item: P, *, wake: bool = True) -> None:
+        """Queue one item; never blocks. Past ``max_backlog`` waiting, the oldest is shed. ``wake``: take it now;
+        without, it waits for the next item that wakes the worker, or its poll (``POLL_S``)."""
         if len(self._pending) >= self._budget.max_backlog:
             with self._lock:  # the worker counts its shedding too: one lock for the count
                 if self._pending:
                     self._pending.popleft()
                     self.shed += 1
         self._pending.append(item)
-        if not self._wake.is_set():  # set stays set until the worker, idle, clears it and takes what is queued
+        if wake and not self._wake.is_set():  # set stays set until the worker, idle, clears it and takes the queue
             self._wake.set()
 
     def start(self) -> None:
@@ -132,7 +137,7 @@ class SecondaryWorker(Generic[P]):
         serve(self._take, self._work, self._stopping, idle=self._wait)
 
     def _wait(self) -> None:
-        self._wake.wait(0.05)
+        self._wake.wait(self.POLL_S)
         self._wake.clear()
 
     def _work(self, batch: list[P]) -> None:
@@ -181,6 +186,12 @@ class SecondaryWorker(Generic[P]):
         return keep
 
     def _rest(self, busy_s: float) -> None:
+        """Rest for the steps' time since the last rest once it reaches ``REST_AFTER_S``: a range that closed no
+        epoch costs tens of microseconds, and a rest after each (a timed wait, a wake-up) cost more than the step."""
         duty = self._budget.duty
-        if duty < 1.0 and busy_s > 1e-4:  # a range that closed no epoch costs microseconds: no rest for it
-            self._stopping.wait(busy_s * (1.0 - duty) / duty)
+        if duty >= 1.0:
+            return
+        self._unrested_s += busy_s
+        if self._unrested_s >= self.REST_AFTER_S:
+            rest_s, self._unrested_s = self._unrested_s * (1.0 - duty) / duty, 0.0
+            self._stopping.wait(rest_s)

@@ -390,7 +390,7 @@ def build_routed_session(
             shared = worker
 
             def submit(item: _Secondary) -> None:
-                shared.submit(RoutedSecondary(item, pipeline))
+                shared.submit(RoutedSecondary(item, pipeline), wake=item.wake)
 
         pipeline = TagPipeline(
             tag, queue.Queue(), site=site, corrector=corrector, estimator=estimator_factory(tag),
