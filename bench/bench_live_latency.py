@@ -24,6 +24,12 @@ are stamped late and look fast.
 
 Both are given over all lines (start-up included: the target applies to this one) and after ``--warmup-s`` seconds.
 
+CPU (issue 16, the first line printed): the tracker's own threads (readers and their recording sync, pipeline,
+secondary estimators), CPU seconds / wall seconds, the simulated tag's thread and the bench's main thread apart;
+target ``--target-cpu-pct`` (3 % of a core at 80 lines/s, smoother on). One tag's ``R`` lines go through a pipeline
+of their own; ``--gateway`` sends them as ``T`` lines through the routed session ``oluc track`` builds (its router
+thread in place of the pipeline's).
+
 Overload (issue 12): ``--lines-per-s 1000 --seconds 10`` runs 1,000 lines a second of one tag (``--rate-hz`` set to
 lines / anchors), smoother on, the smoother on its own thread as ``oluc track`` runs it (shedding its work when
 behind). Every run also checks what must never be lost: the recording holds every line written, byte for byte, and
@@ -55,6 +61,7 @@ import time
 import tty
 from collections import deque
 from pathlib import Path
+from typing import Iterable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -137,6 +144,23 @@ def tag_lines(site: Site, seconds: float, rate_hz: float, seed: int) -> list[tup
             out.append((t, seq, line))
             seq += 1
     return out
+
+
+def rls_start_lines(processed: Iterable[tuple[str, bool]]) -> int:
+    """The lines of the tags' RLS starts, from each line's own update as the tracker processed them: (tag,
+    whether it had an estimate). Per tag, the lines before its first estimate in that order: not in the order the
+    lines were written, which lines of several ports (anchor-side ports) do not keep on the way in (counted by
+    line number, a line of one port that came in after a later line of another's first estimate was counted in the
+    start and among the estimates: ``unaccounted`` -2). A line without an estimate after its tag's first is not a
+    start line: it shows as unaccounted."""
+    started: set[str] = set()
+    n = 0
+    for tag, has_estimate in processed:
+        if has_estimate:
+            started.add(tag)
+        elif tag not in started:
+            n += 1
+    return n
 
 
 def _thread_cpu_s(names: set[str]) -> float:
@@ -305,7 +329,7 @@ def run_multi_once(*, seconds: float, n_tags: int, n_anchors: int, rate_hz: floa
     t_due = [0.0] * len(lines)
     est: list[tuple[int, float, float]] = []  # (line, due -> estimate at the outputs, receipt -> estimate)
     smooth: list[tuple[int, float]] = []
-    first_of_tag: dict[str, int] = {}
+    processed: list[tuple[str, bool]] = []  # (tag, with an estimate) of each line's own update, in their order
     lock = threading.Lock()
     # id of a ReceivedLine -> (line number, the line): the line is kept, so that its id is not reused
     matched: dict[int, tuple[int, ReceivedLine]] = {}
@@ -319,9 +343,10 @@ def run_multi_once(*, seconds: float, n_tags: int, n_anchors: int, rate_hz: floa
             else:
                 k = pending[(u.line.tag, u.line.raw.rstrip(b"\r"))].popleft()
                 matched[id(u.line)] = (k, u.line)
+            if not u.follow_up:
+                processed.append((u.tag, u.estimate is not None))
             if u.estimate is not None:
                 est.append((k, now - t_due[k], u.latency_s))
-                first_of_tag.setdefault(u.tag, k)
             if u.smoothed is not None:
                 smooth.append((k, now - t_due[k]))
 
@@ -389,7 +414,7 @@ def run_multi_once(*, seconds: float, n_tags: int, n_anchors: int, rate_hz: floa
     exact = all(recorded[lab] == [lines[k][3][:-1] for k in range(len(lines)) if port_of_line[k] == lab]
                 for lab in labels)
     with lock:  # a worker stuck past its stop timeout may still be emitting: take one consistent copy
-        est, smooth = list(est), list(smooth)
+        est, smooth, processed = list(est), list(smooth), list(processed)
     ks = np.array([e[0] for e in est], dtype=np.int64)
     lat_ms = np.array([e[1] for e in est]) * 1e3
     pipe_ms = np.array([e[2] for e in est]) * 1e3
@@ -397,8 +422,7 @@ def run_multi_once(*, seconds: float, n_tags: int, n_anchors: int, rate_hz: floa
     steady = np.array([lines[k][0] >= warmup_s for k in ks], dtype=bool)
     # Per tag, the lines before its first estimate are its RLS start; every other line has an estimate, or was
     # dropped, or left unprocessed.
-    n_start = sum(sum(1 for k in range(first) if lines[k][2] == tag) for tag, first in first_of_tag.items())
-    n_start += sum(1 for _, _, tag, _ in lines if tag not in first_of_tag)
+    n_start = rls_start_lines(processed)
     unaccounted = len(lines) - len(lat_ms) - n_start - totals["dropped_lines"] - totals["bad_lines"]
     wall = wall1 - wall0
     return {
@@ -413,6 +437,7 @@ def run_multi_once(*, seconds: float, n_tags: int, n_anchors: int, rate_hz: floa
         # CPU per line: what the host's load inflates least (the wall-clock figures count the waits for a core)
         "cpu_process_per_line_ms": 1e3 * (cpu1 - cpu0) / len(lines),
         **{f"cpu_{k}_per_line_ms": 1e3 * v / len(lines) for k, v in parts.items()},
+        "cpu_tracker_pct": 100.0 * sum(parts.values()) / wall,  # the tracker's threads, the simulated ports' apart
     }
 
 
@@ -447,6 +472,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="the 'after warm-up' figures leave out the lines of the first S seconds (default 2); the "
                          "headline figures count every line")
     ap.add_argument("--target-p99-ms", type=float, default=10.0)
+    ap.add_argument("--target-cpu-pct", type=float, default=3.0,
+                    help="the tracker's own CPU (its threads: readers, pipeline, secondary; the simulated tag's "
+                         "apart), %% of a core (default 3, issue 16's one-tag target)")
     ap.add_argument("--tags", type=int, default=1,
                     help="tags at once through one gateway pty (T lines), e.g. 50 for 4,000 lines/s (default 1)")
     ap.add_argument("--gateway", action="store_true",
@@ -492,12 +520,20 @@ def main(argv: list[str] | None = None) -> int:
         "load_avg_1min": [load_before, load_after], "cpu_count": os.cpu_count(),
         "meets_target": med["all_p99_ms"] <= args.target_p99_ms,
         "meets_target_from_write": med["written_all_p99_ms"] <= args.target_p99_ms,
+        "target_cpu_pct": args.target_cpu_pct, "meets_cpu_target": med["cpu_tracker_pct"] <= args.target_cpu_pct,
         "all_recorded_exact": all(r["recorded_exact"] for r in runs),
         "unaccounted": sum(r["unaccounted"] for r in runs), "drops": sum(r["drops"] for r in runs),
     }
     if args.json:
         print(json.dumps(_nan_to_null(result)))
     else:
+        print(f"tracker CPU at {args.rate_hz * args.anchors:g} lines/s (smoother {'off' if args.no_smoother else 'on'}"
+              f", model {args.model}), median of {args.repeats} x {args.seconds:g} s: {med['cpu_tracker_pct']:.2f} % "
+              f"of a core (target <= {args.target_cpu_pct:g} %: {'met' if result['meets_cpu_target'] else 'NOT met'})"
+              f"; its threads: readers {med['cpu_readers_pct']:.2f}, pipeline {med['cpu_pipeline_pct']:.2f}, "
+              f"secondary (raw-range RLS, smoother) {med['cpu_secondary_pct']:.2f}; the whole process "
+              f"{med['cpu_process_pct']:.2f} % (the simulated tag and the bench's own thread included); host load "
+              f"{load_before:.1f} -> {load_after:.1f} on {os.cpu_count()} CPUs")
         sm = "" if args.no_smoother else (
             f"; smoothed estimate p50 {med['smoothed_all_p50_ms']:.3f} ms, p99 {med['smoothed_all_p99_ms']:.3f} ms "
             f"(after warm-up p99 {med['smoothed_warm_p99_ms']:.3f} ms)")
@@ -548,7 +584,8 @@ def _main_multi(args: argparse.Namespace) -> int:
           f"{args.repeats} x {args.seconds:g} s: due -> RLS estimate p50 {med['all_p50_ms']:.2f} p99 "
           f"{med['all_p99_ms']:.2f} ms (after warm-up p99 {med['warm_p99_ms']:.2f}); receipt -> estimate p99 "
           f"{med['pipeline_p99_ms']:.2f} ms; smoothed p50 {med['smoothed_all_p50_ms']:.2f} p99 "
-          f"{med['smoothed_all_p99_ms']:.2f} ms; CPU {med['cpu_process_pct']:.0f} % of a core (live threads "
+          f"{med['smoothed_all_p99_ms']:.2f} ms; tracker CPU {med['cpu_tracker_pct']:.1f} % of a core (its threads; "
+          f"the process {med['cpu_process_pct']:.0f} %, live threads "
           f"{med['cpu_live_threads_pct']:.0f} %); CPU a line {1e3 * med['cpu_process_per_line_ms']:.0f} us (readers "
           f"{1e3 * med['cpu_readers_per_line_ms']:.0f}, router {1e3 * med['cpu_router_per_line_ms']:.0f}, secondary "
           f"{1e3 * med['cpu_secondary_per_line_ms']:.0f}); tags tracked {[r['tags_tracked'] for r in runs]}; smoothed "
