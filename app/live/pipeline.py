@@ -86,6 +86,13 @@ def parse_counted(line: ReceivedLine, name: str, *, count_banner: Callable[[Rece
     return None
 
 
+def raw_same(corrector: Corrector, raw_sigma_m: float, range_offsets_m: Mapping[str, float]) -> bool:
+    """Whether the raw ranges are the corrected ones: no model (``--model raw``), its sigma the raw ranges' and no
+    range offset. The same estimator then makes the same raw-range estimate, range for range, as the estimate."""
+    return (isinstance(corrector, PassThroughCorrector) and corrector.sigma_m == raw_sigma_m
+            and not any(float(v) != 0.0 for v in range_offsets_m.values()))
+
+
 def is_batched(estimator: object) -> bool:
     """Whether ``estimator`` takes one range of each of many tags in one step (``update_many``)."""
     batched = getattr(estimator, "batched", None)
@@ -182,7 +189,7 @@ class TagUpdate:
     Where the line closed a smoother epoch a second update follows, once the smoother has run: the same line and
     correction, smoothed set, estimate and raw_estimate None (so a sink takes each estimate exactly once). With the
     secondary estimators on their own thread (a budget given) raw_estimate comes in that second update too, not in
-    the first. latency_s: line receipt -> this update's estimates made."""
+    the first; where the raw ranges are the corrected ones (``raw_is_estimate``) it is the estimate, in the first. latency_s: line receipt -> this update's estimates made."""
 
     tag: str
     line: ReceivedLine
@@ -322,6 +329,7 @@ class TagPipeline:
         bad_line_sinks: Sequence[BadLineSink] = (),
         source: Callable[[], SourceCounters] | None = None,
         raw_sigma_m: float = 0.10,
+        raw_is_estimate: bool = False,
         stats_window_s: float = 5.0,
         latency_window: int = 2000,
         stale_after_s: float = 10.0,
@@ -337,6 +345,9 @@ class TagPipeline:
             corrector, "correct_one", None)
         self._estimator = estimator
         self._raw_estimator = raw_estimator
+        # The caller's word that the raw ranges are the corrected ones (sigma included) into the same estimator
+        # (raw_same): each line's estimate is then its raw-range estimate too, and no raw-range estimator runs.
+        self._raw_is_estimate = raw_is_estimate and raw_estimator is None
         self._smoother = smoother
         self._sinks = tuple(sinks)
         self._bad_line_sinks = tuple(bad_line_sinks)
@@ -462,6 +473,8 @@ class TagPipeline:
             log.warning("%s: model %s cannot correct a %s line (a feature it needs is missing, e.g. FP power); "
                         "such ranges feed only the raw estimate", self.tag, self._corrector.name, reading.kind)
         raw_estimator = self._raw_estimator
+        if self._raw_is_estimate:
+            raw_estimate = estimate
         raw = None if raw_done or raw_estimator is None else prep.raw
         if raw is not None and raw_estimator is not None and self._submit is None:
             raw_estimate = raw_estimator.update(raw)

@@ -36,6 +36,7 @@ from app.live.pipeline import (
     TagStats,
     TagUpdate,
     _Secondary,
+    raw_same,
 )
 from app.live.router import RoutedSecondary, TagRouter
 from app.live.secondary import SecondaryBudget, SecondaryWorker
@@ -320,12 +321,13 @@ def build_session(
     all_sinks, all_closers, all_statuses, collector = _outputs(out, smoother_factory is not None, viewer, site,
                                                                sinks, closers, statuses)
     pipelines, sources = [], []
+    same = raw_same(corrector, raw_sigma_m, {})  # no range offsets on this path
     for tag in tags:
         q: queue.Queue[ReceivedLine] = queue.Queue(maxsize=queue_size)
         source = make_source(tag, q)
         pipelines.append(TagPipeline(
             tag, q, site=site, corrector=corrector, estimator=estimator_factory(tag),
-            raw_estimator=estimator_factory(tag),
+            raw_estimator=None if same else estimator_factory(tag), raw_is_estimate=same,
             smoother=None if smoother_factory is None else smoother_factory(tag), secondary_budget=secondary_budget,
             sinks=all_sinks, bad_line_sinks=() if collector is None else (collector.bad_line,),
             source=source.counters, raw_sigma_m=raw_sigma_m,
@@ -378,6 +380,7 @@ def build_routed_session(
     sources = [make_source(port, q) for port in ports]
     own = {port.label: src for port, src in zip(ports, sources) if not port.anchor}
     offsets = {str(a): float(v) for a, v in site.range_offsets_m.items()}
+    same = raw_estimator_factory is None and raw_same(corrector, raw_sigma_m, offsets)
     worker: SecondaryWorker[RoutedSecondary] | None = None
     if secondary_budget is not None:
         worker = SecondaryWorker("tags", lambda r: r.pipeline.secondary(r.item), budget=secondary_budget)
@@ -394,7 +397,7 @@ def build_routed_session(
 
         pipeline = TagPipeline(
             tag, queue.Queue(), site=site, corrector=corrector, estimator=estimator_factory(tag),
-            raw_estimator=(raw_estimator_factory or estimator_factory)(tag),
+            raw_estimator=None if same else (raw_estimator_factory or estimator_factory)(tag), raw_is_estimate=same,
             smoother=None if smoother_factory is None else smoother_factory(tag),
             secondary_submit=submit, range_offsets_m=offsets, sinks=all_sinks,
             source=lambda: SourceCounters(lines=router.lines_of(tag), connects=1, connected=True),

@@ -173,9 +173,11 @@ def test_a_silent_tag_is_marked_stale_and_kept():
 
 
 def test_the_shared_secondary_worker_keys_each_tags_anchors_apart():
-    session, _ = _session(_site(), [PortSpec("G")], lambda u: None, secondary_budget=SecondaryBudget())
+    # A raw-range estimator of its own (given), so that the pass-through corrector's lines have secondary work.
+    session, _ = _session(_site(), [PortSpec("G")], lambda u: None, secondary_budget=SecondaryBudget(),
+                          raw_estimator_factory=estimator_factory(_site()))
     items: list[RoutedSecondary] = []
-    session._secondary.submit = items.append  # what the pipelines hand over, without the thread
+    session._secondary.submit = lambda item, wake=True: items.append(item)  # handed over, without the thread
     session.router.process_batch([_line(with_checksum(f"T,1,{t},A1,3.00,-80.00,-82.00").encode(), 1.0)
                                   for t in ("P1", "P2")])
     assert [i.anchor for i in items] == ["P1\x1fA1", "P2\x1fA1"] and items[0].pipeline.tag == "P1"
