@@ -86,6 +86,11 @@ def parse_counted(line: ReceivedLine, name: str, *, count_banner: Callable[[Rece
     return None
 
 
+# The smoother's default epoch (fusion's SmootherConfig.epoch_s, just under: fusion.types.epoch_span_s): a range
+# this long after the first of an epoch opens the next one by time alone.
+WAKE_SPAN_S = 0.1 * (1.0 - 1e-9)
+
+
 def raw_same(corrector: Corrector, raw_sigma_m: float, range_offsets_m: Mapping[str, float]) -> bool:
     """Whether the raw ranges are the corrected ones: no model (``--model raw``), its sigma the raw ranges' and no
     range offset. The same estimator then makes the same raw-range estimate, range for range, as the estimate."""
@@ -189,7 +194,8 @@ class TagUpdate:
     Where the line closed a smoother epoch a second update follows, once the smoother has run: the same line and
     correction, smoothed set, estimate and raw_estimate None (so a sink takes each estimate exactly once). With the
     secondary estimators on their own thread (a budget given) raw_estimate comes in that second update too, not in
-    the first; where the raw ranges are the corrected ones (``raw_is_estimate``) it is the estimate, in the first. latency_s: line receipt -> this update's estimates made."""
+    the first; where the raw ranges are the corrected ones (``raw_is_estimate``) it is the estimate, in the first.
+    latency_s: line receipt -> this update's estimates made."""
 
     tag: str
     line: ReceivedLine
@@ -377,6 +383,7 @@ class TagPipeline:
             self._submit = lambda item: worker.submit(item, wake=item.wake)
         self._n_anchors = len(self._anchors)
         self._since_wake: set[str] = set()  # anchors handed to the secondary worker since it was last woken
+        self._t_first_since_wake_s: float | None = None  # host time of the first of them
         # whether the estimators take one range of each of many tags in one step (the banked RLS), for a router
         self.batched = is_batched(estimator)
         self.raw_batched = is_batched(raw_estimator)
@@ -502,25 +509,31 @@ class TagPipeline:
         if self._submit is not None:
             if smooth or raw is not None:
                 self._submit(_Secondary(corrected if usable else None, estimate, raw, update,
-                                        self._wakes(reading.anchor)))
+                                        self._wakes(reading.anchor, line.t_host_s)))
         elif smooth:
             self._run_secondary(_Secondary(corrected, estimate, None, update))
         return update
 
-    def _wakes(self, anchor: str) -> bool:
+    def _wakes(self, anchor: str, t_host_s: float) -> bool:
         """Whether this range should wake the secondary worker: it may close a smoother epoch (every anchor of
-        the site has answered since the last wake, or this one answers again; the smoother's own rules), so its
-        smoothed estimate must not wait. Any other waits for the next such range, or the worker's poll (50 ms):
-        one wake-up an epoch rather than one a line, which cost more than the range's work (the raw-range
-        estimate comes that much later, in its follow-up update)."""
+        the site has answered since the last wake, this one answers again, or it comes an epoch, ``WAKE_SPAN_S``,
+        after the first range since the last wake: the smoother's own rules at its default epoch), so its smoothed
+        estimate must not wait. Any other waits for the next such range, or the worker's poll (50 ms): one
+        wake-up an epoch rather than one a line, which cost more than the range's work (the raw-range estimate
+        comes that much later, in its follow-up update)."""
         seen = self._since_wake
-        if anchor in seen:
+        t_first = self._t_first_since_wake_s
+        if anchor in seen or (t_first is not None and t_host_s - t_first >= WAKE_SPAN_S):
             seen.clear()
             seen.add(anchor)  # it opens the next epoch
+            self._t_first_since_wake_s = t_host_s
             return True
         seen.add(anchor)
+        if t_first is None:
+            self._t_first_since_wake_s = t_host_s
         if len(seen) >= self._n_anchors:
             seen.clear()
+            self._t_first_since_wake_s = None
             return True
         return False
 

@@ -102,8 +102,13 @@ def test_the_secondary_worker_is_woken_by_a_range_that_may_close_an_epoch():
     p = TagPipeline("T1", queue.Queue(), site=SITE, corrector=FixedCorrector(), estimator=Recorder(),
                     raw_estimator=Recorder(), secondary_budget=SecondaryBudget())
     # Every anchor of the site since the last wake, or an anchor answering again (it opens the next epoch).
-    assert [p._wakes(a) for a in ("A1", "A2", "A3", "A1", "A2", "A3")] == [False, False, True] * 2
-    assert [p._wakes(a) for a in ("A1", "A2", "A1", "A3", "A2")] == [False, False, True, False, True]
+    assert [p._wakes(a, 0.01 * k) for k, a in enumerate(("A1", "A2", "A3", "A1", "A2", "A3"))] == [False, False,
+                                                                                                 True] * 2
+    assert [p._wakes(a, 1.0 + 0.01 * k) for k, a in enumerate(("A1", "A2", "A1", "A3", "A2"))] == [
+        False, False, True, False, True]
+    # Or an epoch (0.1 s) after the first range since the last wake: the smoother's epoch ends by time alone.
+    assert [p._wakes(a, t) for a, t in (("A1", 2.0), ("A2", 2.12), ("A3", 2.15), ("A1", 2.2))] == [
+        False, True, False, True]
 
 
 def test_an_item_that_does_not_wake_the_worker_is_taken_at_its_poll():
