@@ -219,6 +219,16 @@ class RlsStream:
             tracker.update(t_s, anchor_idx, range_m, sigma_m)
         return StreamFix(tracker.t_s, tracker.position(), tracker.cov_site())
 
+    def update_diag(self, t_s: float, anchor_idx: int, range_m: float, sigma_m: float) -> DiagEstimate | None:
+        """:meth:`update`'s estimate with the covariance's diagonal (3,) m^2 in place of the whole (the live
+        path's; no (3, 3) array made per range)."""
+        tracker = self._tracker
+        if tracker is None:
+            fix = self.update(t_s, anchor_idx, range_m, sigma_m)
+            return None if fix is None else (fix.t_s, fix.p_tag_site, cast(NDArray[np.float64], fix.cov_site).diagonal().copy())
+        tracker.update(t_s, anchor_idx, range_m, sigma_m)
+        return tracker.t_s, tracker.position(), tracker.cov_diag()
+
     def state(self) -> RlsState | None:
         """The filter's state once started, else None."""
         return None if self._tracker is None else self._tracker.state()
@@ -304,6 +314,9 @@ def _bank_round(bank: RlsBank, ks: list[int], t_s: list[float], idx: list[int], 
         bank.update(np.array(ks, dtype=np.int64), np.array(t_s), np.array(idx), np.array(range_m), np.array(sigma_m))
 
 
+DiagEstimate = tuple[float, NDArray[np.float64], NDArray[np.float64]]  # (t_s, p_tag_site (3,), variances (3,))
+
+
 def _bank_rows(bank: RlsBank, ks: list[int], cols: list[int] | slice) -> list[DiagFix]:
     """(t_s, position (3,), covariance columns ``cols`` of the triangle) of the slots ``ks``, gathered at once."""
     slots = np.array(ks, dtype=np.int64)
@@ -379,6 +392,11 @@ class FixedLagStream:
                 return None
             self._fls = FixedLagSmoother(self._anchors, config=self._config, fix=self._start_fix(prior))
         return self._advance(self._fls)
+
+    def needs_prior(self) -> bool:
+        """Whether :meth:`update` would use a prior now: until it has started (and after a failure); then it
+        ignores one, and a caller need not make it."""
+        return self._fls is None
 
     def _start_fix(self, prior: StreamFix) -> Fix:
         # The smoother's first-epoch prior and linearisation point; its own weak prior sigma (first_sigma_m) applies.

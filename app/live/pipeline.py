@@ -19,7 +19,6 @@ are counted by reason and logged at most once a second; they never stop the work
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import queue
@@ -87,6 +86,18 @@ def parse_counted(line: ReceivedLine, name: str, *, count_banner: Callable[[Rece
     return None
 
 
+# The smoother's default epoch (fusion's SmootherConfig.epoch_s, just under: fusion.types.epoch_span_s): a range
+# this long after the first of an epoch opens the next one by time alone.
+WAKE_SPAN_S = 0.1 * (1.0 - 1e-9)
+
+
+def raw_same(corrector: Corrector, raw_sigma_m: float, range_offsets_m: Mapping[str, float]) -> bool:
+    """Whether the raw ranges are the corrected ones: no model (``--model raw``), its sigma the raw ranges' and no
+    range offset. The same estimator then makes the same raw-range estimate, range for range, as the estimate."""
+    return (isinstance(corrector, PassThroughCorrector) and corrector.sigma_m == raw_sigma_m
+            and not any(float(v) != 0.0 for v in range_offsets_m.values()))
+
+
 def is_batched(estimator: object) -> bool:
     """Whether ``estimator`` takes one range of each of many tags in one step (``update_many``)."""
     batched = getattr(estimator, "batched", None)
@@ -96,7 +107,10 @@ def is_batched(estimator: object) -> bool:
 class Corrector(Protocol):
     """Raw readings in, :class:`~calib.records.correction.Correction` (the type files and fusion use too) out. Inputs: (N,)
     anchor ids, and (N,) arrays of the measured quantities by name (:data:`calib.records.features.MEASURED`; powers in dBm,
-    NaN where not measured)."""
+    NaN where not measured).
+
+    Optionally ``correct_one(anchor, range_m, rss_dbm, fppl_dbm) -> (p_los, range_m, sigma_m)``: one reading, the
+    numbers ``correct`` gives for a batch of one, without its arrays (six per line on a tag's pipeline)."""
 
     @property
     def name(self) -> str: ...
@@ -116,6 +130,10 @@ class PassThroughCorrector:
 
     def correct(self, *, anchor: NDArray, measured: Mapping[str, NDArray[np.float64]]) -> Correction:
         return Correction.uncorrected(measured["range_m"], sigma_m=self.sigma_m)
+
+    def correct_one(self, anchor: str, range_m: float, rss_dbm: float, fppl_dbm: float,
+                    ) -> tuple[float, float, float]:
+        return 1.0, float(range_m), self.sigma_m
 
 
 # -- estimation ---------------------------------------------------------------------------------------------------
@@ -176,7 +194,8 @@ class TagUpdate:
     Where the line closed a smoother epoch a second update follows, once the smoother has run: the same line and
     correction, smoothed set, estimate and raw_estimate None (so a sink takes each estimate exactly once). With the
     secondary estimators on their own thread (a budget given) raw_estimate comes in that second update too, not in
-    the first. latency_s: line receipt -> this update's estimates made."""
+    the first; where the raw ranges are the corrected ones (``raw_is_estimate``) it is the estimate, in the first.
+    latency_s: line receipt -> this update's estimates made."""
 
     tag: str
     line: ReceivedLine
@@ -268,6 +287,7 @@ class _Secondary:
     prior: PositionEstimate | None
     raw: RangeMeasurement | None  # None where the line's raw-range estimate was made already (a router's round)
     update: TagUpdate
+    wake: bool = True  # whether the worker should take it now (it may close a smoother epoch), not with the next
 
     @property
     def anchor(self) -> str:
@@ -315,6 +335,7 @@ class TagPipeline:
         bad_line_sinks: Sequence[BadLineSink] = (),
         source: Callable[[], SourceCounters] | None = None,
         raw_sigma_m: float = 0.10,
+        raw_is_estimate: bool = False,
         stats_window_s: float = 5.0,
         latency_window: int = 2000,
         stale_after_s: float = 10.0,
@@ -326,8 +347,13 @@ class TagPipeline:
         self.lines = lines
         self._anchors = {a: np.asarray(p, dtype=np.float64) for a, p in site.anchors.items()}
         self._corrector = corrector
+        self._correct_one: Callable[[str, float, float, float], tuple[float, float, float]] | None = getattr(
+            corrector, "correct_one", None)
         self._estimator = estimator
         self._raw_estimator = raw_estimator
+        # The caller's word that the raw ranges are the corrected ones (sigma included) into the same estimator
+        # (raw_same): each line's estimate is then its raw-range estimate too, and no raw-range estimator runs.
+        self._raw_is_estimate = raw_is_estimate and raw_estimator is None
         self._smoother = smoother
         self._sinks = tuple(sinks)
         self._bad_line_sinks = tuple(bad_line_sinks)
@@ -353,8 +379,11 @@ class TagPipeline:
         self._submit: Callable[[_Secondary], None] | None = secondary_submit  # a worker shared by many tags
         if secondary_submit is None and secondary_budget is not None and (
                 smoother is not None or raw_estimator is not None):
-            self._worker = SecondaryWorker(tag, self.secondary, budget=secondary_budget, clock=clock)
-            self._submit = self._worker.submit
+            worker = self._worker = SecondaryWorker(tag, self.secondary, budget=secondary_budget, clock=clock)
+            self._submit = lambda item: worker.submit(item, wake=item.wake)
+        self._n_anchors = len(self._anchors)
+        self._since_wake: set[str] = set()  # anchors handed to the secondary worker since it was last woken
+        self._t_first_since_wake_s: float | None = None  # host time of the first of them
         # whether the estimators take one range of each of many tags in one step (the banked RLS), for a router
         self.batched = is_batched(estimator)
         self.raw_batched = is_batched(raw_estimator)
@@ -373,6 +402,10 @@ class TagPipeline:
         p_anchor = self.anchor_position(reading)
         if p_anchor is None:
             return None
+        one = self._correct_one
+        if one is not None:
+            p_los, range_m, sigma_m = one(reading.anchor, reading.range_m, reading.rss_dbm, reading.fppl_dbm)
+            return self.process_corrected(line, reading, p_anchor, p_los, range_m, sigma_m)
         c = self._corrector.correct(anchor=np.array([reading.anchor], dtype=object),
                                     measured={m: np.array([v]) for m, v in reading.measured().items()})
         return self.process_corrected(line, reading, p_anchor, float(c.p_los[0]), float(c.range_m[0]),
@@ -448,6 +481,8 @@ class TagPipeline:
             log.warning("%s: model %s cannot correct a %s line (a feature it needs is missing, e.g. FP power); "
                         "such ranges feed only the raw estimate", self.tag, self._corrector.name, reading.kind)
         raw_estimator = self._raw_estimator
+        if self._raw_is_estimate:
+            raw_estimate = estimate
         raw = None if raw_done or raw_estimator is None else prep.raw
         if raw is not None and raw_estimator is not None and self._submit is None:
             raw_estimate = raw_estimator.update(raw)
@@ -474,10 +509,34 @@ class TagPipeline:
         smooth = usable and self._smoother is not None and secondary
         if self._submit is not None:
             if smooth or raw is not None:
-                self._submit(_Secondary(corrected if usable else None, estimate, raw, update))
+                self._submit(_Secondary(corrected if usable else None, estimate, raw, update,
+                                        self._wakes(reading.anchor, line.t_host_s)))
         elif smooth:
             self._run_secondary(_Secondary(corrected, estimate, None, update))
         return update
+
+    def _wakes(self, anchor: str, t_host_s: float) -> bool:
+        """Whether this range should wake the secondary worker: it may close a smoother epoch (every anchor of
+        the site has answered since the last wake, this one answers again, or it comes an epoch, ``WAKE_SPAN_S``,
+        after the first range since the last wake: the smoother's own rules at its default epoch), so its smoothed
+        estimate must not wait. Any other waits for the next such range, or the worker's poll (50 ms): one
+        wake-up an epoch rather than one a line, which cost more than the range's work (the raw-range estimate
+        comes that much later, in its follow-up update)."""
+        seen = self._since_wake
+        t_first = self._t_first_since_wake_s
+        if anchor in seen or (t_first is not None and t_host_s - t_first >= WAKE_SPAN_S):
+            seen.clear()
+            seen.add(anchor)  # it opens the next epoch
+            self._t_first_since_wake_s = t_host_s
+            return True
+        seen.add(anchor)
+        if t_first is None:
+            self._t_first_since_wake_s = t_host_s
+        if len(seen) >= self._n_anchors:
+            seen.clear()
+            self._t_first_since_wake_s = None
+            return True
+        return False
 
     def _run_secondary(self, item: _Secondary) -> None:
         """The raw-range estimate (where the item still needs one) and the smoother's; one update with what they
@@ -492,8 +551,9 @@ class TagPipeline:
                 with self._lock:
                     self._counts.smoothed += 1
         if raw_estimate is not None or smoothed is not None:
-            self._emit(dataclasses.replace(item.update, estimate=None, raw_estimate=raw_estimate, smoothed=smoothed,
-                                           latency_s=self._clock() - item.update.line.t_rx_perf_s, follow_up=True))
+            u = item.update  # built field by field: dataclasses.replace costs more than the rest of this update
+            self._emit(TagUpdate(u.tag, u.line, u.reading, u.p_los, u.range_m, u.sigma_m, None, raw_estimate,
+                                 self._clock() - u.line.t_rx_perf_s, smoothed, True))
 
     def secondary(self, item: _Secondary) -> None:
         """The secondary thread's step: a failure is counted and logged, and the thread goes on."""
