@@ -329,8 +329,6 @@ def run_multi_once(*, seconds: float, n_tags: int, n_anchors: int, rate_hz: floa
                 processed.append((u.tag, u.estimate is not None))
             if u.estimate is not None:
                 est.append((k, now - t_due[k], u.latency_s))
-            if not u.follow_up:
-                processed.append((u.tag, u.estimate is not None))
             if u.smoothed is not None:
                 smooth.append((k, now - t_due[k]))
 

@@ -62,7 +62,7 @@ def _routed(site: Site, updates: list[TagUpdate]):  # type: ignore[no-untyped-de
 
     return build_routed_session([PortSpec("T1")], site=site, corrector=PassThroughCorrector(),
                                 estimator_factory=estimator_factory(site), make_source=lambda s, q: _NoSource(),
-                                sinks=[updates.append], secondary_budget=SecondaryBudget())
+                                sinks=[updates.append], secondary_budget=SecondaryBudget(max_age_s=None))
 
 
 def _walk_lines(n_rounds: int) -> list[bytes]:

@@ -147,8 +147,9 @@ def test_the_banked_tags_start_together_on_the_router_thread_without_a_thread(mo
     monkeypatch.setattr(StartFixes, "solve", lambda self: (solves.append(len(self._pending)), real_solve(self))[1])
     session, _ = _session(_site(), [PortSpec("G")], lambda u: None, factory=banked_estimator_factory)
     session.router.process_batch(batch)
-    # the six tags' start fixes (corrected and raw ranges) asked for in one round are solved in one call
-    assert solves[0] == 12 and sum(solves) == 12, solves
+    # the six tags' start fixes asked for in one round are solved in one call (without a model or offsets the raw
+    # ranges are the corrected ones: one estimator a tag)
+    assert solves[0] == 6 and sum(solves) == 6, solves
 
 
 def test_host_times_of_one_tag_from_two_ports_are_made_non_decreasing():
@@ -284,20 +285,22 @@ def test_the_sites_tags_pipelines_are_made_before_the_lines_and_count_from_their
         return lambda tag: (made.append(tag), inner(tag))[1]
 
     session, _ = _session(site, [PortSpec("G")], updates.append, factory=factory)
-    assert sorted(made) == ["P1", "P1", "P2", "P2"]  # corrected and raw estimators, at build
+    assert sorted(made) == ["P1", "P2"]  # at build (no model, no offsets: the raw-range estimate is the estimate)
     assert session.stats() == []  # made, not seen
     session.router.process_batch([_line(with_checksum(f"T,1,{t},A1,3.00,-80.00,-82.00").encode(), 1.0)
                                   for t in ("P2", "P9")])
-    assert len(made) == 6  # P9, not in the site, made on its first line
+    assert len(made) == 3  # P9, not in the site, made on its first line
     assert sorted(s.tag for s in session.stats()) == ["P2", "P9"] and [u.tag for u in updates] == ["P2", "P9"]
 
 
 def test_a_router_behind_sheds_the_raw_range_estimates_never_the_lines_own():
     updates: list[TagUpdate] = []
-    session, _ = _session(_site(), [PortSpec("G")], updates.append, factory=banked_estimator_factory,
-                          secondary_budget=SecondaryBudget(), smoother_factory=smoother_factory(_site()))
+    site = _site({"A1": 0.1})  # an offset: the raw-range estimate is an estimator of its own
+    session, _ = _session(site, [PortSpec("G")], updates.append, factory=banked_estimator_factory,
+                          secondary_budget=SecondaryBudget(), smoother_factory=smoother_factory(site))
     submitted: list[RoutedSecondary] = []
-    session._secondary.submit = submitted.append  # what the pipelines hand over, without the thread
+    # what the pipelines hand over, without the thread
+    session._secondary.submit = lambda item, wake=True: submitted.append(item)
     walk = synthetic_walk(minutes=0.02, seed=1)
     tagged = [with_checksum(",".join(["T", raw.split(b",")[1].decode(), "P1"]
                                      + raw.split(b"*")[0].decode().split(",")[2:])).encode() for raw in walk.lines]
@@ -306,7 +309,8 @@ def test_a_router_behind_sheds_the_raw_range_estimates_never_the_lines_own():
     fresh = [ReceivedLine("G", 5.0 + t, now, raw) for raw, t in zip(tagged[:half], walk.line_t_s)]
     late = [ReceivedLine("G", 5.0 + t, now - 0.5, raw) for raw, t in zip(tagged[half:], walk.line_t_s[half:])]
     session.router.process_batch(fresh)
-    n_raw = sum(u.raw_estimate is not None for u in updates)
+    # made in the router's round, or handed over to be made in the follow-up
+    n_raw = sum(u.raw_estimate is not None for u in updates) + sum(r.item.raw is not None for r in submitted)
     n_submitted = len(submitted)
     assert n_submitted == half
     session.router.process_batch(late)  # received half a second ago: the router is behind
@@ -317,6 +321,6 @@ def test_a_router_behind_sheds_the_raw_range_estimates_never_the_lines_own():
     assert session.router.shed == len(late) and session.secondary_shed() == len(late)
     # without a budget (replay) nothing is shed, however late the lines
     updates.clear()
-    session, _ = _session(_site(), [PortSpec("G")], updates.append, factory=banked_estimator_factory)
+    session, _ = _session(site, [PortSpec("G")], updates.append, factory=banked_estimator_factory)
     session.router.process_batch([ReceivedLine("G", 5.0 + t, 0.0, raw) for raw, t in zip(tagged, walk.line_t_s)])
     assert session.router.shed == 0 and sum(u.raw_estimate is not None for u in updates) > half
