@@ -15,7 +15,8 @@ the lag with epochs (at 1000 lines/s, 375 of them: 10-40 ms an update). This thi
 alone, never on the threads' timing. Then the worker takes whatever has piled up. When the oldest range waiting is
 more than ``max_behind_s`` old it is behind: it keeps the newest range of each anchor among those waiting (one round,
 the freshest) and sheds the rest; and a range whose turn comes more than ``max_age_s`` after its line was received is
-shed then, so that a smoothed estimate is either timely or not made; every range left out is counted. Once its steps
+shed then (its age counted from the newest range taken with it: one that woke no one waits for its epoch's
+last by design), so that a smoothed estimate is either timely or not made; every range left out is counted. Once its steps
 since the last rest add up to a millisecond it rests, so that its steps take
 at most ``duty`` of the wall time: while a smoother update runs it holds the GIL, and every line arriving meanwhile
 waits for it, so the share bounds how many lines it can delay. At an ordinary rate (a tag's 10 rounds a second) it
@@ -105,6 +106,7 @@ class SecondaryWorker(Generic[P]):
         self._min_gap_s = 1.0 / budget.max_anchor_hz
         self._last_fed_s: dict[str, float] = {}  # host time of each anchor's last range fed
         self._unrested_s = 0.0  # time in steps since the last rest
+        self._polled_at_s: float | None = None  # when the last wait ended at its poll, not woken
         self._thread = threading.Thread(target=self._run, name=f"smoother-{name}", daemon=True)
 
     def submit(self, item: P, *, wake: bool = True) -> None:
@@ -146,8 +148,9 @@ class SecondaryWorker(Generic[P]):
         serve(self._take, self._work, self._stopping, idle=self._wait)
 
     def _wait(self) -> None:
-        self._wake.wait(self.POLL_S)
+        woken = self._wake.wait(self.POLL_S)
         self._wake.clear()
+        self._polled_at_s = None if woken else self._clock()
 
     def _work(self, batch: list[P]) -> None:
         """Thin, coalesce when behind, then step what is left, resting after each step to keep within the duty."""
@@ -155,10 +158,15 @@ class SecondaryWorker(Generic[P]):
         if len(batch) > 1 and self._clock() - batch[0].t_rx_perf_s > self._budget.max_behind_s:
             batch = self._coalesce(batch)
         max_age_s = self._budget.max_age_s
+        # Age from the batch's newest receipt (or the poll that took it), not each range's own: a range that woke
+        # no one waited for the one that closes its epoch by design, and that one's smoothed estimate needs it.
+        newest_rx_s = max((item.t_rx_perf_s for item in batch), default=0.0)
+        if self._polled_at_s is not None:  # taken at the poll: they were due then
+            newest_rx_s, self._polled_at_s = max(newest_rx_s, self._polled_at_s), None
         stale = 0
         for item in batch:
             t0 = self._clock()
-            if max_age_s is not None and t0 - item.t_rx_perf_s > max_age_s:
+            if max_age_s is not None and t0 - newest_rx_s > max_age_s:
                 stale += 1  # its estimate would come too late to be of use: the worker moves on to fresher ones
                 continue
             self._step(item)

@@ -198,3 +198,24 @@ def test_the_smoother_marginalises_in_whole_steps_keeping_every_epoch_its_lag_an
         assert t_e[k] - t_e[o] <= 1.5 + 0.75 + 1e-6
         assert oldest_step[k] <= oldest_each[k]
     assert max(oldest_each[k] - oldest_step[k] for k in range(len(t_e))) >= 5  # the steps did hold more
+
+
+def test_the_ranges_that_wait_for_their_epochs_last_are_not_shed_for_their_age():
+    """An epoch's ranges wait, without waking the worker, for the one that closes it (up to an epoch, 0.1 s): the
+    age rule must not shed them when that one comes fresh, or the smoother would get one range an epoch."""
+    fed: list[str] = []
+    w = SecondaryWorker("T1", lambda it: fed.append(it.anchor), budget=SecondaryBudget(max_anchor_hz=1e6,
+                                                                                      max_age_s=0.03))
+    w.start()
+    try:
+        time.sleep(0.01)
+        old = time.perf_counter() - 0.08  # received 80 ms ago, waiting for its epoch's last range
+        for k, a in enumerate(("A1", "A2")):
+            w.submit(_Item(a, 1.0 + 0.01 * k, old), wake=False)
+        w.submit(_Item("A3", 1.02, time.perf_counter()), wake=True)
+        deadline = time.monotonic() + 5.0
+        while len(fed) < 3 and time.monotonic() < deadline:
+            time.sleep(0.001)
+        assert fed == ["A1", "A2", "A3"] and w.shed == 0
+    finally:
+        w.stop()
