@@ -82,8 +82,8 @@ def _rmse(err: np.ndarray) -> float:
     return float(np.sqrt(np.mean(err * err)))
 
 
-def rcv_sequence(n: int, run: Path, labels: Path, work: Path) -> dict:
-    """Figures of one RCV sequence (see the module doc)."""
+def rcv_sequence(n: int, run: Path, labels: Path, work: Path, *, range_scale: bool = False) -> dict:
+    """Figures of one RCV sequence (see the module doc); range_scale: ``calib site --range-scale``."""
     from app.cli import CommandError
     from calib.importers.rcv import GROSS_OUTLIER_M
     from calib.io.uwbcsv import read_uwb_csv
@@ -102,13 +102,16 @@ def rcv_sequence(n: int, run: Path, labels: Path, work: Path) -> dict:
     t0 = time.perf_counter()
     try:
         cal = bench.oluc_json(["calib", "site", run, "--site", run / "site.toml", "--out", out,
-                               "--start-near", *bench.START_NEAR, "--dim", "3", "--json"])
+                               "--start-near", *bench.START_NEAR, "--dim", "3", "--json",
+                               *(["--range-scale"] if range_scale else [])])
     except CommandError as exc:  # collinear anchors may leave no solvable graph: that is the figure
         fig.update({"selfcal_m": None, "error": str(exc).strip().splitlines()[-1] if str(exc) else repr(exc)})
         return fig
-    corrected = apply_range_offsets(lab.anchor, lab.range_m, cal["offsets_m"])
+    corrected = apply_range_offsets(lab.anchor, lab.range_m, cal["offsets_m"], cal["range_scale"])
     fig.update({"selfcal_m": _rmse((corrected - lab.true_range_m)[clean]), "seconds": time.perf_counter() - t0,
                 "offsets_m": cal["offsets_m"], "offsets_sigma_m": cal["offsets_sigma_m"],
+                "range_scale": cal["range_scale"], "range_scale_sigma": cal["range_scale_sigma"],
+                "unresolved_range_scale": cal["unresolved_range_scale"],
                 "unresolved_offsets": cal["unresolved_offsets"], "ambiguities": cal["ambiguities"]})
     fig["ratio_to_truth_offset"] = fig["selfcal_m"] / fig["truth_offset_m"]
     fig["ratio_to_raw"] = fig["selfcal_m"] / fig["raw_m"]
@@ -151,6 +154,43 @@ def start_diagnosis(run: Path, labels: Path) -> dict:
                      "mean_z_m": float(np.mean(res.tracks[0].p_site[:, 2])), "range_rmse_m": _rmse(err[clean])}
     out["truth_mean_z_m"] = float(np.mean(truth.p_site[:, 2]))
     return out
+
+
+def scale_with_heights_known(run: Path, labels: Path) -> dict:
+    """The ``calib site --range-scale`` solve with the tag's heights taken from the truth (a diagnostic of what
+    confounds the scale: in 3-D it trades against the height): the scale error k, the range RMSE and its ratio to
+    the truth-fitted offset's."""
+    import argparse
+    import dataclasses
+
+    from app.commands.calib_site import _walks
+    from calib.importers.rcv import GROSS_OUTLIER_M
+    from calib.io.site import read_site
+    from calib.io.trajectory import read_trajectory
+    from calib.io.uwbcsv import read_uwb_csv
+    from fusion.baselines import fit_constant_offset
+    from fusion.localize import DEFAULT_SIGMA_M, site_anchors
+    from fusion.selfcal import SelfCalConfig, Walk, prior_from_site, self_calibrate
+    from fusion.site_offsets import apply_range_offsets
+    from fusion.types import HeightProfile
+
+    site = read_site(run / "site.toml")
+    anchors = site_anchors(site)
+    ns = argparse.Namespace(model=None, default_sigma_m=DEFAULT_SIGMA_M, start_near=[0.0, 0.0, 0.0], walks=[run],
+                            dim="3", site=run / "site.toml")
+    walk = _walks(ns, site, anchors)[0]
+    truth = read_trajectory(run / "truth.csv")
+    cfg = dataclasses.replace(walk.config, height_profile=HeightProfile(truth.t_s, truth.p_site[:, 2]))
+    res = self_calibrate([Walk(walk.meas, cfg, walk.fix)], anchors, prior_from_site(site, anchors),
+                         config=SelfCalConfig(range_scale=True))
+    lab = read_uwb_csv(labels)
+    clean = np.abs(lab.bias_m) <= GROSS_OUTLIER_M
+    err = apply_range_offsets(lab.anchor, lab.range_m, dict(zip(res.anchor_ids, res.total_offset_m.tolist())),
+                              dict(zip(res.anchor_ids, res.total_scale.tolist()))) - lab.true_range_m
+    truth_off = fit_constant_offset(lab.anchor, lab.range_m, lab.true_range_m)
+    ref = _rmse((truth_off.apply(lab.anchor, lab.range_m) - lab.true_range_m)[clean])
+    return {"scale_error": res.scale_error, "scale_sigma": res.scale_sigma, "unresolved": res.unresolved_scale,
+            "range_rmse_m": _rmse(err[clean]), "ratio_to_truth_offset": _rmse(err[clean]) / ref}
 
 
 def range_scale(labels: Path) -> dict:
@@ -218,18 +258,21 @@ def offsets_bound(run: Path, labels: Path) -> dict | None:
     return dict(zip(anchors.ids, b.offset_sigma_m.tolist()))
 
 
-def run_rcv(data: Path, work: Path, sequences: Sequence[int], *, diagnose: bool = False) -> dict:
+def run_rcv(data: Path, work: Path, sequences: Sequence[int], *, diagnose: bool = False,
+            scale: bool = False) -> dict:
     runs, labels, _ = _rcv_bench().prepare(data, work)
     out = {}
     for n in sequences:
         geo = _rcv_bench().anchor_geometry(_site_anchors(runs[n]))
-        out[f"sequence{n}"] = {"geometry": geo.kind, **rcv_sequence(n, runs[n], labels[n], work)}
+        out[f"sequence{n}"] = {"geometry": geo.kind, **rcv_sequence(n, runs[n], labels[n], work, range_scale=scale)}
+        if diagnose and geo.kind != "collinear":
+            out[f"sequence{n}"]["scale_with_heights_known"] = scale_with_heights_known(runs[n], labels[n])
         if diagnose:
-            scale = range_scale(labels[n])
+            scale_fit = range_scale(labels[n])
             out[f"sequence{n}"].update({
-                "start_diagnosis": start_diagnosis(runs[n], labels[n]), "range_scale": scale,
+                "start_diagnosis": start_diagnosis(runs[n], labels[n]), "range_scale_fit": scale_fit,
                 "offsets_bound_sigma_m": offsets_bound(runs[n], labels[n]),
-                "scale_removed": without_scale(n, runs[n], labels[n], work, scale["slope_m_per_m"])})
+                "scale_removed": without_scale(n, runs[n], labels[n], work, scale_fit["slope_m_per_m"])})
     return out
 
 
@@ -311,11 +354,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--hanyang", action="store_true", help="also the six Hanyang walks (trains the cascade)")
     ap.add_argument("--diagnose-start", action="store_true",
                     help="also solve each RCV sequence from the truth (which minimum the ranges prefer)")
+    ap.add_argument("--range-scale", action="store_true", help="calib site --range-scale (3-D, as the rest)")
     ap.add_argument("--json", action="store_true", help="one JSON object on stdout")
     args = ap.parse_args(argv)
     with contextlib.ExitStack() as stack:
         work = args.work or Path(stack.enter_context(tempfile.TemporaryDirectory()))
-        res: dict = {"rcv": run_rcv(args.data, work, args.sequences, diagnose=args.diagnose_start)}
+        res: dict = {"rcv": run_rcv(args.data, work, args.sequences, diagnose=args.diagnose_start,
+                                    scale=args.range_scale)}
         if args.hanyang:
             res["hanyang"] = run_hanyang(args.data, work)
     print(json.dumps(res, indent=2) if args.json else format_table(res))

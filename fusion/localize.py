@@ -41,7 +41,8 @@ class RangeSource:
     the range. pm_threshold_db: exclude ranges whose PM exceeds it (the PM-threshold baseline). noise_rule: range and
     sigma formed anew from the correction's per-class outputs by the class or mixture rule
     (:meth:`calib.records.correction.Correction.combined`). range_offsets_m: the site's ``[range_offsets_m]`` by anchor id,
-    subtracted from the range finally chosen (:func:`fusion.site_offsets.apply_range_offsets`).
+    subtracted from the range finally chosen, which is then divided by range_scales, the site's ``[range_scale]`` of
+    each anchor (:func:`fusion.site_offsets.apply_range_offsets`).
     """
 
     default_sigma_m: float = DEFAULT_SIGMA_M
@@ -49,6 +50,7 @@ class RangeSource:
     pm_threshold_db: float | None = None
     noise_rule: NoiseRule | None = None
     range_offsets_m: Mapping[str, float] = field(default_factory=dict)
+    range_scales: Mapping[str, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, eq=False)
@@ -81,13 +83,14 @@ def _ranges(
 
 
 def _offset_classes(table: UwbTable, classes: ClassRanges | None, source: RangeSource) -> ClassRanges | None:
-    """The corrector's class hypotheses with the site's range offsets taken off both class ranges, as off the
-    range itself."""
+    """The corrector's class hypotheses with the site's range offsets and scale taken off both class ranges, as
+    off the range itself."""
     if classes is None:
         return None
-    off = source.range_offsets_m
-    return ClassRanges(classes.p_los, apply_range_offsets(table.anchor, classes.range_los_m, off), classes.sigma_los_m,
-                       apply_range_offsets(table.anchor, classes.range_nlos_m, off), classes.sigma_nlos_m)
+    off, scale = source.range_offsets_m, source.range_scales
+    return ClassRanges(classes.p_los, apply_range_offsets(table.anchor, classes.range_los_m, off, scale),
+                       classes.sigma_los_m, apply_range_offsets(table.anchor, classes.range_nlos_m, off, scale),
+                       classes.sigma_nlos_m)
 
 
 def measurements_for_tags(
@@ -103,7 +106,7 @@ def measurements_for_tags(
         raise InputError(f"default sigma must be positive, got {source.default_sigma_m}")
     t = table.t_s
     r, sig, p = _ranges(table, source, correction)
-    r = apply_range_offsets(table.anchor, r, source.range_offsets_m)
+    r = apply_range_offsets(table.anchor, r, source.range_offsets_m, source.range_scales)
     classes = None if correction is None else _offset_classes(table, correction.classes, source)
     keep_pm = np.ones(len(table), dtype=bool)
     if source.pm_threshold_db is not None:

@@ -1,11 +1,20 @@
-"""Self-calibrating smoother: per-anchor constant range offsets (and, optionally, anchor positions) estimated jointly
-with the track of one or several walks in one GTSAM graph (issue 15, BRIEF sec. 6).
+"""Self-calibrating smoother: per-anchor constant range offsets, a site-wide range scale (and, optionally, anchor
+positions) estimated jointly with the track of one or several walks in one GTSAM graph (issue 15, BRIEF sec. 6).
 
-Measurement model of a range that informs the offsets: ``range_m = |p_tag - p_anchor| + b_anchor + noise``, where
-``range_m`` is what the estimators take after the site's ``[range_offsets_m]`` were subtracted
-(:func:`fusion.site_offsets.apply_range_offsets`); ``b`` is the remaining per-anchor offset, a variable B(j) with a
-Gaussian prior (mean 0, sigma the site's ``[range_offsets_sigma_m]`` or :data:`DEFAULT_OFFSET_SIGMA_M`). The final
-offset written to a site file is the site's plus b.
+Measurement model of a range that informs the offsets: ``range_m = (1 + k) |p_tag - p_anchor| + b_anchor + noise``,
+where ``range_m`` is what the estimators take after the site's ``[range_offsets_m]`` were subtracted and its
+``[range_scale]`` divided out (:func:`fusion.site_offsets.apply_range_offsets`); ``b`` is the remaining per-anchor
+offset, a variable B(j) with a Gaussian prior (mean 0, sigma the site's ``[range_offsets_sigma_m]`` or
+:data:`DEFAULT_OFFSET_SIGMA_M`), and ``k`` the remaining scale error, one variable K for the site (prior mean 0,
+sigma the site's ``[range_scale_sigma]`` or :data:`DEFAULT_SCALE_SIGMA`). The final offset written to a site file is
+the site's plus its scale times b, the final scale the site's times 1 + k.
+
+Why one scale for the site and not one per anchor: a scale error is the ranging clock's or the propagation speed's,
+which every link shares, and per anchor it trades against that anchor's offset (both only separate where the
+anchor's ranges span distances). Fitted with the truth on RCV (a diagnostic), one scale and four offsets leave a
+range RMSE of 0.1086 m on sequence 3 (scale 1.063) and four scales 0.1084 m (1.055-1.075: one scale); on sequence 1
+0.1466 (0.994) against 0.1388 m with scales of 0.92-1.08 of both signs, on the hovering sequence 4 0.64-1.44:
+per anchor, the scale follows the noise.
 
 Which ranges inform b: those the cascade calls LoS with confidence (p_los >= ``los_p_min``, 0.9), and every range
 whose class is unknown (raw ranges). Any other range enters with b held at its prior mean (a plain RangeFactor3): its
@@ -53,19 +62,27 @@ from fusion.types import Anchors, Epochs, RangeMeasurements, TrackEstimate, grou
 log = logging.getLogger(__name__)
 
 DEFAULT_OFFSET_SIGMA_M = 0.5   # no site offset: a DW1000's antenna delay is a few decimetres at most
+DEFAULT_SCALE_SIGMA = 0.1      # no site scale: a crystal is off by ppm, a misconfigured clock or speed by per cent
 _PINNED_SIGMA_M = 1e-4         # what "held at its prior" means in the graph
+_COMMON_KEY = gtsam.symbol("c", 0)
+_SCALE_KEY = gtsam.symbol("k", 0)
+_VECTOR_KEYS = (ord("b"), ord("c"), ord("v"), ord("n"), ord("k"))
 
 
 @dataclass(frozen=True, eq=False)
 class SelfCalPrior:
     """Per anchor, in the :class:`Anchors` order: offset_sigma_m (A,) m, prior sigma of the remaining offset b
     (mean 0); anchor_sigma_m (A,) m, prior sigma of each position (used with refine_anchors); site_offset_m (A,)
-    m, the offsets already subtracted from the ranges (reported totals are these plus b; default 0)."""
+    m, the offsets already subtracted from the ranges (default 0) and site_scale (A,) the scales then divided out
+    (default 1): reported totals are site_offset + site_scale b and site_scale (1 + k). scale_sigma: prior sigma of
+    the remaining site-wide scale error k (mean 0)."""
 
     offset_sigma_m: NDArray[np.float64]
     anchor_sigma_m: NDArray[np.float64]
     refine_anchors: bool = False
     site_offset_m: NDArray[np.float64] | None = None
+    scale_sigma: float = DEFAULT_SCALE_SIGMA
+    site_scale: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         for name in ("offset_sigma_m", "anchor_sigma_m"):
@@ -73,26 +90,42 @@ class SelfCalPrior:
             if not np.all(np.isfinite(v) & (v > 0)):
                 raise InputError(f"{name} must be finite and positive")
             object.__setattr__(self, name, v)
-        if self.site_offset_m is not None:
-            object.__setattr__(self, "site_offset_m", np.asarray(self.site_offset_m, dtype=np.float64).reshape(-1))
-        if not len(self.offset_sigma_m) == len(self.anchor_sigma_m) == len(self.subtracted_m):
-            raise ValueError("offset_sigma_m, anchor_sigma_m and site_offset_m need one value per anchor")
+        for name in ("site_offset_m", "site_scale"):
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, np.asarray(getattr(self, name), dtype=np.float64).reshape(-1))
+        if not (math.isfinite(self.scale_sigma) and self.scale_sigma > 0):
+            raise InputError(f"scale_sigma must be finite and positive, got {self.scale_sigma}")
+        if not np.all(np.isfinite(self.divided_by) & (self.divided_by > 0)):
+            raise InputError("site_scale must be finite and positive")
+        if not len(self.offset_sigma_m) == len(self.anchor_sigma_m) == len(self.subtracted_m) == len(self.divided_by):
+            raise ValueError("offset_sigma_m, anchor_sigma_m, site_offset_m and site_scale need one value per anchor")
 
     @property
     def subtracted_m(self) -> NDArray[np.float64]:
         """(A,) m, the offsets already subtracted from the ranges: ``site_offset_m``, or none (zeros)."""
         return np.zeros(len(self.offset_sigma_m)) if self.site_offset_m is None else self.site_offset_m
 
+    @property
+    def divided_by(self) -> NDArray[np.float64]:
+        """(A,) the scales already divided out of the ranges: ``site_scale``, or none (ones)."""
+        return np.ones(len(self.offset_sigma_m)) if self.site_scale is None else self.site_scale
+
 
 def prior_from_site(site: Site, anchors: Anchors, *, refine_anchors: bool = False) -> SelfCalPrior:
-    """The priors the site file gives (``[range_offsets_m]``, ``[range_offsets_sigma_m]``, ``[anchors_sigma_m]``);
-    an anchor without an offset sigma gets :data:`DEFAULT_OFFSET_SIGMA_M`."""
+    """The priors the site file gives (``[range_offsets_m]``, ``[range_offsets_sigma_m]``, ``[anchors_sigma_m]``,
+    ``[range_scale]``, ``[range_scale_sigma]``); an anchor without an offset sigma gets
+    :data:`DEFAULT_OFFSET_SIGMA_M`; the site-wide scale's sigma is the largest an anchor has relative to its scale
+    (none given: :data:`DEFAULT_SCALE_SIGMA`)."""
     ids = anchors.ids
+    scale = np.array([site.range_scale_of(a) for a in ids])
+    sigmas = [s / k for s, k in zip((site.range_scale_sigma_of(a) for a in ids), scale) if s is not None]
     return SelfCalPrior(
         offset_sigma_m=np.array([site.range_offsets_sigma_m.get(a, DEFAULT_OFFSET_SIGMA_M) for a in ids]),
         anchor_sigma_m=np.array([site.anchor_sigma_m(a) for a in ids]),
         refine_anchors=refine_anchors,
         site_offset_m=np.array([site.range_offset_m(a) for a in ids]),
+        scale_sigma=max(sigmas) if sigmas else DEFAULT_SCALE_SIGMA,
+        site_scale=scale,
     )
 
 
@@ -114,7 +147,17 @@ class SelfCalConfig:
     nlos_walk: a slowly varying bias per link on the ranges the cascade calls NLoS (:mod:`fusion.selfcal_nlos`;
     None: those ranges enter as they come, with their sigma). min_significance: an offset whose estimate lies
     within this many posterior sigmas of its prior mean is held at the prior (0: never): a walk that cannot tell
-    an offset from its prior cannot then move it, and a walk that resolves none keeps its uncalibrated track."""
+    an offset from its prior cannot then move it, and a walk that resolves none keeps its uncalibrated track.
+    range_scale: also estimate the site-wide range scale, under the tests an offset passes (resolved, informed by
+    ``min_informing`` ranges) and a stricter one for being told from its prior mean: by sqrt(ln N) widened sigmas
+    (N the informing ranges; at least ``min_significance``), the BIC's price of one more parameter (z^2 > ln N);
+    False (the default): held at the site's. Why stricter than an offset: the scale trades against the offsets'
+    common part (a range's length times k against b), so a scale fitted to noise moves every offset: on a
+    synthetic 40 s walk without any scale error (tests/fusion/test_fusion_selfcal.py) a 1.8-sigma scale of 1.8 %
+    moved the four offsets 0.13 m. Why off by default: with the tag's height free (3-D) the scale trades against
+    it, and no test of the solve's own tells (RCV, bench/accuracy_selfcal.py: 3-D solves give k = 0.25 on
+    sequence 1 and 0.26 on sequence 3, against 0.00 and 0.06 the truth gives, marginal sigmas 0.01-0.04, each
+    quarter of either flight alike; with the heights known, -0.013 and 0.084)."""
 
     los_p_min: float = 0.9
     resolved_ratio: float = 0.7
@@ -122,6 +165,7 @@ class SelfCalConfig:
     min_informing: int = 20
     nlos_walk: LinkBiasWalk | None = None
     min_significance: float = 1.0
+    range_scale: bool = False
 
     def __post_init__(self) -> None:
         if self.offset_spread_m is not None and not self.offset_spread_m > 0:
@@ -151,7 +195,10 @@ class SelfCalResult:
     informed each offset. unresolved_*: anchor ids (unresolved_anchor_heights: anchors whose x, y were
     refined while the height kept its prior). graph_error: the final solve's error (robust-weighted, half the
     squared whitened residuals), to compare solves of the same walks from different starts. ambiguities: what
-    the anchors' shape leaves the tracks ambiguous in (:func:`fusion.selfcal_observability.layout_ambiguities`)."""
+    the anchors' shape leaves the tracks ambiguous in (:func:`fusion.selfcal_observability.layout_ambiguities`).
+    scale_error: the estimated remaining scale error k (0 where held), scale_sigma its posterior sigma (held: the
+    prior's), unresolved_scale whether the walks left it at its prior; site_scale (A,) the scales already divided
+    out."""
 
     tracks: list[TrackEstimate]
     anchor_ids: tuple[str, ...]
@@ -169,11 +216,32 @@ class SelfCalResult:
     unresolved_anchor_heights: tuple[str, ...] = ()
     graph_error: float = math.nan
     ambiguities: tuple[str, ...] = ()
+    scale_error: float = 0.0
+    scale_sigma: float = DEFAULT_SCALE_SIGMA
+    unresolved_scale: bool = False
+    site_scale: NDArray[np.float64] | None = None
 
     @property
     def total_offset_m(self) -> NDArray[np.float64]:
-        """(A,) the offset to subtract from the range source: the site's plus the estimated remainder."""
-        return self.site_offset_m + self.offset_m
+        """(A,) the offset to subtract from the range source: the site's plus the estimated remainder (in raw
+        units: times the site's scale, which is divided out after the site's offset)."""
+        return self.site_offset_m + self.divided_by * self.offset_m
+
+    @property
+    def divided_by(self) -> NDArray[np.float64]:
+        """(A,) the site's scales (ones where none)."""
+        return np.ones(len(self.anchor_ids)) if self.site_scale is None else self.site_scale
+
+    @property
+    def total_scale(self) -> NDArray[np.float64]:
+        """(A,) the scale to divide out of the range source less the offsets: the site's times 1 + k."""
+        return self.divided_by * (1.0 + self.scale_error)
+
+    def corrected_range_m(self, anchor_idx: NDArray[np.int64], range_m: NDArray[np.float64],
+                          informs: NDArray[np.bool_]) -> NDArray[np.float64]:
+        """(N,) the distances the graph's ranges (site offsets and scales already out) imply: less the remaining
+        offset where the range informed it, over 1 + k."""
+        return (range_m - np.where(informs, self.offset_m[anchor_idx], 0.0)) / (1.0 + self.scale_error)
 
     def summary(self) -> dict:
         """The ``calib site --json`` keys (BRIEF sec. 6) and what could not be resolved."""
@@ -189,6 +257,9 @@ class SelfCalResult:
             "unresolved_anchors": list(self.unresolved_anchors),
             "unresolved_anchor_heights": list(self.unresolved_anchor_heights),
             "ambiguities": list(self.ambiguities),
+            "range_scale": {a: float(v) for a, v in zip(ids, self.total_scale)},
+            "range_scale_sigma": float(self.scale_sigma),
+            "unresolved_range_scale": bool(self.unresolved_scale),
         }
 
 
@@ -219,6 +290,42 @@ def range_offset_factor(
         return np.array([e])
 
     return gtsam.CustomFactor(noise, [x_key, a_key, b_key], error)
+
+
+def range_scale_residual(
+    p_tag_site: NDArray[np.float64], p_anchor_site: NDArray[np.float64], offset_m: float, scale_error: float,
+    range_m: float,
+) -> tuple[float, NDArray[np.float64], NDArray[np.float64], float]:
+    """Whitening-free residual ``(1 + k) |p_tag - p_anchor| + offset - range`` (m; k the scale error) and its
+    Jacobians with respect to the tag (3,), the anchor (3,) and k (the distance); with respect to the offset it
+    is 1."""
+    d = np.asarray(p_tag_site, dtype=np.float64) - np.asarray(p_anchor_site, dtype=np.float64)
+    dist = math.sqrt(float(d @ d))
+    u = d / dist if dist > 1e-9 else np.zeros(3)  # as in range_offset_residual
+    g = (1.0 + float(scale_error)) * u
+    return (1.0 + float(scale_error)) * dist + float(offset_m) - float(range_m), g, -g, dist
+
+
+def range_scale_factor(
+    noise: gtsam.noiseModel.Base, x_key: int, a_key: int, b_key: int | None, k_key: int, range_m: float,
+) -> gtsam.CustomFactor:
+    """A range from tag X to anchor A read (1 + K) times too long (K: Vector1), plus the offset B (Vector1; None:
+    no offset, the range's bias held at 0)."""
+    keys = [x_key, a_key, k_key] if b_key is None else [x_key, a_key, k_key, b_key]
+
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, jac: list[NDArray[np.float64]] | None) -> NDArray:
+        ks = this.keys()
+        b = 0.0 if len(ks) == 3 else v.atVector(ks[3])[0]
+        e, jx, ja, jk = range_scale_residual(v.atPoint3(ks[0]), v.atPoint3(ks[1]), b, v.atVector(ks[2])[0], range_m)
+        if jac is not None:
+            jac[0] = jx.reshape(1, 3)
+            jac[1] = ja.reshape(1, 3)
+            jac[2] = np.array([[jk]])
+            if len(ks) == 4:
+                jac[3] = np.ones((1, 1))
+        return np.array([e])
+
+    return gtsam.CustomFactor(noise, keys, error)
 
 
 @dataclass(frozen=True, eq=False)
@@ -259,9 +366,10 @@ def _informs(meas: RangeMeasurements, free_offset: NDArray[np.bool_], cfg: SelfC
 
 
 def _add_walk(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, w: _Prepared, anchors: Anchors,
-              informs: NDArray[np.bool_], cfg: SelfCalConfig, key_base: int) -> list[int]:
+              informs: NDArray[np.bool_], cfg: SelfCalConfig, key_base: int, *, scale: bool = False) -> list[int]:
     """The walk's factors and start values; returns the keys of its per-link NLoS states (none without
-    ``cfg.nlos_walk``)."""
+    ``cfg.nlos_walk``). scale: every range carries the site-wide scale error K (the ranges that inform no offset
+    too: the clock that scales them is the same)."""
     fb = FactorBuilder(anchors, w.config)
     fb.add_first(graph, w.base, w.fix.p_site)
     m = w.meas
@@ -269,7 +377,8 @@ def _add_walk(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, w: _Prepa
     walk = cfg.nlos_walk
     if walk is not None:
         nlos = np.isfinite(m.p_los) & (m.p_los < cfg.los_p_min) & ~informs
-    fb.add_walk(graph, w.epochs, m, base=w.base, range_mask=~informs & ~nlos)
+    plain = ~informs & ~nlos
+    fb.add_walk(graph, w.epochs, m, base=w.base, range_mask=plain & (not scale))
     x_keys = _keys("x", len(w.epochs), w.base)
     bias_key = np.array([B(int(j)) for j in m.anchor_idx.tolist()], dtype=np.int64)
     made: list[int] = []
@@ -277,9 +386,13 @@ def _add_walk(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, w: _Prepa
         state, made = add_link_bias_walk(graph, values, walk, t_s=m.t_s[nlos], anchor_idx=m.anchor_idx[nlos],
                                          key_base=key_base)
         bias_key[nlos] = state
-    for i in np.flatnonzero(informs | nlos).tolist():
-        graph.add(range_offset_factor(fb.range_noise(float(m.sigma_m[i])), x_keys[int(w.epochs.of_meas[i])],
-                                      A(int(m.anchor_idx[i])), int(bias_key[i]), float(m.range_m[i])))
+    for i in np.flatnonzero(informs | nlos | scale).tolist():
+        noise, xk, ak, r = fb.range_noise(float(m.sigma_m[i])), x_keys[int(w.epochs.of_meas[i])], A(int(m.anchor_idx[i])), \
+            float(m.range_m[i])
+        if scale:
+            graph.add(range_scale_factor(noise, xk, ak, None if plain[i] else int(bias_key[i]), _SCALE_KEY, r))
+        else:
+            graph.add(range_offset_factor(noise, xk, ak, int(bias_key[i]), r))
     for key, p in zip(x_keys, w.init_p_site):
         values.insert(key, p)
     if fb.constant_velocity:
@@ -325,9 +438,6 @@ def gauss_newton(
     return values, it, err0, err
 
 
-_COMMON_KEY = gtsam.symbol("c", 0)
-_VECTOR_KEYS = (ord("b"), ord("c"), ord("v"), ord("n"))
-
 
 def _add_offset_priors(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, prior: SelfCalPrior,
                        free_offset: NDArray[np.bool_], cfg: SelfCalConfig) -> None:
@@ -356,10 +466,11 @@ class _Solved:
 
 
 def _build(walks: list[_Prepared], anchors: Anchors, prior: SelfCalPrior, free_offset: NDArray[np.bool_],
-           free_anchor: NDArray[np.bool_], cfg: SelfCalConfig,
+           free_anchor: NDArray[np.bool_], cfg: SelfCalConfig, *, free_scale: bool = False,
            ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, gtsam.Ordering, NDArray[np.int64]]:
-    """The joint graph with the given offsets and anchor axes (free_anchor (A, 3)) free, the others pinned at
-    their priors; its start values, an elimination ordering and the ranges informing each offset."""
+    """The joint graph with the given offsets, anchor axes (free_anchor (A, 3)) and scale free, the others held at
+    their priors (a held scale: no K at all); its start values, an elimination ordering and the ranges informing
+    each offset."""
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     n_inf = np.zeros(len(anchors), dtype=np.int64)
     sig_a = np.where(free_anchor, prior.anchor_sigma_m[:, None], _PINNED_SIGMA_M)
@@ -372,11 +483,15 @@ def _build(walks: list[_Prepared], anchors: Anchors, prior: SelfCalPrior, free_o
     for w in walks:
         informs = _informs(w.meas, free_offset, cfg)
         n_inf += np.bincount(w.meas.anchor_idx[informs], minlength=len(anchors))
-        states += _add_walk(graph, values, w, anchors, informs, cfg, len(states))
+        states += _add_walk(graph, values, w, anchors, informs, cfg, len(states), scale=free_scale)
         order += chain_order_keys(len(w.epochs), velocity=w.config.motion == "constant_velocity", base=w.base)
     order += _keys("a", len(anchors)) + [B(j) for j in np.flatnonzero(free_offset).tolist()]
     if values.exists(_COMMON_KEY):
         order.append(_COMMON_KEY)
+    if free_scale:
+        graph.add(gtsam.PriorFactorVector(_SCALE_KEY, np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, prior.scale_sigma)))
+        values.insert(_SCALE_KEY, np.zeros(1))
+        order.append(_SCALE_KEY)
     # The link states tie each link's epochs together across the walk: COLAMD places them, the chain order cannot.
     ordering = gtsam.Ordering.ColamdNonlinearFactorGraph(graph) if states else gtsam.Ordering(order)
     return graph, values, ordering, n_inf
@@ -391,10 +506,12 @@ def _marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> gtsam
 
 
 def _solve(walks: list[_Prepared], anchors: Anchors, prior: SelfCalPrior, free_offset: NDArray[np.bool_],
-           free_anchor: NDArray[np.bool_], cfg: SelfCalConfig, start: gtsam.Values | None) -> _Solved:
-    """One joint solve with the given offsets and anchor axes (free_anchor (A, 3)) free, the others pinned at
+           free_anchor: NDArray[np.bool_], cfg: SelfCalConfig, start: gtsam.Values | None, *,
+           free_scale: bool = False) -> _Solved:
+    """One joint solve with the given offsets, anchor axes (free_anchor (A, 3)) and scale free, the others held at
     their priors."""
-    graph, values, ordering, n_inf = _build(walks, anchors, prior, free_offset, free_anchor, cfg)
+    graph, values, ordering, n_inf = _build(walks, anchors, prior, free_offset, free_anchor, cfg,
+                                            free_scale=free_scale)
     if start is not None:  # warm start from the previous solve (the same keys, fewer offsets)
         for key in values.keys():
             if start.exists(key):
@@ -449,55 +566,99 @@ def _tracks(s: _Solved, walks: list[_Prepared]) -> list[TrackEstimate]:
     return out
 
 
+def _scale_error(s: _Solved) -> float:
+    """The solve's remaining scale error k (0 where the scale was held)."""
+    return float(s.values.atVector(_SCALE_KEY)[0]) if s.values.exists(_SCALE_KEY) else 0.0
+
+
 def _correlation_inflation(s: _Solved, walks: list[_Prepared], free_b: NDArray[np.bool_], cfg: SelfCalConfig
-                           ) -> NDArray[np.float64]:
-    """(A,) how much each free offset's marginal variance understates it: an offset is close to the mean of its
-    informing ranges' residuals, and where those are correlated in time (multipath, a slowly changing NLoS
-    share), their mean varies (1 + rho) / (1 - rho) times more than independent ones would (AR(1), rho the
-    lag-1 autocorrelation of the residuals in time order within each walk; 1 where there are too few)."""
+                           ) -> tuple[NDArray[np.float64], float]:
+    """(A,) how much each free offset's marginal variance understates it, and the same for all informing ranges
+    pooled (the scale's): an offset is close to the mean of its informing ranges' residuals, and where those are
+    correlated in time (multipath, a slowly changing NLoS share), their mean varies (1 + rho) / (1 - rho) times
+    more than independent ones would (AR(1), rho the lag-1 autocorrelation of the residuals in time order within
+    each walk; 1 where there are too few)."""
     n = len(free_b)
     num, den = np.zeros(n), np.zeros(n)
     p_a = np.array([s.values.atPoint3(A(j)) for j in range(n)], dtype=np.float64).reshape(-1, 3)
     b = np.array([s.values.atVector(B(j))[0] if free_b[j] else 0.0 for j in range(n)])
+    k = _scale_error(s)
     for w in walks:
-        x = np.array([s.values.atPoint3(k) for k in _keys("x", len(w.epochs), w.base)], dtype=np.float64)
+        x = np.array([s.values.atPoint3(key) for key in _keys("x", len(w.epochs), w.base)], dtype=np.float64)
         m, informs = w.meas, _informs(w.meas, free_b, cfg)
-        res = np.linalg.norm(x[w.epochs.of_meas] - p_a[m.anchor_idx], axis=1) + b[m.anchor_idx] - m.range_m
+        res = (1.0 + k) * np.linalg.norm(x[w.epochs.of_meas] - p_a[m.anchor_idx], axis=1) + b[m.anchor_idx] \
+            - m.range_m
         for j in np.flatnonzero(free_b).tolist():
             r = res[informs & (m.anchor_idx == j)]
             r = r - r.mean() if len(r) else r
             num[j] += float(np.sum(r[1:] * r[:-1]))
             den[j] += float(np.sum(r * r))
-    rho = np.clip(np.divide(num, den, out=np.zeros(n), where=den > 0), 0.0, 0.95)
+    return np.array([_ar1_inflation(a, c) for a, c in zip(num, den)]), _ar1_inflation(float(num.sum()),
+                                                                                      float(den.sum()))
+
+
+def _ar1_inflation(lag1_sum: float, square_sum: float) -> float:
+    """(1 + rho) / (1 - rho), rho = lag1_sum / square_sum clipped to [0, 0.95] (1 where there is nothing)."""
+    rho = min(max(lag1_sum / square_sum, 0.0), 0.95) if square_sum > 0 else 0.0
     return (1.0 + rho) / (1.0 - rho)
 
 
+@dataclass(frozen=True)
+class _Weak:
+    """What one solve leaves unresolved: offsets, anchors (horizontally) and anchor heights (A,), and the scale."""
+
+    offsets: NDArray[np.bool_]
+    anchors: NDArray[np.bool_]
+    heights: NDArray[np.bool_]
+    scale: bool
+
+    def any(self) -> bool:
+        return bool(np.any(self.offsets) or np.any(self.anchors) or np.any(self.heights) or self.scale)
+
+
+def _scale_sigma(s: _Solved) -> float:
+    """Posterior sigma of the scale error (inf without marginals, NaN where held)."""
+    if not s.values.exists(_SCALE_KEY):
+        return math.nan
+    if s.marginals is None:
+        return math.inf
+    return math.sqrt(float(s.marginals.marginalCovariance(_SCALE_KEY)[0, 0]))
+
+
 def _weak(s: _Solved, walks: list[_Prepared], prior: SelfCalPrior, free_b: NDArray[np.bool_],
-          free_a: NDArray[np.bool_], cfg: SelfCalConfig, *, planar: bool
-          ) -> tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.bool_]]:
-    """(A,) offsets (too uncertain, too few ranges, or not told from the prior mean, their sigma widened for the
-    residuals' correlation), anchors (horizontally) and anchor heights the walks do not resolve."""
+          free_a: NDArray[np.bool_], cfg: SelfCalConfig, *, planar: bool) -> _Weak:
+    """Offsets and the scale (too uncertain, too few ranges, or not told from the prior mean, their sigma widened
+    for the residuals' correlation), anchors (horizontally) and anchor heights the walks do not resolve."""
     sig_b, sig_a = _posterior_sigmas(s, free_b, free_a, planar=planar)
     limit_a = cfg.resolved_ratio * prior.anchor_sigma_m
     b = np.array([s.values.atVector(B(j))[0] if free_b[j] else 0.0 for j in range(len(free_b))])
-    sig_eff = sig_b * np.sqrt(_correlation_inflation(s, walks, free_b, cfg))
+    inflate_b, inflate_k = _correlation_inflation(s, walks, free_b, cfg)
+    sig_eff = sig_b * np.sqrt(inflate_b)
     weak_b = free_b & (~(sig_b < cfg.resolved_ratio * prior.offset_sigma_m) | (s.n_informing < cfg.min_informing)
                        | ~(np.abs(b) > cfg.min_significance * sig_eff))
     weak_a = free_a[:, 0] & ~(sig_a[:, 0] < limit_a)
     weak_h = free_a[:, 2] & ~weak_a & ~(sig_a[:, 1] < limit_a)
-    return weak_b, weak_a, weak_h
+    weak_k = False
+    if s.values.exists(_SCALE_KEY):
+        sig_k = _scale_sigma(s)
+        n_inf = int(s.n_informing.sum())
+        z = abs(_scale_error(s)) / (sig_k * math.sqrt(inflate_k))
+        weak_k = not (sig_k < cfg.resolved_ratio * prior.scale_sigma and n_inf >= cfg.min_informing
+                      and z > max(cfg.min_significance, math.sqrt(math.log(n_inf))))
+    return _Weak(weak_b, weak_a, weak_h, weak_k)
 
 
 def self_calibrate(
     walks: list[Walk], anchors: Anchors, prior: SelfCalPrior, *, config: SelfCalConfig = SelfCalConfig(),
 ) -> SelfCalResult:
-    """Offsets (and with ``prior.refine_anchors`` anchor positions) jointly with the tracks of ``walks``.
+    """Offsets, the site-wide range scale (and with ``prior.refine_anchors`` anchor positions) jointly with the
+    tracks of ``walks``.
 
     Solved once with everything free; what the marginals show unresolved is held at its prior and the graph is
-    solved again, warm-started: an offset, an anchor (all three axes) or only an anchor's height (a walk at one
-    height hardly sees the height of an anchor it never comes near), and again while a solve leaves another
-    offset within its (correlation-widened) sigma of the prior. The figures reported for the resolved ones come
-    from the last solve."""
+    solved again, warm-started: an offset, the scale, an anchor (all three axes) or only an anchor's height (a
+    walk at one height hardly sees the height of an anchor it never comes near), and again while a solve leaves
+    another offset within its (correlation-widened) sigma of the prior. The figures reported for the resolved
+    ones come from the last solve."""
     if not walks:
         raise InputError("no walks to calibrate from")
     if len(prior.offset_sigma_m) != len(anchors):
@@ -505,30 +666,42 @@ def self_calibrate(
     prepared = _prepare(walks, anchors)
     planar = all(w.config.height_m is not None or w.config.height_profile is not None for w in prepared)
     n = len(anchors)
-    free_b, free_a = np.ones(n, dtype=bool), np.full((n, 3), prior.refine_anchors)
-    s = _solve(prepared, anchors, prior, free_b, free_a, config, None)
-    held_b, held_a, held_h = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
-    for _ in range(n + 1):  # what one solve holds can leave another offset within its sigma of the prior: again
-        weak_b, weak_a, weak_h = _weak(s, prepared, prior, free_b, free_a, config, planar=planar)
-        if not (np.any(weak_b) or np.any(weak_a) or np.any(weak_h)):
+    free_b, free_a, free_k = np.ones(n, dtype=bool), np.full((n, 3), prior.refine_anchors), config.range_scale
+    s = _solve(prepared, anchors, prior, free_b, free_a, config, None, free_scale=free_k)
+    held = _Weak(np.zeros(n, dtype=bool), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool), False)
+    for _ in range(n + 2):  # what one solve holds can leave another offset within its sigma of the prior: again
+        weak = _weak(s, prepared, prior, free_b, free_a, config, planar=planar)
+        if not weak.any():
             break
         ids = np.array(anchors.ids)
-        log.info("self-calibration: held at their priors: offsets %s, anchors %s, heights %s",
-                 list(ids[weak_b]), list(ids[weak_a]), list(ids[weak_h]))
-        held_b, held_a, held_h = held_b | weak_b, held_a | weak_a, held_h | weak_h
-        free_b, free_a = free_b & ~weak_b, free_a & ~weak_a[:, None]
-        free_a[:, 2] &= ~weak_h
-        s2 = _solve(prepared, anchors, prior, free_b, free_a, config, s.values)
+        log.info("self-calibration: held at their priors: offsets %s, anchors %s, heights %s%s",
+                 list(ids[weak.offsets]), list(ids[weak.anchors]), list(ids[weak.heights]),
+                 ", the range scale" if weak.scale else "")
+        held = _Weak(held.offsets | weak.offsets, held.anchors | weak.anchors, held.heights | weak.heights,
+                     held.scale or weak.scale)
+        free_b, free_a, free_k = free_b & ~weak.offsets, free_a & ~weak.anchors[:, None], free_k and not weak.scale
+        free_a[:, 2] &= ~weak.heights
+        s2 = _solve(prepared, anchors, prior, free_b, free_a, config, s.values, free_scale=free_k)
         s = _Solved(s2.values, s2.marginals, s.n_informing, s.iterations + s2.iterations, s2.error)
+    return _result(s, prepared, anchors, prior, free_b, free_a, held, planar=planar)
+
+
+def _result(s: _Solved, prepared: list[_Prepared], anchors: Anchors, prior: SelfCalPrior, free_b: NDArray[np.bool_],
+            free_a: NDArray[np.bool_], held: _Weak, *, planar: bool) -> SelfCalResult:
+    """The last solve's figures, what was held at its prior reported at the prior."""
+    n = len(anchors)
     sig_b, sig_a = _posterior_sigmas(s, free_b, free_a, planar=planar)
     offset = np.array([s.values.atVector(B(j))[0] if free_b[j] else 0.0 for j in range(n)])
     p_a = np.array([s.values.atPoint3(A(j)) for j in range(n)], dtype=np.float64).reshape(-1, 3)
     names = lambda mask: tuple(anchors.ids[j] for j in np.flatnonzero(mask))  # noqa: E731
+    sig_k = _scale_sigma(s)
     return SelfCalResult(
         _tracks(s, prepared), tuple(anchors.ids), offset, np.where(free_b, sig_b, prior.offset_sigma_m),
         np.where(free_a, p_a, anchors.p_site), np.where(free_a.any(axis=1), np.fmax(sig_a[:, 0], sig_a[:, 1]),
                                                         prior.anchor_sigma_m),
-        s.n_informing, int(sum(len(w.meas) for w in prepared)), names(held_b), names(held_a),
-        s.iterations, prior.subtracted_m, anchors.p_site.copy(), names(held_h), s.error,
+        s.n_informing, int(sum(len(w.meas) for w in prepared)), names(held.offsets), names(held.anchors),
+        s.iterations, prior.subtracted_m, anchors.p_site.copy(), names(held.heights), s.error,
         layout_ambiguities(np.where(free_a, p_a, anchors.p_site), planar=planar),
+        scale_error=_scale_error(s), scale_sigma=prior.scale_sigma if math.isnan(sig_k) else sig_k,
+        unresolved_scale=held.scale, site_scale=prior.divided_by,
     )

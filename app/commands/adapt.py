@@ -45,7 +45,7 @@ from fusion.localize import RangeSource, measurements_for_tags, site_anchors
 from fusion.multilateration import initial_fix
 from fusion.pseudolabels import PseudoLabelConfig, label_walks
 from fusion.selfcal import Walk, prior_from_site
-from fusion.site_offsets import site_range_offsets
+from fusion.site_offsets import site_range_offsets, site_range_scales
 from fusion.smoother import SmootherConfig
 from models.adapt import AdaptConfig, AdaptResult, Family, Labels, adapt_cascade, calibrate_sigma
 from models.adapt_sigma import time_blocks
@@ -115,7 +115,7 @@ def pseudo_label_table(model: CascadeModel, paths: list[str], site_path: str, *,
     """The walks' ranges labelled by the self-calibrated smoother run on ``model``'s corrections."""
     site = read_site(site_path)
     anchors = site_anchors(site)
-    source = RangeSource(range_offsets_m=site_range_offsets(site))
+    source = RangeSource(range_offsets_m=site_range_offsets(site), range_scales=site_range_scales(site))
     walks, raws = [], []
     parts: list[tuple[str, NDArray[np.int64], UwbTable, NDArray[np.float64]]] = []  # group, rows, table, corrected
     for path in paths:

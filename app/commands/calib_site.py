@@ -4,8 +4,10 @@ Per-anchor constant range offsets (and, with ``--refine-anchors``, anchor positi
 from ordinary walks, no truth: every walk's track and the shared offsets solved in one graph
 (:func:`fusion.selfcal.self_calibrate`). The site written holds ``[range_offsets_m]`` (the input site's plus what
 the walks add), ``[range_offsets_sigma_m]`` and, refined, ``[anchors]``; an offset, an anchor or an anchor's height
-the walks do not resolve keeps its prior value and is named. ``--nlos-bias-walk`` gives the ranges the cascade
-calls NLoS a slowly varying bias per link (:mod:`fusion.selfcal_nlos`).
+the walks do not resolve keeps its prior value and is named. ``--range-scale`` also estimates one range scale for the
+site (``[range_scale]`` ``default``, measured / true, with ``[range_scale_sigma]``; held at the site's, and named,
+where the walks do not resolve it). ``--nlos-bias-walk`` gives the ranges the cascade calls NLoS a slowly varying
+bias per link (:mod:`fusion.selfcal_nlos`).
 """
 
 from __future__ import annotations
@@ -20,14 +22,14 @@ from app.argtools import add_field_option, add_json_option, examples
 from app.commands._common import print_json
 from calib.errors import InputError
 from calib.io.atomic import check_output_file
-from calib.io.site import Site, read_site, write_site
+from calib.io.site import SITE_WIDE_KEY, Site, read_site, write_site
 from calib.io.uwbcsv import read_measurements
 from fusion.estimator import choose_height
 from fusion.localize import RangeSource, measurements_for_tags, site_anchors
 from fusion.multilateration import initial_fix
 from fusion.selfcal import SelfCalConfig, SelfCalResult, Walk, prior_from_site, self_calibrate
 from fusion.selfcal_nlos import LinkBiasWalk
-from fusion.site_offsets import site_range_offsets
+from fusion.site_offsets import site_range_offsets, site_range_scales
 from fusion.smoother import SmootherConfig
 from fusion.types import Anchors
 
@@ -52,6 +54,9 @@ def register_site(csub: argparse._SubParsersAction) -> None:
     add_field_option(p, "--sigma-m", RangeSource, "default_sigma_m", metavar="M", help="sigma of a raw range, m")
     add_field_option(p, "--offset-spread-m", SelfCalConfig, "offset_spread_m", metavar="M",
                      help="sigma of each anchor's offset about their common offset, m")
+    p.add_argument("--range-scale", action="store_true",
+                   help="also estimate one range scale for the site (measured / true; best with the tag's height "
+                        "known, --dim 2: in 3-D it trades against the height)")
     p.add_argument("--nlos-bias-walk", type=float, metavar="Q",
                    help="with --model: a slowly varying bias per link on the ranges it calls NLoS, a random walk of "
                         "Q m/sqrt(s) (e.g. 0.05); default: those ranges enter as corrected")
@@ -66,7 +71,8 @@ def _walks(args: argparse.Namespace, site: Site, anchors: Anchors) -> list[Walk]
     from models.artifact import load_model
 
     model = load_model(args.model) if args.model else None
-    source = RangeSource(default_sigma_m=args.default_sigma_m, range_offsets_m=site_range_offsets(site))
+    source = RangeSource(default_sigma_m=args.default_sigma_m, range_offsets_m=site_range_offsets(site),
+                         range_scales=site_range_scales(site))
     near = None if args.start_near is None else np.array(args.start_near)
     walks = []
     for path in args.walks:
@@ -84,13 +90,21 @@ def _walks(args: argparse.Namespace, site: Site, anchors: Anchors) -> list[Walk]
 
 
 def calibrated_site(site: Site, result: SelfCalResult) -> Site:
-    """The input site with the estimated offsets, their sigmas and (refined) anchors."""
+    """The input site with the estimated offsets, their sigmas, (refined) anchors and, where estimated, the range
+    scale (site-wide where every anchor has the same, else per anchor); an unestimated scale: the site's."""
     ids = result.anchor_ids
     anchors = {a: np.array(p, dtype=np.float64) for a, p in zip(ids, result.p_anchors_site)}
+    scale, scale_sigma = site.range_scale, site.range_scale_sigma
+    if result.scale_error != 0.0:
+        total = result.total_scale
+        scale = ({SITE_WIDE_KEY: float(total[0])} if np.all(total == total[0])
+                 else {a: float(v) for a, v in zip(ids, total)})
+        scale_sigma = {SITE_WIDE_KEY: float(result.scale_sigma * np.max(result.divided_by))}
     return dataclasses.replace(
         site, anchors={**site.anchors, **anchors},
         range_offsets_m={a: float(v) for a, v in zip(ids, result.total_offset_m)},
         range_offsets_sigma_m={a: float(v) for a, v in zip(ids, result.offset_sigma_m)},
+        range_scale=scale, range_scale_sigma=scale_sigma,
     )
 
 
@@ -101,13 +115,16 @@ def run(args: argparse.Namespace) -> int:
     prior = prior_from_site(site, anchors, refine_anchors=args.refine_anchors)
     nlos = None if args.nlos_bias_walk is None else LinkBiasWalk(args.nlos_bias_walk, knot_s=args.nlos_knot_s)
     result = self_calibrate(_walks(args, site, anchors), anchors, prior,
-                            config=SelfCalConfig(offset_spread_m=args.offset_spread_m, nlos_walk=nlos))
+                            config=SelfCalConfig(offset_spread_m=args.offset_spread_m, nlos_walk=nlos,
+                                                 range_scale=args.range_scale))
     write_site(calibrated_site(site, result), args.out)
     summary = {**result.summary(), "out": str(args.out)}
     if result.unresolved_offsets or result.unresolved_anchors or result.unresolved_anchor_heights:
         log.warning("the walks do not resolve: offsets of %s, positions of %s, heights of %s: kept at their priors",
                     ", ".join(result.unresolved_offsets) or "none", ", ".join(result.unresolved_anchors) or "none",
                     ", ".join(result.unresolved_anchor_heights) or "none")
+    if args.range_scale and result.unresolved_scale:
+        log.warning("the walks do not resolve the range scale: kept at the site's")
     for note in result.ambiguities:
         log.warning("%s", note)
     if args.json:
@@ -115,6 +132,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         for a in result.anchor_ids:
             print(f"anchor {a}: offset {summary['offsets_m'][a]:+.3f} +- {summary['offsets_sigma_m'][a]:.3f} m, "
-                  f"moved {summary['anchors_moved_m'][a]:.3f} m ({summary['n_ranges_informing'][a]} ranges)")
+                  f"moved {summary['anchors_moved_m'][a]:.3f} m ({summary['n_ranges_informing'][a]} ranges)"
+                  + (f", range scale {summary['range_scale'][a]:.4f}" if args.range_scale else ""))
         print(f"-> {args.out}")
     return 0

@@ -32,7 +32,7 @@ from fusion.estimators import METHODS, localize
 from fusion.localize import RangeSource, TagInput, measurements_for_tags, site_anchors
 from fusion.rls import RlsConfig
 from fusion.selfcal import SelfCalPrior, prior_from_site
-from fusion.site_offsets import site_range_offsets
+from fusion.site_offsets import site_range_offsets, site_range_scales
 from fusion.smoother import SmootherConfig
 from fusion.types import HeightProfile
 from models.artifact import load_model
@@ -188,14 +188,15 @@ def _correction(args: argparse.Namespace, table: UwbTable, model: CascadeModel |
                            classes=args.noise_rule is not None, default_sigma_m=args.default_sigma_m)
 
 
-def _site_offsets(site: Site, *, baseline: bool) -> dict[str, float]:
-    """The site's [range_offsets_m], unless the constant-offset baseline (--offset-from) replaces them: both are
-    the same per-anchor offset, and subtracting both would take it out twice."""
-    offsets = site_range_offsets(site)
-    if baseline and offsets:
-        log.info("--offset-from given: the site's [range_offsets_m] are not applied")
-        return {}
-    return offsets
+def _site_calibration(site: Site, *, baseline: bool) -> tuple[dict[str, float], dict[str, float]]:
+    """The site's [range_offsets_m] and [range_scale], unless the constant-offset baseline (--offset-from) replaces
+    them: both are the same per-anchor offset, subtracting both would take it out twice, and the scale was fitted
+    together with the site's offsets."""
+    offsets, scales = site_range_offsets(site), site_range_scales(site)
+    if baseline and (offsets or scales):
+        log.info("--offset-from given: the site's [range_offsets_m] and [range_scale] are not applied")
+        return {}, {}
+    return offsets, scales
 
 
 def _say_unresolved(tag: str, summary: dict | None) -> None:
@@ -243,8 +244,9 @@ def compute_with_posterior(
     table = read_measurements(args.uwb)
     correction = _correction(args, table, model)
     offset = _fit_offset(args.offset_from) if args.offset_from else None
-    source = config_from_args(RangeSource, args, _RANGE_FIELDS, offset=offset,
-                              range_offsets_m=_site_offsets(site, baseline=offset is not None))
+    offsets, scales = _site_calibration(site, baseline=offset is not None)
+    source = config_from_args(RangeSource, args, _RANGE_FIELDS, offset=offset, range_offsets_m=offsets,
+                              range_scales=scales)
     selfcal = prior_from_site(site, anchors) if args.self_calibrate else None
     inputs = measurements_for_tags(table, anchors, source=source, correction=correction)
     if args.tag is not None:

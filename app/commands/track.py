@@ -7,7 +7,8 @@ first line arrives, each with its own estimators; one silent for 10 s is marked 
 line is recorded as it arrives, one recording per port (for several ports the port named in the file name:
 ``<stem>.<tag>.uwb.log`` for a tag's port, ``<stem>.anchor-<A>.uwb.log`` for anchor A's port, which ``oluc replay``
 reads back as anchor A's); Ctrl-C stops cleanly (what has been received is processed, files are closed) and prints
-the final stats. The site's ``[range_offsets_m]`` are subtracted from the corrected ranges.
+the final stats. The site's ``[range_offsets_m]`` are subtracted from the corrected ranges, then its
+``[range_scale]`` divided out.
 
 What it promises (issue 12):
 - One tracker per port: a port (under any of its names: a symlink and its device) another tracker holds is an

@@ -311,6 +311,7 @@ class TagPipeline:
         secondary_budget: SecondaryBudget | None = None,
         secondary_submit: Callable[[_Secondary], None] | None = None,
         range_offsets_m: Mapping[str, float] | None = None,
+        range_scales: Mapping[str, float] | None = None,
         sinks: Sequence[Sink] = (),
         bad_line_sinks: Sequence[BadLineSink] = (),
         source: Callable[[], SourceCounters] | None = None,
@@ -359,6 +360,7 @@ class TagPipeline:
         self.batched = is_batched(estimator)
         self.raw_batched = is_batched(raw_estimator)
         self._offsets_m = dict(range_offsets_m or {})
+        self._scales = dict(range_scales or {})
         self._t_last_line_s: float | None = None  # perf clock of the last good line, for staleness
 
     # -- synchronous path ------------------------------------------------------------------------------------------
@@ -424,7 +426,7 @@ class TagPipeline:
         """A corrected line before its estimate: the site's range offset subtracted, whether it is usable. Then
         :meth:`finish` with the estimate of ``estimator`` on ``corrected`` (None where not usable), which a caller
         holding many tags may compute for several at once."""
-        range_m -= self._offsets_m.get(reading.anchor, 0.0)
+        range_m = (range_m - self._offsets_m.get(reading.anchor, 0.0)) / self._scales.get(reading.anchor, 1.0)
         usable = math.isfinite(range_m) and math.isfinite(sigma_m) and sigma_m > 0.0 and math.isfinite(p_los)
         corrected = RangeMeasurement(line.t_host_s, reading.anchor, p_anchor, range_m, sigma_m, p_los)
         raw = RangeMeasurement(line.t_host_s, reading.anchor, p_anchor, reading.range_m, self._raw_sigma_m, 1.0)

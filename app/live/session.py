@@ -45,6 +45,7 @@ from calib.errors import OlucError
 from calib.io.appender import AppendStatus
 from calib.io.site import Site
 from calib.io.trajectory import TrajectoryWriter
+from fusion.site_offsets import site_range_offsets, site_range_scales
 
 if TYPE_CHECKING:  # the viewer pulls in viser, which a run without one should not load
     from app.live.viewer import LiveViewer
@@ -368,7 +369,7 @@ def build_routed_session(
     progress: ProgressFn | None = None,
 ) -> LiveSession:
     """Every port into one queue, one :class:`~app.live.router.TagRouter`, a pipeline per tag as it appears (its
-    own estimators and smoother), the site's ``[range_offsets_m]`` applied. ``raw_estimator_factory`` (default
+    own estimators and smoother), the site's ``[range_offsets_m]`` and ``[range_scale]`` applied. ``raw_estimator_factory`` (default
     ``estimator_factory``) makes the raw-range estimators. With ``secondary_budget`` the secondary
     estimators of all tags share one worker within it; without (replay) they run on the router's thread. Outputs
     as :func:`build_session`."""
@@ -377,7 +378,7 @@ def build_routed_session(
     q: queue.Queue[ReceivedLine] = queue.Queue(maxsize=queue_size)
     sources = [make_source(port, q) for port in ports]
     own = {port.label: src for port, src in zip(ports, sources) if not port.anchor}
-    offsets = {str(a): float(v) for a, v in site.range_offsets_m.items()}
+    offsets, scales = site_range_offsets(site), site_range_scales(site)
     worker: SecondaryWorker[RoutedSecondary] | None = None
     if secondary_budget is not None:
         worker = SecondaryWorker("tags", lambda r: r.pipeline.secondary(r.item), budget=secondary_budget)
@@ -396,7 +397,7 @@ def build_routed_session(
             tag, queue.Queue(), site=site, corrector=corrector, estimator=estimator_factory(tag),
             raw_estimator=(raw_estimator_factory or estimator_factory)(tag),
             smoother=None if smoother_factory is None else smoother_factory(tag),
-            secondary_submit=submit, range_offsets_m=offsets, sinks=all_sinks,
+            secondary_submit=submit, range_offsets_m=offsets, range_scales=scales, sinks=all_sinks,
             source=lambda: SourceCounters(lines=router.lines_of(tag), connects=1, connected=True),
             raw_sigma_m=raw_sigma_m, stale_after_s=stale_after_s)
         return pipeline

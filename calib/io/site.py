@@ -1,5 +1,5 @@
 """Site files (``site.toml``, BRIEF sec. 2): anchors, lever arms, tags, surveyed points, evaluation window, and
-(BRIEF sec. 6) each anchor's position sigma and constant range offset with its sigma.
+(BRIEF sec. 6) each anchor's position sigma, constant range offset and range scale, each with its sigma.
 
 The reader checks every value (a ConfigError names the file, line and key); the writer writes only what the
 reader reads back to the same site.
@@ -43,6 +43,10 @@ class Site:
     anchors_sigma_m: Mapping[str, float] = field(default_factory=dict)
     range_offsets_m: Mapping[str, float] = field(default_factory=dict)
     range_offsets_sigma_m: Mapping[str, float] = field(default_factory=dict)
+    # Range scale, measured / true (a clock or propagation-speed error): corrected = (raw - offset) / scale. Keys are
+    # anchor ids or ``default`` (every anchor without its own entry); the scale is 1 where neither is given.
+    range_scale: Mapping[str, float] = field(default_factory=dict)
+    range_scale_sigma: Mapping[str, float] = field(default_factory=dict)
 
     def anchor_ids(self) -> list[str]:
         return list(self.anchors)
@@ -60,6 +64,15 @@ class Site:
         """The anchor's constant range offset (``[range_offsets_m]``, default 0)."""
         return self.range_offsets_m.get(anchor, 0.0)
 
+    def range_scale_of(self, anchor: str) -> float:
+        """The anchor's range scale (``[range_scale]``: its own entry, else ``default``, else 1)."""
+        return self.range_scale.get(anchor, self.range_scale.get(SITE_WIDE_KEY, 1.0))
+
+    def range_scale_sigma_of(self, anchor: str) -> float | None:
+        """The 1-sigma of the anchor's range scale (``[range_scale_sigma]``: its own, else ``default``; None: not
+        given)."""
+        return self.range_scale_sigma.get(anchor, self.range_scale_sigma.get(SITE_WIDE_KEY))
+
     def tag_height_m(self, tag: str = "") -> float | None:
         if tag in self.tags:
             return self.tags[tag].height_m
@@ -73,7 +86,10 @@ class Site:
 POSITION_LIMIT_M = 1e6
 RANGE_OFFSET_LIMIT_M = 1000.0  # a DW1000 reports ranges up to about 1 km; a larger offset cannot be one
 DEFAULT_ANCHOR_SIGMA_M = 0.02  # BRIEF sec. 6: anchors measured with a tape
-_PER_ANCHOR_TABLES = ("anchors_sigma_m", "range_offsets_m", "range_offsets_sigma_m")
+RANGE_SCALE_LIMIT = 2.0  # measured / true: a ranging radio twice off in scale is a misconfiguration, not a scale
+SITE_WIDE_KEY = "default"  # in [range_scale] and [range_scale_sigma]: every anchor without an entry of its own
+_PER_ANCHOR_TABLES = ("anchors_sigma_m", "range_offsets_m", "range_offsets_sigma_m", "range_scale",
+                      "range_scale_sigma")
 
 
 def read_site(path: str | Path) -> Site:
@@ -93,7 +109,7 @@ def site_from_toml(doc: TomlDoc) -> Site:
     window = _eval_window(doc, data.pop("eval", {}))
     obstacles = tf.table(doc, "obstacles", data.pop("obstacles", {}))
     per_anchor = {
-        name: _per_anchor(doc, name, data.pop(name, {}), anchors, positive=name.endswith("sigma_m"))
+        name: _per_anchor(doc, name, data.pop(name, {}), anchors, positive=name != "range_offsets_m")
         for name in _PER_ANCHOR_TABLES
     }
     return Site(anchors, frame, levers, tags, points, window, obstacles, data, **per_anchor)
@@ -133,9 +149,14 @@ def _per_anchor(doc: TomlDoc, name: str, value: Any, anchors: Mapping[str, Any],
                 positive: bool) -> dict[str, float]:
     """A table of one number per anchor (BRIEF sec. 6); every anchor it names must be in ``[anchors]``."""
     out: dict[str, float] = {}
-    limit = POSITION_LIMIT_M if name == "anchors_sigma_m" else RANGE_OFFSET_LIMIT_M
+    limit = {"anchors_sigma_m": POSITION_LIMIT_M, "range_scale": RANGE_SCALE_LIMIT,
+             "range_scale_sigma": RANGE_SCALE_LIMIT}.get(name, RANGE_OFFSET_LIMIT_M)
+    site_wide = name.startswith("range_scale")
     for k, v in tf.table(doc, name, value).items():
-        if k not in anchors:
+        if site_wide and k == SITE_WIDE_KEY:
+            if k in anchors:
+                raise doc.error(f"{name}.{k}", f"'{k}' names the site-wide value here: rename anchor '{k}'")
+        elif k not in anchors:
             raise doc.error(f"{name}.{k}", f"anchor '{k}' is not in [anchors]")
         out[str(k)] = tf.number(doc, f"{name}.{k}", v, limit=limit, positive=positive)
     return out

@@ -1,5 +1,5 @@
 """The batch GTSAM smoother (:func:`fusion.smoother.smooth_batch`), with a self-calibration prior on the ranges
-less the anchor offsets (and at the anchor positions) that the joint estimate (:mod:`fusion.selfcal`) finds, as
+less the anchor offsets and over the range scale (and at the anchor positions) that the joint estimate (:mod:`fusion.selfcal`) finds, as
 a registry estimator. Batch only.
 
 Why the track comes from the plain smoother and not from the joint graph: the two solve the same walk with
@@ -32,9 +32,10 @@ class GtsamBatchEstimator:
         if options.self_calibration is not None:
             selfcal = SelfCalConfig()
             sc = self_calibrate([Walk(meas, config, fix)], anchors, options.self_calibration, config=selfcal)
-            # The ranges that informed the offsets carry them; the others entered the joint graph without.
+            # The ranges that informed the offsets carry them; the others entered the joint graph without. Every
+            # range carries the scale.
             los = ~np.isfinite(meas.p_los) | (meas.p_los >= selfcal.los_p_min)
-            meas = dataclasses.replace(meas, range_m=meas.range_m - np.where(los, sc.offset_m[meas.anchor_idx], 0.0),
+            meas = dataclasses.replace(meas, range_m=sc.corrected_range_m(meas.anchor_idx, meas.range_m, los),
                                        classes=None)
             anchors = Anchors(anchors.ids, sc.p_anchors_site)
             sm = smooth_batch(meas, anchors, config=config, fix=fix)
