@@ -119,3 +119,32 @@ def test_refined_anchors_report_the_heights_they_hold_and_a_bad_walk_setting_is_
                  "--nlos-bias-walk", "-1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "q_m_per_sqrt_s" in err[0]
+
+
+def test_calib_site_range_scale_writes_a_site_wide_scale_that_localize_applies(tmp_path: Path) -> None:
+    """A walk of known height whose ranges read 4 % long: ``--range-scale`` writes ``[range_scale] default`` and
+    its sigma; ``localize`` on that site divides it out (the track as good as on the true ranges less the
+    offsets); without the flag no scale is written."""
+    w = synthetic_walk(shape="lemniscate", duration_s=40.0, anchors=Anchors(IDS, P_ANCHORS), noise_sigma_m=0.01,
+                       seed=3, stagger_s=0.0)  # one round at one instant: see tests/fusion/test_fusion_selfcal_scale.py
+    m = w.meas
+    uwb = tmp_path / "walk.uwb.csv"
+    write_uwb_csv(UwbTable.from_arrays(t=m.t_s, anchor=np.array(IDS)[m.anchor_idx],
+                                       range_m=1.04 * m.range_m + OFFSETS_M[m.anchor_idx]), uwb)
+    site = tmp_path / "site.toml"
+    write_site(Site({a: p for a, p in zip(IDS, P_ANCHORS)}, tags={}, extra={}), site)
+    site.write_text(site.read_text() + '\n[tags.T]\nheight_m = 1.2\n')
+    out, plain = tmp_path / "site2.toml", tmp_path / "site3.toml"
+    res = json.loads(run_captured(["calib", "site", str(uwb), "--site", str(site), "--out", str(out), "--json",
+                                   "--sigma-m", "0.02", "--range-scale"]))
+    assert res["unresolved_range_scale"] is False
+    s2 = read_site(out)
+    assert set(s2.range_scale) == {"default"} and s2.range_scale["default"] == pytest.approx(1.04, abs=0.01)
+    assert 0 < s2.range_scale_sigma["default"] < 0.01
+    np.testing.assert_allclose([s2.range_offsets_m[a] for a in IDS], OFFSETS_M, atol=0.05)
+    run_captured(["calib", "site", str(uwb), "--site", str(site), "--out", str(plain), "--sigma-m", "0.02"])
+    assert read_site(plain).range_scale == {}
+    traj, traj_plain = tmp_path / "cal.csv", tmp_path / "plain.csv"
+    for s, t in ((out, traj), (plain, traj_plain)):
+        run_captured(["localize", str(uwb), "--site", str(s), "--method", "gtsam", "--out", str(t)])
+    assert _rmse_2d(traj, w) < 0.03 < _rmse_2d(traj_plain, w)

@@ -146,6 +146,36 @@ def test_sec6_tables_are_checked(tmp_path, table, anchor, value, reason):
     assert exc.value.key == f"{table}.{anchor}" and exc.value.line is not None
 
 
+def test_range_scale_is_per_anchor_or_site_wide_and_round_trips(tmp_path):
+    s = read_site(_write(tmp_path, SITE + "[range_scale]\ndefault = 1.063\nA2 = 0.99\n"
+                                          "[range_scale_sigma]\ndefault = 0.002\n"))
+    assert s.range_scale_of("A1") == 1.063 and s.range_scale_of("A2") == 0.99
+    assert s.range_scale_sigma_of("A1") == 0.002
+    assert read_site(_write(tmp_path, SITE)).range_scale_of("A1") == 1.0  # no table: 1
+    write_site(s, tmp_path / "back.toml")
+    back = read_site(tmp_path / "back.toml")
+    assert (back.range_scale, back.range_scale_sigma) == (s.range_scale, s.range_scale_sigma)
+
+
+@pytest.mark.parametrize(("table", "key", "value", "reason"), [
+    ("range_scale", "A1", "0", "must be positive"),
+    ("range_scale", "default", "-1.0", "must be positive"),
+    ("range_scale", "A1", "3.0", "out of range"),
+    ("range_scale", "A9", "1.0", r"not in \[anchors\]"),
+    ("range_scale_sigma", "default", "0", "must be positive"),
+])
+def test_range_scale_tables_are_checked(tmp_path, table, key, value, reason):
+    with pytest.raises(ConfigError, match=reason) as exc:
+        read_site(_write(tmp_path, SITE + f"[{table}]\n{key} = {value}\n"))
+    assert exc.value.key == f"{table}.{key}" and exc.value.line is not None
+
+
+def test_an_anchor_called_default_cannot_take_a_scale_of_its_own(tmp_path):
+    text = 'frame = "ENU"\n[anchors]\ndefault = [0.0, 0.0, 1.0]\n[range_scale]\ndefault = 1.01\n'
+    with pytest.raises(ConfigError, match="site-wide"):
+        read_site(_write(tmp_path, text))
+
+
 def test_a_sec6_key_that_is_not_a_table_is_an_error(tmp_path):
     with pytest.raises(ConfigError, match="must be a table") as exc:
         read_site(_write(tmp_path, "range_offsets_sigma_m = 0.1\n" + SITE))

@@ -2,7 +2,8 @@
 truth, gives range RMSE <= 1.25 x the truth-fitted per-anchor offset and <= 0.6 x raw. Sequence 3 misses it, held
 as a strict xfail so that a fix shows: its ranges read 6 % long per metre, a scale no per-anchor offset follows,
 which the graph buys with the tag's height (the tag flies in the anchors' plane) and pays with the offsets; the
-diagnosis is tested strictly below."""
+diagnosis is tested strictly below. ``calib site --range-scale`` estimates that scale, but in 3-D it trades against
+the tag's height as the offsets do (tested below too); with the heights known it meets the target."""
 
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ from bench_support import load_bench
 @pytest.mark.slow
 @pytest.mark.parametrize("sequence", [1, 4, pytest.param(3, marks=pytest.mark.xfail(strict=True, reason=(
     "the ranges carry a 6 % scale that the tag's height absorbs: self-calibrated RMSE 0.58 m against 0.12 m "
-    "truth-fitted")))])
+    "truth-fitted; a scale estimated in 3-D trades against the height too (k 0.26 for 0.06)")))])
 def test_self_calibrated_offsets_meet_the_rcv_target(sequence: int, rcv_dir: Path, tmp_path, capsys) -> None:
     mod = load_bench("accuracy_selfcal")
     assert mod.main(["--data", str(rcv_dir.parent), "--sequences", str(sequence), "--work", str(tmp_path),
@@ -31,22 +32,41 @@ def test_self_calibrated_offsets_meet_the_rcv_target(sequence: int, rcv_dir: Pat
 @pytest.mark.slow
 def test_sequence3_misses_for_a_range_scale_not_for_lack_of_information(rcv_dir: Path, tmp_path, capsys) -> None:
     """Sequence 3: at the truth the graph holds the offsets to 2 cm; its ranges' error grows 5-8 cm per metre on
-    every anchor; with that scale divided out the same command meets the target (1.14 x); its own minimum has a
-    lower graph error than the one reached from the truth, below the anchors. Sequence 2: the observability check
-    names its line."""
+    every anchor; with that scale divided out the same command meets the target (1.14 x), and so does the solve
+    that estimates the scale with the offsets once the tag's heights are known (0.87 x, the scale within 0.03 of
+    the truth's); its own minimum has a lower graph error than the one reached from the truth, below the anchors.
+    Sequence 2: the observability check names its line."""
     mod = load_bench("accuracy_selfcal")
     assert mod.main(["--data", str(rcv_dir.parent), "--sequences", "2", "3", "--work", str(tmp_path),
                      "--diagnose-start", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)["rcv"]
     s3 = res["sequence3"]
     assert max(s3["offsets_bound_sigma_m"].values()) < 0.025
-    assert all(0.05 < v < 0.08 for v in s3["range_scale"]["slope_per_anchor_m_per_m"].values())
+    assert all(0.05 < v < 0.08 for v in s3["range_scale_fit"]["slope_per_anchor_m_per_m"].values())
     assert s3["scale_removed"]["ratio_to_truth_offset"] <= 1.25 < s3["ratio_to_truth_offset"]
+    known = s3["scale_with_heights_known"]
+    assert known["ratio_to_truth_offset"] <= 1.25 and not known["unresolved"]
+    assert abs(known["scale_error"] - s3["range_scale_fit"]["slope_m_per_m"]) < 0.03
     d = s3["start_diagnosis"]
     assert d["rls_start"]["graph_error"] < d["truth_start"]["graph_error"]
     assert d["rls_start"]["mean_z_m"] < 0.0 < d["truth_mean_z_m"]
     assert d["truth_start"]["range_rmse_m"] > 1.25 * s3["truth_offset_m"]
     assert any("rotation about their line" in note for note in res["sequence2"]["ambiguities"])
+
+
+@pytest.mark.data
+@pytest.mark.slow
+def test_a_scale_estimated_in_3d_trades_against_the_height(rcv_dir: Path, tmp_path, capsys) -> None:
+    """Why ``--range-scale`` is not the default: in 3-D, with the tag among nearly coplanar anchors, the joint
+    solve resolves a scale far from the ranges' own (sequence 1: about 0.19 where the truth gives -0.006; sequence
+    3: 0.26 for 0.063) and the range RMSE gets worse on sequence 1 than without it (1.02 x)."""
+    mod = load_bench("accuracy_selfcal")
+    assert mod.main(["--data", str(rcv_dir.parent), "--sequences", "1", "3", "--work", str(tmp_path),
+                     "--range-scale", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)["rcv"]
+    for seq in ("sequence1", "sequence3"):
+        assert res[seq]["unresolved_range_scale"] is False and min(res[seq]["range_scale"].values()) > 1.15, seq
+    assert res["sequence1"]["ratio_to_truth_offset"] > 1.25 and res["sequence3"]["ratio_to_truth_offset"] > 1.25
 
 
 @pytest.fixture(scope="module")
