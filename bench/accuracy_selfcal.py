@@ -1,7 +1,7 @@
 """Self-calibration without truth (issue 15): per-anchor range offsets from a walk's own ranges, scored against truth.
 
     python bench/accuracy_selfcal.py [--data DIR] [--work DIR] [--sequences 1 2 3 4 5] [--hanyang] [--diagnose-start]
-        [--json]
+        [--range-scale] [--json]
 
 RCV (per sequence N; the truth is used only to score):
 1. ``oluc import rcv`` and ``oluc calib labels`` as bench/accuracy_rcv.py does (``prepare``): the labels give the
@@ -9,7 +9,7 @@ RCV (per sequence N; the truth is used only to score):
    trimmed), the reference the target is set against.
 2. ``oluc calib site R --site R/site.toml --out W/selfcal/sequenceN.site.toml --start-near 0 0 0 --dim 3 --json``:
    the offsets from the sequence's own ``uwb.csv`` (every flight takes off at the mocap origin; ``--start-near``
-   only chooses between mirror fixes).
+   only chooses between mirror fixes); ``--range-scale`` adds it to that command.
 3. Range RMSE over the labelled ranges without gross faults (|raw bias| <= 1 m): raw, truth-fitted offset, self-
    calibrated offset. Target (sequences 1, 3, 4): self-calibrated <= 1.25 x truth-fitted and <= 0.6 x raw.
    Sequences 2 and 5 have collinear anchors: reported, no target.
@@ -39,16 +39,29 @@ Why sequence 3 misses (``--diagnose-start``; the truth is used only by these dia
   truth-fitted 0.102 m (1.14 x, the target's 1.25 met). A per-anchor offset cannot represent this sequence's
   ranges, and a walk whose tag stays in the anchors' plane cannot tell a scale from its height; what would is a
   flight that leaves that plane, or anchors spread in height.
-Hanyang 2-D RMSE, m, without / with (``run_hanyang``, the cascade trained on the static sets on this branch,
-load 9-10): los_A_case1 0.62984 / 0.62823, los_A_case2 0.48808 / 0.48838, los_B_case3 0.31434 / 0.31454,
-nlos_A_case1 0.65862 / 0.65943, nlos_A_case2 0.77393 / 0.77203, nlos_B_case3 0.36324 / 0.36240: three walks lose
-0.2-0.8 mm (the same three, within 0.05 mm, before an offset within its sigma of 0 was held and before the track
-came from the plain smoother). Why: the offsets come out +0.01 to +0.085 m with posterior sigmas of 4-8 mm, while
-the ranges the cascade calls LoS (p >= 0.9) read, per anchor, 0.16 m short to 0.27 m long against the truth on
-average (medians -0.09 to +0.02 m), and the cascade's ranges as a whole read 0.06-0.21 m short: the NLoS
-corrections pull the track toward the anchors and the LoS ranges, few (50-220 per anchor), then look long. A
-cascade trained elsewhere gave 2 of 6 walks worse by under 0.3 mm. The sigmas are what a gate cannot see past: the
-error is the track's bias, not the offsets' noise.
+- The scale estimated (``--range-scale``, one site-wide scale in the graph) does not mend it in 3-D: it trades
+  against the height as the offsets do. Sequence 1: scale 1.190 (sigma 0.009; the truth gives 0.994), 1.73 x, worse
+  than without; sequence 3: 1.260 (sigma 0.040; truth 1.063), 2.12 x; sequence 4 (a hover): not resolved, 1.12 x.
+  From the truth as start the same (1.25 / 1.26), and each quarter of sequences 1 and 3 alike (0.15-0.19), so
+  neither the start nor a split test tells. With the tag's heights taken from the truth
+  (``scale_with_heights_known``, a diagnostic) the scale is 0.084 on sequence 3 (truth 0.063) and the range RMSE
+  0.103 m (0.87 x, met), -0.012 on sequence 1 (1.08 x), but 0.33 on the hovering sequence 4 (2.87 x: its ranges
+  span 1.4-1.8 m, and fitted with the truth a scale there comes out 1.24 too). Hence ``--range-scale`` is opt-in,
+  for walks of known height whose ranges span distances.
+Hanyang 2-D RMSE, m, without / with (``run_hanyang``, the cascade trained on the static sets): with the offsets
+solved from the LoS-called ranges alone (fusion/estimators/gtsam_batch.py) every walk resolves none and keeps its
+track: los_A_case1 0.62984, los_A_case2 0.48808, los_B_case3 0.31434, nlos_A_case1 0.65862, nlos_A_case2 0.77393,
+nlos_B_case3 0.36324, with = without (target met). Before, with the NLoS ranges in the offsets' graph: 0.62823,
+0.48838, 0.31454, 0.65943, 0.77203, 0.36240: three walks lost 0.2-0.8 mm (the same three, within 0.05 mm, before an
+offset within its sigma of 0 was held and before the track came from the plain smoother). Why: the offsets came out
++0.01 to +0.085 m with posterior sigmas of 4-8 mm, while the ranges
+the cascade calls LoS (p >= 0.9) read, per anchor, 0.16 m short to 0.27 m long against the truth on average
+(medians -0.09 to +0.02 m), and the cascade's ranges as a whole read 0.06-0.21 m short: the NLoS corrections pull
+the track toward the anchors and the LoS ranges, few (50-220 per anchor), then look long. A cascade trained
+elsewhere gave 2 of 6 walks worse by under 0.3 mm. The sigmas are what a gate cannot see past: the error is the
+track's bias, not the offsets' noise (widened for the residuals' correlation, anchors 9 and 12 stood 3 to 8 sigmas
+from 0 on every walk, past a BIC's sqrt(ln N) of 2.0-2.3). From the LoS ranges alone, started from the plain
+smoother's track, the offsets' sigmas are 0.09-0.24 m and every estimate lies within 0.9 widened sigmas of 0.
 """
 
 from __future__ import annotations

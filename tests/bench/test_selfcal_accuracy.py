@@ -77,9 +77,9 @@ def hanyang(hanyang_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> dict
 @pytest.mark.data
 @pytest.mark.slow
 def test_self_calibration_moves_the_hanyang_walks_by_under_a_millimetre(hanyang: dict) -> None:
-    """With ``--self-calibrate`` the 2-D RMSE moves by under 1 mm on every walk (0.2-0.8 mm worse on three, up to
-    1.9 mm better on the others), and a walk that resolves no offset would get the very same track (the track is
-    the plain smoother's on the LoS ranges less the offsets found: tests/fusion/test_fusion_selfcal.py)."""
+    """With ``--self-calibrate`` the 2-D RMSE moves by under 1 mm on every walk, and a walk that resolves no
+    offset gets the very same track (the track is the plain smoother's on the LoS ranges less the offsets found:
+    tests/fusion/test_fusion_selfcal.py)."""
     assert len(hanyang) == 6
     for name, fig in hanyang.items():
         assert fig["with_rmse_2d_m"] - fig["without_rmse_2d_m"] < 1e-3, (name, fig)
@@ -89,8 +89,9 @@ def test_self_calibration_moves_the_hanyang_walks_by_under_a_millimetre(hanyang:
 
 @pytest.mark.data
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="los_A_case2, los_B_case3, nlos_A_case1 lose 0.2-0.8 mm: the offsets come "
-                   "out +0.01 to +0.085 m with sigmas of 4-8 mm while the LoS-called ranges read -0.09 to +0.02 m "
-                   "(median per anchor) against the truth: the NLoS corrections, 0.06-0.21 m short, pull the track")
 def test_self_calibration_does_not_cost_any_hanyang_walk(hanyang: dict) -> None:
-    assert all(fig["with_le_without"] for fig in hanyang.values())
+    """Issue 15's target: with <= without on every walk. The offsets come from the LoS-called ranges alone
+    (fusion/estimators/gtsam_batch.py); in one graph with the NLoS ones, whose corrections read 0.06-0.21 m short,
+    the track was pulled and three walks lost 0.2-0.8 mm. From the LoS ranges alone no walk resolves an offset
+    (sigmas 0.09-0.24 m, every estimate within 0.9 widened sigmas of 0), so each keeps its uncalibrated track."""
+    assert all(fig["with_le_without"] for fig in hanyang.values()), hanyang

@@ -4,6 +4,7 @@ ptys with its recordings replayed."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import queue
@@ -161,6 +162,16 @@ def test_the_site_range_offsets_are_subtracted_from_the_corrected_range():
                                   _line(b"R,2,A2,4.00,-80.00,-82.00", 1.1, "T1")])
     assert [u.range_m for u in updates] == [3.0, pytest.approx(3.75)]
     assert [u.reading.range_m for u in updates] == [3.0, 4.0]  # the raw reading is kept as received
+
+
+def test_the_site_range_scale_is_divided_out_after_its_offset_live():
+    updates: list[TagUpdate] = []
+    site = dataclasses.replace(_site({"A2": 0.25}), range_scale={"default": 1.25, "A1": 1.5})
+    session, _ = _session(site, [PortSpec("T1")], updates.append)
+    session.router.process_batch([_line(b"R,1,A1,3.00,-80.00,-82.00", 1.0, "T1"),
+                                  _line(b"R,2,A2,4.00,-80.00,-82.00", 1.1, "T1")])
+    assert [u.range_m for u in updates] == [pytest.approx(2.0), pytest.approx(3.0)]
+    assert [u.reading.range_m for u in updates] == [3.0, 4.0]
 
 
 def test_a_silent_tag_is_marked_stale_and_kept():
