@@ -114,7 +114,12 @@ def run(args: argparse.Namespace) -> int:
     anchors = site_anchors(site)
     prior = prior_from_site(site, anchors, refine_anchors=args.refine_anchors)
     nlos = None if args.nlos_bias_walk is None else LinkBiasWalk(args.nlos_bias_walk, knot_s=args.nlos_knot_s)
-    result = self_calibrate(_walks(args, site, anchors), anchors, prior,
+    walks = _walks(args, site, anchors)
+    if args.range_scale and any(w.config.height_m is None for w in walks):
+        log.warning("--range-scale with the tag's height free (3-D): the scale trades against the height and may "
+                    "come out far off while it looks resolved (bench/accuracy_selfcal.py); prefer --dim 2 with the "
+                    "height known")
+    result = self_calibrate(walks, anchors, prior,
                             config=SelfCalConfig(offset_spread_m=args.offset_spread_m, nlos_walk=nlos,
                                                  range_scale=args.range_scale))
     write_site(calibrated_site(site, result), args.out)
