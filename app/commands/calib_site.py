@@ -56,7 +56,7 @@ def register_site(csub: argparse._SubParsersAction) -> None:
                      help="sigma of each anchor's offset about their common offset, m")
     p.add_argument("--range-scale", action="store_true",
                    help="also estimate one range scale for the site (measured / true; best with the tag's height "
-                        "known, --dim 2: in 3-D it trades against the height)")
+                        "known, --dim 2: in 3-D it trades against the height; not with --refine-anchors)")
     p.add_argument("--nlos-bias-walk", type=float, metavar="Q",
                    help="with --model: a slowly varying bias per link on the ranges it calls NLoS, a random walk of "
                         "Q m/sqrt(s) (e.g. 0.05); default: those ranges enter as corrected")
@@ -109,6 +109,11 @@ def calibrated_site(site: Site, result: SelfCalResult) -> Site:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.range_scale and args.refine_anchors:
+        # Scaling every range is scaling the layout and the tracks with it: only the anchors' priors tell them
+        # apart (hall-8, priors 0.5 m: scale 0.967 against the LoS ranges' 1.004, the layout 0.61 m off, not 0.21).
+        raise InputError("--range-scale and --refine-anchors together: a range scale is the layout's size to the "
+                         "ranges; calibrate the scale with the anchors held, then refine them")
     check_output_file(args.out)
     site = read_site(args.site)
     anchors = site_anchors(site)

@@ -148,3 +148,11 @@ def test_calib_site_range_scale_writes_a_site_wide_scale_that_localize_applies(t
     for s, t in ((out, traj), (plain, traj_plain)):
         run_captured(["localize", str(uwb), "--site", str(s), "--method", "gtsam", "--out", str(t)])
     assert _rmse_2d(traj, w) < 0.03 < _rmse_2d(traj_plain, w)
+
+
+def test_range_scale_and_anchor_refinement_are_refused_together(tmp_path: Path, capsys) -> None:
+    uwb, site, _ = _walk(tmp_path)
+    out = tmp_path / "site2.toml"
+    assert main(["calib", "site", str(uwb), "--site", str(site), "--out", str(out), "--range-scale",
+                 "--refine-anchors"]) == 2
+    assert "layout's size" in capsys.readouterr().err and not out.exists()
