@@ -152,9 +152,10 @@ class SelfCalConfig:
     ``min_informing`` ranges) and a stricter one for being told from its prior mean: by sqrt(ln N) widened sigmas
     (N the informing ranges; at least ``min_significance``), the BIC's price of one more parameter (z^2 > ln N);
     False (the default): held at the site's. Why stricter than an offset: the scale trades against the offsets'
-    common part (a range's length times k against b), so a scale fitted to noise moves every offset: on a
-    synthetic 40 s walk without any scale error (tests/fusion/test_fusion_selfcal.py) a 1.8-sigma scale of 1.8 %
-    moved the four offsets 0.13 m. Why off by default: with the tag's height free (3-D) the scale trades against
+    common part (a range's length times k against b), so whatever small error it soaks up moves every offset: on
+    the synthetic 40 s walk of tests/fusion/test_fusion_selfcal.py, without any scale error, the 2-6 mm by which
+    one position per round misplaces the later anchors' answers came out as a scale of 1.8 % (1.8 sigmas) and
+    moved the four offsets 0.13 m (tests/fusion/test_fusion_selfcal_scale.py). Why off by default: with the tag's height free (3-D) the scale trades against
     it, and no test of the solve's own tells (RCV, bench/accuracy_selfcal.py: 3-D solves give k = 0.25 on
     sequence 1 and 0.26 on sequence 3, against 0.00 and 0.06 the truth gives, marginal sigmas 0.01-0.04, each
     quarter of either flight alike; with the heights known, -0.013 and 0.084)."""
