@@ -1,7 +1,7 @@
 """Self-calibration without truth (issue 15): per-anchor range offsets from a walk's own ranges, scored against truth.
 
     python bench/accuracy_selfcal.py [--data DIR] [--work DIR] [--sequences 1 2 3 4 5] [--hanyang] [--diagnose-start]
-        [--json]
+        [--range-scale] [--json]
 
 RCV (per sequence N; the truth is used only to score):
 1. ``oluc import rcv`` and ``oluc calib labels`` as bench/accuracy_rcv.py does (``prepare``): the labels give the
@@ -9,7 +9,7 @@ RCV (per sequence N; the truth is used only to score):
    trimmed), the reference the target is set against.
 2. ``oluc calib site R --site R/site.toml --out W/selfcal/sequenceN.site.toml --start-near 0 0 0 --dim 3 --json``:
    the offsets from the sequence's own ``uwb.csv`` (every flight takes off at the mocap origin; ``--start-near``
-   only chooses between mirror fixes).
+   only chooses between mirror fixes); ``--range-scale`` adds it to that command.
 3. Range RMSE over the labelled ranges without gross faults (|raw bias| <= 1 m): raw, truth-fitted offset, self-
    calibrated offset. Target (sequences 1, 3, 4): self-calibrated <= 1.25 x truth-fitted and <= 0.6 x raw.
    Sequences 2 and 5 have collinear anchors: reported, no target.
@@ -39,16 +39,29 @@ Why sequence 3 misses (``--diagnose-start``; the truth is used only by these dia
   truth-fitted 0.102 m (1.14 x, the target's 1.25 met). A per-anchor offset cannot represent this sequence's
   ranges, and a walk whose tag stays in the anchors' plane cannot tell a scale from its height; what would is a
   flight that leaves that plane, or anchors spread in height.
-Hanyang 2-D RMSE, m, without / with (``run_hanyang``, the cascade trained on the static sets on this branch,
-load 9-10): los_A_case1 0.62984 / 0.62823, los_A_case2 0.48808 / 0.48838, los_B_case3 0.31434 / 0.31454,
-nlos_A_case1 0.65862 / 0.65943, nlos_A_case2 0.77393 / 0.77203, nlos_B_case3 0.36324 / 0.36240: three walks lose
-0.2-0.8 mm (the same three, within 0.05 mm, before an offset within its sigma of 0 was held and before the track
-came from the plain smoother). Why: the offsets come out +0.01 to +0.085 m with posterior sigmas of 4-8 mm, while
-the ranges the cascade calls LoS (p >= 0.9) read, per anchor, 0.16 m short to 0.27 m long against the truth on
-average (medians -0.09 to +0.02 m), and the cascade's ranges as a whole read 0.06-0.21 m short: the NLoS
-corrections pull the track toward the anchors and the LoS ranges, few (50-220 per anchor), then look long. A
-cascade trained elsewhere gave 2 of 6 walks worse by under 0.3 mm. The sigmas are what a gate cannot see past: the
-error is the track's bias, not the offsets' noise.
+- The scale estimated (``--range-scale``, one site-wide scale in the graph) does not mend it in 3-D: it trades
+  against the height as the offsets do. Sequence 1: scale 1.190 (sigma 0.009; the truth gives 0.994), 1.73 x, worse
+  than without; sequence 3: 1.260 (sigma 0.040; truth 1.063), 2.12 x; sequence 4 (a hover): not resolved, 1.12 x.
+  From the truth as start the same (1.25 / 1.26), and each quarter of sequences 1 and 3 alike (0.15-0.19), so
+  neither the start nor a split test tells. With the tag's heights taken from the truth
+  (``scale_with_heights_known``, a diagnostic) the scale is 0.084 on sequence 3 (truth 0.063) and the range RMSE
+  0.103 m (0.87 x, met), -0.012 on sequence 1 (1.08 x), but 0.33 on the hovering sequence 4 (2.87 x: its ranges
+  span 1.4-1.8 m, and fitted with the truth a scale there comes out 1.24 too). Hence ``--range-scale`` is opt-in,
+  for walks of known height whose ranges span distances.
+Hanyang 2-D RMSE, m, without / with (``run_hanyang``, the cascade trained on the static sets): with the offsets
+solved from the LoS-called ranges alone (fusion/estimators/gtsam_batch.py) every walk resolves none and keeps its
+track: los_A_case1 0.62984, los_A_case2 0.48808, los_B_case3 0.31434, nlos_A_case1 0.65862, nlos_A_case2 0.77393,
+nlos_B_case3 0.36324, with = without (target met). Before, with the NLoS ranges in the offsets' graph: 0.62823,
+0.48838, 0.31454, 0.65943, 0.77203, 0.36240: three walks lost 0.2-0.8 mm (the same three, within 0.05 mm, before an
+offset within its sigma of 0 was held and before the track came from the plain smoother). Why: the offsets came out
++0.01 to +0.085 m with posterior sigmas of 4-8 mm, while the ranges
+the cascade calls LoS (p >= 0.9) read, per anchor, 0.16 m short to 0.27 m long against the truth on average
+(medians -0.09 to +0.02 m), and the cascade's ranges as a whole read 0.06-0.21 m short: the NLoS corrections pull
+the track toward the anchors and the LoS ranges, few (50-220 per anchor), then look long. A cascade trained
+elsewhere gave 2 of 6 walks worse by under 0.3 mm. The sigmas are what a gate cannot see past: the error is the
+track's bias, not the offsets' noise (widened for the residuals' correlation, anchors 9 and 12 stood 3 to 8 sigmas
+from 0 on every walk, past a BIC's sqrt(ln N) of 2.0-2.3). From the LoS ranges alone, started from the plain
+smoother's track, the offsets' sigmas are 0.09-0.24 m and every estimate lies within 0.9 widened sigmas of 0.
 """
 
 from __future__ import annotations
@@ -82,8 +95,8 @@ def _rmse(err: np.ndarray) -> float:
     return float(np.sqrt(np.mean(err * err)))
 
 
-def rcv_sequence(n: int, run: Path, labels: Path, work: Path) -> dict:
-    """Figures of one RCV sequence (see the module doc)."""
+def rcv_sequence(n: int, run: Path, labels: Path, work: Path, *, range_scale: bool = False) -> dict:
+    """Figures of one RCV sequence (see the module doc); range_scale: ``calib site --range-scale``."""
     from app.cli import CommandError
     from calib.importers.rcv import GROSS_OUTLIER_M
     from calib.io.uwbcsv import read_uwb_csv
@@ -102,13 +115,16 @@ def rcv_sequence(n: int, run: Path, labels: Path, work: Path) -> dict:
     t0 = time.perf_counter()
     try:
         cal = bench.oluc_json(["calib", "site", run, "--site", run / "site.toml", "--out", out,
-                               "--start-near", *bench.START_NEAR, "--dim", "3", "--json"])
+                               "--start-near", *bench.START_NEAR, "--dim", "3", "--json",
+                               *(["--range-scale"] if range_scale else [])])
     except CommandError as exc:  # collinear anchors may leave no solvable graph: that is the figure
         fig.update({"selfcal_m": None, "error": str(exc).strip().splitlines()[-1] if str(exc) else repr(exc)})
         return fig
-    corrected = apply_range_offsets(lab.anchor, lab.range_m, cal["offsets_m"])
+    corrected = apply_range_offsets(lab.anchor, lab.range_m, cal["offsets_m"], cal["range_scale"])
     fig.update({"selfcal_m": _rmse((corrected - lab.true_range_m)[clean]), "seconds": time.perf_counter() - t0,
                 "offsets_m": cal["offsets_m"], "offsets_sigma_m": cal["offsets_sigma_m"],
+                "range_scale": cal["range_scale"], "range_scale_sigma": cal["range_scale_sigma"],
+                "unresolved_range_scale": cal["unresolved_range_scale"],
                 "unresolved_offsets": cal["unresolved_offsets"], "ambiguities": cal["ambiguities"]})
     fig["ratio_to_truth_offset"] = fig["selfcal_m"] / fig["truth_offset_m"]
     fig["ratio_to_raw"] = fig["selfcal_m"] / fig["raw_m"]
@@ -151,6 +167,43 @@ def start_diagnosis(run: Path, labels: Path) -> dict:
                      "mean_z_m": float(np.mean(res.tracks[0].p_site[:, 2])), "range_rmse_m": _rmse(err[clean])}
     out["truth_mean_z_m"] = float(np.mean(truth.p_site[:, 2]))
     return out
+
+
+def scale_with_heights_known(run: Path, labels: Path) -> dict:
+    """The ``calib site --range-scale`` solve with the tag's heights taken from the truth (a diagnostic of what
+    confounds the scale: in 3-D it trades against the height): the scale error k, the range RMSE and its ratio to
+    the truth-fitted offset's."""
+    import argparse
+    import dataclasses
+
+    from app.commands.calib_site import _walks
+    from calib.importers.rcv import GROSS_OUTLIER_M
+    from calib.io.site import read_site
+    from calib.io.trajectory import read_trajectory
+    from calib.io.uwbcsv import read_uwb_csv
+    from fusion.baselines import fit_constant_offset
+    from fusion.localize import DEFAULT_SIGMA_M, site_anchors
+    from fusion.selfcal import SelfCalConfig, Walk, prior_from_site, self_calibrate
+    from fusion.site_offsets import apply_range_offsets
+    from fusion.types import HeightProfile
+
+    site = read_site(run / "site.toml")
+    anchors = site_anchors(site)
+    ns = argparse.Namespace(model=None, default_sigma_m=DEFAULT_SIGMA_M, start_near=[0.0, 0.0, 0.0], walks=[run],
+                            dim="3", site=run / "site.toml")
+    walk = _walks(ns, site, anchors)[0]
+    truth = read_trajectory(run / "truth.csv")
+    cfg = dataclasses.replace(walk.config, height_profile=HeightProfile(truth.t_s, truth.p_site[:, 2]))
+    res = self_calibrate([Walk(walk.meas, cfg, walk.fix)], anchors, prior_from_site(site, anchors),
+                         config=SelfCalConfig(range_scale=True))
+    lab = read_uwb_csv(labels)
+    clean = np.abs(lab.bias_m) <= GROSS_OUTLIER_M
+    err = apply_range_offsets(lab.anchor, lab.range_m, dict(zip(res.anchor_ids, res.total_offset_m.tolist())),
+                              dict(zip(res.anchor_ids, res.total_scale.tolist()))) - lab.true_range_m
+    truth_off = fit_constant_offset(lab.anchor, lab.range_m, lab.true_range_m)
+    ref = _rmse((truth_off.apply(lab.anchor, lab.range_m) - lab.true_range_m)[clean])
+    return {"scale_error": res.scale_error, "scale_sigma": res.scale_sigma, "unresolved": res.unresolved_scale,
+            "range_rmse_m": _rmse(err[clean]), "ratio_to_truth_offset": _rmse(err[clean]) / ref}
 
 
 def range_scale(labels: Path) -> dict:
@@ -218,18 +271,21 @@ def offsets_bound(run: Path, labels: Path) -> dict | None:
     return dict(zip(anchors.ids, b.offset_sigma_m.tolist()))
 
 
-def run_rcv(data: Path, work: Path, sequences: Sequence[int], *, diagnose: bool = False) -> dict:
+def run_rcv(data: Path, work: Path, sequences: Sequence[int], *, diagnose: bool = False,
+            scale: bool = False) -> dict:
     runs, labels, _ = _rcv_bench().prepare(data, work)
     out = {}
     for n in sequences:
         geo = _rcv_bench().anchor_geometry(_site_anchors(runs[n]))
-        out[f"sequence{n}"] = {"geometry": geo.kind, **rcv_sequence(n, runs[n], labels[n], work)}
+        out[f"sequence{n}"] = {"geometry": geo.kind, **rcv_sequence(n, runs[n], labels[n], work, range_scale=scale)}
+        if diagnose and geo.kind != "collinear":
+            out[f"sequence{n}"]["scale_with_heights_known"] = scale_with_heights_known(runs[n], labels[n])
         if diagnose:
-            scale = range_scale(labels[n])
+            scale_fit = range_scale(labels[n])
             out[f"sequence{n}"].update({
-                "start_diagnosis": start_diagnosis(runs[n], labels[n]), "range_scale": scale,
+                "start_diagnosis": start_diagnosis(runs[n], labels[n]), "range_scale_fit": scale_fit,
                 "offsets_bound_sigma_m": offsets_bound(runs[n], labels[n]),
-                "scale_removed": without_scale(n, runs[n], labels[n], work, scale["slope_m_per_m"])})
+                "scale_removed": without_scale(n, runs[n], labels[n], work, scale_fit["slope_m_per_m"])})
     return out
 
 
@@ -311,11 +367,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--hanyang", action="store_true", help="also the six Hanyang walks (trains the cascade)")
     ap.add_argument("--diagnose-start", action="store_true",
                     help="also solve each RCV sequence from the truth (which minimum the ranges prefer)")
+    ap.add_argument("--range-scale", action="store_true", help="calib site --range-scale (3-D, as the rest)")
     ap.add_argument("--json", action="store_true", help="one JSON object on stdout")
     args = ap.parse_args(argv)
     with contextlib.ExitStack() as stack:
         work = args.work or Path(stack.enter_context(tempfile.TemporaryDirectory()))
-        res: dict = {"rcv": run_rcv(args.data, work, args.sequences, diagnose=args.diagnose_start)}
+        res: dict = {"rcv": run_rcv(args.data, work, args.sequences, diagnose=args.diagnose_start,
+                                    scale=args.range_scale)}
         if args.hanyang:
             res["hanyang"] = run_hanyang(args.data, work)
     print(json.dumps(res, indent=2) if args.json else format_table(res))
