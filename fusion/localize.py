@@ -41,7 +41,10 @@ class RangeSource:
     the range. pm_threshold_db: exclude ranges whose PM exceeds it (the PM-threshold baseline). noise_rule: range and
     sigma formed anew from the correction's per-class outputs by the class or mixture rule
     (:meth:`calib.records.correction.Correction.combined`). range_offsets_m: the site's ``[range_offsets_m]`` by anchor id,
-    subtracted from the range finally chosen (:func:`fusion.site_offsets.apply_range_offsets`).
+    subtracted from the range finally chosen (:func:`fusion.site_offsets.apply_range_offsets`). sigma_scale: factor on
+    a correction's sigmas (the combined one and each class's; not on ``default_sigma_m``): a corrector's sigma is
+    calibrated where it was trained, and the app may hand the estimators the corrector's relative weights at the
+    estimators' own noise level instead (``oluc localize --sigma-scale``).
     """
 
     default_sigma_m: float = DEFAULT_SIGMA_M
@@ -49,6 +52,11 @@ class RangeSource:
     pm_threshold_db: float | None = None
     noise_rule: NoiseRule | None = None
     range_offsets_m: Mapping[str, float] = field(default_factory=dict)
+    sigma_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.sigma_scale) and self.sigma_scale > 0):
+            raise InputError(f"the sigma scale must be positive, got {self.sigma_scale}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -71,23 +79,24 @@ def _ranges(
         if correction is None:
             raise InputError("a noise rule needs a corrector's per-class outputs (a model or corrected columns)")
         c = correction.combined(source.noise_rule)
-        return c.range_m, c.sigma_m, c.p_los
+        return c.range_m, c.sigma_m * source.sigma_scale, c.p_los
     r = table.range_m if correction is None else correction.range_m
     if source.offset is not None:
         r = source.offset.apply(table.anchor, r)
     if correction is None:
         return r, np.full(n, source.default_sigma_m), np.full(n, np.nan)
-    return r, correction.sigma_m, correction.p_los
+    return r, correction.sigma_m * source.sigma_scale, correction.p_los
 
 
 def _offset_classes(table: UwbTable, classes: ClassRanges | None, source: RangeSource) -> ClassRanges | None:
     """The corrector's class hypotheses with the site's range offsets taken off both class ranges, as off the
-    range itself."""
+    range itself, and their sigmas scaled as the combined one."""
     if classes is None:
         return None
-    off = source.range_offsets_m
-    return ClassRanges(classes.p_los, apply_range_offsets(table.anchor, classes.range_los_m, off), classes.sigma_los_m,
-                       apply_range_offsets(table.anchor, classes.range_nlos_m, off), classes.sigma_nlos_m)
+    off, k = source.range_offsets_m, source.sigma_scale
+    return ClassRanges(classes.p_los, apply_range_offsets(table.anchor, classes.range_los_m, off),
+                       classes.sigma_los_m * k, apply_range_offsets(table.anchor, classes.range_nlos_m, off),
+                       classes.sigma_nlos_m * k)
 
 
 def measurements_for_tags(

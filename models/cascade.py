@@ -191,6 +191,12 @@ class CascadeModel:
         state.pop("_one_native", None)
         return state
 
+    @property
+    def reference_sigma_m(self) -> float:
+        """The sigma of a typical LoS range after correction where the cascade was trained: LBCANN's validation
+        RMSE, m. The scale its per-range sigmas are calibrated to, which an estimator may map to its own level."""
+        return self.regressors["los"].sigma_m
+
     # --- inference ---------------------------------------------------------------------------------------------
 
     def _heads(self) -> list[Head]:

@@ -42,6 +42,8 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
+SIGMA_SCALE_AUTO = "auto"
+SMOOTHER_PREFIX = "gtsam"  # the factor-graph methods' names (fusion.estimators): those --sigma-scale auto rescales
 RAW_SIGMA_COLUMN = "sigma_m"  # a UWB CSV's per-range 1-sigma of the raw range_m, m (the simulator's ceiling file)
 
 
@@ -79,6 +81,40 @@ def _add_range_options(p: argparse.ArgumentParser) -> None:
                         "the site's [range_offsets_m], if any)")
     add_field_option(g, "--pm-threshold-db", RangeSource, "pm_threshold_db", metavar="DB",
                      help="PM-threshold baseline: drop ranges with PM above this (default: keep all)")
+    g.add_argument("--sigma-scale", type=_sigma_scale, default=SIGMA_SCALE_AUTO, metavar="K|auto",
+                   help="factor on the corrector's sigmas (each class's too). auto (default): for the smoother "
+                        "methods with --model, --sigma-m / the model's reference LoS sigma, so that a range the "
+                        "cascade rates a typical LoS one gets a raw range's sigma and the cascade sets only the "
+                        "relative weights (its sigmas are calibrated on static training links, tighter than a "
+                        "walk's errors); 1 for the RLS methods and without a model. 1: the sigmas as calibrated")
+
+
+def _sigma_scale(text: str) -> float | str:
+    if text == SIGMA_SCALE_AUTO:
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number or '{SIGMA_SCALE_AUTO}', got '{text}'")
+    if not (np.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"the sigma scale must be positive, got {text}")
+    return value
+
+
+def sigma_scale(args: argparse.Namespace, model: CascadeModel | None) -> float:
+    """The factor on the corrector's sigmas that ``--sigma-scale`` asks for.
+
+    ``auto`` maps the cascade's sigmas onto the level the estimators give a raw range, for the smoothers only. Why
+    (bench/accuracy_hanyang.py, six walks): the calibrated sigmas (about 0.045 m, from held-out static links) are
+    3-5 times below what the corrected ranges miss the walks' truth by, and the smoother, held to them, follows
+    each range's lateral error; with raw ranges the same tight level costs the smoother too. The RLS's random-walk
+    tracking gains from the tight level instead (raw ranges at 0.045 m beat them at 0.1 m), so it keeps it.
+    """
+    if args.sigma_scale != SIGMA_SCALE_AUTO:
+        return float(args.sigma_scale)
+    if model is None or not args.method.startswith(SMOOTHER_PREFIX):
+        return 1.0
+    return float(args.default_sigma_m / model.reference_sigma_m)
 
 
 def _add_rls_options(p: argparse.ArgumentParser) -> None:
@@ -241,10 +277,13 @@ def compute_with_posterior(
     site = read_site(args.site)
     anchors = site_anchors(site)
     table = read_measurements(args.uwb)
+    if args.model and model is None:
+        model = load_model(args.model)
     correction = _correction(args, table, model)
     offset = _fit_offset(args.offset_from) if args.offset_from else None
     source = config_from_args(RangeSource, args, _RANGE_FIELDS, offset=offset,
-                              range_offsets_m=_site_offsets(site, baseline=offset is not None))
+                              range_offsets_m=_site_offsets(site, baseline=offset is not None),
+                              sigma_scale=sigma_scale(args, model) if correction is not None else 1.0)
     selfcal = prior_from_site(site, anchors) if args.self_calibrate else None
     inputs = measurements_for_tags(table, anchors, source=source, correction=correction)
     if args.tag is not None:
@@ -252,7 +291,8 @@ def compute_with_posterior(
         if not inputs:
             raise InputError(f"no measurements of tag '{args.tag}'", path=args.uwb)
     profile = _height_profile(args)
-    tracks, summary, posterior = [], {"method": args.method, "tags": {}}, []
+    tracks, posterior = [], []
+    summary: dict = {"method": args.method, "sigma_scale": source.sigma_scale, "tags": {}}
     for inp in inputs:
         options = _options(args, site, inp.tag, profile, selfcal)
         track = localize(inp.meas, anchors, method=args.method, options=options)

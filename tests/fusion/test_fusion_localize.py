@@ -131,29 +131,114 @@ def test_noise_rules_from_class_columns(tmp_path, capsys):
     assert err["mixture"] < 0.5 * err["raw"]
 
 
-@pytest.mark.slow
-def test_model_option_equals_correct_then_corrected_columns(tmp_path, capsys):
-    """``--model`` applies the cascade in process; it must give what ``oluc correct`` + ``--corrected`` gives."""
-    from models.artifact import save_model
-    from models.synthetic import random_cascade
+def _correction(n, *, sigma, rng):
+    from calib.records.correction import ClassRanges, Correction
 
+    r = rng.uniform(2.0, 8.0, n)
+    classes = ClassRanges(np.full(n, 0.7), r - 0.1, np.full(n, sigma), r - 0.5, np.full(n, 2 * sigma))
+    return Correction(classes.p_los, r - 0.2, np.full(n, 1.5 * sigma), classes)
+
+
+@pytest.mark.parametrize("noise_rule", [None, "class", "mixture"])
+def test_sigma_scale_scales_the_correctors_sigmas_only(noise_rule):
+    """sigma_scale multiplies the corrector's sigmas (combined and per class) and leaves ranges, p(LoS) and the
+    default sigma of uncorrected ranges alone."""
+    from fusion.localize import RangeSource
+
+    rng = np.random.default_rng(4)
+    n = 40
+    anchors = site_anchors(Site(anchors={"A": np.zeros(3), "B": np.array([5.0, 0, 0])}))
+    table = UwbTable.from_arrays(t=np.arange(n) * 0.1, anchor=np.array(["A", "B"] * (n // 2), dtype=object),
+                                 range_m=rng.uniform(2.0, 8.0, n))
+    corr = _correction(n, sigma=0.04, rng=rng)
+    one, three = ([measurements_for_tags(table, anchors, correction=corr, source=RangeSource(
+        noise_rule=noise_rule, sigma_scale=k))[0].meas for k in (1.0, 3.0)])
+    np.testing.assert_allclose(three.sigma_m, 3.0 * one.sigma_m)
+    np.testing.assert_array_equal(three.range_m, one.range_m)
+    np.testing.assert_array_equal(three.p_los, one.p_los)
+    assert one.classes is not None and three.classes is not None
+    np.testing.assert_allclose(three.classes.sigma_los_m, 3.0 * one.classes.sigma_los_m)
+    np.testing.assert_allclose(three.classes.sigma_nlos_m, 3.0 * one.classes.sigma_nlos_m)
+    if noise_rule is None:
+        raw = measurements_for_tags(table, anchors, source=RangeSource(sigma_scale=3.0))[0].meas
+        np.testing.assert_array_equal(raw.sigma_m, RangeSource().default_sigma_m)
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, float("nan"), float("inf")])
+def test_sigma_scale_must_be_positive_and_finite(bad):
+    from calib.errors import InputError
+    from fusion.localize import RangeSource
+
+    with pytest.raises(InputError, match="sigma scale"):
+        RangeSource(sigma_scale=bad)
+
+
+def test_sigma_scale_option(tmp_path, capsys):
+    """Without a model ``auto`` is 1; a number is taken as given; a bad value is one line, exit 2."""
     d, _ = _run_dir(tmp_path)
+    out = str(tmp_path / "x.csv")
+    common = ["localize", str(d), "--site", str(d / "site.toml"), "--out", out, "--json"]
+    assert main(common) == 0
+    assert json.loads(capsys.readouterr().out)["sigma_scale"] == 1.0
+    assert main([*common, "--sigma-scale", "2.5", "--range-column", "range_m"]) == 0
+    assert json.loads(capsys.readouterr().out)["sigma_scale"] == 2.5
+    with pytest.raises(SystemExit) as exc:
+        main([*common, "--sigma-scale", "-1"])
+    assert exc.value.code == 2 and "positive" in capsys.readouterr().err
+
+
+def _run_dir_with_powers(tmp_path):
     from calib.io.uwbcsv import read_uwb_csv
 
+    d, walk = _run_dir(tmp_path)
     t = read_uwb_csv(d / "uwb.csv")
     rng = np.random.default_rng(2)
     rss = -80.0 - 3.0 * rng.random(len(t))
     write_uwb_csv(t.with_columns(rss_dbm=rss, fppl_dbm=rss - rng.uniform(0.5, 9.0, len(t))), d / "uwb.csv")
+    return d, walk
+
+
+def test_sigma_scale_auto_rescales_the_cascade_for_the_smoothers_only(tmp_path, capsys):
+    from models.artifact import load_model, save_model
+    from models.synthetic import random_cascade
+
+    d, _ = _run_dir_with_powers(tmp_path)
+    model = tmp_path / "m.json"
+    save_model(random_cascade(seed=1), model)
+    ref = load_model(model).reference_sigma_m
+    common = ["localize", str(d / "uwb.csv"), "--site", str(d / "site.toml"), "--model", str(model), "--out",
+              str(tmp_path / "x.csv"), "--no-covariance", "--json"]
+    got = {}
+    for method, extra in (("rls", []), ("gtsam", []), ("gtsam-fixed-lag", ["--sigma-m", "0.2"]),
+                          ("gtsam", ["--sigma-scale", "1"])):
+        assert main([*common, "--method", method, *extra]) == 0
+        got[(method, *extra)] = json.loads(capsys.readouterr().out)["sigma_scale"]
+    assert got[("rls",)] == 1.0 and got[("gtsam", "--sigma-scale", "1")] == 1.0
+    assert got[("gtsam",)] == pytest.approx(0.1 / ref)
+    assert got[("gtsam-fixed-lag", "--sigma-m", "0.2")] == pytest.approx(0.2 / ref)
+
+
+@pytest.mark.slow
+def test_model_option_equals_correct_then_corrected_columns(tmp_path, capsys):
+    """``--model`` applies the cascade in process; it must give what ``oluc correct`` + ``--corrected`` gives, at
+    the sigma scale ``auto`` chose (``--sigma-m`` / the model's reference sigma), and as calibrated with 1."""
+    from models.artifact import load_model, save_model
+    from models.synthetic import random_cascade
+
+    d, _ = _run_dir_with_powers(tmp_path)
     model = tmp_path / "m.json"
     save_model(random_cascade(seed=1), model)
     a, b, corr = tmp_path / "a.csv", tmp_path / "b.csv", tmp_path / "corr.uwb.csv"
     common = ["--site", str(d / "site.toml"), "--method", "gtsam", "--no-covariance"]
-    assert main(["localize", str(d / "uwb.csv"), "--model", str(model), "--out", str(a), *common]) == 0
+    k = 0.1 / load_model(model).reference_sigma_m
     assert main(["correct", "--model", str(model), str(d / "uwb.csv"), "--out", str(corr)]) == 0
-    assert main(["localize", str(corr), "--corrected", "--out", str(b), *common]) == 0
-    capsys.readouterr()
-    ta, tb = read_trajectory(a), read_trajectory(b)
-    np.testing.assert_allclose(ta.p_site, tb.p_site, atol=1e-6)
+    for scale, given in (("auto", str(k)), ("1", "1")):
+        assert main(["localize", str(d / "uwb.csv"), "--model", str(model), "--out", str(a), *common,
+                     "--sigma-scale", scale]) == 0
+        assert main(["localize", str(corr), "--corrected", "--out", str(b), *common, "--sigma-scale", given]) == 0
+        capsys.readouterr()
+        ta, tb = read_trajectory(a), read_trajectory(b)
+        np.testing.assert_allclose(ta.p_site, tb.p_site, atol=1e-6)
     raw = tmp_path / "raw.csv"
     assert main(["localize", str(d / "uwb.csv"), "--out", str(raw), *common]) == 0
     assert np.abs(read_trajectory(raw).p_site - ta.p_site).max() > 1e-3
