@@ -13,6 +13,9 @@ What runs (the CLI in-process, ``app.cli.run_captured``):
    the raw ones): ``oluc localize R --site R/site.toml --method M --out T`` with the raw
    ranges, ``--offset-from`` the two static files (mean bias per anchor), or ``--model W/hanyang.json``. Every
    track starts from a multilateration of the ranges alone: no truth enters an estimate.
+   With ``--model`` and a smoother, ``--sigma-scale auto`` (the default) hands the smoother the cascade's sigmas
+   mapped onto a raw range's level (x 0.1 m / the model's reference LoS sigma); ``oluc-sigma1+gtsam`` is the same
+   track with the cascade's sigmas as calibrated (``--sigma-scale 1``, the default before issue 14's fix).
 4. ``oluc score T --truth R/truth.csv --site R/site.toml --json`` (the site's window is the authors'), and the same
    for ``R/baselines/LS.csv`` and ``R/baselines/ESKF.csv``.
 
@@ -38,6 +41,8 @@ METHODS = ("rls", "gtsam")
 SOURCES = ("raw", "offset", "oluc")
 # The class-aware estimators (fusion.nlos), on the ranges they are meant for: the cascade's (and raw for reference).
 NLOS_RUNS = (("oluc", "rls-nlos"), ("oluc", "gtsam-nlos"), ("raw", "gtsam-nlos"))
+# The smoother on the cascade's sigmas as calibrated on its static training links (what --sigma-scale auto replaces).
+SIGMA1_RUNS = (("oluc-sigma1", "gtsam"),)
 
 
 def _json(argv: Sequence[object]) -> dict:
@@ -52,12 +57,13 @@ def run_bench(data: Path, work: Path) -> dict:
     model = work / "hanyang.json"
     run_captured(["train", *map(str, static), "--out", str(model), "--split", "grouped"])
     t_train = time.perf_counter() - t0
-    extra = {"raw": [], "offset": ["--offset-from", *map(str, static)], "oluc": ["--model", str(model)]}
+    extra = {"raw": [], "offset": ["--offset-from", *map(str, static)], "oluc": ["--model", str(model)],
+             "oluc-sigma1": ["--model", str(model), "--sigma-scale", "1"]}
     runs = {}
     for run in sorted(p for p in (imp / "dynamic").iterdir() if p.is_dir()):
         site, truth = run / "site.toml", run / "truth.csv"
         fig: dict[str, float | None] = {}
-        for src, method in [(s, m) for s in SOURCES for m in METHODS] + list(NLOS_RUNS):
+        for src, method in [(s, m) for s in SOURCES for m in METHODS] + list(NLOS_RUNS) + list(SIGMA1_RUNS):
             traj = work / "tracks" / run.name / f"{src}+{method}.csv"
             traj.parent.mkdir(parents=True, exist_ok=True)
             run_captured(["localize", str(run), "--site", str(site), "--method", method, "--out", str(traj),
@@ -73,7 +79,7 @@ def run_bench(data: Path, work: Path) -> dict:
 
 
 def format_table(res: dict) -> str:
-    cols = ([f"{s}+{m}" for m in METHODS for s in SOURCES] + [f"{s}+{m}" for s, m in NLOS_RUNS]
+    cols = ([f"{s}+{m}" for m in METHODS for s in SOURCES] + [f"{s}+{m}" for s, m in NLOS_RUNS + SIGMA1_RUNS]
             + ["authors_LS", "authors_ESKF"])
     width = [max(14, len(c) + 2) for c in cols]
     lines = [f"Hanyang {res['data']}: 2-D RMSE (m) under the authors' protocol; cascade and offset trained on "
@@ -83,7 +89,7 @@ def format_table(res: dict) -> str:
         below = fig["oluc+gtsam"] is not None and fig["oluc+gtsam"] < fig["authors_ESKF"]
         lines.append(f"{name:14s}" + "".join(f"{fig[c]:{w}.3f}" for c, w in zip(cols, width))
                      + f"  {'yes' if below else 'no'}")
-    for col in ("oluc+gtsam", "oluc+gtsam-nlos"):
+    for col in ("oluc+gtsam", "oluc+gtsam-nlos", "oluc-sigma1+gtsam"):
         ratio = [f[col] / f["raw+gtsam"] for f in res["runs"].values()]
         lines.append(f"{col} / raw+gtsam: mean {sum(ratio) / len(ratio):.3f}, worst {max(ratio):.3f} "
                      "(issue 14: every walk <= 1, mean <= 0.90)")
