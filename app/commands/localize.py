@@ -107,8 +107,10 @@ def sigma_scale(args: argparse.Namespace, model: CascadeModel | None) -> float:
     ``auto`` maps the cascade's sigmas onto the level the estimators give a raw range, for the smoothers only. Why
     (bench/accuracy_hanyang.py, six walks): the calibrated sigmas (about 0.045 m, from held-out static links) are
     3-5 times below what the corrected ranges miss the walks' truth by, and the smoother, held to them, follows
-    each range's lateral error; with raw ranges the same tight level costs the smoother too. The RLS's random-walk
-    tracking gains from the tight level instead (raw ranges at 0.045 m beat them at 0.1 m), so it keeps it.
+    each range's lateral error; with raw ranges the same tight level costs the smoother too (mean 2-D RMSE x 1.02).
+    The RLS's random-walk tracking mostly gains from the tight level instead (raw ranges at 0.045 m: x 0.80-0.92 on
+    the four A-site walks, x 1.01-1.05 on the two B-site ones), so it keeps it. Where the cascade's reference sigma
+    is near the raw level already (the simulated venue's lab model: factor 1.1) auto changes little.
     """
     if args.sigma_scale != SIGMA_SCALE_AUTO:
         return float(args.sigma_scale)
