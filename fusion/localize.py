@@ -42,7 +42,10 @@ class RangeSource:
     sigma formed anew from the correction's per-class outputs by the class or mixture rule
     (:meth:`calib.records.correction.Correction.combined`). range_offsets_m: the site's ``[range_offsets_m]`` by anchor id,
     subtracted from the range finally chosen, which is then divided by range_scales, the site's ``[range_scale]`` of
-    each anchor (:func:`fusion.site_offsets.apply_range_offsets`).
+    each anchor (:func:`fusion.site_offsets.apply_range_offsets`). sigma_scale: factor on a correction's sigmas (the
+    combined one and each class's; not on ``default_sigma_m``): a corrector's sigma is calibrated where it was
+    trained, and the app may hand the estimators the corrector's relative weights at the estimators' own noise level
+    instead (``oluc localize --sigma-scale``).
     """
 
     default_sigma_m: float = DEFAULT_SIGMA_M
@@ -51,6 +54,11 @@ class RangeSource:
     noise_rule: NoiseRule | None = None
     range_offsets_m: Mapping[str, float] = field(default_factory=dict)
     range_scales: Mapping[str, float] = field(default_factory=dict)
+    sigma_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.sigma_scale) and self.sigma_scale > 0):
+            raise InputError(f"the sigma scale must be positive, got {self.sigma_scale}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -73,24 +81,24 @@ def _ranges(
         if correction is None:
             raise InputError("a noise rule needs a corrector's per-class outputs (a model or corrected columns)")
         c = correction.combined(source.noise_rule)
-        return c.range_m, c.sigma_m, c.p_los
+        return c.range_m, c.sigma_m * source.sigma_scale, c.p_los
     r = table.range_m if correction is None else correction.range_m
     if source.offset is not None:
         r = source.offset.apply(table.anchor, r)
     if correction is None:
         return r, np.full(n, source.default_sigma_m), np.full(n, np.nan)
-    return r, correction.sigma_m, correction.p_los
+    return r, correction.sigma_m * source.sigma_scale, correction.p_los
 
 
 def _offset_classes(table: UwbTable, classes: ClassRanges | None, source: RangeSource) -> ClassRanges | None:
     """The corrector's class hypotheses with the site's range offsets and scale taken off both class ranges, as
-    off the range itself."""
+    off the range itself, and their sigmas scaled as the combined one."""
     if classes is None:
         return None
-    off, scale = source.range_offsets_m, source.range_scales
+    off, scale, k = source.range_offsets_m, source.range_scales, source.sigma_scale
     return ClassRanges(classes.p_los, apply_range_offsets(table.anchor, classes.range_los_m, off, scale),
-                       classes.sigma_los_m, apply_range_offsets(table.anchor, classes.range_nlos_m, off, scale),
-                       classes.sigma_nlos_m)
+                       classes.sigma_los_m * k, apply_range_offsets(table.anchor, classes.range_nlos_m, off, scale),
+                       classes.sigma_nlos_m * k)
 
 
 def measurements_for_tags(
