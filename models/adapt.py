@@ -6,7 +6,12 @@ a ridge penalty:
 - ``offset``: the output bias alone. For LBCANN and NBCANN that is the class offset (the site's antenna delay and
   mean excess path, in metres after the output scaling); for LaNANN it is the decision bias (a shift of the NLoS
   logit, i.e. of the p(LoS) threshold).
-- ``output``: the whole output layer (the last hidden layer's read-out and the bias).
+- ``temperature`` (LaNANN only): the bias and the scale of the NLoS logit together (Platt scaling at the new
+  site). A lab-calibrated temperature can make the logits far too confident where the site differs (IIoT19 with one
+  half of the hall held out: logits of +-150, whole links wrong); at that scale no bias shift a ridge allows moves
+  a decision, and a log-loss fit of the bias alone moves it the wrong way, pulled by a few confidently wrong rows.
+  With the scale free the same labels first temper the logit, and the bias they then ask for is a threshold.
+- ``output``: the whole output layer (the last hidden layer's read-out and the bias, and for LaNANN the scale).
 
 The hidden layers stay as trained: 20-50 labels cannot re-learn features, but a linear read-out of the learned ones
 is a small, convex problem (ridge regression for the regressors, ridge logistic regression for LaNANN), solved in
@@ -45,7 +50,7 @@ from models.infer import Mlp, sigmoid
 
 log = logging.getLogger(__name__)
 
-Family = Literal["none", "offset", "output"]
+Family = Literal["none", "offset", "temperature", "output"]
 FoldBy = Literal["rows", "links"]
 # Ridge strengths, relative to the number of rows fitted (so a value means the same for 20 rows as for 500).
 DEFAULT_PENALTIES: tuple[float, ...] = (10.0, 3.0, 1.0, 0.3, 0.1, 0.03, 0.01, 3e-3, 1e-3, 3e-4, 1e-4)
@@ -61,14 +66,14 @@ class AdaptConfig:
 
     folds: int = 5
     folds_by: FoldBy = "rows"
-    families: tuple[Family, ...] = ("offset", "output")
+    families: tuple[Family, ...] = ("offset", "temperature", "output")
     penalties: tuple[float, ...] = DEFAULT_PENALTIES
     seed: int = 0
     one_se: bool = True
 
     def __post_init__(self) -> None:
-        if not set(self.families) <= {"offset", "output"}:
-            raise ValueError(f"families must be among 'offset' and 'output', got {self.families}")
+        if not set(self.families) <= {"offset", "temperature", "output"}:
+            raise ValueError(f"families must be among 'offset', 'temperature' and 'output', got {self.families}")
         if self.folds_by not in ("rows", "links"):
             raise ValueError(f"folds_by must be 'rows' or 'links', got {self.folds_by!r}")
         if self.folds < 2:
@@ -138,26 +143,33 @@ def design(nets: Sequence[Mlp], z: NDArray[np.float64]) -> tuple[NDArray[np.floa
     return x, theta
 
 
-def with_delta(nets: Sequence[Mlp], delta: NDArray[np.float64]) -> tuple[Mlp, ...]:
-    """The ensemble with its read-outs moved by ``delta`` (layout of :func:`design`): each member's output bias
-    moves by the last entry, so their mean moves by it."""
+def with_delta(nets: Sequence[Mlp], delta: NDArray[np.float64], *, scale: float = 1.0) -> tuple[Mlp, ...]:
+    """The ensemble with its read-outs scaled by ``scale`` and then moved by ``delta`` (layout of :func:`design`):
+    each member's output bias moves by the last entry, so their mean moves by it; the ensemble output becomes
+    ``scale * X @ theta + X @ delta``."""
     out, k = [], 0
     for n in nets:
         h = n.weights[-1].shape[0]
-        w = n.weights[-1] + delta[k:k + h, None]
-        b = n.biases[-1] + delta[-1]
+        w = scale * n.weights[-1] + delta[k:k + h, None]
+        b = scale * n.biases[-1] + delta[-1]
         out.append(Mlp(n.weights[:-1] + (w,), n.biases[:-1] + (b,), n.activations))
         k += h
     return tuple(out)
 
 
-def _penalty_diag(n_cols: int, family: Family) -> NDArray[np.float64]:
-    """Per column: 1 where the family lets the parameter move under the ridge, inf where it is held."""
-    d = np.full(n_cols, np.inf)
+def free_columns(n_cols: int, family: Family, *, scale_col: bool = False) -> NDArray[np.bool_]:
+    """Per column of a design (:func:`design`, with ``scale_col`` the trained output appended as a last column):
+    True where the family lets the parameter move under the ridge."""
+    free = np.zeros(n_cols, dtype=bool)
+    bias = n_cols - 2 if scale_col else n_cols - 1
+    if family == "none":
+        return free
     if family == "output":
-        d[:] = 1.0
-    d[-1] = 1.0  # the output bias moves in both families
-    return d
+        free[:] = True
+    free[bias] = True  # the output bias moves in every family
+    if scale_col and family == "temperature":
+        free[-1] = True
+    return free
 
 
 def fit_linear(x: NDArray, r: NDArray, family: Family, penalty: float) -> NDArray[np.float64]:
@@ -165,30 +177,44 @@ def fit_linear(x: NDArray, r: NDArray, family: Family, penalty: float) -> NDArra
     delta = np.zeros(x.shape[1])
     if family == "none" or not len(r):
         return delta
-    free = np.isfinite(_penalty_diag(x.shape[1], family))
+    free = free_columns(x.shape[1], family)
     xf = x[:, free]
     a = xf.T @ xf + penalty * len(r) * np.eye(xf.shape[1])
     delta[free] = np.linalg.solve(a, xf.T @ r)
     return delta
 
 
-def fit_logistic(x: NDArray, logit0: NDArray, y: NDArray, family: Family, penalty: float) -> NDArray[np.float64]:
+def fit_logistic(x: NDArray, logit0: NDArray, y: NDArray, family: Family, penalty: float, *,
+                 scale_col: bool = False) -> NDArray[np.float64]:
     """Ridge logistic step: ``delta`` minimising the log-loss of ``logit0 + x delta`` against y (1 = NLoS) plus
-    penalty * n / 2 * |delta|^2, by Newton's method (the problem is strictly convex)."""
+    penalty * n / 2 * |delta|^2, by Newton's method (the problem is strictly convex). ``scale_col``: x's last
+    column is ``logit0`` itself (its coefficient scales the logit; see :func:`free_columns`)."""
     delta = np.zeros(x.shape[1])
     if family == "none" or not len(y):
         return delta
-    free = np.isfinite(_penalty_diag(x.shape[1], family))
+    free = free_columns(x.shape[1], family, scale_col=scale_col)
     xf = x[:, free]
     lam = penalty * len(y)
+
+    def objective(d: NDArray[np.float64]) -> float:
+        z = logit0 + xf @ d
+        return float(np.sum(np.logaddexp(0.0, z) - y * z) + 0.5 * lam * float(d @ d))
+
     d = np.zeros(xf.shape[1])
-    for _ in range(50):
+    f = objective(d)
+    for _ in range(100):
         p = sigmoid(logit0 + xf @ d)
         g = xf.T @ (p - y) + lam * d
         hess = (xf * (p * (1.0 - p))[:, None]).T @ xf + lam * np.eye(len(d))
         step = np.linalg.solve(hess, g)
-        d -= step
-        if float(np.max(np.abs(step))) < 1e-10:
+        # Backtracking: where the trained logits saturate (|logit| of 100 and more) the Hessian is little more
+        # than the ridge and a full Newton step overshoots by orders of magnitude.
+        t = 1.0
+        while t > 1e-12 and objective(d - t * step) > f - 1e-4 * t * float(g @ step):
+            t *= 0.5
+        d = d - t * step
+        f = objective(d)
+        if float(np.max(np.abs(t * step))) < 1e-10:
             break
     delta[free] = d
     return delta
@@ -210,10 +236,12 @@ def log_loss(logit: NDArray, y: NDArray) -> NDArray[np.float64]:
 # --- cross-validation ---------------------------------------------------------------------------------------------
 
 
-def candidates(config: AdaptConfig) -> list[Candidate]:
-    """From the most to the least regularised: no change, the bias alone, then the whole output layer."""
+def candidates(config: AdaptConfig, *, scale: bool = False) -> list[Candidate]:
+    """From the most to the least regularised: no change, the bias alone, (``scale``: a problem whose output has a
+    temperature) the bias and the scale, then the whole output layer."""
     pens = sorted(config.penalties, reverse=True)
-    return [NO_CHANGE] + [Candidate(f, p) for f in ("offset", "output") if f in config.families for p in pens]
+    fams = ("offset", "temperature", "output") if scale else ("offset", "output")
+    return [NO_CHANGE] + [Candidate(f, p) for f in fams if f in config.families for p in pens]
 
 
 def folds_for(groups: NDArray, k: int, seed: int, *, by: FoldBy = "rows") -> tuple[NDArray[np.intp], str]:
@@ -228,10 +256,10 @@ def folds_for(groups: NDArray, k: int, seed: int, *, by: FoldBy = "rows") -> tup
     return rng.permutation(len(groups)) % k, "rows"
 
 
-def _within_se(a: NDArray[np.float64], b: NDArray[np.float64]) -> bool:
-    """Is the mean of the paired difference a - b at most one standard error of it?"""
+def _within_se(a: NDArray[np.float64], b: NDArray[np.float64], *, slack: bool = True) -> bool:
+    """Is the mean of the paired difference a - b at most one standard error of it (``slack``; else at most 0)?"""
     diff = a - b
-    se = float(np.std(diff, ddof=1) / math.sqrt(len(diff))) if len(diff) > 1 else 0.0
+    se = float(np.std(diff, ddof=1) / math.sqrt(len(diff))) if len(diff) > 1 and slack else 0.0
     return float(np.mean(diff)) <= se
 
 
@@ -239,8 +267,13 @@ def _choose(losses: dict[Candidate, NDArray[np.float64]], order: list[Candidate]
             guard: dict[Candidate, NDArray[np.float64]] | None = None) -> Candidate:
     """The lowest mean out-of-fold loss, or (one-SE rule) the first in ``order`` within one standard error of the
     paired difference to it. With ``guard`` (a second out-of-fold loss), a candidate is admissible only where that
-    loss is no higher than no change's."""
-    admissible = [c for c in order if guard is None or float(np.mean(guard[c] - guard[NO_CHANGE])) <= 0.0]
+    loss is not higher than no change's by more than one standard error of their paired difference (with the
+    one-SE rule; without it, not higher at all): the mirror of the rule on the first loss, which takes a change
+    only where it gains by more than its noise, so a change the first loss shows is vetoed where the second shows
+    a loss, not where it shows noise (50 labels' combined-range errors differ by their noise between any two
+    classifiers that route a handful of rows differently)."""
+    admissible = [c for c in order if guard is None or c == NO_CHANGE
+                  or _within_se(guard[c], guard[NO_CHANGE], slack=one_se)]
     best = min(admissible, key=lambda c: float(np.mean(losses[c])))
     if not one_se:
         return best
@@ -250,18 +283,19 @@ def _choose(losses: dict[Candidate, NDArray[np.float64]], order: list[Candidate]
 @dataclass(frozen=True, eq=False)
 class _Problem:
     """One network's adaptation problem: design X, trained theta, and the rows' target (regressor: standardised
-    bias; LaNANN: the label)."""
+    bias; LaNANN: the label). scale_col: X's last column is the trained output itself (:func:`lanann_problem`)."""
 
     name: str
     x: NDArray[np.float64]
     y: NDArray[np.float64]
     base: NDArray[np.float64]  # the trained output, x @ theta
     classifier: bool
+    scale_col: bool = False
 
     def delta(self, rows: NDArray, c: Candidate) -> NDArray[np.float64]:
         x, y = self.x[rows], self.y[rows]
         if self.classifier:
-            return fit_logistic(x, self.base[rows], y, c.family, c.penalty)
+            return fit_logistic(x, self.base[rows], y, c.family, c.penalty, scale_col=self.scale_col)
         return fit_linear(x, y - self.base[rows], c.family, c.penalty)
 
     def output(self, rows: NDArray, delta: NDArray) -> NDArray[np.float64]:
@@ -288,7 +322,7 @@ def choose_and_fit(prob: "_Problem | _SigmaProblem", groups: NDArray, config: Ad
     if n < max(MIN_ROWS, config.folds):
         return np.zeros(prob.x.shape[1]), HeadChoice(prob.name, n, NO_CHANGE, {}, "too few rows")
     fold, kind = folds_for(groups, config.folds, config.seed, by=config.folds_by)
-    order = candidates(config)
+    order = candidates(config, scale=prob.scale_col)
     losses = {c: np.empty(n) for c in order}
     guards = {c: np.empty(n) for c in order} if guard is not None else None
     for f in range(config.folds):
@@ -348,6 +382,20 @@ def _regressor_problem(reg: Regressor, z: NDArray, lab: Labels, rows: NDArray, n
     return _Problem(name, x, y, x @ theta, classifier=False)
 
 
+def lanann_problem(model: CascadeModel, z: NDArray[np.float64], nlos: NDArray) -> _Problem:
+    """LaNANN's problem on standardised rows ``z``: its design (:func:`design`) with the trained NLoS logit as a
+    last column, whose coefficient c scales the logit by 1 + c (the temperature family)."""
+    x, theta = design(model.lanann, z)
+    base = x @ theta
+    return _Problem("lanann", np.hstack([x, base[:, None]]), np.asarray(nlos, dtype=np.float64), base,
+                    classifier=True, scale_col=True)
+
+
+def moved_lanann(model: CascadeModel, delta: NDArray[np.float64]) -> tuple[Mlp, ...]:
+    """LaNANN's ensemble under a change of :func:`lanann_problem`'s layout (read-out moves, then the scale)."""
+    return with_delta(model.lanann, delta[:-1], scale=1.0 + float(delta[-1]))
+
+
 def _range_guard(model: CascadeModel, labels: Labels, lanann: _Problem) -> GuardLoss:
     """Squared error (m^2) of the cascade's combined range on labelled rows, as a function of the change to
     LaNANN (``lanann``: its problem, whose output is the NLoS logit; the regressors as ``model`` has them)."""
@@ -376,6 +424,7 @@ class _SigmaProblem:
     combine: str
     p_threshold: float
     name: str = "sigma"
+    scale_col: bool = False
 
     @property
     def y(self) -> NDArray[np.float64]:
@@ -436,11 +485,10 @@ def adapt_cascade(model: CascadeModel, labels: Labels, *, config: AdaptConfig = 
         if ch.chosen.family != "none":
             regs[cls] = replace(reg, nets=with_delta(reg.nets, delta))
     with_regs = replace(model, regressors=regs)
-    lx, ltheta = design(model.lanann, z)
-    lan = _Problem("lanann", lx, labels.nlos.astype(np.float64), lx @ ltheta, classifier=True)
+    lan = lanann_problem(model, z, labels.nlos)
     delta, ch = choose_and_fit(lan, labels.groups, config, guard=_range_guard(with_regs, labels, lan))
     choices.insert(0, ch)
-    lanann = model.lanann if ch.chosen.family == "none" else with_delta(model.lanann, delta)
+    lanann = model.lanann if ch.chosen.family == "none" else moved_lanann(model, delta)
     record = {"n_labels": len(labels), "networks": {c.network: c.as_dict() for c in choices},
               "folds": config.folds, "folds_by": config.folds_by, "penalties": list(config.penalties),
               "seed": config.seed}

@@ -10,14 +10,21 @@ import pytest
 
 from calib.records.measurement import UwbTable
 from models.adapt import (
+    NO_CHANGE,
     AdaptConfig,
+    Candidate,
+    Family,
     Labels,
+    _choose,
     _Problem,
     _range_guard,
     adapt_cascade,
+    choose_and_fit,
     design,
     fit_logistic,
     folds_for,
+    lanann_problem,
+    moved_lanann,
     with_delta,
 )
 from models.cascade import CascadeModel
@@ -54,6 +61,76 @@ def test_design_and_delta_reproduce_and_move_the_ensemble_output() -> None:
     delta = np.random.default_rng(2).normal(size=len(theta))
     moved = np.mean([n.forward(z)[:, 0] for n in with_delta(nets, delta)], axis=0)
     np.testing.assert_allclose(moved, x @ (theta + delta), atol=1e-10)
+    scaled = np.mean([n.forward(z)[:, 0] for n in with_delta(nets, delta, scale=0.25)], axis=0)
+    np.testing.assert_allclose(scaled, x @ (0.25 * theta + delta), atol=1e-10)
+
+
+def test_lanann_problem_output_is_the_moved_ensemble_with_its_scale() -> None:
+    """The temperature family's layout: the last column is the trained logit, its coefficient c scales it."""
+    m = random_cascade(lanann_members=2, seed=3)
+    z = np.random.default_rng(4).normal(size=(30, 4))
+    prob = lanann_problem(m, z, np.zeros(30))
+    delta = np.asarray(np.random.default_rng(5).normal(0.0, 0.1, prob.x.shape[1]), dtype=np.float64)
+    moved = np.mean([n.forward(z)[:, 0] for n in moved_lanann(m, delta)], axis=0)
+    np.testing.assert_allclose(moved, prob.output(np.ones(30, dtype=bool), delta), rtol=1e-9, atol=1e-9)
+
+
+def test_logistic_fit_on_saturated_logits_converges_to_the_platt_scale() -> None:
+    """Logits of +-150 (a lab temperature far too sharp for the site) with one label in ten wrong: a full Newton
+    step overshoots by orders of magnitude; the backtracking fit lowers the objective and the free scale lands
+    where sigmoid(scale * 150) is the labels' 0.9."""
+    rng = np.random.default_rng(0)
+    logit0 = np.where(rng.random(200) < 0.5, -150.0, 150.0)
+    y = ((logit0 > 0) ^ (rng.random(200) < 0.1)).astype(float)
+    x = np.column_stack([np.ones(200), logit0])
+    d = fit_logistic(x, logit0, y, "temperature", 1e-6, scale_col=True)
+    # two groups and two free parameters: each group's p matches its share of NLoS labels exactly
+    logit_of = {s: float(np.log(np.mean(y[logit0 == s]) / (1.0 - np.mean(y[logit0 == s])))) for s in (-150.0, 150.0)}
+    assert 1.0 + d[-1] == pytest.approx((logit_of[150.0] - logit_of[-150.0]) / 300.0, rel=0.01)
+    assert d[0] == pytest.approx((logit_of[150.0] + logit_of[-150.0]) / 2.0, abs=0.05)
+    only_bias = fit_logistic(x[:, :1], logit0, y, "offset", 1e-4)
+    assert np.all(np.isfinite(only_bias)) and abs(only_bias[0]) < 300.0
+
+
+def test_temperature_recovers_a_decision_an_overconfident_lanann_misplaces() -> None:
+    """The lab LaNANN made 20 times too sharp, at a site whose labels follow its logit shifted by 1.5: chosen by
+    cross-validation on 200 labels, the scale and bias together bring the held-out decisions to within a point of
+    the site's Bayes rule; the bias alone, at that sharpness, stops well short of it."""
+    lab = random_cascade(seed=11)
+    n_theta = len(design(lab.lanann, np.zeros((1, 4)))[1])
+    sharp = replace(lab, lanann=with_delta(lab.lanann, np.zeros(n_theta), scale=20.0))
+    rng = np.random.default_rng(12)
+    z = rng.normal(size=(2000, 4))
+    x, theta = design(lab.lanann, z)
+    true_logit = x @ theta + 1.5
+    y = (rng.random(2000) < 1.0 / (1.0 + np.exp(-true_logit))).astype(float)
+    few = np.arange(2000) < 200
+    held = lanann_problem(sharp, z[~few], y[~few])
+    every = np.ones(int((~few).sum()), dtype=bool)
+    acc = {}
+    families: tuple[tuple[Family, ...], ...] = (("offset",), ("offset", "temperature", "output"))
+    for fams in families:
+        delta, choice = choose_and_fit(lanann_problem(sharp, z[few], y[few]), np.arange(200).astype(str),
+                                       AdaptConfig(seed=0, families=fams))
+        acc[fams[-1]] = float(np.mean((held.output(every, delta) > 0) == (held.y == 1)))
+    assert choice.chosen.family in ("temperature", "output")
+    bayes = float(np.mean((true_logit[~few] > 0) == (y[~few] == 1)))
+    assert acc["output"] >= bayes - 0.01 and acc["output"] > acc["offset"] + 0.03
+
+
+def test_guard_vetoes_a_change_only_where_it_costs_more_than_its_noise() -> None:
+    """The second loss (the combined range's error) vetoes a candidate the first loss prefers where it is worse
+    than no change's by more than one standard error of the paired difference, not where it differs by noise."""
+    rng = np.random.default_rng(0)
+    change = Candidate("output", 0.01)
+    first = {NO_CHANGE: np.ones(50), change: np.full(50, 0.5)}
+    noise = rng.normal(0.0, 1.0, 50)
+    base = np.ones(50)
+    small = {NO_CHANGE: base, change: base + noise - float(np.mean(noise)) + 0.05}
+    large = {NO_CHANGE: base, change: base + 0.1 * noise + 0.5}
+    assert _choose(first, [NO_CHANGE, change], True, small) == change
+    assert _choose(first, [NO_CHANGE, change], True, large) == NO_CHANGE
+    assert _choose(first, [NO_CHANGE, change], False, small) == NO_CHANGE  # without the one-SE rule: strict
 
 
 def test_ridge_logistic_shrinks_toward_no_change() -> None:
