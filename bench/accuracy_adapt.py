@@ -12,9 +12,11 @@ c) The demo's chain (lab sessions -> calib labels -> train, as bench/accuracy_ve
    the nine simulated venue walks without truth (self-supervised), and each walk localized with OLUC+GTSAM by the
    lab model and by the adapted one; truth only to score (``oluc score``, rmse_2d_m).
 
-Measured (seed 0, scenarios' own 5-minute walks for c): a) adapted RMSE 0.098-0.103 m in all five draws against
-raw 0.140, unadapted 0.129 and the 50-row per-anchor offset 0.127-0.132; b) x-split: accuracy 0.82 -> 0.83-0.87
-and NLoS RMSE 0.433 -> 0.317-0.420 in 5 of 5 draws; y-split: no gain (mostly no change chosen); c) from 68,294
+Measured (seed 0, scenarios' own 5-minute walks for c): a) adapted RMSE 0.083-0.092 m in all five draws against
+raw 0.140, unadapted 0.131 and the 50-row per-anchor offset 0.127-0.132 (LaNANN unchanged in every draw);
+b) x-split: accuracy 0.834 -> 0.868-0.893 and NLoS RMSE 0.429 -> 0.352-0.399 in 5 of 5 draws (LaNANN's output
+layer with its scale: the lab temperature 0.05 leaves logits of +-150 there); y-split: NLoS RMSE unchanged (the
+model's guard takes LBCANN alone), accuracy 0.857 -> 0.859-0.893 in 3 draws, unchanged in 2; c) from 68,294
 pseudo-labels only the sigmas moved (LoS x1.13, NLoS x2.64): OLUC+GTSAM rmse_2d better on 5 of 9 walks (line-1
 0.145 -> 0.153, line-2 0.381 -> 0.449, rectangle-2 0.1716 -> 0.1730, lemniscate-2 0.1521 -> 0.1524 worse;
 rectangle-3 0.120 -> 0.111, lemniscate-3 0.116 -> 0.097); ``--seed 1`` (62,546 pseudo-labels, LoS x1.35, NLoS

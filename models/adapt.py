@@ -24,6 +24,9 @@ single rows by default (the labels stand for the site's ranges as they come), or
 at least K of them (``folds_by="links"``: the adapted model must carry to links no label covers). Of the candidates whose
 out-of-fold loss is within one standard error of the best, the most regularised wins (the one-standard-error rule),
 so noise in the labels leaves the model unchanged and a change must show itself on held-out labels first.
+LaNANN's candidates must also leave the out-of-fold error of the combined range no worse than no change's by more
+than its standard error (a better classifier routes ranges differently: on IIoT19 with a half of the hall held
+out, 50 labels' range errors differ by their noise between the tempered and the lab decision).
 
 :func:`calibrate_sigma` moves the sigma heads instead (the shift of each one's log output), fitted to block means of
 the residuals (:mod:`models.adapt_sigma`) and chosen by the same cross-validation; the self-supervised path of
