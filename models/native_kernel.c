@@ -11,12 +11,28 @@
 #include <stdint.h>
 #include <string.h>
 
-#define OLUC_BLOCK 16
+/* The SIMD width in floats. A GNU vector wider than the target's registers is not always split into registers:
+   without AVX-512, gcc turns each comparison of a 16-float vector (ReLU's mask, exp's clamps) into 16 scalar
+   compares and moves, which made the kernel slower than numpy on AVX2 machines. So the vector is the target's own
+   width, and a block of rows is OLUC_NV of them. */
+#if defined(__AVX512F__)
+#define OLUC_VW 16
+#elif defined(__AVX__)
+#define OLUC_VW 8
+#else
+#define OLUC_VW 4  /* SSE2, NEON and others (gcc lowers it to scalars where there is no SIMD at all) */
+#endif
+#define OLUC_BLOCK 16  /* rows per block: each weight loaded once per block */
+#define OLUC_NV (OLUC_BLOCK / OLUC_VW)
+/* units computed side by side in the block loop: enough independent multiply-add chains to fill the pipeline,
+   few enough that their OLUC_NV vectors each stay in registers (16 vector registers on AVX2, SSE and NEON 32) */
+#define OLUC_UNITS (OLUC_NV >= 4 ? 2 : 4)
+#define OLUC_ONE_MAXV (32 / OLUC_VW)  /* the one-row path keeps layers of up to 32 units in registers */
 #define OLUC_MAXW 128
 #define OLUC_MAXF 8
 #define OLUC_NHEAD 5
 #define OLUC_NOUT 9
-#define OLUC_PAD (2 * OLUC_BLOCK)  /* spare floats the caller appends to the weights */
+#define OLUC_PAD 32  /* spare floats the caller appends to the weights (the one-row path reads a vector past) */
 
 enum { ACT_SIGMOID = 0, ACT_RELU = 1, ACT_TANH = 2 };
 enum { FEAT_RANGE = 0, FEAT_RSS = 1, FEAT_FPPL = 2, FEAT_PM = 3 };
@@ -34,10 +50,9 @@ typedef struct {
     double p_threshold;
 } oluc_model;
 
-/* GNU C vectors (gcc, clang): one value per row of a block. Lowered to whatever the target has (AVX-512: one
-   register, AVX2: two, SSE: four). */
-typedef float oluc_vf __attribute__((vector_size(OLUC_BLOCK * 4)));
-typedef int32_t oluc_vi __attribute__((vector_size(OLUC_BLOCK * 4)));
+/* GNU C vectors (gcc, clang) of one register: one value per row of a block, OLUC_NV of them per block. */
+typedef float oluc_vf __attribute__((vector_size(OLUC_VW * 4)));
+typedef int32_t oluc_vi __attribute__((vector_size(OLUC_VW * 4)));
 
 /* exp, branch-free on a vector (Cephes' polynomial, about 1 ulp). The argument is clamped to where the result
    stays a normal float; callers only need the limits 0 and large there. */
@@ -94,70 +109,83 @@ static inline const float *oluc_after_layer(const float *w, int n_in, int n_out)
     return w + n_out * n_in + n_out;
 }
 
-/* All networks on one block of rows, z[f] the standardised feature f; acc[h] += each network's output. */
-static void oluc_nets_block(const oluc_model *m, const oluc_vf *z, oluc_vf *acc)
+/* One value per row of a block: OLUC_NV vectors. */
+typedef struct {
+    oluc_vf v[OLUC_NV];
+} oluc_vb;
+
+/* Units j .. j + units - 1 (units <= OLUC_UNITS) of a layer on a block (w: W, n_in x n_out, row per input; b: the
+   biases): activated into dst, or for the output layer (out != NULL) added to *out. Inlined with a constant
+   ``units``, the loops over units and vectors unroll and the sums stay in registers. */
+static inline void oluc_units_block(const float *w, const float *b, int n_in, int n_out, int j, const int units,
+                                    int act, const oluc_vb *src, oluc_vb *dst, oluc_vb *out)
 {
-    oluc_vf h[2][OLUC_MAXW];
+    oluc_vf a[OLUC_UNITS][OLUC_NV];
+    int i, u, v;
+    for (u = 0; u < units; ++u)
+        for (v = 0; v < OLUC_NV; ++v) a[u][v] = src[0].v[v] * w[j + u] + b[j + u];
+    for (i = 1; i < n_in; ++i) {
+        const float *wi = w + i * n_out + j;
+        for (u = 0; u < units; ++u)
+            for (v = 0; v < OLUC_NV; ++v) a[u][v] += src[i].v[v] * wi[u];
+    }
+    for (u = 0; u < units; ++u)
+        for (v = 0; v < OLUC_NV; ++v) {
+            if (out != NULL) out->v[v] += a[u][v];
+            else dst[j + u].v[v] = oluc_vactivate(act, a[u][v]);
+        }
+}
+
+/* All networks on one block of rows, z[f] the standardised feature f; acc[h] += each network's output. */
+static void oluc_nets_block(const oluc_model *m, const oluc_vb *z, oluc_vb *acc)
+{
+    oluc_vb h[2][OLUC_MAXW];
     const int32_t *p = m->prog + 1;
     const float *w = m->weights;
-    int k, l, j, i;
+    int k, l, j;
     for (k = 0; k < m->prog[0]; ++k) {
         const oluc_net net = oluc_net_at(p, &p);
-        const int32_t *acts = net.acts;
-        const oluc_vf *src = z;
+        const oluc_vb *src = z;
         for (l = 0; l < net.n_layers; ++l) {
-            const int n_in = net.dims[l], n_out = net.dims[l + 1];
+            const int n_in = net.dims[l], n_out = net.dims[l + 1], act = net.acts[l];
             const float *b = w + n_out * n_in;
-            oluc_vf *dst = h[l & 1];
-            /* four units at a time: four independent chains of multiply-adds keep the pipeline full */
-            for (j = 0; j + 4 <= n_out; j += 4) {
-                oluc_vf a0 = src[0] * w[j] + b[j], a1 = src[0] * w[j + 1] + b[j + 1];
-                oluc_vf a2 = src[0] * w[j + 2] + b[j + 2], a3 = src[0] * w[j + 3] + b[j + 3];
-                for (i = 1; i < n_in; ++i) {
-                    const float *wi = w + i * n_out + j;
-                    const oluc_vf si = src[i];
-                    a0 += si * wi[0];
-                    a1 += si * wi[1];
-                    a2 += si * wi[2];
-                    a3 += si * wi[3];
-                }
-                dst[j] = oluc_vactivate(acts[l], a0);
-                dst[j + 1] = oluc_vactivate(acts[l], a1);
-                dst[j + 2] = oluc_vactivate(acts[l], a2);
-                dst[j + 3] = oluc_vactivate(acts[l], a3);
-            }
-            for (; j < n_out; ++j) {
-                oluc_vf a = src[0] * w[j] + b[j];
-                for (i = 1; i < n_in; ++i) a += src[i] * w[i * n_out + j];
-                if (l == net.n_layers - 1) acc[net.head] += a;
-                else dst[j] = oluc_vactivate(acts[l], a);
-            }
+            oluc_vb *dst = h[l & 1], *out = l == net.n_layers - 1 ? acc + net.head : NULL;
+            /* a layer's last units in groups of two and one: a group's chains of multiply-adds are independent,
+               one unit alone waits on its own chain's latency */
+            for (j = 0; j + OLUC_UNITS <= n_out; j += OLUC_UNITS)
+                oluc_units_block(w, b, n_in, n_out, j, OLUC_UNITS, act, src, dst, out);
+            for (; j + 2 <= n_out; j += 2) oluc_units_block(w, b, n_in, n_out, j, 2, act, src, dst, out);
+            for (; j < n_out; ++j) oluc_units_block(w, b, n_in, n_out, j, 1, act, src, dst, out);
             w = oluc_after_layer(w, n_in, n_out);
             src = dst;
         }
     }
 }
 
-/* One layer of one row: the loops run over the layer's units, which vectorise, instead of a dot product each.
-   Up to two vectors of units stay in registers; their lanes past n_out read the following weights (the weight
-   array has OLUC_PAD spare floats at its end) and are never used. */
+/* One layer of one row, before its activation: the loops run over the layer's units, which vectorise, instead of a
+   dot product each. Up to OLUC_ONE_MAXV vectors of units stay in registers; their lanes past n_out read the
+   following weights (the weight array has OLUC_PAD spare floats at its end) and are never used. */
 static inline void oluc_dense_one(const float *restrict w, const float *restrict src, int n_in, int n_out,
                                   float *restrict dst)
 {
     const float *restrict b = w + n_out * n_in;
-    int i, j;
-    if (n_out <= 2 * OLUC_BLOCK) {
-        oluc_vf a0, a1, w0, w1;
-        memcpy(&a0, b, sizeof a0);
-        memcpy(&a1, b + OLUC_BLOCK, sizeof a1);
-        for (i = 0; i < n_in; ++i) {
-            memcpy(&w0, w + i * n_out, sizeof w0);
-            memcpy(&w1, w + i * n_out + OLUC_BLOCK, sizeof w1);
-            a0 += src[i] * w0;
-            if (n_out > OLUC_BLOCK) a1 += src[i] * w1;
+    const int nv = (n_out + OLUC_VW - 1) / OLUC_VW;
+    int i, j, v;
+    if (nv <= OLUC_ONE_MAXV) {
+        oluc_vf a[OLUC_ONE_MAXV], wv;
+        for (v = 0; v < OLUC_ONE_MAXV; ++v) {
+            a[v] = wv = (oluc_vf){0.0f};
+            if (v < nv) memcpy(&a[v], b + v * OLUC_VW, sizeof wv);
         }
-        memcpy(dst, &a0, sizeof a0);
-        memcpy(dst + OLUC_BLOCK, &a1, sizeof a1);
+        for (i = 0; i < n_in; ++i) {
+            const float s = src[i];
+            for (v = 0; v < OLUC_ONE_MAXV; ++v) {
+                if (v >= nv) break;
+                memcpy(&wv, w + i * n_out + v * OLUC_VW, sizeof wv);
+                a[v] += s * wv;
+            }
+        }
+        for (v = 0; v < nv && v < OLUC_ONE_MAXV; ++v) memcpy(dst + v * OLUC_VW, &a[v], sizeof wv);
         return;
     }
     for (j = 0; j < n_out; ++j) dst[j] = b[j];
@@ -170,8 +198,8 @@ static inline void oluc_dense_one(const float *restrict w, const float *restrict
 
 static void oluc_nets_one(const oluc_model *m, const float *z, double *acc)
 {
-    /* OLUC_BLOCK spare floats: activations run a whole vector at a time past a layer's last unit */
-    float h[2][OLUC_MAXW + 2 * OLUC_BLOCK];
+    /* spare floats: the layers and activations run a whole vector at a time past a layer's last unit */
+    float h[2][OLUC_MAXW + OLUC_PAD];
     oluc_vf v;
     const int32_t *p = m->prog + 1;
     const float *w = m->weights;
@@ -186,10 +214,8 @@ static void oluc_nets_one(const oluc_model *m, const float *z, double *acc)
             oluc_dense_one(w, src, n_in, n_out, dst);
             if (l == net.n_layers - 1) {
                 acc[net.head] += (double)dst[0];
-            } else if (net.acts[l] == ACT_RELU) {
-                for (j = 0; j < n_out; ++j) dst[j] = dst[j] > 0.0f ? dst[j] : 0.0f;
             } else {
-                for (j = 0; j < n_out; j += OLUC_BLOCK) {
+                for (j = 0; j < n_out; j += OLUC_VW) {
                     memcpy(&v, dst + j, sizeof v);
                     v = oluc_vactivate(net.acts[l], v);
                     memcpy(dst + j, &v, sizeof v);
@@ -227,27 +253,28 @@ static void oluc_finish(const oluc_model *m, const double *acc5, double raw_rang
    with a non-finite feature gives NaN outputs. Returns 0, or -1 if the model does not fit the kernel's limits. */
 int oluc_batch(const oluc_model *m, const double *x, int64_t n, double *out)
 {
-    oluc_vf z[OLUC_MAXF], acc[OLUC_NHEAD];
+    oluc_vb z[OLUC_MAXF], acc[OLUC_NHEAD];
     double acc5[OLUC_NHEAD], o[OLUC_NOUT];
     int bad[OLUC_BLOCK];
     const int nf = m->n_feat;
     int64_t s;
-    int r, f, h;
+    int r, f, h, v;
     if (nf > OLUC_MAXF || nf < 1) return -1;
     for (s = 0; s < n; s += OLUC_BLOCK) {
         const int rows = (n - s) < OLUC_BLOCK ? (int)(n - s) : OLUC_BLOCK;
         for (r = 0; r < OLUC_BLOCK; ++r) {
             bad[r] = 0;
             for (f = 0; f < nf; ++f) {
-                double v = r < rows ? x[(s + r) * nf + f] : m->mean[f];
-                if (!isfinite(v)) { bad[r] = 1; v = m->mean[f]; }
-                z[f][r] = (float)((v - m->mean[f]) / m->std[f]);
+                double x_rf = r < rows ? x[(s + r) * nf + f] : m->mean[f];
+                if (!isfinite(x_rf)) { bad[r] = 1; x_rf = m->mean[f]; }
+                z[f].v[r / OLUC_VW][r % OLUC_VW] = (float)((x_rf - m->mean[f]) / m->std[f]);
             }
         }
-        for (h = 0; h < OLUC_NHEAD; ++h) acc[h] = z[0] * 0.0f;
+        for (h = 0; h < OLUC_NHEAD; ++h)
+            for (v = 0; v < OLUC_NV; ++v) acc[h].v[v] = (oluc_vf){0.0f};
         oluc_nets_block(m, z, acc);
         for (r = 0; r < rows; ++r) {
-            for (h = 0; h < OLUC_NHEAD; ++h) acc5[h] = m->head_offset[h] + (double)acc[h][r];
+            for (h = 0; h < OLUC_NHEAD; ++h) acc5[h] = m->head_offset[h] + (double)acc[h].v[r / OLUC_VW][r % OLUC_VW];
             oluc_finish(m, acc5, x[(s + r) * nf + m->range_col], o);
             for (h = 0; h < OLUC_NOUT; ++h) out[h * n + s + r] = bad[r] ? NAN : o[h];
         }
