@@ -175,7 +175,13 @@ def load_library() -> ctypes.CDLL | None:
     """The kernel, built if needed; None where it is switched off or cannot be built (numpy is used then)."""
     if os.environ.get("OLUC_NATIVE", "1").strip().lower() in _OFF:
         return None
-    path = _built("oluc_kernel", [SOURCE])
+    return build_library()
+
+
+def build_library(extra: Sequence[str] = ()) -> ctypes.CDLL | None:
+    """The kernel built with ``extra`` compiler flags (e.g. ``-DOLUC_VW=4``: the SIMD width of NEON and SSE, which
+    the tests build on any machine), loaded; None where it cannot be built or loaded."""
+    path = _built("oluc_kernel", [SOURCE], extra)
     if path is None:
         if _compiler() is not None:
             log.info("the C kernel did not build: cascade inference runs on numpy")

@@ -14,8 +14,9 @@
 /* The SIMD width in floats. A GNU vector wider than the target's registers is not always split into registers:
    without AVX-512, gcc turns each comparison of a 16-float vector (ReLU's mask, exp's clamps) into 16 scalar
    compares and moves, which made the kernel slower than numpy on AVX2 machines. So the vector is the target's own
-   width, and a block of rows is OLUC_NV of them. */
-#if defined(__AVX512F__)
+   width, and a block of rows is OLUC_NV of them. -DOLUC_VW=4, 8 or 16 forces a width (the tests build each). */
+#if defined(OLUC_VW)
+#elif defined(__AVX512F__)
 #define OLUC_VW 16
 #elif defined(__AVX__)
 #define OLUC_VW 8
@@ -23,6 +24,9 @@
 #define OLUC_VW 4  /* SSE2, NEON and others (gcc lowers it to scalars where there is no SIMD at all) */
 #endif
 #define OLUC_BLOCK 16  /* rows per block: each weight loaded once per block */
+#if OLUC_VW != 4 && OLUC_VW != 8 && OLUC_VW != 16
+#error "OLUC_VW must be 4, 8 or 16"
+#endif
 #define OLUC_NV (OLUC_BLOCK / OLUC_VW)
 /* units computed side by side in the block loop: enough independent multiply-add chains to fill the pipeline,
    few enough that their OLUC_NV vectors each stay in registers (16 vector registers on AVX2, SSE and NEON 32) */
@@ -162,9 +166,26 @@ static void oluc_nets_block(const oluc_model *m, const oluc_vb *z, oluc_vb *acc)
     }
 }
 
-/* One layer of one row, before its activation: the loops run over the layer's units, which vectorise, instead of a
-   dot product each. Up to OLUC_ONE_MAXV vectors of units stay in registers; their lanes past n_out read the
-   following weights (the weight array has OLUC_PAD spare floats at its end) and are never used. */
+/* The output unit of one row (a layer of one unit): four partial sums, so that four multiply-add chains run at
+   once instead of one of n_in. */
+static inline float oluc_output_one(const float *restrict w, const float *restrict src, int n_in)
+{
+    float s0 = w[n_in], s1 = 0.0f, s2 = 0.0f, s3 = 0.0f;
+    int i;
+    for (i = 0; i + 4 <= n_in; i += 4) {
+        s0 += src[i] * w[i];
+        s1 += src[i + 1] * w[i + 1];
+        s2 += src[i + 2] * w[i + 2];
+        s3 += src[i + 3] * w[i + 3];
+    }
+    for (; i < n_in; ++i) s0 += src[i] * w[i];
+    return (s0 + s1) + (s2 + s3);
+}
+
+/* One hidden layer of one row, before its activation: the loops run over the layer's units, which vectorise,
+   instead of a dot product each, the even and the odd inputs in two sums (two chains of multiply-adds). Up to
+   OLUC_ONE_MAXV vectors of units stay in registers; their lanes past n_out read the following weights (the weight
+   array has OLUC_PAD spare floats at its end) and are never used. */
 static inline void oluc_dense_one(const float *restrict w, const float *restrict src, int n_in, int n_out,
                                   float *restrict dst)
 {
@@ -172,20 +193,37 @@ static inline void oluc_dense_one(const float *restrict w, const float *restrict
     const int nv = (n_out + OLUC_VW - 1) / OLUC_VW;
     int i, j, v;
     if (nv <= OLUC_ONE_MAXV) {
-        oluc_vf a[OLUC_ONE_MAXV], wv;
+        oluc_vf a[OLUC_ONE_MAXV], c[OLUC_ONE_MAXV], wv;
         for (v = 0; v < OLUC_ONE_MAXV; ++v) {
-            a[v] = wv = (oluc_vf){0.0f};
+            a[v] = c[v] = wv = (oluc_vf){0.0f};
             if (v < nv) memcpy(&a[v], b + v * OLUC_VW, sizeof wv);
         }
-        for (i = 0; i < n_in; ++i) {
-            const float s = src[i];
+        /* constant loop counts (the guards inside) so that they unroll and a, c stay in registers */
+        for (i = 0; i + 2 <= n_in; i += 2) {
+            const float s0 = src[i], s1 = src[i + 1];
             for (v = 0; v < OLUC_ONE_MAXV; ++v) {
-                if (v >= nv) break;
-                memcpy(&wv, w + i * n_out + v * OLUC_VW, sizeof wv);
-                a[v] += s * wv;
+                if (v < nv) {
+                    memcpy(&wv, w + i * n_out + v * OLUC_VW, sizeof wv);
+                    a[v] += s0 * wv;
+                    memcpy(&wv, w + (i + 1) * n_out + v * OLUC_VW, sizeof wv);
+                    c[v] += s1 * wv;
+                }
             }
         }
-        for (v = 0; v < nv && v < OLUC_ONE_MAXV; ++v) memcpy(dst + v * OLUC_VW, &a[v], sizeof wv);
+        if (i < n_in) {
+            for (v = 0; v < OLUC_ONE_MAXV; ++v) {
+                if (v < nv) {
+                    memcpy(&wv, w + i * n_out + v * OLUC_VW, sizeof wv);
+                    a[v] += src[i] * wv;
+                }
+            }
+        }
+        for (v = 0; v < OLUC_ONE_MAXV; ++v) {
+            if (v < nv) {
+                a[v] += c[v];
+                memcpy(dst + v * OLUC_VW, &a[v], sizeof wv);
+            }
+        }
         return;
     }
     for (j = 0; j < n_out; ++j) dst[j] = b[j];
@@ -211,10 +249,11 @@ static void oluc_nets_one(const oluc_model *m, const float *z, double *acc)
         for (l = 0; l < net.n_layers; ++l) {
             const int n_in = net.dims[l], n_out = net.dims[l + 1];
             float *dst = h[l & 1];
-            oluc_dense_one(w, src, n_in, n_out, dst);
             if (l == net.n_layers - 1) {
-                acc[net.head] += (double)dst[0];
+                /* the kernel's heads have one output (NativeCascade checks) */
+                acc[net.head] += (double)oluc_output_one(w, src, n_in);
             } else {
+                oluc_dense_one(w, src, n_in, n_out, dst);
                 for (j = 0; j < n_out; j += OLUC_VW) {
                     memcpy(&v, dst + j, sizeof v);
                     v = oluc_vactivate(net.acts[l], v);

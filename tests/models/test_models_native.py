@@ -164,3 +164,63 @@ def test_without_the_extension_the_ctypes_call_builds_the_same_result(monkeypatc
     monkeypatch.setattr(native, "load_one_module", lambda: None)
     got = model.native.bind_one(Corrected)(*args)
     assert type(got) is Corrected and got == with_extension
+
+
+def _probe(lib, acts: tuple[str, str, str]) -> native.NativeCascade:
+    """A kernel model whose LoS range, NLoS range and log LoS sigma are acts[0..2] of range_m itself (one unit,
+    weights 1, biases 0): the kernel's activation functions, one row per input value."""
+    from models.infer import Mlp
+
+    def head(act: str) -> Head:
+        net = Mlp(weights=(np.ones((1, 1)), np.ones((1, 1))), biases=(np.zeros(1), np.zeros(1)), activations=(act,))
+        return Head((net,), np.ones(1), np.zeros(1))
+
+    heads = [head("relu"), head(acts[0]), head(acts[1]), head(acts[2]), head("relu")]
+    return native.NativeCascade(lib, heads, np.zeros(1), np.ones(1), features=("range_m",), bias=(False, False),
+                                p_threshold=0.5, mixture=False)
+
+
+@needs_cc
+def test_kernel_activations_stay_within_their_error_bounds():
+    z = np.concatenate([np.linspace(-30.0, 30.0, 60_001), [-1e4, -100.0, -88.5, -87.5, 87.5, 88.5, 100.0, 1e4],
+                        [0.0, -0.0, 1e-30, -1e-30, 1e-6, -1e-6]])
+    z32 = z.astype(np.float32).astype(np.float64)  # what the kernel's float networks see
+    with np.errstate(over="ignore"):
+        sigmoid = 1.0 / (1.0 + np.exp(-z32))
+    tanh = np.tanh(z32)
+    o = _probe(LIB, ("sigmoid", "tanh", "relu")).forward(z[:, None])
+    # exp is Cephes' polynomial (about 1 ulp): sigmoid within 1.5e-7 absolute and 3e-7 relative down to 1e-30,
+    # tanh = 1 - 2 / (exp(2z) + 1) within about two float ulps of 1; ReLU exact; the limits at +-inf are exact but
+    # sigmoid's 0 (exp is clamped to exp(88): about 6e-39 there)
+    assert np.max(np.abs(o[1] - sigmoid)) < 1.5e-7
+    big = sigmoid > 1e-30
+    assert np.max(np.abs(o[1] - sigmoid)[big] / sigmoid[big]) < 3e-7
+    assert np.max(np.abs(o[3] - tanh)) < 2.5e-7
+    # (through sigma = exp(relu) in double: log gives it back to about 1e-16)
+    np.testing.assert_allclose(np.log(o[2])[np.abs(z) < 80], np.maximum(z32, 0.0)[np.abs(z) < 80], rtol=0,
+                               atol=1e-13)
+    assert np.all(o[1][[-14, -13]] < 1e-38) and np.all(o[1][[-8, -7]] == 1.0)
+    np.testing.assert_array_equal(o[3][[-14, -13, -8, -7]], [-1.0, -1.0, 1.0, 1.0])
+
+
+@needs_cc
+@pytest.mark.parametrize("width", [4, 8, 16])
+def test_every_simd_width_matches_numpy(width, monkeypatch, tmp_path):
+    # 4 floats: what NEON and SSE builds use, 8: AVX, 16: AVX-512; each compiles (slowly) on any target
+    monkeypatch.setenv("OLUC_CACHE_DIR", str(tmp_path))
+    lib = native.build_library((f"-DOLUC_VW={width}",))
+    assert lib is not None
+    model = random_cascade(combine="mixture", seed=11, lanann_members=2)
+    fast = native.NativeCascade(lib, model._heads(), model.standardizer.mean, model.standardizer.std,
+                                features=model.features, bias=(True, True), p_threshold=model.p_threshold,
+                                mixture=True)
+    x = _x(model, 1003)
+    out, ref = fast.forward(x), model.predict(x, exact=True)
+    for k, name in enumerate(NAMES):
+        assert _rel(out[k], getattr(ref, name)) < 2e-6, name
+    for i in (0, 500, 1002):
+        one, ref_one = fast.forward_one(*x[i, :3]), model._predict_one_numpy(*x[i, :3])
+        np.testing.assert_allclose(one, ref_one, rtol=1e-6, atol=1e-6)
+    o = _probe(lib, ("sigmoid", "tanh", "relu")).forward(np.linspace(-30.0, 30.0, 1001)[:, None])
+    z = np.linspace(-30.0, 30.0, 1001).astype(np.float32).astype(np.float64)
+    assert np.max(np.abs(o[1] - 1.0 / (1.0 + np.exp(-z)))) < 1.5e-7 and np.max(np.abs(o[3] - np.tanh(z))) < 2.5e-7
