@@ -2,8 +2,8 @@
  *
  * Generic: the networks come as data (a program of layer sizes and activations, and one float32 weight array), so
  * one build serves every model. Rows are taken in blocks of OLUC_BLOCK; inside a block each unit's values for all
- * rows lie side by side, so every multiply-add of a layer is one vector operation across the rows and only the
- * real (per-member) weights are used: no block-diagonal zeros. The input scaling and the outputs (p(LoS), the
+ * rows lie side by side (OLUC_NV SIMD vectors), so every multiply-add of a layer is OLUC_NV vector operations across
+ * the rows and only the real (per-member) weights are used: no block-diagonal zeros. The input scaling and the outputs (p(LoS), the
  * class ranges, sigmas, the routed range and the mixture) are computed in double, the networks in float, as the
  * numpy path does.
  */
@@ -29,7 +29,7 @@
 #endif
 #define OLUC_NV (OLUC_BLOCK / OLUC_VW)
 /* units computed side by side in the block loop: enough independent multiply-add chains to fill the pipeline,
-   few enough that their OLUC_NV vectors each stay in registers (16 vector registers on AVX2, SSE and NEON 32) */
+   few enough that their OLUC_NV vectors each stay in registers (AVX2 and SSE have 16 vector registers, NEON 32) */
 #define OLUC_UNITS (OLUC_NV >= 4 ? 2 : 4)
 #define OLUC_ONE_MAXV (32 / OLUC_VW)  /* the one-row path keeps layers of up to 32 units in registers */
 #define OLUC_MAXW 128
