@@ -1,35 +1,71 @@
-"""Red team of the live path's CPU savings (branch live1): `oluc replay` and `oluc track` as a hostile user drives
-them. Each test pins a promise of the README's "What OLUC promises" table that one of them broke."""
+"""Red team of the live path's CPU savings (branch live1): `oluc track` on a pty as a hostile user drives it. Each
+test pins a promise of the README's "What OLUC promises" table that one of them broke."""
 
 from __future__ import annotations
 
 import json
+import signal
+import subprocess
+import sys
+from pathlib import Path
 
-from live_support import make_site, synthetic_walk
+from live_support import make_site, open_raw_pty, stopped, synthetic_walk, write_all
+from test_live_track_pty import StderrWatch, _entries, _wait_for
 
-from app.cli import main
-from calib.io.recording import RecordingWriter
+from app.live.secondary import SecondaryBudget
+from calib.io.recording import iter_recording
 
-BURST_LINES_PER_S = 2000.0
-
-
-def _burst_recording(path, n_epochs: int) -> int:  # type: ignore[no-untyped-def]
-    """A walk's lines (3 anchors) recorded at 2,000 lines/s; how many."""
-    walk = synthetic_walk(minutes=n_epochs / 600.0, seed=5)
-    with RecordingWriter(path) as w:
-        for k, raw in enumerate(walk.lines):
-            w.write(1000.0 + k / BURST_LINES_PER_S, raw + b"\r")
-    return len(walk.lines)
+TRACK = [sys.executable, "-m", "app.cli", "-v", "track"]
 
 
-def test_a_burst_replayed_counts_the_ranges_the_smoother_shed(tmp_path, capsys):
-    # 180 lines in 90 ms: the secondary worker feeds the smoother at most 20 ranges a second an anchor (by host
-    # time), so it takes at most 2 of each anchor's 60 and sheds the rest. `replay` and `track` share one worker
-    # among their tags: its shedding must still reach each tag's stats ("shed", the summary's "shed N ranges").
+def _track(tmp_path: Path, send, *, extra: tuple[str, ...] = ()):  # type: ignore[no-untyped-def]
+    """``oluc track`` (smoother on) on a pty: ``send(master_fd)`` writes and returns the lines sent (before their
+    LF); once all are recorded, Ctrl-C. (the final stats, the recording's entries, stderr)."""
     make_site(tmp_path / "site.toml")
-    n = _burst_recording(tmp_path / "burst.uwb.log", 60)
-    assert main(["replay", str(tmp_path / "burst.uwb.log"), "--site", str(tmp_path / "site.toml"), "--model", "raw",
-                 "--speed", "inf", "--no-viewer", "--json"]) == 0
-    (stats,) = json.loads(capsys.readouterr().out)["tags"].values()
-    assert stats["good"] == n == 180
-    assert stats["shed"] >= n - 2 * 3
+    rec = tmp_path / "t.uwb.log"
+    master, slave, path = open_raw_pty()
+    cmd = TRACK + ["--port", path, "--site", str(tmp_path / "site.toml"), "--model", "raw", "--record", str(rec),
+                   "--out", str(tmp_path / "t.csv"), "--no-viewer", "--json", *extra]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    watch = StderrWatch(proc)
+    with stopped(proc, lambda: (master, slave)):
+        watch.wait_connection(1)  # pyserial empties the port as it opens it: nothing before
+        sent = send(master)
+        _wait_for(lambda: _entries(rec) >= len(sent), "recording incomplete", watch)
+        proc.send_signal(signal.SIGINT)
+        stdout, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 0, "\n".join(watch.lines[-30:])
+    (stats,) = json.loads(stdout)["tags"].values()
+    return stats, iter_recording(rec), watch.lines
+
+
+def _thinned(t_host_s: list[float], anchors: list[str]) -> int:
+    """How many ranges the secondary worker's thinning leaves out, from their host times alone (its own rule)."""
+    gap_s = (1.0 / SecondaryBudget().max_anchor_hz) * (1.0 - 1e-6)
+    last: dict[str, float] = {}
+    n = 0
+    for t, a in zip(t_host_s, anchors):
+        if a in last and 0.0 <= t - last[a] < gap_s:
+            n += 1
+        else:
+            last[a] = t
+    return n
+
+
+def test_a_burst_counts_the_ranges_the_smoother_shed(tmp_path):
+    # 180 lines in one write: the secondary worker feeds the smoother at most 20 ranges a second of each anchor
+    # (by host time) and sheds the rest. `track` shares one worker among its tags: what it sheds must still reach
+    # each tag's stats ("shed"; the summary's "secondary estimators shed N ranges"), or a tag's smoothed track
+    # thins out with nothing to say why.
+    lines = synthetic_walk(minutes=0.1, seed=5).lines
+
+    def send(master: int) -> list[bytes]:
+        write_all(master, b"".join(ln + b"\n" for ln in lines))
+        return lines
+
+    stats, entries, _ = _track(tmp_path, send)
+    assert [e.raw for e in entries] == lines
+    assert stats["good"] == len(lines) == 180
+    n_thinned = _thinned([e.t_host_s for e in entries], [e.raw.split(b",")[2].decode() for e in entries])
+    assert n_thinned > 100
+    assert stats["shed"] >= n_thinned
