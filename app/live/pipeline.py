@@ -275,6 +275,7 @@ class _Counts:
     n_classified: int = 0
     unprocessed: int = 0
     banners: int = 0
+    shed: int = 0  # ranges a secondary worker shared with other tags left out
 
 
 @dataclass(frozen=True, slots=True)
@@ -554,6 +555,11 @@ class TagPipeline:
             self._emit(TagUpdate(u.tag, u.line, u.reading, u.p_los, u.range_m, u.sigma_m, None, raw_estimate,
                                  self._clock() - u.line.t_rx_perf_s, smoothed, True))
 
+    def count_shed(self) -> None:
+        """One of this tag's ranges left out by a secondary worker it shares with other tags (its own counts its own)."""
+        with self._lock:
+            self._counts.shed += 1
+
     def secondary(self, item: _Secondary) -> None:
         """The secondary thread's step: a failure is counted and logged, and the thread goes on."""
         try:
@@ -631,9 +637,9 @@ class TagPipeline:
             lat_ms = np.asarray(self._latency_s, dtype=np.float64) * 1e3
             t_last = self._t_last_line_s
             counts = (cnt.good, dict(cnt.bad), sum(cnt.unknown_anchor.values()), cnt.uncorrectable, cnt.estimates,
-                      cnt.errors, cnt.n_nlos, cnt.n_classified, cnt.smoothed, cnt.unprocessed, cnt.banners)
-        good, bad, unknown, uncorrectable, estimates, errors, n_nlos, n_classified, n_smoothed, unprocessed, banners = (
-            counts)
+                      cnt.errors, cnt.n_nlos, cnt.n_classified, cnt.smoothed, cnt.unprocessed, cnt.banners, cnt.shed)
+        (good, bad, unknown, uncorrectable, estimates, errors, n_nlos, n_classified, n_smoothed, unprocessed, banners,
+         shed) = counts
         # Until a whole window has passed since the first reading, divide by the time that has.
         span_s = min(self._window_s, now_s - self._t_first_s) if self._t_first_s is not None else 0.0
         rate_hz = len(recent) / span_s if span_s > 0.0 else 0.0
@@ -648,7 +654,7 @@ class TagPipeline:
             nlos_share_total=n_nlos / n_classified if n_classified else math.nan,
             smoothed=n_smoothed,
             queued=self.lines.qsize(),
-            shed=0 if self._worker is None else self._worker.shed,
+            shed=shed + (0 if self._worker is None else self._worker.shed),
             unprocessed=unprocessed,
             banners=banners,
             stale=t_last is not None and now_s - t_last > self._stale_after_s,

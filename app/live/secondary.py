@@ -82,8 +82,10 @@ class SecondaryWorker(Generic[P]):
     POLL_S = 0.05  # idle, it looks for items that did not wake it this often
 
     def __init__(self, name: str, step: Callable[[P], None], *, budget: SecondaryBudget = SecondaryBudget(),
-                 clock: Callable[[], float] = time.perf_counter) -> None:
+                 clock: Callable[[], float] = time.perf_counter, on_shed: Callable[[P], None] | None = None) -> None:
         self._step = step
+        # Told of each item shed (``shed`` counts them all): a worker shared by many tags, whose stats count their own.
+        self._on_shed = on_shed
         self._budget = budget
         self._clock = clock
         self._pending: deque[P] = deque()
@@ -104,8 +106,7 @@ class SecondaryWorker(Generic[P]):
         if len(self._pending) >= self._budget.max_backlog:
             with self._lock:  # the worker counts its shedding too: one lock for the count
                 if self._pending:
-                    self._pending.popleft()
-                    self.shed += 1
+                    self._shed_one(self._pending.popleft())
         self._pending.append(item)
         if wake and not self._wake.is_set():  # set stays set until the worker, idle, clears it and takes the queue
             self._wake.set()
@@ -160,30 +161,44 @@ class SecondaryWorker(Generic[P]):
         last = self._last_fed_s
         # A hair under the gap: a 20 Hz anchor's ranges, 50 ms apart give or take float rounding, all pass.
         gap_s = self._min_gap_s * (1.0 - 1e-6)
+        shed: list[P] = []
         for item in batch:
             t_prev = last.get(item.anchor)
             if t_prev is None or item.t_host_s - t_prev >= gap_s or item.t_host_s < t_prev:
                 last[item.anchor] = item.t_host_s
                 keep.append(item)
+            else:
+                shed.append(item)
         with self._lock:
-            self.shed += len(batch) - len(keep)
+            for item in shed:
+                self._shed_one(item)
         return keep
 
     def _coalesce(self, batch: list[P]) -> list[P]:
         """The newest item of each anchor, in their order."""
         seen: set[str] = set()
         keep: list[P] = []
+        shed: list[P] = []
         for item in reversed(batch):
             if item.anchor not in seen:
                 seen.add(item.anchor)
                 keep.append(item)
+            else:
+                shed.append(item)
         keep.reverse()
-        n_shed = len(batch) - len(keep)
+        n_shed = len(shed)
         with self._lock:
-            self.shed += n_shed
+            for item in shed:
+                self._shed_one(item)
         log.debug("smoother behind by %.3f s: shed %d of %d ranges", self._clock() - batch[0].t_rx_perf_s,
                   n_shed, len(batch))
         return keep
+
+    def _shed_one(self, item: P) -> None:
+        """Count one item left out (the lock held)."""
+        self.shed += 1
+        if self._on_shed is not None:
+            self._on_shed(item)
 
     def _rest(self, busy_s: float) -> None:
         """Rest for the steps' time since the last rest once it reaches ``REST_AFTER_S``: a range that closed no

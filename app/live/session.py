@@ -383,7 +383,8 @@ def build_routed_session(
     same = raw_estimator_factory is None and raw_same(corrector, raw_sigma_m, offsets)
     worker: SecondaryWorker[RoutedSecondary] | None = None
     if secondary_budget is not None:
-        worker = SecondaryWorker("tags", lambda r: r.pipeline.secondary(r.item), budget=secondary_budget)
+        worker = SecondaryWorker("tags", lambda r: r.pipeline.secondary(r.item), budget=secondary_budget,
+                                 on_shed=lambda r: r.pipeline.count_shed())
     router: TagRouter
 
     def make_pipeline(tag: str) -> TagPipeline:
