@@ -7,6 +7,7 @@ import json
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from live_support import make_site, open_raw_pty, stopped, synthetic_walk, write_all
@@ -69,3 +70,24 @@ def test_a_burst_counts_the_ranges_the_smoother_shed(tmp_path):
     n_thinned = _thinned([e.t_host_s for e in entries], [e.raw.split(b",")[2].decode() for e in entries])
     assert n_thinned > 100
     assert stats["shed"] >= n_thinned
+
+
+def test_the_last_epoch_of_a_walk_is_smoothed_at_ctrl_c(tmp_path):
+    # A walk of 20 rounds of the 3 anchors, 5 a second (slower than the worker thins: it sheds nothing), the last
+    # cut short: Ctrl-C comes before A3's range. That epoch is as good as any the smoother closes when the next one
+    # opens; left open at the end it was neither smoothed nor counted, and --out lost the walk's last position.
+    walk = synthetic_walk(minutes=20 / 600.0, seed=6)
+    lines = walk.lines[:-1]
+    n_epochs = len(walk.t_s)
+    assert n_epochs == 20
+
+    def send(master: int) -> list[bytes]:
+        for k in range(n_epochs):
+            write_all(master, b"".join(ln + b"\n" for ln in lines[3 * k:3 * k + 3]))
+            time.sleep(0.2)
+        return lines
+
+    stats, entries, _ = _track(tmp_path, send)
+    assert [e.raw for e in entries] == lines
+    assert stats["shed"] > 0 or stats["smoothed"] == n_epochs
+    assert _entries(tmp_path / "t.csv") - 1 == stats["smoothed"]
