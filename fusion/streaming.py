@@ -267,6 +267,19 @@ class FixedLagStream:
             self._fls = FixedLagSmoother(self._anchors, config=self._config, fix=self._start_fix(prior))
         return self._advance(self._fls)
 
+    def flush(self) -> list[StreamFix]:
+        """The end of the ranges (a walk stopped): smooth every epoch still waiting, the last open one included
+        (as the batch smoother takes a run's last epoch), and return their estimates in order; none before the
+        smoother has started."""
+        fixes: list[StreamFix] = []
+        while self._fls is not None and (self._backlog or self._epoch):
+            fix = self._advance(self._fls) if self._backlog else None
+            if fix is None and not self._backlog and self._epoch and self._fls is not None:
+                fix = self._close(self._fls)
+            if fix is not None:
+                fixes.append(fix)
+        return fixes
+
     def needs_prior(self) -> bool:
         """Whether :meth:`update` would use a prior now: until it has started (and after a failure); then it
         ignores one, and a caller need not make it."""

@@ -179,6 +179,9 @@ class Smoother(Protocol):
 
     def update(self, m: RangeMeasurement, prior: PositionEstimate | None) -> PositionEstimate | None: ...
 
+    # Optionally ``flush() -> list[PositionEstimate]``: at the end of the ranges, the estimates of the epochs it
+    # still holds (the last one, open until the range that opens the next), in order.
+
 
 SmootherFactory = Callable[[str], Smoother]  # tag id -> a fresh smoother for that tag
 
@@ -390,6 +393,7 @@ class TagPipeline:
         self.raw_batched = is_batched(raw_estimator)
         self._offsets_m = dict(range_offsets_m or {})
         self._t_last_line_s: float | None = None  # perf clock of the last good line, for staleness
+        self._last_smoothed_update: TagUpdate | None = None  # the update of the last range the smoother took
 
     # -- synchronous path ------------------------------------------------------------------------------------------
 
@@ -546,6 +550,7 @@ class TagPipeline:
             raw_estimate = self._raw_estimator.update(item.raw)
         smoothed = None
         if item.m is not None and self._smoother is not None:
+            self._last_smoothed_update = item.update
             smoothed = self._smoother.update(item.m, item.prior)
             if smoothed is not None:
                 with self._lock:
@@ -553,6 +558,19 @@ class TagPipeline:
         if raw_estimate is not None or smoothed is not None:
             u = item.update  # built field by field: dataclasses.replace costs more than the rest of this update
             self._emit(TagUpdate(u.tag, u.line, u.reading, u.p_los, u.range_m, u.sigma_m, None, raw_estimate,
+                                 self._clock() - u.line.t_rx_perf_s, smoothed, True))
+
+    def flush_smoother(self) -> None:
+        """The end of the ranges: the smoother's estimates of the epochs it still holds (its last, open one), each
+        in a follow-up update of the last line it took. Call once the secondary worker has stopped."""
+        flush = getattr(self._smoother, "flush", None)
+        u = self._last_smoothed_update
+        if flush is None or u is None:
+            return
+        for smoothed in flush():
+            with self._lock:
+                self._counts.smoothed += 1
+            self._emit(TagUpdate(u.tag, u.line, u.reading, u.p_los, u.range_m, u.sigma_m, None, None,
                                  self._clock() - u.line.t_rx_perf_s, smoothed, True))
 
     def count_shed(self) -> None:
@@ -601,6 +619,8 @@ class TagPipeline:
             log.error("%s: %d lines were still queued at shutdown (recorded, not processed)", self.tag, n_left)
         if self._worker is not None:
             self._worker.stop(timeout_s=timeout_s)
+        if self._worker is not None or self._submit is None:  # a shared worker's session flushes once it stopped
+            self.flush_smoother()
 
     def idle(self) -> bool:
         """True when the worker has processed every line put into its queue (and the smoother's thread, if any,

@@ -234,6 +234,8 @@ class LiveSession:
             p.stop()
         if self._secondary is not None:
             self._secondary.stop()
+            for p in self.pipelines:
+                p.flush_smoother()
         final = self.stats()
         if self.viewer is not None:
             try:

@@ -99,6 +99,15 @@ class LiveEstimator:
             stream, "update_diag", None)
         self._needs_prior: Callable[[], bool] | None = getattr(stream, "needs_prior", None)
 
+    def flush(self) -> list[PositionEstimate]:
+        """The stream's estimates of what it still holds at the end of the ranges (a smoother's open epoch); none
+        for a stream without ``flush``."""
+        flush = getattr(self.stream, "flush", None)
+        if flush is None:
+            return []
+        return [PositionEstimate(f.t_s, f.p_tag_site, None if f.cov_site is None else f.cov_site.diagonal().copy())
+                for f in flush()]
+
     def batched(self) -> bool:
         """Whether :meth:`update_many` takes this tag's ranges together with other tags' in one step."""
         return isinstance(self.stream, BankedRlsStream)
