@@ -3,17 +3,25 @@ test pins a promise of the README's "What OLUC promises" table that one of them 
 
 from __future__ import annotations
 
+import functools
 import json
+import logging
+import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
+import numpy as np
 from live_support import make_site, open_raw_pty, stopped, synthetic_walk, write_all
 from test_live_track_pty import StderrWatch, _entries, _wait_for
 
+import app.commands.track as track_cmd
+from app.cli import main
 from app.live.secondary import SecondaryBudget
+from app.live.serial_reader import SerialReader
 from calib.io.recording import iter_recording
 
 TRACK = [sys.executable, "-m", "app.cli", "-v", "track"]
@@ -91,3 +99,59 @@ def test_the_last_epoch_of_a_walk_is_smoothed_at_ctrl_c(tmp_path):
     assert [e.raw for e in entries] == lines
     assert stats["shed"] > 0 or stats["smoothed"] == n_epochs
     assert _entries(tmp_path / "t.csv") - 1 == stats["smoothed"]
+
+
+def test_a_wall_clock_stepped_back_neither_freezes_host_times_nor_starves_the_smoother(tmp_path, monkeypatch, capsys,
+                                                                                      caplog):
+    # The host's clock steps back an hour mid-walk (NTP, a user). Host times must stay non-decreasing (the
+    # recording's rule), but held at the last one until the clock catches up they froze: every line of the next
+    # hour got one time, the secondary worker's thinning (by host time) shed all their ranges, and the smoothed
+    # track stopped. 20 rounds at 5 a second, the clock stepped back after the 10th.
+    caplog.set_level(logging.INFO, logger="app.live.serial_reader")
+    walk = synthetic_walk(minutes=20 / 600.0, seed=8)
+    offset_s = [0.0]
+    monkeypatch.setattr(track_cmd, "SerialReader", functools.partial(
+        SerialReader, clock=lambda: time.time() + offset_s[0]))
+    make_site(tmp_path / "site.toml")
+    master, slave, path = open_raw_pty()
+    rec = tmp_path / "t.uwb.log"
+    failure: list[BaseException] = []
+
+    def tag_side() -> None:
+        try:
+            deadline = time.monotonic() + 30
+            while not any("connected to" in r.getMessage() for r in list(caplog.records)):
+                if time.monotonic() > deadline:
+                    raise TimeoutError("the port never opened")
+                time.sleep(0.01)
+            for k in range(20):
+                if k == 10:
+                    offset_s[0] = -3600.0
+                write_all(master, b"".join(ln + b"\n" for ln in walk.lines[3 * k:3 * k + 3]))
+                time.sleep(0.2)
+            while _entries(rec) < len(walk.lines):
+                if time.monotonic() > deadline:
+                    raise TimeoutError("lines never recorded")
+                time.sleep(0.01)
+        except BaseException as exc:  # reported on the main thread
+            failure.append(exc)
+        finally:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    side = threading.Thread(target=tag_side, daemon=True)
+    side.start()
+    try:
+        rc = main(["-v", "track", "--port", path, "--site", str(tmp_path / "site.toml"), "--model", "raw", "--record",
+                   str(rec), "--out", str(tmp_path / "t.csv"), "--no-viewer", "--json"])
+    finally:
+        side.join(10)
+        os.close(master)
+        os.close(slave)
+    assert not failure, failure
+    assert rc == 0
+    entries = iter_recording(rec)
+    assert [e.raw for e in entries] == walk.lines
+    t_round_s = np.array([e.t_host_s for e in entries[::3]])
+    assert (np.diff(t_round_s) > 0.1).all()  # 0.2 s apart, before the step and after
+    (stats,) = json.loads(capsys.readouterr().out)["tags"].values()
+    assert stats["shed"] > 0 or stats["smoothed"] == 20
