@@ -152,6 +152,7 @@ class SerialReader:
         self._ser: SerialPort | None = None
         self._buf = bytearray()
         self._last_t_host_s = -float("inf")
+        self._last_mono_s = 0.0  # time.monotonic() at the last host time
         self._drop_log = Throttle(1.0)
         self._record_log = Throttle(1.0)
         self._lines = self._bytes = self._drops = 0
@@ -296,9 +297,13 @@ class SerialReader:
             self._emit(fragment, self._host_time(), time.perf_counter())
 
     def _host_time(self) -> float:
-        # Recordings require non-decreasing host times; a wall clock stepped back by NTP must not break that.
-        t = max(self._clock(), self._last_t_host_s)
-        self._last_t_host_s = t
+        # Recordings require non-decreasing host times; a wall clock stepped back (NTP, a user) must not break
+        # that, nor freeze them until it catches up (an hour's lines at one time, the smoother's ranges all shed):
+        # while it is behind, they go on from the last one by the monotonic clock.
+        t, mono_s = self._clock(), time.monotonic()
+        if t < self._last_t_host_s:
+            t = self._last_t_host_s + max(mono_s - self._last_mono_s, 0.0)
+        self._last_t_host_s, self._last_mono_s = t, mono_s
         return t
 
     def _emit(self, raw: bytes, t_host_s: float, t_perf_s: float) -> None:
