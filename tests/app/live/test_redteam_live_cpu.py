@@ -6,23 +6,31 @@ from __future__ import annotations
 import functools
 import json
 import logging
+import math
 import os
+import queue
 import signal
 import subprocess
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from live_support import make_site, open_raw_pty, stopped, synthetic_walk, write_all
+from live_support import LatestRangesLS, make_site, open_raw_pty, stopped, synthetic_walk, write_all
 from test_live_track_pty import StderrWatch, _entries, _wait_for
 
 import app.commands.track as track_cmd
 from app.cli import main
+from app.live.pipeline import TagPipeline, TagUpdate
 from app.live.secondary import SecondaryBudget
-from app.live.serial_reader import SerialReader
+from app.live.serial_reader import ReceivedLine, SerialReader
+from app.live.wiring import smoother_factory
+from calib.io.protocol import with_checksum
 from calib.io.recording import iter_recording
+from calib.io.site import Site, TagSpec
+from calib.records.correction import Correction
 
 TRACK = [sys.executable, "-m", "app.cli", "-v", "track"]
 
@@ -155,3 +163,46 @@ def test_a_wall_clock_stepped_back_neither_freezes_host_times_nor_starves_the_sm
     assert (np.diff(t_round_s) > 0.1).all()  # 0.2 s apart, before the step and after
     (stats,) = json.loads(capsys.readouterr().out)["tags"].values()
     assert stats["shed"] > 0 or stats["smoothed"] == 20
+
+
+@dataclass(frozen=True)
+class _CannotCorrectA2:
+    """A model short of a feature for anchor A2's ranges: NaN for them (they feed only the raw-range estimate)."""
+
+    name: str = "no-a2"
+
+    def correct(self, *, anchor, measured) -> Correction:  # type: ignore[no-untyped-def]
+        r = np.where(anchor == "A2", np.nan, measured["range_m"])
+        return Correction(np.ones(len(r)), r, np.full(len(r), 0.1))
+
+    def correct_one(self, anchor: str, range_m: float, rss_dbm: float, fppl_dbm: float,
+                    ) -> tuple[float, float, float]:
+        return 1.0, math.nan if anchor == "A2" else range_m, 0.1
+
+
+def test_every_range_that_closes_a_smoother_epoch_wakes_the_worker_though_an_anchor_cannot_be_corrected():
+    # A model that cannot correct A2's ranges: they still go to the secondary worker (for the raw-range estimate)
+    # but not to the smoother. Counted as answers in the wake rule, they made it wake at A4 (every anchor
+    # answered) while the smoother's epoch (A1, A3, A4) stayed open until the next A1, which woke nothing: each
+    # smoothed estimate then waited for the worker's poll (up to 50 ms) instead of coming at once.
+    anchors = {"A1": (0.0, 0.0, 2.0), "A2": (8.0, 0.0, 2.2), "A3": (4.0, 7.0, 2.1), "A4": (8.0, 7.0, 2.4)}
+    site = Site({a: np.array(p) for a, p in anchors.items()}, tags={"T1": TagSpec(1.1)})
+    items: list = []
+    updates: list[TagUpdate] = []
+    p = TagPipeline("T1", queue.Queue(), site=site, corrector=_CannotCorrectA2(), estimator=LatestRangesLS(),
+                    raw_estimator=LatestRangesLS(), smoother=smoother_factory(site)("T1"),
+                    secondary_submit=items.append, sinks=[updates.append])
+    p_tag = np.array([3.0, 2.0, 1.1])
+    for k in range(30):
+        for j, a in enumerate(anchors):
+            r = float(np.linalg.norm(site.anchors[a] - p_tag))
+            raw = with_checksum(f"R,{100 * k + 20 * j},{a},{r:.2f},-80.00,-82.00").encode()
+            p.process(ReceivedLine("T1", 10.0 + 0.1 * k + 0.02 * j, time.perf_counter(), raw))
+    closing = []
+    for item in items:  # the worker's steps, in order: which ranges gave a smoothed estimate
+        n = len(updates)
+        p.secondary(item)
+        if any(u.smoothed is not None for u in updates[n:]):
+            closing.append(item)
+    assert len(closing) >= 25
+    assert all(item.wake for item in closing), [item.anchor for item in closing if not item.wake]
