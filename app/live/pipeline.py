@@ -513,8 +513,10 @@ class TagPipeline:
         smooth = usable and self._smoother is not None
         if self._submit is not None:
             if smooth or raw is not None:
-                self._submit(_Secondary(corrected if usable else None, estimate, raw, update,
-                                        self._wakes(reading.anchor, line.t_host_s)))
+                # The wake rule mirrors the smoother's epochs: only the ranges it takes count (an uncorrectable
+                # one, for the raw-range estimate alone, would end the mirror's epoch where the smoother's goes on).
+                wake = self._wakes(reading.anchor, line.t_host_s) if smooth or self._smoother is None else False
+                self._submit(_Secondary(corrected if usable else None, estimate, raw, update, wake))
         elif smooth:
             self._run_secondary(_Secondary(corrected, estimate, None, update))
         return update
