@@ -32,6 +32,7 @@ from calib.io.recording import iter_recording
 from calib.io.site import Site, TagSpec
 from calib.records.correction import Correction
 
+SITE_3 = Site({"A1": np.array([0.0, 0.0, 2.0]), "A2": np.array([8.0, 0.0, 2.2]), "A3": np.array([4.0, 7.0, 2.1])})
 TRACK = [sys.executable, "-m", "app.cli", "-v", "track"]
 
 
@@ -206,3 +207,40 @@ def test_every_range_that_closes_a_smoother_epoch_wakes_the_worker_though_an_anc
             closing.append(item)
     assert len(closing) >= 25
     assert all(item.wake for item in closing), [item.anchor for item in closing if not item.wake]
+
+
+class _StuckSmoother:
+    """A smoother whose update blocks until released; records whether it was flushed (and while stuck)."""
+
+    def __init__(self) -> None:
+        self.release = threading.Event()
+        self.in_update = threading.Event()
+        self.flushed_while_stuck = False
+        self.flushed = False
+
+    def update(self, m, prior):  # type: ignore[no-untyped-def]
+        self.in_update.set()
+        self.release.wait(10.0)
+        return None
+
+    def flush(self) -> list:
+        self.flushed = True
+        self.flushed_while_stuck = not self.release.is_set()
+        return []
+
+
+def test_a_stuck_smoother_is_not_flushed_from_another_thread_at_stop():
+    # The end-of-walk flush runs on the stopping thread once the worker has stopped; a worker stuck past the stop's
+    # timeout still holds the smoother (GTSAM's, not thread-safe): no flush then.
+    sm = _StuckSmoother()
+    p = TagPipeline("T1", queue.Queue(), site=SITE_3, corrector=_CannotCorrectA2(), estimator=LatestRangesLS(),
+                    smoother=sm, secondary_budget=SecondaryBudget())
+    p.start()
+    try:
+        raw = with_checksum("R,0,A1,3.00,-80.00,-82.00").encode()
+        p.lines.put(ReceivedLine("T1", 10.0, time.perf_counter(), raw))
+        assert sm.in_update.wait(5.0)
+        p.stop(timeout_s=0.2)
+        assert not sm.flushed_while_stuck
+    finally:
+        sm.release.set()
