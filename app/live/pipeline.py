@@ -621,7 +621,8 @@ class TagPipeline:
             log.error("%s: %d lines were still queued at shutdown (recorded, not processed)", self.tag, n_left)
         if self._worker is not None:
             self._worker.stop(timeout_s=timeout_s)
-        if self._worker is not None or self._submit is None:  # a shared worker's session flushes once it stopped
+        # A shared worker's session flushes once it stopped; a worker still stepping the smoother owns it.
+        if (self._worker is not None and self._worker.stopped) or self._submit is None:
             self.flush_smoother()
 
     def idle(self) -> bool:

@@ -121,6 +121,11 @@ class SecondaryWorker(Generic[P]):
         if self._thread.is_alive():
             self._thread.join(timeout_s)
 
+    @property
+    def stopped(self) -> bool:
+        """Whether its thread has ended (a step stuck past ``stop``'s timeout keeps it running)."""
+        return not self._thread.is_alive()
+
     def idle(self) -> bool:
         with self._lock:
             return not self._pending and not self._busy

@@ -234,7 +234,7 @@ class LiveSession:
             p.stop()
         if self._secondary is not None:
             self._secondary.stop()
-            for p in self.pipelines:
+            for p in self.pipelines if self._secondary.stopped else ():  # a stuck one still owns the smoothers
                 p.flush_smoother()
         final = self.stats()
         if self.viewer is not None:
