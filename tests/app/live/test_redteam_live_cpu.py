@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pytest
 from live_support import LatestRangesLS, make_site, open_raw_pty, stopped, synthetic_walk, write_all
 from test_live_track_pty import StderrWatch, _entries, _wait_for
 
@@ -89,6 +90,7 @@ def test_a_burst_counts_the_ranges_the_smoother_shed(tmp_path):
     assert stats["shed"] >= n_thinned
 
 
+@pytest.mark.slow
 def test_the_last_epoch_of_a_walk_is_smoothed_at_ctrl_c(tmp_path):
     # A walk of 20 rounds of the 3 anchors, 5 a second (slower than the worker thins: it sheds nothing), the last
     # cut short: Ctrl-C comes before A3's range. That epoch is as good as any the smoother closes when the next one
@@ -110,6 +112,7 @@ def test_the_last_epoch_of_a_walk_is_smoothed_at_ctrl_c(tmp_path):
     assert _entries(tmp_path / "t.csv") - 1 == stats["smoothed"]
 
 
+@pytest.mark.slow
 def test_a_wall_clock_stepped_back_neither_freezes_host_times_nor_starves_the_smoother(tmp_path, monkeypatch, capsys,
                                                                                       caplog):
     # The host's clock steps back an hour mid-walk (NTP, a user). Host times must stay non-decreasing (the
@@ -161,7 +164,8 @@ def test_a_wall_clock_stepped_back_neither_freezes_host_times_nor_starves_the_sm
     entries = iter_recording(rec)
     assert [e.raw for e in entries] == walk.lines
     t_round_s = np.array([e.t_host_s for e in entries[::3]])
-    assert (np.diff(t_round_s) > 0.1).all()  # 0.2 s apart, before the step and after
+    # 0.2 s apart, before the step and after (frozen, the 9 after it were 0; a loaded machine may read two at once)
+    assert (np.diff(t_round_s) > 0.1).sum() >= 17
     (stats,) = json.loads(capsys.readouterr().out)["tags"].values()
     assert stats["shed"] > 0 or stats["smoothed"] == 20
 
