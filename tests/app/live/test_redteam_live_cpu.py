@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from live_support import LatestRangesLS, make_site, open_raw_pty, stopped, synthetic_walk, write_all
+from live_support import LatestRangesLS, make_site, open_raw_pty, stopped, synthetic_walk, unread, write_all
 from test_live_track_pty import StderrWatch, _entries, _wait_for
 
 import app.commands.track as track_cmd
@@ -248,3 +248,61 @@ def test_a_stuck_smoother_is_not_flushed_from_another_thread_at_stop():
         assert not sm.flushed_while_stuck
     finally:
         sm.release.set()
+
+
+class _HeldRecorder:
+    """A recording that holds its first write until released (a disk stalling); keeps what it was given."""
+
+    path = Path("held.uwb.log")
+
+    def __init__(self) -> None:
+        self.raws: list[bytes] = []
+        self.in_first = threading.Event()
+        self.release = threading.Event()
+
+    def write(self, t_host_s: float, raw: bytes, *, sync: bool = True) -> None:
+        if not self.raws:
+            self.in_first.set()
+            self.release.wait(10.0)
+        self.raws.append(raw)
+
+    def sync_if_due(self) -> None: ...
+
+
+def test_lines_the_port_already_holds_at_ctrl_c_are_recorded():
+    # Ctrl-C while the reader is busy (here its first line's write stalls): the 50 lines behind it have reached
+    # the port (the kernel holds them) before the stop. They are received: the reader takes them before it
+    # closes the port, rather than leave the loop at once and lose them.
+    master, slave, path = open_raw_pty()
+    rec = _HeldRecorder()
+    out: queue.Queue[ReceivedLine] = queue.Queue()
+    reader = SerialReader(path, out, tag="T1", recorder=rec)  # type: ignore[arg-type]
+    lines = synthetic_walk(minutes=17 / 600.0, seed=9).lines[:51]
+    try:
+        reader.start()
+        assert reader.wait_connected(timeout_s=10.0)
+        write_all(master, lines[0] + b"\n")
+        assert rec.in_first.wait(10.0)
+        write_all(master, b"".join(ln + b"\n" for ln in lines[1:]))
+        wait_queued(slave, sum(len(ln) + 1 for ln in lines[1:]))
+        stopper = threading.Thread(target=reader.stop)
+        stopper.start()
+        time.sleep(0.2)  # the stop is under way (cancel_read sent) before the reader gets back to its port
+        rec.release.set()
+        stopper.join(10.0)
+    finally:
+        rec.release.set()
+        reader.stop()
+        os.close(master)
+        os.close(slave)
+    assert rec.raws == lines
+    assert out.qsize() == len(lines)
+
+
+def wait_queued(slave_fd: int, n_bytes: int, timeout_s: float = 10.0) -> None:
+    """Until the pty's input queue holds ``n_bytes`` (what was written has reached the port)."""
+    deadline = time.monotonic() + timeout_s
+    while unread(slave_fd) < n_bytes:
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"only {unread(slave_fd)} of {n_bytes} bytes reached the port")
+        time.sleep(0.002)
