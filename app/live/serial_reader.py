@@ -91,6 +91,7 @@ class SerialPort(Protocol):
 PortOpener = Callable[[str, int, float], SerialPort]
 
 
+_DRAIN_READS = 16  # at the stop, at most this many reads of what the port holds
 _READ_MAX_BYTES = 65536  # one read takes all a port holds (a 115200 baud port brings 11.5 kB a second)
 
 
@@ -271,6 +272,22 @@ class SerialReader:
             if not chunk:  # pyserial's own rule: ready but empty is a port that has gone
                 raise serial.SerialException("device reports readiness to read but returned no data "
                                              "(device disconnected or multiple access on port?)")
+            self._feed(chunk)
+        self._drain(fd)
+
+    def _drain(self, fd: int) -> None:
+        """At the stop: what the port already holds has been received (the kernel has it), so it is recorded
+        too; a few reads of all it holds, not a chase after a port that keeps sending."""
+        for _ in range(_DRAIN_READS):
+            ready, _, _ = select.select([fd], [], [], 0.0)
+            if not ready:
+                return
+            try:
+                chunk = os.read(fd, _READ_MAX_BYTES)
+            except (BlockingIOError, InterruptedError):
+                return
+            if not chunk:
+                return
             self._feed(chunk)
 
     def _feed(self, chunk: bytes) -> None:
