@@ -182,6 +182,9 @@ class Smoother(Protocol):
 
     def update(self, m: RangeMeasurement, prior: PositionEstimate | None) -> PositionEstimate | None: ...
 
+    # Optionally ``flush() -> list[PositionEstimate]``: at the end of the ranges, the estimates of the epochs it
+    # still holds (the last one, open until the range that opens the next), in order.
+
 
 SmootherFactory = Callable[[str], Smoother]  # tag id -> a fresh smoother for that tag
 
@@ -278,6 +281,7 @@ class _Counts:
     n_classified: int = 0
     unprocessed: int = 0
     banners: int = 0
+    shed: int = 0  # ranges a secondary worker shared with other tags left out
 
 
 @dataclass(frozen=True, slots=True)
@@ -394,6 +398,7 @@ class TagPipeline:
         self._offsets_m = dict(range_offsets_m or {})
         self._scales = dict(range_scales or {})
         self._t_last_line_s: float | None = None  # perf clock of the last good line, for staleness
+        self._last_smoothed_update: TagUpdate | None = None  # the update of the last range the smoother took
 
     # -- synchronous path ------------------------------------------------------------------------------------------
 
@@ -514,8 +519,10 @@ class TagPipeline:
         smooth = usable and self._smoother is not None and secondary
         if self._submit is not None:
             if smooth or raw is not None:
-                self._submit(_Secondary(corrected if usable else None, estimate, raw, update,
-                                        self._wakes(reading.anchor, line.t_host_s)))
+                # The wake rule mirrors the smoother's epochs: only the ranges it takes count (an uncorrectable
+                # one, for the raw-range estimate alone, would end the mirror's epoch where the smoother's goes on).
+                wake = self._wakes(reading.anchor, line.t_host_s) if smooth or self._smoother is None else False
+                self._submit(_Secondary(corrected if usable else None, estimate, raw, update, wake))
         elif smooth:
             self._run_secondary(_Secondary(corrected, estimate, None, update))
         return update
@@ -551,6 +558,7 @@ class TagPipeline:
             raw_estimate = self._raw_estimator.update(item.raw)
         smoothed = None
         if item.m is not None and self._smoother is not None:
+            self._last_smoothed_update = item.update
             smoothed = self._smoother.update(item.m, item.prior)
             if smoothed is not None:
                 with self._lock:
@@ -559,6 +567,24 @@ class TagPipeline:
             u = item.update  # built field by field: dataclasses.replace costs more than the rest of this update
             self._emit(TagUpdate(u.tag, u.line, u.reading, u.p_los, u.range_m, u.sigma_m, None, raw_estimate,
                                  self._clock() - u.line.t_rx_perf_s, smoothed, True))
+
+    def flush_smoother(self) -> None:
+        """The end of the ranges: the smoother's estimates of the epochs it still holds (its last, open one), each
+        in a follow-up update of the last line it took. Call once the secondary worker has stopped."""
+        flush = getattr(self._smoother, "flush", None)
+        u = self._last_smoothed_update
+        if flush is None or u is None:
+            return
+        for smoothed in flush():
+            with self._lock:
+                self._counts.smoothed += 1
+            self._emit(TagUpdate(u.tag, u.line, u.reading, u.p_los, u.range_m, u.sigma_m, None, None,
+                                 self._clock() - u.line.t_rx_perf_s, smoothed, True))
+
+    def count_shed(self) -> None:
+        """One of this tag's ranges left out by a secondary worker it shares with other tags (its own counts its own)."""
+        with self._lock:
+            self._counts.shed += 1
 
     def secondary(self, item: _Secondary) -> None:
         """The secondary thread's step: a failure is counted and logged, and the thread goes on."""
@@ -601,6 +627,9 @@ class TagPipeline:
             log.error("%s: %d lines were still queued at shutdown (recorded, not processed)", self.tag, n_left)
         if self._worker is not None:
             self._worker.stop(timeout_s=timeout_s)
+        # A shared worker's session flushes once it stopped; a worker still stepping the smoother owns it.
+        if (self._worker is not None and self._worker.stopped) or self._submit is None:
+            self.flush_smoother()
 
     def idle(self) -> bool:
         """True when the worker has processed every line put into its queue (and the smoother's thread, if any,
@@ -637,9 +666,9 @@ class TagPipeline:
             lat_ms = np.asarray(self._latency_s, dtype=np.float64) * 1e3
             t_last = self._t_last_line_s
             counts = (cnt.good, dict(cnt.bad), sum(cnt.unknown_anchor.values()), cnt.uncorrectable, cnt.estimates,
-                      cnt.errors, cnt.n_nlos, cnt.n_classified, cnt.smoothed, cnt.unprocessed, cnt.banners)
-        good, bad, unknown, uncorrectable, estimates, errors, n_nlos, n_classified, n_smoothed, unprocessed, banners = (
-            counts)
+                      cnt.errors, cnt.n_nlos, cnt.n_classified, cnt.smoothed, cnt.unprocessed, cnt.banners, cnt.shed)
+        (good, bad, unknown, uncorrectable, estimates, errors, n_nlos, n_classified, n_smoothed, unprocessed, banners,
+         shed) = counts
         # Until a whole window has passed since the first reading, divide by the time that has.
         span_s = min(self._window_s, now_s - self._t_first_s) if self._t_first_s is not None else 0.0
         rate_hz = len(recent) / span_s if span_s > 0.0 else 0.0
@@ -654,7 +683,7 @@ class TagPipeline:
             nlos_share_total=n_nlos / n_classified if n_classified else math.nan,
             smoothed=n_smoothed,
             queued=self.lines.qsize(),
-            shed=0 if self._worker is None else self._worker.shed,
+            shed=shed + (0 if self._worker is None else self._worker.shed),
             unprocessed=unprocessed,
             banners=banners,
             stale=t_last is not None and now_s - t_last > self._stale_after_s,

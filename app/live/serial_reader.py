@@ -91,6 +91,7 @@ class SerialPort(Protocol):
 PortOpener = Callable[[str, int, float], SerialPort]
 
 
+_DRAIN_READS = 16  # at the stop, at most this many reads of what the port holds
 _READ_MAX_BYTES = 65536  # one read takes all a port holds (a 115200 baud port brings 11.5 kB a second)
 
 
@@ -152,6 +153,7 @@ class SerialReader:
         self._ser: SerialPort | None = None
         self._buf = bytearray()
         self._last_t_host_s = -float("inf")
+        self._last_mono_s = 0.0  # time.monotonic() at the last host time
         self._drop_log = Throttle(1.0)
         self._record_log = Throttle(1.0)
         self._lines = self._bytes = self._drops = 0
@@ -271,6 +273,22 @@ class SerialReader:
                 raise serial.SerialException("device reports readiness to read but returned no data "
                                              "(device disconnected or multiple access on port?)")
             self._feed(chunk)
+        self._drain(fd)
+
+    def _drain(self, fd: int) -> None:
+        """At the stop: what the port already holds has been received (the kernel has it), so it is recorded
+        too; a few reads of all it holds, not a chase after a port that keeps sending."""
+        for _ in range(_DRAIN_READS):
+            ready, _, _ = select.select([fd], [], [], 0.0)
+            if not ready:
+                return
+            try:
+                chunk = os.read(fd, _READ_MAX_BYTES)
+            except (BlockingIOError, InterruptedError):
+                return
+            if not chunk:
+                return
+            self._feed(chunk)
 
     def _feed(self, chunk: bytes) -> None:
         t_host_s = self._host_time()
@@ -296,9 +314,13 @@ class SerialReader:
             self._emit(fragment, self._host_time(), time.perf_counter())
 
     def _host_time(self) -> float:
-        # Recordings require non-decreasing host times; a wall clock stepped back by NTP must not break that.
-        t = max(self._clock(), self._last_t_host_s)
-        self._last_t_host_s = t
+        # Recordings require non-decreasing host times; a wall clock stepped back (NTP, a user) must not break
+        # that, nor freeze them until it catches up (an hour's lines at one time, the smoother's ranges all shed):
+        # while it is behind, they go on from the last one by the monotonic clock.
+        t, mono_s = self._clock(), time.monotonic()
+        if t < self._last_t_host_s:
+            t = self._last_t_host_s + max(mono_s - self._last_mono_s, 0.0)
+        self._last_t_host_s, self._last_mono_s = t, mono_s
         return t
 
     def _emit(self, raw: bytes, t_host_s: float, t_perf_s: float) -> None:

@@ -237,6 +237,8 @@ class LiveSession:
             p.stop()
         if self._secondary is not None:
             self._secondary.stop()
+            for p in self.pipelines if self._secondary.stopped else ():  # a stuck one still owns the smoothers
+                p.flush_smoother()
         final = self.stats()
         if self.viewer is not None:
             try:
@@ -390,7 +392,8 @@ def build_routed_session(
     same = raw_estimator_factory is None and raw_same(corrector, raw_sigma_m, offsets, scales)
     worker: SecondaryWorker[RoutedSecondary] | None = None
     if secondary_budget is not None:
-        worker = SecondaryWorker("tags", lambda r: r.pipeline.secondary(r.item), budget=secondary_budget)
+        worker = SecondaryWorker("tags", lambda r: r.pipeline.secondary(r.item), budget=secondary_budget,
+                                 on_shed=lambda r: r.pipeline.count_shed())
     router: TagRouter
 
     def make_pipeline(tag: str) -> TagPipeline:
