@@ -227,6 +227,8 @@ class TagRouter:
             raws = dict.fromkeys(raw_rows)
             with self._lock:
                 self.shed += len(preps)
+            for pipeline, _ in preps:  # each tag's stats say what its smoothed track lacks, as the worker's do
+                pipeline.count_shed()
         for j, (pipeline, prep) in enumerate(preps):
             try:
                 if j in estimates:

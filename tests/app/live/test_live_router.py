@@ -330,6 +330,7 @@ def test_a_router_behind_sheds_the_raw_range_estimates_never_the_lines_own():
     assert len(late_updates) == len(late) and all(u.estimate is not None for u in late_updates)
     assert all(u.raw_estimate is None for u in late_updates) and n_raw > 0
     assert session.router.shed == len(late) and session.secondary_shed() == len(late)
+    assert sum(st.shed for st in session.stats()) == len(late)  # and each tag's stats say so
     # without a budget (replay) nothing is shed, however late the lines
     updates.clear()
     session, _ = _session(site, [PortSpec("G")], updates.append, factory=banked_estimator_factory)
