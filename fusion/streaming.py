@@ -363,7 +363,7 @@ class FixedLagStream:
     Ranges collect into epochs as :func:`fusion.types.group_epochs` forms them (a new epoch ``epoch_s`` after the
     first range of the current one, or when an anchor answers twice). An epoch is smoothed as soon as every anchor
     has answered in it, else when the range that opens the next one arrives (its estimate then comes one range
-    late); the last epoch of a run stays open unless complete.
+    late); the last epoch of a run, open at its end, is smoothed by :meth:`flush`.
 
     It starts from the ``prior`` it is handed (no multilateration of its own), over the ranges of the newest
     ``start_window_s`` before it, and after a failure starts afresh the same way. At most one epoch is smoothed per
