@@ -28,7 +28,7 @@ from app.live.replay import (
 from app.live.serial_reader import ReceivedLine
 from app.live.session import PortSpec, build_routed_session, format_summary, run_until, tag_names
 from app.live.snapshot import ReplayProgress
-from app.live.wiring import banked_estimator_factory, load_corrector, smoother_factory
+from app.live.wiring import banked_estimator_factory, live_sigma_scale, load_corrector, smoother_factory
 from calib.errors import InputError, OlucError
 from calib.io.site import read_site
 from calib.io.trajectory import Trajectory, read_trajectory
@@ -98,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
         return ReplayProgress(done, total, all(s.finished() for s in sources) and session.idle())
 
     session = build_routed_session(specs, site=site, corrector=corrector, estimator_factory=factory,
-                                   smoother_factory=None if args.no_smoother else smoother_factory(site),
+                                   smoother_factory=None if args.no_smoother else smoother_factory(site, sigma_scale=live_sigma_scale(corrector)),
                                    make_source=make_source,
                                    out=args.out, viewer=viewer, progress=progress)
     for (path, lines), source in zip(recordings, sources):

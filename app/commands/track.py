@@ -37,7 +37,7 @@ from app.live.port_lock import PortLock, lock_port
 from app.live.secondary import SecondaryBudget
 from app.live.serial_reader import ReceivedLine, SerialReader
 from app.live.session import PortSpec, TrajectorySink, build_routed_session, format_summary, run_until, tag_names
-from app.live.wiring import banked_estimator_factory, load_corrector, smoother_factory
+from app.live.wiring import banked_estimator_factory, live_sigma_scale, load_corrector, smoother_factory
 from calib.errors import InputError
 from calib.io.mcapfile import McapTrajectoryWriter
 from calib.io.recording import RecordingWriter
@@ -143,7 +143,7 @@ def _track(args: argparse.Namespace, ports: list[str]) -> int:
         statuses.append(mcap.status)
     session = build_routed_session(
         specs, site=site, corrector=corrector, estimator_factory=factory,
-        smoother_factory=None if args.no_smoother else smoother_factory(site), secondary_budget=SecondaryBudget(),
+        smoother_factory=None if args.no_smoother else smoother_factory(site, sigma_scale=live_sigma_scale(corrector)), secondary_budget=SecondaryBudget(),
         make_source=make_source, out=args.out,
         viewer=viewer, sinks=sinks, closers=closers, statuses=statuses,
     )

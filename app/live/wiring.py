@@ -25,7 +25,7 @@ from calib.records.correction import Correction
 from calib.records.features import MEASURED, feature_columns
 from fusion.estimator import EstimatorOptions, StreamFix, StreamingEstimator, choose_height
 from fusion.estimators import LIVE_ESTIMATOR, LIVE_SMOOTHER, get_estimator
-from fusion.localize import site_anchors
+from fusion.localize import DEFAULT_SIGMA_M, site_anchors
 from fusion.rls import Rls
 from fusion.rls_bank import RlsBank
 from fusion.streaming import BankedRlsStream, DiagEstimate, StartFixes
@@ -87,9 +87,10 @@ class LiveEstimator:
     :class:`RangeMeasurement` by anchor id in, a :class:`PositionEstimate` out. ``prior`` (a smoother's start) is the
     per-range estimator's estimate after this range; estimators that start on their own ignore it."""
 
-    def __init__(self, stream: StreamingEstimator, anchors: Anchors) -> None:
+    def __init__(self, stream: StreamingEstimator, anchors: Anchors, *, sigma_scale: float = 1.0) -> None:
         self.stream = stream
         self._index = {a: i for i, a in enumerate(anchors.ids)}
+        self._sigma_scale = sigma_scale  # on every range's sigma (a smoother's: see live_sigma_scale)
         # A stream's cheaper paths, where it has them: its estimate with the covariance's diagonal (no (3, 3)
         # array made and taken apart per range), whether it would use a prior now (no (3, 3) made for nothing).
         self._update_diag: Callable[[float, int, float, float], DiagEstimate | None] | None = getattr(
@@ -130,20 +131,20 @@ class LiveEstimator:
         if prior is not None and (self._needs_prior is None or self._needs_prior()):
             cov = None if prior.cov_site is None else np.diag(prior.cov_site)
             start = StreamFix(prior.t_host_s, prior.p_tag_site, cov)
-        est = self.stream.update(m.t_host_s, self._index[m.anchor], m.range_m, m.sigma_m, start)
+        est = self.stream.update(m.t_host_s, self._index[m.anchor], m.range_m, m.sigma_m * self._sigma_scale, start)
         if est is None:
             return None
         return PositionEstimate(est.t_s, est.p_tag_site,
                                 None if est.cov_site is None else est.cov_site.diagonal().copy())
 
 
-def _factory(site: Site, method: str) -> Callable[[str], LiveEstimator]:
+def _factory(site: Site, method: str, sigma_scale: float = 1.0) -> Callable[[str], LiveEstimator]:
     anchors = site_anchors(site)
     estimator = get_estimator(method)
 
     def make(tag: str) -> LiveEstimator:
         options = EstimatorOptions(height=choose_height(site_height_m=site.tag_height_m(tag), tag=tag))
-        return LiveEstimator(estimator.stream(anchors, options), anchors)
+        return LiveEstimator(estimator.stream(anchors, options), anchors, sigma_scale=sigma_scale)
 
     return make
 
@@ -176,7 +177,17 @@ def banked_estimator_factory(site: Site) -> EstimatorFactory:
     return make
 
 
-def smoother_factory(site: Site, method: str = LIVE_SMOOTHER) -> SmootherFactory:
+def smoother_factory(site: Site, method: str = LIVE_SMOOTHER, *, sigma_scale: float = 1.0) -> SmootherFactory:
     """Per tag, a fresh streaming smoother on ``site`` (the fixed-lag smoother, fusion's default options, 2-D where
-    the site says)."""
-    return _factory(site, method)
+    the site says), every range's sigma times ``sigma_scale`` (:func:`live_sigma_scale`)."""
+    return _factory(site, method, sigma_scale)
+
+
+def live_sigma_scale(corrector: Corrector) -> float:
+    """The factor on a cascade's sigmas for the live smoother, as ``oluc localize --sigma-scale auto`` takes it for
+    its smoothers: the raw ranges' sigma over the cascade's reference LoS sigma (its sigmas are calibrated on held-out
+    rows of its training data, and a walk's corrected ranges miss by more: bench/accuracy_hanyang.py), so that the
+    live track follows ``localize``'s. 1 without a cascade; the RLS keeps the calibrated sigmas."""
+    if isinstance(corrector, CascadeCorrector):
+        return float(DEFAULT_SIGMA_M / corrector.model.reference_sigma_m)
+    return 1.0

@@ -3,6 +3,7 @@ same start."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -13,7 +14,14 @@ from live_support import TAG_HEIGHT_M, make_site, synthetic_walk
 
 from app.cli import main
 from app.live.pipeline import PassThroughCorrector, RangeMeasurement
-from app.live.wiring import CascadeCorrector, LiveEstimator, estimator_factory, load_corrector, smoother_factory
+from app.live.wiring import (
+    CascadeCorrector,
+    LiveEstimator,
+    estimator_factory,
+    live_sigma_scale,
+    load_corrector,
+    smoother_factory,
+)
 from calib.errors import InputError, ModelError
 from calib.io.recording import RecordingWriter
 from calib.io.site import TagSpec
@@ -257,3 +265,29 @@ def test_pipeline_runs_the_cascade_then_the_rls(tmp_path):
     assert s.smoothed > 0 and 0.0 <= s.nlos_share_total <= 1.0
     # The corrected ranges are the cascade's, not the raw ones.
     assert any(abs(u.range_m - u.reading.range_m) > 1e-6 for u in ups)
+
+
+def test_the_live_smoother_takes_the_cascades_sigmas_at_the_raw_ranges_level_as_localize_does(tmp_path):
+    """``oluc localize --sigma-scale auto`` (the default with a model) hands its smoothers the cascade's sigmas
+    times raw sigma / the cascade's reference LoS sigma; the live smoother must do the same, or the live track and
+    ``localize``'s part ways (issue 16: live within 10 % of localize); the RLS keeps the calibrated sigmas."""
+    cascade = random_cascade(seed=0)
+    # calibrated tighter than the raw ranges' 0.1 m, as on Hanyang
+    cascade.regressors["los"] = dataclasses.replace(cascade.regressors["los"], sigma_m=0.04)
+    k = live_sigma_scale(CascadeCorrector(cascade))
+    assert k == pytest.approx(0.1 / cascade.reference_sigma_m) and k != 1.0
+    assert live_sigma_scale(PassThroughCorrector()) == 1.0
+    site = make_site(tmp_path / "site.toml")
+    got: list[float] = []
+
+    class _Stream:
+        def update(self, t_s, anchor_idx, range_m, sigma_m, start=None):  # type: ignore[no-untyped-def]
+            got.append(sigma_m)
+
+    est = smoother_factory(site, sigma_scale=k)("T1")
+    est.stream = _Stream()  # type: ignore[assignment]
+    a1 = next(iter(site.anchors))
+    est.update(RangeMeasurement(1.0, a1, site.anchors[a1], 3.0, 0.05, 1.0))
+    assert got == [pytest.approx(0.05 * k)]
+    rls = estimator_factory(site)("T1")
+    assert rls._sigma_scale == 1.0
