@@ -8,6 +8,7 @@ import gtsam
 import numpy as np
 import pytest
 from gtsam.symbol_shorthand import A, B, K, X
+from selfcal_support import FOUR, OFFSETS_M
 
 from calib.records.measurement import UwbTable
 from fusion.localize import RangeSource, measurements_for_tags
@@ -22,11 +23,8 @@ from fusion.selfcal import (
 from fusion.site_offsets import apply_range_offsets
 from fusion.smoother import SmootherConfig
 from fusion.synthetic import synthetic_walk
-from fusion.types import Anchors, RangeMeasurements
+from fusion.types import RangeMeasurements
 
-FOUR = Anchors(("A1", "A2", "A3", "A4"),
-               np.array([[0.0, 0.0, 2.5], [12.0, 0.0, 2.2], [12.0, 9.0, 2.8], [0.0, 9.0, 2.4]]))
-OFFSETS_M = np.array([0.25, 0.30, 0.22, 0.28])
 CFG_2D = SmootherConfig(height_m=1.2, covariance=False)
 
 

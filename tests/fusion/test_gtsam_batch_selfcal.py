@@ -5,17 +5,15 @@ track, as they do in the joint graph of every range."""
 from __future__ import annotations
 
 import numpy as np
+from selfcal_support import FOUR, OFFSETS_M
 
 from fusion.estimator import EstimatorOptions
 from fusion.estimators import localize
 from fusion.selfcal import SelfCalPrior, Walk, self_calibrate
 from fusion.smoother import SmootherConfig
 from fusion.synthetic import synthetic_walk
-from fusion.types import Anchors, Height, RangeMeasurements
+from fusion.types import Height, RangeMeasurements
 
-FOUR = Anchors(("A1", "A2", "A3", "A4"),
-               np.array([[0.0, 0.0, 2.5], [12.0, 0.0, 2.2], [12.0, 9.0, 2.8], [0.0, 9.0, 2.4]]))
-OFFSETS_M = np.array([0.25, 0.30, 0.22, 0.28])
 SHORT_M = 0.2  # what the corrector leaves of an NLoS range: short, as the Hanyang cascade's are
 
 
