@@ -1,0 +1,60 @@
+"""Red team on the range-scale inputs: the site's ``[range_scale]`` / ``[range_scale_sigma]``, ``oluc calib site
+--range-scale`` and ``oluc localize --sigma-scale``. A bad value is one line naming the file, key or option, exit 2,
+no traceback (README "What OLUC promises"); a site written by ``calib site --range-scale`` and fed back compounds.
+
+Found here: a range scale of 1e-300 was a traceback in multilateration (and 0.001, ranges read 1000 times too short,
+was taken); ``--sigma-scale 1e-300`` or ``1e300`` was a traceback in GTSAM.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.cli import main
+from calib.io.site import Site, write_site
+from calib.io.uwbcsv import write_uwb_csv
+from calib.records.measurement import UwbTable
+from fusion.synthetic import synthetic_walk
+from fusion.types import Anchors
+
+IDS = ("A1", "A2", "A3", "A4")
+P_ANCHORS = np.array([[0.0, 0.0, 2.5], [12.0, 0.0, 2.2], [12.0, 9.0, 2.8], [0.0, 9.0, 2.4]])
+
+
+def _walk(tmp_path: Path, duration_s: float = 8.0) -> tuple[Path, Path]:
+    w = synthetic_walk(shape="lemniscate", duration_s=duration_s, anchors=Anchors(IDS, P_ANCHORS),
+                       noise_sigma_m=0.03, seed=5)
+    m = w.meas
+    uwb = tmp_path / "walk.uwb.csv"
+    write_uwb_csv(UwbTable.from_arrays(t=m.t_s, anchor=np.array(IDS)[m.anchor_idx], range_m=m.range_m), uwb)
+    site = tmp_path / "site.toml"
+    write_site(Site({a: p for a, p in zip(IDS, P_ANCHORS)}), site)
+    site.write_text(site.read_text() + "\n[tags.T]\nheight_m = 1.2\n")
+    return uwb, site
+
+
+def _one_error_line(capsys: pytest.CaptureFixture, command: str) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert err[0].startswith(f"oluc {command}: error: ") and "Traceback" not in err[0], err
+    return err[0]
+
+
+def _localize(uwb: Path, site: Path, tmp_path: Path, *extra: str) -> int:
+    return main(["localize", str(uwb), "--site", str(site), "--method", "rls", "--out", str(tmp_path / "t.csv"),
+                 *extra], read_config=False)
+
+
+@pytest.mark.parametrize("value", ["1e-300", "0.001", "0.49"])
+def test_a_range_scale_far_below_one_is_refused_naming_the_key(tmp_path: Path, capsys: pytest.CaptureFixture,
+                                                              value: str) -> None:
+    """A scale is measured / true: 0.001 would stretch every range a thousandfold (1e-300: to 1e303 m, a
+    traceback); the bound below is the reciprocal of the bound above (2)."""
+    uwb, site = _walk(tmp_path)
+    site.write_text(site.read_text() + f"\n[range_scale]\nA2 = {value}\n")
+    assert _localize(uwb, site, tmp_path) == 2
+    line = _one_error_line(capsys, "localize")
+    assert "site.toml:" in line and "range_scale.A2" in line and "out of range" in line
