@@ -86,7 +86,7 @@ class Site:
 POSITION_LIMIT_M = 1e6
 RANGE_OFFSET_LIMIT_M = 1000.0  # a DW1000 reports ranges up to about 1 km; a larger offset cannot be one
 DEFAULT_ANCHOR_SIGMA_M = 0.02  # BRIEF sec. 6: anchors measured with a tape
-RANGE_SCALE_LIMIT = 2.0  # measured / true: a ranging radio twice off in scale is a misconfiguration, not a scale
+RANGE_SCALE_LIMIT = 2.0  # measured / true, either way: a radio twice off in scale is a misconfiguration, not a scale
 SITE_WIDE_KEY = "default"  # in [range_scale] and [range_scale_sigma]: every anchor without an entry of its own
 _PER_ANCHOR_TABLES = ("anchors_sigma_m", "range_offsets_m", "range_offsets_sigma_m", "range_scale",
                       "range_scale_sigma")
@@ -158,7 +158,13 @@ def _per_anchor(doc: TomlDoc, name: str, value: Any, anchors: Mapping[str, Any],
                 raise doc.error(f"{name}.{k}", f"'{k}' names the site-wide value here: rename anchor '{k}'")
         elif k not in anchors:
             raise doc.error(f"{name}.{k}", f"anchor '{k}' is not in [anchors]")
-        out[str(k)] = tf.number(doc, f"{name}.{k}", v, limit=limit, positive=positive)
+        value_k = tf.number(doc, f"{name}.{k}", v, limit=limit, positive=positive)
+        if name == "range_scale" and value_k < 1.0 / RANGE_SCALE_LIMIT:
+            # The bound below is the one above's reciprocal: 0.001 would stretch every range a thousandfold (and
+            # 1e-300 beyond what a square can hold).
+            raise doc.error(f"{name}.{k}", f"{v!r} is out of range ({1.0 / RANGE_SCALE_LIMIT:g} <= value <= "
+                                           f"{RANGE_SCALE_LIMIT:g})")
+        out[str(k)] = value_k
     return out
 
 
