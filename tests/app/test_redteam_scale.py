@@ -58,3 +58,27 @@ def test_a_range_scale_far_below_one_is_refused_naming_the_key(tmp_path: Path, c
     assert _localize(uwb, site, tmp_path) == 2
     line = _one_error_line(capsys, "localize")
     assert "site.toml:" in line and "range_scale.A2" in line and "out of range" in line
+
+
+@pytest.mark.parametrize("value", ["1e-300", "1e-30", "1e300", "1e30"])
+def test_an_absurd_sigma_scale_is_refused_on_the_command_line(tmp_path: Path, capsys: pytest.CaptureFixture,
+                                                             value: str) -> None:
+    """The factor scales a corrector's sigmas (a few cm): 1e-30 or 1e30 of them cannot be meant and GTSAM's
+    solve broke on them (an indeterminate system, a traceback)."""
+    uwb, site = _walk(tmp_path)
+    with pytest.raises(SystemExit) as exc:
+        main(["localize", str(uwb), "--site", str(site), "--method", "gtsam", "--out", str(tmp_path / "t.csv"),
+              "--range-column", "range_m", "--sigma-scale", value], read_config=False)
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert exc.value.code == 2 and last.startswith("oluc localize: error: argument --sigma-scale:"), last
+
+
+def test_an_absurd_sigma_scale_in_oluc_toml_is_one_line_naming_the_key(tmp_path: Path,
+                                                                      capsys: pytest.CaptureFixture) -> None:
+    uwb, site = _walk(tmp_path)
+    config = tmp_path / "oluc.toml"
+    config.write_text("[localize]\nsigma-scale = 1e300\n")
+    assert main(["--config", str(config), "localize", str(uwb), "--site", str(site), "--method", "gtsam", "--out",
+                 str(tmp_path / "t.csv"), "--range-column", "range_m"]) == 2
+    line = _one_error_line(capsys, "")
+    assert "oluc.toml:2" in line and "localize.sigma-scale" in line
