@@ -33,6 +33,11 @@ def site_anchors(site: Site) -> Anchors:
     return Anchors(tuple(ids), site.p_anchors_site(ids))
 
 
+# A factor on a corrector's sigmas (a few cm): beyond 100 either way it cannot be meant, and near 1e30 GTSAM's solve
+# breaks (an indeterminate system).
+SIGMA_SCALE_LIMIT = 100.0
+
+
 @dataclass(frozen=True)
 class RangeSource:
     """How to turn table rows (and a correction, if any) into estimator ranges.
@@ -57,8 +62,9 @@ class RangeSource:
     sigma_scale: float = 1.0
 
     def __post_init__(self) -> None:
-        if not (np.isfinite(self.sigma_scale) and self.sigma_scale > 0):
-            raise InputError(f"the sigma scale must be positive, got {self.sigma_scale}")
+        if not (np.isfinite(self.sigma_scale) and 1.0 / SIGMA_SCALE_LIMIT <= self.sigma_scale <= SIGMA_SCALE_LIMIT):
+            raise InputError(f"the sigma scale must be positive, {1.0 / SIGMA_SCALE_LIMIT:g} to {SIGMA_SCALE_LIMIT:g}, "
+                             f"got {self.sigma_scale}")
 
 
 @dataclass(frozen=True, eq=False)

@@ -29,7 +29,7 @@ from fusion.baselines import ConstantOffset, fit_constant_offset
 from fusion.conditioning import ConditioningConfig
 from fusion.estimator import EstimatorOptions, Track, choose_height
 from fusion.estimators import METHODS, localize
-from fusion.localize import RangeSource, TagInput, measurements_for_tags, site_anchors
+from fusion.localize import SIGMA_SCALE_LIMIT, RangeSource, TagInput, measurements_for_tags, site_anchors
 from fusion.rls import RlsConfig
 from fusion.selfcal import SelfCalPrior, prior_from_site
 from fusion.site_offsets import site_range_offsets, site_range_scales
@@ -96,8 +96,9 @@ def _sigma_scale(text: str) -> float | str:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a positive number or '{SIGMA_SCALE_AUTO}', got '{text}'")
-    if not (np.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"the sigma scale must be positive, got {text}")
+    if not (np.isfinite(value) and 1.0 / SIGMA_SCALE_LIMIT <= value <= SIGMA_SCALE_LIMIT):
+        raise argparse.ArgumentTypeError(f"the sigma scale must be positive, {1.0 / SIGMA_SCALE_LIMIT:g} to "
+                                         f"{SIGMA_SCALE_LIMIT:g}, got {text}")
     return value
 
 

@@ -78,7 +78,10 @@ def test_an_absurd_sigma_scale_in_oluc_toml_is_one_line_naming_the_key(tmp_path:
     uwb, site = _walk(tmp_path)
     config = tmp_path / "oluc.toml"
     config.write_text("[localize]\nsigma-scale = 1e300\n")
-    assert main(["--config", str(config), "localize", str(uwb), "--site", str(site), "--method", "gtsam", "--out",
-                 str(tmp_path / "t.csv"), "--range-column", "range_m"]) == 2
-    line = _one_error_line(capsys, "")
+    with pytest.raises(SystemExit) as exc:  # the config file is read with the command line, as argparse exits
+        main(["--config", str(config), "localize", str(uwb), "--site", str(site), "--method", "gtsam", "--out",
+              str(tmp_path / "t.csv"), "--range-column", "range_m"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exc.value.code == 2 and len(err) == 1 and err[0].startswith("oluc: error: "), err
+    line = err[0]
     assert "oluc.toml:2" in line and "localize.sigma-scale" in line
