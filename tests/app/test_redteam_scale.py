@@ -8,13 +8,15 @@ was taken); ``--sigma-scale 1e-300`` or ``1e300`` was a traceback in GTSAM.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 
 from app.cli import main
-from calib.io.site import Site, write_site
+from calib.io.site import Site, read_site, write_site
 from calib.io.uwbcsv import write_uwb_csv
 from calib.records.measurement import UwbTable
 from fusion.synthetic import synthetic_walk
@@ -85,3 +87,38 @@ def test_an_absurd_sigma_scale_in_oluc_toml_is_one_line_naming_the_key(tmp_path:
     assert exc.value.code == 2 and len(err) == 1 and err[0].startswith("oluc: error: "), err
     line = err[0]
     assert "oluc.toml:2" in line and "localize.sigma-scale" in line
+
+
+def _scaled_walk(tmp_path: Path, scale: float, offsets_m: NDArray[np.float64]) -> Path:
+    """A 40-s walk of known height, its ranges ``scale`` times long plus ``offsets_m`` (as in
+    test_calib_site_cli.py: one round at one instant, so that the scale is resolved)."""
+    w = synthetic_walk(shape="lemniscate", duration_s=40.0, anchors=Anchors(IDS, P_ANCHORS), noise_sigma_m=0.01,
+                       seed=3, stagger_s=0.0)
+    m = w.meas
+    uwb = tmp_path / "walk40.uwb.csv"
+    write_uwb_csv(UwbTable.from_arrays(t=m.t_s, anchor=np.array(IDS)[m.anchor_idx],
+                                       range_m=scale * m.range_m + offsets_m[m.anchor_idx]), uwb)
+    return uwb
+
+
+def test_a_calibrated_site_fed_back_compounds_and_its_json_sigma_is_the_files(tmp_path: Path,
+                                                                             capsys: pytest.CaptureFixture) -> None:
+    """``calib site --range-scale`` on the site it wrote: the scale and offsets stay (not 1.04 squared, not the
+    offsets twice), and the JSON's ``range_scale_sigma`` is the sigma of the scale it reports, the one the file
+    holds (it was the sigma of the remaining factor, the site's scale left out)."""
+    offsets = np.array([0.25, 0.30, 0.22, 0.28])
+    uwb = _scaled_walk(tmp_path, 1.04, offsets)
+    _, site = _walk(tmp_path)
+    s2, s3 = tmp_path / "s2.toml", tmp_path / "s3.toml"
+    for given, out in ((site, s2), (s2, s3)):
+        assert main(["calib", "site", str(uwb), "--site", str(given), "--out", str(out), "--json", "--sigma-m",
+                     "0.02", "--range-scale"], read_config=False) == 0
+        res = json.loads(capsys.readouterr().out)
+        written = read_site(out)
+        assert res["range_scale"]["A1"] == pytest.approx(written.range_scale_of("A1"), rel=1e-12)
+        assert res["range_scale_sigma"] == pytest.approx(written.range_scale_sigma_of("A1"), rel=1e-9)
+    first, second = read_site(s2), read_site(s3)
+    assert first.range_scale_of("A1") == pytest.approx(1.04, abs=0.01)
+    assert second.range_scale_of("A1") == pytest.approx(first.range_scale_of("A1"), abs=1e-3)
+    np.testing.assert_allclose([second.range_offset_m(a) for a in IDS], [first.range_offset_m(a) for a in IDS],
+                               atol=0.01)
