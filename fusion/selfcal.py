@@ -238,6 +238,12 @@ class SelfCalResult:
         """(A,) the scale to divide out of the range source less the offsets: the site's times 1 + k."""
         return self.divided_by * (1.0 + self.scale_error)
 
+    @property
+    def total_scale_sigma(self) -> float:
+        """The 1-sigma of :attr:`total_scale`: ``scale_sigma`` is the remaining factor's (1 + k), the site's scale
+        left out; the largest anchor's, as the site file holds one for the site."""
+        return float(self.scale_sigma * np.max(self.divided_by))
+
     def corrected_range_m(self, anchor_idx: NDArray[np.int64], range_m: NDArray[np.float64],
                           informs: NDArray[np.bool_]) -> NDArray[np.float64]:
         """(N,) the distances the graph's ranges (site offsets and scales already out) imply: less the remaining
@@ -259,7 +265,7 @@ class SelfCalResult:
             "unresolved_anchor_heights": list(self.unresolved_anchor_heights),
             "ambiguities": list(self.ambiguities),
             "range_scale": {a: float(v) for a, v in zip(ids, self.total_scale)},
-            "range_scale_sigma": float(self.scale_sigma),
+            "range_scale_sigma": self.total_scale_sigma,
             "unresolved_range_scale": bool(self.unresolved_scale),
         }
 

@@ -99,7 +99,7 @@ def calibrated_site(site: Site, result: SelfCalResult) -> Site:
         total = result.total_scale
         scale = ({SITE_WIDE_KEY: float(total[0])} if np.all(total == total[0])
                  else {a: float(v) for a, v in zip(ids, total)})
-        scale_sigma = {SITE_WIDE_KEY: float(result.scale_sigma * np.max(result.divided_by))}
+        scale_sigma = {SITE_WIDE_KEY: result.total_scale_sigma}
     return dataclasses.replace(
         site, anchors={**site.anchors, **anchors},
         range_offsets_m={a: float(v) for a, v in zip(ids, result.total_offset_m)},
