@@ -122,3 +122,18 @@ def test_a_calibrated_site_fed_back_compounds_and_its_json_sigma_is_the_files(tm
     assert second.range_scale_of("A1") == pytest.approx(first.range_scale_of("A1"), abs=1e-3)
     np.testing.assert_allclose([second.range_offset_m(a) for a in IDS], [first.range_offset_m(a) for a in IDS],
                                atol=0.01)
+
+
+@pytest.mark.parametrize(("table", "meant"), [("range_scales", "range_scale"), ("range_scale_m", "range_scale"),
+                                              ("range_scale_sigma_m", "range_scale_sigma"),
+                                              ("range_offset_m", "range_offsets_m")])
+def test_a_misspelt_calibration_table_is_refused_not_kept_as_an_unknown_one(tmp_path: Path,
+                                                                           capsys: pytest.CaptureFixture,
+                                                                           table: str, meant: str) -> None:
+    """Tables the reader does not know are kept through a round trip (an importer's own); one a letter or two off
+    a calibration table was kept too, and the walk tracked on uncalibrated ranges without a word."""
+    uwb, site = _walk(tmp_path)
+    site.write_text(f"[{table}]\nA1 = 1.03\n\n" + site.read_text())
+    assert _localize(uwb, site, tmp_path) == 2
+    line = _one_error_line(capsys, "localize")
+    assert "site.toml:1" in line and f"'{table}'" in line and f"did you mean '{meant}'" in line
