@@ -7,6 +7,7 @@ reader reads back to the same site.
 
 from __future__ import annotations
 
+import difflib
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -112,7 +113,21 @@ def site_from_toml(doc: TomlDoc) -> Site:
         name: _per_anchor(doc, name, data.pop(name, {}), anchors, positive=name != "range_offsets_m")
         for name in _PER_ANCHOR_TABLES
     }
+    _refuse_near_misses(doc, data)
     return Site(anchors, frame, levers, tags, points, window, obstacles, data, **per_anchor)
+
+
+_KNOWN_KEYS = ("frame", "anchors", "lever_arms_m", "tags", "points", "eval", "obstacles") + _PER_ANCHOR_TABLES
+_NEAR_MISS_RATIO = 0.8  # difflib ratio: range_scales, range_offset_m (0.9+); rcv, miluv, demo (an importer's) far off
+
+
+def _refuse_near_misses(doc: TomlDoc, unknown: Mapping[str, Any]) -> None:
+    """Unknown keys are kept (an importer's own tables), but one a letter or two off a key the reader knows is a
+    typo: kept, it would leave the ranges uncalibrated without a word."""
+    for key in unknown:
+        close = difflib.get_close_matches(key, _KNOWN_KEYS, n=1, cutoff=_NEAR_MISS_RATIO)
+        if close:
+            raise doc.error(key, f"'{key}' is not a site key (did you mean '{close[0]}'?)")
 
 
 def _positions(doc: TomlDoc, name: str, value: Any) -> dict[str, NDArray[np.float64]]:
