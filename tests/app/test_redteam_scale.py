@@ -137,3 +137,14 @@ def test_a_misspelt_calibration_table_is_refused_not_kept_as_an_unknown_one(tmp_
     assert _localize(uwb, site, tmp_path) == 2
     line = _one_error_line(capsys, "localize")
     assert "site.toml:1" in line and f"'{table}'" in line and f"did you mean '{meant}'" in line
+
+
+@pytest.mark.parametrize("key", ["range_scale", "heigth_m"])
+def test_an_unknown_key_in_a_tag_table_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture, key: str) -> None:
+    """``range_scale = 1.03`` written under ``[tags.T]`` (where the file's last table leaves it) was read as
+    nothing, as a misspelt height was."""
+    uwb, site = _walk(tmp_path)
+    site.write_text(site.read_text() + f"{key} = 1.03\n")
+    assert _localize(uwb, site, tmp_path) == 2
+    line = _one_error_line(capsys, "localize")
+    assert f"tags.T.{key}" in line and "height_m" in line
