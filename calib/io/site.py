@@ -141,6 +141,9 @@ def _tags(doc: TomlDoc, value: Any) -> dict[str, TagSpec]:
     tags: dict[str, TagSpec] = {}
     for k, v in tf.table(doc, "tags", value).items():
         spec = tf.table(doc, f"tags.{k}", v)
+        for unknown in set(spec) - {"height_m"}:
+            # Keys after a [tags.X] header belong to it: a site table's key written there would be read as nothing.
+            raise doc.error(f"tags.{k}.{unknown}", f"a tag's table takes only height_m, not '{unknown}'")
         h = spec.get("height_m")
         height = None if h is None else tf.number(doc, f"tags.{k}.height_m", h, limit=POSITION_LIMIT_M)
         tags[str(k)] = TagSpec(height)
