@@ -148,3 +148,17 @@ def test_an_unknown_key_in_a_tag_table_is_refused(tmp_path: Path, capsys: pytest
     assert _localize(uwb, site, tmp_path) == 2
     line = _one_error_line(capsys, "localize")
     assert f"tags.T.{key}" in line and "height_m" in line
+
+
+@pytest.mark.parametrize(("table", "key"), [("range_scale_sigma", "default"), ("range_offsets_sigma_m", "A1"),
+                                            ("anchors_sigma_m", "A3")])
+def test_a_sigma_too_small_to_be_a_survey_is_refused_naming_the_key(tmp_path: Path, capsys: pytest.CaptureFixture,
+                                                                   table: str, key: str) -> None:
+    """A prior sigma of 1e-300 is positive and finite, but its precision (1/sigma^2) is not: ``calib site`` said
+    only "the self-calibration graph is singular", no file, no key."""
+    uwb, site = _walk(tmp_path)
+    site.write_text(site.read_text() + f"\n[{table}]\n{key} = 1e-300\n")
+    assert main(["calib", "site", str(uwb), "--site", str(site), "--out", str(tmp_path / "s2.toml"),
+                 "--range-scale"], read_config=False) == 2
+    line = _one_error_line(capsys, "calib")
+    assert "site.toml:" in line and f"{table}.{key}" in line and "out of range" in line
