@@ -8,6 +8,7 @@ reader reads back to the same site.
 from __future__ import annotations
 
 import difflib
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -88,6 +89,7 @@ POSITION_LIMIT_M = 1e6
 RANGE_OFFSET_LIMIT_M = 1000.0  # a DW1000 reports ranges up to about 1 km; a larger offset cannot be one
 DEFAULT_ANCHOR_SIGMA_M = 0.02  # BRIEF sec. 6: anchors measured with a tape
 RANGE_SCALE_LIMIT = 2.0  # measured / true, either way: a radio twice off in scale is a misconfiguration, not a scale
+SIGMA_FLOOR = 1e-9  # the smallest sigma a site table takes (metres, or a scale's): a nanometre, a part per billion
 SITE_WIDE_KEY = "default"  # in [range_scale] and [range_scale_sigma]: every anchor without an entry of its own
 _PER_ANCHOR_TABLES = ("anchors_sigma_m", "range_offsets_m", "range_offsets_sigma_m", "range_scale",
                       "range_scale_sigma")
@@ -169,6 +171,10 @@ def _per_anchor(doc: TomlDoc, name: str, value: Any, anchors: Mapping[str, Any],
     out: dict[str, float] = {}
     limit = {"anchors_sigma_m": POSITION_LIMIT_M, "range_scale": RANGE_SCALE_LIMIT,
              "range_scale_sigma": RANGE_SCALE_LIMIT}.get(name, RANGE_OFFSET_LIMIT_M)
+    # The scale's bound below is the one above's reciprocal: 0.001 would stretch every range a thousandfold (and
+    # 1e-300 beyond what a square can hold); a sigma's is what no survey or clock can claim, and 1e-300's
+    # precision (1 / sigma^2) overflows.
+    floor = 1.0 / RANGE_SCALE_LIMIT if name == "range_scale" else SIGMA_FLOOR if "sigma" in name else -math.inf
     site_wide = name.startswith("range_scale")
     for k, v in tf.table(doc, name, value).items():
         if site_wide and k == SITE_WIDE_KEY:
@@ -177,11 +183,8 @@ def _per_anchor(doc: TomlDoc, name: str, value: Any, anchors: Mapping[str, Any],
         elif k not in anchors:
             raise doc.error(f"{name}.{k}", f"anchor '{k}' is not in [anchors]")
         value_k = tf.number(doc, f"{name}.{k}", v, limit=limit, positive=positive)
-        if name == "range_scale" and value_k < 1.0 / RANGE_SCALE_LIMIT:
-            # The bound below is the one above's reciprocal: 0.001 would stretch every range a thousandfold (and
-            # 1e-300 beyond what a square can hold).
-            raise doc.error(f"{name}.{k}", f"{v!r} is out of range ({1.0 / RANGE_SCALE_LIMIT:g} <= value <= "
-                                           f"{RANGE_SCALE_LIMIT:g})")
+        if value_k < floor:
+            raise doc.error(f"{name}.{k}", f"{v!r} is out of range ({floor:g} <= value <= {limit:g})")
         out[str(k)] = value_k
     return out
 
