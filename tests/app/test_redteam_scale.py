@@ -162,3 +162,14 @@ def test_a_sigma_too_small_to_be_a_survey_is_refused_naming_the_key(tmp_path: Pa
                  "--range-scale"], read_config=False) == 2
     line = _one_error_line(capsys, "calib")
     assert "site.toml:" in line and f"{table}.{key}" in line and "out of range" in line
+
+
+def test_a_sigma_scale_with_no_corrector_to_scale_is_said_not_dropped_silently(
+        tmp_path: Path, capsys: pytest.CaptureFixture, caplog: pytest.LogCaptureFixture) -> None:
+    """Raw ranges have no corrector's sigma: ``--sigma-scale 3`` on them did nothing, and the JSON's 1 was the
+    only sign."""
+    uwb, site = _walk(tmp_path)
+    assert _localize(uwb, site, tmp_path, "--sigma-scale", "3", "--json") == 0
+    assert json.loads(capsys.readouterr().out)["sigma_scale"] == 1.0
+    assert any("--sigma-scale" in r.getMessage() and "--sigma-m" in r.getMessage() for r in caplog.records
+               if r.levelname == "WARNING")
