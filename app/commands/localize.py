@@ -120,6 +120,18 @@ def sigma_scale(args: argparse.Namespace, model: CascadeModel | None) -> float:
     return float(args.default_sigma_m / model.reference_sigma_m)
 
 
+def _sigma_scale_of_source(args: argparse.Namespace, model: CascadeModel | None,
+                           correction: Correction | None) -> float:
+    """:func:`sigma_scale` where a corrector gives the sigmas; 1 for raw ranges, whose sigma is ``--sigma-m`` (a
+    number given for them is said, not dropped without a word)."""
+    if correction is not None:
+        return sigma_scale(args, model)
+    if args.sigma_scale != SIGMA_SCALE_AUTO:
+        log.warning("--sigma-scale %s: no corrector's sigmas to scale (raw ranges); --sigma-m sets theirs",
+                    args.sigma_scale)
+    return 1.0
+
+
 def _add_rls_options(p: argparse.ArgumentParser) -> None:
     r = p.add_argument_group("RLS")
     add_field_option(r, "--smooth-window", ConditioningConfig, "smoothing_window", metavar="N",
@@ -288,7 +300,7 @@ def compute_with_posterior(
     offsets, scales = _site_calibration(site, baseline=offset is not None)
     source = config_from_args(RangeSource, args, _RANGE_FIELDS, offset=offset, range_offsets_m=offsets,
                               range_scales=scales,
-                              sigma_scale=sigma_scale(args, model) if correction is not None else 1.0)
+                              sigma_scale=_sigma_scale_of_source(args, model, correction))
     selfcal = prior_from_site(site, anchors) if args.self_calibrate else None
     inputs = measurements_for_tags(table, anchors, source=source, correction=correction)
     if args.tag is not None:
