@@ -173,3 +173,24 @@ def test_a_sigma_scale_with_no_corrector_to_scale_is_said_not_dropped_silently(
     assert json.loads(capsys.readouterr().out)["sigma_scale"] == 1.0
     assert any("--sigma-scale" in r.getMessage() and "--sigma-m" in r.getMessage() for r in caplog.records
                if r.levelname == "WARNING")
+
+
+def test_offsets_and_their_sigmas_are_in_raw_metres_whatever_the_sites_scale(tmp_path: Path,
+                                                                             capsys: pytest.CaptureFixture) -> None:
+    """The same walk read 1.5 times long on a site whose scale says so is the same walk: the offsets written (raw
+    metres, subtracted before the scale is divided out) come out 1.5 times, and so must their sigmas (they came out
+    as the corrected ranges' sigmas, and the prior sigma was taken in corrected metres too)."""
+    offsets = np.array([0.25, 0.30, 0.22, 0.28])
+    _, site = _walk(tmp_path)
+    got = {}
+    for k in (1.0, 1.5):
+        uwb = _scaled_walk(tmp_path, k * 1.04, k * offsets)
+        given = tmp_path / f"site{k}.toml"
+        sigmas = "".join(f"{a} = {0.3 * k}\n" for a in IDS)
+        given.write_text(site.read_text() + f"\n[range_scale]\ndefault = {k}\n[range_offsets_sigma_m]\n{sigmas}")
+        assert main(["calib", "site", str(uwb), "--site", str(given), "--out", str(tmp_path / f"out{k}.toml"),
+                     "--json", "--sigma-m", "0.02"], read_config=False) == 0
+        got[k] = json.loads(capsys.readouterr().out)
+    for key in ("offsets_m", "offsets_sigma_m"):
+        np.testing.assert_allclose([got[1.5][key][a] for a in IDS], [1.5 * got[1.0][key][a] for a in IDS],
+                                   rtol=1e-3, err_msg=key)
