@@ -5,7 +5,7 @@ Measurement model of a range that informs the offsets: ``range_m = (1 + k) |p_ta
 where ``range_m`` is what the estimators take after the site's ``[range_offsets_m]`` were subtracted and its
 ``[range_scale]`` divided out (:func:`fusion.site_offsets.apply_range_offsets`); ``b`` is the remaining per-anchor
 offset, a variable B(j) with a Gaussian prior (mean 0, sigma the site's ``[range_offsets_sigma_m]`` or
-:data:`DEFAULT_OFFSET_SIGMA_M`), and ``k`` the remaining scale error, one variable K for the site (prior mean 0,
+:data:`DEFAULT_OFFSET_SIGMA_M` over the anchor's scale), and ``k`` the remaining scale error, one variable K for the site (prior mean 0,
 sigma the site's ``[range_scale_sigma]`` or :data:`DEFAULT_SCALE_SIGMA`). The final offset written to a site file is
 the site's plus its scale times b, the final scale the site's times 1 + k.
 
@@ -114,13 +114,14 @@ class SelfCalPrior:
 def prior_from_site(site: Site, anchors: Anchors, *, refine_anchors: bool = False) -> SelfCalPrior:
     """The priors the site file gives (``[range_offsets_m]``, ``[range_offsets_sigma_m]``, ``[anchors_sigma_m]``,
     ``[range_scale]``, ``[range_scale_sigma]``); an anchor without an offset sigma gets
-    :data:`DEFAULT_OFFSET_SIGMA_M`; the site-wide scale's sigma is the largest an anchor has relative to its scale
+    :data:`DEFAULT_OFFSET_SIGMA_M` (raw metres, divided by the anchor's scale as b is); the site-wide scale's sigma is the largest an anchor has relative to its scale
     (none given: :data:`DEFAULT_SCALE_SIGMA`)."""
     ids = anchors.ids
     scale = np.array([site.range_scale_of(a) for a in ids])
     sigmas = [s / k for s, k in zip((site.range_scale_sigma_of(a) for a in ids), scale) if s is not None]
     return SelfCalPrior(
-        offset_sigma_m=np.array([site.range_offsets_sigma_m.get(a, DEFAULT_OFFSET_SIGMA_M) for a in ids]),
+        # The site's offset sigmas are raw metres, as its offsets; b is in the ranges with the scale divided out.
+        offset_sigma_m=np.array([site.range_offsets_sigma_m.get(a, DEFAULT_OFFSET_SIGMA_M) for a in ids]) / scale,
         anchor_sigma_m=np.array([site.anchor_sigma_m(a) for a in ids]),
         refine_anchors=refine_anchors,
         site_offset_m=np.array([site.range_offset_m(a) for a in ids]),
@@ -239,6 +240,12 @@ class SelfCalResult:
         return self.divided_by * (1.0 + self.scale_error)
 
     @property
+    def total_offset_sigma_m(self) -> NDArray[np.float64]:
+        """(A,) the 1-sigma of :attr:`total_offset_m`, raw metres as it is (``offset_sigma_m`` is b's, in the
+        ranges with the site's scale divided out)."""
+        return self.divided_by * self.offset_sigma_m
+
+    @property
     def total_scale_sigma(self) -> float:
         """The 1-sigma of :attr:`total_scale`: ``scale_sigma`` is the remaining factor's (1 + k), the site's scale
         left out; the largest anchor's, as the site file holds one for the site."""
@@ -256,7 +263,7 @@ class SelfCalResult:
         moved = np.linalg.norm(self.p_anchors_site - self.p_anchors_prior_site, axis=1)
         return {
             "offsets_m": {a: float(v) for a, v in zip(ids, self.total_offset_m)},
-            "offsets_sigma_m": {a: float(v) for a, v in zip(ids, self.offset_sigma_m)},
+            "offsets_sigma_m": {a: float(v) for a, v in zip(ids, self.total_offset_sigma_m)},
             "anchors_moved_m": {a: float(v) for a, v in zip(ids, moved)},
             "n_ranges": self.n_ranges,
             "n_ranges_informing": {a: int(v) for a, v in zip(ids, self.n_informing)},

@@ -103,7 +103,7 @@ def calibrated_site(site: Site, result: SelfCalResult) -> Site:
     return dataclasses.replace(
         site, anchors={**site.anchors, **anchors},
         range_offsets_m={a: float(v) for a, v in zip(ids, result.total_offset_m)},
-        range_offsets_sigma_m={a: float(v) for a, v in zip(ids, result.offset_sigma_m)},
+        range_offsets_sigma_m={a: float(v) for a, v in zip(ids, result.total_offset_sigma_m)},
         range_scale=scale, range_scale_sigma=scale_sigma,
     )
 
