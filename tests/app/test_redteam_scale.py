@@ -3,7 +3,13 @@
 no traceback (README "What OLUC promises"); a site written by ``calib site --range-scale`` and fed back compounds.
 
 Found here: a range scale of 1e-300 was a traceback in multilateration (and 0.001, ranges read 1000 times too short,
-was taken); ``--sigma-scale 1e-300`` or ``1e300`` was a traceback in GTSAM.
+was taken); ``--sigma-scale 1e-300`` or ``1e300`` was a traceback in GTSAM, and a number given for raw ranges was
+dropped without a word; a prior sigma of 1e-300 made "the self-calibration graph is singular", no key; a misspelt
+table (``[range_scales]``) or a key under ``[tags.T]`` was read as nothing; fed its own site, ``calib site``'s JSON
+scale sigma left the site's scale out, and the offset sigmas were the corrected ranges', not raw metres.
+Held: 0, negative, nan, inf, "1.0", a table, true, an anchor not in the site, ``default`` beside per-anchor keys,
+a sigma without a scale (a prior about 1), --sigma-scale 0/-1/nan/abc/"auto "/AUTO, the same in oluc.toml, the
+scale applied once by localize, batch, replay, track and calib site, and scale and offsets compounding.
 """
 
 from __future__ import annotations
