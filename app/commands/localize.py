@@ -29,7 +29,7 @@ from fusion.baselines import ConstantOffset, fit_constant_offset
 from fusion.conditioning import ConditioningConfig
 from fusion.estimator import EstimatorOptions, Track, choose_height
 from fusion.estimators import METHODS, localize
-from fusion.localize import RangeSource, TagInput, measurements_for_tags, site_anchors
+from fusion.localize import SIGMA_SCALE_LIMIT, RangeSource, TagInput, measurements_for_tags, site_anchors
 from fusion.rls import RlsConfig
 from fusion.selfcal import SelfCalPrior, prior_from_site
 from fusion.site_offsets import site_range_offsets, site_range_scales
@@ -96,8 +96,9 @@ def _sigma_scale(text: str) -> float | str:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a positive number or '{SIGMA_SCALE_AUTO}', got '{text}'")
-    if not (np.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"the sigma scale must be positive, got {text}")
+    if not (np.isfinite(value) and 1.0 / SIGMA_SCALE_LIMIT <= value <= SIGMA_SCALE_LIMIT):
+        raise argparse.ArgumentTypeError(f"the sigma scale must be positive, {1.0 / SIGMA_SCALE_LIMIT:g} to "
+                                         f"{SIGMA_SCALE_LIMIT:g}, got {text}")
     return value
 
 
@@ -117,6 +118,18 @@ def sigma_scale(args: argparse.Namespace, model: CascadeModel | None) -> float:
     if model is None or not args.method.startswith(SMOOTHER_PREFIX):
         return 1.0
     return float(args.default_sigma_m / model.reference_sigma_m)
+
+
+def _sigma_scale_of_source(args: argparse.Namespace, model: CascadeModel | None,
+                           correction: Correction | None) -> float:
+    """:func:`sigma_scale` where a corrector gives the sigmas; 1 for raw ranges, whose sigma is ``--sigma-m`` (a
+    number given for them is said, not dropped without a word)."""
+    if correction is not None:
+        return sigma_scale(args, model)
+    if args.sigma_scale != SIGMA_SCALE_AUTO:
+        log.warning("--sigma-scale %s: no corrector's sigmas to scale (raw ranges); --sigma-m sets theirs",
+                    args.sigma_scale)
+    return 1.0
 
 
 def _add_rls_options(p: argparse.ArgumentParser) -> None:
@@ -287,7 +300,7 @@ def compute_with_posterior(
     offsets, scales = _site_calibration(site, baseline=offset is not None)
     source = config_from_args(RangeSource, args, _RANGE_FIELDS, offset=offset, range_offsets_m=offsets,
                               range_scales=scales,
-                              sigma_scale=sigma_scale(args, model) if correction is not None else 1.0)
+                              sigma_scale=_sigma_scale_of_source(args, model, correction))
     selfcal = prior_from_site(site, anchors) if args.self_calibrate else None
     inputs = measurements_for_tags(table, anchors, source=source, correction=correction)
     if args.tag is not None:

@@ -7,6 +7,8 @@ reader reads back to the same site.
 
 from __future__ import annotations
 
+import difflib
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -86,7 +88,8 @@ class Site:
 POSITION_LIMIT_M = 1e6
 RANGE_OFFSET_LIMIT_M = 1000.0  # a DW1000 reports ranges up to about 1 km; a larger offset cannot be one
 DEFAULT_ANCHOR_SIGMA_M = 0.02  # BRIEF sec. 6: anchors measured with a tape
-RANGE_SCALE_LIMIT = 2.0  # measured / true: a ranging radio twice off in scale is a misconfiguration, not a scale
+RANGE_SCALE_LIMIT = 2.0  # measured / true, either way: a radio twice off in scale is a misconfiguration, not a scale
+SIGMA_FLOOR = 1e-9  # the smallest sigma a site table takes (metres, or a scale's): a nanometre, a part per billion
 SITE_WIDE_KEY = "default"  # in [range_scale] and [range_scale_sigma]: every anchor without an entry of its own
 _PER_ANCHOR_TABLES = ("anchors_sigma_m", "range_offsets_m", "range_offsets_sigma_m", "range_scale",
                       "range_scale_sigma")
@@ -112,7 +115,21 @@ def site_from_toml(doc: TomlDoc) -> Site:
         name: _per_anchor(doc, name, data.pop(name, {}), anchors, positive=name != "range_offsets_m")
         for name in _PER_ANCHOR_TABLES
     }
+    _refuse_near_misses(doc, data)
     return Site(anchors, frame, levers, tags, points, window, obstacles, data, **per_anchor)
+
+
+_KNOWN_KEYS = ("frame", "anchors", "lever_arms_m", "tags", "points", "eval", "obstacles") + _PER_ANCHOR_TABLES
+_NEAR_MISS_RATIO = 0.8  # difflib ratio: range_scales, range_offset_m (0.9+); rcv, miluv, demo (an importer's) far off
+
+
+def _refuse_near_misses(doc: TomlDoc, unknown: Mapping[str, Any]) -> None:
+    """Unknown keys are kept (an importer's own tables), but one a letter or two off a key the reader knows is a
+    typo: kept, it would leave the ranges uncalibrated without a word."""
+    for key in unknown:
+        close = difflib.get_close_matches(key, _KNOWN_KEYS, n=1, cutoff=_NEAR_MISS_RATIO)
+        if close:
+            raise doc.error(key, f"'{key}' is not a site key (did you mean '{close[0]}'?)")
 
 
 def _positions(doc: TomlDoc, name: str, value: Any) -> dict[str, NDArray[np.float64]]:
@@ -126,6 +143,9 @@ def _tags(doc: TomlDoc, value: Any) -> dict[str, TagSpec]:
     tags: dict[str, TagSpec] = {}
     for k, v in tf.table(doc, "tags", value).items():
         spec = tf.table(doc, f"tags.{k}", v)
+        for unknown in set(spec) - {"height_m"}:
+            # Keys after a [tags.X] header belong to it: a site table's key written there would be read as nothing.
+            raise doc.error(f"tags.{k}.{unknown}", f"a tag's table takes only height_m, not '{unknown}'")
         h = spec.get("height_m")
         height = None if h is None else tf.number(doc, f"tags.{k}.height_m", h, limit=POSITION_LIMIT_M)
         tags[str(k)] = TagSpec(height)
@@ -151,6 +171,10 @@ def _per_anchor(doc: TomlDoc, name: str, value: Any, anchors: Mapping[str, Any],
     out: dict[str, float] = {}
     limit = {"anchors_sigma_m": POSITION_LIMIT_M, "range_scale": RANGE_SCALE_LIMIT,
              "range_scale_sigma": RANGE_SCALE_LIMIT}.get(name, RANGE_OFFSET_LIMIT_M)
+    # The scale's bound below is the one above's reciprocal: 0.001 would stretch every range a thousandfold (and
+    # 1e-300 beyond what a square can hold); a sigma's is what no survey or clock can claim, and 1e-300's
+    # precision (1 / sigma^2) overflows.
+    floor = 1.0 / RANGE_SCALE_LIMIT if name == "range_scale" else SIGMA_FLOOR if "sigma" in name else -math.inf
     site_wide = name.startswith("range_scale")
     for k, v in tf.table(doc, name, value).items():
         if site_wide and k == SITE_WIDE_KEY:
@@ -158,7 +182,10 @@ def _per_anchor(doc: TomlDoc, name: str, value: Any, anchors: Mapping[str, Any],
                 raise doc.error(f"{name}.{k}", f"'{k}' names the site-wide value here: rename anchor '{k}'")
         elif k not in anchors:
             raise doc.error(f"{name}.{k}", f"anchor '{k}' is not in [anchors]")
-        out[str(k)] = tf.number(doc, f"{name}.{k}", v, limit=limit, positive=positive)
+        value_k = tf.number(doc, f"{name}.{k}", v, limit=limit, positive=positive)
+        if value_k < floor:
+            raise doc.error(f"{name}.{k}", f"{v!r} is out of range ({floor:g} <= value <= {limit:g})")
+        out[str(k)] = value_k
     return out
 
 
