@@ -1,5 +1,6 @@
 """Many tags live against offline: ``oluc replay --via-pty`` of a ``hall-8 --tags N`` walk, each tag's RMSE beside
-``oluc localize`` on that tag's ranges alone (issue 16's acceptance: within 10 %).
+``oluc localize`` on that tag's ranges alone (issue 16's acceptance: within 10 %), with the same estimator (the
+fixed-lag smoother) and with the batch one.
 
 Steps (the CLI in-process): unless ``--model`` is given, the lab sessions' model as ``bench/accuracy_lab_train.py``
 makes it (``oluc simulate lab-los`` / ``lab-nlos``, ``oluc calib labels``, ``oluc train``); ``oluc simulate hall-8
@@ -38,6 +39,10 @@ def _per_tag(work: Path, traj: Path, run: Path) -> dict[str, float]:
     return {t: s["rmse_2d_m"] for t, s in doc["tags"].items()}
 
 
+def _f(x: float | None, digits: int = 3) -> str:
+    return "n/a" if x is None else f"{x:.{digits}f}"
+
+
 def run_bench(work: Path, *, tags: int, minutes: float, speed: float, model: Path | None, seed: int) -> dict:
     model = model or lab_model(work, 2.0, 0)
     run = work / "hall"
@@ -46,18 +51,23 @@ def run_bench(work: Path, *, tags: int, minutes: float, speed: float, model: Pat
     replay = json.loads(run_captured(["replay", run, "--site", run / "site.toml", "--model", model, "--via-pty",
                                       "--speed", speed, "--no-viewer", "--out", live, "--json"]))
     offline = {}
-    for method in ("gtsam", "rls"):
+    for method in ("gtsam-fixed-lag", "gtsam", "rls"):
         out = work / f"{method}.csv"
         run_captured(["localize", run, "--site", run / "site.toml", "--model", model, "--method", method,
                       "--out", out])
         offline[method] = _per_tag(work, out, run)
     rmse_live = _per_tag(work, live, run)
-    ratio = {t: rmse_live[t] / offline["gtsam"][t] if t in rmse_live and offline["gtsam"].get(t) else None
-             for t in offline["gtsam"]}
+    # The live smoother is the fixed-lag one: its offline twin on the tag's ranges alone is the like-for-like
+    # reference; the batch smoother, which sees every range after each epoch too, is given beside it.
+    ratio = {t: rmse_live[t] / offline["gtsam-fixed-lag"][t]
+             if t in rmse_live and offline["gtsam-fixed-lag"].get(t) else None for t in offline["gtsam-fixed-lag"]}
+    ratio_batch = {t: rmse_live[t] / offline["gtsam"][t] if t in rmse_live and offline["gtsam"].get(t) else None
+                   for t in offline["gtsam"]}
     return {"tags": tags, "minutes": minutes, "speed": speed, "seed": seed,
             "replay": {k: replay[k] for k in ("lines", "bad_lines", "dropped_lines")},
             "tags_tracked": sorted(replay["tags"]), "rmse_live_m": rmse_live, "rmse_localize_gtsam_m": offline["gtsam"],
-            "rmse_localize_rls_m": offline["rls"], "live_over_gtsam": ratio,
+            "rmse_localize_rls_m": offline["rls"], "rmse_localize_fixed_lag_m": offline["gtsam-fixed-lag"],
+            "live_over_fixed_lag": ratio, "live_over_gtsam": ratio_batch,
             "within_10pct": all(r is not None and r <= 1.10 for r in ratio.values()),
             "load_avg_1min": os.getloadavg()[0]}
 
@@ -82,11 +92,11 @@ def main() -> int:
         return 0
     for t in sorted(r["rmse_localize_gtsam_m"]):
         live, off, rls = r["rmse_live_m"].get(t), r["rmse_localize_gtsam_m"][t], r["rmse_localize_rls_m"].get(t)
-        ratio = r["live_over_gtsam"][t]
-        print(f"{t}: live {live if live is None else f'{live:.3f}'} m, localize gtsam {off:.3f} m, rls "
-              f"{rls if rls is None else f'{rls:.3f}'} m, live / gtsam {ratio if ratio is None else f'{ratio:.2f}'}")
+        fl, ratio, ratio_b = r["rmse_localize_fixed_lag_m"].get(t), r["live_over_fixed_lag"].get(t), r["live_over_gtsam"][t]
+        print(f"{t}: live {_f(live)} m, localize gtsam-fixed-lag {_f(fl)} m, gtsam {off:.3f} m, rls {_f(rls)} m; "
+              f"live / fixed-lag {_f(ratio, 2)}, live / gtsam {_f(ratio_b, 2)}")
     print(f"{args.tags} tags, {args.minutes:g} min, replay --via-pty at {args.speed:g}x: replay {r['replay']}; every "
-          f"tag within 10 % of localize: {'yes' if r['within_10pct'] else 'NO'}; load {r['load_avg_1min']:.1f} on "
+          f"tag within 10 % of localize's fixed-lag smoother: {'yes' if r['within_10pct'] else 'NO'}; load {r['load_avg_1min']:.1f} on "
           f"{os.cpu_count()} CPUs", file=sys.stderr)
     return 0
 

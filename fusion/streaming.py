@@ -17,6 +17,7 @@ from typing import Sequence, cast
 import numpy as np
 from numpy.typing import NDArray
 
+from calib.errors import InputError
 from fusion.estimator import StreamFix
 from fusion.multilateration import Fix, initial_fix, initial_fixes
 from fusion.rls import Rls, RlsState, RlsTracker
@@ -25,6 +26,9 @@ from fusion.smoother import FixedLagSmoother, SmootherConfig
 from fusion.types import MIN_EPOCH_STEP_S, Anchors, Height, RangeMeasurements, epoch_span_s
 
 log = logging.getLogger(__name__)
+
+# A smoother that cannot start yet keeps at most this much of its ranges (its start takes the earliest window).
+MAX_START_BACKLOG_S = 10.0
 
 _Range = tuple[float, int, float, float]  # (t_s, anchor_idx, range_m, sigma_m)
 
@@ -365,8 +369,9 @@ class FixedLagStream:
     has answered in it, else when the range that opens the next one arrives (its estimate then comes one range
     late); the last epoch of a run, open at its end, is smoothed by :meth:`flush`.
 
-    It starts from the ``prior`` it is handed (no multilateration of its own), over the ranges of the newest
-    ``start_window_s`` before it, and after a failure starts afresh the same way. At most one epoch is smoothed per
+    It starts once its ranges span ``start_window_s``, from their multilateration (as the same smoother starts
+    offline), or from the ``prior`` it is handed where they do not fix, and after a failure starts afresh the same
+    way. At most one epoch is smoothed per
     range: ranges waiting in a backlog (the start's, or several epochs' worth) are caught up an epoch per range, so no
     caller waits for more than one smoother update.
     """
@@ -386,12 +391,32 @@ class FixedLagStream:
                prior: StreamFix | None = None) -> StreamFix | None:
         self._backlog.append((t_s, anchor_idx, range_m, sigma_m))
         if self._fls is None:
-            while self._backlog[0][0] < t_s - self._start_window_s:
-                self._backlog.popleft()
-            if prior is None:
+            fix = self._start(t_s, prior)
+            if fix is None:
                 return None
-            self._fls = FixedLagSmoother(self._anchors, config=self._config, fix=self._start_fix(prior))
+            while self._backlog and self._backlog[0][0] < fix.t_start_s:
+                self._backlog.popleft()  # before the start's window: as walk_start leaves them out offline
+            self._fls = FixedLagSmoother(self._anchors, config=self._config, fix=fix)
         return self._advance(self._fls)
+
+    def _start(self, t_s: float, prior: StreamFix | None) -> Fix | None:
+        """The smoother's start once its backlog spans ``start_window_s``: the range-only multilateration of that
+        window (median range per anchor), the start ``oluc localize`` gives the same smoother offline; the
+        ``prior`` only where the window cannot be fixed. Started from the prior alone (one round of ranges), a tag
+        of the hall-8 walks began 14 m off and took 9 s to come back."""
+        while self._backlog[0][0] < t_s - MAX_START_BACKLOG_S:
+            self._backlog.popleft()
+        if t_s - self._backlog[0][0] < self._start_window_s:
+            return None
+        items = np.array(self._backlog)
+        meas = RangeMeasurements(items[:, 0], items[:, 1].astype(np.int64), items[:, 2], items[:, 3],
+                                 np.full(len(items), np.nan))
+        try:
+            return initial_fix(meas, self._anchors, height_m=self._config.height.at(float(items[0, 0])),
+                               window_s=self._start_window_s)
+        except (InputError, np.linalg.LinAlgError) as exc:
+            log.debug("smoother start: the window does not fix (%s); from the prior", exc)
+        return None if prior is None else self._start_fix(prior)
 
     def flush(self) -> list[StreamFix]:
         """The end of the ranges (a walk stopped): smooth every epoch still waiting, the last open one included

@@ -30,8 +30,8 @@ def test_estimator(monkeypatch):
     for cmd in (replay_cmd, track_cmd):  # the tags' estimators and their raw-range ones
         monkeypatch.setattr(cmd, "banked_estimator_factory", factory)
     # No smoother: --out then holds the per-range estimates, one per good line.
-    monkeypatch.setattr(replay_cmd, "smoother_factory", lambda site: None)
-    monkeypatch.setattr(track_cmd, "smoother_factory", lambda site: None)
+    monkeypatch.setattr(replay_cmd, "smoother_factory", lambda site, **kw: None)
+    monkeypatch.setattr(track_cmd, "smoother_factory", lambda site, **kw: None)
 
 
 def _recording(path, walk, *, faults: bool = True) -> list[bytes]:

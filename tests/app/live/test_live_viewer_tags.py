@@ -239,7 +239,7 @@ def test_oluc_replay_truth_reaches_the_viewer_and_its_end_reads_replay_finished(
     from calib.io.trajectory import write_trajectory
 
     monkeypatch.setattr(replay_cmd, "banked_estimator_factory", lambda site: (lambda tag: LatestRangesLS()))
-    monkeypatch.setattr(replay_cmd, "smoother_factory", lambda site: None)
+    monkeypatch.setattr(replay_cmd, "smoother_factory", lambda site, **kw: None)
     make_site(tmp_path / "site.toml")
     walk = synthetic_walk(minutes=0.1)
     with RecordingWriter(tmp_path / "uwb.log") as w:

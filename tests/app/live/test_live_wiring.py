@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import time
 
 import numpy as np
@@ -29,7 +28,7 @@ from calib.io.trajectory import Trajectory, read_trajectory
 from fusion import streaming
 from fusion.localize import site_anchors
 from fusion.metrics import score
-from fusion.multilateration import Fix, initial_fix
+from fusion.multilateration import initial_fix
 from fusion.rls import Rls, RlsConfig
 from fusion.smoother import FixedLagSmoother, SmootherConfig, smooth_fixed_lag
 from fusion.types import RangeMeasurements
@@ -106,7 +105,10 @@ def test_live_rls_starts_on_a_round_with_an_anchor_missing():
     assert sum(e is None for e in got) == 6 and got[6] is not None
 
 
-def test_live_smoother_starts_from_the_rls_and_matches_the_offline_fixed_lag_run_epoch_for_epoch(tmp_path):
+def test_live_smoother_starts_as_offline_and_matches_the_offline_fixed_lag_run_epoch_for_epoch(tmp_path):
+    """The live smoother starts from the multilateration of its first second of ranges, as ``oluc localize
+    --method gtsam-fixed-lag`` starts the same smoother (not from the RLS's first-round estimate, which put a hall-8
+    tag 14 m off for 9 s), and then gives the offline run's estimates epoch for epoch."""
     site = make_site(tmp_path / "site.toml")
     walk = synthetic_walk(minutes=0.2, seed=6)
     meas, ids = _measurements(site, walk)
@@ -117,10 +119,7 @@ def test_live_smoother_starts_from_the_rls_and_matches_the_offline_fixed_lag_run
         priors.append(prior)
         if (e := live.update(m, prior)) is not None:
             got.append(e)
-    first = next(p for p in priors if p is not None)
-    fix = Fix(first.p_tag_site, np.diag(first.cov_site), math.nan, 0, True, 3, first.t_host_s, meas[0].t_host_s)
-    offline = smooth_fixed_lag(_table(meas, ids), site_anchors(site), config=SmootherConfig(height_m=TAG_HEIGHT_M),
-                               fix=fix)
+    offline = smooth_fixed_lag(_table(meas, ids), site_anchors(site), config=SmootherConfig(height_m=TAG_HEIGHT_M))
     # One estimate per round of 3 ranges, every round included: the ranges before the RLS started are caught up,
     # and the last round closes as soon as its third anchor answers.
     assert len(offline.estimate) == len(walk.t_s) and len(got) == len(walk.t_s)
