@@ -139,6 +139,11 @@ def test_sec6_tables_are_read_typed_and_round_trip(tmp_path):
     ("range_offsets_m", "A1", "1e6", "out of range"),
     ("range_offsets_m", "A1", "'0.2'", "must be a number"),
     ("range_offsets_sigma_m", "A2", "0", "must be positive"),
+    ("range_scale", "A1", "0", "must be positive"),
+    ("range_scale", "default", "-1.0", "must be positive"),
+    ("range_scale", "A1", "3.0", "out of range"),
+    ("range_scale", "A9", "1.0", r"not in \[anchors\]"),
+    ("range_scale_sigma", "default", "0", "must be positive"),
 ])
 def test_sec6_tables_are_checked(tmp_path, table, anchor, value, reason):
     with pytest.raises(ConfigError, match=reason) as exc:
@@ -155,19 +160,6 @@ def test_range_scale_is_per_anchor_or_site_wide_and_round_trips(tmp_path):
     write_site(s, tmp_path / "back.toml")
     back = read_site(tmp_path / "back.toml")
     assert (back.range_scale, back.range_scale_sigma) == (s.range_scale, s.range_scale_sigma)
-
-
-@pytest.mark.parametrize(("table", "key", "value", "reason"), [
-    ("range_scale", "A1", "0", "must be positive"),
-    ("range_scale", "default", "-1.0", "must be positive"),
-    ("range_scale", "A1", "3.0", "out of range"),
-    ("range_scale", "A9", "1.0", r"not in \[anchors\]"),
-    ("range_scale_sigma", "default", "0", "must be positive"),
-])
-def test_range_scale_tables_are_checked(tmp_path, table, key, value, reason):
-    with pytest.raises(ConfigError, match=reason) as exc:
-        read_site(_write(tmp_path, SITE + f"[{table}]\n{key} = {value}\n"))
-    assert exc.value.key == f"{table}.{key}" and exc.value.line is not None
 
 
 def test_an_anchor_called_default_cannot_take_a_scale_of_its_own(tmp_path):
